@@ -1,0 +1,70 @@
+"""The ``torquematch`` command: one entry point, one subcommand per job.
+
+Each subcommand lives beside the code it drives, in a module exposing
+``COMMANDS = {name: (help, add_arguments, run)}`` where ``add_arguments``
+fills an ``argparse`` parser and ``run(args) -> int`` returns the exit code.
+Modules are imported only when needed so that ``--help`` stays fast.
+"""
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+# (module, [subcommands]) in the order they appear in --help.
+_COMMAND_MODULES = [
+    ("index.cli_motion", ["inspect", "fk"]),
+    ("index.cli_dynamics", ["dynamics", "features"]),
+    ("index.cli_index", ["build", "query", "eval"]),
+    ("stream.cli_stream", ["serve", "replay", "listen", "demo"]),
+]
+
+
+def _load_commands() -> dict:
+    commands = {}
+    for module_name, _ in _COMMAND_MODULES:
+        try:
+            module = importlib.import_module(module_name)
+        except ModuleNotFoundError as exc:
+            if exc.name == module_name:  # not written yet
+                continue
+            raise
+        commands.update(module.COMMANDS)
+    return commands
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="torquematch",
+        description="Recognize human motion while it is captured, from joint-torque features.",
+    )
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for name, (help_text, add_arguments, run) in _load_commands().items():
+        p = sub.add_parser(name, help=help_text, description=help_text)
+        add_arguments(p)
+        p.set_defaults(_run=run)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if not getattr(args, "_run", None):
+        parser.print_help()
+        return 2
+    try:
+        return int(args._run(args) or 0)
+    except KeyboardInterrupt:
+        return 130
+    except (ValueError, OSError, KeyError) as exc:
+        # User-facing failures (bad files, bad options) end in one clear line.
+        from index.motion import MotionFormatError
+
+        if isinstance(exc, (MotionFormatError, FileNotFoundError, IsADirectoryError, PermissionError)) or getattr(exc, "user_facing", False):
+            print(f"torquematch {args.command}: error: {exc}", file=sys.stderr)
+            return 1
+        raise
+
+
+if __name__ == "__main__":
+    sys.exit(main())
