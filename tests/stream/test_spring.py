@@ -1,0 +1,268 @@
+"""SPRING bank against a plain-Python transcription of the ICDE 2007 pseudo code."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from stream.spring import Match, SpringBank, SpringError
+
+
+class ReferenceSpring:
+    """One pattern, loops only: Sakurai et al. 2007, Fig. 'SPRING', plus
+    path-length bookkeeping (which follows the same predecessor as s)."""
+
+    def __init__(self, pattern: np.ndarray, eps: float):
+        self.y = [np.asarray(r, dtype=float) for r in pattern]
+        self.m = len(self.y)
+        self.eps = eps
+        self.d = [math.inf] * (self.m + 1)  # d[0] is the star cell
+        self.s = [0] * (self.m + 1)
+        self.ln = [0] * (self.m + 1)
+        self.d_min = math.inf
+        self.t_s = self.t_e = self.l_min = 0
+
+    def step(self, x: np.ndarray, t: int) -> list[tuple[float, int, int, int]]:
+        x = np.asarray(x, dtype=float)
+        nd, ns, nl = [0.0], [t], [0]
+        for i in range(1, self.m + 1):
+            c = math.sqrt(sum((a - b) ** 2 for a, b in zip(x, self.y[i - 1])))
+            best = min(nd[i - 1], self.d[i], self.d[i - 1])
+            if nd[i - 1] == best:
+                src_s, src_l = ns[i - 1], nl[i - 1]
+            elif self.d[i] == best:
+                src_s, src_l = self.s[i], self.ln[i]
+            else:
+                src_s, src_l = self.s[i - 1], self.ln[i - 1]
+            nd.append(c + best)
+            ns.append(src_s)
+            nl.append(src_l + 1)
+        out = []
+        if self.d_min <= self.eps:
+            if all(nd[i] >= self.d_min or ns[i] > self.t_e for i in range(1, self.m + 1)):
+                out.append((self.d_min, self.t_s, self.t_e, self.l_min))
+                self.d_min = math.inf
+                for i in range(1, self.m + 1):
+                    if ns[i] <= self.t_e:
+                        nd[i] = math.inf
+        if nd[self.m] <= self.eps and nd[self.m] < self.d_min:
+            self.d_min, self.t_s, self.t_e, self.l_min = nd[self.m], ns[self.m], t, nl[self.m]
+        nd[0] = math.inf  # d(t-1, 0) is used only through the star of the next tick
+        self.d, self.s, self.ln = nd, ns, nl
+        return out
+
+
+def _compare_run(patterns, eps, stream, exact, add_at=None, rtol=1e-9):
+    """Run bank and references side by side; assert identical reports and
+    columns at every tick. ``add_at[k]`` = tick at which pattern k enters."""
+    add_at = add_at or [0] * len(patterns)
+    bank = SpringBank(stream.shape[1], capacity=2, exact_cost=exact)
+    refs: dict[int, ReferenceSpring] = {}
+    n_reports = 0
+    for t, x in enumerate(stream):
+        for k, p in enumerate(patterns):
+            if add_at[k] == t:
+                bank.add_pattern(k, p, eps[k])
+                refs[k] = ReferenceSpring(p, eps[k])
+        got = bank.step(x, t)
+        want = {k: r.step(x, t) for k, r in refs.items()}
+        got_by_key: dict[int, list] = {}
+        for mt in got:
+            got_by_key.setdefault(mt.key, []).append(mt)
+        for k, reps in want.items():
+            g = got_by_key.get(k, [])
+            assert len(g) == len(reps), f"tick {t} pattern {k}: {g} vs {reps}"
+            for mt, (dist, ts, te, ln) in zip(g, reps):
+                assert (mt.t_start, mt.t_end, mt.path_length) == (ts, te, ln)
+                assert mt.distance == pytest.approx(dist, rel=rtol)
+            n_reports += len(reps)
+        for k, r in refs.items():
+            d, s, ln = bank.column(k)
+            ref_d = np.array(r.d[1:])
+            fin = np.isfinite(ref_d)
+            assert np.array_equal(np.isfinite(d), fin), f"tick {t} pattern {k}"
+            np.testing.assert_allclose(d[fin], ref_d[fin], rtol=rtol)
+            np.testing.assert_array_equal(s[fin], np.array(r.s[1:])[fin])
+            np.testing.assert_array_equal(ln[fin], np.array(r.ln[1:])[fin])
+    return n_reports
+
+
+@pytest.mark.parametrize("exact", [True, False])
+def test_matches_reference_on_random_sequences(exact):
+    rng = np.random.default_rng(1)
+    dim = 3
+    lengths = [1, 4, 7, 12, 20]
+    patterns = [rng.normal(size=(m, dim)) for m in lengths]
+    stream = rng.normal(size=(160, dim))
+    # eps near the typical whole-pattern cost so that some, not all, ticks report
+    eps = [1.2 * m for m in lengths]
+    n = _compare_run(patterns, eps, stream, exact, rtol=1e-9 if exact else 1e-7)
+    assert n > 10  # the report rule was really exercised
+
+
+def test_matches_reference_on_feature_like_data_with_late_patterns():
+    """Smooth 30-D random walks (like scaled pose features), patterns taken
+    from warped pieces of the stream, some added while the stream runs."""
+    rng = np.random.default_rng(2)
+    dim = 30
+    stream = np.cumsum(rng.normal(scale=0.2, size=(220, dim)), axis=0)
+    patterns, eps = [], []
+    for start, m in [(20, 25), (90, 40), (150, 18), (5, 60)]:
+        idx = np.linspace(start, start + 1.3 * m, m).astype(int)
+        patterns.append(stream[idx] + rng.normal(scale=0.05, size=(m, dim)))
+        eps.append(0.8 * m)
+    n = _compare_run(patterns, eps, stream, exact=False, add_at=[0, 30, 100, 0], rtol=1e-7)
+    assert n >= 3
+
+
+def test_embedded_pattern_found_in_noise():
+    rng = np.random.default_rng(3)
+    dim = 8
+    pattern = np.cumsum(rng.normal(size=(30, dim)), axis=0)
+    noise = rng.normal(scale=3.0, size=(300, dim)) + 10.0
+    # time-warped copy (1.5x slower) inserted at ticks 120..164
+    warped = pattern[np.linspace(0, 29, 45).round().astype(int)]
+    stream = noise.copy()
+    stream[120:165] = warped + rng.normal(scale=0.05, size=warped.shape)
+    bank = SpringBank(dim)
+    bank.add_pattern("p", pattern, eps=0.5 * 30)
+    got = bank.run(stream) + bank.flush()
+    assert len(got) == 1
+    mt = got[0]
+    assert abs(mt.t_start - 120) <= 1 and abs(mt.t_end - 164) <= 1
+    assert mt.path_length >= 45
+    assert mt.normalized < 0.35  # noise 0.05 x sqrt(8) per cell, 45 cells / 30
+
+
+def test_reports_are_disjoint_and_repeats_found():
+    rng = np.random.default_rng(4)
+    dim = 4
+    pattern = rng.normal(size=(10, dim))
+    pieces, truth, t = [], [], 0
+    for k in range(6):
+        gap = rng.normal(scale=2.0, size=(int(rng.integers(3, 15)), dim)) + 5
+        pieces.append(gap)
+        t += len(gap)
+        pieces.append(pattern + rng.normal(scale=0.05, size=pattern.shape))
+        truth.append((t, t + 9))
+        t += 10
+    stream = np.concatenate(pieces)
+    bank = SpringBank(dim)
+    bank.add_pattern(0, pattern, eps=0.3 * 10)
+    got = bank.run(stream) + bank.flush()
+    spans = sorted((mt.t_start, mt.t_end) for mt in got)
+    for (a0, a1), (b0, b1) in zip(spans, spans[1:]):
+        assert a1 < b0
+    assert len(spans) == len(truth)
+    for (s0, s1), (u0, u1) in zip(spans, truth):
+        assert abs(s0 - u0) <= 1 and abs(s1 - u1) <= 1
+
+
+def test_remove_and_readd_starts_fresh():
+    rng = np.random.default_rng(5)
+    dim = 5
+    pats = [rng.normal(size=(m, dim)) for m in (6, 15, 9)]
+    stream = rng.normal(size=(80, dim))
+    bank = SpringBank(dim, capacity=1)
+    for k, p in enumerate(pats):
+        bank.add_pattern(k, p, eps=np.inf)
+    bank.run(stream[:40])
+    bank.remove_pattern(0)  # swap-remove moves pattern 2 into slot 0
+    assert bank.keys == [2, 1]
+    bank.add_pattern(0, pats[0], eps=np.inf)
+    ref = ReferenceSpring(pats[0], np.inf)
+    # pattern 2 has been running since tick 0: replay its reference from scratch
+    ref2 = ReferenceSpring(pats[2], np.inf)
+    for t, x in enumerate(stream[:40]):
+        ref2.step(x, t)
+    for t in range(40, 80):
+        bank.step(stream[t], t)
+        ref.step(stream[t], t)
+        ref2.step(stream[t], t)
+        for key, r in ((0, ref), (2, ref2)):
+            d, s, _ = bank.column(key)
+            np.testing.assert_allclose(d, r.d[1:], rtol=1e-8)
+            np.testing.assert_array_equal(s, r.s[1:])
+    # entered at tick 40: no path may start before it
+    assert bank.column(0)[1].min() >= 40
+
+
+def test_adopt_equals_running_from_history():
+    rng = np.random.default_rng(6)
+    dim = 6
+    pat = rng.normal(size=(12, dim))
+    stream = rng.normal(size=(60, dim))
+    live = SpringBank(dim)
+    live.add_pattern("a", pat, eps=np.inf)
+    live.run(stream[:30])
+    late = SpringBank(dim)
+    late.add_pattern("b", pat, eps=np.inf)
+    late.run(stream[10:30], ts=range(10, 30))
+    live.adopt(late)
+    live.run(stream[30:], ts=range(30, 60))
+    full = SpringBank(dim)
+    full.add_pattern("b", pat, eps=np.inf)
+    full.run(stream[10:], ts=range(10, 60))
+    for got, want in zip(live.column("b"), full.column("b")):
+        np.testing.assert_allclose(got, want)
+
+
+def test_flush_and_pending():
+    dim = 2
+    pat = np.array([[0.0, 0.0], [1.0, 1.0], [2.0, 2.0]])
+    bank = SpringBank(dim)
+    bank.add_pattern("p", pat, eps=0.5)
+    got = bank.run(np.array([[5.0, 5.0], [0.0, 0.0], [1.0, 1.0], [2.0, 2.0]]))
+    assert got == []  # the path could still improve: pending, not reported
+    pend = bank.pending("p")
+    assert pend is not None and (pend.t_start, pend.t_end) == (1, 3)
+    assert pend.distance == pytest.approx(0.0, abs=1e-6)
+    out = bank.flush()
+    assert [(m.t_start, m.t_end) for m in out] == [(1, 3)]
+    assert bank.pending("p") is None and bank.flush() == []
+
+
+def test_best_positions_tracks_progress():
+    rng = np.random.default_rng(7)
+    dim = 10
+    pat = np.cumsum(rng.normal(size=(40, dim)), axis=0)
+    bank = SpringBank(dim)
+    bank.add_pattern(0, pat, eps=np.inf)
+    bank.run(rng.normal(size=(5, dim)) + 50)
+    for i in range(25):
+        bank.step(pat[i], 5 + i)
+    pos, score, start = bank.best_positions(min_path_length=5)
+    assert pos[0] == 24 and start[0] == 5 and score[0] < 1e-6
+
+
+def test_bad_input_is_reported_clearly():
+    bank = SpringBank(3)
+    with pytest.raises(SpringError, match="shape"):
+        bank.add_pattern("a", np.zeros((4, 2)), 1.0)
+    with pytest.raises(SpringError, match="NaN"):
+        bank.add_pattern("a", np.full((4, 3), np.nan), 1.0)
+    bank.add_pattern("a", np.zeros((4, 3)), 1.0)
+    with pytest.raises(SpringError, match="already"):
+        bank.add_pattern("a", np.zeros((4, 3)), 1.0)
+    bank.step(np.zeros(3), 5)
+    with pytest.raises(SpringError, match="does not follow"):
+        bank.step(np.zeros(3), 5)
+    with pytest.raises(SpringError, match="NaN"):
+        bank.step(np.array([0.0, np.nan, 0.0]), 6)
+    with pytest.raises(SpringError, match=r"shape \(3,\)"):
+        bank.step(np.zeros(4), 7)
+    with pytest.raises(SpringError, match="no pattern"):
+        bank.remove_pattern("zzz")
+    assert getattr(SpringError, "user_facing", False)
+    assert isinstance(Match("k", 1.0, 0, 1, 2, 2).normalized, float)
+
+
+def test_tie_order_matches_reference_on_integer_data():
+    """1-D integer data: costs and sums are exact, so ties are everywhere and
+    the predecessor order (horizontal, vertical, diagonal) decides s and L."""
+    rng = np.random.default_rng(8)
+    patterns = [rng.integers(0, 3, size=(m, 1)).astype(float) for m in (2, 3, 5, 8)]
+    stream = rng.integers(0, 3, size=(150, 1)).astype(float)
+    n = _compare_run(patterns, [0.0, 1.0, 2.0, 3.0], stream, exact=True, rtol=0)
+    assert n > 20
