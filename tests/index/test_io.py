@@ -1,0 +1,45 @@
+"""index.io: dispatch by extension and file discovery."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from index.io import MOTION_EXTENSIONS, UnsupportedFileError, iter_motion_files, load_motion
+
+
+def test_dispatch(sample_dir: Path) -> None:
+    bvh = load_motion(sample_dir / "cmu" / "13_11.bvh")
+    assert bvh.source_format == "bvh" and bvh.metadata["name"] == "13_11"
+    amc = load_motion(sample_dir / "hdm05" / "HDM_bd_squat1Reps_003_120.amc", rate_hz=30.0)
+    assert amc.source_format == "asf/amc" and amc.rate_hz == 30.0
+    explicit = load_motion(
+        sample_dir / "hdm05" / "HDM_bd_squat1Reps_003_120.amc", skeleton=sample_dir / "hdm05" / "HDM_bk.asf"
+    )
+    assert explicit.metadata["asf_path"].endswith("HDM_bk.asf")
+    metres = load_motion(sample_dir / "cmu" / "13_11.bvh", length_unit_m=1.0)
+    assert metres.length_unit_m == 1.0 and metres.metadata["length_unit_inferred"] is False
+
+
+def test_errors(sample_dir: Path, tmp_path: Path) -> None:
+    with pytest.raises(UnsupportedFileError, match="ASF skeleton without motion"):
+        load_motion(sample_dir / "hdm05" / "HDM_bd.asf")
+    (tmp_path / "x.c3d").write_bytes(b"\0")
+    with pytest.raises(UnsupportedFileError, match="unsupported file type '.c3d'"):
+        load_motion(tmp_path / "x.c3d")
+    with pytest.raises(FileNotFoundError):
+        load_motion(tmp_path / "missing.bvh")
+    with pytest.raises(UnsupportedFileError, match="--skeleton is for AMC"):
+        load_motion(sample_dir / "cmu" / "13_11.bvh", skeleton=sample_dir / "hdm05" / "HDM_bd.asf")
+
+
+def test_iter_motion_files(sample_dir: Path, tmp_path: Path) -> None:
+    files = iter_motion_files([sample_dir])
+    assert len(files) == 9 + 24 and files == sorted(files)
+    assert all(f.suffix in MOTION_EXTENSIONS for f in files)
+    one = sample_dir / "cmu" / "02_01.bvh"
+    assert iter_motion_files([one, sample_dir / "cmu"]) == sorted((sample_dir / "cmu").glob("*.bvh"))
+    with pytest.raises(UnsupportedFileError):
+        iter_motion_files([sample_dir / "hdm05" / "HDM_bd.asf"])
+    with pytest.raises(FileNotFoundError):
+        iter_motion_files(tmp_path / "nope")
