@@ -1,0 +1,162 @@
+"""Per-stream state: resampling to the index rate by capture timestamps, then
+the incremental feature driver.
+
+A stream's frames arrive at their own rate (120 Hz, 60 Hz, jittered, with
+drops). The index was built at ``config.rate_hz``; output frame k sits at
+``t0 + k / rate_hz`` (t0 = the first frame's timestamp) and is produced as
+soon as an input at or after it exists, by slerp (rotations) and linear
+interpolation (positions) between the two inputs around it. An output that
+falls within ``SNAP_S`` of an input *is* that input, so when the input rate is
+an integer multiple of the index rate and timestamps are exact, the outputs
+are exactly the decimated frames, as offline.
+"""
+from __future__ import annotations
+
+from typing import Any, Callable
+
+import numpy as np
+
+from index.motion import Skeleton
+
+SNAP_S = 1e-6  # timestamps this close to an output time count as exact (float32 clocks, k/120 rounding)
+
+
+def slerp(q0: np.ndarray, q1: np.ndarray, u: np.ndarray) -> np.ndarray:
+    """Spherical interpolation between unit quaternions q0, q1 (J, 4) at
+    fractions u (K,) -> (K, J, 4), shortest arc, scalar last."""
+    dot = np.sum(q0 * q1, axis=-1)
+    q1 = np.where(dot[:, None] < 0, -q1, q1)
+    dot = np.abs(dot).clip(max=1.0)
+    theta = np.arccos(dot)  # (J,)
+    sin_t = np.sin(theta)
+    u = np.asarray(u, dtype=np.float64)[:, None]  # (K, 1)
+    small = sin_t < 1e-9
+    safe = np.where(small, 1.0, sin_t)
+    w0 = np.where(small, 1.0 - u, np.sin((1.0 - u) * theta) / safe)
+    w1 = np.where(small, u, np.sin(u * theta) / safe)
+    q = w0[..., None] * q0 + w1[..., None] * q1
+    return q / np.linalg.norm(q, axis=-1, keepdims=True)
+
+
+def _interpolate(
+    t_a: float, rot_a: np.ndarray, pos_a: np.ndarray, t_b: float, rot_b: np.ndarray, pos_b: np.ndarray, t_out: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Poses at times t_out (K,) between input a and input b: (K, J, 4), (K, J, 3)."""
+    try:  # the offline resampler's arithmetic when it exists, so both agree
+        from index.kinematics import resample_times  # type: ignore[attr-defined]
+    except ImportError:
+        resample_times = None
+    if resample_times is not None:
+        rot, pos = resample_times(
+            np.array([t_a, t_b]), np.stack([rot_a, rot_b]), np.stack([pos_a, pos_b]), np.asarray(t_out, dtype=np.float64)
+        )
+        return np.asarray(rot), np.asarray(pos)
+    u = (np.asarray(t_out) - t_a) / (t_b - t_a)
+    rot = slerp(rot_a, rot_b, u)
+    pos = pos_a[None] + u[:, None, None] * (pos_b - pos_a)[None]
+    return rot, pos
+
+
+class Resampler:
+    """Timestamped poses in -> poses at ``t0 + k / rate_hz`` out.
+
+    ``push(t_s, rot (J, 4), pos (J, 3))`` returns a list of
+    ``(k, t_out_s, rot (J, 4), pos (J, 3))``; timestamps must increase (the
+    protocol layer rejects others).
+    """
+
+    def __init__(self, rate_hz: float):
+        if not rate_hz > 0:
+            raise ValueError(f"rate must be positive, got {rate_hz}")
+        self.rate_hz = float(rate_hz)
+        self.t0: float | None = None
+        self.k = 0  # next output index
+        self._prev: tuple[float, np.ndarray, np.ndarray] | None = None
+
+    def out_time(self, k: int) -> float:
+        return self.t0 + k / self.rate_hz
+
+    def push(self, t_s: float, rot: np.ndarray, pos: np.ndarray) -> list[tuple[int, float, np.ndarray, np.ndarray]]:
+        out: list[tuple[int, float, np.ndarray, np.ndarray]] = []
+        if self.t0 is None:
+            self.t0 = t_s
+        prev = self._prev
+        if prev is not None and t_s <= prev[0]:
+            raise ValueError(f"timestamps must increase: {t_s} after {prev[0]}")
+        # outputs strictly before this input that are not snapped to it: interpolate
+        ks = []
+        while True:
+            t_out = self.out_time(self.k + len(ks))
+            if t_out > t_s + SNAP_S:
+                break
+            ks.append(t_out)
+        if ks:
+            times = np.array(ks)
+            # (an output near the previous input was already emitted by the previous push)
+            snap_now = np.abs(times - t_s) <= SNAP_S
+            interp = ~snap_now
+            if interp.any():
+                rot_i, pos_i = _interpolate(prev[0], prev[1], prev[2], t_s, rot, pos, times[interp])
+            n_i = 0
+            for i, t_out in enumerate(ks):
+                if snap_now[i]:
+                    r, p = rot, pos
+                else:
+                    r, p = rot_i[n_i], pos_i[n_i]
+                    n_i += 1
+                out.append((self.k, t_out, r, p))
+                self.k += 1
+        self._prev = (t_s, rot, pos)
+        return out
+
+
+def _feature_class() -> Any:
+    from index.features import IncrementalFeatures
+
+    return IncrementalFeatures
+
+
+class StreamWindow:
+    """Resampler + ``index.features.IncrementalFeatures`` for one stream.
+
+    ``push(t_s, local_rotations (J, 4), local_positions_m (J, 3))`` returns the
+    feature frames that became ready: a list of ``(frame_index, t_s, features
+    (D,))`` with ``frame_index`` counting resampled frames from 0 and ``t_s``
+    the capture time of that frame. ``flush()`` returns the frames held back by
+    the feature pipeline's lag (call it at the end of the stream).
+    """
+
+    def __init__(
+        self,
+        skeleton: Skeleton,
+        config: Any,
+        up_axis: str = "y",
+        landmark_map: Any = None,
+        features_factory: Callable[..., Any] | None = None,
+    ):
+        self.config = config
+        self.resampler = Resampler(config.rate_hz)
+        factory = features_factory or _feature_class()
+        self.features = factory(skeleton, config, up_axis=up_axis, landmark_map=landmark_map)
+        self.n_in = 0
+        self.n_resampled = 0
+
+    @property
+    def lag_frames(self) -> int:
+        return int(getattr(self.features, "lag_frames", 0))
+
+    def _times(self, items: list[tuple[int, np.ndarray]]) -> list[tuple[int, float, np.ndarray]]:
+        return [(int(i), self.resampler.out_time(int(i)), np.asarray(f, dtype=np.float64)) for i, f in items]
+
+    def push(self, t_s: float, local_rotations: np.ndarray, local_positions_m: np.ndarray) -> list[tuple[int, float, np.ndarray]]:
+        self.n_in += 1
+        ready: list[tuple[int, np.ndarray]] = []
+        for _k, _t, rot, pos in self.resampler.push(t_s, local_rotations, local_positions_m):
+            self.n_resampled += 1
+            ready.extend(self.features.push(rot, pos))
+        return self._times(ready)
+
+    def flush(self) -> list[tuple[int, float, np.ndarray]]:
+        if self.resampler.t0 is None:
+            return []
+        return self._times(list(self.features.flush()))
