@@ -4,6 +4,8 @@ The only Python loop is over joints (tens), never over frames (thousands).
 """
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 
 from .motion import Motion, Skeleton
@@ -78,3 +80,289 @@ def forward_kinematics(motion: Motion) -> tuple[np.ndarray, np.ndarray]:
     """World positions (F, J, 3) in m and orientations (F, J, 4) of every joint
     and end site of ``motion``, in the motion's own axes (see ``to_y_up``)."""
     return forward_kinematics_arrays(motion.skeleton, motion.local_rotations, motion.local_positions_m)
+
+
+# --------------------------------------------------------------------------
+# Resampling
+# --------------------------------------------------------------------------
+
+
+def quat_slerp(q0: np.ndarray, q1: np.ndarray, t: np.ndarray | float) -> np.ndarray:
+    """Spherical linear interpolation of unit quaternions, vectorized.
+
+    Parameters
+    ----------
+    q0, q1 : (..., 4) unit quaternions (x, y, z, w), broadcastable
+    t : (...) interpolation parameter, broadcastable to the leading shape;
+        0 gives q0, 1 gives q1 (up to sign)
+
+    Returns
+    -------
+    (..., 4) unit quaternions on the shorter arc from q0 to q1 (q1 is flipped
+    to -q1 when that is nearer: q and -q are the same rotation).
+    """
+    q0 = np.asarray(q0, dtype=np.float64)
+    q1 = np.asarray(q1, dtype=np.float64)
+    t = np.asarray(t, dtype=np.float64)[..., None]
+    q1 = np.where(np.sum(q0 * q1, axis=-1, keepdims=True) < 0.0, -q1, q1)
+    # Half-angle between q0 and q1, stable for tiny and large angles alike.
+    theta = 2.0 * np.arctan2(np.linalg.norm(q0 - q1, axis=-1), np.linalg.norm(q0 + q1, axis=-1))[..., None]
+    sin_theta = np.sin(theta)
+    small = sin_theta < 1e-9
+    safe = np.where(small, 1.0, sin_theta)
+    w0 = np.where(small, 1.0 - t, np.sin((1.0 - t) * theta) / safe)
+    w1 = np.where(small, t, np.sin(t * theta) / safe)
+    q = w0 * q0 + w1 * q1
+    return q / np.linalg.norm(q, axis=-1, keepdims=True)
+
+
+def resample_times(
+    times_s: np.ndarray,
+    local_rotations: np.ndarray,
+    local_positions_m: np.ndarray,
+    out_times_s: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Interpolate local poses sampled at ``times_s`` onto ``out_times_s``.
+
+    Slerp per joint for rotations, linear for positions, between the two
+    samples that bracket each output time. Output times before the first or
+    after the last sample take the end pose (no extrapolation).
+
+    Parameters
+    ----------
+    times_s : (F,) strictly increasing sample times, s
+    local_rotations : (F, J, 4) quaternions (x, y, z, w)
+    local_positions_m : (F, J, 3) m
+    out_times_s : (K,) output times, s
+
+    Returns
+    -------
+    rotations : (K, J, 4), positions_m : (K, J, 3)
+    """
+    times_s = np.asarray(times_s, dtype=np.float64)
+    out_times_s = np.asarray(out_times_s, dtype=np.float64).reshape(-1)
+    rot = np.asarray(local_rotations, dtype=np.float64)
+    pos = np.asarray(local_positions_m, dtype=np.float64)
+    f = times_s.shape[0] if times_s.ndim == 1 else -1
+    if f < 1 or rot.shape[:1] != (f,) or pos.shape[:1] != (f,):
+        raise ValueError(
+            f"times (F,), rotations (F, J, 4) and positions (F, J, 3) must agree on F; got "
+            f"{times_s.shape}, {rot.shape}, {pos.shape}"
+        )
+    if not np.all(np.isfinite(times_s)) or np.any(np.diff(times_s) <= 0.0):
+        raise ValueError("sample times must be finite and strictly increasing")
+    if f == 1:
+        k = out_times_s.shape[0]
+        return np.repeat(rot, k, axis=0), np.repeat(pos, k, axis=0)
+    i = np.clip(np.searchsorted(times_s, out_times_s, side="right") - 1, 0, f - 2)
+    u = np.clip((out_times_s - times_s[i]) / (times_s[i + 1] - times_s[i]), 0.0, 1.0)
+    rotations = quat_slerp(rot[i], rot[i + 1], u[:, None])
+    positions = pos[i] + u[:, None, None] * (pos[i + 1] - pos[i])
+    return rotations, positions
+
+
+def resample(motion: Motion, rate_hz: float) -> Motion:
+    """``motion`` at ``rate_hz``.
+
+    When ``motion.rate_hz / rate_hz`` is an integer n this is exact
+    decimation, frames 0, n, 2n, ... (120 -> 30 Hz keeps every 4th frame,
+    as the thesis does). Otherwise poses are interpolated (slerp / linear) at
+    t_k = k / rate_hz for every t_k up to the last frame's time.
+    """
+    if not (rate_hz > 0 and np.isfinite(rate_hz)):
+        raise ValueError(f"target rate must be positive, got {rate_hz}")
+    ratio = motion.rate_hz / rate_hz
+    n = int(round(ratio))
+    if n >= 1 and abs(ratio - n) < 1e-9 * max(1.0, ratio):
+        out = motion.frames(0, None, n)
+        out.rate_hz = float(rate_hz)
+        return out
+    times = np.arange(motion.n_frames) / motion.rate_hz
+    last = times[-1]
+    # Tolerance so that a grid point landing on the last frame is kept.
+    k = int(np.floor(last * rate_hz + 1e-9)) + 1
+    out_times = np.arange(k) / rate_hz
+    rot, pos = resample_times(times, motion.local_rotations, motion.local_positions_m, out_times)
+    return replace(
+        motion, local_rotations=rot, local_positions_m=pos, rate_hz=float(rate_hz), metadata=dict(motion.metadata)
+    )
+
+
+# --------------------------------------------------------------------------
+# Axes and root normalization
+# --------------------------------------------------------------------------
+
+# -90 degrees about x: (x, y, z) -> (x, z, -y). Old +z (up) becomes +y, old +y
+# becomes -z, x stays; a proper rotation, so handedness is kept.
+Z_UP_TO_Y_UP = np.array([-np.sqrt(0.5), 0.0, 0.0, np.sqrt(0.5)])
+
+
+def _rotate_world(motion: Motion, q: np.ndarray, translation_m: np.ndarray | None = None) -> Motion:
+    """Apply the world transform x -> q * (x + translation) to a motion (root only)."""
+    q = np.broadcast_to(np.asarray(q, dtype=np.float64), (motion.n_frames, 4))
+    rot = motion.local_rotations.copy()
+    pos = motion.local_positions_m.copy()
+    root = pos[:, 0] if translation_m is None else pos[:, 0] + translation_m
+    rot[:, 0] = quat_multiply(q, rot[:, 0])
+    pos[:, 0] = quat_apply(q, root)
+    return replace(motion, local_rotations=rot, local_positions_m=pos, metadata=dict(motion.metadata))
+
+
+def to_y_up(motion: Motion) -> Motion:
+    """The motion with y up: a z-up motion is rotated -90 degrees about x
+    (x stays, new y = old z, new z = -old y) by premultiplying the root
+    rotation and rotating the root translation. A y-up motion is returned
+    unchanged (the same object)."""
+    if motion.up_axis == "y":
+        return motion
+    out = _rotate_world(motion, Z_UP_TO_Y_UP)
+    out.up_axis = "y"
+    return out
+
+
+def facing_directions(world_positions_m: np.ndarray, lmap) -> np.ndarray:
+    """Horizontal facing direction per frame, y up.
+
+    facing = normalize(horizontal part of (l_hip - r_hip) x up): with y up and
+    facing +z, left is +x. Frames where the hip line is (nearly) vertical,
+    e.g. lying on the side, take the nearest valid frame's facing (+z if none).
+
+    Parameters
+    ----------
+    world_positions_m : (F, J, 3) joint world positions, y up, m
+    lmap : a ``landmarks.LandmarkMap`` for the skeleton (or a pair of
+        (left hip, right hip) joint indices)
+
+    Returns
+    -------
+    (F, 3) unit vectors with zero y component.
+    """
+    x = np.asarray(world_positions_m, dtype=np.float64)
+    if hasattr(lmap, "positions"):
+        li, ri = lmap.index("l_hip"), lmap.index("r_hip")
+        left = lmap.weights[li, 0] * x[:, lmap.joints[li, 0]] + lmap.weights[li, 1] * x[:, lmap.joints[li, 1]]
+        right = lmap.weights[ri, 0] * x[:, lmap.joints[ri, 0]] + lmap.weights[ri, 1] * x[:, lmap.joints[ri, 1]]
+    else:
+        li, ri = lmap
+        left, right = x[:, li], x[:, ri]
+    hip = left - right
+    # (hx, hy, hz) x (0, 1, 0) = (-hz, 0, hx)
+    facing = np.stack([-hip[:, 2], np.zeros(len(hip)), hip[:, 0]], axis=1)
+    return _unit_horizontal(facing)
+
+
+def _unit_horizontal(v: np.ndarray) -> np.ndarray:
+    """Normalize horizontal vectors (F, 3); degenerate frames copy the nearest valid one."""
+    v = v.copy()
+    v[:, 1] = 0.0
+    n = np.linalg.norm(v, axis=1)
+    ok = n > 1e-6 * max(1.0, float(n.max(initial=0.0)))
+    if not ok.any():
+        out = np.zeros_like(v)
+        out[:, 2] = 1.0
+        return out
+    v[ok] /= n[ok, None]
+    if not ok.all():
+        f = len(v)
+        idx = np.where(ok, np.arange(f), -1)
+        fwd = np.maximum.accumulate(idx)  # last valid at or before
+        bwd = np.where(ok, np.arange(f), f)[::-1]
+        bwd = np.minimum.accumulate(bwd)[::-1]  # first valid at or after
+        src = np.where(fwd >= 0, fwd, bwd)
+        v = v[src]
+    return v
+
+
+def _root_facing(motion: Motion, world_positions_m: np.ndarray, world_rotations: np.ndarray) -> tuple[np.ndarray, int]:
+    """(F, 3) facing and the body's root joint.
+
+    The facing comes from the hips when recognizable, else from the root's
+    local +z on the floor. The body root is the pelvis joint of the landmark
+    map (``root``, ``hip``, ``Hips``: Bandai's joint 0 ``joint_Root`` is a
+    static node on the floor), joint 0 when the skeleton does not map.
+    """
+    from .landmarks import LandmarkError, hip_joints, map_landmarks
+
+    try:
+        lmap = map_landmarks(motion.skeleton)
+        return facing_directions(world_positions_m, lmap), lmap.driver_joint["pelvis"]
+    except LandmarkError:
+        pass
+    hips = hip_joints(motion.skeleton)
+    if hips is not None:
+        return facing_directions(world_positions_m, hips), 0
+    z = quat_apply(world_rotations[:, 0], np.array([0.0, 0.0, 1.0]))
+    return _unit_horizontal(z), 0
+
+
+def _yaw_quat(angle_rad: float) -> np.ndarray:
+    return np.array([0.0, np.sin(angle_rad / 2.0), 0.0, np.cos(angle_rad / 2.0)])
+
+
+def normalize_root(motion: Motion) -> Motion:
+    """y up, first root position on the origin of the floor plane, first facing +z.
+
+    1. ``to_y_up``.
+    2. Translate horizontally so the body root's first position has
+       x = z = 0 (its height is kept). The body root is the skeleton's pelvis
+       joint as the landmark map finds it (``root``, ``hip``, ``Hips``; not
+       Bandai's static ``joint_Root`` on the floor), else joint 0.
+    3. Rotate about y so the first frame's facing (see ``facing_directions``:
+       from the hips, or the root's +z axis when the skeleton has no
+       recognizable hips) points along +z.
+
+    The applied transform is stored in ``metadata["root_normalization"]``
+    (``root_joint``, ``translation_m`` applied first, then ``yaw_rad`` about +y).
+    """
+    m = to_y_up(motion)
+    if m.n_frames == 0:
+        return m
+    pos0, rot0 = forward_kinematics_arrays(m.skeleton, m.local_rotations[:1], m.local_positions_m[:1])
+    facing, root = _root_facing(m, pos0, rot0)
+    yaw = -float(np.arctan2(facing[0, 0], facing[0, 2]))  # rotates facing onto +z
+    p0 = pos0[0, root]
+    translation = np.array([-p0[0], 0.0, -p0[2]])
+    out = _rotate_world(m, _yaw_quat(yaw), translation)
+    out.metadata["root_normalization"] = {
+        "root_joint": m.skeleton.names[root],
+        "translation_m": translation.tolist(),
+        "yaw_rad": yaw,
+    }
+    return out
+
+
+def world_to_heading_frame(points_m: np.ndarray, origin_m: np.ndarray, facing: np.ndarray) -> np.ndarray:
+    """Express world points in the body's heading frame, per frame.
+
+    The heading frame has its origin on the floor (y = 0) under ``origin_m``
+    (typically the pelvis), z along the horizontal ``facing``, y up and
+    x = y x z (the body's left). Heights are kept (y is world y).
+
+    Parameters
+    ----------
+    points_m : (F, N, 3) or (F, 3) world points, y up, m
+    origin_m : (F, 3) world origin per frame (only x and z are used), m
+    facing : (F, 3) facing directions (the y component is ignored)
+
+    Returns
+    -------
+    Points in the heading frame, the shape of ``points_m``, m.
+    """
+    p = np.asarray(points_m, dtype=np.float64)
+    o = np.asarray(origin_m, dtype=np.float64)
+    fz = _unit_horizontal(np.asarray(facing, dtype=np.float64))
+    single = p.ndim == 2
+    if single:
+        p = p[:, None, :]
+    if p.ndim != 3 or p.shape[2] != 3 or o.shape != (p.shape[0], 3) or fz.shape != (p.shape[0], 3):
+        raise ValueError(
+            f"points must be (F, N, 3) or (F, 3), origin and facing (F, 3); got "
+            f"{np.shape(points_m)}, {o.shape}, {np.shape(facing)}"
+        )
+    fx = np.stack([fz[:, 2], np.zeros(len(fz)), -fz[:, 0]], axis=1)  # up x facing
+    d = p - np.stack([o[:, 0], np.zeros(len(o)), o[:, 2]], axis=1)[:, None, :]
+    out = np.stack(
+        [np.einsum("fnc,fc->fn", d, fx), d[..., 1], np.einsum("fnc,fc->fn", d, fz)],
+        axis=-1,
+    )
+    return out[:, 0] if single else out
