@@ -1,0 +1,457 @@
+"""Per-frame physics: filtered derivatives, floor and contacts, ground reaction,
+recursive Newton-Euler.
+
+Every function here is vectorized over frames and knows nothing about where
+the frames come from: the batch driver calls them on a whole clip, the
+incremental driver on its sliding window, so both give the same numbers.
+
+World frame: y up, metres, seconds; gravity ``(0, -9.81, 0)`` m/s^2.
+Shapes: ``n`` frames, ``L`` landmarks (``body.LANDMARK_NAMES`` order), ``S`` = 16
+segments, ``K`` = 15 joints, ``P`` contact points.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .body import (
+    JOINT_CHILD_SEGMENT,
+    JOINT_LANDMARKS,
+    JOINT_PARENT_SEGMENT,
+    LANDMARK_NAMES,
+    SEGMENT_ENDPOINTS,
+    SEGMENT_PARENTS,
+    SEGMENTS,
+    BodyModel,
+)
+
+GRAVITY_M_S2 = np.array([0.0, -9.81, 0.0])
+_LM = {n: i for i, n in enumerate(LANDMARK_NAMES)}
+_SEG = {n: i for i, n in enumerate(SEGMENTS)}
+
+
+# --------------------------------------------------------------------------
+# Savitzky-Golay derivatives over a window of 2h + 1 frames
+# --------------------------------------------------------------------------
+
+def savgol_bank(half_width: int, polyorder: int, rate_hz: float) -> np.ndarray:
+    """Savitzky-Golay dot-product coefficients for every evaluation position.
+
+    Returns ``bank`` of shape (2h+1, 3, 2h+1): ``bank[pos, d]`` are the taps that,
+    dotted with 2h+1 consecutive samples, give the fitted value (d = 0), first
+    (d = 1, per s) and second (d = 2, per s^2) derivative at sample ``pos`` of the
+    window. ``pos = h`` is the central (symmetric) fit, others are the edge fits.
+    """
+    from scipy.signal import savgol_coeffs
+
+    h = int(half_width)
+    if h < 1 or polyorder < 2 or polyorder >= 2 * h + 1:
+        raise ValueError(
+            f"filter needs half width >= 1 and 2 <= polyorder < 2h+1; got h={half_width}, polyorder={polyorder}"
+        )
+    n = 2 * h + 1
+    dt = 1.0 / float(rate_hz)
+    bank = np.empty((n, 3, n))
+    for pos in range(n):
+        for d in range(3):
+            bank[pos, d] = savgol_coeffs(n, polyorder, deriv=d, delta=dt, pos=pos, use="dot")
+    return bank
+
+
+def window_derivatives(x: np.ndarray, bank: np.ndarray, frames: np.ndarray) -> np.ndarray:
+    """Smoothed value, 1st and 2nd time derivative of ``x`` at ``frames``.
+
+    Parameters
+    ----------
+    x : (N, ...) samples, N >= 2h+1
+    bank : (2h+1, 3, 2h+1) from ``savgol_bank``
+    frames : (n,) int indices into x
+
+    Returns
+    -------
+    (3, n, ...) : value, d/dt, d^2/dt^2 (units of x per s^0, s^1, s^2). Frames with
+    h samples on both sides get the central fit, the first and last h frames of
+    x the asymmetric fit over the first / last 2h+1 samples.
+    """
+    w = bank.shape[0]
+    h = w // 2
+    n_samples = x.shape[0]
+    if n_samples < w:
+        raise ValueError(f"need at least {w} frames for the derivative filter, got {n_samples}")
+    frames = np.asarray(frames, dtype=np.int64)
+    start = np.clip(frames - h, 0, n_samples - w)
+    pos = frames - start
+    idx = start[:, None] + np.arange(w)[None, :]
+    taps = bank[pos]  # (n, 3, w)
+    xs = x[idx]  # (n, w, ...)
+    flat = xs.reshape(xs.shape[0], w, -1)
+    out = np.einsum("ndw,nwk->dnk", taps, flat)
+    return out.reshape((3, len(frames)) + x.shape[1:])
+
+
+def trailing_low(x: np.ndarray, window: int, rank: int) -> np.ndarray:
+    """Causal robust minimum: the ``rank``-th smallest (0 = the minimum) of x
+    over the trailing ``window`` samples, (N,) -> (N,).
+
+    Samples before the start count as ``x[0]``, so a buffer that starts at the
+    true first sample gives the same result as the whole clip."""
+    x = np.asarray(x, dtype=np.float64)
+    if window <= 1:
+        return x.copy()
+    rank = min(max(int(rank), 0), window - 1)
+    padded = np.concatenate([np.full(window - 1, x[0]), x])
+    view = np.lib.stride_tricks.sliding_window_view(padded, window)
+    return np.partition(view, rank, axis=-1)[:, rank]
+
+
+# --------------------------------------------------------------------------
+# Segment kinematics
+# --------------------------------------------------------------------------
+
+@dataclass
+class SegmentKinematics:
+    """World-frame kinematics of the 16 segments at n frames.
+
+    rotation : (n, S, 3, 3) orientation (columns = segment x, y, z axes)
+    omega_rad_s, alpha_rad_s2 : (n, S, 3) angular velocity / acceleration, world
+    com_m, com_vel_m_s, com_acc_m_s2 : (n, S, 3) segment centres of mass
+    landmarks_m, landmarks_vel_m_s : (n, L, 3) smoothed landmark positions / velocities
+    """
+
+    rotation: np.ndarray
+    omega_rad_s: np.ndarray
+    alpha_rad_s2: np.ndarray
+    com_m: np.ndarray
+    com_vel_m_s: np.ndarray
+    com_acc_m_s2: np.ndarray
+    landmarks_m: np.ndarray
+    landmarks_vel_m_s: np.ndarray
+
+
+def _vee_skew(m: np.ndarray) -> np.ndarray:
+    """Vector of the skew-symmetric part of (..., 3, 3) matrices."""
+    return 0.5 * np.stack(
+        [m[..., 2, 1] - m[..., 1, 2], m[..., 0, 2] - m[..., 2, 0], m[..., 1, 0] - m[..., 0, 1]], axis=-1
+    )
+
+
+def _skew(v: np.ndarray) -> np.ndarray:
+    """(..., 3) -> (..., 3, 3) cross-product matrices."""
+    z = np.zeros(v.shape[:-1])
+    x, y, w = v[..., 0], v[..., 1], v[..., 2]
+    return np.stack(
+        [np.stack([z, -w, y], -1), np.stack([w, z, -x], -1), np.stack([-y, x, z], -1)], axis=-2
+    )
+
+
+def orthonormalize(m: np.ndarray) -> np.ndarray:
+    """Nearest rotation matrices (polar decomposition) of (..., 3, 3)."""
+    u, _, vt = np.linalg.svd(m)
+    r = u @ vt
+    det = np.linalg.det(r)
+    if np.any(det < 0):  # reflection: flip the weakest axis
+        u = u.copy()
+        u[det < 0, :, -1] *= -1.0
+        r = u @ vt
+    return r
+
+
+_PROX = np.array([_LM[p] for p, _ in SEGMENT_ENDPOINTS])
+_DIST = np.array([_LM[d] for _, d in SEGMENT_ENDPOINTS])
+
+
+def segment_kinematics(body: BodyModel, landmark_d: np.ndarray, rotation_d: np.ndarray) -> SegmentKinematics:
+    """Segment kinematics from filtered landmarks and segment rotation matrices.
+
+    Parameters
+    ----------
+    landmark_d : (3, n, L, 3) value / velocity / acceleration of landmark positions
+        (``window_derivatives`` output), m, m/s, m/s^2
+    rotation_d : (3, n, S, 3, 3) value / 1st / 2nd derivative of the segment
+        rotation matrices ``R_world[driver] @ r_align``
+    """
+    r = orthonormalize(rotation_d[0])
+    rt = np.swapaxes(r, -1, -2)
+    w_hat = rotation_d[1] @ rt
+    omega = _vee_skew(w_hat)
+    wh = _skew(omega)
+    alpha = _vee_skew(rotation_d[2] @ rt - wh @ wh)
+    frac = body.com_fraction[None, :, None]
+    com = [ld[:, _PROX] + frac * (ld[:, _DIST] - ld[:, _PROX]) for ld in landmark_d]
+    return SegmentKinematics(
+        rotation=r,
+        omega_rad_s=omega,
+        alpha_rad_s2=alpha,
+        com_m=com[0],
+        com_vel_m_s=com[1],
+        com_acc_m_s2=com[2],
+        landmarks_m=landmark_d[0],
+        landmarks_vel_m_s=landmark_d[1],
+    )
+
+
+# --------------------------------------------------------------------------
+# Floor and contacts
+# --------------------------------------------------------------------------
+
+#: Contact candidates: name, segment, landmarks whose mean is the point,
+#: and whether its contact level is learned from the data (feet) or fixed.
+CONTACT_POINTS: tuple[tuple[str, str, tuple[str, ...]], ...] = (
+    ("l_heel", "l_foot", ("l_ankle",)),
+    ("l_toe", "l_foot", ("l_toe",)),
+    ("r_heel", "r_foot", ("r_ankle",)),
+    ("r_toe", "r_foot", ("r_toe",)),
+    ("l_hand", "l_hand", ("l_wrist", "l_hand_end")),
+    ("r_hand", "r_hand", ("r_wrist", "r_hand_end")),
+    ("l_knee", "l_shank", ("l_knee",)),
+    ("r_knee", "r_shank", ("r_knee",)),
+    ("pelvis", "lower_trunk", ("pelvis",)),
+    ("upper_back", "upper_trunk", ("chest", "neck")),
+)
+CONTACT_NAMES: tuple[str, ...] = tuple(c[0] for c in CONTACT_POINTS)
+CONTACT_SEGMENTS: np.ndarray = np.array([_SEG[c[1]] for c in CONTACT_POINTS])
+_N_FOOT_POINTS = 4  # the first four (heels, toes) learn their level from the data
+_CONTACT_MATRIX = np.zeros((len(CONTACT_POINTS), len(LANDMARK_NAMES)))
+for _i, (_n, _s, _lms) in enumerate(CONTACT_POINTS):
+    for _l in _lms:
+        _CONTACT_MATRIX[_i, _LM[_l]] = 1.0 / len(_lms)
+
+
+@dataclass(frozen=True)
+class ContactParams:
+    """Contact model thresholds (see docs/dynamics.md).
+
+    height_m : a point touches when its height above its contact level is below this
+    speed_m_s : ... and its speed is below this
+    softness_height_m, softness_speed_m_s : widths of the logistic ramps
+    clearance_m : contact level above the floor of the non-foot points
+        (hands, knees, pelvis, upper back; landmark centres, not skin)
+    friction : Coulomb coefficient bounding horizontal forces
+    floor_window_s : trailing window of the floor / foot-level minimum
+    """
+
+    height_m: float = 0.07
+    speed_m_s: float = 0.6
+    softness_height_m: float = 0.01
+    softness_speed_m_s: float = 0.1
+    clearance_hand_m: float = 0.05
+    clearance_knee_m: float = 0.07
+    clearance_pelvis_m: float = 0.15
+    clearance_back_m: float = 0.12
+    friction: float = 0.8
+    floor_window_s: float = 1.0
+
+    def clearances(self) -> np.ndarray:
+        """(P - 4,) contact levels of the non-foot points, m."""
+        return np.array(
+            [self.clearance_hand_m, self.clearance_hand_m, self.clearance_knee_m, self.clearance_knee_m,
+             self.clearance_pelvis_m, self.clearance_back_m]
+        )
+
+
+def floor_signals(raw_landmarks_m: np.ndarray) -> np.ndarray:
+    """Per-frame raw heights the floor model needs, (N, L, 3) -> (N, 3):
+    lowest foot landmark, lowest ankle, lowest toe (y, m)."""
+    y = raw_landmarks_m[..., 1]
+    ankles = np.minimum(y[:, _LM["l_ankle"]], y[:, _LM["r_ankle"]])
+    toes = np.minimum(y[:, _LM["l_toe"]], y[:, _LM["r_toe"]])
+    return np.stack([np.minimum(ankles, toes), ankles, toes], axis=1)
+
+
+#: Fraction of the floor window below the robust minimum (outlier frames).
+FLOOR_QUANTILE = 0.1
+
+
+def floor_levels(signals: np.ndarray, window: int) -> np.ndarray:
+    """Causal floor and foot contact levels from ``floor_signals`` history.
+
+    Returns (N, 3): floor height (m, robust trailing minimum of the lowest foot
+    landmark: the ``FLOOR_QUANTILE`` quantile over the window, so a few glitch
+    frames do not sink it), and the heights above the floor at which the ankle
+    and toe landmarks sit when the foot is down (the same robust minima of
+    their own heights minus the floor)."""
+    rank = int(FLOOR_QUANTILE * window)
+    floor = trailing_low(signals[:, 0], window, rank)
+    ankle = trailing_low(signals[:, 1], window, rank) - floor
+    toe = trailing_low(signals[:, 2], window, rank) - floor
+    return np.stack([floor, ankle, toe], axis=1)
+
+
+def _logistic(x: np.ndarray) -> np.ndarray:
+    return 0.5 * (1.0 + np.tanh(0.5 * x))
+
+
+def contact_points(landmarks_m: np.ndarray, landmarks_vel_m_s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Positions and velocities (n, P, 3) of the contact candidates."""
+    return (
+        np.einsum("pl,nlk->npk", _CONTACT_MATRIX, landmarks_m),
+        np.einsum("pl,nlk->npk", _CONTACT_MATRIX, landmarks_vel_m_s),
+    )
+
+
+def contact_weights(
+    points_m: np.ndarray, points_vel_m_s: np.ndarray, levels: np.ndarray, params: ContactParams
+) -> np.ndarray:
+    """Soft contact activation in [0, 1], (n, P): near the floor and slow.
+
+    levels : (n, 3) from ``floor_levels`` (floor, ankle level, toe level)."""
+    floor = levels[:, 0:1]
+    level = np.concatenate(
+        [levels[:, 1:2], levels[:, 2:3], levels[:, 1:2], levels[:, 2:3],
+         np.broadcast_to(params.clearances(), (levels.shape[0], len(CONTACT_POINTS) - _N_FOOT_POINTS))],
+        axis=1,
+    )
+    height = points_m[..., 1] - floor - level
+    speed = np.linalg.norm(points_vel_m_s, axis=-1)
+    w = _logistic((params.height_m - height) / params.softness_height_m) * _logistic(
+        (params.speed_m_s - speed) / params.softness_speed_m_s
+    )
+    # Clean flight: tiny activations count as none.
+    return np.where(w < 0.05, 0.0, w)
+
+
+# --------------------------------------------------------------------------
+# Whole-body wrench and its distribution over the contacts
+# --------------------------------------------------------------------------
+
+def segment_wrenches(body: BodyModel, kin: SegmentKinematics) -> tuple[np.ndarray, np.ndarray]:
+    """Net force (n, S, 3) N and net moment about each segment COM (n, S, 3) N m
+    the segment needs for its motion, gravity included: F = m (a - g),
+    N = I alpha + omega x I omega (world frame)."""
+    f = body.segment_mass_kg[None, :, None] * (kin.com_acc_m_s2 - GRAVITY_M_S2)
+    r = kin.rotation
+    i_world = r @ (body.inertia_kgm2[None, :, :, None] * np.swapaxes(r, -1, -2))
+    iw = np.einsum("nsij,nsj->nsi", i_world, kin.omega_rad_s)
+    ia = np.einsum("nsij,nsj->nsi", i_world, kin.alpha_rad_s2)
+    return f, ia + np.cross(kin.omega_rad_s, iw)
+
+
+def whole_body_wrench(body: BodyModel, kin: SegmentKinematics) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """External wrench the motion requires, about the whole-body COM.
+
+    Returns com_m (n, 3), force_n (n, 3) = sum m_i (a_i - g), moment_nm (n, 3) =
+    rate of angular momentum about the COM (world frame)."""
+    f, n = segment_wrenches(body, kin)
+    m = body.segment_mass_kg[None, :, None]
+    com = (m * kin.com_m).sum(axis=1) / body.segment_mass_kg.sum()
+    moment = (np.cross(kin.com_m - com[:, None, :], f) + n).sum(axis=1)
+    return com, f.sum(axis=1), moment
+
+
+def contact_wrenches(
+    points_m: np.ndarray,
+    weights: np.ndarray,
+    com_m: np.ndarray,
+    force_n: np.ndarray,
+    moment_nm: np.ndarray,
+    friction: float,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Distribute the external wrench over the active contact points.
+
+    Weighted minimum-norm point forces that reproduce the whole-body force
+    (nearly exactly) and moment about the COM (softly), then non-negative
+    normal forces (one re-solve without the points that pulled) and a friction
+    cone. Points with zero weight carry nothing.
+
+    Parameters
+    ----------
+    points_m : (n, P, 3) contact points; weights : (n, P) activations in [0, 1]
+    com_m, force_n, moment_nm : (n, 3) from ``whole_body_wrench``
+
+    Returns
+    -------
+    forces_n : (n, P, 3) force of the floor on each point, world frame
+    residual : (n, 6) external force (N) and moment about the COM (N m) the
+        contact forces leave unexplained
+    """
+    n, p, _ = points_m.shape
+    b = np.concatenate([force_n, moment_nm], axis=1)  # (n, 6)
+    r = points_m - com_m[:, None, :]
+    a = np.zeros((n, p, 6, 3))
+    a[:, :, 0:3, :] = np.eye(3)
+    a[:, :, 3:6, :] = _skew(r)
+    # Regularization: force rows nearly hard, moment rows soft (0.1 m lever);
+    # also keeps the system regular with a single active point.
+    reg = np.diag([1e-4, 1e-4, 1e-4, 1e-2, 1e-2, 1e-2])
+    w = weights.copy()
+    forces = np.zeros((n, p, 3))
+    for _ in range(2):
+        ada = np.einsum("np,npij,npkj->nik", w, a, a) + reg
+        y = np.linalg.solve(ada, b[..., None])[..., 0]
+        forces = w[..., None] * np.einsum("npij,ni->npj", a, y)
+        pulling = forces[..., 1] < 0.0
+        if not pulling.any():
+            break
+        w = np.where(pulling, 0.0, w)
+    forces[..., 1] = np.maximum(forces[..., 1], 0.0)
+    forces = np.where(w[..., None] > 0.0, forces, 0.0)
+    horiz = np.linalg.norm(forces[..., [0, 2]], axis=-1)
+    limit = friction * forces[..., 1]
+    scale = np.where(horiz > limit, limit / np.maximum(horiz, 1e-12), 1.0)
+    forces[..., 0] *= scale
+    forces[..., 2] *= scale
+    explained = np.einsum("npij,npj->ni", a, forces)
+    return forces, b - explained
+
+
+# --------------------------------------------------------------------------
+# Recursive Newton-Euler, leaves to root
+# --------------------------------------------------------------------------
+
+_CHILD_JOINTS = [np.flatnonzero(JOINT_PARENT_SEGMENT == s) for s in range(len(SEGMENTS))]
+_JOINT_LM = np.array([_LM[l] for l in JOINT_LANDMARKS])
+
+
+def newton_euler(
+    body: BodyModel,
+    kin: SegmentKinematics,
+    contact_points_m: np.ndarray,
+    contact_forces_n: np.ndarray,
+    contact_segments: np.ndarray = CONTACT_SEGMENTS,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Net joint forces and torques from the leaves to the root.
+
+    Joint k sits at landmark ``JOINT_LANDMARKS[k]`` and connects child segment
+    ``k + 1`` to its parent. Returns
+
+    joint_forces_n : (n, K, 3) force of the parent on the child at the joint, world
+    joint_torques_nm : (n, K, 3) torque of the parent on the child, world frame
+    root_residual : (n, 6) force (N) and moment about the root COM (N m) that
+        the root segment would need on top of the contacts (zero if the contact
+        forces explained the motion), world frame
+    """
+    f_net, n_net = segment_wrenches(body, kin)
+    x_joint = kin.landmarks_m[:, _JOINT_LM]  # (n, K, 3)
+    n_frames = f_net.shape[0]
+    k_count = len(JOINT_CHILD_SEGMENT)
+    jf = np.zeros((n_frames, k_count, 3))
+    jt = np.zeros((n_frames, k_count, 3))
+    # External contact wrench on each segment about its COM.
+    ext_f = np.zeros_like(f_net)
+    ext_n = np.zeros_like(n_net)
+    for p, s in enumerate(contact_segments):
+        ext_f[:, s] += contact_forces_n[:, p]
+        ext_n[:, s] += np.cross(contact_points_m[:, p] - kin.com_m[:, s], contact_forces_n[:, p])
+    root_res = np.zeros((n_frames, 6))
+    for s in range(len(SEGMENTS) - 1, -1, -1):
+        c = kin.com_m[:, s]
+        f = f_net[:, s] - ext_f[:, s]
+        tq = n_net[:, s] - ext_n[:, s]
+        for k in _CHILD_JOINTS[s]:  # children push back on this segment
+            f = f + jf[:, k]
+            tq = tq + jt[:, k] + np.cross(x_joint[:, k] - c, jf[:, k])
+        if s == 0:
+            root_res[:, :3] = f
+            root_res[:, 3:] = tq
+        else:
+            k = s - 1
+            jf[:, k] = f
+            jt[:, k] = tq - np.cross(x_joint[:, k] - c, f)
+    return jf, jt, root_res
+
+
+def torques_in_parent_frame(kin: SegmentKinematics, joint_torques_nm: np.ndarray) -> np.ndarray:
+    """(n, K, 3) world torques -> coordinates in each joint's parent segment frame."""
+    rp = kin.rotation[:, JOINT_PARENT_SEGMENT]  # (n, K, 3, 3)
+    return np.einsum("nkji,nkj->nki", rp, joint_torques_nm)
