@@ -48,7 +48,7 @@ from scipy.spatial.transform import Rotation
 
 from .motion import Motion, MotionFormatError, Skeleton
 
-__all__ = ["read_bvh", "write_bvh", "infer_length_unit", "skeleton_span"]
+__all__ = ["read_bvh", "write_bvh", "infer_length_unit", "skeleton_span", "euler_to_quat"]
 
 _POS = {"xposition": "Xposition", "yposition": "Yposition", "zposition": "Zposition"}
 _ROT = {"xrotation": "Xrotation", "yrotation": "Yrotation", "zrotation": "Zrotation"}
@@ -111,6 +111,32 @@ def _rate_from_frame_time(frame_time_s: float) -> float:
     if nearest > 0 and abs(rate - nearest) <= 1e-5 * rate:
         return float(nearest)
     return rate
+
+
+def euler_to_quat(order: str, angles_deg: np.ndarray) -> np.ndarray:
+    """Intrinsic Euler angles -> quaternions (x, y, z, w).
+
+    ``order`` upper case, e.g. "ZXY": R = Rz(a0) Rx(a1) Ry(a2); ``angles_deg``
+    (..., len(order)). Same as scipy ``Rotation.from_euler(order, ...)`` but
+    several times faster on large batches (elementwise products only)."""
+    angles_deg = np.asarray(angles_deg, dtype=np.float64)
+    half = np.radians(angles_deg) * 0.5
+    sin, cos = np.sin(half), np.cos(half)
+    zero = np.zeros(angles_deg.shape[:-1])
+    v = [zero, zero, zero]
+    w = np.ones(angles_deg.shape[:-1])
+    for k, axis in enumerate(order.upper()):
+        # q <- q * (sin * e_b, cos): w' = w c - v_b s, v' = c v + s w e_b + s (v x e_b)
+        b = _AXIS[axis]
+        s, c = sin[..., k], cos[..., k]
+        b1, b2 = (b + 1) % 3, (b + 2) % 3
+        new_w = w * c - v[b] * s
+        nv = [None, None, None]
+        nv[b] = v[b] * c + w * s
+        nv[b1] = v[b1] * c + v[b2] * s  # (v x e_b)[b1] = v[b2]
+        nv[b2] = v[b2] * c - v[b1] * s  # (v x e_b)[b2] = -v[b1]
+        v, w = nv, new_w
+    return np.stack([v[0], v[1], v[2], w], axis=-1)
 
 
 # --------------------------------------------------------------------------
@@ -478,8 +504,7 @@ def _channels_to_local(
         joints = [j for j, _ in members]
         cols = np.array([c for _, c in members])  # (k, n)
         angles = values[:, cols]  # (F, k, n)
-        q = Rotation.from_euler(order, angles.reshape(-1, len(order)), degrees=True).as_quat()
-        rotations[:, joints] = q.reshape(n_frames, len(joints), 4)
+        rotations[:, joints] = euler_to_quat(order, angles)
     return rotations, positions
 
 

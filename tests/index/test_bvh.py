@@ -244,3 +244,14 @@ def test_malformed_bvh_names_file_and_line(tmp_path: Path, case, edit, expect) -
         assert info.value.line == len(text.rstrip().split("\n")), msg
     elif expect[1] is not None:
         assert info.value.line == _line_of(text, expect[1]), msg
+
+
+@pytest.mark.parametrize("order", ["ZXY", "XYZ", "YZX", "ZYX", "XZY", "YXZ", "ZXZ", "YX", "Z"])
+def test_euler_to_quat_matches_scipy(order: str) -> None:
+    from scipy.spatial.transform import Rotation
+
+    from index.bvh import euler_to_quat
+
+    a = np.random.default_rng(7).uniform(-360, 360, size=(50, 2, len(order)))
+    expected = Rotation.from_euler(order, a.reshape(-1, len(order)), degrees=True).as_matrix().reshape(50, 2, 3, 3)
+    np.testing.assert_allclose(quat_to_matrix(euler_to_quat(order, a)), expected, atol=1e-12)
