@@ -45,6 +45,7 @@ either the pattern length m or the path length.
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Hashable, Iterable
 
@@ -161,7 +162,8 @@ class SpringBank:
 
     def add_pattern(self, key: Hashable, pattern: np.ndarray, eps: float) -> None:
         """Add pattern ``(m, D)`` under ``key`` with report threshold ``eps``
-        (on the unnormalized distance; ``inf`` allowed). Its column starts at
+        (on the unnormalized distance; ``inf`` allowed, negative: never
+        reports, the bank then computes plain star-padded subsequence DTW). Its column starts at
         inf: it can match only segments starting at the next tick or later."""
         if key in self._slot:
             raise SpringError(f"pattern {key!r} is already in the bank")
@@ -172,8 +174,8 @@ class SpringBank:
         if not np.all(np.isfinite(y)):
             raise SpringError(f"pattern {key!r}: contains NaN or inf")
         eps = float(eps)
-        if not eps >= 0:  # also rejects NaN
-            raise SpringError(f"pattern {key!r}: eps must be >= 0, got {eps}")
+        if math.isnan(eps):  # a negative eps is allowed: the pattern never reports
+            raise SpringError(f"pattern {key!r}: eps is NaN")
         m = y.shape[0]
         n = len(self._keys)
         cap, width = self._y.shape[:2]

@@ -1,0 +1,607 @@
+"""The streaming matcher: candidates, SPRING state, recognizer, reports.
+
+One ``StreamMatcher`` per live stream. Per frame (features at the index's
+rate, raw, as ``index.features.batch_features`` or the incremental driver
+computes them):
+
+1. scale the features (``index.scale_features``);
+2. kNN in the index (``index.knn``); the patterns owning the returned poses
+   become or stay *candidates*;
+3. a candidate entering now is caught up on the recent history (the last
+   ``history`` frames) before it joins the live SPRING bank, so that a match
+   may start before the first kNN hit (the hit usually lands mid-action);
+4. one SPRING tick over all live candidates (``stream.spring.SpringBank``);
+5. SPRING reports go to the recognizer, which turns overlapping reports of
+   different patterns into one final ``match`` event per action;
+6. candidates not hit for ``candidate_lifetime`` frames are dropped unless
+   they hold a pending SPRING match or a live path at least as good as the
+   threshold.
+
+Patterns. A database motion up to ``max_pattern_s`` long is one pattern; a
+longer one is split into windows of ``window_s`` with ``window_overlap``
+overlap (labelled as their motion, with their frame offset), so that a live
+segment matching only part of a long motion (a few steps of a long walk) is
+found: SPRING matches whole patterns only.
+
+Distances. Local cost is the Euclidean distance between scaled feature
+vectors. A match's *normalized distance* is ``d / m`` (SPRING distance over
+the pattern length in frames); the threshold is on it, so pattern p gets
+``eps_p = threshold * m_p``. Provisional ``best`` reports use the mean local
+cost along the current warping path (``d(t, i) / L(t, i)``).
+
+Threshold. Calibrated from the index itself (``calibrate``), cached on the
+index object; see ``calibrate`` and docs/matching.md.
+"""
+from __future__ import annotations
+
+import math
+from array import array
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+import numpy as np
+
+from .spring import Match, SpringBank
+
+__all__ = ["MatcherConfig", "MatcherError", "PatternSet", "Calibration", "StreamMatcher",
+           "build_patterns", "calibrate", "index_rate_hz", "time_warp"]
+
+
+class MatcherError(ValueError):
+    """Bad input to a stream matcher; the message names the stream and frame."""
+
+    user_facing = True
+
+
+@dataclass
+class MatcherConfig:
+    """Matcher settings (times in frames of the index rate unless ``_s``)."""
+
+    knn_k: int = 16
+    #: frames a candidate stays live without a kNN hit
+    candidate_lifetime: int = 30
+    #: cap on live candidate patterns (0: no cap)
+    max_candidates: int = 0
+    #: run SPRING over every pattern of the index, no kNN gating
+    all_patterns: bool = False
+    #: catch-up history for new candidates, s (None: 1.5 x the longest pattern)
+    history_s: float | None = None
+    max_pattern_s: float = 8.0
+    window_s: float = 3.0
+    window_overlap: float = 0.5
+    #: normalized (d / m) threshold; None: calibrate from the index
+    threshold: float | None = None
+    #: "youden" (best split known vs unknown class) or "quantile" (of the
+    #: correct-class distances)
+    threshold_mode: str = "quantile"
+    threshold_quantile: float = 0.95
+    #: multiplies the calibrated threshold
+    threshold_margin: float = 1.0
+    calibration_queries: int = 80
+    calibration_patterns: int = 1500
+    calibration_warp: tuple[float, float] = (0.8, 1.25)
+    calibration_seed: int = 0
+    #: recognizer: frames a report waits after its end before it can be final
+    hold_frames: int = 8
+    #: and at most this long for pending SPRING candidates that could beat it
+    max_hold_frames: int = 45
+    #: reports overlapping by at least this fraction of the shorter are rivals
+    overlap_fraction: float = 0.5
+    top_n: int = 5
+    report_every: int = 5
+    #: shortest warping path a ``best`` entry may rest on, frames
+    best_min_path: int = 8
+
+    def __post_init__(self) -> None:
+        checks = [
+            (self.knn_k >= 1, "knn_k must be >= 1"),
+            (self.candidate_lifetime >= 0, "candidate_lifetime must be >= 0"),
+            (self.max_candidates >= 0, "max_candidates must be >= 0"),
+            (self.window_s > 0 and self.max_pattern_s >= self.window_s,
+             "need 0 < window_s <= max_pattern_s"),
+            (0 <= self.window_overlap < 1, "window_overlap must be in [0, 1)"),
+            (self.threshold is None or self.threshold > 0, "threshold must be > 0"),
+            (self.threshold_mode in ("youden", "quantile"),
+             "threshold_mode must be 'youden' or 'quantile'"),
+            (0 < self.threshold_quantile <= 1, "threshold_quantile must be in (0, 1]"),
+            (self.threshold_margin > 0, "threshold_margin must be > 0"),
+            (self.hold_frames >= 0 and self.max_hold_frames >= self.hold_frames,
+             "need 0 <= hold_frames <= max_hold_frames"),
+            (0 < self.overlap_fraction <= 1, "overlap_fraction must be in (0, 1]"),
+            (self.top_n >= 0 and self.report_every >= 1, "need top_n >= 0, report_every >= 1"),
+        ]
+        for ok, msg in checks:
+            if not ok:
+                raise MatcherError(f"matcher config: {msg}")
+
+
+def index_rate_hz(index: Any) -> float:
+    """Frame rate of the index's features, Hz."""
+    rate = getattr(index.config, "rate_hz", None)
+    if rate is None and isinstance(index.config, dict):
+        rate = index.config.get("rate_hz")
+    if rate is None:
+        rate = getattr(index, "config_dict", {}).get("rate_hz")
+    if rate is None and index.motions:
+        rate = index.motions[0].get("rate_hz")
+    if rate is None or not rate > 0:
+        raise MatcherError("index: no feature rate_hz in its configuration or motions")
+    return float(rate)
+
+
+# ---------------------------------------------------------------------------
+# Patterns
+
+@dataclass
+class PatternSet:
+    """The SPRING patterns of an index: whole motions or windows of them.
+
+    motion, offset, length : (P,) int, owning motion, first frame within it,
+        length in frames
+    pose_patterns : (N, K) int, the patterns covering each pose, -1 padded
+    """
+
+    motion: np.ndarray
+    offset: np.ndarray
+    length: np.ndarray
+    pose_patterns: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.motion)
+
+    def data(self, index: Any, p: int) -> np.ndarray:
+        """Scaled features (m, D) of pattern p."""
+        a = int(index.motion_start[self.motion[p]] + self.offset[p])
+        return index.scaled[a: a + int(self.length[p])]
+
+
+def build_patterns(index: Any, max_frames: int, window_frames: int, overlap: float) -> PatternSet:
+    """Split the index's motions into SPRING patterns (see module doc)."""
+    hop = max(1, int(round(window_frames * (1.0 - overlap))))
+    motion, offset, length = [], [], []
+    n_frames = np.diff(index.motion_start)
+    for i, n in enumerate(n_frames.tolist()):
+        if n <= 0:
+            continue
+        if n <= max_frames:
+            offs, lens = [0], [n]
+        else:
+            offs = list(range(0, n - window_frames + 1, hop))
+            if offs[-1] + window_frames < n:  # cover the tail
+                offs.append(n - window_frames)
+            lens = [window_frames] * len(offs)
+        motion += [i] * len(offs)
+        offset += offs
+        length += lens
+    motion = np.asarray(motion, dtype=np.int64)
+    offset = np.asarray(offset, dtype=np.int64)
+    length = np.asarray(length, dtype=np.int64)
+    # pose -> covering patterns, vectorized over all covered cells
+    pid = np.repeat(np.arange(len(motion)), length)
+    first = np.repeat(index.motion_start[motion] + offset - np.cumsum(length) + length, length)
+    pose = first + np.arange(len(pid))
+    order = np.argsort(pose, kind="stable")
+    pose, pid = pose[order], pid[order]
+    counts = np.bincount(pose, minlength=index.n_poses)
+    k = int(counts.max()) if len(counts) else 1
+    rank = np.arange(len(pose)) - np.repeat(np.cumsum(counts) - counts, counts)
+    table = np.full((index.n_poses, max(k, 1)), -1, dtype=np.int64)
+    table[pose, rank] = pid
+    return PatternSet(motion, offset, length, table)
+
+
+def _patterns_for(index: Any, cfg: MatcherConfig) -> PatternSet:
+    rate = index_rate_hz(index)
+    max_frames = max(1, int(round(cfg.max_pattern_s * rate)))
+    window = max(1, int(round(cfg.window_s * rate)))
+    key = (max_frames, window, float(cfg.window_overlap))
+    cache = index.__dict__.setdefault("_torquematch_patterns", {})
+    if key not in cache:
+        cache[key] = build_patterns(index, max_frames, window, cfg.window_overlap)
+    return cache[key]
+
+
+def time_warp(x: np.ndarray, factor: float) -> np.ndarray:
+    """Linearly resampled copy of frames ``x`` (F, D), ``factor`` times as
+    many frames (factor > 1: slower performance)."""
+    n = len(x)
+    m = max(2, int(round(n * factor)))
+    pos = np.linspace(0.0, n - 1.0, m)
+    i0 = np.floor(pos).astype(np.int64)
+    i1 = np.minimum(i0 + 1, n - 1)
+    w = (pos - i0)[:, None]
+    return (1.0 - w) * x[i0] + w * x[i1]
+
+
+# ---------------------------------------------------------------------------
+# Threshold calibration
+
+@dataclass
+class Calibration:
+    """How the threshold was chosen.
+
+    threshold : normalized distance (d / m)
+    correct, wrong : (Q,) per calibration query, the best d/m of a pattern of
+        the query's class / of any other class (inf when none)
+    mode, seconds : method and cost of the calibration
+    """
+
+    threshold: float
+    correct: np.ndarray
+    wrong: np.ndarray
+    mode: str
+    seconds: float
+    n_queries: int
+    n_patterns: int
+
+    def summary(self) -> dict:
+        c, w = self.correct[np.isfinite(self.correct)], self.wrong[np.isfinite(self.wrong)]
+        return {
+            "threshold": self.threshold, "mode": self.mode, "seconds": round(self.seconds, 2),
+            "queries": self.n_queries, "patterns": self.n_patterns,
+            "correct_median": float(np.median(c)) if c.size else None,
+            "wrong_median": float(np.median(w)) if w.size else None,
+            "known_detected": float(np.mean(self.correct <= self.threshold)),
+            "unknown_rejected": float(np.mean(self.wrong > self.threshold)),
+            "correct_beats_wrong": float(np.mean(self.correct < self.wrong)),
+        }
+
+
+def _threshold_from(correct: np.ndarray, wrong: np.ndarray, cfg: MatcherConfig) -> float:
+    c = correct[np.isfinite(correct)]
+    if c.size == 0:
+        raise MatcherError("calibration: no query had a pattern of its own class in the index "
+                           "(labels missing?); set MatcherConfig.threshold")
+    if cfg.threshold_mode == "quantile":
+        thr = float(np.quantile(c, cfg.threshold_quantile))
+    else:  # Youden: maximize detected-known + rejected-unknown
+        cand = np.unique(np.concatenate([c, wrong[np.isfinite(wrong)]]))
+        det = np.searchsorted(np.sort(c), cand, side="right") / c.size
+        w = np.sort(wrong)
+        rej = 1.0 - np.searchsorted(w, cand, side="right") / max(w.size, 1)
+        thr = float(cand[np.argmax(det + rej)])
+    return thr * cfg.threshold_margin
+
+
+def calibrate(index: Any, config: MatcherConfig | None = None) -> Calibration:
+    """Choose the normalized-distance threshold from the index itself.
+
+    Up to ``calibration_queries`` labelled motions (drawn evenly over labels,
+    seeded) are time-warped by a random factor in ``calibration_warp`` and
+    streamed, as SPRING with no threshold (star-padded subsequence DTW),
+    against the patterns of every *other actor* (when the index holds more
+    than one; else of every other motion), at most ``calibration_patterns``
+    of them (random subset). Per query we keep the best whole-pattern d/m
+    over the stream among patterns of its own class (``correct``) and of
+    other classes (``wrong``: what an action of a class absent from the index
+    would score). ``threshold_mode`` "quantile" takes that quantile of
+    ``correct`` (the fraction of known actions detected); "youden" the value
+    best separating ``correct`` from ``wrong``. Times ``threshold_margin``.
+    Cost: queries x frames x pattern cells SPRING updates (seconds for a few
+    hundred motions; see docs/matching.md).
+    """
+    import time
+
+    cfg = config or MatcherConfig()
+    t0 = time.perf_counter()
+    pats = _patterns_for(index, cfg)
+    labels = np.array([str(m.get("label")) if m.get("label") is not None else "" for m in index.motions])
+    actors = np.array([str(m.get("actor") or "") for m in index.motions])
+    p_label = labels[pats.motion]
+    rng = np.random.default_rng(cfg.calibration_seed)
+    labelled = np.flatnonzero(labels != "")
+    if labelled.size == 0:
+        raise MatcherError("calibration: the index has no labelled motions; set MatcherConfig.threshold")
+    # queries evenly over labels: round-robin through shuffled per-label lists
+    per_label = {lb: list(rng.permutation(labelled[labels[labelled] == lb]))
+                 for lb in np.unique(labels[labelled])}
+    queries: list[int] = []
+    while len(queries) < min(cfg.calibration_queries, labelled.size):
+        for lb in sorted(per_label):
+            if per_label[lb] and len(queries) < cfg.calibration_queries:
+                queries.append(int(per_label[lb].pop()))
+    multi_actor = len(set(actors[labelled]) - {""}) > 1
+    rate = index_rate_hz(index)
+    max_q = int(round(2 * cfg.max_pattern_s * rate))
+    correct = np.full(len(queries), np.inf)
+    wrong = np.full(len(queries), np.inf)
+    n_used = 0
+    for qi, q in enumerate(queries):
+        if multi_actor:
+            allowed = actors[pats.motion] != actors[q]
+        else:
+            allowed = pats.motion != q
+        cand = np.flatnonzero(allowed)
+        if cand.size > cfg.calibration_patterns:
+            cand = np.sort(rng.choice(cand, cfg.calibration_patterns, replace=False))
+        n_used = max(n_used, cand.size)
+        xq = index.motion_features(q, scaled=True).astype(np.float64)[:max_q]
+        xq = time_warp(xq, float(rng.uniform(*cfg.calibration_warp)))
+        bank = SpringBank(index.n_dims, capacity=max(cand.size, 1))
+        for p in cand:
+            bank.add_pattern(int(p), pats.data(index, int(p)), eps=-1.0)  # never reports
+        best = np.full(cand.size, np.inf)
+        for t, x in enumerate(xq):
+            bank.step(x, t)
+            np.minimum(best, bank.end_state()[0], out=best)
+        norm = best / pats.length[cand]
+        same = p_label[cand] == labels[q]
+        if same.any():
+            correct[qi] = norm[same].min()
+        if (~same).any():
+            wrong[qi] = norm[~same].min()
+    thr = _threshold_from(correct, wrong, cfg)
+    return Calibration(thr, correct, wrong, cfg.threshold_mode, time.perf_counter() - t0,
+                       len(queries), int(n_used))
+
+
+def _calibration_for(index: Any, cfg: MatcherConfig) -> Calibration:
+    key = (cfg.max_pattern_s, cfg.window_s, cfg.window_overlap, cfg.threshold_mode,
+           cfg.threshold_quantile, cfg.threshold_margin, cfg.calibration_queries,
+           cfg.calibration_patterns, tuple(cfg.calibration_warp), cfg.calibration_seed)
+    cache = index.__dict__.setdefault("_torquematch_calibration", {})
+    if key not in cache:
+        cache[key] = calibrate(index, cfg)
+    return cache[key]
+
+
+# ---------------------------------------------------------------------------
+# Recognizer
+
+@dataclass(order=True)
+class _Report:
+    norm: float
+    t0: int = field(compare=False)
+    t1: int = field(compare=False)
+    pattern: int = field(compare=False)
+    distance: float = field(compare=False)
+
+
+def _rivals(a0: int, a1: int, b0: int, b1: int, frac: float) -> bool:
+    inter = min(a1, b1) - max(a0, b0) + 1
+    return inter > 0 and inter >= frac * min(a1 - a0 + 1, b1 - b0 + 1)
+
+
+class Recognizer:
+    """Turns SPRING reports of many patterns into one event per action.
+
+    Greedy non-maximum suppression over time: reports that overlap by at
+    least ``overlap_fraction`` of the shorter one are rivals; the one with
+    the smallest normalized distance wins and suppresses its rivals (also
+    rivals arriving later). A report becomes final once ``hold`` ticks have
+    passed since its end, no better rival is still waiting, and no pending
+    SPRING candidate that could beat it overlaps it (waiting for those at
+    most ``max_hold`` ticks)."""
+
+    def __init__(self, hold: int, max_hold: int, overlap_fraction: float):
+        self.hold, self.max_hold, self.frac = hold, max_hold, overlap_fraction
+        self.pool: list[_Report] = []
+        self.emitted: list[tuple[int, int]] = []
+
+    def add(self, r: _Report) -> None:
+        if any(_rivals(r.t0, r.t1, a, b, self.frac) for a, b in self.emitted):
+            return  # a rival was already final
+        self.pool.append(r)
+
+    def poll(self, tick: int, pending: list[_Report], final: bool = False) -> list[_Report]:
+        out: list[_Report] = []
+        waiting: list[_Report] = []
+        for r in sorted(self.pool):
+            if any(_rivals(r.t0, r.t1, e.t0, e.t1, self.frac) for e in out):
+                continue  # suppressed by a winner of this poll
+            if not final:
+                age = tick - r.t1
+                blocked = any(_rivals(r.t0, r.t1, w.t0, w.t1, self.frac) for w in waiting)
+                threat = age < self.max_hold and any(
+                    p.norm < r.norm and p.t0 <= r.t1 for p in pending)
+                if age < self.hold or blocked or threat:
+                    waiting.append(r)
+                    continue
+            out.append(r)
+        self.pool = waiting
+        self.emitted.extend((r.t0, r.t1) for r in out)
+        # keep only emitted spans a future report could still overlap
+        horizon = tick - 10 * max(self.max_hold, 1) - max((b - a for a, b in self.emitted), default=0)
+        self.emitted = [(a, b) for a, b in self.emitted if b >= horizon]
+        return sorted(out, key=lambda r: r.t0)
+
+
+# ---------------------------------------------------------------------------
+# The matcher
+
+class StreamMatcher:
+    """Recognizes motions of ``index`` in one stream of feature frames.
+
+    index : a ``TorqueIndex`` (``index.store``)
+    config : ``MatcherConfig``; with ``threshold=None`` the threshold is
+        calibrated on the index at construction (cached on the index object,
+        so later matchers on the same index start instantly)
+    stream : name used in error messages
+    """
+
+    def __init__(self, index: Any, config: MatcherConfig | None = None, stream: str = "stream"):
+        self.index = index
+        self.config = cfg = config or MatcherConfig()
+        self.stream = stream
+        self.rate_hz = index_rate_hz(index)
+        self.patterns = _patterns_for(index, cfg)
+        if cfg.threshold is None:
+            self.calibration: Calibration | None = _calibration_for(index, cfg)
+            self.threshold = self.calibration.threshold
+        else:
+            self.calibration, self.threshold = None, float(cfg.threshold)
+        n_pat = len(self.patterns)
+        self._labels = [m.get("label") for m in index.motions]
+        self._names = [str(m.get("name", i)) for i, m in enumerate(index.motions)]
+        self._motion_rate = [float(m.get("rate_hz") or self.rate_hz) for m in index.motions]
+        self.bank = SpringBank(index.n_dims, capacity=min(max(n_pat, 1), 256))
+        self._last_hit = np.full(n_pat, -(10 ** 12), dtype=np.int64)
+        longest = int(self.patterns.length.max()) if n_pat else 1
+        hist_s = cfg.history_s if cfg.history_s is not None else 1.5 * longest / self.rate_hz
+        self._hist_len = max(1, int(round(hist_s * self.rate_hz)))
+        self._hist = np.zeros((self._hist_len, index.n_dims))
+        self._n_hist = 0
+        self._times = array("d")
+        self._frames = array("q")
+        self._tick = -1
+        self._ended = False
+        self.recognizer = Recognizer(cfg.hold_frames, cfg.max_hold_frames, cfg.overlap_fraction)
+        self.n_catchup = 0  # patterns added with catch-up so far (diagnostics)
+        if cfg.all_patterns:
+            for p in range(n_pat):
+                self._add_live(p)
+
+    # -- candidates -----------------------------------------------------------
+    def _add_live(self, p: int, bank: SpringBank | None = None) -> None:
+        (bank or self.bank).add_pattern(p, self.patterns.data(self.index, p),
+                                        eps=self.threshold * float(self.patterns.length[p]))
+
+    def _admit(self, hits: np.ndarray) -> list[Match]:
+        """Make hit patterns live, catching new ones up on the history."""
+        self._last_hit[hits] = self._tick
+        new = [int(p) for p in hits if p not in self.bank]
+        if not new:
+            return []
+        cap = self.config.max_candidates
+        if cap and len(self.bank) + len(new) > cap:
+            self._evict(force=True)
+            new = new[: max(0, cap - len(self.bank))]
+            if not new:
+                return []
+        tmp = SpringBank(self.index.n_dims, capacity=len(new))
+        for p in new:
+            self._add_live(p, tmp)
+        reports: list[Match] = []
+        n = self._n_hist
+        if n:
+            order = (np.arange(n) + (self._tick - n)) % self._hist_len  # ring positions, oldest first
+            reports = tmp.run(self._hist[order], ts=range(self._tick - n, self._tick))
+        self.bank.adopt(tmp)
+        self.n_catchup += len(new)
+        return reports
+
+    def _evict(self, force: bool = False) -> None:
+        """Drop candidates not hit within the lifetime whose SPRING state is
+        neither pending nor holding a path as good as the threshold."""
+        if self.config.all_patterns or not len(self.bank):
+            return
+        keys = np.asarray(self.bank.keys, dtype=np.int64)
+        stale = self._tick - self._last_hit[keys] > self.config.candidate_lifetime
+        if not stale.any():
+            return
+        _, score, _ = self.bank.best_positions(self.config.best_min_path)
+        keep = self.bank.pending_mask() | (score <= self.threshold)
+        if force:
+            keep = self.bank.pending_mask()
+        for p in keys[stale & ~keep]:
+            self.bank.remove_pattern(int(p))
+
+    # -- reports ---------------------------------------------------------------
+    def _to_report(self, mt: Match) -> _Report:
+        return _Report(mt.distance / mt.length, mt.t_start, mt.t_end, int(mt.key), mt.distance)
+
+    def _pending(self) -> list[_Report]:
+        out = []
+        for p in np.asarray(self.bank.keys, dtype=np.int64)[self.bank.pending_mask()]:
+            out.append(self._to_report(self.bank.pending(int(p))))
+        return out
+
+    def _event(self, r: _Report) -> dict:
+        i = int(self.patterns.motion[r.pattern])
+        return {
+            "type": "match",
+            "label": self._labels[i],
+            "motion": self._names[i],
+            "distance": float(r.norm),
+            "start_s": float(self._times[r.t0]),
+            "end_s": float(self._times[r.t1]),
+            "start_frame": int(self._frames[r.t0]),
+            "end_frame": int(self._frames[r.t1]),
+            "motion_offset_s": float(self.patterns.offset[r.pattern] / self._motion_rate[i]),
+            "time_s": float(self._times[self._tick]) if self._tick >= 0 else 0.0,
+        }
+
+    def best(self) -> dict:
+        """The provisional report: the ``top_n`` live motions by the mean
+        local cost of the best current warping path, and where in each
+        motion the stream is now."""
+        cfg = self.config
+        cands: list[dict] = []
+        if len(self.bank) and cfg.top_n:
+            keys = np.asarray(self.bank.keys, dtype=np.int64)
+            pos, score, _ = self.bank.best_positions(cfg.best_min_path)
+            ok = np.isfinite(score)
+            keys, pos, score = keys[ok], pos[ok], score[ok]
+            motion = self.patterns.motion[keys]
+            order = np.lexsort((score, motion))  # per motion, best first
+            first = np.ones(order.size, dtype=bool)
+            first[1:] = motion[order][1:] != motion[order][:-1]
+            sel = order[first]
+            sel = sel[np.argsort(score[sel], kind="stable")][: cfg.top_n]
+            for k in sel:
+                i = int(motion[k])
+                frame = int(self.patterns.offset[keys[k]] + pos[k])
+                cands.append({"motion": self._names[i], "label": self._labels[i],
+                              "position_s": frame / self._motion_rate[i],
+                              "distance": float(score[k])})
+        t = float(self._times[self._tick]) if self._tick >= 0 else 0.0
+        return {"type": "best", "time_s": t, "candidates": cands}
+
+    # -- the stream -------------------------------------------------------------
+    def push(self, frame_index: int, t_s: float, features: np.ndarray) -> list[dict]:
+        """One feature frame (D,) raw, at stream time ``t_s`` (s); returns the
+        reports it triggers (``best`` every ``report_every`` frames, ``match``
+        events when final)."""
+        if self._ended:
+            raise MatcherError(f"stream {self.stream}: frame {frame_index} after end()")
+        x_raw = np.asarray(features, dtype=np.float64)
+        if x_raw.shape != (self.index.n_dims,):
+            raise MatcherError(f"stream {self.stream}, frame {frame_index}: expected "
+                               f"{self.index.n_dims} features, got shape {x_raw.shape}")
+        if not np.all(np.isfinite(x_raw)):
+            raise MatcherError(f"stream {self.stream}, frame {frame_index}: features contain NaN or inf")
+        t_s = float(t_s)
+        if not math.isfinite(t_s) or (self._times and t_s < self._times[-1]):
+            raise MatcherError(f"stream {self.stream}, frame {frame_index}: time {t_s} s "
+                               f"goes back from {self._times[-1] if self._times else 0.0} s")
+        self._tick += 1
+        self._times.append(t_s)
+        self._frames.append(int(frame_index))
+        x = self.index.scale_features(x_raw).astype(np.float64)
+        reports: list[Match] = []
+        if not self.config.all_patterns:
+            _, idx = self.index.knn(x, self.config.knn_k)
+            hits = np.unique(self.patterns.pose_patterns[np.ravel(idx)])
+            reports += self._admit(hits[hits >= 0])
+        reports += self.bank.step(x, self._tick)
+        self._hist[self._tick % self._hist_len] = x
+        self._n_hist = min(self._n_hist + 1, self._hist_len)
+        for mt in reports:
+            self.recognizer.add(self._to_report(mt))
+        out = [self._event(r) for r in self.recognizer.poll(self._tick, self._pending())]
+        if self._tick % self.config.report_every == 0:
+            self._evict()
+            out.append(self.best())
+        return out
+
+    def end(self) -> list[dict]:
+        """End of stream: final events for everything still pending."""
+        if self._ended:
+            return []
+        self._ended = True
+        for mt in self.bank.flush():
+            self.recognizer.add(self._to_report(mt))
+        return [self._event(r) for r in self.recognizer.poll(self._tick, [], final=True)]
+
+    @property
+    def n_live(self) -> int:
+        """Live candidate patterns."""
+        return len(self.bank)
+
+    def describe(self) -> dict:
+        """Settings and calibration, for logs and docs."""
+        d = {"config": asdict(self.config), "threshold": self.threshold,
+             "patterns": len(self.patterns), "rate_hz": self.rate_hz}
+        if self.calibration is not None:
+            d["calibration"] = self.calibration.summary()
+        return d

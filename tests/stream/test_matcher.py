@@ -1,0 +1,202 @@
+"""StreamMatcher: candidates, recognizer and reports, on synthetic and real data."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from index.store import TorqueIndex
+from stream.matcher import (MatcherConfig, MatcherError, StreamMatcher, build_patterns,
+                            calibrate, time_warp)
+
+DIM = 10
+RATE = 30.0
+
+
+def _synthetic(seed: int = 0, n_labels: int = 5, per_label: int = 4, long_label: int | None = None):
+    """Random-walk 'motions': per label one prototype, per motion a warped,
+    offset, noisy copy; two 'actors'. Returns (index, prototypes, rng)."""
+    rng = np.random.default_rng(seed)
+    protos = []
+    for lb in range(n_labels):
+        n = 300 if lb == long_label else int(rng.integers(40, 70))
+        protos.append(np.cumsum(rng.normal(size=(n, DIM)), axis=0))
+    feats, motions = [], []
+    for lb, pr in enumerate(protos):
+        for k in range(per_label):
+            f = time_warp(pr, rng.uniform(0.8, 1.25)) + rng.normal(scale=0.3, size=(1, DIM))
+            f = f + rng.normal(scale=0.15, size=f.shape)
+            feats.append(f)
+            motions.append(dict(name=f"m{lb}_{k}", label=f"L{lb}", actor="ab"[k % 2],
+                                source=f"m{lb}_{k}.amc", n_frames=len(f), rate_hz=RATE))
+    index = TorqueIndex.from_features(feats, motions, {"feature_set": "T10", "rate_hz": RATE},
+                                      scaling="zscore")
+    return index, protos, rng
+
+
+def _stream(protos, rng, n_clips: int, gap: int = 15, labels=None):
+    """Warped copies of the prototypes separated by gaps far from all of them.
+    Returns frames (T, D) raw and the truth [(start, end, label)]."""
+    pieces, truth, t = [], [], 0
+    for c in range(n_clips):
+        lb = int(rng.integers(len(protos))) if labels is None else labels[c]
+        g = np.cumsum(rng.normal(scale=0.3, size=(gap, DIM)), axis=0) + 30.0
+        pieces.append(g)
+        t += gap
+        f = time_warp(protos[lb], rng.uniform(0.8, 1.25)) + rng.normal(scale=0.15, size=(1, DIM))
+        f = f + rng.normal(scale=0.15, size=f.shape)
+        pieces.append(f)
+        truth.append((t, t + len(f) - 1, f"L{lb}"))
+        t += len(f)
+    return np.concatenate(pieces), truth
+
+
+def _run(matcher, frames, end=True):
+    events, bests = [], []
+    for i, x in enumerate(frames):
+        for r in matcher.push(i, i / RATE, x):
+            (events if r["type"] == "match" else bests).append(r)
+    tail = matcher.end() if end else []
+    return events, bests, tail
+
+
+def _overlap(e, s0, s1):
+    return min(e["end_frame"], s1) - max(e["start_frame"], s0) + 1
+
+
+def _check_recognized(events, truth):
+    spans = sorted((e["start_frame"], e["end_frame"]) for e in events)
+    for (a0, a1), (b0, b1) in zip(spans, spans[1:]):
+        assert a1 < b0, f"events overlap: {spans}"
+    assert len(events) == len(truth)
+    for s0, s1, lb in truth:
+        best = max(events, key=lambda e: _overlap(e, s0, s1))
+        assert best["label"] == lb
+        assert _overlap(best, s0, s1) >= 0.8 * (s1 - s0 + 1)
+
+
+@pytest.fixture(scope="module")
+def synth():
+    return _synthetic()
+
+
+def test_recognizes_warped_copies_with_right_labels(synth):
+    index, protos, _ = synth
+    frames, truth = _stream(protos, np.random.default_rng(11), n_clips=10)
+    m = StreamMatcher(index, MatcherConfig(report_every=5))
+    events, bests, tail = _run(m, frames)
+    _check_recognized(events + tail, truth)
+    for e in events:  # final within the hold + a few frames of the action's end
+        assert 0.0 <= e["time_s"] - e["end_s"] <= (m.config.max_hold_frames + 2) / RATE
+        assert e["distance"] <= m.threshold
+        assert isinstance(e["distance"], float) and isinstance(e["start_frame"], int)
+    assert len(bests) == pytest.approx(len(frames) / 5, abs=1)
+    # the kNN-gated matcher agrees with SPRING over every pattern
+    m_all = StreamMatcher(index, MatcherConfig(all_patterns=True))
+    ev_all, _, tail_all = _run(m_all, frames)
+    key = lambda e: (e["motion"], e["start_frame"], e["end_frame"])
+    assert sorted(map(key, events + tail)) == sorted(map(key, ev_all + tail_all))
+
+
+def test_end_flushes_pending_match(synth):
+    index, protos, _ = synth
+    frames, truth = _stream(protos, np.random.default_rng(12), n_clips=2)
+    m = StreamMatcher(index, MatcherConfig())
+    events, _, tail = _run(m, frames)  # the stream stops right at the last clip's end
+    assert len(events) == 1 and len(tail) == 1
+    assert tail[0]["label"] == truth[-1][2]
+    assert abs(tail[0]["end_frame"] - truth[-1][1]) <= 2
+    assert m.end() == []
+    with pytest.raises(MatcherError, match="after end"):
+        m.push(len(frames), 99.0, frames[0])
+
+
+def test_dropped_candidates_are_readded_and_caught_up(synth):
+    index, protos, _ = synth
+    frames, truth = _stream(protos, np.random.default_rng(13), n_clips=8, gap=40)
+    # lifetime 0: a candidate leaves as soon as a tick passes without a hit
+    # (unless its SPRING state is good), so candidates come and go constantly
+    m = StreamMatcher(index, MatcherConfig(candidate_lifetime=0, report_every=1))
+    seen = set()
+    n_live_max = 0
+    events = []
+    for i, x in enumerate(frames):
+        events += [r for r in m.push(i, i / RATE, x) if r["type"] == "match"]
+        seen.update(m.bank.keys)
+        n_live_max = max(n_live_max, m.n_live)
+    events += m.end()
+    assert m.n_catchup > len(seen)  # some patterns were dropped and re-added
+    assert n_live_max < len(m.patterns)
+    _check_recognized(events, truth)
+
+
+def test_best_reports_follow_position_in_motion(synth):
+    index, protos, _ = synth
+    pr = protos[2]
+    frames = np.concatenate([np.full((10, DIM), 30.0), pr, np.full((10, DIM), 30.0)])
+    m = StreamMatcher(index, MatcherConfig(report_every=1, top_n=3))
+    positions = []
+    for i, x in enumerate(frames):
+        for r in m.push(i, i / RATE, x):
+            if r["type"] == "best" and 10 + 15 <= i < 10 + len(pr) and r["candidates"]:
+                top = r["candidates"][0]
+                assert top["label"] == "L2"
+                positions.append((i - 10, top["position_s"]))
+    assert len(positions) > 10
+    ps = np.array([p for _, p in positions])
+    assert np.all(np.diff(ps) >= -2 / RATE)  # moves forward through the motion
+    # roughly in step with the stream (the copies are warped by 0.8 .. 1.25)
+    t = np.array([i for i, _ in positions]) / RATE
+    assert np.all(np.abs(ps - t) <= 0.3 * t + 0.2)
+
+
+def test_part_of_long_motion_is_found_through_windows():
+    index, protos, rng = _synthetic(seed=3, n_labels=4, per_label=2, long_label=1)
+    cfg = MatcherConfig(max_pattern_s=4.0, window_s=2.0, window_overlap=0.5)
+    pats = build_patterns(index, 120, 60, 0.5)
+    long_motions = [i for i, mm in enumerate(index.motions) if mm["label"] == "L1"]
+    for i in long_motions:  # windows cover every frame, 50 % overlap
+        sel = pats.motion == i
+        n = index.motion_start[i + 1] - index.motion_start[i]
+        assert sel.sum() >= 2 and np.all(pats.length[sel] == 60)
+        covered = np.zeros(n, bool)
+        for o in pats.offset[sel]:
+            covered[o:o + 60] = True
+        assert covered.all()
+    # every pose knows its covering patterns
+    assert np.all((pats.pose_patterns >= 0).sum(axis=1) >= 1)
+    piece = protos[1][100:170] + rng.normal(scale=0.15, size=(70, DIM))
+    frames = np.concatenate([np.full((20, DIM), 30.0), piece, np.full((30, DIM), 30.0)])
+    m = StreamMatcher(index, cfg)
+    events, _, tail = _run(m, frames)
+    ev = events + tail
+    assert len(ev) >= 1 and all(e["label"] == "L1" for e in ev)
+    assert max(e["motion_offset_s"] for e in ev) > 1.0
+
+
+def test_calibration_separates_and_is_cached(synth):
+    index, _, _ = synth
+    cal = calibrate(index, MatcherConfig())
+    s = cal.summary()
+    assert s["correct_median"] < cal.threshold < s["wrong_median"]
+    assert s["known_detected"] >= 0.9 and s["unknown_rejected"] >= 0.9
+    m1 = StreamMatcher(index, MatcherConfig())
+    m2 = StreamMatcher(index, MatcherConfig())
+    assert m1.calibration is m2.calibration  # computed once per index and settings
+    assert m1.threshold == pytest.approx(cal.threshold)
+    yo = calibrate(index, MatcherConfig(threshold_mode="youden"))
+    assert s["correct_median"] < yo.threshold < s["wrong_median"]
+
+
+def test_bad_frames_are_reported_clearly(synth):
+    index, _, _ = synth
+    m = StreamMatcher(index, MatcherConfig(threshold=1.0), stream="cam1")
+    with pytest.raises(MatcherError, match=r"cam1, frame 0: expected 10 features"):
+        m.push(0, 0.0, np.zeros(3))
+    with pytest.raises(MatcherError, match="NaN"):
+        m.push(0, 0.0, np.full(DIM, np.nan))
+    m.push(0, 1.0, np.zeros(DIM))
+    with pytest.raises(MatcherError, match="goes back"):
+        m.push(1, 0.5, np.zeros(DIM))
+    with pytest.raises(MatcherError, match="threshold_mode"):
+        MatcherConfig(threshold_mode="magic")
+    assert MatcherError.user_facing
