@@ -115,7 +115,13 @@ def config_differences(stored: dict, expected: dict) -> list[str]:
 # ---------------------------------------------------------------------------
 # Scaling
 
-_COMPONENT_SUFFIX = re.compile(r"([._\-\[]?(x|y|z|0|1|2)\]?)$", re.IGNORECASE)
+def _group_key(name: str) -> str:
+    """``"l_wrist.tx"`` -> ``"l_wrist.t*"``, ``"com.y"`` -> ``"com.*"``,
+    ``"l_wrist.t"`` (a magnitude) -> itself."""
+    joint, _, comp = name.rpartition(".")
+    if joint and comp and comp[-1].lower() in "xyz":
+        return f"{joint}.{comp[:-1]}*"
+    return name
 
 
 def feature_groups(feature_set: str, n_dims: int) -> np.ndarray:
@@ -137,9 +143,8 @@ def feature_groups(feature_set: str, n_dims: int) -> np.ndarray:
     except Exception:  # features.py not there yet, or an unknown set name
         names = None
     if names is not None and len(names) == n_dims:
-        stems = [_COMPONENT_SUFFIX.sub("", n) if _COMPONENT_SUFFIX.search(n) else n for n in names]
         ids: dict[str, int] = {}
-        groups = np.array([ids.setdefault(s, len(ids)) for s in stems], dtype=np.int64)
+        groups = np.array([ids.setdefault(_group_key(n), len(ids)) for n in names], dtype=np.int64)
         return groups
     # Fallback from the set names: "T30+P15" -> parts.
     parts = [p.strip() for p in str(feature_set).split("+")] if feature_set else []

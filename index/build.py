@@ -1,0 +1,314 @@
+"""Motion files -> pose features -> an index file.
+
+``build_index(inputs, out, config, labels=None, jobs=2)`` reads every motion
+file under ``inputs`` (``index.io.iter_motion_files``; BVH, ASF/AMC with the
+ASF found beside the AMC, mixed skeletons), computes its features with
+``index.features.batch_features`` and writes a ``.tqm`` index
+(``index.store``). A file that fails is reported by name with the reason and
+skipped; the build ends by saying how many files it skipped and which.
+
+Labels, first match wins:
+
+1. a labels file: CSV lines ``path_or_name,label`` (a header line
+   ``path,label`` or ``name,label`` is allowed) or JSON ``{name: label}``;
+   keys match the file's path as given, its absolute path, its file name or
+   its stem;
+2. a JSON sidecar ``X.json`` beside ``X.bvh`` holding ``{"content": i}`` with
+   ``content_label.txt`` in the same folder (Bandai Namco): line i, 0-based;
+3. ``Motion.metadata["label"]`` set by the reader (HDM05 file names);
+4. otherwise the motion is kept with label None.
+"""
+from __future__ import annotations
+
+import csv
+import json
+import multiprocessing
+import os
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Iterable, Sequence, TextIO
+
+import numpy as np
+
+from .store import DEFAULT_SCALING, TorqueIndex, config_to_dict, save_index
+
+
+class LabelFileError(ValueError):
+    """A labels file cannot be read; the message names the file and line."""
+
+    user_facing = True
+
+
+# ---------------------------------------------------------------------------
+# Labels
+
+def read_labels(path: str | os.PathLike) -> dict[str, str]:
+    """``{path_or_name: label}`` from a CSV or JSON labels file."""
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8-sig")
+    except FileNotFoundError:
+        raise LabelFileError(f"{path}: labels file not found") from None
+    except UnicodeDecodeError as exc:
+        raise LabelFileError(f"{path}: not UTF-8 text ({exc.reason})") from None
+    stripped = text.lstrip()
+    if path.suffix.lower() == ".json" or stripped.startswith("{"):
+        try:
+            data = json.loads(text)
+        except json.JSONDecodeError as exc:
+            raise LabelFileError(f"{path}, line {exc.lineno}: invalid JSON ({exc.msg})") from None
+        if not isinstance(data, dict):
+            raise LabelFileError(f"{path}: JSON labels must be an object {{name: label}}")
+        return {str(k): (None if v is None else str(v)) for k, v in data.items()}
+    out: dict[str, str] = {}
+    for lineno, row in enumerate(csv.reader(text.splitlines()), start=1):
+        if not row or not "".join(row).strip() or row[0].lstrip().startswith("#"):
+            continue
+        if len(row) < 2:
+            raise LabelFileError(f"{path}, line {lineno}: expected 'path_or_name,label', found {','.join(row)!r}")
+        key, label = row[0].strip(), row[1].strip()
+        if lineno == 1 and key.lower() in ("path", "name", "file", "path_or_name") and label.lower() == "label":
+            continue
+        out[key] = label
+    return out
+
+
+def _lookup_label(labels: dict[str, str] | None, path: Path, given: str) -> tuple[bool, str | None]:
+    if not labels:
+        return False, None
+    for key in (given, str(path), str(path.resolve()), path.name, path.stem):
+        if key in labels:
+            return True, labels[key]
+    return False, None
+
+
+def sidecar_label(path: str | os.PathLike) -> str | None:
+    """Label from a Bandai-style sidecar ``X.json`` + ``content_label.txt``."""
+    path = Path(path)
+    side = path.with_suffix(".json")
+    table = path.parent / "content_label.txt"
+    if not side.is_file() or not table.is_file():
+        return None
+    try:
+        content = json.loads(side.read_text(encoding="utf-8")).get("content")
+        lines = [ln.strip() for ln in table.read_text(encoding="utf-8").splitlines()]
+    except (ValueError, OSError, AttributeError):
+        return None
+    if isinstance(content, int) and 0 <= content < len(lines) and lines[content]:
+        return lines[content]
+    return None
+
+
+# ---------------------------------------------------------------------------
+# Per-file work (runs in worker processes)
+
+def features_array(result: Any) -> np.ndarray:
+    """The (F', D) array of whatever ``batch_features`` returns (an array or
+    a result object with a ``features`` attribute)."""
+    if isinstance(result, np.ndarray):
+        return result
+    if hasattr(result, "features"):
+        return np.asarray(result.features)
+    return np.asarray(result)
+
+
+def body_info(result: Any, config_dict: dict) -> dict:
+    """Body parameters used for one motion, JSON-able, as far as known."""
+    info: dict[str, Any] = {}
+    for key in ("body_mass_kg", "mass_kg", "body_height_m"):
+        if key in config_dict:
+            info[key] = config_dict[key]
+    body = getattr(result, "body", None)
+    if body is not None:
+        for attr in ("mass_kg", "height_m", "total_mass_kg"):
+            v = getattr(body, attr, None)
+            if isinstance(v, (int, float, np.floating)):
+                info[attr] = float(v)
+    return info
+
+
+def _multi_features(motion: Any, config: Any, feature_sets: Sequence[str]) -> dict[str, np.ndarray]:
+    """Several feature sets of one motion from one inverse-dynamics run
+    (``features.batch_physics`` + ``features_from_physics``); falls back to
+    ``batch_features`` per set when features.py has no such split."""
+    from dataclasses import replace
+
+    from . import features as F
+
+    if hasattr(F, "batch_physics") and hasattr(F, "features_from_physics"):
+        phys = F.batch_physics(motion, config)
+        return {s: F.features_from_physics(phys, s) for s in feature_sets}
+    return {s: features_array(F.batch_features(motion, replace(config, feature_set=s))) for s in feature_sets}
+
+
+@dataclass
+class _Job:
+    path: str
+    given: str
+    label: str | None
+    label_known: bool
+    config: Any
+    feature_sets: tuple[str, ...] | None = None  # several sets from one physics run
+
+
+def _process(job: _Job) -> tuple[str, np.ndarray | None, dict | str]:
+    """Load one file and compute its features; never raises (returns the reason)."""
+    try:
+        from .features import batch_features
+        from .io import load_motion
+
+        motion = load_motion(job.path)
+        if job.feature_sets:
+            multi = _multi_features(motion, job.config, job.feature_sets)
+            result = multi[job.feature_sets[0]]
+        else:
+            result = batch_features(motion, job.config)
+            multi = None
+        feats = np.asarray(features_array(result), dtype=np.float32)
+        if feats.ndim != 2 or len(feats) == 0:
+            return job.path, None, f"no features computed (shape {feats.shape})"
+        for f in ([feats] if multi is None else multi.values()):
+            if not np.all(np.isfinite(f)):
+                return job.path, None, "features contain NaN or inf"
+        label = job.label if job.label_known else sidecar_label(job.path)
+        if label is None and not job.label_known:
+            label = motion.metadata.get("label")
+        rec = {
+            "name": motion.name,
+            "label": None if label is None else str(label),
+            "actor": motion.metadata.get("actor"),
+            "source": str(Path(job.path).resolve()),
+            "n_frames": int(motion.n_frames),
+            "rate_hz": float(motion.rate_hz),
+            "n_poses": int(len(feats)),
+            "source_format": motion.source_format,
+            "body": body_info(result, config_to_dict(job.config)),
+        }
+        if multi is not None:
+            return job.path, {k: np.asarray(v, dtype=np.float32) for k, v in multi.items()}, rec
+        return job.path, feats, rec
+    except Exception as exc:  # a bad file must not end the build
+        reason = str(exc) or type(exc).__name__
+        prefix = "" if getattr(exc, "user_facing", False) or type(exc).__name__ == "MotionFormatError" else f"{type(exc).__name__}: "
+        return job.path, None, prefix + reason
+
+
+# ---------------------------------------------------------------------------
+
+@dataclass
+class BuildReport:
+    """What a build read: motions kept and files skipped with reasons."""
+
+    n_files: int = 0
+    kept: list[str] = field(default_factory=list)
+    skipped: list[tuple[str, str]] = field(default_factory=list)
+    seconds: float = 0.0
+
+
+def list_inputs(inputs: Sequence[str | os.PathLike]) -> list[tuple[Path, str]]:
+    """(path, as given) of every motion file under the inputs, sorted, unique."""
+    from .io import iter_motion_files
+
+    seen = set()
+    out = []
+    for p in iter_motion_files([str(i) for i in inputs]):
+        p = Path(p)
+        key = str(p.resolve())
+        if key not in seen:
+            seen.add(key)
+            out.append((p, str(p)))
+    return out
+
+
+def compute_features(
+    inputs: Sequence[str | os.PathLike],
+    config: Any,
+    labels: dict[str, str] | str | os.PathLike | None = None,
+    jobs: int = 2,
+    progress: TextIO | None = sys.stderr,
+    files: Sequence[tuple[Path, str]] | None = None,
+    feature_sets: Sequence[str] | None = None,
+) -> tuple[list[Any], list[dict], BuildReport]:
+    """Features (F_i, D) and motion records of every readable file under inputs.
+
+    Progress lines ``[n/total] name`` go to ``progress`` (None: silent).
+    feature_sets : compute these sets (the config's other fields apply) from
+        one physics run per file; each features entry is then a dict
+        {set: (F_i, D_set)}
+    Returns (features per motion, motion records, report), in input order.
+    """
+    t0 = time.perf_counter()
+    if labels is not None and not isinstance(labels, dict):
+        labels = read_labels(labels)
+    files = list(files) if files is not None else list_inputs(inputs)
+    report = BuildReport(n_files=len(files))
+    jobs_list = []
+    for path, given in files:
+        known, label = _lookup_label(labels, path, given)
+        jobs_list.append(_Job(str(path), given, label, known, config,
+                              tuple(feature_sets) if feature_sets else None))
+    feats: list[np.ndarray] = []
+    recs: list[dict] = []
+    total = len(jobs_list)
+
+    def handle(n: int, item: tuple[str, np.ndarray | None, dict | str]) -> None:
+        path, f, rec = item
+        if f is None:
+            report.skipped.append((path, str(rec)))
+            if progress:
+                print(f"[{n}/{total}] {Path(path).name}: SKIPPED: {rec}", file=progress, flush=True)
+            return
+        feats.append(f)
+        recs.append(rec)
+        report.kept.append(path)
+        if progress:
+            print(f"[{n}/{total}] {Path(path).name} ({rec['n_poses']} poses, label {rec['label']})", file=progress, flush=True)
+
+    jobs = max(1, int(jobs))
+    if jobs == 1 or total <= 1:
+        for n, job in enumerate(jobs_list, start=1):
+            handle(n, _process(job))
+    else:
+        ctx = multiprocessing.get_context("spawn" if sys.platform == "win32" else "fork")
+        with ctx.Pool(min(jobs, total)) as pool:
+            for n, item in enumerate(pool.imap(_process, jobs_list, chunksize=1), start=1):
+                handle(n, item)
+    report.seconds = time.perf_counter() - t0
+    return feats, recs, report
+
+
+def build_index(
+    inputs: Sequence[str | os.PathLike],
+    out: str | os.PathLike,
+    config: Any,
+    labels: dict[str, str] | str | os.PathLike | None = None,
+    jobs: int = 2,
+    scaling: str = DEFAULT_SCALING,
+    progress: TextIO | None = sys.stderr,
+) -> tuple[TorqueIndex, BuildReport]:
+    """Build an index file from motion files; returns (index, report).
+
+    Raises ValueError (user-facing) when no file could be read.
+    """
+    feats, recs, report = compute_features(inputs, config, labels, jobs, progress)
+    if progress and report.skipped:
+        print(f"skipped {len(report.skipped)} of {report.n_files} files:", file=progress)
+        for path, reason in report.skipped:
+            print(f"  {path}: {reason}", file=progress)
+    if not feats:
+        err = ValueError(
+            f"no motion could be read from {', '.join(map(str, inputs))} "
+            f"({report.n_files} files found, {len(report.skipped)} failed)"
+        )
+        err.user_facing = True  # type: ignore[attr-defined]
+        raise err
+    index = TorqueIndex.from_features(feats, recs, config, scaling=scaling)
+    save_index(index, out, build_info={
+        "inputs": [str(Path(i).resolve()) for i in inputs],
+        "n_files": report.n_files,
+        "skipped": [{"path": p, "reason": r} for p, r in report.skipped],
+        "seconds": round(report.seconds, 3),
+    })
+    return index, report
