@@ -165,6 +165,7 @@ def read_asf(path: str | Path, length_unit_m: float | None = None) -> tuple[Skel
     root = {"order": ("tx", "ty", "tz", "rx", "ry", "rz"), "axis": "XYZ", "position": [0.0] * 3, "orientation": [0.0] * 3}
     bones: dict[str, AsfBone] = {}
     hierarchy: dict[str, list[str]] = {}
+    hier_line: dict[str, int] = {}
     seen_sections: set[str] = set()
     section = None
     bone: dict | None = None
@@ -322,6 +323,8 @@ def read_asf(path: str | Path, length_unit_m: float | None = None) -> tuple[Skel
             elif in_hier:
                 parent = words[0]
                 hierarchy.setdefault(parent, []).extend(words[1:])
+                for n in words:
+                    hier_line.setdefault(n, ln)
                 for c in words[1:]:
                     hierarchy.setdefault(c, [])
             else:
@@ -343,7 +346,7 @@ def read_asf(path: str | Path, length_unit_m: float | None = None) -> tuple[Skel
     for parent, kids in hierarchy.items():
         for n in [parent] + kids:
             if n != "root" and n not in bones:
-                raise MotionFormatError(src, f"hierarchy names bone {n!r}, which :bonedata does not define", None)
+                raise MotionFormatError(src, f"hierarchy names bone {n!r}, which :bonedata does not define", hier_line.get(n))
     # Joint order: depth first from the root, end sites right after their leaf.
     names, parents, offsets, is_end, channels, joint_bone = [], [], [], [], [], []
     placed: set[str] = set()
@@ -351,7 +354,7 @@ def read_asf(path: str | Path, length_unit_m: float | None = None) -> tuple[Skel
     while stack:
         bname, parent = stack.pop()
         if bname in placed:
-            raise MotionFormatError(src, f"bone {bname!r} appears twice in the hierarchy (cycle?)", None)
+            raise MotionFormatError(src, f"bone {bname!r} appears twice in the hierarchy (cycle?)", hier_line.get(bname))
         placed.add(bname)
         j = len(names)
         names.append(bname)

@@ -279,3 +279,26 @@ def test_malformed_amc(tmp_path: Path, case, edit, needle, expect) -> None:
     msg = str(info.value)
     assert str(p) in msg and expect in msg, msg
     assert info.value.line == _line(text, needle) if case != "truncated" else info.value.line == len(text.split("\n")), msg
+
+
+def test_translation_and_length_dofs(tmp_path: Path) -> None:
+    asf_text = _ASF.replace("    dof rx\n    limits (-180.0 180.0)\n", "    dof rx tx\n").replace(
+        "    dof rz rx\n    limits (-180.0 180.0)\n           (-180.0 180.0)\n", "    dof l\n"
+    )
+    asf = _write(tmp_path, "t.asf", asf_text)
+    amc = _write(tmp_path, "t_1.amc", "1\nroot 0 0 0 0 0 0\nupper 0 0.25\nlower 0.5\n")
+    m = read_amc(amc, asf)
+    pos, _ = forward_kinematics(m)
+    pos = pos[0] / m.length_unit_m
+    # tx acts along the bone's axis frame C = Rz(90): world +y; l lengthens the bone
+    np.testing.assert_allclose(pos[1], [0, 0.25, 0], atol=1e-12)
+    np.testing.assert_allclose(pos[2], [1, 0.25, 0], atol=1e-12)
+    np.testing.assert_allclose(pos[3], [3.5, 0.25, 0], atol=1e-12)
+
+
+def test_hierarchy_unknown_bone_names_line(tmp_path: Path) -> None:
+    text = _ASF.replace("    upper lower\n", "    upper lower\n    lower hand\n")
+    p = _write(tmp_path, "h.asf", text, crlf=False)
+    with pytest.raises(MotionFormatError, match="'hand', which :bonedata does not define") as info:
+        read_asf(p)
+    assert info.value.line == _line(text, "lower hand")

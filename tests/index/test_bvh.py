@@ -255,3 +255,13 @@ def test_euler_to_quat_matches_scipy(order: str) -> None:
     a = np.random.default_rng(7).uniform(-360, 360, size=(50, 2, len(order)))
     expected = Rotation.from_euler(order, a.reshape(-1, len(order)), degrees=True).as_matrix().reshape(50, 2, 3, 3)
     np.testing.assert_allclose(quat_to_matrix(euler_to_quat(order, a)), expected, atol=1e-12)
+
+
+def test_z_up_rest_pose_is_detected(tmp_path: Path) -> None:
+    text = _GOOD.replace("OFFSET 0.1 0.2 0.3", "OFFSET 0.1 0.0 0.5").replace("OFFSET 0.0 0.5 0.1", "OFFSET 0.0 0.1 0.5")
+    text = text.replace("OFFSET 0.0 0.2 0.05", "OFFSET 0.0 0.05 0.2")
+    p = tmp_path / "zup.bvh"
+    p.write_text(text, newline="")
+    assert read_bvh(p, length_unit_m=1.0).up_axis == "z"
+    p.write_text(_GOOD, newline="")
+    assert read_bvh(p, length_unit_m=1.0).up_axis == "y"
