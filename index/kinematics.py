@@ -105,7 +105,8 @@ def quat_slerp(q0: np.ndarray, q1: np.ndarray, t: np.ndarray | float) -> np.ndar
     q1 = np.asarray(q1, dtype=np.float64)
     t = np.asarray(t, dtype=np.float64)[..., None]
     q1 = np.where(np.sum(q0 * q1, axis=-1, keepdims=True) < 0.0, -q1, q1)
-    # Half-angle between q0 and q1, stable for tiny and large angles alike.
+    # 4-D angle between q0 and q1 (half the relative rotation angle), stable
+    # for tiny and large angles alike.
     theta = 2.0 * np.arctan2(np.linalg.norm(q0 - q1, axis=-1), np.linalg.norm(q0 + q1, axis=-1))[..., None]
     sin_theta = np.sin(theta)
     small = sin_theta < 1e-9
@@ -172,6 +173,8 @@ def resample(motion: Motion, rate_hz: float) -> Motion:
     if not (rate_hz > 0 and np.isfinite(rate_hz)):
         raise ValueError(f"target rate must be positive, got {rate_hz}")
     ratio = motion.rate_hz / rate_hz
+    if motion.n_frames == 0:
+        return replace(motion, rate_hz=float(rate_hz), metadata=dict(motion.metadata))
     n = int(round(ratio))
     if n >= 1 and abs(ratio - n) < 1e-9 * max(1.0, ratio):
         out = motion.frames(0, None, n)

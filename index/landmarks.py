@@ -235,7 +235,7 @@ _JOINT_LANDMARKS = tuple(
 # --------------------------------------------------------------------------
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class LandmarkMap:
     """How to compute the landmarks of one skeleton.
 
