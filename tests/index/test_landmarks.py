@@ -289,12 +289,25 @@ def real_motions(sample_dir: Path, request) -> dict[str, Motion]:
     return out
 
 
-def test_shared_bandai_and_cmu_skeletons_map_fully(shared_data: Path):
-    # Skeletons are constant per database; one file of each kind is read in full.
-    for path in [sorted((shared_data / "bandai").glob("*.bvh"))[0], sorted((shared_data / "cmu").glob("*.bvh"))[0]]:
-        m = _load(path)
-        lm = map_landmarks(m.skeleton)
-        assert lm.source in ("bandai", "cmu-bvh-daz"), (path, lm.source)
+def test_sample_skeletons_map_fully(sample_dir: Path):
+    bvhs = sorted((sample_dir / "cmu").glob("*.bvh"))
+    assert len(bvhs) == 9
+    for path in bvhs:
+        assert map_landmarks(_load(path).skeleton).source == "cmu-bvh-daz", path.name
+    asfs = sorted((sample_dir / "hdm05").glob("HDM_*.asf"))
+    assert len(asfs) == 3
+    for asf in asfs:
+        amc = sorted((sample_dir / "hdm05").glob(asf.stem + "_*.amc"))[0]
+        assert map_landmarks(_load(amc, asf).skeleton).source == "cmu-asf", asf.name
+
+
+def test_shared_skeletons_map_fully(shared_data: Path):
+    bandai = sorted((shared_data / "bandai").glob("*.bvh"))
+    cmu = sorted((shared_data / "cmu").glob("*.bvh"))
+    assert bandai and cmu
+    for path in bandai + cmu:
+        lm = map_landmarks(_load(path).skeleton)
+        assert lm.source == ("bandai" if path in bandai else "cmu-bvh-daz"), (path.name, lm.source)
     for asf in sorted((shared_data / "hdm05").glob("HDM_*.asf")):
         amc = sorted((shared_data / "hdm05").glob(asf.stem + "_*.amc"))[0]
         assert map_landmarks(_load(amc, asf).skeleton).source == "cmu-asf"
