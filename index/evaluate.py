@@ -14,7 +14,9 @@ R-precision. Metrics:
 
 * per query: precision = tp / k, recall = tp / R, R-precision (precision at
   R), average precision over the candidate ranking (relevant motions that are
-  not among the candidates count as never retrieved: precision 0);
+  not among the candidates count as never retrieved: precision 0), and, for
+  comparison, average precision over the exhaustive ranking of every database
+  motion by S (``average_precision_full``: what the kNN stage costs);
 * per class: the mean of those over the class's queries; and the thesis's
   classification form: each query is given the label of its best match
   (1-NN), class precision = tp / (tp + fp) and recall = tp / (tp + fn) over
@@ -96,6 +98,7 @@ class EvalResult:
     classification: dict[str, dict] = field(default_factory=dict)
     mean_r_precision: float = 0.0
     mean_average_precision: float = 0.0
+    mean_average_precision_full: float = 0.0  # AP over the exhaustive ranking (no kNN stage)
     mean_precision: float = 0.0
     mean_recall: float = 0.0
     accuracy_1nn: float = 0.0
@@ -110,6 +113,7 @@ class EvalResult:
             "n_queries": len(self.queries), "n_poses": self.n_poses,
             "mean_r_precision": self.mean_r_precision,
             "mean_average_precision": self.mean_average_precision,
+            "mean_average_precision_full": self.mean_average_precision_full,
             "mean_precision": self.mean_precision, "mean_recall": self.mean_recall,
             "accuracy_1nn": self.accuracy_1nn,
             "per_class": self.per_class, "classification": self.classification,
@@ -198,6 +202,8 @@ def evaluate(
         prec, rec = precision_recall_at_k(rel_ranked, kk, r)
         rprec, _ = precision_recall_at_k(rel_ranked, r, r)
         ap = average_precision(rel_ranked, r)
+        full_order = others[np.argsort(dist, kind="stable")]
+        ap_full = average_precision(relevant[full_order], r)
         top = int(cand_order[0])
         pred = db_labels[top]
         true_l.append(labels[q])
@@ -211,7 +217,7 @@ def evaluate(
         result.queries.append({
             "query": motions[q].get("name"), "label": labels[q], "actor": actors[q],
             "n_relevant": r, "k": kk, "n_candidates": int(len(cands)), "knn_k_used": used_k,
-            "precision": prec, "recall": rec, "r_precision": rprec, "average_precision": ap,
+            "precision": prec, "recall": rec, "r_precision": rprec, "average_precision": ap, "average_precision_full": ap_full,
             "top1": db.motions[top].get("name"), "top1_label": pred,
             "top1_distance": float(d_of[top]),
         })
@@ -233,6 +239,7 @@ def evaluate(
     if qs_list:
         result.mean_r_precision = float(np.mean([x["r_precision"] for x in qs_list]))
         result.mean_average_precision = float(np.mean([x["average_precision"] for x in qs_list]))
+        result.mean_average_precision_full = float(np.mean([x["average_precision_full"] for x in qs_list]))
         result.mean_precision = float(np.mean([x["precision"] for x in qs_list]))
         result.mean_recall = float(np.mean([x["recall"] for x in qs_list]))
         result.accuracy_1nn = float(np.mean([a == b for a, b in zip(true_l, pred_l)]))
@@ -277,9 +284,10 @@ def format_report(results: Sequence[EvalResult], thesis: dict | None = None) -> 
         return "no results"
     proto = results[0].protocol
     lines.append(f"protocol {proto}, {len(results[0].queries)} queries, settings {json.dumps(results[0].settings)}")
-    lines.append(f"{'set':<8}{'R-prec':>8}{'mAP':>8}{'P@k':>8}{'R@k':>8}{'1-NN':>8}")
+    lines.append(f"{'set':<8}{'R-prec':>8}{'mAP':>8}{'mAPfull':>8}{'P@k':>8}{'R@k':>8}{'1-NN':>8}")
     for r in results:
         lines.append(f"{r.feature_set:<8}{r.mean_r_precision:8.3f}{r.mean_average_precision:8.3f}"
+                     f"{r.mean_average_precision_full:8.3f}"
                      f"{r.mean_precision:8.3f}{r.mean_recall:8.3f}{r.accuracy_1nn:8.3f}")
     classes = results[0].classes
     lines.append("")

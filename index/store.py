@@ -371,9 +371,11 @@ class TorqueIndex:
 
 
 def _config_or_dict(d: dict) -> Any:
+    """FeatureConfig of a dict, or the dict itself when it is not one (an
+    in-memory index of made-up features in tests; load_index checks files)."""
     try:
         return config_from_dict(d)
-    except ImportError:
+    except (ImportError, ValueError, TypeError):
         return dict(d)
 
 
@@ -528,6 +530,12 @@ def load_index(path: str | os.PathLike, expect_config: Any = None) -> TorqueInde
         diffs = config_differences(cfg, config_to_dict(expect_config))
         if diffs:
             raise IndexFileError(path, "built with another feature configuration: " + "; ".join(diffs))
+    try:
+        config_from_dict(cfg)
+    except ImportError:
+        pass
+    except (ValueError, TypeError) as exc:
+        raise IndexFileError(path, f"feature configuration not understood by this torquematch ({exc})") from None
     try:
         scaling = meta.get("scaling", {}).get("method", "none")
         index = TorqueIndex(
