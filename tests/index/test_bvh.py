@@ -173,8 +173,10 @@ def _assert_same_motion(a, b, precision: int) -> None:
     tol = 10.0**-precision
     pa, _ = forward_kinematics(a)
     pb, _ = forward_kinematics(b)
-    # printed lengths have `precision` decimals in file units; angles in degrees
+    # printed lengths have `precision` decimals in file units; angles are printed in
+    # degrees too, and a 5e-7 deg error on ~100-unit lever arms adds up along a chain
     np.testing.assert_allclose(pa / a.length_unit_m, pb / b.length_unit_m, atol=50 * tol)
+    np.testing.assert_allclose(pa, pb, atol=tol)  # metres
     np.testing.assert_allclose(quat_to_matrix(a.local_rotations), quat_to_matrix(b.local_rotations), atol=tol)
     assert a.skeleton.names == b.skeleton.names
     assert a.rate_hz == pytest.approx(b.rate_hz, rel=1e-6)
