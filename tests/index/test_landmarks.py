@@ -345,3 +345,17 @@ def test_real_skeletons_map_and_are_anatomically_sane(real_motions):
         f = facing_directions(x, lm)[0]
         assert np.allclose(f, [0.0, 0.0, 1.0], atol=1e-6), name
     assert {"cmu-asf", "cmu-bvh-daz"} <= seen
+
+
+def test_user_map_completes_a_builtin_map():
+    bones = [(n.replace("LeftLowerLeg", "LKnee"), p.replace("LeftLowerLeg", "LKnee") if p else None, o) for n, p, o in unity_bones()]
+    skel = make_skeleton(bones)
+    with pytest.raises(LandmarkError, match=r"landmark\(s\) l_knee onto .*20 of 21 mapped"):
+        map_landmarks(skel)
+    lm = map_landmarks(skel, {"l_knee": "LKnee"})
+    assert lm.source == "unity-vmc+user"
+    assert skel.names[lm.driver_joint["l_knee"]] == "LKnee"
+    # Without the Hips name the pelvis driver is the joint the legs hang from.
+    bones = [(n.replace("Hips", "Pelvis"), p.replace("Hips", "Pelvis") if p else None, o) for n, p, o in unity_bones()]
+    skel = make_skeleton(bones)
+    assert skel.names[map_landmarks(skel).driver_joint["pelvis"]] == "Pelvis"
