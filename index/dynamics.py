@@ -129,6 +129,14 @@ class SegmentKinematics:
     landmarks_vel_m_s: np.ndarray
 
 
+def cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """a x b over the last axis (broadcasting); np.cross has a large fixed
+    overhead that dominates the one-frame calls of the stream."""
+    a0, a1, a2 = a[..., 0], a[..., 1], a[..., 2]
+    b0, b1, b2 = b[..., 0], b[..., 1], b[..., 2]
+    return np.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], axis=-1)
+
+
 def _vee_skew(m: np.ndarray) -> np.ndarray:
     """Vector of the skew-symmetric part of (..., 3, 3) matrices."""
     return 0.5 * np.stack(
@@ -223,7 +231,10 @@ class ContactParams:
     """Contact model thresholds (see docs/dynamics.md).
 
     height_m : a point touches when its height above its contact level is below this
-    speed_m_s : ... and its speed is below this
+    speed_m_s, speed_per_body_speed : ... and its speed is below
+        ``speed_m_s + speed_per_body_speed * |horizontal COM velocity|`` (a stance
+        foot is still while the body moves; at 30 Hz the filter blurs the short
+        stance of running, so the limit grows with running speed)
     softness_height_m, softness_speed_m_s : widths of the logistic ramps
     clearance_m : contact level above the floor of the non-foot points
         (hands, knees, pelvis, upper back; landmark centres, not skin)
@@ -233,6 +244,7 @@ class ContactParams:
 
     height_m: float = 0.07
     speed_m_s: float = 0.6
+    speed_per_body_speed: float = 0.3
     softness_height_m: float = 0.01
     softness_speed_m_s: float = 0.1
     clearance_hand_m: float = 0.05
@@ -291,11 +303,16 @@ def contact_points(landmarks_m: np.ndarray, landmarks_vel_m_s: np.ndarray) -> tu
 
 
 def contact_weights(
-    points_m: np.ndarray, points_vel_m_s: np.ndarray, levels: np.ndarray, params: ContactParams
+    points_m: np.ndarray,
+    points_vel_m_s: np.ndarray,
+    levels: np.ndarray,
+    params: ContactParams,
+    com_vel_m_s: np.ndarray | None = None,
 ) -> np.ndarray:
     """Soft contact activation in [0, 1], (n, P): near the floor and slow.
 
-    levels : (n, 3) from ``floor_levels`` (floor, ankle level, toe level)."""
+    levels : (n, 3) from ``floor_levels`` (floor, ankle level, toe level)
+    com_vel_m_s : (n, 3) whole-body COM velocity (None: zero)"""
     floor = levels[:, 0:1]
     level = np.concatenate(
         [levels[:, 1:2], levels[:, 2:3], levels[:, 1:2], levels[:, 2:3],
@@ -304,8 +321,11 @@ def contact_weights(
     )
     height = points_m[..., 1] - floor - level
     speed = np.linalg.norm(points_vel_m_s, axis=-1)
+    limit = np.full((points_m.shape[0], 1), params.speed_m_s)
+    if com_vel_m_s is not None:
+        limit = limit + params.speed_per_body_speed * np.linalg.norm(com_vel_m_s[:, [0, 2]], axis=1, keepdims=True)
     w = _logistic((params.height_m - height) / params.softness_height_m) * _logistic(
-        (params.speed_m_s - speed) / params.softness_speed_m_s
+        (limit - speed) / params.softness_speed_m_s
     )
     # Clean flight: tiny activations count as none.
     return np.where(w < 0.05, 0.0, w)
@@ -324,7 +344,13 @@ def segment_wrenches(body: BodyModel, kin: SegmentKinematics) -> tuple[np.ndarra
     i_world = r @ (body.inertia_kgm2[None, :, :, None] * np.swapaxes(r, -1, -2))
     iw = np.einsum("nsij,nsj->nsi", i_world, kin.omega_rad_s)
     ia = np.einsum("nsij,nsj->nsi", i_world, kin.alpha_rad_s2)
-    return f, ia + np.cross(kin.omega_rad_s, iw)
+    return f, ia + cross(kin.omega_rad_s, iw)
+
+
+def whole_body_com(body: BodyModel, kin: SegmentKinematics) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Whole-body COM position (n, 3) m, velocity m/s and acceleration m/s^2."""
+    m = body.segment_mass_kg[None, :, None] / body.segment_mass_kg.sum()
+    return (m * kin.com_m).sum(1), (m * kin.com_vel_m_s).sum(1), (m * kin.com_acc_m_s2).sum(1)
 
 
 def whole_body_wrench(body: BodyModel, kin: SegmentKinematics) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -335,7 +361,7 @@ def whole_body_wrench(body: BodyModel, kin: SegmentKinematics) -> tuple[np.ndarr
     f, n = segment_wrenches(body, kin)
     m = body.segment_mass_kg[None, :, None]
     com = (m * kin.com_m).sum(axis=1) / body.segment_mass_kg.sum()
-    moment = (np.cross(kin.com_m - com[:, None, :], f) + n).sum(axis=1)
+    moment = (cross(kin.com_m - com[:, None, :], f) + n).sum(axis=1)
     return com, f.sum(axis=1), moment
 
 
@@ -432,7 +458,7 @@ def newton_euler(
     ext_n = np.zeros_like(n_net)
     for p, s in enumerate(contact_segments):
         ext_f[:, s] += contact_forces_n[:, p]
-        ext_n[:, s] += np.cross(contact_points_m[:, p] - kin.com_m[:, s], contact_forces_n[:, p])
+        ext_n[:, s] += cross(contact_points_m[:, p] - kin.com_m[:, s], contact_forces_n[:, p])
     root_res = np.zeros((n_frames, 6))
     for s in range(len(SEGMENTS) - 1, -1, -1):
         c = kin.com_m[:, s]
@@ -440,14 +466,14 @@ def newton_euler(
         tq = n_net[:, s] - ext_n[:, s]
         for k in _CHILD_JOINTS[s]:  # children push back on this segment
             f = f + jf[:, k]
-            tq = tq + jt[:, k] + np.cross(x_joint[:, k] - c, jf[:, k])
+            tq = tq + jt[:, k] + cross(x_joint[:, k] - c, jf[:, k])
         if s == 0:
             root_res[:, :3] = f
             root_res[:, 3:] = tq
         else:
             k = s - 1
             jf[:, k] = f
-            jt[:, k] = tq - np.cross(x_joint[:, k] - c, f)
+            jt[:, k] = tq - cross(x_joint[:, k] - c, f)
     return jf, jt, root_res
 
 

@@ -113,6 +113,7 @@ class FeatureConfig:
     filter_polyorder: int = 2
     contact_height_m: float = 0.07
     contact_speed_m_s: float = 0.6
+    contact_speed_per_body_speed: float = 0.3
     contact_softness_height_m: float = 0.01
     contact_softness_speed_m_s: float = 0.1
     clearance_hand_m: float = 0.05
@@ -148,6 +149,7 @@ class FeatureConfig:
         return dyn.ContactParams(
             height_m=self.contact_height_m,
             speed_m_s=self.contact_speed_m_s,
+            speed_per_body_speed=self.contact_speed_per_body_speed,
             softness_height_m=self.contact_softness_height_m,
             softness_speed_m_s=self.contact_softness_speed_m_s,
             clearance_hand_m=self.clearance_hand_m,
@@ -233,7 +235,7 @@ class Physics:
     contact_weights : (F', P) soft activations in [0, 1]
     contact_points_m, contact_forces_n : (F', P, 3) world, y up
     ground_reaction_n : (F', 3) total floor force, world
-    com_m : (F', 3) whole-body COM, world; com_acc_m_s2 : (F', 3)
+    com_m : (F', 3) whole-body COM, world; com_vel_m_s, com_acc_m_s2 : (F', 3)
     floor_m : (F',) estimated floor height
     joint_torques_nm : (F', 15, 3) net torques in the parent segment frames
     joint_torques_world_nm, joint_forces_n : (F', 15, 3) world frame
@@ -250,6 +252,7 @@ class Physics:
     contact_forces_n: np.ndarray
     ground_reaction_n: np.ndarray
     com_m: np.ndarray
+    com_vel_m_s: np.ndarray
     com_acc_m_s2: np.ndarray
     floor_m: np.ndarray
     joint_torques_nm: np.ndarray
@@ -282,10 +285,10 @@ def _physics_frames(
     rot_d = dyn.window_derivatives(raw_rotations, bank, frames)
     kin = dyn.segment_kinematics(body, lm_d, rot_d)
     com, force, moment = dyn.whole_body_wrench(body, kin)
-    com_acc = (body.segment_mass_kg[None, :, None] * kin.com_acc_m_s2).sum(1) / body.segment_mass_kg.sum()
+    _, com_vel, com_acc = dyn.whole_body_com(body, kin)
     params = config.contact_params()
     pts, vel = dyn.contact_points(kin.landmarks_m, kin.landmarks_vel_m_s)
-    weights = dyn.contact_weights(pts, vel, levels, params)
+    weights = dyn.contact_weights(pts, vel, levels, params, com_vel)
     forces, residual = dyn.contact_wrenches(pts, weights, com, force, moment, params.friction)
     jf, jt, _ = dyn.newton_euler(body, kin, pts, forces)
     return Physics(
@@ -297,6 +300,7 @@ def _physics_frames(
         contact_forces_n=forces,
         ground_reaction_n=forces.sum(axis=1),
         com_m=com,
+        com_vel_m_s=com_vel,
         com_acc_m_s2=com_acc,
         floor_m=levels[:, 0].copy(),
         joint_torques_nm=dyn.torques_in_parent_frame(kin, jt),
@@ -375,6 +379,27 @@ def joint_angles(segment_rotations: np.ndarray) -> np.ndarray:
 # The pose pipeline front end (skeleton -> raw landmark and segment arrays)
 # --------------------------------------------------------------------------
 
+def _world_pose(skeleton: Skeleton, local_rotations: np.ndarray, local_positions_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Forward kinematics with rotation matrices: world positions (F, J, 3) and
+    world rotation matrices (F, J, 3, 3). Same result as
+    ``kinematics.forward_kinematics_arrays`` (to rounding) but with one matrix
+    product per joint, which keeps the one-frame stream calls cheap; both
+    drivers use it."""
+    local_m = quat_to_matrix(np.asarray(local_rotations, dtype=np.float64))
+    local_p = np.asarray(local_positions_m, dtype=np.float64)
+    n, j = local_p.shape[:2]
+    rot = np.empty((n, j, 3, 3))
+    pos = np.empty((n, j, 3))
+    rot[:, 0] = local_m[:, 0]
+    pos[:, 0] = local_p[:, 0]
+    parents = skeleton.parents
+    for k in range(1, j):
+        p = parents[k]
+        rot[:, k] = rot[:, p] @ local_m[:, k]
+        pos[:, k] = pos[:, p] + (rot[:, p] @ local_p[:, k, :, None])[..., 0]
+    return pos, rot
+
+
 class _Frontend:
     """Skeleton-constant state: landmark map, body model, filter bank, axes."""
 
@@ -398,10 +423,9 @@ class _Frontend:
     def raw(self, local_rotations: np.ndarray, local_positions_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(F, J, 4), (F, J, 3) local poses -> raw landmarks (F, L, 3) and segment
         rotations (F, S, 3, 3), world y up."""
-        pos, rot = forward_kinematics_arrays(self.skeleton, local_rotations, local_positions_m)
+        pos, rot = _world_pose(self.skeleton, local_rotations, local_positions_m)
         lm = self.landmarks.positions(pos)
-        r_world = quat_to_matrix(rot[:, self.landmarks.seg_driver])  # (F, S, 3, 3)
-        r_seg = r_world @ self.body.r_align[None]
+        r_seg = rot[:, self.landmarks.seg_driver] @ self.body.r_align[None]  # (F, S, 3, 3)
         if self.axes is not None:
             lm = lm @ self.axes.T
             r_seg = self.axes[None, None] @ r_seg
