@@ -40,6 +40,14 @@ Bones absent from some AMC frames hold their last value (zero before they
 first appear); this is listed in metadata["problems"]. Bones with dofs that
 never appear stay at zero (rest), also listed.
 
+``Skeleton.channels`` is a BVH layout (BVH semantics, what write_bvh writes)
+that can carry the motion: root ``Xposition Yposition Zposition Zrotation
+Xrotation Yrotation``, ``Zrotation Xrotation Yrotation`` on bones with
+rotation dofs (their local rotation ``C M C^-1`` is a general rotation even
+for a 1-dof knee), position channels on joints that translate, nothing on
+dof-less bones (``lhipjoint``). The ASF dofs themselves are in
+``AsfInfo.bones[name].dof``.
+
 Motion.metadata keys set here: ``name`` (file stem), ``label`` (HDM05 class),
 ``actor`` (HDM05 actor, or the CMU subject), ``take``, ``problems`` (list of
 str), ``length_unit_inferred`` (False: the ASF states it), ``asf_path``,
@@ -63,10 +71,19 @@ from .motion import Motion, MotionFormatError, Skeleton
 __all__ = ["AsfBone", "AsfInfo", "SkeletonNotFoundError", "read_asf", "read_amc", "find_asf", "parse_hdm05_name"]
 
 _DOFS = ("rx", "ry", "rz", "tx", "ty", "tz", "l")
-_DOF_CHANNEL = {
-    "rx": "Xrotation", "ry": "Yrotation", "rz": "Zrotation",
-    "tx": "Xposition", "ty": "Yposition", "tz": "Zposition", "l": "length",
-}
+_BVH_POS = ("Xposition", "Yposition", "Zposition")
+_BVH_ROT = ("Zrotation", "Xrotation", "Yrotation")
+
+
+def _bvh_layout(dof: tuple[str, ...], moves: bool) -> tuple[str, ...]:
+    """BVH channels able to carry a joint with these ASF dofs (BVH semantics:
+    the local rotation C M C^-1 is a general rotation, so 3 channels)."""
+    out: tuple[str, ...] = ()
+    if moves:
+        out += _BVH_POS
+    if any(d.startswith("r") for d in dof):
+        out += _BVH_ROT
+    return out
 _DEFAULT_RATE_HZ = 120.0
 
 
@@ -363,11 +380,12 @@ def read_asf(path: str | Path, length_unit_m: float | None = None) -> tuple[Skel
         joint_bone.append(bname)
         if bname == "root":
             offsets.append(np.array(root["position"], dtype=float))
-            channels.append(tuple(_DOF_CHANNEL[d] for d in root["order"]))
+            channels.append(_bvh_layout(root["order"], any(d.startswith("t") for d in root["order"])))
         else:
             pbone = joint_bone[parent]
             offsets.append(np.zeros(3) if pbone == "root" else bones[pbone].direction * bones[pbone].length)
-            channels.append(tuple(_DOF_CHANNEL[d] for d in bones[bname].dof))
+            moves = any(d.startswith("t") for d in bones[bname].dof) or (pbone != "root" and "l" in bones[pbone].dof)
+            channels.append(_bvh_layout(bones[bname].dof, moves))
         kids = hierarchy.get(bname, [])
         if not kids and bname != "root":
             names.append(f"{bname}_end")

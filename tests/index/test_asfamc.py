@@ -302,3 +302,11 @@ def test_hierarchy_unknown_bone_names_line(tmp_path: Path) -> None:
     with pytest.raises(MotionFormatError, match="'hand', which :bonedata does not define") as info:
         read_asf(p)
     assert info.value.line == _line(text, "lower hand")
+
+
+def test_channels_are_a_bvh_layout(sample_dir: Path) -> None:
+    skel, info = read_asf(sample_dir / "hdm05" / "HDM_bd.asf")
+    ch = dict(zip(skel.names, skel.channels))
+    assert ch["root"] == ("Xposition", "Yposition", "Zposition", "Zrotation", "Xrotation", "Yrotation")
+    assert ch["ltibia"] == ("Zrotation", "Xrotation", "Yrotation") and info.bones["ltibia"].dof == ("rx",)
+    assert ch["lhipjoint"] == () and ch["head_end"] == ()

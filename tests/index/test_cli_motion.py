@@ -19,7 +19,7 @@ def test_inspect_json(sample_dir: Path, capsys) -> None:
     assert rep["format"] == "asf/amc" and rep["frames"] == m.n_frames and rep["rate_hz"] == 120.0
     assert rep["length_unit_m"] == m.length_unit_m and rep["length_unit_inferred"] is False
     assert [j["name"] for j in rep["joints"]] == list(m.skeleton.names)
-    assert rep["joints"][2] == {"name": "lfemur", "parent": "lhipjoint", "channels": ["Xrotation", "Yrotation", "Zrotation"], "end_site": False}
+    assert rep["joints"][2] == {"name": "lfemur", "parent": "lhipjoint", "channels": ["Zrotation", "Xrotation", "Yrotation"], "end_site": False}
     assert rep["metadata"]["label"] == "kickLFront1Reps"
     assert rep["landmarks"] is None or isinstance(rep["landmarks"], dict)
 
