@@ -516,6 +516,18 @@ _GENERIC_JOINT = ("Zrotation", "Xrotation", "Yrotation")
 _GENERIC_POS = ("Xposition", "Yposition", "Zposition")
 
 
+def _complete_order(axes: str) -> str:
+    """A 3-axis order starting with ``axes`` ("X" -> "XZY")."""
+    return axes + "".join(a for a in "ZXY" if a not in axes)[: 3 - len(axes)]
+
+
+def _as_euler(q: np.ndarray, order: str) -> np.ndarray:
+    """Quaternions (F, 4) -> intrinsic Euler angles (F, 3) in degrees."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)  # gimbal lock: still the same rotation
+        return Rotation.from_quat(q).as_euler(order, degrees=True)
+
+
 def _writer_layout(motion: Motion) -> list[tuple[str, ...]]:
     """Channel layout per joint: the source's for BVH (extended where it
     cannot represent the data), generic otherwise."""
@@ -545,14 +557,13 @@ def _writer_layout(motion: Motion) -> list[tuple[str, ...]]:
             missing_pos = [a for a, k in zip("XYZ", range(3)) if need_pos[j, k] and a not in have_pos]
             chans = [f"{a}position" for a in missing_pos] + chans
             rot_axes = [c[0] for c in chans if c.endswith("rotation")]
-            if 0 < len(rot_axes) < 3 or (not rot_axes and not_identity[j]) or len(rot_axes) > 3:
-                if len(rot_axes) > 3 or len(set(rot_axes)) != len(rot_axes):
-                    raise ValueError(f"joint {sk.names[j]!r}: cannot write rotation channels {rot_axes}")
-                extra = [a for a in "ZXY" if a not in rot_axes]
-                chans = chans + [f"{a}rotation" for a in extra]
-            elif len(rot_axes) == 3 and len(set(rot_axes)) != 3:
-                # proper Euler orders (ZXZ...) are fine for scipy as well
-                pass
+            if len(rot_axes) > 3 or any(a == b for a, b in zip(rot_axes, rot_axes[1:])):
+                raise ValueError(f"joint {sk.names[j]!r}: cannot write rotation channels {rot_axes}")
+            if len(rot_axes) < 3 and (rot_axes or not_identity[j]):
+                # keep a 1- or 2-axis layout only if the rotations really are about those axes
+                full = _complete_order("".join(rot_axes))
+                if not rot_axes or np.abs(_as_euler(motion.local_rotations[:, j], full)[:, len(rot_axes):]).max() > 1e-9:
+                    chans = chans + [f"{a}rotation" for a in full[len(rot_axes):]]
         layout.append(tuple(chans))
     return layout
 
@@ -595,9 +606,7 @@ def write_bvh(motion: Motion, path: str | Path, precision: int = 6) -> None:
     for j, chans in enumerate(layout):
         order = "".join(c[0] for c in chans if c.endswith("rotation"))
         if order:
-            with warnings.catch_warnings():
-                warnings.simplefilter("ignore", UserWarning)  # gimbal lock: still the same rotation
-                angles = Rotation.from_quat(motion.local_rotations[:, j]).as_euler(order, degrees=True)
+            angles = _as_euler(motion.local_rotations[:, j], order if len(order) == 3 else _complete_order(order))
         k = 0
         for c in chans:
             if c.endswith("position"):

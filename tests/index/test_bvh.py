@@ -267,3 +267,29 @@ def test_z_up_rest_pose_is_detected(tmp_path: Path) -> None:
     assert read_bvh(p, length_unit_m=1.0).up_axis == "z"
     p.write_text(_GOOD, newline="")
     assert read_bvh(p, length_unit_m=1.0).up_axis == "y"
+
+
+def test_writer_keeps_or_extends_short_rotation_layouts(tmp_path: Path) -> None:
+    text = "\n".join([
+        "HIERARCHY", "ROOT r", "{", "OFFSET 0 0 0", "CHANNELS 3 Xposition Yposition Zposition",
+        "JOINT a", "{", "OFFSET 0 1 0", "CHANNELS 1 Zrotation",
+        "JOINT b", "{", "OFFSET 0 1 0", "CHANNELS 2 Xrotation Yrotation",
+        "End Site", "{", "OFFSET 0 1 0", "}", "}", "}", "}",
+        "MOTION", "Frames: 2", "Frame Time: 0.5",
+        "0 0 0 10 20 30", "1 2 3 -40 50 -60", "",
+    ])
+    src = tmp_path / "short.bvh"
+    src.write_text(text)
+    a = read_bvh(src, length_unit_m=1.0)
+    write_bvh(a, tmp_path / "same.bvh")
+    b = read_bvh(tmp_path / "same.bvh", length_unit_m=1.0)
+    assert b.skeleton.channels == a.skeleton.channels  # representable: layout kept
+    _assert_same_motion(a, b, 6)
+    # a general rotation on the 1-channel joint (and a rotated root) needs 3 channels
+    a.local_rotations[:, 1] = [0.1, 0.2, 0.3, 0.9273618495495703]
+    a.local_rotations[:, 0] = [0.0, 0.0, 0.6, 0.8]
+    write_bvh(a, tmp_path / "more.bvh")
+    c = read_bvh(tmp_path / "more.bvh", length_unit_m=1.0)
+    assert c.skeleton.channels[1] == ("Zrotation", "Xrotation", "Yrotation")
+    assert c.skeleton.channels[0] == ("Xposition", "Yposition", "Zposition", "Zrotation", "Xrotation", "Yrotation")
+    _assert_same_motion(a, c, 6)
