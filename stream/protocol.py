@@ -71,6 +71,9 @@ ERROR_CODES = (
     "non_finite",  # NaN or infinity in a number
     "bad_value",  # a number out of its range (non-unit quaternion, rate <= 0)
     "out_of_order",  # seq or t not increasing
+    # raised by the daemon, not by validation:
+    "too_short",  # a stream ended before the feature filter window was full
+    "internal",  # a bug; logged with its traceback, the stream goes on
 )
 
 

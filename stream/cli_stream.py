@@ -1,0 +1,196 @@
+"""``torquematch serve | replay | listen | demo``."""
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+from .transports import DEFAULT_PUB, DEFAULT_VMC_PORT, DEFAULT_ZMQ_IN
+
+REPO = Path(__file__).resolve().parents[1]
+SAMPLE_HDM05 = REPO / "data" / "sample" / "hdm05"
+DEMO_INDEX = REPO / "data" / "sample" / "hdm05_bd_bk.tqm"
+
+
+class CliError(ValueError):
+    user_facing = True
+
+
+# --------------------------------------------------------------------------- serve
+
+
+def _serve_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--index", required=True, metavar="DB", help="index file built by `torquematch build` (.tqm)")
+    p.add_argument("--zmq-in", default=DEFAULT_ZMQ_IN, metavar="ADDR", help=f"ZeroMQ PULL address to bind (default {DEFAULT_ZMQ_IN})")
+    p.add_argument("--pub", default=DEFAULT_PUB, metavar="ADDR", help=f"ZeroMQ PUB address for reports (default {DEFAULT_PUB})")
+    p.add_argument("--osc-in", type=int, default=None, metavar="PORT", help="also take /torquematch/* OSC on this UDP port")
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--vmc-port", type=int, default=DEFAULT_VMC_PORT, metavar="PORT", help=f"VMC receiver UDP port (default {DEFAULT_VMC_PORT})")
+    g.add_argument("--no-vmc", action="store_true", help="no VMC receiver")
+    p.add_argument("--vmc-stream", default=None, metavar="NAME", help="stream id for VMC input (default vmc:<sender host>:<port>)")
+    p.add_argument("--vmc-idle", type=float, default=2.0, metavar="S", help="end a VMC stream silent this long (default 2 s)")
+    p.add_argument("--osc-out", default=None, metavar="HOST:PORT", help="also send reports as OSC")
+    p.add_argument("--jsonl", action="store_true", help="also print reports as JSON lines on stdout")
+    p.add_argument("--debug-features", action="store_true", help="also publish every feature frame (features reports)")
+    p.add_argument("--max-gap", type=float, default=1.0, metavar="S", help="restart a stream after a capture-time gap this long (default 1 s)")
+    p.add_argument("--quiet", action="store_true", help="log warnings only")
+
+
+def _make_daemon(index_path: str, debug_features: bool = False, max_gap_s: float = 1.0) -> Any:
+    import logging
+
+    from .daemon import Daemon, load_daemon_index, setup_logging
+
+    if not Path(index_path).is_file():
+        raise FileNotFoundError(f"index file {index_path} not found (build one with `torquematch build`)")
+    t = time.perf_counter()
+    index = load_daemon_index(index_path)
+    daemon = Daemon(index, debug_features=debug_features, max_gap_s=max_gap_s)
+    # the matcher calibrates its threshold once per index: do it before "ready"
+    daemon.matcher_factory(index, daemon.matcher_config, "warm-up")
+    logging.getLogger("torquematch.daemon").info(
+        "index %s: %d poses, %d motions, loaded in %.2f s", index_path, index.n_poses, len(index.motions), time.perf_counter() - t
+    )
+    return daemon
+
+
+def _run_serve(args: argparse.Namespace) -> int:
+    import logging
+
+    from .daemon import serve, setup_logging
+
+    setup_logging(logging.WARNING if args.quiet else logging.INFO)
+    daemon = _make_daemon(args.index, args.debug_features, args.max_gap)
+    return serve(
+        daemon,
+        zmq_in=args.zmq_in,
+        pub=args.pub,
+        osc_in_port=args.osc_in,
+        vmc_port=None if args.no_vmc else args.vmc_port,
+        vmc_stream=args.vmc_stream,
+        vmc_idle_s=args.vmc_idle,
+        osc_out=args.osc_out,
+        jsonl=args.jsonl,
+    )
+
+
+# --------------------------------------------------------------------------- replay
+
+
+def _replay_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("files", nargs="+", metavar="FILE", help="BVH or AMC files, played one after another")
+    p.add_argument("--to", default=DEFAULT_ZMQ_IN, metavar="ADDR", help=f"ZeroMQ address to PUSH to (default {DEFAULT_ZMQ_IN}); 'none' for no ZeroMQ")
+    p.add_argument("--vmc", default=None, metavar="HOST:PORT", help="also (or, with --to none, only) send VMC bundles")
+    p.add_argument("--osc", default=None, metavar="HOST:PORT", help="also send /torquematch/* OSC")
+    p.add_argument("--speed", type=float, default=1.0, help="1 real time, 2 twice as fast, 0 as fast as possible")
+    p.add_argument("--loop", action="store_true", help="start over after the last file (Ctrl-C to stop)")
+    p.add_argument("--stream", default="replay", metavar="NAME", help="stream id (default replay)")
+    p.add_argument("--skeleton", default=None, metavar="ASF", help="ASF skeleton for AMC files (default: found beside them)")
+
+
+def _run_replay(args: argparse.Namespace) -> int:
+    from .replay import replay
+
+    for f in args.files:
+        if not Path(f).is_file():
+            raise FileNotFoundError(f"{f}: no such file")
+    to = None if args.to.lower() == "none" else args.to
+    if not (to or args.vmc or args.osc):
+        raise CliError("nothing to send to: give --to, --vmc or --osc")
+    res = replay(args.files, to=to, vmc=args.vmc, osc=args.osc, speed=args.speed, loop=args.loop,
+                 stream=args.stream, skeleton=args.skeleton)  # fmt: skip
+    for s in res.segments:
+        print(f"{s.start_s:9.3f} - {s.end_s:9.3f} s  {s.n_frames:6d} frames  {Path(s.path).name}", file=sys.stderr)
+    print(f"replayed {res.frames} frames of {len(args.files)} file(s) as stream {res.stream!r} in {res.wall_s:.2f} s", file=sys.stderr)
+    return 0
+
+
+# --------------------------------------------------------------------------- listen
+
+
+def format_report(r: dict) -> str:
+    """One human-readable line for a report."""
+    sid = r.get("stream")
+    kind = r.get("type")
+    if kind == "best":
+        cands = " | ".join(f"{c.get('label')} {c.get('distance', float('nan')):.3f}" for c in r.get("candidates", [])[:3])
+        return f"[{sid}] {r.get('time_s', 0.0):8.2f} s  best: {cands}"
+    if kind == "match":
+        return (f"[{sid}] MATCH {r.get('label')}  {r.get('start_s', 0.0):.2f}-{r.get('end_s', 0.0):.2f} s  "
+                f"distance {r.get('distance', float('nan')):.3f}  ({r.get('motion')})")  # fmt: skip
+    if kind == "error":
+        return f"[{sid}] ERROR {r.get('code')}: {r.get('message')} (errors so far: {r.get('errors')})"
+    if kind == "stream_start":
+        return f"[{sid}] started: {r.get('joints')} joints"
+    if kind == "stream_end":
+        return f"[{sid}] ended: {r.get('frames_in')} frames in, {r.get('features_out')} feature frames, {r.get('errors')} errors"
+    return f"[{sid}] {kind}"
+
+
+def _listen_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--from", dest="source", default=DEFAULT_PUB, metavar="ADDR", help=f"daemon PUB address (default {DEFAULT_PUB})")
+    p.add_argument("--jsonl", action="store_true", help="print JSON lines")
+    p.add_argument("--type", action="append", default=None, metavar="TYPE", help="only these report types (repeatable)")
+    p.add_argument("--count", type=int, default=None, metavar="N", help="exit after N reports")
+    p.add_argument("--timeout", type=float, default=None, metavar="S", help="exit after S seconds")
+
+
+def _run_listen(args: argparse.Namespace) -> int:
+    import zmq
+
+    from . import protocol as P
+    from .transports import report_json
+
+    ctx = zmq.Context.instance()
+    sub = ctx.socket(zmq.SUB)
+    sub.setsockopt(zmq.RCVHWM, 1000000)
+    for t in args.type or [""]:
+        sub.setsockopt(zmq.SUBSCRIBE, t.encode())
+    sub.connect(args.source)
+    deadline = None if args.timeout is None else time.monotonic() + args.timeout
+    n = 0
+    try:
+        while args.count is None or n < args.count:
+            wait_ms = 200 if deadline is None else int(max(0.0, deadline - time.monotonic()) * 1000)
+            if deadline is not None and wait_ms <= 0:
+                break
+            if not sub.poll(min(wait_ms, 200)):
+                continue
+            topic, payload = sub.recv_multipart()
+            try:
+                rep = P.decode_raw(payload)
+            except P.ProtocolError as exc:
+                print(f"undecodable report: {exc}", file=sys.stderr)
+                continue
+            print(report_json(rep) if args.jsonl else format_report(rep), flush=True)
+            n += 1
+    finally:
+        sub.close(0)
+    if args.count is not None and n < args.count:
+        print(f"torquematch listen: {n} of {args.count} reports before the timeout", file=sys.stderr)
+        return 1
+    return 0
+
+
+# --------------------------------------------------------------------------- demo
+
+
+def _demo_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--index", default=str(DEMO_INDEX), metavar="PATH", help=f"index to use or build (default {DEMO_INDEX.relative_to(REPO)})")
+    p.add_argument("--speed", type=float, default=0.0, help="replay speed (default 0: as fast as possible)")
+
+
+def _run_demo(args: argparse.Namespace) -> int:
+    from .demo import run_demo
+
+    return run_demo(Path(args.index), speed=args.speed)
+
+
+COMMANDS = {
+    "serve": ("run the streaming recognizer daemon", _serve_args, _run_serve),
+    "replay": ("stream motion files to a daemon in real time", _replay_args, _run_replay),
+    "listen": ("print a daemon's reports", _listen_args, _run_listen),
+    "demo": ("build the sample index, serve it, replay unseen clips, show what was recognized", _demo_args, _run_demo),
+}

@@ -1,0 +1,417 @@
+"""The daemon: many streams at once, each with its own window and matcher.
+
+``Daemon`` is the socket-free core: ``handle_bytes(data)`` / ``handle_message(obj)``
+take one wire message and return the reports it caused (dicts, schema in
+docs/streaming.md). ``serve(...)`` is the thin socket loop around it: a
+``zmq.Poller`` over the ZeroMQ PULL socket and an inproc PULL socket fed by
+the OSC and VMC receiver threads; reports go to the PUB socket, OSC out and
+JSON lines.
+
+Per stream: ``hello`` opens it (a repeated identical hello is a no-op; a
+different one ends the old stream and starts anew), frames are validated
+(seq and t strictly increasing, sizes, finiteness), resampled by capture
+time and turned into features, which feed the stream's ``StreamMatcher``;
+``end`` flushes the window and the matcher's pending final matches. A bad
+message is rejected with an ``error`` report counted per stream; nothing one
+stream does stops another.
+"""
+from __future__ import annotations
+
+import logging
+import sys
+import time
+import traceback
+from collections import Counter
+from dataclasses import dataclass, field
+from typing import Any, Callable
+
+import numpy as np
+
+from . import protocol as P
+from .window import StreamWindow
+
+log = logging.getLogger("torquematch.daemon")
+
+REPORT_TYPES = ("ready", "stream_start", "best", "match", "error", "stream_end", "features")
+
+
+@dataclass
+class StreamState:
+    hello: P.Hello
+    window: StreamWindow
+    matcher: Any
+    opened_wall_s: float
+    last_seq: int | None = None
+    last_t: float | None = None
+    frames_in: int = 0
+    features_out: int = 0
+    segments: int = 1
+    errors: Counter = field(default_factory=Counter)
+
+
+def _default_matcher_factory(index: Any, config: Any, stream: str) -> Any:
+    from .matcher import StreamMatcher
+
+    return StreamMatcher(index, config, stream=stream)
+
+
+class Daemon:
+    """Streams -> reports, without sockets.
+
+    Parameters
+    ----------
+    index : TorqueIndex (``.config`` is the FeatureConfig every stream uses)
+    matcher_config : stream.matcher.MatcherConfig or None for its defaults
+    matcher_factory : ``(index, matcher_config, stream_id) -> matcher`` with
+        ``push(frame_index, t_s, features) -> list[dict]`` and ``end() -> list[dict]``
+    features_factory : replaces index.features.IncrementalFeatures (tests)
+    debug_features : also report every feature frame (``features`` reports)
+    max_gap_s : a stream silent longer than this (capture time) restarts its
+        window and matcher instead of interpolating across the hole
+    """
+
+    def __init__(
+        self,
+        index: Any,
+        matcher_config: Any = None,
+        matcher_factory: Callable[[Any, Any, str], Any] | None = None,
+        features_factory: Callable[..., Any] | None = None,
+        debug_features: bool = False,
+        max_gap_s: float = 1.0,
+    ):
+        self.index = index
+        self.feature_config = index.config
+        self.matcher_config = matcher_config
+        self.matcher_factory = matcher_factory or _default_matcher_factory
+        self.features_factory = features_factory
+        self.debug_features = debug_features
+        self.max_gap_s = float(max_gap_s)
+        self.streams: dict[str, StreamState] = {}
+        self.errors: dict[str | None, Counter] = {}  # per stream id (None: no id readable)
+        self.messages = 0
+        self.closed_streams = 0
+
+    # ------------------------------------------------------------------ helpers
+    def _error(self, exc: P.ProtocolError | None, stream: str | None, code: str | None = None, message: str | None = None) -> dict:
+        code = code or exc.code
+        message = message or exc.message
+        counter = self.errors.setdefault(stream, Counter())
+        counter[code] += 1
+        if stream in self.streams:
+            self.streams[stream].errors[code] += 1
+        log.warning("stream %r: %s: %s", stream, code, message)
+        return {
+            "v": P.VERSION,
+            "type": "error",
+            "stream": stream,
+            "code": code,
+            "message": message,
+            "errors": int(sum(counter.values())),
+        }
+
+    def error_counts(self, stream: str | None) -> dict[str, int]:
+        """Errors reported for ``stream`` so far, by code."""
+        return dict(self.errors.get(stream, {}))
+
+    def _tag(self, reports: list[dict], stream: str) -> list[dict]:
+        for r in reports:
+            r.setdefault("v", P.VERSION)
+            r["stream"] = stream
+        return reports
+
+    def _new_state(self, hello: P.Hello) -> StreamState:
+        window = StreamWindow(
+            hello.skeleton,
+            self.feature_config,
+            up_axis=hello.up_axis,
+            features_factory=self.features_factory,
+        )
+        matcher = self.matcher_factory(self.index, self.matcher_config, hello.stream)
+        return StreamState(hello, window, matcher, time.time())
+
+    def _feed(self, st: StreamState, items: list[tuple[int, float, np.ndarray]]) -> list[dict]:
+        out: list[dict] = []
+        sid = st.hello.stream
+        for frame_index, t_s, feats in items:
+            st.features_out += 1
+            if self.debug_features:
+                out.append({"v": P.VERSION, "type": "features", "stream": sid, "frame_index": frame_index,
+                            "time_s": t_s, "features": feats})  # fmt: skip
+            out.extend(self._tag(list(st.matcher.push(frame_index, t_s, feats)), sid))
+        return out
+
+    def _finish(self, st: StreamState, final: bool = True) -> list[dict]:
+        """Flush the window into the matcher, then the matcher's final matches."""
+        sid = st.hello.stream
+        out: list[dict] = []
+        try:
+            out.extend(self._feed(st, st.window.flush()))
+        except ValueError as exc:  # FeatureError: too short for the filter window
+            out.append(self._error(None, sid, "too_short", str(exc)))
+        out.extend(self._tag(list(st.matcher.end()), sid))
+        if final:
+            out.append({
+                "v": P.VERSION, "type": "stream_end", "stream": sid, "frames_in": st.frames_in,
+                "features_out": st.features_out, "errors": int(sum(self.errors.get(sid, Counter()).values())),
+                "duration_s": (st.last_t - st.window.resampler.t0) if st.last_t is not None else 0.0,
+            })  # fmt: skip
+        return out
+
+    # ------------------------------------------------------------------ messages
+    def handle_bytes(self, data: bytes) -> list[dict]:
+        """One encoded wire message -> reports."""
+        try:
+            obj = P.decode_raw(data)
+        except P.ProtocolError as exc:
+            self.messages += 1
+            return [self._error(exc, None)]
+        return self.handle_message(obj)
+
+    def handle_message(self, obj: Any) -> list[dict]:
+        """One decoded wire message (a dict) -> reports."""
+        self.messages += 1
+        sid = obj.get("stream") if isinstance(obj, dict) and isinstance(obj.get("stream"), str) else None
+        try:
+            mtype, sid = P.parse_envelope(obj)
+            if mtype == "frame":
+                return self._frame(obj, sid)
+            if mtype == "hello":
+                return self._hello(obj, sid)
+            return self._end(sid)
+        except P.ProtocolError as exc:
+            return [self._error(exc, exc.stream if exc.stream is not None else sid)]
+        except Exception as exc:  # a bug must cost one stream one message, not the daemon
+            log.error("stream %r: internal error\n%s", sid, traceback.format_exc())
+            return [self._error(None, sid, "internal", f"{type(exc).__name__}: {exc}")]
+
+    def _hello(self, obj: dict, sid: str) -> list[dict]:
+        hello = P.parse_hello(obj)
+        out: list[dict] = []
+        old = self.streams.get(sid)
+        if old is not None:
+            if old.hello.same_stream_setup(hello):
+                return []
+            out.extend(self._finish(self.streams.pop(sid)))
+        try:
+            st = self._new_state(hello)
+        except ValueError as exc:  # LandmarkError, FeatureError: a skeleton we cannot use
+            if not getattr(exc, "user_facing", False) and type(exc) is not ValueError:
+                raise
+            raise P.ProtocolError("bad_skeleton", str(exc), sid) from None
+        self.streams[sid] = st
+        log.info("stream %r opened: %d joints, %s", sid, hello.skeleton.n_joints, hello.preset or "explicit skeleton")
+        out.append({"v": P.VERSION, "type": "stream_start", "stream": sid, "joints": hello.skeleton.n_joints,
+                    "rate_hz": hello.rate_hz, "index_rate_hz": float(self.feature_config.rate_hz)})  # fmt: skip
+        return out
+
+    def _frame(self, obj: dict, sid: str) -> list[dict]:
+        st = self.streams.get(sid)
+        if st is None:
+            raise P.ProtocolError("unknown_stream", "frame before hello (or after end)", sid)
+        fr = P.parse_frame(obj, st.hello)
+        if st.last_seq is not None and fr.seq <= st.last_seq:
+            raise P.ProtocolError("out_of_order", f"seq {fr.seq} after {st.last_seq}", sid)
+        if st.last_t is not None and fr.t_s <= st.last_t:
+            raise P.ProtocolError("out_of_order", f"t {fr.t_s!r} s not after {st.last_t!r} s (seq {fr.seq})", sid)
+        out: list[dict] = []
+        if st.last_t is not None and fr.t_s - st.last_t > self.max_gap_s:
+            log.info("stream %r: %.3f s gap, restarting its window", sid, fr.t_s - st.last_t)
+            out.extend(self._finish(st, final=False))
+            fresh = self._new_state(st.hello)
+            st.window, st.matcher, st.segments = fresh.window, fresh.matcher, st.segments + 1
+        st.last_seq, st.last_t = fr.seq, fr.t_s
+        st.frames_in += 1
+        try:
+            items = st.window.push(fr.t_s, fr.local_rotations, fr.local_positions_m)
+        except ValueError as exc:
+            if not getattr(exc, "user_facing", False):
+                raise
+            raise P.ProtocolError("bad_value", str(exc), sid) from None
+        out.extend(self._feed(st, items))
+        return out
+
+    def _end(self, sid: str) -> list[dict]:
+        st = self.streams.pop(sid, None)
+        if st is None:
+            raise P.ProtocolError("unknown_stream", "end for a stream that is not open", sid)
+        self.closed_streams += 1
+        log.info("stream %r ended after %d frames", sid, st.frames_in)
+        return self._finish(st)
+
+    def close_all(self) -> list[dict]:
+        """End every open stream (shutdown): their pending final matches."""
+        out: list[dict] = []
+        for sid in list(self.streams):
+            out.extend(self._end(sid))
+        return out
+
+
+def load_daemon_index(path: str) -> Any:
+    """The index at ``path`` (IndexFileError, user-facing, when it is not one)."""
+    from index.store import load_index
+
+    return load_index(path)
+
+
+def setup_logging(level: int = logging.INFO) -> None:
+    handler = logging.StreamHandler(sys.stderr)
+    handler.setFormatter(logging.Formatter("%(asctime)s %(name)s %(levelname)s %(message)s"))
+    root = logging.getLogger("torquematch")
+    root.handlers[:] = [handler]
+    root.setLevel(level)
+
+
+# --------------------------------------------------------------------------- socket loop
+
+
+def serve(
+    daemon: Daemon,
+    zmq_in: str | None = None,
+    pub: str | None = None,
+    osc_in_port: int | None = None,
+    vmc_port: int | None = None,
+    vmc_stream: str | None = None,
+    vmc_idle_s: float = 2.0,
+    osc_out: str | None = None,
+    jsonl: bool = False,
+    out: Any = None,
+    stop_event: Any = None,
+    install_signals: bool = True,
+    on_ready: Callable[[dict], None] | None = None,
+) -> int:
+    """Run the daemon on sockets until SIGINT/SIGTERM (or ``stop_event`` is set).
+
+    Prints one ready line naming the endpoints on ``out`` (stdout), flushed:
+    a JSON ``{"type": "ready", ...}`` line with ``jsonl``, else text. On
+    shutdown every open stream is ended and its final reports published.
+    Returns 0.
+    """
+    import json
+    import signal
+    import threading
+
+    import zmq
+
+    from . import transports as T
+
+    out = out or sys.stdout
+    stop_event = stop_event or threading.Event()
+    ctx = zmq.Context()
+    socks: list[Any] = []
+    receivers: list[Any] = []
+    try:
+        pull, in_ep = T.bind(ctx, zmq.PULL, zmq_in or T.DEFAULT_ZMQ_IN)
+        pull.setsockopt(zmq.RCVHWM, 100000)
+        socks.append(pull)
+        pubs, pub_ep = T.bind(ctx, zmq.PUB, pub or T.DEFAULT_PUB)
+        pubs.setsockopt(zmq.SNDHWM, 1000000)
+        socks.append(pubs)
+        local_ep = f"{T.LOCAL_ENDPOINT}-{id(daemon)}"
+        local, _ = T.bind(ctx, zmq.PULL, local_ep)
+        socks.append(local)
+
+        tls = threading.local()
+
+        def forward(msgs: list[dict]) -> None:  # runs in a receiver thread
+            sock = getattr(tls, "push", None)
+            if sock is None:
+                sock = tls.push = ctx.socket(zmq.PUSH)
+                sock.setsockopt(zmq.LINGER, 0)
+                sock.setsockopt(zmq.SNDHWM, 100000)
+                sock.connect(local_ep)
+                thread_socks.append(sock)
+            for m in msgs:
+                sock.send(P.encode(m))
+
+        thread_socks: list[Any] = []
+        endpoints = {"zmq_in": in_ep, "pub": pub_ep}
+        if osc_in_port is not None:
+
+            def on_osc(msgs: list, sender: tuple) -> None:
+                wire: list[dict] = []
+                for address, params in msgs:
+                    conv = T.osc_to_messages(address, params)
+                    if conv:
+                        wire.extend(conv)
+                if wire:
+                    forward(wire)
+
+            r = T.OscUdpReceiver(osc_in_port, on_osc, name="osc-in").start()
+            receivers.append(r)
+            endpoints["osc_in"] = f"udp://{r.host}:{r.port}"
+        if vmc_port is not None:
+            from .vmc import VmcReceiver
+
+            r = VmcReceiver(vmc_port, forward, stream=vmc_stream, idle_end_s=vmc_idle_s).start()
+            receivers.append(r)
+            endpoints["vmc"] = f"udp://{r.host}:{r.port}"
+        sinks: list[Any] = []
+        if osc_out:
+            host, port = T.parse_host_port(osc_out, "--osc-out")
+            sinks.append(T.OscOut(host, port))
+            endpoints["osc_out"] = f"udp://{host}:{port}"
+        json_out = T.JsonLinesOut(out) if jsonl else None
+
+        def emit(reports: list[dict]) -> None:
+            for rep in reports:
+                T.publish(pubs, rep)
+                for s in sinks:
+                    s.send(rep)
+                if json_out is not None:
+                    json_out.send(rep)
+
+        if install_signals and threading.current_thread() is threading.main_thread():
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                signal.signal(sig, lambda *_: stop_event.set())
+
+        idx = daemon.index
+        ready = {
+            "v": P.VERSION, "type": "ready", **endpoints,
+            "index_poses": int(getattr(idx, "n_poses", 0)), "index_motions": len(getattr(idx, "motions", [])),
+            "rate_hz": float(daemon.feature_config.rate_hz),
+            "feature_set": str(getattr(daemon.feature_config, "feature_set", "")),
+        }  # fmt: skip
+        if jsonl:
+            out.write(json.dumps(ready) + "\n")
+        else:
+            out.write("torquematch serve: ready " + " ".join(f"{k}={v}" for k, v in endpoints.items()) + "\n")
+        out.flush()
+        if on_ready:
+            on_ready(ready)
+        log.info("serving: %s", ", ".join(f"{k} {v}" for k, v in endpoints.items()))
+
+        poller = zmq.Poller()
+        poller.register(pull, zmq.POLLIN)
+        poller.register(local, zmq.POLLIN)
+        while not stop_event.is_set():
+            events = dict(poller.poll(100))
+            for sock in (pull, local):
+                if sock not in events:
+                    continue
+                for _ in range(1000):  # bounded burst, then poll again
+                    try:
+                        data = sock.recv(zmq.NOBLOCK)
+                    except zmq.Again:
+                        break
+                    emit(daemon.handle_bytes(data))
+        log.info("shutting down: ending %d open stream(s)", len(daemon.streams))
+        for r in receivers:
+            r.stop()
+        receivers.clear()
+        # what the receivers forwarded before stopping is still served
+        while True:
+            try:
+                data = local.recv(zmq.NOBLOCK)
+            except zmq.Again:
+                break
+            emit(daemon.handle_bytes(data))
+        emit(daemon.close_all())
+        return 0
+    finally:
+        for r in receivers:
+            r.stop()
+        for s in locals().get("thread_socks", []):
+            s.close(0)
+        for s in socks:
+            s.close()
+        ctx.term()

@@ -1,0 +1,215 @@
+"""Files -> frames on the wire, in real time or faster.
+
+``replay(files, ...)`` streams BVH or ASF/AMC files one after another as one
+stream: a ``hello`` (again only when the skeleton changes, after an ``end``),
+every frame with its capture timestamp (``t`` continues across files: the
+next file's first frame comes one of its frame periods after the previous
+file's last), then ``end``. Frames use the rotations form (root position in
+file units + local quaternions), which every reader produces exactly.
+Destinations: ZeroMQ PUSH (``to``), VMC (``vmc``, OSC bundles, see
+stream/vmc.py) and/or OSC (``osc``, /torquematch/* with float32 values).
+"""
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Iterable, Iterator, Sequence
+
+import numpy as np
+
+from index.motion import Motion
+
+from . import protocol as P
+
+log = logging.getLogger("torquematch.replay")
+
+
+@dataclass
+class Segment:
+    """Where one replayed file sits on the stream's clock."""
+
+    path: str
+    label: str | None
+    start_s: float
+    end_s: float
+    n_frames: int
+
+
+@dataclass
+class ReplayResult:
+    stream: str
+    segments: list[Segment] = field(default_factory=list)
+    frames: int = 0
+    wall_s: float = 0.0
+
+
+def load_motions(files: Sequence[str | Path], skeleton: str | None = None) -> list[Motion]:
+    from index.io import load_motion
+
+    return [load_motion(f, skeleton=skeleton) for f in files]
+
+
+def motion_label(motion: Motion) -> str | None:
+    lab = motion.metadata.get("label")
+    if lab:
+        return str(lab)
+    try:
+        from index.asfamc import parse_hdm05_name
+
+        info = parse_hdm05_name(motion.name)
+        return info.get("label") if info else None
+    except ImportError:
+        return None
+
+
+def _same_skeleton(a: Motion, b: Motion) -> bool:
+    sa, sb = a.skeleton, b.skeleton
+    return (
+        sa.names == sb.names
+        and np.array_equal(sa.parents, sb.parents)
+        and np.array_equal(sa.offsets_m, sb.offsets_m)
+        and a.length_unit_m == b.length_unit_m
+        and a.up_axis == b.up_axis
+    )
+
+
+def stream_messages(
+    motions: Iterable[Motion], stream: str, t0_s: float = 0.0, segments: list[Segment] | None = None
+) -> Iterator[dict]:
+    """Wire messages for ``motions`` played one after another as one stream."""
+    prev: Motion | None = None
+    seq = 0
+    t_next = t0_s
+    for m in motions:
+        if prev is None or not _same_skeleton(prev, m):
+            if prev is not None:
+                yield P.end_message(stream)
+            yield P.hello_message(stream, m.skeleton, m.length_unit_m, m.up_axis, m.rate_hz)
+        times = t_next + np.arange(m.n_frames) / m.rate_hz
+        if segments is not None:
+            segments.append(Segment(m.source_path or m.name, motion_label(m), float(times[0]), float(times[-1]), m.n_frames))
+        root = m.local_positions_m[:, 0] / m.length_unit_m
+        for f in range(m.n_frames):
+            seq += 1
+            yield P.frame_message(stream, seq, float(times[f]), root_pos=root[f], rotations=m.local_rotations[f])
+        t_next = float(times[-1]) + 1.0 / m.rate_hz
+        prev = m
+    if prev is not None:
+        yield P.end_message(stream)
+
+
+class _ZmqSink:
+    def __init__(self, address: str, ctx: Any = None):
+        import zmq
+
+        self.ctx = ctx or zmq.Context.instance()
+        self.sock = self.ctx.socket(zmq.PUSH)
+        self.sock.setsockopt(zmq.LINGER, 10000)  # deliver what was queued before closing
+        self.sock.connect(address)
+
+    def send(self, msg: dict) -> None:
+        self.sock.send(P.encode(msg))
+
+    def close(self) -> None:
+        self.sock.close()
+
+
+class _OscSink:
+    """/torquematch/* OSC messages (hello as a msgpack blob, frame_q floats)."""
+
+    def __init__(self, host: str, port: int):
+        from pythonosc.udp_client import SimpleUDPClient
+
+        self.client = SimpleUDPClient(host, port)
+
+    def send(self, msg: dict) -> None:
+        sid = msg["stream"]
+        if msg["type"] == "hello":
+            self.client.send_message("/torquematch/hello", [sid, P.encode(msg)])
+        elif msg["type"] == "end":
+            self.client.send_message("/torquematch/end", [sid])
+        else:
+            vals = np.concatenate([np.ravel(msg["root_pos"]), np.ravel(msg["rotations"])]).tolist()
+            self.client.send_message("/torquematch/frame_q", [sid, msg["seq"], msg["t"], *vals])
+
+    def close(self) -> None:
+        pass
+
+
+def replay(
+    files: Sequence[str | Path] | None = None,
+    to: str | None = "tcp://127.0.0.1:5555",
+    vmc: str | None = None,
+    osc: str | None = None,
+    speed: float = 1.0,
+    loop: bool = False,
+    stream: str = "replay",
+    skeleton: str | None = None,
+    motions: Sequence[Motion] | None = None,
+    stop: threading.Event | None = None,
+    on_segment: Callable[[Segment], None] | None = None,
+) -> ReplayResult:
+    """Stream ``files`` (or already loaded ``motions``) to the destinations.
+
+    speed : 1.0 real time, 2.0 twice as fast, 0 as fast as possible
+    loop : start over after the last file (until ``stop`` is set), the clock
+        running on
+    Returns the segments (file, label, start and end on the stream clock).
+    """
+    from .transports import parse_host_port
+
+    if speed < 0 or not np.isfinite(speed):
+        raise ValueError(f"--speed must be >= 0, got {speed}")
+    ms = list(motions) if motions is not None else load_motions(files or [], skeleton)
+    if not ms:
+        raise ValueError("nothing to replay")
+    sinks: list[Any] = []
+    if to:
+        sinks.append(_ZmqSink(to))
+    if osc:
+        sinks.append(_OscSink(*parse_host_port(osc, "--osc")))
+    result = ReplayResult(stream)
+    start = time.perf_counter()
+    t_first: float | None = None
+    t0 = 0.0
+    try:
+        while True:
+            if vmc:
+                from .vmc import send_vmc
+
+                host, port = parse_host_port(vmc, "--vmc")
+                for m in ms:
+                    seg = Segment(m.source_path or m.name, motion_label(m), t0, t0 + (m.n_frames - 1) / m.rate_hz, m.n_frames)
+                    result.segments.append(seg)
+                    t0 = send_vmc(m, host, port, speed=speed, t0_s=t0, stop=stop)
+                    result.frames += m.n_frames
+                    if on_segment:
+                        on_segment(seg)
+            if sinks:
+                segs: list[Segment] = []
+                for msg in stream_messages(ms, stream, t0, segs):
+                    if stop is not None and stop.is_set():
+                        break
+                    if msg["type"] == "frame":
+                        if t_first is None:
+                            t_first = msg["t"]
+                        if speed > 0:
+                            wait = start + (msg["t"] - t_first) / speed - time.perf_counter()
+                            if wait > 0:
+                                time.sleep(wait)
+                        result.frames += 1
+                    for s in sinks:
+                        s.send(msg)
+                result.segments.extend(segs)
+                if segs:
+                    t0 = segs[-1].end_s + 1.0 / ms[-1].rate_hz
+            if not loop or (stop is not None and stop.is_set()):
+                break
+    finally:
+        for s in sinks:
+            s.close()
+    result.wall_s = time.perf_counter() - start
+    return result

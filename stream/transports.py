@@ -1,0 +1,249 @@
+"""Thin transports: ZeroMQ in/out, OSC over UDP in/out, JSON lines.
+
+ZeroMQ: the daemon binds a PULL socket (clients PUSH one wire message per
+ZeroMQ message, ``stream.protocol`` msgpack) and a PUB socket; every report is
+published as two frames ``[topic, msgpack report]`` with topic the report type
+(``b"best"``, ``b"match"``, ``b"error"``, ``b"stream_start"``,
+``b"stream_end"``, ``b"features"``), so a subscriber can filter by prefix.
+
+OSC in (UDP, ``--osc-in PORT``), address scheme:
+
+* ``/torquematch/hello  s:stream  b:msgpack hello | s:JSON hello`` (the full
+  v1 hello map; its "stream" field may be omitted)
+* ``/torquematch/frame  s:stream  i:seq  f|d:t  f...`` channel values in the
+  announced layout
+* ``/torquematch/frame_q  s:stream  i:seq  f|d:t  f*3 root_pos  f*4J rotations``
+* ``/torquematch/end  s:stream``
+
+OSC out (``--osc-out HOST:PORT``):
+
+* ``/torquematch/best  s:stream  f:time_s  (s:label s:motion f:position_s f:distance)*``
+  one group per candidate, best first
+* ``/torquematch/match  s:stream  s:label  s:motion  f:distance  f:start_s  f:end_s``
+* ``/torquematch/error  s:stream  s:code  s:message``
+"""
+from __future__ import annotations
+
+import json
+import logging
+import socket
+import sys
+import threading
+from typing import Any, Callable, TextIO
+
+import numpy as np
+
+from . import protocol as P
+
+log = logging.getLogger("torquematch.transports")
+
+DEFAULT_ZMQ_IN = "tcp://127.0.0.1:5555"
+DEFAULT_PUB = "tcp://127.0.0.1:5556"
+DEFAULT_VMC_PORT = 39539
+LOCAL_ENDPOINT = "inproc://torquematch-local"  # OSC/VMC threads -> the poll loop
+OSC_PREFIX = "/torquematch/"
+
+
+class TransportError(OSError):
+    user_facing = True
+
+
+def parse_host_port(text: str, what: str = "address") -> tuple[str, int]:
+    """``"HOST:PORT"`` (or ``":PORT"`` / ``"PORT"`` for 127.0.0.1) -> (host, port)."""
+    host, _, port = text.rpartition(":")
+    try:
+        p = int(port)
+        if not 0 <= p < 65536:
+            raise ValueError
+    except ValueError:
+        raise TransportError(f"{what} {text!r} is not HOST:PORT") from None
+    return host or "127.0.0.1", p
+
+
+# --------------------------------------------------------------------------- ZeroMQ
+
+
+def bind(ctx: Any, kind: int, address: str) -> tuple[Any, str]:
+    """A zmq socket of ``kind`` bound to ``address``; returns it and the real
+    endpoint (``tcp://127.0.0.1:0`` picks a free port)."""
+    import zmq
+
+    sock = ctx.socket(kind)
+    sock.setsockopt(zmq.LINGER, 1000)
+    addr = address.replace("tcp://127.0.0.1:0", "tcp://127.0.0.1:*").replace("tcp://localhost:0", "tcp://127.0.0.1:*")
+    try:
+        sock.bind(addr)
+    except zmq.ZMQError as exc:
+        sock.close(0)
+        raise TransportError(f"cannot bind {address}: {exc}") from None
+    endpoint = sock.getsockopt(zmq.LAST_ENDPOINT).decode()
+    return sock, endpoint
+
+
+def publish(pub: Any, report: dict) -> None:
+    """Send one report on a PUB socket as [topic, msgpack]."""
+    pub.send_multipart([str(report.get("type", "")).encode(), P.encode(report)])
+
+
+# --------------------------------------------------------------------------- JSON lines
+
+
+def to_jsonable(obj: Any) -> Any:
+    if isinstance(obj, dict):
+        return {str(k): to_jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [to_jsonable(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    if isinstance(obj, np.generic):
+        return obj.item()
+    if isinstance(obj, float) and not np.isfinite(obj):
+        return None  # JSON has no inf/nan
+    return obj
+
+
+def report_json(report: dict) -> str:
+    return json.dumps(to_jsonable(report), separators=(",", ":"))
+
+
+class JsonLinesOut:
+    def __init__(self, out: TextIO | None = None):
+        self.out = out or sys.stdout
+        self.lock = threading.Lock()
+
+    def send(self, report: dict) -> None:
+        with self.lock:
+            self.out.write(report_json(report) + "\n")
+            self.out.flush()
+
+
+# --------------------------------------------------------------------------- OSC
+
+
+class OscUdpReceiver:
+    """A UDP socket on a thread: each datagram is parsed as OSC (a message or
+    a bundle, nested bundles flattened) and handed to ``on_packet(messages,
+    sender)`` with ``messages`` a list of ``(address, params)``. Datagrams that
+    are not OSC are counted in ``bad_datagrams`` and skipped."""
+
+    def __init__(self, port: int, on_packet: Callable[[list[tuple[str, list]], tuple[str, int]], None], host: str = "127.0.0.1", name: str = "osc"):
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        try:
+            self.sock.bind((host, port))
+        except OSError as exc:
+            self.sock.close()
+            raise TransportError(f"cannot bind UDP {host}:{port} for {name}: {exc}") from None
+        self.sock.settimeout(0.1)
+        self.host, self.port = self.sock.getsockname()[:2]
+        self.on_packet = on_packet
+        self.name = name
+        self.bad_datagrams = 0
+        self._stop = threading.Event()
+        self.thread = threading.Thread(target=self._run, name=f"torquematch-{name}", daemon=True)
+
+    def start(self) -> "OscUdpReceiver":
+        self.thread.start()
+        return self
+
+    def _run(self) -> None:
+        from pythonosc.osc_packet import OscPacket
+
+        while not self._stop.is_set():
+            try:
+                data, sender = self.sock.recvfrom(65536)
+            except socket.timeout:
+                continue
+            except OSError:
+                break
+            try:
+                msgs = [(m.message.address, list(m.message.params)) for m in OscPacket(data).messages]
+            except Exception:  # python-osc raises several types on garbage
+                self.bad_datagrams += 1
+                log.warning("%s: %d-byte datagram from %s:%d is not OSC", self.name, len(data), *sender[:2])
+                continue
+            try:
+                self.on_packet(msgs, sender)
+            except Exception:
+                log.exception("%s: handler failed", self.name)
+
+    def stop(self) -> None:
+        self._stop.set()
+        self.thread.join(timeout=2.0)
+        self.sock.close()
+
+
+def osc_to_messages(address: str, params: list) -> list[dict] | None:
+    """A /torquematch/* OSC message -> wire message dicts (None: not ours).
+
+    Malformed arguments become a message the daemon rejects with a precise
+    error (so they are counted for their stream) rather than vanishing.
+    """
+    if not address.startswith(OSC_PREFIX):
+        return None
+    kind = address[len(OSC_PREFIX):]
+    if not params or not isinstance(params[0], str):
+        return [{"v": P.VERSION, "type": f"osc {kind}", "stream": None}]  # -> bad_schema / unknown_type
+    sid = params[0]
+    if kind == "hello":
+        if len(params) < 2:
+            return [{"v": P.VERSION, "type": "hello", "stream": sid}]
+        body = params[1]
+        try:
+            obj = P.decode_raw(bytes(body)) if isinstance(body, (bytes, bytearray)) else json.loads(body)
+        except (P.ProtocolError, ValueError, TypeError):
+            obj = None
+        if not isinstance(obj, dict):
+            return [{"v": P.VERSION, "type": "hello", "stream": sid, "skeleton": "undecodable OSC hello body"}]
+        obj.setdefault("v", P.VERSION)
+        obj.setdefault("type", "hello")
+        obj["stream"] = sid
+        return [obj]
+    if kind == "end":
+        return [P.end_message(sid)]
+    if kind in ("frame", "frame_q"):
+        if len(params) < 3:
+            return [{"v": P.VERSION, "type": "frame", "stream": sid}]
+        seq, t = params[1], params[2]
+        try:
+            values = np.asarray(params[3:], dtype=np.float64)
+        except (TypeError, ValueError):
+            values = params[3:]  # the daemon reports bad_schema
+        msg: dict[str, Any] = {"v": P.VERSION, "type": "frame", "stream": sid, "seq": seq, "t": t}
+        if kind == "frame":
+            msg["channels"] = values
+        elif isinstance(values, np.ndarray):
+            msg["root_pos"] = values[:3]
+            msg["rotations"] = values[3:]
+        else:
+            msg["root_pos"] = values
+            msg["rotations"] = values
+        return [msg]
+    return [{"v": P.VERSION, "type": f"osc {kind}", "stream": sid}]
+
+
+class OscOut:
+    """Reports as OSC messages to HOST:PORT (see the module docstring)."""
+
+    def __init__(self, host: str, port: int):
+        from pythonosc.udp_client import SimpleUDPClient
+
+        self.client = SimpleUDPClient(host, port)
+
+    def send(self, report: dict) -> None:
+        kind = report.get("type")
+        sid = str(report.get("stream"))
+        if kind == "best":
+            args: list[Any] = [sid, float(report.get("time_s", 0.0))]
+            for c in report.get("candidates", []):
+                args += [str(c.get("label")), str(c.get("motion")), float(c.get("position_s", 0.0)), float(c.get("distance", 0.0))]
+        elif kind == "match":
+            args = [sid, str(report.get("label")), str(report.get("motion")), float(report.get("distance", 0.0)),
+                    float(report.get("start_s", 0.0)), float(report.get("end_s", 0.0))]  # fmt: skip
+        elif kind == "error":
+            args = [sid, str(report.get("code")), str(report.get("message"))]
+        else:
+            return
+        try:
+            self.client.send_message(OSC_PREFIX + kind, args)
+        except OSError as exc:  # a receiver that went away must not stop the daemon
+            log.warning("OSC out: %s", exc)

@@ -1,0 +1,150 @@
+"""The daemon: bad streams are rejected and counted while good ones are served,
+in-process and over ZeroMQ; streaming features equal offline ones through the
+socket; shutdown flushes open streams."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import zmq
+
+from index.features import FeatureConfig, batch_features
+from index.io import load_motion
+from stream import protocol as P
+from stream.daemon import Daemon
+from stream.replay import replay, stream_messages
+from tests.stream.helpers import Collector, DaemonThread, FakeIndex, FakeMatcher
+
+
+@pytest.fixture(scope="module")
+def clips(sample_dir):
+    h = sample_dir / "hdm05"
+    return [load_motion(h / "HDM_dg_squat1Reps_033_120.amc"), load_motion(h / "HDM_dg_kickLFront1Reps_017_120.amc")]
+
+
+def _daemon(**kw) -> Daemon:
+    return Daemon(FakeIndex(), matcher_factory=FakeMatcher, **kw)
+
+
+def _bad_stream_messages(good_clip) -> list[bytes]:
+    """Stream "bad": garbage, an unusable skeleton, then a usable one with NaNs,
+    wrong sizes, out-of-order frames and a frame for a stream never opened."""
+    sk = good_clip.skeleton
+    J = sk.n_joints
+    out = [b"\x93not msgpack at all \xc1", P.encode([1, 2, 3])]
+    # a skeleton without limbs: landmarks cannot be mapped
+    out.append(P.encode({"v": 1, "type": "hello", "stream": "bad",
+                         "skeleton": {"names": ["a", "b"], "parents": [-1, 0], "offsets": [[0, 0, 0], [0, 1, 0]],
+                                      "channels": [["Xposition", "Yposition", "Zposition", "Zrotation", "Xrotation", "Yrotation"], []]}}))  # fmt: skip
+    out.append(P.encode(P.frame_message("bad", 1, 0.0, root_pos=np.zeros(3), rotations=np.tile([0, 0, 0, 1.0], (J, 1)))))  # unknown_stream
+    out.append(P.encode(P.hello_message("bad", sk, good_clip.length_unit_m)))
+    rot = good_clip.local_rotations[0].copy()
+    root = good_clip.local_positions_m[0, 0] / good_clip.length_unit_m
+    out.append(P.encode(P.frame_message("bad", 1, 0.0, root_pos=root, rotations=rot)))  # fine
+    nan_rot = rot.copy()
+    nan_rot[3, 1] = np.nan
+    out.append(P.encode(P.frame_message("bad", 2, 0.01, root_pos=root, rotations=nan_rot)))  # non_finite
+    out.append(P.encode(P.frame_message("bad", 3, 0.02, root_pos=root, rotations=rot[:-1])))  # wrong_size
+    out.append(P.encode(P.frame_message("bad", 1, 0.03, root_pos=root, rotations=rot)))  # out_of_order seq
+    out.append(P.encode(P.frame_message("bad", 4, -1.0, root_pos=root, rotations=rot)))  # out_of_order t
+    out.append(P.encode({**P.frame_message("bad", 5, 0.04, root_pos=root, rotations=rot), "v": 7}))  # bad_version
+    return out
+
+
+EXPECTED_BAD = {"bad_skeleton": 1, "unknown_stream": 1, "non_finite": 1, "wrong_size": 1, "out_of_order": 2, "bad_version": 1}
+
+
+def _interleave(good: list[bytes], bad: list[bytes]) -> list[bytes]:
+    out, step = [], max(1, len(good) // (len(bad) + 1))
+    bad = list(bad)
+    for i, g in enumerate(good):
+        if i % step == 0 and bad:
+            out.append(bad.pop(0))
+        out.append(g)
+    return out + bad
+
+
+def _good_bytes(clip, stream="good") -> list[bytes]:
+    return [P.encode(m) for m in stream_messages([clip], stream)]
+
+
+def test_bad_stream_is_counted_while_the_good_one_is_served(clips):
+    alone = _daemon()
+    ref = [r for b in _good_bytes(clips[0]) for r in alone.handle_bytes(b)]
+    d = _daemon()
+    reports = [r for b in _interleave(_good_bytes(clips[0]), _bad_stream_messages(clips[0])) for r in d.handle_bytes(b)]
+    good = [r for r in reports if r.get("stream") == "good"]
+    # the good stream's reports are exactly what it gets alone
+    assert [(r["type"], r.get("time_s")) for r in good] == [(r["type"], r.get("time_s")) for r in ref]
+    assert good[-1]["type"] == "stream_end" and good[-1]["errors"] == 0
+    assert good[-1]["frames_in"] == clips[0].n_frames
+    errors = [r for r in reports if r["type"] == "error"]
+    assert d.error_counts("bad") == EXPECTED_BAD
+    assert d.error_counts(None) == {"bad_msgpack": 1, "bad_schema": 1}
+    assert all(r["stream"] in ("bad", None) and r["message"] for r in errors)
+    assert errors[-1]["errors"] == sum(EXPECTED_BAD.values())  # running count per stream in each report
+    assert "bad" in d.streams and "good" not in d.streams  # bad still open (no end sent), good closed
+
+
+def test_rehello_same_skeleton_keeps_state_and_a_gap_restarts(clips):
+    d = _daemon(max_gap_s=0.5)
+    msgs = list(stream_messages([clips[0]], "s"))
+    for m in msgs[:50]:
+        d.handle_message(m)
+    assert d.handle_message(msgs[0]) == []  # identical hello: no-op
+    assert d.streams["s"].frames_in == 49
+    late = P.frame_message("s", 10_000, 100.0, root_pos=msgs[60]["root_pos"], rotations=msgs[60]["rotations"])
+    out = d.handle_message(late)
+    assert d.streams["s"].segments == 2
+    assert [r["type"] for r in out][-1] == "match"  # the first segment was flushed and ended
+
+
+def test_features_through_zeromq_equal_offline_batch(clips):
+    """replay -> ZeroMQ -> daemon -> PUB 'features' reports == batch_features."""
+    d = _daemon(debug_features=True)
+    with DaemonThread(d) as srv:
+        col = Collector(srv.endpoints["pub"])
+        ctx = zmq.Context.instance()
+        probe = ctx.socket(zmq.PUSH)
+        probe.connect(srv.endpoints["zmq_in"])
+        col.wait_subscribed(lambda: probe.send(b"\xc1"))
+        res = replay(motions=clips, to=srv.endpoints["zmq_in"], speed=0, stream="feat")
+        reps = col.wait_for(lambda r: r.get("type") == "stream_end" and r.get("stream") == "feat")
+        probe.close(0)
+        col.close()
+    cfg = FeatureConfig()
+    feats = [r for r in reps if r["type"] == "features" and r["stream"] == "feat"]
+    assert [r["frame_index"] for r in feats] == list(range(len(feats)))
+    got = np.array([r["features"] for r in feats])
+    # both clips were one stream: compare with the offline features of the concatenation
+    both = clips[0].frames(0)
+    both.local_rotations = np.concatenate([c.local_rotations for c in clips])
+    both.local_positions_m = np.concatenate([c.local_positions_m for c in clips])
+    ref = batch_features(both, cfg)
+    assert got.shape == ref.shape
+    assert np.max(np.abs(got - ref)) <= 1e-9 * max(1.0, np.max(np.abs(ref)))
+    assert res.segments[1].start_s == pytest.approx(clips[0].n_frames / 120.0)
+
+
+def test_errors_over_zeromq_and_shutdown_flushes_open_streams(clips):
+    d = _daemon()
+    with DaemonThread(d) as srv:
+        col = Collector(srv.endpoints["pub"])
+        ctx = zmq.Context.instance()
+        push = ctx.socket(zmq.PUSH)
+        push.connect(srv.endpoints["zmq_in"])
+        col.wait_subscribed(lambda: push.send(b"\xc1"))
+        good = _good_bytes(clips[1])
+        for b in _interleave(good[:-1], _bad_stream_messages(clips[1])):  # no end: left open
+            push.send(b)
+        col.wait_for(lambda r: r.get("type") == "error" and r.get("code") == "bad_version")
+        assert srv.out.lines and "zmq_in=tcp://127.0.0.1:" in srv.out.lines[0]
+        srv.stop()  # like SIGTERM: every open stream is ended and flushed
+        reps = col.wait_for(lambda r: r.get("type") == "stream_end" and r.get("stream") == "good", timeout=10)
+        push.close(0)
+        col.close()
+    ends = {r["stream"]: r for r in reps if r["type"] == "stream_end"}
+    assert ends["good"]["frames_in"] == clips[1].n_frames and ends["good"]["errors"] == 0
+    # ended at shutdown with one good frame: also too short for the feature filter
+    assert d.error_counts("bad") == {**EXPECTED_BAD, "too_short": 1}
+    assert ends["bad"]["errors"] == sum(EXPECTED_BAD.values()) + 1
+    assert any(r["type"] == "match" and r["stream"] == "good" for r in reps)
