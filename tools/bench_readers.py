@@ -4,7 +4,8 @@ synthetic 10,000-frame, 30-joint BVH.
     .venv/bin/python tools/bench_readers.py [--data ../shared/data] [--repeat 5]
 
 Prints the machine (platform, CPU count, Python, numpy) and, per file, the
-best and median wall time of ``load_motion`` over the repeats.
+best and median wall time of ``load_motion`` over the repeats, then the
+time of ``write_bvh`` on the synthetic motion.
 """
 from __future__ import annotations
 
@@ -22,6 +23,7 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
+from index.bvh import write_bvh  # noqa: E402
 from index.io import load_motion  # noqa: E402
 
 
@@ -86,6 +88,12 @@ def main() -> int:
         for f in files:
             best, med, m = bench(f, args.repeat)
             print(f"{f.name:<44} {f.stat().st_size / 1024:>7.0f}KB {m.n_frames:>7} {m.skeleton.n_joints:>6} {best:>8.3f} {med:>8.3f}")
+        times = []
+        for _ in range(max(1, args.repeat // 2)):
+            t = time.perf_counter()
+            write_bvh(m, Path(tmp) / "written.bvh")
+            times.append(time.perf_counter() - t)
+        print(f"write_bvh of the synthetic motion: best {min(times):.3f} s")
     return 0
 
 
