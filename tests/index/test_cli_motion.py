@@ -49,3 +49,16 @@ def test_fk_csv(sample_dir: Path, tmp_path: Path) -> None:
     k = m.n_frames // 2
     np.testing.assert_allclose(table[k, 0], k / m.rate_hz, rtol=1e-8)
     np.testing.assert_allclose(table[k, 1:], pos[k].ravel() / m.length_unit_m, rtol=1e-8, atol=1e-6)
+
+
+def test_fk_csv_amc_in_asf_units(sample_dir: Path, tmp_path: Path) -> None:
+    f = sample_dir / "hdm05" / "HDM_bk_grabHighR_008_120.amc"
+    asf = sample_dir / "hdm05" / "HDM_bk.asf"
+    out = tmp_path / "fk.csv"
+    assert main(["fk", str(f), "--skeleton", str(asf), "--csv", str(out)]) == 0
+    m = load_motion(f, skeleton=asf)
+    table = np.loadtxt(out, delimiter=",", skiprows=1)
+    pos, _ = forward_kinematics(m)
+    np.testing.assert_allclose(table[-1, 1:], pos[-1].ravel() / m.length_unit_m, rtol=1e-8, atol=1e-6)
+    # file units are ASF units (1/0.45 inch = 5.64 cm): a ~1 m pelvis height reads ~18
+    assert 15 < table[0, 2] < 22
