@@ -17,9 +17,11 @@ Segment frames (used for inertia, torques and joint angles) are anatomical:
 
 "Left", "up" and "forward" are taken from the rest pose itself (up = pelvis ->
 neck, left = r_hip -> l_hip), not from world axes, so a rest pose lying along
-any axis still gives frames tied to the body. The rest pose must be an
-anatomical one (standing, limbs roughly along their natural directions, T- or
-A-pose arms); see docs/dynamics.md for skeletons whose rest pose is not.
+any axis still gives frames tied to the body. That needs an anatomical rest
+pose (standing, legs down, T- or A-pose arms). Rigs whose rest pose is not
+(Bandai: every bone along its local x) get their frames fitted to a reference
+pose instead, the first captured frame (``is_anatomical_rest``, the
+``reference`` argument); lengths still come from the rest pose.
 
 At run time a segment's world orientation is ``R_world[driver] @ R_align``
 (``R_align`` from this module, ``driver`` from the landmark map): at rest every
@@ -124,8 +126,10 @@ class BodyModel:
     com_fraction : (16,) COM position along proximal -> distal, fraction of length
     inertia_kgm2 : (16, 3) principal moments about the segment frame's x, y, z
         axes at the COM, kg m^2
-    r_align : (16, 3, 3) rest-pose segment frame (columns x, y, z in world/driver
-        coordinates), the constant in ``R_seg = R_world[driver] @ r_align``
+    r_align : (16, 3, 3) segment frame in the driver joint's frame (columns x,
+        y, z), the constant in ``R_seg = R_world[driver] @ r_align``
+    reference_pose : True when r_align was fitted to a captured reference pose
+        rather than the rest pose
     rest_landmarks_m : (21, 3) rest positions of LANDMARK_NAMES, m
     rest_left, rest_up, rest_forward : (3,) body axes of the rest pose
     """
@@ -140,11 +144,13 @@ class BodyModel:
     rest_left: np.ndarray
     rest_up: np.ndarray
     rest_forward: np.ndarray
+    reference_pose: bool = False
 
     def to_dict(self) -> dict:
         """JSON-able summary (for reports and the index metadata)."""
         return {
             "mass_kg": float(self.mass_kg),
+            "reference_pose": bool(self.reference_pose),
             "segments": {
                 s: {
                     "length_m": float(self.segment_length_m[i]),
@@ -183,8 +189,59 @@ def segment_frame(long_axis: np.ndarray, kind: str, left: np.ndarray, forward: n
     return np.stack([x, y, z], axis=1)
 
 
+_IDX = {n: i for i, n in enumerate(LANDMARK_NAMES)}
+
+
+def _as_landmark_array(landmarks_m: Mapping[str, np.ndarray] | np.ndarray, what: str) -> np.ndarray:
+    if isinstance(landmarks_m, Mapping):
+        missing = [n for n in LANDMARK_NAMES if n not in landmarks_m]
+        if missing:
+            raise BodyModelError(f"{what} lacks landmarks {missing}")
+        out = np.array([np.asarray(landmarks_m[n], dtype=np.float64) for n in LANDMARK_NAMES])
+    else:
+        out = np.asarray(landmarks_m, dtype=np.float64).reshape(len(LANDMARK_NAMES), 3)
+    if not np.all(np.isfinite(out)):
+        raise BodyModelError(f"{what} landmarks contain non-finite values")
+    return out
+
+
+def body_axes(landmarks_m: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The body's own left, up, forward unit vectors from one pose's landmarks
+    (21, 3): up = pelvis -> neck, left = r_hip -> l_hip (r_shoulder -> l_shoulder
+    if the hips coincide) made orthogonal to up, forward = left x up."""
+    up_vec = landmarks_m[_IDX["neck"]] - landmarks_m[_IDX["pelvis"]]
+    if np.linalg.norm(up_vec) < 0.1:
+        raise BodyModelError("pose: pelvis and neck landmarks coincide")
+    up = _unit(up_vec)
+    hips = landmarks_m[_IDX["l_hip"]] - landmarks_m[_IDX["r_hip"]]
+    left = _orthogonal(_unit(hips), up) if np.linalg.norm(hips) >= 0.02 else None
+    if left is None:
+        left = _orthogonal(_unit(landmarks_m[_IDX["l_shoulder"]] - landmarks_m[_IDX["r_shoulder"]]), up)
+    if left is None:
+        raise BodyModelError("pose: cannot tell left from right (hips and shoulders coincide)")
+    return left, up, np.cross(left, up)
+
+
+def is_anatomical_rest(rest_landmarks_m: np.ndarray) -> bool:
+    """True when the rest pose is a standing figure: thighs and shanks point
+    down (against pelvis -> neck). Rigs whose rest pose puts every bone along
+    one axis (Bandai) are not, and their joints' local axes say nothing about
+    the anatomy, so segment frames then come from a reference pose."""
+    try:
+        _, up, _ = body_axes(rest_landmarks_m)
+    except BodyModelError:
+        return False
+    for a, b in (("l_hip", "l_knee"), ("l_knee", "l_ankle"), ("r_hip", "r_knee"), ("r_knee", "r_ankle")):
+        v = rest_landmarks_m[_IDX[b]] - rest_landmarks_m[_IDX[a]]
+        if np.linalg.norm(v) < _MIN_LENGTH_M or float(_unit(v) @ up) > -0.7:
+            return False
+    return True
+
+
 def body_model_from_landmarks(
-    rest_landmarks_m: Mapping[str, np.ndarray] | np.ndarray, mass_kg: float = 73.0
+    rest_landmarks_m: Mapping[str, np.ndarray] | np.ndarray,
+    mass_kg: float = 73.0,
+    reference: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> BodyModel:
     """Build the body model from rest-pose landmark positions.
 
@@ -192,31 +249,26 @@ def body_model_from_landmarks(
     ----------
     rest_landmarks_m : mapping landmark name -> (3,) position, m, or a (21, 3)
         array in ``LANDMARK_NAMES`` order; rest pose = all world rotations identity.
+        Segment lengths always come from here.
     mass_kg : total body mass, kg (de Leva fractions scale with it).
+    reference : optional (landmarks (21, 3) m, driver world rotations (16, 3, 3))
+        of one captured pose; when given, the segment frames (``r_align``) are
+        fitted to that pose instead of the rest pose (for rigs whose rest pose
+        is not anatomical, see ``is_anatomical_rest``).
     """
     if not (np.isfinite(mass_kg) and mass_kg > 0):
         raise BodyModelError(f"body mass must be positive, got {mass_kg}")
-    if isinstance(rest_landmarks_m, Mapping):
-        missing = [n for n in LANDMARK_NAMES if n not in rest_landmarks_m]
-        if missing:
-            raise BodyModelError(f"rest pose lacks landmarks {missing}")
-        rest = np.array([np.asarray(rest_landmarks_m[n], dtype=np.float64) for n in LANDMARK_NAMES])
+    rest = _as_landmark_array(rest_landmarks_m, "rest pose")
+    if reference is None:
+        frame_lm, driver_rot = rest, np.broadcast_to(np.eye(3), (len(SEGMENTS), 3, 3))
     else:
-        rest = np.asarray(rest_landmarks_m, dtype=np.float64).reshape(len(LANDMARK_NAMES), 3)
-    if not np.all(np.isfinite(rest)):
-        raise BodyModelError("rest landmarks contain non-finite values")
-    idx = {n: i for i, n in enumerate(LANDMARK_NAMES)}
-    up_vec = rest[idx["neck"]] - rest[idx["pelvis"]]
-    if np.linalg.norm(up_vec) < 0.1:
+        frame_lm = _as_landmark_array(reference[0], "reference pose")
+        driver_rot = np.asarray(reference[1], dtype=np.float64).reshape(len(SEGMENTS), 3, 3)
+    left, up, forward = body_axes(frame_lm)
+    idx = _IDX
+    trunk_m = float(np.linalg.norm(rest[idx["neck"]] - rest[idx["pelvis"]]))
+    if trunk_m < 0.1:
         raise BodyModelError("rest pose: pelvis and neck landmarks coincide")
-    up = _unit(up_vec)
-    left = _orthogonal(rest[idx["l_hip"]] - rest[idx["r_hip"]], up * 1.0)
-    if left is None or np.linalg.norm(rest[idx["l_hip"]] - rest[idx["r_hip"]]) < 0.02:
-        left = _orthogonal(_unit(rest[idx["l_shoulder"]] - rest[idx["r_shoulder"]]), up)
-    if left is None:
-        raise BodyModelError("rest pose: cannot tell left from right (hips and shoulders coincide)")
-    forward = np.cross(left, up)
-    trunk_m = float(np.linalg.norm(up_vec))
 
     n = len(SEGMENTS)
     length = np.zeros(n)
@@ -226,16 +278,17 @@ def body_model_from_landmarks(
     r_align = np.zeros((n, 3, 3))
     for i, (seg, (prox, dist)) in enumerate(zip(SEGMENTS, SEGMENT_ENDPOINTS)):
         kind = segment_kind(seg)
-        vec = rest[idx[dist]] - rest[idx[prox]]
-        ell = float(np.linalg.norm(vec))
-        if ell < _MIN_LENGTH_M:
+        ell = float(np.linalg.norm(rest[idx[dist]] - rest[idx[prox]]))
+        vec = frame_lm[idx[dist]] - frame_lm[idx[prox]]
+        if ell < _MIN_LENGTH_M or np.linalg.norm(vec) < _MIN_LENGTH_M:
             if kind not in _NOMINAL_LENGTH_FRACTION:
                 raise BodyModelError(f"rest pose: segment {seg} ({prox} -> {dist}) has zero length")
             # Zero-length end sites (some BVH exporters): continue the parent's direction.
             p = SEGMENT_PARENTS[i]
             pp, pd = SEGMENT_ENDPOINTS[p]
-            vec = rest[idx[pd]] - rest[idx[pp]]
-            ell = _NOMINAL_LENGTH_FRACTION[kind] * trunk_m
+            vec = frame_lm[idx[pd]] - frame_lm[idx[pp]]
+            if ell < _MIN_LENGTH_M:
+                ell = _NOMINAL_LENGTH_FRACTION[kind] * trunk_m
         m_frac, c_frac, r_sag, r_trans, r_long = _DE_LEVA[kind]
         length[i] = ell
         mass[i] = m_frac * mass_kg
@@ -246,7 +299,8 @@ def body_model_from_landmarks(
         else:
             radii = (r_trans, r_long, r_sag)
         inertia[i] = mass[i] * (np.array(radii) * ell) ** 2
-        r_align[i] = segment_frame(vec, kind, left, forward)
+        # frame = R_driver @ r_align in the fitting pose
+        r_align[i] = driver_rot[i].T @ segment_frame(vec, kind, left, forward)
     return BodyModel(
         mass_kg=float(mass_kg),
         segment_length_m=length,
@@ -258,6 +312,7 @@ def body_model_from_landmarks(
         rest_left=left,
         rest_up=up,
         rest_forward=forward,
+        reference_pose=reference is not None,
     )
 
 

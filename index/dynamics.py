@@ -238,6 +238,12 @@ class ContactParams:
     softness_height_m, softness_speed_m_s : widths of the logistic ramps
     clearance_m : contact level above the floor of the non-foot points
         (hands, knees, pelvis, upper back; landmark centres, not skin)
+    support_height_m, support_fraction : when no point passes the test above
+        but the motion needs a vertical external force above
+        ``support_fraction`` of body weight, foot points below
+        ``support_height_m`` touch however fast they move: the filter spreads a
+        landing or push-off impulse over +-h frames, and that force belongs to
+        the foot that is about to land / has just left
     friction : Coulomb coefficient bounding horizontal forces
     floor_window_s : trailing window of the floor / foot-level minimum
     """
@@ -251,6 +257,8 @@ class ContactParams:
     clearance_knee_m: float = 0.07
     clearance_pelvis_m: float = 0.15
     clearance_back_m: float = 0.12
+    support_height_m: float = 0.10
+    support_fraction: float = 0.25
     friction: float = 0.8
     floor_window_s: float = 1.0
 
@@ -308,11 +316,15 @@ def contact_weights(
     levels: np.ndarray,
     params: ContactParams,
     com_vel_m_s: np.ndarray | None = None,
+    support_needed: np.ndarray | None = None,
 ) -> np.ndarray:
-    """Soft contact activation in [0, 1], (n, P): near the floor and slow.
+    """Soft contact activation in [0, 1], (n, P): near the floor and slow,
+    or (feet only) a little higher when the body needs support.
 
     levels : (n, 3) from ``floor_levels`` (floor, ankle level, toe level)
-    com_vel_m_s : (n, 3) whole-body COM velocity (None: zero)"""
+    com_vel_m_s : (n, 3) whole-body COM velocity (None: zero)
+    support_needed : (n,) required vertical external force over body weight
+        (None: not used)"""
     floor = levels[:, 0:1]
     level = np.concatenate(
         [levels[:, 1:2], levels[:, 2:3], levels[:, 1:2], levels[:, 2:3],
@@ -327,6 +339,14 @@ def contact_weights(
     w = _logistic((params.height_m - height) / params.softness_height_m) * _logistic(
         (limit - speed) / params.softness_speed_m_s
     )
+    if support_needed is not None:
+        # Only where the regular test finds no support at all (smeared
+        # landings / push-offs), never for a swing foot passing low while the
+        # other foot stands.
+        unmet = 1.0 - w.max(axis=1, keepdims=True)
+        need = _logistic((np.asarray(support_needed)[:, None] - params.support_fraction) / 0.05) * unmet
+        near = _logistic((params.support_height_m - height[:, :_N_FOOT_POINTS]) / params.softness_height_m)
+        w[:, :_N_FOOT_POINTS] = np.maximum(w[:, :_N_FOOT_POINTS], need * near)
     # Clean flight: tiny activations count as none.
     return np.where(w < 0.05, 0.0, w)
 

@@ -120,6 +120,8 @@ class FeatureConfig:
     clearance_knee_m: float = 0.07
     clearance_pelvis_m: float = 0.15
     clearance_back_m: float = 0.12
+    support_height_m: float = 0.10
+    support_fraction: float = 0.25
     friction: float = 0.8
     floor_window_s: float = 1.0
 
@@ -156,6 +158,8 @@ class FeatureConfig:
             clearance_knee_m=self.clearance_knee_m,
             clearance_pelvis_m=self.clearance_pelvis_m,
             clearance_back_m=self.clearance_back_m,
+            support_height_m=self.support_height_m,
+            support_fraction=self.support_fraction,
             friction=self.friction,
             floor_window_s=self.floor_window_s,
         )
@@ -288,7 +292,8 @@ def _physics_frames(
     _, com_vel, com_acc = dyn.whole_body_com(body, kin)
     params = config.contact_params()
     pts, vel = dyn.contact_points(kin.landmarks_m, kin.landmarks_vel_m_s)
-    weights = dyn.contact_weights(pts, vel, levels, params, com_vel)
+    support = force[:, 1] / (body.mass_kg * -dyn.GRAVITY_M_S2[1])
+    weights = dyn.contact_weights(pts, vel, levels, params, com_vel, support)
     forces, residual = dyn.contact_wrenches(pts, weights, com, force, moment, params.friction)
     jf, jt, _ = dyn.newton_euler(body, kin, pts, forces)
     return Physics(
@@ -415,8 +420,12 @@ class _Frontend:
         rest_pos = skeleton.offsets_m[None].copy()
         rest_pos[0, 0] = 0.0
         world, _ = forward_kinematics_arrays(skeleton, rest_rot, rest_pos)
-        rest_lm = self.landmarks.positions(world)[0]
-        self.body = body_model_from_landmarks(rest_lm, config.body_mass_kg)
+        self.rest_landmarks_m = self.landmarks.positions(world)[0]
+        # A non-anatomical rest pose (every bone along one axis) says nothing
+        # about the segments' twist: fit the frames to the first captured frame.
+        self.body: BodyModel | None = None
+        if _body.is_anatomical_rest(self.rest_landmarks_m):
+            self.body = body_model_from_landmarks(self.rest_landmarks_m, config.body_mass_kg)
         self.bank = dyn.savgol_bank(config.filter_half_width, config.filter_polyorder, config.rate_hz)
         self.axes = _Z_TO_Y if up_axis == "z" else None
 
@@ -425,7 +434,12 @@ class _Frontend:
         rotations (F, S, 3, 3), world y up."""
         pos, rot = _world_pose(self.skeleton, local_rotations, local_positions_m)
         lm = self.landmarks.positions(pos)
-        r_seg = rot[:, self.landmarks.seg_driver] @ self.body.r_align[None]  # (F, S, 3, 3)
+        drivers = rot[:, self.landmarks.seg_driver]
+        if self.body is None:
+            self.body = body_model_from_landmarks(
+                self.rest_landmarks_m, self.config.body_mass_kg, reference=(lm[0], drivers[0])
+            )
+        r_seg = drivers @ self.body.r_align[None]  # (F, S, 3, 3)
         if self.axes is not None:
             lm = lm @ self.axes.T
             r_seg = self.axes[None, None] @ r_seg
@@ -497,7 +511,9 @@ class IncrementalFeatures:
         return self._h
 
     @property
-    def body(self) -> BodyModel:
+    def body(self) -> BodyModel | None:
+        """The body model (None until the first frame for rigs whose rest pose
+        is not anatomical, see ``body.is_anatomical_rest``)."""
         return self._front.body
 
     @property
