@@ -113,10 +113,13 @@ class Daemon:
         """Errors reported for ``stream`` so far, by code."""
         return dict(self.errors.get(stream, {}))
 
-    def _tag(self, reports: list[dict], stream: str) -> list[dict]:
+    def _tag(self, reports: list[dict], st: StreamState) -> list[dict]:
+        """Add the stream id and ``stream_time_s``, the capture time of the
+        stream's latest frame when the report was made (detection delays)."""
         for r in reports:
             r.setdefault("v", P.VERSION)
-            r["stream"] = stream
+            r["stream"] = st.hello.stream
+            r["stream_time_s"] = st.last_t
         return reports
 
     def _new_state(self, hello: P.Hello) -> StreamState:
@@ -137,7 +140,7 @@ class Daemon:
             if self.debug_features:
                 out.append({"v": P.VERSION, "type": "features", "stream": sid, "frame_index": frame_index,
                             "time_s": t_s, "features": feats})  # fmt: skip
-            out.extend(self._tag(list(st.matcher.push(frame_index, t_s, feats)), sid))
+            out.extend(self._tag(list(st.matcher.push(frame_index, t_s, feats)), st))
         return out
 
     def _finish(self, st: StreamState, final: bool = True) -> list[dict]:
@@ -148,7 +151,7 @@ class Daemon:
             out.extend(self._feed(st, st.window.flush()))
         except ValueError as exc:  # FeatureError: too short for the filter window
             out.append(self._error(None, sid, "too_short", str(exc)))
-        out.extend(self._tag(list(st.matcher.end()), sid))
+        out.extend(self._tag(list(st.matcher.end()), st))
         if final:
             out.append({
                 "v": P.VERSION, "type": "stream_end", "stream": sid, "frames_in": st.frames_in,
