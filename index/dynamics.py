@@ -310,6 +310,14 @@ def contact_points(landmarks_m: np.ndarray, landmarks_vel_m_s: np.ndarray) -> tu
     )
 
 
+def floor_projection(points_m: np.ndarray, floor_m: np.ndarray) -> np.ndarray:
+    """Points (n, P, 3) moved vertically onto the floor (n,): where a foot,
+    hand, knee or back touches, below its landmark (a joint centre)."""
+    out = np.array(points_m, dtype=np.float64, copy=True)
+    out[..., 1] = floor_m[:, None]
+    return out
+
+
 def contact_weights(
     points_m: np.ndarray,
     points_vel_m_s: np.ndarray,
@@ -417,21 +425,31 @@ def contact_wrenches(
     a = np.zeros((n, p, 6, 3))
     a[:, :, 0:3, :] = np.eye(3)
     a[:, :, 3:6, :] = _skew(r)
-    # Regularization: force rows nearly hard, moment rows soft (0.1 m lever);
-    # also keeps the system regular with a single active point.
-    reg = np.diag([1e-4, 1e-4, 1e-4, 1e-2, 1e-2, 1e-2])
+    # Regularization: force rows nearly hard, horizontal-axis moment rows a
+    # little softer (1 cm lever), the vertical-axis (twist) row practically
+    # free: point contacts could only make twist with opposed shear forces,
+    # feet make it with sole friction we do not model, so it stays in the
+    # residual. Also keeps the system regular with a single active point.
+    reg = np.diag([1e-6, 1e-6, 1e-6, 1e-4, 1e2, 1e-4])
     w = weights.copy()
     forces = np.zeros((n, p, 3))
-    for _ in range(2):
-        ada = np.einsum("np,npij,npkj->nik", w, a, a) + reg
+    # Active set: drop the points that would pull and solve again (at most
+    # P rounds, usually one or two), then nothing pulls.
+    # Horizontal components cost more than vertical ones (weight c^2 with
+    # c = friction / 2): without it the minimum-norm solution balances twist
+    # moments with opposed shear at heel and toe that the friction cone then
+    # cuts, breaking the force balance.
+    axis_w = np.array([(friction / 2) ** 2, 1.0, (friction / 2) ** 2])
+    for _ in range(p):
+        dw = w[..., None] * axis_w  # (n, P, 3)
+        ada = np.einsum("npj,npij,npkj->nik", dw, a, a) + reg
         y = np.linalg.solve(ada, b[..., None])[..., 0]
-        forces = w[..., None] * np.einsum("npij,ni->npj", a, y)
+        forces = dw * np.einsum("npij,ni->npj", a, y)
         pulling = forces[..., 1] < 0.0
         if not pulling.any():
             break
         w = np.where(pulling, 0.0, w)
-    forces[..., 1] = np.maximum(forces[..., 1], 0.0)
-    forces = np.where(w[..., None] > 0.0, forces, 0.0)
+    forces = np.where((w[..., None] > 0.0) & (forces[..., 1:2] >= 0.0), forces, 0.0)
     horiz = np.linalg.norm(forces[..., [0, 2]], axis=-1)
     limit = friction * forces[..., 1]
     scale = np.where(horiz > limit, limit / np.maximum(horiz, 1e-12), 1.0)

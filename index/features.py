@@ -237,7 +237,9 @@ class Physics:
     contact_names : the P contact candidates (``dynamics.CONTACT_NAMES``)
     contacts : (F', P) bool, point touching the floor (activation > 0.5)
     contact_weights : (F', P) soft activations in [0, 1]
-    contact_points_m, contact_forces_n : (F', P, 3) world, y up
+    contact_points_m : (F', P, 3) where each candidate would touch: its landmark
+        point projected onto the floor, world, y up
+    contact_forces_n : (F', P, 3) force of the floor on each point, world
     ground_reaction_n : (F', 3) total floor force, world
     com_m : (F', 3) whole-body COM, world; com_vel_m_s, com_acc_m_s2 : (F', 3)
     floor_m : (F',) estimated floor height
@@ -294,14 +296,16 @@ def _physics_frames(
     pts, vel = dyn.contact_points(kin.landmarks_m, kin.landmarks_vel_m_s)
     support = force[:, 1] / (body.mass_kg * -dyn.GRAVITY_M_S2[1])
     weights = dyn.contact_weights(pts, vel, levels, params, com_vel, support)
-    forces, residual = dyn.contact_wrenches(pts, weights, com, force, moment, params.friction)
-    jf, jt, _ = dyn.newton_euler(body, kin, pts, forces)
+    # Forces act where the skin meets the floor, under the landmark (joint centre).
+    sole = dyn.floor_projection(pts, levels[:, 0])
+    forces, residual = dyn.contact_wrenches(sole, weights, com, force, moment, params.friction)
+    jf, jt, _ = dyn.newton_euler(body, kin, sole, forces)
     return Physics(
         time_s=np.asarray(time_s, dtype=np.float64),
         contact_names=dyn.CONTACT_NAMES,
         contacts=weights > 0.5,
         contact_weights=weights,
-        contact_points_m=pts,
+        contact_points_m=sole,
         contact_forces_n=forces,
         ground_reaction_n=forces.sum(axis=1),
         com_m=com,
