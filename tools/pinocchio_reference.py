@@ -502,34 +502,50 @@ def spherical_state(body: B.BodyModel, kin: dyn.SegmentKinematics) -> tuple[np.n
     return q, v, a
 
 
-def rigid_gap(body: B.BodyModel, phys) -> dict:
+def _rigid_com(model: pin.Model, q: np.ndarray, v: np.ndarray, a: np.ndarray, levers: np.ndarray,
+               kin: dyn.SegmentKinematics, what: str) -> np.ndarray:
+    """(n, S, 3) rigid-tree COM velocity or acceleration minus ours."""
+    data = model.createData()
+    out = np.zeros((q.shape[0], N_SEG, 3))
+    ours = kin.com_vel_m_s if what == "vel" else kin.com_acc_m_s2
+    for i in range(q.shape[0]):
+        pin.forwardKinematics(model, data, q[i], v[i], a[i])
+        for s in range(N_SEG):
+            pk = _point_kinematics(data.oMi[s + 1], data.v[s + 1], data.a[s + 1], levers[s])
+            out[i, s] = pk[1 if what == "vel" else 2] - ours[i, s]
+    return out
+
+
+def rigid_gap(body: B.BodyModel, phys, skip_frames: int = 0) -> dict:
     """How far the rigid spherical tree, driven by our segment orientations and
     angular rates (the root by its pelvis frame), is from our kinematics and
     torques: max COM velocity / acceleration gap (m/s, m/s^2), max |torque
     difference| / max |torque| over joints and frames. Diagnostic only: the
-    data are not rigid (joint centres slide mm in their parents' frames)."""
+    data are not rigid (joint centres slide mm in their parents' frames).
+    ``skip_frames`` leaves out that many frames at each end (edge fits, the
+    T-pose blend at the start of the CMU BVH conversions)."""
     kin = phys.kin
     model = spherical_model(body)
     data = model.createData()
     q, v, a = spherical_state(body, kin)
     levers = rest_levers(body)
     n = q.shape[0]
-    cv_gap = ca_gap = 0.0
     torques = np.zeros((n, N_SEG - 1, 3))
     for i in range(n):
         pin.forwardKinematics(model, data, q[i], v[i], a[i])
         rot = np.array([data.oMi[s + 1].rotation for s in range(N_SEG)])
         origin = np.array([data.oMi[s + 1].translation for s in range(N_SEG)])
-        for s in range(N_SEG):
-            _, cv, ca = _point_kinematics(data.oMi[s + 1], data.v[s + 1], data.a[s + 1], levers[s])
-            cv_gap = max(cv_gap, float(np.linalg.norm(cv - kin.com_vel_m_s[i, s])))
-            ca_gap = max(ca_gap, float(np.linalg.norm(ca - kin.com_acc_m_s2[i, s])))
         fext = _fext(model, rot, origin, dyn.CONTACT_SEGMENTS, phys.contact_points_m[i], phys.contact_forces_n[i])
         torques[i] = pin.rnea(model, data, q[i], v[i], a[i], fext)[6:].reshape(N_SEG - 1, 3)
     ours = np.einsum("nkji,nkj->nki", kin.rotation[:, B.JOINT_CHILD_SEGMENT], phys.joint_torques_world_nm)
     scale = float(np.linalg.norm(ours, axis=-1).max())
-    per_joint = np.linalg.norm(torques - ours, axis=-1).max(axis=0) / scale
+    keep = slice(skip_frames, n - skip_frames)
+    cv_gap = float(np.linalg.norm(_rigid_com(model, q, v, a, levers, kin, "vel")[keep], axis=-1).max())
+    ca_gap = float(np.linalg.norm(_rigid_com(model, q, v, a, levers, kin, "acc")[keep], axis=-1).max())
+    gap = np.linalg.norm(torques - ours, axis=-1)[keep] / scale  # (n', K)
+    per_joint = gap.max(axis=0)
     return dict(com_vel_gap=cv_gap, com_acc_gap=ca_gap, torque_rel=float(per_joint.max()),
+                torque_rel_median=float(np.median(gap.max(axis=1))),
                 per_joint={j: float(x) for j, x in zip(B.JOINTS, per_joint)})
 
 
@@ -545,6 +561,8 @@ def physics_of(path: str | Path, config=None):
     config = config or F.FeatureConfig()
     motion = load_motion(path)
     phys = F.batch_physics(motion, config)
+    if isinstance(getattr(phys, "body", None), B.BodyModel):
+        return phys.body, phys
     m = F._prepare_motion(motion, config.rate_hz)
     front = F._Frontend(m.skeleton, config, m.up_axis, None)
     front.raw(m.local_rotations[:1], m.local_positions_m[:1])  # builds the body if it needs a frame
@@ -554,6 +572,7 @@ def physics_of(path: str | Path, config=None):
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("clips", nargs="*")
+    ap.add_argument("--skip", type=int, default=0, help="frames left out at each end in the rigid-tree gap")
     args = ap.parse_args(argv)
     clips = args.clips or default_clips()
     for c in clips:
@@ -562,9 +581,10 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{Path(c).name} synthetic rigid states: torque rel {syn.torque_rel:.2e}, force rel "
               f"{syn.force_rel:.2e}, root rel {syn.root_rel:.2e}, kinematics "
               f"{', '.join(f'{k} {v:.1e}' for k, v in syn.kin_err.items())}")
-        gap = rigid_gap(body, phys)
+        gap = rigid_gap(body, phys, args.skip)
         print(f"{Path(c).name} rigid spherical tree vs our data: COM vel gap {gap['com_vel_gap']:.3f} m/s, "
-              f"COM acc gap {gap['com_acc_gap']:.2f} m/s^2, torque rel {gap['torque_rel']:.3f} "
+              f"COM acc gap {gap['com_acc_gap']:.2f} m/s^2, torque rel max {gap['torque_rel']:.3f} "
+              f"median frame {gap['torque_rel_median']:.3f} "
               f"(worst {max(gap['per_joint'], key=gap['per_joint'].get)})")
         body, phys = physics_of(c)
         rep = check_physics(body, phys)
@@ -577,7 +597,8 @@ def main(argv: list[str] | None = None) -> int:
 def default_clips() -> list[str]:
     sample = REPO / "data" / "sample"
     clips = [sample / "cmu" / "02_01.bvh", sample / "hdm05" / "HDM_bd_hopBothLegs1hops_005_120.amc",
-             sample / "hdm05" / "HDM_bd_jogLeftCircle4StepsRstart_001_120.amc"]
+             sample / "hdm05" / "HDM_bd_jogLeftCircle4StepsRstart_001_120.amc",
+             sample / "cmu" / "13_11.bvh", sample / "hdm05" / "HDM_dg_squat1Reps_033_120.amc"]
     lie = REPO.parent / "shared" / "data" / "hdm05" / "HDM_bd_lieDownFloor_001_120.amc"
     if lie.exists():
         clips.append(lie)
