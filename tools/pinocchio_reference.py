@@ -449,6 +449,25 @@ def check_synthetic(body: B.BodyModel, n: int = 50, seed: int = 0, force_scale_n
     rng = np.random.default_rng(seed)
     model = spherical_model(body)
     qs, vs, acc = random_states(model, n, rng)
+    return check_rigid_states(body, model, qs, vs, acc, rng=rng, force_scale_n=force_scale_n)
+
+
+def check_rigid_replay(body: B.BodyModel, phys) -> SyntheticReport:
+    """A real clip made rigid: the spherical tree in the states of our data
+    (``spherical_state``: our orientations, angular rates, pelvis motion),
+    its exact kinematics fed to our segment_kinematics + newton_euler with
+    our contact forces at our contact points, vs pin.rnea."""
+    model = spherical_model(body)
+    q, v, a = spherical_state(body, phys.kin)
+    return check_rigid_states(body, model, q, v, a, points_m=phys.contact_points_m, forces_n=phys.contact_forces_n)
+
+
+def check_rigid_states(body: B.BodyModel, model: pin.Model, qs: np.ndarray, vs: np.ndarray, acc: np.ndarray,
+                       points_m: np.ndarray | None = None, forces_n: np.ndarray | None = None,
+                       rng: np.random.Generator | None = None, force_scale_n: float = 300.0) -> SyntheticReport:
+    """Ours vs rnea on given states of ``spherical_model``; contact forces
+    given (world, at world points), or random at our contact points."""
+    n = len(qs)
     pk = pinocchio_kinematics(model, body, qs, vs, acc)
     kin = dyn.segment_kinematics(body, pk.landmark_d, pk.rotation_d)
     kin_err = dict(
@@ -459,11 +478,13 @@ def check_synthetic(body: B.BodyModel, n: int = 50, seed: int = 0, force_scale_n
         omega=float(np.abs(kin.omega_rad_s - pk.omega).max()),
         alpha=float(np.abs(kin.alpha_rad_s2 - pk.alpha).max()),
     )
-    pts, _ = dyn.contact_points(kin.landmarks_m, kin.landmarks_vel_m_s)
-    forces = force_scale_n * rng.standard_normal(pts.shape)
-    jf, jt, res = dyn.newton_euler(body, kin, pts, forces, dyn.CONTACT_SEGMENTS)
+    if forces_n is None:
+        rng = rng or np.random.default_rng(0)
+        points_m, _ = dyn.contact_points(kin.landmarks_m, kin.landmarks_vel_m_s)
+        forces_n = force_scale_n * rng.standard_normal(points_m.shape)
+    jf, jt, res = dyn.newton_euler(body, kin, points_m, forces_n, dyn.CONTACT_SEGMENTS)
     ours = ours_in_body_frames(kin, jf, jt, res)
-    tau, jf_pin = rnea_spherical(model, pk, qs, vs, acc, pts, forces, dyn.CONTACT_SEGMENTS)
+    tau, jf_pin = rnea_spherical(model, pk, qs, vs, acc, points_m, forces_n, dyn.CONTACT_SEGMENTS)
     theirs_m = tau[:, 6:].reshape(n, N_SEG - 1, 3)
     max_t = float(np.linalg.norm(ours[:, 1:, 3:], axis=-1).max())
     max_f = float(np.linalg.norm(ours[:, 1:, :3], axis=-1).max())
@@ -581,6 +602,10 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{Path(c).name} synthetic rigid states: torque rel {syn.torque_rel:.2e}, force rel "
               f"{syn.force_rel:.2e}, root rel {syn.root_rel:.2e}, kinematics "
               f"{', '.join(f'{k} {v:.1e}' for k, v in syn.kin_err.items())}")
+        rr = check_rigid_replay(body, phys)
+        print(f"{Path(c).name} clip made rigid, spherical tree: torque rel {rr.torque_rel:.2e}, force rel "
+              f"{rr.force_rel:.2e}, root rel {rr.root_rel:.2e}, kinematics max "
+              f"{max(rr.kin_err.values()):.1e}")
         gap = rigid_gap(body, phys, args.skip)
         print(f"{Path(c).name} rigid spherical tree vs our data: COM vel gap {gap['com_vel_gap']:.3f} m/s, "
               f"COM acc gap {gap['com_acc_gap']:.2f} m/s^2, torque rel max {gap['torque_rel']:.3f} "

@@ -7,7 +7,8 @@ The reference models and conversions live in tools/pinocchio_reference.py
   OUR SegmentKinematics must first reproduce them (forward kinematics), then
   its rnea with our contact forces as fext must give our joint torques, joint
   forces and root residual;
-* random rigid states of the spherical-joint tree (the body model exactly):
+* the spherical-joint tree (the body model exactly) in random rigid states
+  and in the states of the real clips (our rotations and angular rates):
   our segment_kinematics on Pinocchio's exact derivatives, then newton_euler,
   vs rnea;
 * an analytic case (standing still, rest pose) and a sensitivity check (the
@@ -71,6 +72,20 @@ def test_real_clip_torques_match_rnea(name, sample_dir, request):
     assert rep.torque_rel < REL_TOL, f"{name}: joint torques differ by {rep.torque_rel:.3g} of max"
     assert rep.force_rel < REL_TOL, f"{name}: joint forces differ by {rep.force_rel:.3g} of max"
     assert rep.root_rel < REL_TOL, f"{name}: root residual differs by {rep.root_rel:.3g}"
+
+
+@pytest.mark.parametrize("name", ["walk", "hop", "lie_down"])
+def test_real_clip_made_rigid_spherical_tree(name, sample_dir, request):
+    """The spherical tree in the states of the clip (our orientations and
+    angular rates, converted exactly), its rigid kinematics fed to our
+    segment_kinematics and newton_euler with our contact forces."""
+    body, phys = _physics(_clip(name, sample_dir, request))
+    rep = ref.check_rigid_replay(body, phys)
+    for what, err in rep.kin_err.items():
+        assert err < FK_TOL * 10, f"{name}: segment_kinematics {what} off by {err:.3g}"
+    assert rep.torque_rel < REL_TOL, f"{name}: joint torques differ by {rep.torque_rel:.3g} of max"
+    assert rep.force_rel < REL_TOL
+    assert rep.root_rel < REL_TOL
 
 
 def test_random_rigid_states_spherical_tree(sample_dir):
