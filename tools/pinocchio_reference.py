@@ -251,9 +251,9 @@ class FreeState:
     """Per-frame state of ``free_model`` equivalent to a SegmentKinematics.
 
     q (n, 7 S), v (n, 6 S), a (n, 6 S); levers_m (n, S, 3) COM in each body
-    frame; frames: world body frames as lists of pin.SE3 (n lists of S);
-    body_v, body_a: the body-frame spatial velocities / accelerations
-    (n, S, 6, [linear, angular]) the conversion aimed at."""
+    frame, m; origin_m (n, S, 3) body frame origins (proximal landmarks),
+    world; body_v, body_a (n, S, 6): the body-frame spatial velocities /
+    accelerations [linear, angular] the conversion aimed at."""
 
     q: np.ndarray
     v: np.ndarray
