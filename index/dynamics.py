@@ -257,7 +257,7 @@ class ContactParams:
     clearance_knee_m: float = 0.07
     clearance_pelvis_m: float = 0.15
     clearance_back_m: float = 0.12
-    support_height_m: float = 0.10
+    support_height_m: float = 0.08
     support_fraction: float = 0.25
     friction: float = 0.8
     floor_window_s: float = 1.0
@@ -296,6 +296,10 @@ def floor_levels(signals: np.ndarray, window: int) -> np.ndarray:
     ankle = trailing_low(signals[:, 1], window, rank) - floor
     toe = trailing_low(signals[:, 2], window, rank) - floor
     return np.stack([floor, ankle, toe], axis=1)
+
+
+#: Activations below this are no contact at all (no force, not reported).
+CONTACT_CUTOFF = 0.2
 
 
 def _logistic(x: np.ndarray) -> np.ndarray:
@@ -355,8 +359,9 @@ def contact_weights(
         need = _logistic((np.asarray(support_needed)[:, None] - params.support_fraction) / 0.05) * unmet
         near = _logistic((params.support_height_m - height[:, :_N_FOOT_POINTS]) / params.softness_height_m)
         w[:, :_N_FOOT_POINTS] = np.maximum(w[:, :_N_FOOT_POINTS], need * near)
-    # Clean flight: tiny activations count as none.
-    return np.where(w < 0.05, 0.0, w)
+    # Clean flight: weak activations count as none; every point that carries
+    # force is reported as touching.
+    return np.where(w < CONTACT_CUTOFF, 0.0, w)
 
 
 # --------------------------------------------------------------------------

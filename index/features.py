@@ -120,7 +120,7 @@ class FeatureConfig:
     clearance_knee_m: float = 0.07
     clearance_pelvis_m: float = 0.15
     clearance_back_m: float = 0.12
-    support_height_m: float = 0.10
+    support_height_m: float = 0.08
     support_fraction: float = 0.25
     friction: float = 0.8
     floor_window_s: float = 1.0
@@ -235,7 +235,8 @@ class Physics:
 
     time_s : (F',) frame times, s
     contact_names : the P contact candidates (``dynamics.CONTACT_NAMES``)
-    contacts : (F', P) bool, point touching the floor (activation > 0.5)
+    contacts : (F', P) bool, point touching the floor (activation above
+        dynamics.CONTACT_CUTOFF; exactly the points that carry force)
     contact_weights : (F', P) soft activations in [0, 1]
     contact_points_m : (F', P, 3) where each candidate would touch: its landmark
         point projected onto the floor, world, y up
@@ -243,6 +244,8 @@ class Physics:
     ground_reaction_n : (F', 3) total floor force, world
     com_m : (F', 3) whole-body COM, world; com_vel_m_s, com_acc_m_s2 : (F', 3)
     floor_m : (F',) estimated floor height
+    foot_levels_m : (F', 2) heights above the floor at which the ankle and toe
+        landmarks sit when the foot is down (learned, see dynamics.floor_levels)
     joint_torques_nm : (F', 15, 3) net torques in the parent segment frames
     joint_torques_world_nm, joint_forces_n : (F', 15, 3) world frame
     residual : (F', 6) external force (N) and moment about the COM (N m) the
@@ -261,6 +264,7 @@ class Physics:
     com_vel_m_s: np.ndarray
     com_acc_m_s2: np.ndarray
     floor_m: np.ndarray
+    foot_levels_m: np.ndarray
     joint_torques_nm: np.ndarray
     joint_torques_world_nm: np.ndarray
     joint_forces_n: np.ndarray
@@ -303,7 +307,7 @@ def _physics_frames(
     return Physics(
         time_s=np.asarray(time_s, dtype=np.float64),
         contact_names=dyn.CONTACT_NAMES,
-        contacts=weights > 0.5,
+        contacts=weights > 0.0,
         contact_weights=weights,
         contact_points_m=sole,
         contact_forces_n=forces,
@@ -312,6 +316,7 @@ def _physics_frames(
         com_vel_m_s=com_vel,
         com_acc_m_s2=com_acc,
         floor_m=levels[:, 0].copy(),
+        foot_levels_m=levels[:, 1:3].copy(),
         joint_torques_nm=dyn.torques_in_parent_frame(kin, jt),
         joint_torques_world_nm=jt,
         joint_forces_n=jf,

@@ -1,0 +1,273 @@
+"""Pose features and the physics behind them, on real clips.
+
+Physics checks (each could fail): quiet standing carries body weight, walking
+and jogging carry it on average, real flight phases have no contact and fall
+at g, walking ankle moments are in the literature's range, legs work harder
+than wrists and neck. Then the contract: dimensions, no NaN on every real
+clip, incremental == batch frame for frame, invariance to where the actor
+stands and faces and to the up axis.
+"""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from index import features as F
+from index.body import JOINTS
+from index.features import (
+    FEATURE_SETS,
+    FeatureConfig,
+    FeatureError,
+    IncrementalFeatures,
+    batch_features,
+    batch_physics,
+    feature_dim,
+    feature_names,
+)
+from index.io import load_motion
+from index.kinematics import quat_apply, quat_multiply, resample
+
+BW_N = 73.0 * 9.81
+ALL_SET = "T5+T10+T15+T30+P15+P30+J15+J30+C3"
+
+
+def _phys(path, **kw):
+    return batch_physics(load_motion(path), FeatureConfig(**kw))
+
+
+def _hdm(sample_dir, pattern):
+    return sorted((sample_dir / "hdm05").glob(f"HDM_*_{pattern}*.amc"))
+
+
+# --------------------------------------------------------------------------
+# Physics on real data
+# --------------------------------------------------------------------------
+
+def _quiet_frames(ph) -> np.ndarray:
+    """Frames standing still: COM slower than 5 cm/s for 7 frames around, and
+    at least three of the four heel/toe points down."""
+    slow = np.linalg.norm(ph.com_vel_m_s, axis=1) < 0.05
+    window = np.lib.stride_tricks.sliding_window_view(np.pad(slow, 3), 7).all(axis=1)
+    return window & (ph.contacts[:, :4].sum(axis=1) >= 3)
+
+
+def test_quiet_standing_carries_body_weight(sample_dir):
+    paths = _hdm(sample_dir, "grabHighR") + [sample_dir / "cmu" / "13_11.bvh", sample_dir / "cmu" / "13_13.bvh"]
+    total = 0
+    for path in paths:
+        ph = _phys(path)
+        q = _quiet_frames(ph)
+        total += q.sum()
+        if q.any():
+            ratio = ph.ground_reaction_n[q, 1] / BW_N
+            assert np.abs(ratio - 1).max() < 0.05, (path.name, ratio.min(), ratio.max())
+            # and the floor carries it: nothing left over
+            assert np.abs(ph.residual[q, 1]).max() < 0.01 * BW_N
+    assert total >= 40  # the check is not vacuous (measured: 78 quiet frames)
+
+
+@pytest.mark.parametrize("name", ["cmu/02_01.bvh", "cmu/07_01.bvh", "cmu/08_01.bvh"])
+def test_walking_mean_vertical_force_is_body_weight(sample_dir, name):
+    ph = _phys(sample_dir / name)
+    assert ph.ground_reaction_n[:, 1].mean() / BW_N == pytest.approx(1.0, abs=0.10)
+
+
+def test_jogging_mean_vertical_force_is_body_weight(sample_dir):
+    for path in _hdm(sample_dir, "jogLeftCircle"):
+        ph = _phys(path)
+        assert ph.ground_reaction_n[:, 1].mean() / BW_N == pytest.approx(1.0, abs=0.10), path.name
+
+
+def _flight_frames(ph) -> np.ndarray:
+    """Frames with every heel and toe landmark at least 9 cm above the height
+    it sits at when the foot is down: airborne by the kinematics alone,
+    whatever the contact model says (the small HDM05 dg hop lifts the toes
+    11.5 cm)."""
+    lm = F._LM_INDEX
+    y = ph.kin.landmarks_m[..., 1] - ph.floor_m[:, None]
+    ankle_lvl, toe_lvl = ph.foot_levels_m[:, 0], ph.foot_levels_m[:, 1]
+    above = np.stack([y[:, lm["l_ankle"]] - ankle_lvl, y[:, lm["r_ankle"]] - ankle_lvl,
+                      y[:, lm["l_toe"]] - toe_lvl, y[:, lm["r_toe"]] - toe_lvl], axis=1)
+    return above.min(axis=1) > 0.09
+
+
+def test_flight_has_no_contact_and_falls_at_g(sample_dir):
+    paths = _hdm(sample_dir, "hopBothLegs") + [sample_dir / "cmu" / n for n in ("02_04.bvh", "13_11.bvh", "13_13.bvh")]
+    for path in paths:
+        ph = _phys(path)
+        fl = _flight_frames(ph)
+        assert fl.sum() >= 3, (path.name, fl.sum())
+        assert not ph.contacts[fl].any(), path.name
+        assert np.all(ph.ground_reaction_n[fl] == 0.0)
+        acc = ph.com_acc_m_s2[fl, 1].mean()
+        assert abs(acc + 9.81) < 2.5, (path.name, acc)
+
+
+@pytest.mark.parametrize("name", ["02_01", "07_01", "08_01"])
+def test_walking_ankle_moment_in_literature_range(sample_dir, name):
+    ph = _phys(sample_dir / "cmu" / f"{name}.bvh")
+    # plantarflexion = +x in the shank frame (x = body left, the flexion axis)
+    pf = [ph.joint_torques_nm[:, JOINTS.index(j), 0].max() / 73.0 for j in ("l_ankle", "r_ankle")]
+    for v in pf:
+        assert 0.8 < v < 2.5, (name, pf)
+
+
+def test_legs_work_harder_than_wrists_and_neck(sample_dir):
+    paths = [sample_dir / "cmu" / "02_01.bvh", sample_dir / "cmu" / "13_11.bvh"] + _hdm(sample_dir, "jogLeftCircle")
+    for path in paths:
+        ph = _phys(path)
+        mag = np.linalg.norm(ph.joint_torques_nm, axis=2).mean(axis=0)
+        legs = min(mag[JOINTS.index(j)] for j in ("l_ankle", "r_ankle", "l_knee", "r_knee"))
+        light = max(mag[JOINTS.index(j)] for j in ("l_wrist", "r_wrist", "neck"))
+        assert legs > 5 * light, (path.name, legs, light)
+
+
+# --------------------------------------------------------------------------
+# Contract
+# --------------------------------------------------------------------------
+
+def test_feature_set_dimensions_and_names():
+    dims = {"T5": 5, "T10": 10, "T15": 15, "T30": 30, "P15": 15, "P30": 30, "J15": 15, "J30": 30, "C3": 3}
+    for name, d in dims.items():
+        assert feature_dim(name) == d
+        assert len(set(feature_names(name))) == d
+    assert feature_dim("T30+C3") == 33
+    assert feature_names("T15")[:3] == ["l_wrist.tx", "l_wrist.ty", "l_wrist.tz"]
+    assert feature_names("T5") == ["l_wrist.t", "r_wrist.t", "l_ankle.t", "r_ankle.t", "neck.t"]
+    assert feature_names("C3") == ["com.x", "com.y", "com.z"]
+    assert [j for j, _ in FEATURE_SETS["T30"]][5:] == ["l_knee", "r_knee", "l_elbow", "r_elbow", "chest"]
+    with pytest.raises(FeatureError, match="unknown feature set 'T31'"):
+        feature_dim("T30+T31")
+
+
+def test_config_round_trip_and_errors():
+    cfg = FeatureConfig(feature_set="T30+C3", rate_hz=25.0, body_mass_kg=80.0)
+    d = json.loads(json.dumps(cfg.to_dict()))
+    assert FeatureConfig.from_dict(d) == cfg
+    assert cfg.lag_frames == cfg.filter_half_width == 3
+    with pytest.raises(FeatureError, match="unknown feature configuration keys"):
+        FeatureConfig.from_dict({**d, "bogus": 1})
+    with pytest.raises(FeatureError, match="polyorder"):
+        FeatureConfig(filter_half_width=1, filter_polyorder=3)
+    with pytest.raises(FeatureError, match="body mass"):
+        FeatureConfig(body_mass_kg=0)
+    assert getattr(FeatureError("x"), "user_facing", False)
+
+
+def test_every_sample_clip_gives_finite_features(sample_dir):
+    cfg = FeatureConfig(feature_set=ALL_SET)
+    paths = sorted((sample_dir / "cmu").glob("*.bvh")) + sorted((sample_dir / "hdm05").glob("*.amc"))
+    assert len(paths) == 33
+    for path in paths:
+        m = load_motion(path)
+        x = batch_features(m, cfg)
+        assert x.dtype == np.float64 and x.shape == (resample(m, 30.0).n_frames, feature_dim(ALL_SET)), path.name
+        assert np.all(np.isfinite(x)), path.name
+
+
+def test_every_shared_clip_gives_finite_features(shared_data):
+    """All 214 clips of the shared data (HDM05 11 classes, CMU, Bandai): ~12 s."""
+    cfg = FeatureConfig(feature_set=ALL_SET)
+    paths = sorted(shared_data.glob("*/*.bvh")) + sorted((shared_data / "hdm05").glob("*.amc"))
+    assert len(paths) > 200
+    for path in paths:
+        x = batch_features(load_motion(path), cfg)
+        assert x.shape[1] == feature_dim(ALL_SET) and x.shape[0] >= 7, path.name
+        assert np.all(np.isfinite(x)), path.name
+
+
+def _stream(m, cfg, up_axis=None):
+    inc = IncrementalFeatures(m.skeleton, cfg, up_axis=up_axis or m.up_axis)
+    out = []
+    for f in range(m.n_frames):
+        got = inc.push(m.local_rotations[f], m.local_positions_m[f])
+        if f < 2 * cfg.filter_half_width:
+            assert got == []
+        elif f == 2 * cfg.filter_half_width:
+            assert [i for i, _ in got] == list(range(cfg.filter_half_width + 1))
+        else:
+            assert [i for i, _ in got] == [f - cfg.filter_half_width]
+        out += got
+    tail = inc.flush()
+    assert len(tail) == cfg.filter_half_width
+    out += tail
+    assert [i for i, _ in out] == list(range(m.n_frames))
+    return np.stack([v for _, v in out])
+
+
+def _assert_same(a, b, rtol):
+    err = np.abs(a - b).max(axis=1) / (np.abs(b).max(axis=1) + 1e-12)
+    assert err.max() < rtol, (err.max(), int(err.argmax()))
+
+
+def test_incremental_equals_batch_on_each_format(sample_dir, shared_data):
+    cfg = FeatureConfig(feature_set=ALL_SET)
+    paths = [sample_dir / "cmu" / "13_11.bvh", next(iter(_hdm(sample_dir, "kickLFront"))),
+             shared_data / "bandai" / "dataset-2_run_normal_001.bvh"]
+    for path in paths:
+        m = resample(load_motion(path), cfg.rate_hz)
+        _assert_same(_stream(m, cfg), batch_features(m, cfg), 1e-9)
+
+
+def _move_world(m, quat, shift_m):
+    """The same motion with the world rotated by ``quat`` and shifted (root only)."""
+    out = m.frames(0)
+    q = np.broadcast_to(quat, (m.n_frames, 4))
+    out.local_rotations[:, 0] = quat_multiply(q, m.local_rotations[:, 0])
+    out.local_positions_m[:, 0] = quat_apply(q, m.local_positions_m[:, 0]) + shift_m
+    return out
+
+
+def test_features_do_not_depend_on_where_the_actor_stands_or_faces(sample_dir):
+    cfg = FeatureConfig(feature_set="T30+P30+J30+C3")
+    m = load_motion(next(iter(_hdm(sample_dir, "throwBasketball"))))
+    a = np.radians(70.0)
+    yaw = np.array([0.0, np.sin(a / 2), 0.0, np.cos(a / 2)])
+    moved = _move_world(m, yaw, np.array([3.0, 0.5, -2.0]))  # also 0.5 m higher: the floor is estimated
+    _assert_same(batch_features(moved, cfg), batch_features(m, cfg), 1e-6)
+
+
+def test_z_up_input_gives_the_same_features(sample_dir):
+    cfg = FeatureConfig(feature_set="T30+P30+C3")
+    m = resample(load_motion(sample_dir / "cmu" / "02_04.bvh"), 30.0)
+    a = np.radians(90.0)
+    y_to_z = np.array([np.sin(a / 2), 0.0, 0.0, np.cos(a / 2)])  # +90 deg about x: y up -> z up
+    z = _move_world(m, y_to_z, np.zeros(3))
+    z.up_axis = "z"
+    ref = batch_features(m, cfg)
+    _assert_same(batch_features(z, cfg), ref, 1e-6)
+    _assert_same(_stream(z, cfg), ref, 1e-6)
+
+
+def test_short_clips_and_bad_frames_are_clear_errors(sample_dir):
+    m = load_motion(sample_dir / "cmu" / "02_01.bvh").frames(0, 24)  # 6 frames at 30 Hz
+    with pytest.raises(FeatureError, match="6 frames at 30 Hz, features need at least 7"):
+        batch_features(m)
+    inc = IncrementalFeatures(m.skeleton, FeatureConfig())
+    for f in range(0, 24, 4):
+        assert inc.push(m.local_rotations[f], m.local_positions_m[f]) == []
+    with pytest.raises(FeatureError, match="stream ended after 6 frames"):
+        inc.flush()
+    with pytest.raises(FeatureError, match="skeleton has"):
+        inc.push(m.local_rotations[0, :5], m.local_positions_m[0, :5])
+    bad = m.local_positions_m[0].copy()
+    bad[3, 1] = np.nan
+    with pytest.raises(FeatureError, match="non-finite"):
+        inc.push(m.local_rotations[0], bad)
+
+
+def test_physics_arrays_have_documented_shapes(sample_dir):
+    m = load_motion(sample_dir / "cmu" / "02_04.bvh")
+    ph = batch_physics(m, FeatureConfig())
+    n = resample(m, 30.0).n_frames
+    assert ph.time_s.shape == (n,) and ph.time_s[1] == pytest.approx(1 / 30)
+    assert ph.contacts.shape == (n, len(ph.contact_names)) and ph.contacts.dtype == bool
+    assert ph.ground_reaction_n.shape == ph.com_m.shape == (n, 3)
+    assert ph.joint_torques_nm.shape == (n, 15, 3) and ph.residual.shape == (n, 6)
+    np.testing.assert_allclose(ph.ground_reaction_n, ph.contact_forces_n.sum(axis=1))
+    # T5 is the magnitude of T15
+    t5 = batch_features(m, FeatureConfig(feature_set="T5"))
+    t15 = batch_features(m, FeatureConfig(feature_set="T15")).reshape(n, 5, 3)
+    np.testing.assert_allclose(t5, np.linalg.norm(t15, axis=2), rtol=1e-12)
