@@ -46,6 +46,7 @@ arithmetic as the BVH reader (tests check both agree on real files).
 from __future__ import annotations
 
 import math
+import threading
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -127,12 +128,15 @@ class _BadExt:
         self.why = why
 
 
-_packer = msgpack.Packer(default=_default, use_bin_type=True)
+_packers = threading.local()  # a msgpack.Packer keeps a buffer: one per thread
 
 
 def encode(msg: dict) -> bytes:
     """Pack a message or report dict; numpy float arrays become extension 1."""
-    return _packer.pack(msg)
+    packer = getattr(_packers, "packer", None)
+    if packer is None:
+        packer = _packers.packer = msgpack.Packer(default=_default, use_bin_type=True)
+    return packer.pack(msg)
 
 
 def decode_raw(data: bytes) -> Any:

@@ -29,6 +29,7 @@ import logging
 import socket
 import sys
 import threading
+import time
 from typing import Any, Callable, TextIO
 
 import numpy as np
@@ -124,9 +125,18 @@ class OscUdpReceiver:
     """A UDP socket on a thread: each datagram is parsed as OSC (a message or
     a bundle, nested bundles flattened) and handed to ``on_packet(messages,
     sender)`` with ``messages`` a list of ``(address, params)``. Datagrams that
-    are not OSC are counted in ``bad_datagrams`` and skipped."""
+    are not OSC are counted in ``bad_datagrams`` and skipped. ``on_tick()``
+    runs on the same thread, so whatever both send stays in order."""
 
-    def __init__(self, port: int, on_packet: Callable[[list[tuple[str, list]], tuple[str, int]], None], host: str = "127.0.0.1", name: str = "osc"):
+    def __init__(
+        self,
+        port: int,
+        on_packet: Callable[[list[tuple[str, list]], tuple[str, int]], None],
+        host: str = "127.0.0.1",
+        name: str = "osc",
+        on_tick: Callable[[], None] | None = None,
+        tick_s: float = 0.2,
+    ):
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         try:
             self.sock.bind((host, port))
@@ -136,6 +146,8 @@ class OscUdpReceiver:
         self.sock.settimeout(0.1)
         self.host, self.port = self.sock.getsockname()[:2]
         self.on_packet = on_packet
+        self.on_tick = on_tick  # called from this thread at least every tick_s (idle checks)
+        self.tick_s = tick_s
         self.name = name
         self.bad_datagrams = 0
         self._stop = threading.Event()
@@ -148,7 +160,14 @@ class OscUdpReceiver:
     def _run(self) -> None:
         from pythonosc.osc_packet import OscPacket
 
+        next_tick = time.monotonic() + self.tick_s
         while not self._stop.is_set():
+            if self.on_tick is not None and time.monotonic() >= next_tick:
+                next_tick = time.monotonic() + self.tick_s
+                try:
+                    self.on_tick()
+                except Exception:
+                    log.exception("%s: tick failed", self.name)
             try:
                 data, sender = self.sock.recvfrom(65536)
             except socket.timeout:

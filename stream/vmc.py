@@ -184,43 +184,37 @@ class VmcAssembler:
 
 
 class VmcReceiver:
-    """UDP VMC receiver thread: forwards wire messages to ``forward(list[dict])``."""
+    """UDP VMC receiver thread: forwards wire messages to ``forward(list[dict])``.
+
+    Idle senders are ended from the receiving thread itself, so an ``end``
+    never overtakes that sender's last frames."""
 
     def __init__(self, port: int, forward: Callable[[list[dict]], None], stream: str | None = None,
                  idle_end_s: float = 2.0, host: str = "127.0.0.1"):  # fmt: skip
         self.assembler = VmcAssembler(stream, idle_end_s)
         self.forward = forward
-        self.lock = threading.Lock()
-        self.udp = OscUdpReceiver(port, self._on_packet, host=host, name="vmc")
+        self.udp = OscUdpReceiver(port, self._on_packet, host=host, name="vmc", on_tick=self._on_tick)
         try:  # bursts of bundles (replays faster than real time) must not overflow the socket buffer
             self.udp.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 22)
         except OSError:
             pass
         self.host, self.port = self.udp.host, self.udp.port
-        self._stop = threading.Event()
-        self._idle_thread = threading.Thread(target=self._idle_loop, name="torquematch-vmc-idle", daemon=True)
 
     def _on_packet(self, msgs: list, sender: tuple) -> None:
-        with self.lock:
-            out = self.assembler.feed(msgs, sender)
+        out = self.assembler.feed(msgs, sender)
         if out:
             self.forward(out)
 
-    def _idle_loop(self) -> None:
-        while not self._stop.wait(0.2):
-            with self.lock:
-                out = self.assembler.idle()
-            if out:
-                self.forward(out)
+    def _on_tick(self) -> None:
+        out = self.assembler.idle()
+        if out:
+            self.forward(out)
 
     def start(self) -> "VmcReceiver":
         self.udp.start()
-        self._idle_thread.start()
         return self
 
     def stop(self) -> None:
-        self._stop.set()
-        self._idle_thread.join(timeout=2.0)
         self.udp.stop()
 
 
