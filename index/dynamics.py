@@ -11,6 +11,7 @@ segments, ``K`` = 15 joints, ``P`` contact points.
 """
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -36,6 +37,12 @@ _SEG = {n: i for i, n in enumerate(SEGMENTS)}
 # --------------------------------------------------------------------------
 
 def savgol_bank(half_width: int, polyorder: int, rate_hz: float) -> np.ndarray:
+    """See ``_savgol_bank``; cached (a read-only array), it is the same for every clip."""
+    return _savgol_bank(int(half_width), int(polyorder), float(rate_hz))
+
+
+@functools.lru_cache(maxsize=16)
+def _savgol_bank(half_width: int, polyorder: int, rate_hz: float) -> np.ndarray:
     """Savitzky-Golay dot-product coefficients for every evaluation position.
 
     Returns ``bank`` of shape (2h+1, 3, 2h+1): ``bank[pos, d]`` are the taps that,
@@ -56,6 +63,7 @@ def savgol_bank(half_width: int, polyorder: int, rate_hz: float) -> np.ndarray:
     for pos in range(n):
         for d in range(3):
             bank[pos, d] = savgol_coeffs(n, polyorder, deriv=d, delta=dt, pos=pos, use="dot")
+    bank.setflags(write=False)
     return bank
 
 
@@ -154,15 +162,16 @@ def _skew(v: np.ndarray) -> np.ndarray:
 
 
 def orthonormalize(m: np.ndarray) -> np.ndarray:
-    """Nearest rotation matrices (polar decomposition) of (..., 3, 3)."""
-    u, _, vt = np.linalg.svd(m)
-    r = u @ vt
-    det = np.linalg.det(r)
-    if np.any(det < 0):  # reflection: flip the weakest axis
-        u = u.copy()
-        u[det < 0, :, -1] *= -1.0
-        r = u @ vt
-    return r
+    """Rotation matrices (..., 3, 3) nearest the filtered (slightly
+    non-orthogonal) ones, by Gram-Schmidt with the long axis (column y) kept:
+    the filtered matrices are within ~1e-3 of SO(3), where this equals the
+    polar decomposition to first order, at a fraction of an SVD's cost."""
+    y = m[..., :, 1]
+    y = y / np.linalg.norm(y, axis=-1, keepdims=True)
+    x = m[..., :, 0]
+    x = x - y * np.einsum("...i,...i->...", x, y)[..., None]
+    x = x / np.linalg.norm(x, axis=-1, keepdims=True)
+    return np.stack([x, y, cross(x, y)], axis=-1)
 
 
 _PROX = np.array([_LM[p] for p, _ in SEGMENT_ENDPOINTS])

@@ -37,7 +37,7 @@ import numpy as np
 from . import body as _body
 from . import dynamics as dyn
 from .body import JOINTS, LANDMARK_NAMES, SEGMENTS, BodyModel, body_model_from_landmarks
-from .kinematics import forward_kinematics_arrays, quat_to_matrix
+from .kinematics import quat_to_matrix
 from .motion import Motion, Skeleton
 
 
@@ -428,7 +428,7 @@ class _Frontend:
         rest_rot[..., 3] = 1.0
         rest_pos = skeleton.offsets_m[None].copy()
         rest_pos[0, 0] = 0.0
-        world, _ = forward_kinematics_arrays(skeleton, rest_rot, rest_pos)
+        world, _ = _world_pose(skeleton, rest_rot, rest_pos)
         self.rest_landmarks_m = self.landmarks.positions(world)[0]
         # A non-anatomical rest pose (every bone along one axis) says nothing
         # about the segments' twist: fit the frames to the first captured frame.
