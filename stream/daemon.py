@@ -281,12 +281,15 @@ def serve(
     stop_event: Any = None,
     install_signals: bool = True,
     on_ready: Callable[[dict], None] | None = None,
+    drain_s: float = 5.0,
 ) -> int:
     """Run the daemon on sockets until SIGINT/SIGTERM (or ``stop_event`` is set).
 
     Prints one ready line naming the endpoints on ``out`` (stdout), flushed:
     a JSON ``{"type": "ready", ...}`` line with ``jsonl``, else text. On
-    shutdown every open stream is ended and its final reports published.
+    shutdown the messages already received are served (for at most
+    ``drain_s``), then every open stream is ended and its final reports
+    published.
     Returns 0.
     """
     import json
@@ -401,13 +404,15 @@ def serve(
         for r in receivers:
             r.stop()
         receivers.clear()
-        # what the receivers forwarded before stopping is still served
-        while True:
-            try:
-                data = local.recv(zmq.NOBLOCK)
-            except zmq.Again:
-                break
-            emit(daemon.handle_bytes(data))
+        # what already arrived is still served (bounded: at most drain_s)
+        deadline = time.monotonic() + drain_s
+        for sock in (pull, local):
+            while time.monotonic() < deadline:
+                try:
+                    data = sock.recv(zmq.NOBLOCK)
+                except zmq.Again:
+                    break
+                emit(daemon.handle_bytes(data))
         emit(daemon.close_all())
         return 0
     finally:
