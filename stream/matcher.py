@@ -69,14 +69,22 @@ class MatcherConfig:
     max_pattern_s: float = 8.0
     window_s: float = 3.0
     window_overlap: float = 0.5
-    #: normalized (d / m) threshold; None: calibrate from the index
+    #: normalized distance: "spread" d / (m * spread) or "length" d / m
+    normalize: str = "spread"
+    #: threshold on the normalized distance; None: calibrate from the index
     threshold: float | None = None
-    #: "youden" (best split known vs unknown class) or "quantile" (of the
-    #: correct-class distances)
-    threshold_mode: str = "quantile"
+    #: "reject": reject ``reject_fraction`` of unknown-class actions (a
+    #: quantile of the wrong-class distances); "quantile": detect
+    #: ``threshold_quantile`` of known-class actions (a quantile of the
+    #: correct-class distances); "youden": best split of the two
+    threshold_mode: str = "reject"
+    reject_fraction: float = 0.7
     threshold_quantile: float = 0.95
     #: multiplies the calibrated threshold
     threshold_margin: float = 1.0
+    #: upper bound of a calibrated threshold with normalize="spread": a
+    #: motionless stream at a pattern's centroid pose scores about 1
+    still_cap: float | None = 1.0
     calibration_queries: int = 80
     calibration_patterns: int = 1500
     calibration_warp: tuple[float, float] = (0.8, 1.25)
@@ -101,8 +109,10 @@ class MatcherConfig:
              "need 0 < window_s <= max_pattern_s"),
             (0 <= self.window_overlap < 1, "window_overlap must be in [0, 1)"),
             (self.threshold is None or self.threshold > 0, "threshold must be > 0"),
-            (self.threshold_mode in ("youden", "quantile"),
-             "threshold_mode must be 'youden' or 'quantile'"),
+            (self.normalize in ("spread", "length"), "normalize must be 'spread' or 'length'"),
+            (self.threshold_mode in ("reject", "youden", "quantile"),
+             "threshold_mode must be 'reject', 'youden' or 'quantile'"),
+            (0 <= self.reject_fraction < 1, "reject_fraction must be in [0, 1)"),
             (0 < self.threshold_quantile <= 1, "threshold_quantile must be in (0, 1]"),
             (self.threshold_margin > 0, "threshold_margin must be > 0"),
             (self.hold_frames >= 0 and self.max_hold_frames >= self.hold_frames,
@@ -138,13 +148,24 @@ class PatternSet:
 
     motion, offset, length : (P,) int, owning motion, first frame within it,
         length in frames
+    spread : (P,) float, mean distance of the pattern's frames to their
+        centroid (scaled units): what a stream holding one still pose near
+        the centroid would score per frame
     pose_patterns : (N, K) int, the patterns covering each pose, -1 padded
     """
 
     motion: np.ndarray
     offset: np.ndarray
     length: np.ndarray
+    spread: np.ndarray
     pose_patterns: np.ndarray
+
+    def normalizer(self, mode: str) -> np.ndarray:
+        """(P,) divisor turning a SPRING distance into the normalized one:
+        ``m`` ("length") or ``m * spread`` ("spread")."""
+        if mode == "length":
+            return self.length.astype(np.float64)
+        return self.length * np.maximum(self.spread, 1e-9)
 
     def __len__(self) -> int:
         return len(self.motion)
@@ -187,7 +208,12 @@ def build_patterns(index: Any, max_frames: int, window_frames: int, overlap: flo
     rank = np.arange(len(pose)) - np.repeat(np.cumsum(counts) - counts, counts)
     table = np.full((index.n_poses, max(k, 1)), -1, dtype=np.int64)
     table[pose, rank] = pid
-    return PatternSet(motion, offset, length, table)
+    spread = np.empty(len(motion))
+    for p in range(len(motion)):
+        a = int(index.motion_start[motion[p]] + offset[p])
+        y = index.scaled[a: a + int(length[p])].astype(np.float64)
+        spread[p] = np.linalg.norm(y - y.mean(axis=0), axis=1).mean()
+    return PatternSet(motion, offset, length, spread, table)
 
 
 def _patterns_for(index: Any, cfg: MatcherConfig) -> PatternSet:
@@ -252,7 +278,13 @@ def _threshold_from(correct: np.ndarray, wrong: np.ndarray, cfg: MatcherConfig) 
     if c.size == 0:
         raise MatcherError("calibration: no query had a pattern of its own class in the index "
                            "(labels missing?); set MatcherConfig.threshold")
-    if cfg.threshold_mode == "quantile":
+    w = wrong[np.isfinite(wrong)]
+    if cfg.threshold_mode == "reject":
+        if w.size == 0:
+            raise MatcherError("calibration: the index holds a single class, nothing to reject; "
+                               "use threshold_mode='quantile' or set MatcherConfig.threshold")
+        thr = float(np.quantile(w, 1.0 - cfg.reject_fraction))
+    elif cfg.threshold_mode == "quantile":
         thr = float(np.quantile(c, cfg.threshold_quantile))
     else:  # Youden: maximize detected-known + rejected-unknown
         cand = np.unique(np.concatenate([c, wrong[np.isfinite(wrong)]]))
@@ -260,7 +292,10 @@ def _threshold_from(correct: np.ndarray, wrong: np.ndarray, cfg: MatcherConfig) 
         w = np.sort(wrong)
         rej = 1.0 - np.searchsorted(w, cand, side="right") / max(w.size, 1)
         thr = float(cand[np.argmax(det + rej)])
-    return thr * cfg.threshold_margin
+    thr *= cfg.threshold_margin
+    if cfg.normalize == "spread" and cfg.still_cap is not None:
+        thr = min(thr, cfg.still_cap)
+    return thr
 
 
 def calibrate(index: Any, config: MatcherConfig | None = None) -> Calibration:
@@ -324,7 +359,7 @@ def calibrate(index: Any, config: MatcherConfig | None = None) -> Calibration:
         for t, x in enumerate(xq):
             bank.step(x, t)
             np.minimum(best, bank.end_state()[0], out=best)
-        norm = best / pats.length[cand]
+        norm = best / pats.normalizer(cfg.normalize)[cand]
         same = p_label[cand] == labels[q]
         if same.any():
             correct[qi] = norm[same].min()
@@ -336,8 +371,8 @@ def calibrate(index: Any, config: MatcherConfig | None = None) -> Calibration:
 
 
 def _calibration_for(index: Any, cfg: MatcherConfig) -> Calibration:
-    key = (cfg.max_pattern_s, cfg.window_s, cfg.window_overlap, cfg.threshold_mode,
-           cfg.threshold_quantile, cfg.threshold_margin, cfg.calibration_queries,
+    key = (cfg.max_pattern_s, cfg.window_s, cfg.window_overlap, cfg.normalize, cfg.threshold_mode,
+           cfg.reject_fraction, cfg.threshold_quantile, cfg.still_cap, cfg.threshold_margin, cfg.calibration_queries,
            cfg.calibration_patterns, tuple(cfg.calibration_warp), cfg.calibration_seed)
     cache = index.__dict__.setdefault("_torquematch_calibration", {})
     if key not in cache:
@@ -425,6 +460,8 @@ class StreamMatcher:
         self.stream = stream
         self.rate_hz = index_rate_hz(index)
         self.patterns = _patterns_for(index, cfg)
+        self._norm = self.patterns.normalizer(cfg.normalize)
+        self._spread = self._norm / self.patterns.length
         if cfg.threshold is None:
             self.calibration: Calibration | None = _calibration_for(index, cfg)
             self.threshold = self.calibration.threshold
@@ -450,11 +487,13 @@ class StreamMatcher:
         if cfg.all_patterns:
             for p in range(n_pat):
                 self._add_live(p)
+        elif hasattr(index, "tree"):
+            index.tree  # build the kd-tree now, not on the first frame
 
     # -- candidates -----------------------------------------------------------
     def _add_live(self, p: int, bank: SpringBank | None = None) -> None:
         (bank or self.bank).add_pattern(p, self.patterns.data(self.index, p),
-                                        eps=self.threshold * float(self.patterns.length[p]))
+                                        eps=self.threshold * float(self._norm[p]))
 
     def _admit(self, hits: np.ndarray) -> list[Match]:
         """Make hit patterns live, catching new ones up on the history."""
@@ -490,7 +529,7 @@ class StreamMatcher:
         if not stale.any():
             return
         _, score, _ = self.bank.best_positions(self.config.best_min_path)
-        keep = self.bank.pending_mask() | (score <= self.threshold)
+        keep = self.bank.pending_mask() | (score / self._spread[keys] <= self.threshold)
         if force:
             keep = self.bank.pending_mask()
         for p in keys[stale & ~keep]:
@@ -498,7 +537,8 @@ class StreamMatcher:
 
     # -- reports ---------------------------------------------------------------
     def _to_report(self, mt: Match) -> _Report:
-        return _Report(mt.distance / mt.length, mt.t_start, mt.t_end, int(mt.key), mt.distance)
+        return _Report(mt.distance / self._norm[int(mt.key)], mt.t_start, mt.t_end, int(mt.key),
+                       mt.distance)
 
     def _pending(self) -> list[_Report]:
         out = []
@@ -530,6 +570,7 @@ class StreamMatcher:
         if len(self.bank) and cfg.top_n:
             keys = np.asarray(self.bank.keys, dtype=np.int64)
             pos, score, _ = self.bank.best_positions(cfg.best_min_path)
+            score = score / self._spread[keys]
             ok = np.isfinite(score)
             keys, pos, score = keys[ok], pos[ok], score[ok]
             motion = self.patterns.motion[keys]
