@@ -60,11 +60,12 @@ def _config(args, feature_set: str = "T30"):
 
 def dynamics_report(motion, config) -> dict:
     """The ``dynamics`` JSON document for a motion (see module docstring)."""
-    from .dynamics import CONTACT_POINTS, GRAVITY_M_S2
+    from .body import SEGMENTS
+    from .dynamics import CONTACT_SEGMENTS, GRAVITY_M_S2
     from .features import batch_physics
 
     ph = batch_physics(motion, config)
-    seg_of = [c[1] for c in CONTACT_POINTS]
+    seg_of = [SEGMENTS[s] for s in CONTACT_SEGMENTS]
     weight_n = config.body_mass_kg * -GRAVITY_M_S2[1]
     mag = np.linalg.norm(ph.joint_torques_nm, axis=2)
     frames = []

@@ -212,9 +212,9 @@ def segment_kinematics(body: BodyModel, landmark_d: np.ndarray, rotation_d: np.n
 # Floor and contacts
 # --------------------------------------------------------------------------
 
-#: Contact candidates: name, segment, landmarks whose mean is the point,
-#: and whether its contact level is learned from the data (feet) or fixed.
-CONTACT_POINTS: tuple[tuple[str, str, tuple[str, ...]], ...] = (
+#: Contact candidates (detection): name, segment, landmarks whose mean is the
+#: point. The first four (heels, toes) learn their contact level from the data.
+CANDIDATES: tuple[tuple[str, str, tuple[str, ...]], ...] = (
     ("l_heel", "l_foot", ("l_ankle",)),
     ("l_toe", "l_foot", ("l_toe",)),
     ("r_heel", "r_foot", ("r_ankle",)),
@@ -226,13 +226,29 @@ CONTACT_POINTS: tuple[tuple[str, str, tuple[str, ...]], ...] = (
     ("pelvis", "lower_trunk", ("pelvis",)),
     ("upper_back", "upper_trunk", ("chest", "neck")),
 )
-CONTACT_NAMES: tuple[str, ...] = tuple(c[0] for c in CONTACT_POINTS)
-CONTACT_SEGMENTS: np.ndarray = np.array([_SEG[c[1]] for c in CONTACT_POINTS])
-_N_FOOT_POINTS = 4  # the first four (heels, toes) learn their level from the data
-_CONTACT_MATRIX = np.zeros((len(CONTACT_POINTS), len(LANDMARK_NAMES)))
-for _i, (_n, _s, _lms) in enumerate(CONTACT_POINTS):
+CANDIDATE_NAMES: tuple[str, ...] = tuple(c[0] for c in CANDIDATES)
+CANDIDATE_SEGMENTS: np.ndarray = np.array([_SEG[c[1]] for c in CANDIDATES])
+_N_FOOT_POINTS = 4
+_CANDIDATE_MATRIX = np.zeros((len(CANDIDATES), len(LANDMARK_NAMES)))
+for _i, (_n, _s, _lms) in enumerate(CANDIDATES):
     for _l in _lms:
-        _CONTACT_MATRIX[_i, _LM[_l]] = 1.0 / len(_lms)
+        _CANDIDATE_MATRIX[_i, _LM[_l]] = 1.0 / len(_lms)
+
+#: Force points (where contact forces act): every heel and toe candidate
+#: becomes a medial ("in") and a lateral ("out") point half a foot width to
+#: either side of the foot's axis, so a standing foot can move its centre of
+#: pressure sideways as well as heel-to-toe; the other candidates are one point.
+CONTACT_NAMES: tuple[str, ...] = tuple(
+    [f"{c}_{side}" for c in CANDIDATE_NAMES[:_N_FOOT_POINTS] for side in ("in", "out")]
+    + list(CANDIDATE_NAMES[_N_FOOT_POINTS:])
+)
+#: candidate of each force point
+CONTACT_SOURCE: np.ndarray = np.array([0, 0, 1, 1, 2, 2, 3, 3] + list(range(_N_FOOT_POINTS, len(CANDIDATES))))
+#: segment each force point acts on (pairs with Physics.contact_points_m / contact_forces_n)
+CONTACT_SEGMENTS: np.ndarray = CANDIDATE_SEGMENTS[CONTACT_SOURCE]
+# sideways offset towards the body's left, in half widths: left foot out = +, right foot out = -
+_CONTACT_SIDE = np.array([-1.0, 1.0, -1.0, 1.0, 1.0, -1.0, 1.0, -1.0] + [0.0] * (len(CANDIDATES) - _N_FOOT_POINTS))
+FOOT_HALF_WIDTH_M = 0.045
 
 
 @dataclass(frozen=True)
@@ -253,6 +269,8 @@ class ContactParams:
         ``support_height_m`` touch however fast they move: the filter spreads a
         landing or push-off impulse over +-h frames, and that force belongs to
         the foot that is about to land / has just left
+    foot_half_width_m : sideways offset of the medial / lateral heel and toe
+        force points from the foot axis
     friction : Coulomb coefficient bounding horizontal forces
     floor_window_s : trailing window of the floor / foot-level minimum
     """
@@ -268,11 +286,12 @@ class ContactParams:
     clearance_back_m: float = 0.12
     support_height_m: float = 0.08
     support_fraction: float = 0.25
+    foot_half_width_m: float = FOOT_HALF_WIDTH_M
     friction: float = 0.8
     floor_window_s: float = 1.0
 
     def clearances(self) -> np.ndarray:
-        """(P - 4,) contact levels of the non-foot points, m."""
+        """(C - 4,) contact levels of the non-foot candidates, m."""
         return np.array(
             [self.clearance_hand_m, self.clearance_hand_m, self.clearance_knee_m, self.clearance_knee_m,
              self.clearance_pelvis_m, self.clearance_back_m]
@@ -315,12 +334,32 @@ def _logistic(x: np.ndarray) -> np.ndarray:
     return 0.5 * (1.0 + np.tanh(0.5 * x))
 
 
-def contact_points(landmarks_m: np.ndarray, landmarks_vel_m_s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Positions and velocities (n, P, 3) of the contact candidates."""
+def candidate_points(landmarks_m: np.ndarray, landmarks_vel_m_s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Positions and velocities (n, C, 3) of the contact candidates (detection)."""
     return (
-        np.einsum("pl,nlk->npk", _CONTACT_MATRIX, landmarks_m),
-        np.einsum("pl,nlk->npk", _CONTACT_MATRIX, landmarks_vel_m_s),
+        np.einsum("pl,nlk->npk", _CANDIDATE_MATRIX, landmarks_m),
+        np.einsum("pl,nlk->npk", _CANDIDATE_MATRIX, landmarks_vel_m_s),
     )
+
+
+def contact_points(
+    landmarks_m: np.ndarray, landmarks_vel_m_s: np.ndarray, foot_half_width_m: float = FOOT_HALF_WIDTH_M
+) -> tuple[np.ndarray, np.ndarray]:
+    """Positions and velocities (n, Q, 3) of the force points (``CONTACT_NAMES``)
+    at landmark height: heels and toes shifted half a foot width sideways,
+    perpendicular to the horizontal ankle -> toe axis (velocities are the
+    candidates' own)."""
+    cand, cand_vel = candidate_points(landmarks_m, landmarks_vel_m_s)
+    pts = cand[:, CONTACT_SOURCE].copy()
+    up = np.array([0.0, 1.0, 0.0])
+    for heel, toe, rows in ((0, 1, slice(0, 4)), (2, 3, slice(4, 8))):
+        axis = cand[:, toe] - cand[:, heel]
+        axis[:, 1] = 0.0
+        norm = np.linalg.norm(axis, axis=1, keepdims=True)
+        axis = np.where(norm > 1e-6, axis / np.maximum(norm, 1e-12), 0.0)
+        left = cross(up, axis)  # (n, 3), horizontal, to the foot's left
+        pts[:, rows] += foot_half_width_m * _CONTACT_SIDE[rows][None, :, None] * left[:, None, :]
+    return pts, cand_vel[:, CONTACT_SOURCE]
 
 
 def floor_projection(points_m: np.ndarray, floor_m: np.ndarray) -> np.ndarray:
@@ -339,8 +378,10 @@ def contact_weights(
     com_vel_m_s: np.ndarray | None = None,
     support_needed: np.ndarray | None = None,
 ) -> np.ndarray:
-    """Soft contact activation in [0, 1], (n, P): near the floor and slow,
-    or (feet only) a little higher when the body needs support.
+    """Soft contact activation in [0, 1] of the candidates, (n, C): near the
+    floor and slow, or (feet only) a little higher when the body needs support.
+
+    points_m, points_vel_m_s : (n, C, 3) from ``candidate_points``
 
     levels : (n, 3) from ``floor_levels`` (floor, ankle level, toe level)
     com_vel_m_s : (n, 3) whole-body COM velocity (None: zero)
@@ -349,7 +390,7 @@ def contact_weights(
     floor = levels[:, 0:1]
     level = np.concatenate(
         [levels[:, 1:2], levels[:, 2:3], levels[:, 1:2], levels[:, 2:3],
-         np.broadcast_to(params.clearances(), (levels.shape[0], len(CONTACT_POINTS) - _N_FOOT_POINTS))],
+         np.broadcast_to(params.clearances(), (levels.shape[0], len(CANDIDATES) - _N_FOOT_POINTS))],
         axis=1,
     )
     height = points_m[..., 1] - floor - level

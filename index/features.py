@@ -122,6 +122,7 @@ class FeatureConfig:
     clearance_back_m: float = 0.12
     support_height_m: float = 0.08
     support_fraction: float = 0.25
+    foot_half_width_m: float = dyn.FOOT_HALF_WIDTH_M
     friction: float = 0.8
     floor_window_s: float = 1.0
 
@@ -160,6 +161,7 @@ class FeatureConfig:
             clearance_back_m=self.clearance_back_m,
             support_height_m=self.support_height_m,
             support_fraction=self.support_fraction,
+            foot_half_width_m=self.foot_half_width_m,
             friction=self.friction,
             floor_window_s=self.floor_window_s,
         )
@@ -234,7 +236,9 @@ class Physics:
     """Per-frame physics of a clip at the feature rate (F' frames).
 
     time_s : (F',) frame times, s
-    contact_names : the P contact candidates (``dynamics.CONTACT_NAMES``)
+    contact_names : the P force points (``dynamics.CONTACT_NAMES``: medial and
+        lateral heel and toe points of each foot, hands, knees, pelvis, upper
+        back; their segments are ``dynamics.CONTACT_SEGMENTS``)
     contacts : (F', P) bool, point touching the floor (activation above
         dynamics.CONTACT_CUTOFF; exactly the points that carry force)
     contact_weights : (F', P) soft activations in [0, 1]
@@ -297,10 +301,11 @@ def _physics_frames(
     com, force, moment = dyn.whole_body_wrench(body, kin)
     _, com_vel, com_acc = dyn.whole_body_com(body, kin)
     params = config.contact_params()
-    pts, vel = dyn.contact_points(kin.landmarks_m, kin.landmarks_vel_m_s)
+    cand, cand_vel = dyn.candidate_points(kin.landmarks_m, kin.landmarks_vel_m_s)
     support = force[:, 1] / (body.mass_kg * -dyn.GRAVITY_M_S2[1])
-    weights = dyn.contact_weights(pts, vel, levels, params, com_vel, support)
-    # Forces act where the skin meets the floor, under the landmark (joint centre).
+    weights = dyn.contact_weights(cand, cand_vel, levels, params, com_vel, support)[:, dyn.CONTACT_SOURCE]
+    # Forces act where the skin meets the floor, under the landmarks (joint centres).
+    pts, _ = dyn.contact_points(kin.landmarks_m, kin.landmarks_vel_m_s, params.foot_half_width_m)
     sole = dyn.floor_projection(pts, levels[:, 0])
     forces, residual = dyn.contact_wrenches(sole, weights, com, force, moment, params.friction)
     jf, jt, _ = dyn.newton_euler(body, kin, sole, forces)

@@ -179,7 +179,7 @@ def test_contact_split_static_two_feet():
     # COM at 1/4 of the way: 3/4 of the weight on the first point
     assert f[0, 0, 1] == pytest.approx(525.0, rel=0.02)
     assert np.abs(res).max() < 1.0
-    assert np.all(f[0, [1, 3, 4, 5, 6, 7, 8, 9]] == 0)
+    assert np.all(np.delete(f[0], [0, 2], axis=0) == 0)
     # flight: no active point, nothing assigned, everything residual
     f0, res0 = dyn.contact_wrenches(pts, np.zeros_like(w), com, force, moment, friction=0.8)
     assert np.all(f0 == 0)

@@ -47,10 +47,10 @@ def _hdm(sample_dir, pattern):
 
 def _quiet_frames(ph) -> np.ndarray:
     """Frames standing still: COM slower than 5 cm/s for 7 frames around, and
-    at least three of the four heel/toe points down."""
+    at least six of the eight heel/toe force points down."""
     slow = np.linalg.norm(ph.com_vel_m_s, axis=1) < 0.05
     window = np.lib.stride_tricks.sliding_window_view(np.pad(slow, 3), 7).all(axis=1)
-    return window & (ph.contacts[:, :4].sum(axis=1) >= 3)
+    return window & (ph.contacts[:, :8].sum(axis=1) >= 6)
 
 
 def test_quiet_standing_carries_body_weight(sample_dir):
