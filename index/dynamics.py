@@ -22,7 +22,6 @@ from .body import (
     JOINT_PARENT_SEGMENT,
     LANDMARK_NAMES,
     SEGMENT_ENDPOINTS,
-    SEGMENT_PARENTS,
     SEGMENTS,
     BodyModel,
 )
@@ -495,9 +494,10 @@ def contact_wrenches(
     # moments with opposed shear at heel and toe that the friction cone then
     # cuts, breaking the force balance.
     axis_w = np.array([(friction / 2) ** 2, 1.0, (friction / 2) ** 2])
+    a_flat = a.transpose(0, 2, 1, 3).reshape(n, 6, p * 3)  # (n, 6, 3P)
     for _ in range(p):
         dw = w[..., None] * axis_w  # (n, P, 3)
-        ada = np.einsum("npj,npij,npkj->nik", dw, a, a) + reg
+        ada = (a_flat * dw.reshape(n, 1, p * 3)) @ np.swapaxes(a_flat, 1, 2) + reg
         y = np.linalg.solve(ada, b[..., None])[..., 0]
         forces = dw * np.einsum("npij,ni->npj", a, y)
         pulling = forces[..., 1] < 0.0
@@ -518,8 +518,24 @@ def contact_wrenches(
 # Recursive Newton-Euler, leaves to root
 # --------------------------------------------------------------------------
 
-_CHILD_JOINTS = [np.flatnonzero(JOINT_PARENT_SEGMENT == s) for s in range(len(SEGMENTS))]
 _JOINT_LM = np.array([_LM[l] for l in JOINT_LANDMARKS])
+
+
+def _subtree_matrix() -> np.ndarray:
+    """(K, S) 0/1: segment s lies in the subtree hanging from joint k."""
+    n = len(SEGMENTS)
+    parents = np.array([-1] + list(JOINT_PARENT_SEGMENT))
+    m = np.zeros((len(JOINT_CHILD_SEGMENT), n))
+    for k, child in enumerate(JOINT_CHILD_SEGMENT):
+        for s in range(n):
+            a = s
+            while a >= 0 and a != child:
+                a = parents[a]
+            m[k, s] = float(a == child)
+    return m
+
+
+_SUBTREE = _subtree_matrix()
 
 
 def newton_euler(
@@ -529,11 +545,23 @@ def newton_euler(
     contact_forces_n: np.ndarray,
     contact_segments: np.ndarray = CONTACT_SEGMENTS,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Net joint forces and torques from the leaves to the root.
+    """Net joint forces and torques, leaves to root.
 
     Joint k sits at landmark ``JOINT_LANDMARKS[k]`` and connects child segment
-    ``k + 1`` to its parent. Returns
+    ``k + 1`` to its parent. The recursion is evaluated in closed form: a
+    joint transmits exactly the wrench its whole subtree needs beyond the
+    contact forces on it, so with every segment's need ``(f_s, n_s)`` (motion
+    and gravity minus contacts) the joint force is the subtree sum of f_s and
+    the torque the subtree sum of moments about the joint; one constant (K, S)
+    matrix, no loop over segments.
 
+    Parameters
+    ----------
+    contact_points_m, contact_forces_n : (n, Q, 3) world points and floor forces
+    contact_segments : (Q,) segment each force acts on
+
+    Returns
+    -------
     joint_forces_n : (n, K, 3) force of the parent on the child at the joint, world
     joint_torques_nm : (n, K, 3) torque of the parent on the child, world frame
     root_residual : (n, 6) force (N) and moment about the root COM (N m) that
@@ -541,32 +569,20 @@ def newton_euler(
         forces explained the motion), world frame
     """
     f_net, n_net = segment_wrenches(body, kin)
-    x_joint = kin.landmarks_m[:, _JOINT_LM]  # (n, K, 3)
-    n_frames = f_net.shape[0]
-    k_count = len(JOINT_CHILD_SEGMENT)
-    jf = np.zeros((n_frames, k_count, 3))
-    jt = np.zeros((n_frames, k_count, 3))
-    # External contact wrench on each segment about its COM.
-    ext_f = np.zeros_like(f_net)
-    ext_n = np.zeros_like(n_net)
-    for p, s in enumerate(contact_segments):
-        ext_f[:, s] += contact_forces_n[:, p]
-        ext_n[:, s] += cross(contact_points_m[:, p] - kin.com_m[:, s], contact_forces_n[:, p])
-    root_res = np.zeros((n_frames, 6))
-    for s in range(len(SEGMENTS) - 1, -1, -1):
-        c = kin.com_m[:, s]
-        f = f_net[:, s] - ext_f[:, s]
-        tq = n_net[:, s] - ext_n[:, s]
-        for k in _CHILD_JOINTS[s]:  # children push back on this segment
-            f = f + jf[:, k]
-            tq = tq + jt[:, k] + cross(x_joint[:, k] - c, jf[:, k])
-        if s == 0:
-            root_res[:, :3] = f
-            root_res[:, 3:] = tq
-        else:
-            k = s - 1
-            jf[:, k] = f
-            jt[:, k] = tq - cross(x_joint[:, k] - c, f)
+    # Moments about the root COM (per frame) keep the numbers small where the
+    # actor stands far from the origin.
+    ref = kin.com_m[:, 0:1]
+    n_seg = f_net.shape[1]
+    member = np.zeros((len(contact_segments), n_seg))
+    member[np.arange(len(contact_segments)), contact_segments] = 1.0
+    ext_f = np.einsum("qs,nqi->nsi", member, contact_forces_n)
+    ext_m = np.einsum("qs,nqi->nsi", member, cross(contact_points_m - ref, contact_forces_n))
+    need_f = f_net - ext_f  # (n, S, 3)
+    need_m = n_net + cross(kin.com_m - ref, f_net) - ext_m  # about ref
+    jf = np.einsum("ks,nsi->nki", _SUBTREE, need_f)
+    jm = np.einsum("ks,nsi->nki", _SUBTREE, need_m)
+    jt = jm - cross(kin.landmarks_m[:, _JOINT_LM] - ref, jf)
+    root_res = np.concatenate([need_f.sum(axis=1), need_m.sum(axis=1)], axis=1)
     return jf, jt, root_res
 
 
