@@ -242,6 +242,7 @@ def run_demo(index_path: Path, speed: float = 0.0, out: Any = sys.stdout) -> int
     matches = [r for r in col.reports if r.get("type") == "match" and r.get("stream") == "demo"]
     results = score(res.segments, matches, 1.0 / index.config.rate_hz)
     print(format_results(results), file=out)
-    print(f"{res.frames} frames ({res.frames / 120:.1f} s of capture) served in {served_s:.2f} s "
+    capture_s = res.segments[-1].end_s - res.segments[0].start_s
+    print(f"{res.frames} frames ({capture_s:.1f} s of capture) served in {served_s:.2f} s "
           f"({res.frames / served_s:.0f} frames/s), {len(matches)} match events", file=out)  # fmt: skip
     return 0

@@ -221,10 +221,10 @@ class VmcReceiver:
 # --------------------------------------------------------------------------- sender
 
 
-def unity_bone_map(skeleton: Any) -> dict[str, tuple[str, int | tuple]]:
+def unity_bone_map(skeleton: Any) -> tuple[dict[str, tuple[str, Any]], Any]:
     """HumanBodyBones -> how to place it from ``skeleton``: ("joint", j) or
-    ("landmark", (landmark, driver joint)). Raises LandmarkError when the
-    skeleton does not map onto the landmarks."""
+    ("landmark", (landmark, driver joint)); and the skeleton's LandmarkMap.
+    Raises LandmarkError when the skeleton does not map onto the landmarks."""
     from index.landmarks import map_landmarks
 
     lmap = map_landmarks(skeleton)
