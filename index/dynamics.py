@@ -458,9 +458,11 @@ def contact_wrenches(
     """Distribute the external wrench over the active contact points.
 
     Weighted minimum-norm point forces that reproduce the whole-body force
-    (nearly exactly) and moment about the COM (softly), then non-negative
-    normal forces (one re-solve without the points that pulled) and a friction
-    cone. Points with zero weight carry nothing.
+    (nearly exactly) and the moment about the COM (softly, twist not at all),
+    non-negative normal forces (active set: points that would pull are dropped
+    and the system solved again) and a friction cone. Points with zero weight
+    carry nothing. Every frame is solved on its own (batched), so a clip and
+    a one-frame window give the same forces.
 
     Parameters
     ----------
