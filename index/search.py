@@ -224,6 +224,63 @@ def cca_distance(
     return 0.5 * (s1 + s2), s1, s2
 
 
+def _pad(seqs: Sequence[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """Stack (L_c, D) arrays into (C, L_max, D) zero-padded plus a (C, L_max) mask."""
+    lengths = np.array([len(a) for a in seqs])
+    out = np.zeros((len(seqs), int(lengths.max()), seqs[0].shape[1]))
+    for c, a in enumerate(seqs):  # per candidate (tens), not per frame
+        out[c, : len(a)] = a
+    return out, np.arange(out.shape[1])[None, :] < lengths[:, None]
+
+
+def cca_distance_batch(
+    xs: Sequence[np.ndarray], ys: Sequence[np.ndarray], n_components: int = CCA_COMPONENTS, reg: float = CCA_REG
+) -> np.ndarray:
+    """``cca_distance(xs[c], ys[c])[0]`` for every pair c at once, (C,).
+
+    The same regularized CCA and S = (S1 + S2) / 2 as ``cca_distance``,
+    with covariances, eigendecompositions and SVDs stacked over the pairs.
+    """
+    if not 0.0 <= reg <= 1.0:
+        raise ValueError(f"CCA regularization must be in [0, 1], got {reg}")
+    x, mask = _pad([np.asarray(a, dtype=np.float64) for a in xs])
+    y, _ = _pad([np.asarray(a, dtype=np.float64) for a in ys])
+    m = mask[..., None].astype(np.float64)
+    n = m.sum(axis=1)  # (C, 1)
+    if np.any(n < 2):
+        raise ValueError("CCA needs aligned sequences of at least 2 frames")
+    mx = (x * m).sum(1) / n
+    my = (y * m).sum(1) / n
+    xc = (x - mx[:, None]) * m
+    yc = (y - my[:, None]) * m
+    xt = np.swapaxes(xc, 1, 2)
+    cxx = (xt @ xc) / n[:, :, None]
+    cyy = (np.swapaxes(yc, 1, 2) @ yc) / n[:, :, None]
+    cxy = (xt @ yc) / n[:, :, None]
+
+    def inv_sqrt(c: np.ndarray) -> np.ndarray:
+        dim = c.shape[-1]
+        tr = np.trace(c, axis1=1, axis2=2) / dim
+        tr = np.where(tr > 0, tr, 1.0)[:, None, None]
+        cr = (1.0 - reg) * c + reg * tr * np.eye(dim)
+        w, v = np.linalg.eigh(cr)
+        w = np.maximum(w, tr[:, :, 0] * 1e-12)
+        return (v / np.sqrt(w)[:, None, :]) @ np.swapaxes(v, 1, 2)
+
+    wx = inv_sqrt(cxx)
+    wy = inv_sqrt(cyy)
+    u, _, vt = np.linalg.svd(wx @ cxy @ wy)
+    k = min(n_components, x.shape[2], y.shape[2])
+    a = wx @ u[:, :, :k]
+    b = wy @ np.swapaxes(vt[:, :k], 1, 2)
+    diff = xc @ a - yc @ b  # zero on padding
+    s1 = np.linalg.norm(diff, axis=2).sum(1) / n[:, 0]
+    dd = np.diff(diff, axis=1)
+    valid = mask[:, 1:]  # a difference is valid when its later frame is
+    s2 = (np.linalg.norm(dd, axis=2) * valid).sum(1) / np.maximum(n[:, 0] - 1, 1)
+    return 0.5 * (s1 + s2)
+
+
 def plain_distance(x_aligned: np.ndarray, y_aligned: np.ndarray) -> tuple[float, float, float]:
     """Like ``cca_distance`` without the spatial alignment (identity projections)."""
     s1 = float(np.linalg.norm(x_aligned - y_aligned, axis=1).mean())
@@ -268,17 +325,13 @@ def rank_motions(index, query_scaled: np.ndarray, motion_ids: Sequence[int], spa
     q = np.asarray(query_scaled, dtype=np.float64)
     ys = [index.motion_features(i, scaled=True) for i in motion_ids]
     _, paths = dtw_batch(q, ys)
-    out = np.empty(len(motion_ids))
-    for c, (y, path) in enumerate(zip(ys, paths)):
-        xa = q[path[:, 0]]
-        ya = np.asarray(y, dtype=np.float64)[path[:, 1]]
-        if spatial == "cca":
-            out[c] = cca_distance(xa, ya, n_components, reg)[0]
-        elif spatial == "none":
-            out[c] = plain_distance(xa, ya)[0]
-        else:
-            raise ValueError(f"unknown spatial alignment {spatial!r}")
-    return out
+    xas = [q[p[:, 0]] for p in paths]
+    yas = [np.asarray(y, dtype=np.float64)[p[:, 1]] for y, p in zip(ys, paths)]
+    if spatial == "cca":
+        return cca_distance_batch(xas, yas, n_components, reg)
+    if spatial == "none":
+        return np.array([plain_distance(xa, ya)[0] for xa, ya in zip(xas, yas)])
+    raise ValueError(f"unknown spatial alignment {spatial!r}")
 
 
 def query_motion(

@@ -136,3 +136,15 @@ def test_candidates_widen_until_k_motions(sample_index):
     assert len(res) == 9 and sorted(r["index"] for r in res) == list(range(9))
     with pytest.raises(ValueError, match=r"\(T, 30\)"):
         query_motion(index, feats[0][:, :10])
+
+
+def test_batched_cca_equals_pairwise():
+    from index.search import cca_distance_batch
+
+    rng = np.random.default_rng(5)
+    xs = [rng.normal(size=(int(rng.integers(3, 40)), 6)) for _ in range(7)]
+    ys = [x @ rng.normal(size=(6, 6)) + rng.normal(size=x.shape) for x in xs]
+    for reg in (0.0, 0.3, 1.0):
+        batch = cca_distance_batch(xs, ys, n_components=4, reg=reg)
+        single = [cca_distance(x, y, n_components=4, reg=reg)[0] for x, y in zip(xs, ys)]
+        np.testing.assert_allclose(batch, single, rtol=1e-9, atol=1e-10)
