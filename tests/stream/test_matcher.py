@@ -200,3 +200,56 @@ def test_bad_frames_are_reported_clearly(synth):
     with pytest.raises(MatcherError, match="threshold_mode"):
         MatcherConfig(threshold_mode="magic")
     assert MatcherError.user_facing
+
+
+@pytest.fixture(scope="module")
+def sample_hdm05(sample_dir):
+    """T30 features of the shipped HDM05 sample: index of actors bd and bk,
+    plus two clips of actor dg (jog, squat) for the stream."""
+    import dataclasses
+
+    from index.features import FeatureConfig, batch_features
+    from index.io import load_motion
+
+    cfg = FeatureConfig(feature_set="T30")
+    feats, motions = [], []
+    for p in sorted((sample_dir / "hdm05").glob("HDM_b[dk]_*.amc")):
+        mo = load_motion(p)
+        feats.append(batch_features(mo, cfg))
+        motions.append(dict(name=p.stem, label=mo.metadata["label"], actor=mo.metadata["actor"],
+                            source=str(p), n_frames=len(feats[-1]), rate_hz=cfg.rate_hz))
+    index = TorqueIndex.from_features(feats, motions, cfg)
+    stream = []
+    for cls in ("jogLeftCircle4StepsRstart", "squat1Reps"):
+        (p,) = (sample_dir / "hdm05").glob(f"HDM_dg_{cls}_*.amc")
+        mo = load_motion(p)
+        last = mo.frames(mo.n_frames - 1)
+        held = dataclasses.replace(last, local_rotations=np.repeat(last.local_rotations, 150, 0),
+                                   local_positions_m=np.repeat(last.local_positions_m, 150, 0))
+        stream.append((cls, batch_features(mo, cfg), batch_features(held, cfg)[-30:]))
+    return index, stream
+
+
+def test_real_sample_clips_of_another_actor_are_recognized(sample_hdm05):
+    index, stream = sample_hdm05
+    assert {m["actor"] for m in index.motions} == {"bd", "bk"}
+    parts, truth, t = [], [], 0
+    for cls, f, gap in stream:
+        parts += [f, gap]
+        truth.append((t, t + len(f) - 1, cls))
+        t += len(f) + len(gap)
+    frames = np.concatenate(parts)
+    m = StreamMatcher(index, MatcherConfig())
+    assert 0 < m.threshold <= 1.0
+    events = []
+    for i, x in enumerate(frames):
+        events += [r for r in m.push(i, i / 30.0, x) if r["type"] == "match"]
+    events += m.end()
+    for s0, s1, cls in truth:
+        over = [e for e in events if _overlap(e, s0, s1) > 0]
+        assert over, f"no event on the dg {cls} clip"
+        best = max(over, key=lambda e: _overlap(e, s0, s1))
+        assert best["label"] == cls and best["motion"].startswith("HDM_b")
+    for s0, s1, _ in truth:  # nothing fires in the held-pose gaps
+        gap0, gap1 = s1 + 1, s1 + 30
+        assert not [e for e in events if e["start_frame"] >= gap0 and e["end_frame"] <= gap1]
