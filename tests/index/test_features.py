@@ -258,6 +258,15 @@ def test_short_clips_and_bad_frames_are_clear_errors(sample_dir):
         inc.push(m.local_rotations[0], bad)
 
 
+def test_shortest_clip_works_in_both_drivers(sample_dir):
+    """Exactly 2h+1 frames: every frame from edge fits, stream == batch."""
+    cfg = FeatureConfig(feature_set="T30+P30+J30+C3")
+    m = resample(load_motion(sample_dir / "cmu" / "02_01.bvh"), 30.0).frames(10, 17)
+    x = batch_features(m, cfg)
+    assert x.shape == (7, 93) and np.all(np.isfinite(x))
+    _assert_same(_stream(m, cfg), x, 1e-9)
+
+
 def test_physics_arrays_have_documented_shapes(sample_dir):
     m = load_motion(sample_dir / "cmu" / "02_04.bvh")
     ph = batch_physics(m, FeatureConfig())
