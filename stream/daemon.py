@@ -244,8 +244,8 @@ class Daemon:
     def close_all(self) -> list[dict]:
         """End every open stream (shutdown): their pending final matches."""
         out: list[dict] = []
-        for sid in list(self.streams):
-            out.extend(self._end(sid))
+        for sid in list(self.streams):  # through handle_message: one failing stream must not keep others open
+            out.extend(self.handle_message(P.end_message(sid)))
         return out
 
 
