@@ -189,7 +189,7 @@ class FeatureConfig:
 
 
 # --------------------------------------------------------------------------
-# Landmarks, resampling, axes (teammates' modules, private fallbacks until they land)
+# Landmarks, resampling, axes
 # --------------------------------------------------------------------------
 
 def _map_landmarks(skeleton: Skeleton):
@@ -255,6 +255,7 @@ class Physics:
     residual : (F', 6) external force (N) and moment about the COM (N m) the
         contacts leave unexplained
     kin : dynamics.SegmentKinematics (world-frame segment kinematics)
+    body : the BodyModel used
     """
 
     time_s: np.ndarray
@@ -274,6 +275,7 @@ class Physics:
     joint_forces_n: np.ndarray
     residual: np.ndarray
     kin: dyn.SegmentKinematics
+    body: BodyModel | None = None
     joint_names: tuple[str, ...] = JOINTS
     segment_names: tuple[str, ...] = SEGMENTS
 
@@ -327,6 +329,7 @@ def _physics_frames(
         joint_forces_n=jf,
         residual=residual,
         kin=kin,
+        body=body,
     )
 
 
