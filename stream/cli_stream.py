@@ -103,7 +103,10 @@ def _run_replay(args: argparse.Namespace) -> int:
                  stream=args.stream, skeleton=args.skeleton)  # fmt: skip
     for s in res.segments:
         print(f"{s.start_s:9.3f} - {s.end_s:9.3f} s  {s.n_frames:6d} frames  {Path(s.path).name}", file=sys.stderr)
-    print(f"replayed {res.frames} frames of {len(args.files)} file(s) as stream {res.stream!r} in {res.wall_s:.2f} s", file=sys.stderr)
+    dest = [f"stream {res.stream!r}"] if (to or args.osc) else []
+    if args.vmc:
+        dest.append("VMC (the daemon names that stream)")
+    print(f"replayed {res.frames} frames of {len(args.files)} file(s) as {' and '.join(dest)} in {res.wall_s:.2f} s", file=sys.stderr)
     return 0
 
 

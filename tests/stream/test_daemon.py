@@ -148,3 +148,24 @@ def test_errors_over_zeromq_and_shutdown_flushes_open_streams(clips):
     assert d.error_counts("bad") == {**EXPECTED_BAD, "too_short": 1}
     assert ends["bad"]["errors"] == sum(EXPECTED_BAD.values()) + 1
     assert any(r["type"] == "match" and r["stream"] == "good" for r in reps)
+
+
+def test_channel_stream_of_a_bvh_gives_its_offline_features(sample_dir):
+    """A client sending a BVH file's own channel lines (what Axis Neuron-style
+    senders stream) gets the features the index would compute from the file."""
+    from index.bvh import read_bvh
+    from tests.stream.test_protocol import _bvh_channel_rows
+
+    path = sample_dir / "cmu" / "13_11.bvh"
+    motion = read_bvh(path)
+    rows = _bvh_channel_rows(path)
+    d = _daemon(debug_features=True)
+    d.handle_message(P.hello_message("bvh", motion.skeleton, motion.length_unit_m, motion.up_axis, motion.rate_hz))
+    reps = []
+    for f, row in enumerate(rows):
+        reps += d.handle_bytes(P.encode(P.frame_message("bvh", f, f / motion.rate_hz, channels=row)))
+    reps += d.handle_message(P.end_message("bvh"))
+    got = np.array([r["features"] for r in reps if r["type"] == "features"])
+    ref = batch_features(motion, FeatureConfig())
+    assert got.shape == ref.shape
+    assert np.max(np.abs(got - ref)) <= 1e-9 * max(1.0, np.max(np.abs(ref)))
