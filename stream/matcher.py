@@ -64,11 +64,13 @@ class MatcherConfig:
     max_candidates: int = 0
     #: run SPRING over every pattern of the index, no kNN gating
     all_patterns: bool = False
-    #: catch-up history for new candidates, s (None: 1.5 x the longest pattern)
+    #: catch-up history for new candidates, s (None: 2.5 x the longest pattern)
     history_s: float | None = None
     max_pattern_s: float = 8.0
     window_s: float = 3.0
     window_overlap: float = 0.5
+    #: SPRING step penalty for non-diagonal steps, times the pattern's spread
+    step_penalty: float = 0.0
     #: normalized distance: "spread" d / (m * spread) or "length" d / m
     normalize: str = "spread"
     #: threshold on the normalized distance; None: calibrate from the index
@@ -82,6 +84,9 @@ class MatcherConfig:
     threshold_quantile: float = 0.95
     #: multiplies the calibrated threshold
     threshold_margin: float = 1.0
+    #: a match needs a stream segment moving at least this many times as
+    #: much as its pattern (mean distance of frames to their centroid); 0: off
+    min_activity: float = 0.0
     #: upper bound of a calibrated threshold with normalize="spread": a
     #: motionless stream at a pattern's centroid pose scores about 1
     still_cap: float | None = 1.0
@@ -93,6 +98,10 @@ class MatcherConfig:
     hold_frames: int = 8
     #: and at most this long for pending SPRING candidates that could beat it
     max_hold_frames: int = 45
+    #: a live partial path this far through its pattern (fraction of m) that
+    #: scores better so far holds a report back (None: only whole-pattern
+    #: candidates do)
+    threat_progress: float | None = 0.5
     #: reports overlapping by at least this fraction of the shorter are rivals
     overlap_fraction: float = 0.5
     top_n: int = 5
@@ -110,6 +119,7 @@ class MatcherConfig:
             (0 <= self.window_overlap < 1, "window_overlap must be in [0, 1)"),
             (self.threshold is None or self.threshold > 0, "threshold must be > 0"),
             (self.normalize in ("spread", "length"), "normalize must be 'spread' or 'length'"),
+            (self.step_penalty >= 0, "step_penalty must be >= 0"),
             (self.threshold_mode in ("reject", "youden", "quantile"),
              "threshold_mode must be 'reject', 'youden' or 'quantile'"),
             (0 <= self.reject_fraction < 1, "reject_fraction must be in [0, 1)"),
@@ -354,7 +364,8 @@ def calibrate(index: Any, config: MatcherConfig | None = None) -> Calibration:
         xq = time_warp(xq, float(rng.uniform(*cfg.calibration_warp)))
         bank = SpringBank(index.n_dims, capacity=max(cand.size, 1))
         for p in cand:
-            bank.add_pattern(int(p), pats.data(index, int(p)), eps=-1.0)  # never reports
+            bank.add_pattern(int(p), pats.data(index, int(p)), eps=-1.0,  # never reports
+                             penalty=cfg.step_penalty * float(pats.spread[p]))
         best = np.full(cand.size, np.inf)
         for t, x in enumerate(xq):
             bank.step(x, t)
@@ -371,7 +382,7 @@ def calibrate(index: Any, config: MatcherConfig | None = None) -> Calibration:
 
 
 def _calibration_for(index: Any, cfg: MatcherConfig) -> Calibration:
-    key = (cfg.max_pattern_s, cfg.window_s, cfg.window_overlap, cfg.normalize, cfg.threshold_mode,
+    key = (cfg.max_pattern_s, cfg.window_s, cfg.window_overlap, cfg.normalize, cfg.step_penalty, cfg.threshold_mode,
            cfg.reject_fraction, cfg.threshold_quantile, cfg.still_cap, cfg.threshold_margin, cfg.calibration_queries,
            cfg.calibration_patterns, tuple(cfg.calibration_warp), cfg.calibration_seed)
     cache = index.__dict__.setdefault("_torquematch_calibration", {})
@@ -418,7 +429,10 @@ class Recognizer:
             return  # a rival was already final
         self.pool.append(r)
 
-    def poll(self, tick: int, pending: list[_Report], final: bool = False) -> list[_Report]:
+    def poll(self, tick: int, pending: list[_Report], final: bool = False,
+             threat: Any = None) -> list[_Report]:
+        """Final reports of this tick. ``pending``: SPRING candidates not yet
+        reported; ``threat(r) -> bool``: could a live path still beat r."""
         out: list[_Report] = []
         waiting: list[_Report] = []
         for r in sorted(self.pool):
@@ -427,9 +441,10 @@ class Recognizer:
             if not final:
                 age = tick - r.t1
                 blocked = any(_rivals(r.t0, r.t1, w.t0, w.t1, self.frac) for w in waiting)
-                threat = age < self.max_hold and any(
-                    p.norm < r.norm and p.t0 <= r.t1 for p in pending)
-                if age < self.hold or blocked or threat:
+                danger = age < self.max_hold and (
+                    any(p.norm < r.norm and p.t0 <= r.t1 for p in pending)
+                    or (threat is not None and threat(r)))
+                if age < self.hold or blocked or danger:
                     waiting.append(r)
                     continue
             out.append(r)
@@ -474,7 +489,7 @@ class StreamMatcher:
         self.bank = SpringBank(index.n_dims, capacity=min(max(n_pat, 1), 256))
         self._last_hit = np.full(n_pat, -(10 ** 12), dtype=np.int64)
         longest = int(self.patterns.length.max()) if n_pat else 1
-        hist_s = cfg.history_s if cfg.history_s is not None else 1.5 * longest / self.rate_hz
+        hist_s = cfg.history_s if cfg.history_s is not None else 2.5 * longest / self.rate_hz
         self._hist_len = max(1, int(round(hist_s * self.rate_hz)))
         self._hist = np.zeros((self._hist_len, index.n_dims))
         self._n_hist = 0
@@ -493,7 +508,8 @@ class StreamMatcher:
     # -- candidates -----------------------------------------------------------
     def _add_live(self, p: int, bank: SpringBank | None = None) -> None:
         (bank or self.bank).add_pattern(p, self.patterns.data(self.index, p),
-                                        eps=self.threshold * float(self._norm[p]))
+                                        eps=self.threshold * float(self._norm[p]),
+                                        penalty=self.config.step_penalty * float(self.patterns.spread[p]))
 
     def _admit(self, hits: np.ndarray) -> list[Match]:
         """Make hit patterns live, catching new ones up on the history."""
@@ -536,6 +552,38 @@ class StreamMatcher:
             self.bank.remove_pattern(int(p))
 
     # -- reports ---------------------------------------------------------------
+    def _threat_fn(self) -> Any:
+        """r -> bool: some live partial path, at least ``threat_progress`` of
+        its pattern in and started before r ends, scores better than r so far
+        (normalized like a match, over the cells it has covered)."""
+        frac = self.config.threat_progress
+        if frac is None or not len(self.bank) or not self.recognizer.pool:
+            return None
+        d, s, _, m = self.bank.state()
+        keys = np.asarray(self.bank.keys, dtype=np.int64)
+        cells = np.arange(1, d.shape[1] + 1)
+        with np.errstate(invalid="ignore"):
+            so_far = d / (cells * (self._norm[keys] / self.patterns.length[keys])[:, None])
+        ok = (cells >= frac * m[:, None]) & np.isfinite(d)
+        score, start = so_far[ok], s[ok]
+
+        def threat(r: _Report) -> bool:
+            return bool(np.any((start <= r.t1) & (score < r.norm)))
+        return threat
+
+    def _active(self, mt: Match) -> bool:
+        """The matched stream segment moves at least ``min_activity`` times
+        as much as the pattern (spread of its frames, the part still in the
+        history): a still or barely moving stream cannot match an action."""
+        if not self.config.min_activity:
+            return True
+        lo = max(mt.t_start, self._tick - self._n_hist + 1)
+        if lo > mt.t_end:
+            return True  # segment left the history: cannot check
+        seg = self._hist[np.arange(lo, mt.t_end + 1) % self._hist_len]
+        spread = float(np.linalg.norm(seg - seg.mean(axis=0), axis=1).mean())
+        return spread >= self.config.min_activity * float(self.patterns.spread[int(mt.key)])
+
     def _to_report(self, mt: Match) -> _Report:
         return _Report(mt.distance / self._norm[int(mt.key)], mt.t_start, mt.t_end, int(mt.key),
                        mt.distance)
@@ -618,8 +666,10 @@ class StreamMatcher:
         self._hist[self._tick % self._hist_len] = x
         self._n_hist = min(self._n_hist + 1, self._hist_len)
         for mt in reports:
-            self.recognizer.add(self._to_report(mt))
-        out = [self._event(r) for r in self.recognizer.poll(self._tick, self._pending())]
+            if self._active(mt):
+                self.recognizer.add(self._to_report(mt))
+        out = [self._event(r) for r in self.recognizer.poll(self._tick, self._pending(),
+                                                             threat=self._threat_fn())]
         if self._tick % self.config.report_every == 0:
             self._evict()
             out.append(self.best())
@@ -631,7 +681,8 @@ class StreamMatcher:
             return []
         self._ended = True
         for mt in self.bank.flush():
-            self.recognizer.add(self._to_report(mt))
+            if self._active(mt):
+                self.recognizer.add(self._to_report(mt))
         return [self._event(r) for r in self.recognizer.poll(self._tick, [], final=True)]
 
     @property

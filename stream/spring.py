@@ -39,6 +39,13 @@ starts with ``d(t-1, i) = inf``: it can only match segments starting at t or
 later, exactly SPRING started at t. ``run`` over a history and ``adopt``
 let a caller replay recent frames into newly added patterns (catch-up).
 
+Optional step penalty (per pattern, default 0 = SPRING as published): a
+constant added to every non-diagonal step, ``d(t, i) = c + min(d(t, i-1) +
+pen, d(t-1, i) + pen, d(t-1, i-1))``, as dtaidistance's ``penalty``. It
+keeps a pattern from matching a stream piece much shorter or longer than
+itself (a 1 s hop squeezed onto 4 frames of a squat). The scan stays a
+min-plus scan on ``e = d + pen`` with costs ``c + pen``.
+
 Besides d and s, every cell carries the number of cells on its warping path
 (``path length`` L, star cell excluded), so a match can be normalized by
 either the pattern length m or the path length.
@@ -126,7 +133,7 @@ class SpringBank:
             ln[:n, :w] = self._len[:n]
         self._y, self._yy, self._pad, self._d, self._s, self._len = y, yy, pad, d, s, ln
         per_slot = {
-            "_m": (np.int64, 0), "_eps": (np.float64, 0.0), "_dmin": (np.float64, np.inf),
+            "_m": (np.int64, 0), "_eps": (np.float64, 0.0), "_pen": (np.float64, 0.0), "_dmin": (np.float64, np.inf),
             "_ts": (np.int64, 0), "_te": (np.int64, 0), "_lmin": (np.int64, 0),
         }
         for name, (dtype, fill) in per_slot.items():
@@ -160,10 +167,13 @@ class SpringBank:
         """(P,) pattern lengths m, slot order."""
         return self._m[: len(self._keys)].copy()
 
-    def add_pattern(self, key: Hashable, pattern: np.ndarray, eps: float) -> None:
+    def add_pattern(self, key: Hashable, pattern: np.ndarray, eps: float,
+                    penalty: float = 0.0) -> None:
         """Add pattern ``(m, D)`` under ``key`` with report threshold ``eps``
         (on the unnormalized distance; ``inf`` allowed, negative: never
-        reports, the bank then computes plain star-padded subsequence DTW). Its column starts at
+        reports, the bank then computes plain star-padded subsequence DTW).
+        ``penalty`` (>= 0, default 0 = SPRING as published) is added to every
+        non-diagonal step of this pattern's warping paths. Its column starts at
         inf: it can match only segments starting at the next tick or later."""
         if key in self._slot:
             raise SpringError(f"pattern {key!r} is already in the bank")
@@ -176,6 +186,9 @@ class SpringBank:
         eps = float(eps)
         if math.isnan(eps):  # a negative eps is allowed: the pattern never reports
             raise SpringError(f"pattern {key!r}: eps is NaN")
+        penalty = float(penalty)
+        if not penalty >= 0 or math.isinf(penalty):
+            raise SpringError(f"pattern {key!r}: penalty must be finite and >= 0, got {penalty}")
         m = y.shape[0]
         n = len(self._keys)
         cap, width = self._y.shape[:2]
@@ -192,6 +205,7 @@ class SpringBank:
         self._len[n] = 0
         self._m[n] = m
         self._eps[n] = eps
+        self._pen[n] = penalty
         self._dmin[n] = np.inf
         self._ts[n] = self._te[n] = self._lmin[n] = 0
         self._keys.append(key)
@@ -225,7 +239,7 @@ class SpringBank:
         out = self._pending_at(r) if flush else None
         last = len(self._keys) - 1
         if r != last:  # swap-remove keeps live slots contiguous
-            for name in ("_y", "_yy", "_pad", "_d", "_s", "_len", "_m", "_eps",
+            for name in ("_y", "_yy", "_pad", "_d", "_s", "_len", "_m", "_eps", "_pen",
                          "_dmin", "_ts", "_te", "_lmin"):
                 arr = getattr(self, name)
                 arr[r] = arr[last]
@@ -247,7 +261,7 @@ class SpringBank:
                 f"cannot adopt a bank at tick {other._t_last} into one at tick {self._t_last}")
         for r, key in enumerate(other._keys):
             m = int(other._m[r])
-            self.add_pattern(key, other._y[r, :m], float(other._eps[r]))
+            self.add_pattern(key, other._y[r, :m], float(other._eps[r]), float(other._pen[r]))
             n = self._slot[key]
             self._d[n, :m] = other._d[r, :m]
             self._s[n, :m] = other._s[r, :m]
@@ -291,22 +305,26 @@ class SpringBank:
         c = self.local_costs(x)
         dp, sp, lp = self._d[:p], self._s[:p], self._len[:p]
 
-        # a_i = min(d(t-1, i), d(t-1, i-1)), vertical wins ties; a_1 = star.
+        # a_i = min(d(t-1, i) + pen, d(t-1, i-1)), vertical wins ties; a_1 = star.
+        pen = self._pen[:p, None]
         a = np.empty((p, w))
         a_s = np.empty((p, w), dtype=np.int64)
         a_l = np.empty((p, w), dtype=np.int64)
         a[:, 0], a_s[:, 0], a_l[:, 0] = 0.0, t, 0
         if w > 1:
-            vert = dp[:, 1:] <= dp[:, :-1]
-            a[:, 1:] = np.where(vert, dp[:, 1:], dp[:, :-1])
+            up = dp[:, 1:] + pen
+            vert = up <= dp[:, :-1]
+            a[:, 1:] = np.where(vert, up, dp[:, :-1])
             a_s[:, 1:] = np.where(vert, sp[:, 1:], sp[:, :-1])
             a_l[:, 1:] = np.where(vert, lp[:, 1:], lp[:, :-1])
 
-        s_cum = np.cumsum(c, axis=1)
+        # With a horizontal penalty the scan runs on e = d + pen and costs
+        # c + pen: e_i = (c_i + pen) + min(e_{i-1}, a_i); then d = e - pen.
+        s_cum = np.cumsum(c + pen, axis=1) if self._pen[:p].any() else np.cumsum(c, axis=1)
         v = a.copy()
         v[:, 1:] -= s_cum[:, :-1]
         run = np.minimum.accumulate(v, axis=1)
-        d = s_cum + run
+        d = s_cum + run - pen
         lowered = np.ones((p, w), dtype=bool)
         lowered[:, 1:] = v[:, 1:] < run[:, :-1]
         j = np.maximum.accumulate(np.where(lowered, self._ar, 0), axis=1)
@@ -316,7 +334,7 @@ class SpringBank:
 
         reports: list[Match] = []
         dmin, eps = self._dmin[:p], self._eps[:p]
-        pend = np.flatnonzero(dmin <= eps)  # inf d_min never passes
+        pend = np.flatnonzero(np.isfinite(dmin) & (dmin <= eps))  # holds a candidate
         if pend.size:
             te = self._te[pend]
             done = np.all((d[pend] >= dmin[pend, None]) | (s[pend] > te[:, None]), axis=1)
@@ -370,6 +388,18 @@ class SpringBank:
         r = self._index(key)
         m = int(self._m[r])
         return self._d[r, :m].copy(), self._s[r, :m].copy(), self._len[r, :m].copy()
+
+    def state(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Read-only views of the last column of every pattern: d, s, L, each
+        (P, M) padded with d = inf, and the lengths m (P,). Slot order."""
+        p = len(self._keys)
+        views = (self._d[:p], self._s[:p], self._len[:p], self._m[:p])
+        out = []
+        for v in views:
+            v = v.view()
+            v.flags.writeable = False
+            out.append(v)
+        return tuple(out)
 
     def end_state(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(d(t, m), s(t, m), L(t, m)) per pattern, each (P,), slot order."""

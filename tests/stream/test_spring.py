@@ -13,10 +13,11 @@ class ReferenceSpring:
     """One pattern, loops only: Sakurai et al. 2007, Fig. 'SPRING', plus
     path-length bookkeeping (which follows the same predecessor as s)."""
 
-    def __init__(self, pattern: np.ndarray, eps: float):
+    def __init__(self, pattern: np.ndarray, eps: float, penalty: float = 0.0):
         self.y = [np.asarray(r, dtype=float) for r in pattern]
         self.m = len(self.y)
         self.eps = eps
+        self.pen = penalty  # added to non-diagonal steps (0: the paper)
         self.d = [math.inf] * (self.m + 1)  # d[0] is the star cell
         self.s = [0] * (self.m + 1)
         self.ln = [0] * (self.m + 1)
@@ -28,10 +29,12 @@ class ReferenceSpring:
         nd, ns, nl = [0.0], [t], [0]
         for i in range(1, self.m + 1):
             c = math.sqrt(sum((a - b) ** 2 for a, b in zip(x, self.y[i - 1])))
-            best = min(nd[i - 1], self.d[i], self.d[i - 1])
-            if nd[i - 1] == best:
+            # the star nd[0] is a start, not a step: no penalty
+            hor = nd[i - 1] + (self.pen if i > 1 else 0.0)
+            best = min(hor, self.d[i] + self.pen, self.d[i - 1])
+            if hor == best:
                 src_s, src_l = ns[i - 1], nl[i - 1]
-            elif self.d[i] == best:
+            elif self.d[i] + self.pen == best:
                 src_s, src_l = self.s[i], self.ln[i]
             else:
                 src_s, src_l = self.s[i - 1], self.ln[i - 1]
@@ -39,7 +42,7 @@ class ReferenceSpring:
             ns.append(src_s)
             nl.append(src_l + 1)
         out = []
-        if self.d_min <= self.eps:
+        if self.d_min <= self.eps and self.d_min < math.inf:  # (eps may be inf)
             if all(nd[i] >= self.d_min or ns[i] > self.t_e for i in range(1, self.m + 1)):
                 out.append((self.d_min, self.t_s, self.t_e, self.l_min))
                 self.d_min = math.inf
@@ -53,18 +56,19 @@ class ReferenceSpring:
         return out
 
 
-def _compare_run(patterns, eps, stream, exact, add_at=None, rtol=1e-9):
+def _compare_run(patterns, eps, stream, exact, add_at=None, rtol=1e-9, penalty=None):
     """Run bank and references side by side; assert identical reports and
     columns at every tick. ``add_at[k]`` = tick at which pattern k enters."""
     add_at = add_at or [0] * len(patterns)
+    penalty = penalty or [0.0] * len(patterns)
     bank = SpringBank(stream.shape[1], capacity=2, exact_cost=exact)
     refs: dict[int, ReferenceSpring] = {}
     n_reports = 0
     for t, x in enumerate(stream):
         for k, p in enumerate(patterns):
             if add_at[k] == t:
-                bank.add_pattern(k, p, eps[k])
-                refs[k] = ReferenceSpring(p, eps[k])
+                bank.add_pattern(k, p, eps[k], penalty[k])
+                refs[k] = ReferenceSpring(p, eps[k], penalty[k])
         got = bank.step(x, t)
         want = {k: r.step(x, t) for k, r in refs.items()}
         got_by_key: dict[int, list] = {}
@@ -266,3 +270,39 @@ def test_tie_order_matches_reference_on_integer_data():
     stream = rng.integers(0, 3, size=(150, 1)).astype(float)
     n = _compare_run(patterns, [0.0, 1.0, 2.0, 3.0], stream, exact=True, rtol=0)
     assert n > 20
+
+
+def test_step_penalty_matches_reference():
+    rng = np.random.default_rng(9)
+    dim = 4
+    lengths = [3, 9, 16]
+    patterns = [rng.normal(size=(m, dim)) for m in lengths]
+    stream = rng.normal(size=(150, dim))
+    n = _compare_run(patterns, [2.0 * m for m in lengths], stream, exact=False, rtol=1e-7,
+                     penalty=[0.3, 1.0, 0.0])
+    assert n > 5
+    # integer data and penalty: exact ties, exact arithmetic
+    patterns = [rng.integers(0, 3, size=(m, 1)).astype(float) for m in (2, 5, 8)]
+    stream = rng.integers(0, 3, size=(120, 1)).astype(float)
+    n = _compare_run(patterns, [1.0, 3.0, 4.0], stream, exact=True, rtol=0, penalty=[1.0, 1.0, 2.0])
+    assert n > 10
+
+
+def test_step_penalty_keeps_pattern_from_squeezing():
+    """Without a penalty a 30-frame pattern matches a 6-frame piece of the
+    stream cheaply; with one, that path pays for its >= 24 non-diagonal
+    steps and no longer passes eps, while an unwarped copy still does."""
+    rng = np.random.default_rng(10)
+    dim = 3
+    pattern = np.cumsum(rng.normal(size=(30, dim)), axis=0)
+    far = np.full((20, dim), 50.0)
+    stream = np.concatenate([far, pattern[::5], far, pattern + 0.05, far])
+    found = {}
+    for pen in (0.0, 1.0):
+        bank = SpringBank(dim)
+        bank.add_pattern(0, pattern, eps=50.0, penalty=pen)
+        found[pen] = [(m.t_start, m.t_end, m.distance) for m in bank.run(stream) + bank.flush()]
+    squeezed = [f for f in found[0.0] if f[1] - f[0] + 1 <= 6]
+    assert len(squeezed) == 1 and squeezed[0][0] == 20
+    assert [(a, b) for a, b, _ in found[1.0]] == [(46, 75)]  # only the full-length copy
+    assert found[1.0][0][2] == pytest.approx(0.05 * math.sqrt(dim) * 30, rel=1e-6)
