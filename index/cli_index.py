@@ -80,9 +80,10 @@ def _add_query(p: argparse.ArgumentParser) -> None:
     p.add_argument("-k", type=int, default=10, help="motions to return (default 10)")
     p.add_argument("--knn", type=int, default=16, help="neighbours per query pose (default 16)")
     p.add_argument("--json", action="store_true", help="print JSON")
+    _add_distance_options(p)
 
 
-def query_file(db: str, path: str, k: int = 10, knn_k: int = 16) -> list[dict]:
+def query_file(db: str, path: str, k: int = 10, knn_k: int = 16, params: Any = None) -> list[dict]:
     """Rank the motions of index ``db`` against the motion file ``path``,
     whose features are computed with the index's own configuration."""
     from .build import features_array
@@ -94,13 +95,15 @@ def query_file(db: str, path: str, k: int = 10, knn_k: int = 16) -> list[dict]:
     index = load_index(db)
     motion = load_motion(path)
     feats = features_array(batch_features(motion, index.config))
-    return query_motion(index, feats, k=k, knn_k=knn_k)
+    from .search import DEFAULT_DISTANCE
+
+    return query_motion(index, feats, k=k, knn_k=knn_k, params=params or DEFAULT_DISTANCE)
 
 
 def _run_query(args: argparse.Namespace) -> int:
     if args.k < 1 or args.knn < 1:
         raise _user_error("-k and --knn must be at least 1")
-    results = query_file(args.db, args.file, args.k, args.knn)
+    results = query_file(args.db, args.file, args.k, args.knn, _distance_params(args))
     if args.json:
         print(json.dumps({"query": args.file, "results": [
             {"motion": r["motion"], "label": r["label"], "source": r["source"], "distance": r["distance"]}
@@ -113,6 +116,28 @@ def _run_query(args: argparse.Namespace) -> int:
     return 0
 
 
+def _add_distance_options(p: argparse.ArgumentParser) -> None:
+    from .search import DEFAULT_DISTANCE as d
+
+    p.add_argument("--spatial", choices=("cca", "none"), default=d.spatial,
+                   help=f"spatial alignment after DTW (default {d.spatial})")
+    p.add_argument("--no-velocity", action="store_true", help="S = S1 only (no frame-difference term S2)")
+    p.add_argument("--norm", choices=("n+m", "path"), default=d.norm,
+                   help=f"divide the distance sums by n+m or by the path length (default {d.norm})")
+    p.add_argument("--cca-reg", type=float, default=d.reg, help=f"CCA shrinkage in [0, 1] (default {d.reg})")
+    p.add_argument("--cca-components", type=int, default=d.n_components,
+                   help=f"CCA components (default {d.n_components})")
+
+
+def _distance_params(args: argparse.Namespace):
+    from .search import DistanceParams
+
+    try:
+        return DistanceParams(args.spatial, not args.no_velocity, args.norm, args.cca_components, args.cca_reg)
+    except ValueError as exc:
+        raise _user_error(str(exc)) from None
+
+
 # -- eval --------------------------------------------------------------------
 
 def _add_eval(p: argparse.ArgumentParser) -> None:
@@ -123,9 +148,7 @@ def _add_eval(p: argparse.ArgumentParser) -> None:
     p.add_argument("-k", type=int, default=None, help="results per query (default: R, the number of relevant motions)")
     p.add_argument("--knn", type=int, default=16, help="neighbours per query pose (default 16)")
     p.add_argument("--scaling", choices=SCALINGS, default=DEFAULT_SCALING)
-    p.add_argument("--spatial", choices=("cca", "none"), default="cca", help="spatial alignment after DTW")
-    p.add_argument("--cca-reg", type=float, default=None, help="CCA regularization in [0, 1]")
-    p.add_argument("--cca-components", type=int, default=None)
+    _add_distance_options(p)
     p.add_argument("--labels", default=None, metavar="FILE")
     p.add_argument("--rate", type=float, default=None, metavar="HZ")
     p.add_argument("--mass-kg", type=float, default=None)
@@ -202,7 +225,6 @@ def feature_data(inputs: list[str], feature_sets: list[str], rate_hz: float | No
 
 def _run_eval(args: argparse.Namespace) -> int:
     from .evaluate import evaluate, format_report, knn_timing, plot_confusion
-    from .search import CCA_COMPONENTS, CCA_REG
     from .store import TorqueIndex
 
     sets = [s.strip() for s in args.features.split(",") if s.strip()]
@@ -219,9 +241,7 @@ def _run_eval(args: argparse.Namespace) -> int:
     for s in sets:
         feats, recs, config = data[s]
         res = evaluate(feats, recs, config, protocol=args.protocol, k=args.k, knn_k=args.knn, scaling=args.scaling,
-                       spatial=args.spatial,
-                       n_components=args.cca_components or CCA_COMPONENTS,
-                       reg=CCA_REG if args.cca_reg is None else args.cca_reg, feature_set=s)
+                       params=_distance_params(args), feature_set=s)
         results.append(res)
         print(f"{s}: mean R-precision {res.mean_r_precision:.3f}, mAP {res.mean_average_precision:.3f}, "
               f"1-NN accuracy {res.accuracy_1nn:.3f} ({len(res.queries)} queries, {res.seconds:.1f} s)", file=sys.stderr)

@@ -37,7 +37,7 @@ from typing import Any, Sequence, TextIO
 
 import numpy as np
 
-from .search import CCA_COMPONENTS, CCA_REG, candidate_motions, rank_motions
+from .search import DEFAULT_DISTANCE, DistanceParams, candidate_motions, rank_motions
 from .store import DEFAULT_SCALING, TorqueIndex
 
 PROTOCOLS = ("loao", "all")
@@ -131,9 +131,7 @@ def evaluate(
     k: int | None = None,
     knn_k: int = 16,
     scaling: str = DEFAULT_SCALING,
-    spatial: str = "cca",
-    n_components: int = CCA_COMPONENTS,
-    reg: float = CCA_REG,
+    params: DistanceParams = DEFAULT_DISTANCE,
     progress: TextIO | None = sys.stderr,
     feature_set: str | None = None,
 ) -> EvalResult:
@@ -173,8 +171,7 @@ def evaluate(
         return db, ids, set()
 
     result = EvalResult(feature_set=fs, protocol=protocol, settings={
-        "k": "R" if k is None else int(k), "knn_k": knn_k, "scaling": scaling, "spatial": spatial,
-        "cca_components": n_components, "cca_reg": reg,
+        "k": "R" if k is None else int(k), "knn_k": knn_k, "scaling": scaling, **params.to_dict(),
     }, classes=classes, n_poses=full.n_poses)
     queries = [i for i, l in enumerate(labels) if l is not None]
     true_l, pred_l = [], []
@@ -194,7 +191,7 @@ def evaluate(
         qs = db.scale_features(full.motion_features(q, scaled=False))
         cands, used_k = candidate_motions(db, qs, knn_k, min_count=kk, exclude=local_exclude)
         others = np.flatnonzero(keep)
-        dist = rank_motions(db, qs, others, spatial, n_components, reg)
+        dist = rank_motions(db, qs, others, params)
         d_of = np.full(len(ids), np.inf)
         d_of[others] = dist
         cand_order = cands[np.argsort(d_of[cands], kind="stable")]

@@ -26,6 +26,7 @@ so paths are traced back for every candidate at once.
 """
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import Any, Iterable, Sequence
 
 import numpy as np
@@ -233,18 +234,62 @@ def _pad(seqs: Sequence[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
     return out, np.arange(out.shape[1])[None, :] < lengths[:, None]
 
 
-def cca_distance_batch(
-    xs: Sequence[np.ndarray], ys: Sequence[np.ndarray], n_components: int = CCA_COMPONENTS, reg: float = CCA_REG
-) -> np.ndarray:
-    """``cca_distance(xs[c], ys[c])[0]`` for every pair c at once, (C,).
+@dataclass(frozen=True)
+class DistanceParams:
+    """How the distance S of two DTW-aligned sequences is computed.
 
-    The same regularized CCA and S = (S1 + S2) / 2 as ``cca_distance``,
-    with covariances, eigendecompositions and SVDs stacked over the pairs.
+    spatial : "cca" (project both with regularized CCA first, method.md 1.6)
+        or "none" (compare the scaled features directly)
+    velocity : include S2, the frame-difference term: S = (S1 + S2) / 2;
+        False: S = S1
+    norm : "n+m" (divide the sums by the two clips' lengths added) or "path"
+        (by the path length L, and L - 1 for S2); either way long clips are
+        not penalised for their length
+    n_components, reg : CCA components and shrinkage (``cca_projections``)
     """
-    if not 0.0 <= reg <= 1.0:
-        raise ValueError(f"CCA regularization must be in [0, 1], got {reg}")
-    x, mask = _pad([np.asarray(a, dtype=np.float64) for a in xs])
-    y, _ = _pad([np.asarray(a, dtype=np.float64) for a in ys])
+
+    spatial: str = "none"
+    velocity: bool = True
+    norm: str = "n+m"
+    n_components: int = CCA_COMPONENTS
+    reg: float = CCA_REG
+
+    def __post_init__(self) -> None:
+        if self.spatial not in ("cca", "none"):
+            raise ValueError(f"unknown spatial alignment {self.spatial!r}; choose cca or none")
+        if self.norm not in ("n+m", "path"):
+            raise ValueError(f"unknown normalization {self.norm!r}; choose n+m or path")
+        if not 0.0 <= self.reg <= 1.0:
+            raise ValueError(f"CCA regularization must be in [0, 1], got {self.reg}")
+        if self.n_components < 1:
+            raise ValueError("CCA needs at least one component")
+
+    def to_dict(self) -> dict:
+        return {"spatial": self.spatial, "velocity": self.velocity, "norm": self.norm,
+                "cca_components": self.n_components, "cca_reg": self.reg}
+
+
+DEFAULT_DISTANCE = DistanceParams()
+
+
+def _batched_svd(m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """U and V^T of stacked matrices (C, p, q). LAPACK's divide-and-conquer
+    driver occasionally fails to converge on rank-deficient matrices (e.g. a
+    joint angle component that is always zero); those are redone one by one
+    with the slower but robust gesvd driver."""
+    try:
+        u, _, vt = np.linalg.svd(m)
+        return u, vt
+    except np.linalg.LinAlgError:
+        import scipy.linalg
+
+        pairs = [scipy.linalg.svd(a, lapack_driver="gesvd") for a in m]
+        return np.stack([p[0] for p in pairs]), np.stack([p[2] for p in pairs])
+
+
+def _cca_batch(x: np.ndarray, y: np.ndarray, mask: np.ndarray, n_components: int, reg: float) -> np.ndarray:
+    """Projected differences (C, L_max, c) of padded aligned pairs (C, L_max, D)
+    after regularized CCA per pair (zero on padding)."""
     m = mask[..., None].astype(np.float64)
     n = m.sum(axis=1)  # (C, 1)
     if np.any(n < 2):
@@ -269,16 +314,46 @@ def cca_distance_batch(
 
     wx = inv_sqrt(cxx)
     wy = inv_sqrt(cyy)
-    u, _, vt = np.linalg.svd(wx @ cxy @ wy)
+    u, vt = _batched_svd(wx @ cxy @ wy)
     k = min(n_components, x.shape[2], y.shape[2])
     a = wx @ u[:, :, :k]
     b = wy @ np.swapaxes(vt[:, :k], 1, 2)
-    diff = xc @ a - yc @ b  # zero on padding
-    s1 = np.linalg.norm(diff, axis=2).sum(1) / n[:, 0]
-    dd = np.diff(diff, axis=1)
-    valid = mask[:, 1:]  # a difference is valid when its later frame is
-    s2 = (np.linalg.norm(dd, axis=2) * valid).sum(1) / np.maximum(n[:, 0] - 1, 1)
-    return 0.5 * (s1 + s2)
+    return xc @ a - yc @ b
+
+
+def aligned_distance_batch(xs: Sequence[np.ndarray], ys: Sequence[np.ndarray], params: DistanceParams = DEFAULT_DISTANCE,
+                           lengths_nm: np.ndarray | None = None) -> np.ndarray:
+    """Distance S (C,) of DTW-aligned pairs xs[c], ys[c] (L_c, D), all at once.
+
+    lengths_nm : (C,) n + m of the original clips, needed for norm "n+m".
+    """
+    x, mask = _pad([np.asarray(a, dtype=np.float64) for a in xs])
+    y, _ = _pad([np.asarray(a, dtype=np.float64) for a in ys])
+    if params.spatial == "cca":
+        diff = _cca_batch(x, y, mask, params.n_components, params.reg)
+    else:
+        diff = (x - y) * mask[..., None]
+    path_len = mask.sum(1).astype(np.float64)
+    sum1 = np.linalg.norm(diff, axis=2).sum(1)
+    sum2 = (np.linalg.norm(np.diff(diff, axis=1), axis=2) * mask[:, 1:]).sum(1)
+    if params.norm == "path":
+        s1 = sum1 / path_len
+        s2 = sum2 / np.maximum(path_len - 1, 1)
+    else:
+        if lengths_nm is None:
+            raise ValueError("norm 'n+m' needs the clip lengths")
+        s1 = sum1 / lengths_nm
+        s2 = sum2 / lengths_nm
+    return 0.5 * (s1 + s2) if params.velocity else s1
+
+
+def cca_distance_batch(
+    xs: Sequence[np.ndarray], ys: Sequence[np.ndarray], n_components: int = CCA_COMPONENTS, reg: float = CCA_REG
+) -> np.ndarray:
+    """``cca_distance(xs[c], ys[c])[0]`` for every pair c at once, (C,): the
+    same regularized CCA and S = (S1 + S2) / 2 over path length, with
+    covariances, eigendecompositions and SVDs stacked over the pairs."""
+    return aligned_distance_batch(xs, ys, DistanceParams("cca", True, "path", n_components, reg))
 
 
 def plain_distance(x_aligned: np.ndarray, y_aligned: np.ndarray) -> tuple[float, float, float]:
@@ -295,30 +370,43 @@ def candidate_motions(index, query_scaled: np.ndarray, knn_k: int, min_count: in
                       exclude: Iterable[int] | None = None) -> tuple[np.ndarray, int]:
     """Motions owning any of the ``knn_k`` nearest poses of any query pose.
 
-    The neighbour count is doubled until at least ``min_count`` motions (not
-    excluded) are found or every database pose is a neighbour. Returns
-    (sorted motion indices, the neighbour count finally used).
+    Poses of excluded motions are not neighbours at all: the tree is asked
+    for ``knn_k`` + (their pose count) neighbours and they are dropped, so
+    each query pose keeps exactly its ``knn_k`` nearest allowed poses (a
+    query that is itself in the database does not crowd out its neighbours).
+    The neighbour count is doubled until at least ``min_count`` motions are
+    found or every allowed pose is a neighbour. Returns (sorted motion
+    indices, the neighbour count finally used).
     """
     excluded = np.zeros(index.n_motions, dtype=bool)
     if exclude is not None:
         ex = np.fromiter((int(e) for e in exclude), dtype=np.int64)
         excluded[ex] = True
-    available = int((~excluded).sum())
-    need = min(min_count, available)
+    counts = np.diff(index.motion_start)
+    n_excluded_poses = int(counts[excluded].sum())
+    allowed_poses = index.n_poses - n_excluded_poses
+    need = min(min_count, int((~excluded).sum()))
+    q = np.atleast_2d(query_scaled)
     k = max(1, int(knn_k))
     while True:
-        _, idx = index.knn(query_scaled, k)
-        owners = np.unique(index.pose_motion[idx.ravel()])
-        owners = owners[~excluded[owners]]
-        if len(owners) >= need or k >= index.n_poses:
-            return owners, min(k, index.n_poses)
+        k_eff = min(k, allowed_poses)
+        if k_eff <= 0:
+            return np.zeros(0, dtype=np.int64), 0
+        _, idx = index.knn(q, k_eff + n_excluded_poses)
+        own = index.pose_motion[idx]
+        ok = ~excluded[own]
+        # first k_eff allowed neighbours of every row (neighbours come sorted)
+        keep = ok & (np.cumsum(ok, axis=1) <= k_eff)
+        owners = np.unique(own[keep])
+        if len(owners) >= need or k_eff >= allowed_poses:
+            return owners.astype(np.int64), k_eff
         k *= 2
 
 
-def rank_motions(index, query_scaled: np.ndarray, motion_ids: Sequence[int], spatial: str = "cca",
-                 n_components: int = CCA_COMPONENTS, reg: float = CCA_REG) -> np.ndarray:
-    """Distance S (one per motion in ``motion_ids``) of the scaled query to
-    each listed database motion: DTW, then ``spatial`` = "cca" or "none"."""
+def rank_motions(index, query_scaled: np.ndarray, motion_ids: Sequence[int],
+                 params: DistanceParams = DEFAULT_DISTANCE) -> np.ndarray:
+    """Distance S (one per motion in ``motion_ids``) of the scaled query
+    (T, D) to each listed database motion: DTW path, then ``params``."""
     motion_ids = list(motion_ids)
     if not motion_ids:
         return np.zeros(0)
@@ -327,11 +415,8 @@ def rank_motions(index, query_scaled: np.ndarray, motion_ids: Sequence[int], spa
     _, paths = dtw_batch(q, ys)
     xas = [q[p[:, 0]] for p in paths]
     yas = [np.asarray(y, dtype=np.float64)[p[:, 1]] for y, p in zip(ys, paths)]
-    if spatial == "cca":
-        return cca_distance_batch(xas, yas, n_components, reg)
-    if spatial == "none":
-        return np.array([plain_distance(xa, ya)[0] for xa, ya in zip(xas, yas)])
-    raise ValueError(f"unknown spatial alignment {spatial!r}")
+    nm = np.array([len(q) + len(y) for y in ys], dtype=np.float64)
+    return aligned_distance_batch(xas, yas, params, nm)
 
 
 def query_motion(
@@ -340,9 +425,7 @@ def query_motion(
     k: int = 10,
     knn_k: int = 16,
     exclude: Iterable[int] | None = None,
-    spatial: str = "cca",
-    n_components: int = CCA_COMPONENTS,
-    reg: float = CCA_REG,
+    params: DistanceParams = DEFAULT_DISTANCE,
     return_all: bool = False,
 ) -> list[dict]:
     """The k database motions most similar to a query motion, best first.
@@ -351,6 +434,8 @@ def query_motion(
     query_features_raw : (T, D) raw features computed with the index's config
     k : motions to return; knn_k : neighbours per query pose for the candidates
     exclude : motion indices never returned (e.g. the query itself)
+    params : how S is computed (DistanceParams; the default is the setting
+        chosen on the HDM05 all-in evaluation, docs/retrieval.md)
     return_all : return every candidate ranked, not only the best k
     Returns a list of dicts: motion (name), label, source, distance (S), index
     (motion index in the database).
@@ -362,7 +447,7 @@ def query_motion(
         raise ValueError("query has no frames")
     qs = index.scale_features(q)
     cands, _ = candidate_motions(index, qs, knn_k, min_count=k, exclude=exclude)
-    dist = rank_motions(index, qs, cands, spatial, n_components, reg)
+    dist = rank_motions(index, qs, cands, params)
     order = np.argsort(dist, kind="stable")
     if not return_all:
         order = order[:k]

@@ -1,11 +1,16 @@
-"""Choose retrieval settings (scaling, spatial alignment, CCA parameters) on
-the all-in protocol, without the kNN stage (every database motion ranked), so
-that the leave-one-actor-out figures reported in docs/retrieval.md are not
-tuned on themselves.
+"""Choose retrieval settings (scaling, distance, kNN neighbour count) on the
+all-in protocol, so that the leave-one-actor-out figures reported in
+docs/retrieval.md are not tuned on themselves.
+
+For each feature set and scaling: DTW of every motion against every other
+(once), then every distance variant on those paths, then the mean all-in
+R-precision (a) over the exhaustive ranking and (b) ranking only the kNN
+candidates for several neighbour counts (the two-stage query).
 
 Usage: tune_retrieval.py CACHE_DIR [--sets T30,P30,J30] [--scalings none,zscore,group]
+       [--variants none:1:n+m,none:0:n+m,none:1:path,cca:1:path:10:0.1] [--knn 16,64,256]
+A variant is spatial:velocity(0/1):norm[:cca_components:cca_reg].
 CACHE_DIR holds <set>.tqm files written by `torquematch eval --cache`.
-Prints mean R-precision (all-in, exhaustive) per set x scaling x variant.
 """
 from __future__ import annotations
 
@@ -23,17 +28,23 @@ import numpy as np  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from index.search import candidate_motions, cca_distance_batch, dtw_batch, plain_distance  # noqa: E402
+from index.search import DistanceParams, aligned_distance_batch, candidate_motions, dtw_batch  # noqa: E402
 from index.store import TorqueIndex, load_index  # noqa: E402
 
-VARIANTS = [("none", None, None), ("dtwcost", None, None)] + [
-    ("cca", c, r) for r in (0.01, 0.1, 0.5, 1.0) for c in (3, 10, 30)
-]
+
+def parse_variant(text: str) -> DistanceParams:
+    p = text.split(":")
+    kw = {"spatial": p[0], "velocity": bool(int(p[1])), "norm": p[2]}
+    if len(p) > 3:
+        kw["n_components"] = int(p[3])
+    if len(p) > 4:
+        kw["reg"] = float(p[4])
+    return DistanceParams(**kw)
 
 
-def r_precision_matrix(dist: np.ndarray, labels: np.ndarray, candidates: list | None = None) -> float:
-    """Mean R-precision (all-in) of an all-pairs distance matrix, diagonal
-    excluded; with candidates, only each query's candidate motions are ranked."""
+def r_precision(dist: np.ndarray, labels: np.ndarray, candidates: list | None = None) -> float:
+    """Mean all-in R-precision of an all-pairs distance matrix, the query
+    itself excluded; with candidates, only each query's candidates are ranked."""
     n = len(labels)
     out = []
     for q in range(n):
@@ -53,65 +64,44 @@ def main() -> int:
     ap.add_argument("cache")
     ap.add_argument("--sets", default="T30,P30,J30")
     ap.add_argument("--scalings", default="none,zscore,group")
-    ap.add_argument("--variants", default=None, help="comma list of names like none,dtwcost,cca:10:0.1")
-    ap.add_argument("--knn", default="2,4,8,16,32")
+    ap.add_argument("--variants", default="none:1:n+m,none:0:n+m,none:1:path,none:0:path,cca:1:path:10:0.1,cca:1:n+m:10:1.0")
+    ap.add_argument("--knn", default="16,64,256")
     args = ap.parse_args()
+    variants = [parse_variant(v) for v in args.variants.split(",")]
     knn_ks = [int(k) for k in args.knn.split(",") if k]
-    variants = VARIANTS
-    if args.variants:
-        variants = []
-        for v in args.variants.split(","):
-            p = v.split(":")
-            variants.append((p[0], int(p[1]) if len(p) > 1 else None, float(p[2]) if len(p) > 2 else None))
     for s in args.sets.split(","):
-        raw = load_index(Path(args.cache) / f"{s}.tqm")
+        # "T30+P30": concatenate the cached parts (the order features.py uses)
+        parts = [load_index(Path(args.cache) / f"{p}.tqm") for p in s.split("+")]
+        raw = parts[0]
         labels = np.array(raw.labels, dtype=object)
-        feats = [raw.motion_features(i, scaled=False) for i in range(raw.n_motions)]
+        feats = [np.hstack([p.motion_features(i, scaled=False) for p in parts]) for i in range(raw.n_motions)]
+        config = raw.config if len(parts) == 1 else {"feature_set": s}
         for scaling in args.scalings.split(","):
             t0 = time.perf_counter()
-            ix = TorqueIndex.from_features(feats, raw.motions, raw.config, scaling=scaling)
+            ix = TorqueIndex.from_features(feats, raw.motions, config, scaling=scaling)
             n = ix.n_motions
             ys = [ix.motion_features(i).astype(np.float64) for i in range(n)]
-            dists = {v: np.zeros((n, n)) for v in variants}
+            dists = [np.zeros((n, n)) for _ in variants]
             for q in range(n):
-                costs, paths = dtw_batch(ys[q], ys)
-                for j, p in enumerate(paths):
-                    if j == q:
-                        continue
-                    xa, ya = ys[q][p[:, 0]], ys[j][p[:, 1]]
-                    for v in variants:
-                        kind, c, r = v
-                        if kind == "none":
-                            dists[v][q, j] = plain_distance(xa, ya)[0]
-                        elif kind == "dtwcost":
-                            dists[v][q, j] = costs[j] / len(p)
-                        elif kind == "dtwnm":
-                            dists[v][q, j] = costs[j] / (len(ys[q]) + len(ys[j]))
-                        elif kind == "s1":
-                            dists[v][q, j] = plain_distance(xa, ya)[1]
                 others = [j for j in range(n) if j != q]
-                xas = [ys[q][paths[j][:, 0]] for j in others]
-                yas = [ys[j][paths[j][:, 1]] for j in others]
-                for v in variants:
-                    if v[0] == "cca":
-                        dists[v][q, others] = cca_distance_batch(xas, yas, v[1], v[2])
-            # Candidate sets of the kNN stage for several neighbour counts.
-            cands = {}
-            for kk in knn_ks:
-                cands[kk] = []
-                for q in range(n):
-                    r = int(((labels == labels[q]).sum()) - 1)
-                    got, _ = candidate_motions(ix, ix.motion_features(q), kk, min_count=r, exclude=[q])
-                    cands[kk].append(got)
-            row = []
-            for v in variants:
-                txt = f"{v[0]}:{v[1]}:{v[2]} all-in R-precision exhaustive {r_precision_matrix(dists[v], labels):.3f}"
+                _, paths = dtw_batch(ys[q], [ys[j] for j in others])
+                xas = [ys[q][p[:, 0]] for p in paths]
+                yas = [ys[j][p[:, 1]] for j, p in zip(others, paths)]
+                nm = np.array([len(ys[q]) + len(ys[j]) for j in others], dtype=np.float64)
+                for v, d in zip(variants, dists):
+                    d[q, others] = aligned_distance_batch(xas, yas, v, nm)
+            cands = {kk: [candidate_motions(ix, ys[q], kk, min_count=int((labels == labels[q]).sum()) - 1,
+                                            exclude=[q])[0] for q in range(n)] for kk in knn_ks}
+            mean_c = {kk: np.mean([len(c) for c in cands[kk]]) for kk in knn_ks}
+            print(f"{s} scaling {scaling} ({time.perf_counter() - t0:.0f} s); mean candidates per query: "
+                  + ", ".join(f"knn {kk}: {mean_c[kk]:.0f}" for kk in knn_ks))
+            for v, d in zip(variants, dists):
+                txt = (f"    {v.spatial}:{int(v.velocity)}:{v.norm}"
+                       + (f":{v.n_components}:{v.reg}" if v.spatial == "cca" else "")
+                       + f"  exhaustive {r_precision(d, labels):.3f}")
                 for kk in knn_ks:
-                    txt += f", knn {kk}: {r_precision_matrix(dists[v], labels, candidates=cands[kk]):.3f}"
-                row.append(txt)
-            print(f"{s} {scaling} ({time.perf_counter() - t0:.0f} s)")
-            for line in row:
-                print("   ", line)
+                    txt += f"  knn {kk}: {r_precision(d, labels, cands[kk]):.3f}"
+                print(txt)
             sys.stdout.flush()
     return 0
 

@@ -7,6 +7,7 @@ import pytest
 from index.evaluate import (
     average_precision, classification_scores, evaluate, knn_timing, precision_recall_at_k,
 )
+from index.search import DistanceParams
 from index.store import TorqueIndex
 
 
@@ -58,7 +59,7 @@ def _toy(n_per=3):
 def test_evaluate_on_a_toy_set_all_in():
     feats, recs = _toy()
     cfg = {"feature_set": "toy"}
-    res = evaluate(feats, recs, cfg, protocol="all", scaling="none", spatial="none", knn_k=4, progress=None)
+    res = evaluate(feats, recs, cfg, protocol="all", scaling="none", params=DistanceParams("none"), knn_k=4, progress=None)
     byname = {q["query"]: q for q in res.queries}
     # c0's two fellow c's are its nearest: R = 2, R-precision 1
     assert byname["c0"]["n_relevant"] == 2 and byname["c0"]["r_precision"] == 1.0
@@ -78,7 +79,7 @@ def test_evaluate_on_a_toy_set_all_in():
 
 def test_evaluate_leave_one_actor_out_removes_the_actor():
     feats, recs = _toy()
-    res = evaluate(feats, recs, {"feature_set": "toy"}, protocol="loao", scaling="none", spatial="none",
+    res = evaluate(feats, recs, {"feature_set": "toy"}, protocol="loao", scaling="none", params=DistanceParams("none"),
                    knn_k=4, progress=None)
     # actors: i=0,2 -> x, i=1 -> y. Query a0 (x) sees only a1 (y) as relevant.
     byname = {q["query"]: q for q in res.queries}
@@ -89,7 +90,7 @@ def test_evaluate_leave_one_actor_out_removes_the_actor():
 
 def test_fixed_k_gives_distinct_precision_and_recall():
     feats, recs = _toy()
-    res = evaluate(feats, recs, {"feature_set": "toy"}, protocol="all", k=4, scaling="none", spatial="none",
+    res = evaluate(feats, recs, {"feature_set": "toy"}, protocol="all", k=4, scaling="none", params=DistanceParams("none"),
                    knn_k=4, progress=None)
     c0 = next(q for q in res.queries if q["query"] == "c0")
     assert c0["k"] == 4 and c0["precision"] == 0.5 and c0["recall"] == 1.0
