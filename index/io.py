@@ -14,9 +14,12 @@ from __future__ import annotations
 from collections.abc import Iterable
 from pathlib import Path
 
+import numpy as np
+
+from .kinematics import quat_multiply
 from .motion import Motion
 
-__all__ = ["MOTION_EXTENSIONS", "UnsupportedFileError", "load_motion", "iter_motion_files"]
+__all__ = ["MOTION_EXTENSIONS", "UnsupportedFileError", "load_motion", "iter_motion_files", "drop_rest_lead_in"]
 
 MOTION_EXTENSIONS = (".bvh", ".amc")
 
@@ -32,6 +35,7 @@ def load_motion(
     skeleton: str | Path | None = None,
     rate_hz: float | None = None,
     length_unit_m: float | None = None,
+    keep_lead_in: bool = False,
 ) -> Motion:
     """Read a motion file.
 
@@ -42,7 +46,15 @@ def load_motion(
         which carries its own skeleton
     rate_hz : frame rate override (AMC has none; BVH has Frame Time)
     length_unit_m : metres per file length unit (overrides inference / ASF)
+    keep_lead_in : keep a leading blend out of the rest pose (see
+        ``drop_rest_lead_in``); by default it is dropped and noted in
+        ``metadata["problems"]``
     """
+    motion = _read(path, skeleton, rate_hz, length_unit_m)
+    return motion if keep_lead_in else drop_rest_lead_in(motion)
+
+
+def _read(path, skeleton, rate_hz, length_unit_m) -> Motion:
     path = Path(path)
     if path.is_dir():
         raise IsADirectoryError(f"{path} is a folder, not a motion file")
@@ -92,3 +104,53 @@ def iter_motion_files(inputs: Iterable[str | Path] | str | Path) -> list[Path]:
         else:
             raise FileNotFoundError(f"{p}: no such file or folder")
     return sorted(found)
+
+
+# A lead-in is at most this long, starts this close to the rest pose and moves
+# at least this fast (and this many times faster than the clip's median).
+_LEAD_IN_MAX_S = 0.2
+_LEAD_IN_REST_DEG = 15.0
+_LEAD_IN_MIN_DEG_S = 1500.0
+_LEAD_IN_OVER_MEDIAN = 3.0
+
+
+def drop_rest_lead_in(motion: Motion) -> Motion:
+    """Drop the frames of a leading snap out of the rest pose.
+
+    Some converters (the cgspeed CMU BVH files, for one) put the rest pose in
+    frame 0 and blend into the capture over the next few frames: joints turn
+    at thousands of degrees per second, which inverse dynamics reads as huge
+    torques. A clip starts with such a lead-in when frame 0 is within 15 deg
+    of the rest pose at every joint and the first frame-to-frame changes are
+    both above 1500 deg/s and three times the clip's median; those frames (at
+    most 0.2 s) are dropped and the drop is recorded in
+    ``metadata["problems"]`` and ``metadata["lead_in_frames_dropped"]``.
+    A capture that merely starts in a T-pose and moves smoothly is kept whole.
+    """
+    sk = motion.skeleton
+    moving = ~sk.is_end_site
+    moving[0] = False
+    q = motion.local_rotations[:, moving]
+    if q.shape[0] < 4 or q.shape[1] == 0:
+        return motion
+    rest_angle_deg = np.degrees(2 * np.arccos(np.clip(np.abs(q[0, :, 3]), 0.0, 1.0))).max()
+    if rest_angle_deg > _LEAD_IN_REST_DEG:
+        return motion
+    inverse = q[:-1].copy()
+    inverse[..., :3] *= -1
+    step = quat_multiply(inverse, q[1:])
+    speed_deg_s = np.degrees(2 * np.arccos(np.clip(np.abs(step[..., 3]), 0.0, 1.0))).max(axis=1) * motion.rate_hz
+    fast = (speed_deg_s > _LEAD_IN_MIN_DEG_S) & (speed_deg_s > _LEAD_IN_OVER_MEDIAN * np.median(speed_deg_s))
+    n = int(np.argmin(fast)) if not fast.all() else len(fast)
+    if n == 0 or n > _LEAD_IN_MAX_S * motion.rate_hz:
+        return motion
+    trimmed = motion.frames(n)
+    trimmed.rate_hz = motion.rate_hz
+    trimmed.metadata["lead_in_frames_dropped"] = n
+    trimmed.metadata.setdefault("problems", [])
+    trimmed.metadata["problems"] = list(trimmed.metadata["problems"]) + [
+        f"dropped {n} leading frame(s) blending out of the rest pose (frame 0 within "
+        f"{rest_angle_deg:.0f} deg of rest, joints turning up to {speed_deg_s[:n].max():.0f} deg/s); "
+        "keep them with keep_lead_in=True"
+    ]
+    return trimmed

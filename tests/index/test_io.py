@@ -43,3 +43,29 @@ def test_iter_motion_files(sample_dir: Path, tmp_path: Path) -> None:
         iter_motion_files([sample_dir / "hdm05" / "HDM_bd.asf"])
     with pytest.raises(FileNotFoundError):
         iter_motion_files(tmp_path / "nope")
+
+
+def test_cgspeed_rest_pose_lead_in_is_dropped_and_noted(sample_dir):
+    """CMU cgspeed BVH files blend out of the rest pose over their first frames;
+    load_motion drops them (and says so), keep_lead_in keeps the file whole."""
+    import numpy as np
+
+    from index.io import load_motion
+
+    path = sample_dir / "cmu" / "02_01.bvh"
+    whole = load_motion(path, keep_lead_in=True)
+    trimmed = load_motion(path)
+    n = trimmed.metadata["lead_in_frames_dropped"]
+    assert 2 <= n <= 6
+    assert trimmed.n_frames == whole.n_frames - n
+    assert np.array_equal(trimmed.local_rotations, whole.local_rotations[n:])
+    assert trimmed.rate_hz == whole.rate_hz
+    assert any("rest pose" in p for p in trimmed.metadata["problems"])
+
+
+def test_clips_that_start_in_motion_are_kept_whole(sample_dir):
+    from index.io import load_motion
+
+    for path in sorted((sample_dir / "hdm05").glob("*.amc"))[:6]:
+        motion = load_motion(path)
+        assert "lead_in_frames_dropped" not in motion.metadata, path.name
