@@ -10,6 +10,10 @@ from typing import Any
 
 from .store import DEFAULT_SCALING, SCALINGS
 
+# Neighbours per query pose in `eval`: on HDM05 all-in, 16 gathered too few
+# of the relevant motions (R-precision 0.71 with P30 vs 0.95 at 256).
+EVAL_KNN = 256
+
 
 def make_config(feature_set: str = "T30", rate_hz: float | None = None, mass_kg: float | None = None) -> Any:
     """A FeatureConfig with the given overrides (None: the default)."""
@@ -121,7 +125,11 @@ def _add_distance_options(p: argparse.ArgumentParser) -> None:
 
     p.add_argument("--spatial", choices=("cca", "none"), default=d.spatial,
                    help=f"spatial alignment after DTW (default {d.spatial})")
-    p.add_argument("--no-velocity", action="store_true", help="S = S1 only (no frame-difference term S2)")
+    vel = p.add_mutually_exclusive_group()
+    vel.add_argument("--velocity", dest="velocity", action="store_true", default=d.velocity,
+                     help="S = (S1 + S2) / 2, the thesis form" + (" (default)" if d.velocity else ""))
+    vel.add_argument("--no-velocity", dest="velocity", action="store_false",
+                     help="S = S1, no frame-difference term" + ("" if d.velocity else " (default)"))
     p.add_argument("--norm", choices=("n+m", "path"), default=d.norm,
                    help=f"divide the distance sums by n+m or by the path length (default {d.norm})")
     p.add_argument("--cca-reg", type=float, default=d.reg, help=f"CCA shrinkage in [0, 1] (default {d.reg})")
@@ -133,7 +141,7 @@ def _distance_params(args: argparse.Namespace):
     from .search import DistanceParams
 
     try:
-        return DistanceParams(args.spatial, not args.no_velocity, args.norm, args.cca_components, args.cca_reg)
+        return DistanceParams(args.spatial, args.velocity, args.norm, args.cca_components, args.cca_reg)
     except ValueError as exc:
         raise _user_error(str(exc)) from None
 
@@ -146,7 +154,8 @@ def _add_eval(p: argparse.ArgumentParser) -> None:
     p.add_argument("--protocol", choices=("loao", "all"), default="loao",
                    help="loao: the query's actor is removed from the database; all: only the query")
     p.add_argument("-k", type=int, default=None, help="results per query (default: R, the number of relevant motions)")
-    p.add_argument("--knn", type=int, default=16, help="neighbours per query pose (default 16)")
+    p.add_argument("--knn", type=int, default=EVAL_KNN,
+                   help=f"neighbours per query pose (default {EVAL_KNN}, chosen on the all-in protocol)")
     p.add_argument("--scaling", choices=SCALINGS, default=DEFAULT_SCALING)
     _add_distance_options(p)
     p.add_argument("--labels", default=None, metavar="FILE")

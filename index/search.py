@@ -248,8 +248,10 @@ class DistanceParams:
     n_components, reg : CCA components and shrinkage (``cca_projections``)
     """
 
+    # Defaults chosen on the HDM05 all-in protocol (docs/retrieval.md): CCA
+    # and the S2 term both lowered R-precision there; n+m beat path length.
     spatial: str = "none"
-    velocity: bool = True
+    velocity: bool = False
     norm: str = "n+m"
     n_components: int = CCA_COMPONENTS
     reg: float = CCA_REG
