@@ -148,3 +148,16 @@ def test_batched_cca_equals_pairwise():
         batch = cca_distance_batch(xs, ys, n_components=4, reg=reg)
         single = [cca_distance(x, y, n_components=4, reg=reg)[0] for x, y in zip(xs, ys)]
         np.testing.assert_allclose(batch, single, rtol=1e-9, atol=1e-10)
+
+
+def test_excluded_motion_does_not_crowd_out_neighbours(sample_index):
+    index, feats = sample_index
+    q = index.motion_features(0)  # the query is motion 0 itself, excluded
+    got, used = candidate_motions(index, q, knn_k=1, min_count=1, exclude=[0])
+    assert used == 1
+    # brute force: each query pose's nearest pose among motions other than 0
+    allowed = index.pose_motion != 0
+    d = np.linalg.norm(q[:, None, :].astype(np.float64) - index.scaled[None, allowed], axis=2)
+    owners = np.unique(index.pose_motion[allowed][np.argmin(d, axis=1)])
+    np.testing.assert_array_equal(got, owners)
+    assert 0 not in got
