@@ -80,13 +80,16 @@ class MatcherConfig:
     #: ``threshold_quantile`` of known-class actions (a quantile of the
     #: correct-class distances); "youden": best split of the two
     threshold_mode: str = "reject"
-    reject_fraction: float = 0.7
+    reject_fraction: float = 0.2
     threshold_quantile: float = 0.95
     #: multiplies the calibrated threshold
     threshold_margin: float = 1.0
     #: a match needs a stream segment moving at least this many times as
     #: much as its pattern (mean distance of frames to their centroid); 0: off
-    min_activity: float = 0.0
+    min_activity: float = 0.5
+    #: a match's stream segment must be between 1/max_warp and max_warp
+    #: times its pattern's length (None: any)
+    max_warp: float | None = None
     #: upper bound of a calibrated threshold with normalize="spread": a
     #: motionless stream at a pattern's centroid pose scores about 1
     still_cap: float | None = 1.0
@@ -316,14 +319,22 @@ def calibrate(index: Any, config: MatcherConfig | None = None) -> Calibration:
     streamed, as SPRING with no threshold (star-padded subsequence DTW),
     against the patterns of every *other actor* (when the index holds more
     than one; else of every other motion), at most ``calibration_patterns``
-    of them (random subset). Per query we keep the best whole-pattern d/m
-    over the stream among patterns of its own class (``correct``) and of
-    other classes (``wrong``: what an action of a class absent from the index
-    would score). ``threshold_mode`` "quantile" takes that quantile of
-    ``correct`` (the fraction of known actions detected); "youden" the value
-    best separating ``correct`` from ``wrong``. Times ``threshold_margin``.
-    Cost: queries x frames x pattern cells SPRING updates (seconds for a few
-    hundred motions; see docs/matching.md).
+    of them (random subset). Per query we keep the best whole-pattern
+    normalized distance over the stream among patterns of its own class
+    (``correct``) and of other classes (``wrong``: what an action of a class
+    absent from the index would score). Then
+
+    * "reject": the ``1 - reject_fraction`` quantile of ``wrong``, so that
+      ``reject_fraction`` of unknown-class actions would be rejected;
+    * "quantile": the ``threshold_quantile`` quantile of ``correct``;
+    * "youden": the value maximizing detected-known + rejected-unknown;
+
+    times ``threshold_margin``, and with ``normalize="spread"`` at most
+    ``still_cap`` (1.0: a motionless stream at a pattern's centroid pose
+    scores about 1, so a looser threshold would accept standing still).
+    Cost: queries x frames x pattern cells SPRING updates, a few seconds for
+    the 128 HDM05 clips of two actors (docs/matching.md); the result is
+    cached on the index object by the matcher.
     """
     import time
 
@@ -572,9 +583,15 @@ class StreamMatcher:
         return threat
 
     def _active(self, mt: Match) -> bool:
-        """The matched stream segment moves at least ``min_activity`` times
-        as much as the pattern (spread of its frames, the part still in the
-        history): a still or barely moving stream cannot match an action."""
+        """Report filters. The stream segment is at most ``max_warp`` times
+        shorter or longer than the pattern, and moves at least
+        ``min_activity`` times as much as the pattern (spread of its frames,
+        the part still in the history): a still or barely moving stream
+        cannot match an action."""
+        w = self.config.max_warp
+        n = mt.t_end - mt.t_start + 1
+        if w is not None and not (mt.length / w <= n <= mt.length * w):
+            return False
         if not self.config.min_activity:
             return True
         lo = max(mt.t_start, self._tick - self._n_hist + 1)
