@@ -66,6 +66,8 @@ class MatcherConfig:
     all_patterns: bool = False
     #: catch-up history for new candidates, s (None: 2.5 x the longest pattern)
     history_s: float | None = None
+    #: a new candidate replays this many times its pattern length of history
+    catchup_factor: float = 2.0
     max_pattern_s: float = 8.0
     window_s: float = 3.0
     window_overlap: float = 0.5
@@ -538,7 +540,8 @@ class StreamMatcher:
         for p in new:
             self._add_live(p, tmp)
         reports: list[Match] = []
-        n = self._n_hist
+        longest_new = int(self.patterns.length[new].max())
+        n = min(self._n_hist, int(np.ceil(self.config.catchup_factor * longest_new)))
         if n:
             order = (np.arange(n) + (self._tick - n)) % self._hist_len  # ring positions, oldest first
             reports = tmp.run(self._hist[order], ts=range(self._tick - n, self._tick))

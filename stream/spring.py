@@ -31,7 +31,7 @@ scan, so they never influence a real cell (the scan is causal in i).
 
 Local cost: Euclidean (not squared) distance between feature vectors, which
 the caller scales (``TorqueIndex.scale_features``). By default it is computed
-as ``sqrt(|y|^2 - 2 y.x + |x|^2)`` with one matrix-vector product (BLAS);
+as ``sqrt(|y|^2 - 2 y.x + |x|^2)`` with one matrix-vector product;
 ``exact_cost=True`` uses ``|y - x|`` directly (slower, for tests).
 
 Patterns can be added while the stream runs. A pattern added before tick t
@@ -278,8 +278,9 @@ class SpringBank:
         if self.exact_cost:
             c = np.sqrt(np.einsum("pmd,pmd->pm", y - x, y - x))
         else:
-            w = y.shape[1]
-            c2 = self._yy[:p] - 2.0 * (y.reshape(p * w, self.dim) @ x).reshape(p, w) + x @ x
+            # einsum, not BLAS: a matrix-vector product this small gains nothing
+            # from BLAS threads and suffers badly from them on a busy machine
+            c2 = self._yy[:p] - 2.0 * np.einsum("pmd,d->pm", y, x) + x @ x
             c = np.sqrt(np.maximum(c2, 0.0))
         c[self._pad[:p]] = 0.0
         return c
@@ -292,7 +293,7 @@ class SpringBank:
         if x.shape != (self.dim,):
             raise SpringError(f"tick {t}: expected a feature vector of shape ({self.dim},), "
                               f"got {x.shape}")
-        if not np.all(np.isfinite(x)):
+        if not np.isfinite(x).all():
             raise SpringError(f"tick {t}: feature vector contains NaN or inf")
         t = int(t)
         if self._t_last is not None and t <= self._t_last:
@@ -337,7 +338,7 @@ class SpringBank:
         pend = np.flatnonzero(np.isfinite(dmin) & (dmin <= eps))  # holds a candidate
         if pend.size:
             te = self._te[pend]
-            done = np.all((d[pend] >= dmin[pend, None]) | (s[pend] > te[:, None]), axis=1)
+            done = ((d[pend] >= dmin[pend, None]) | (s[pend] > te[:, None])).all(axis=1)
             for r in pend[done]:
                 reports.append(self._pending_at(r))
                 d[r, s[r] <= self._te[r]] = np.inf
