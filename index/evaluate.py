@@ -314,8 +314,10 @@ def format_report(results: Sequence[EvalResult], thesis: dict | None = None) -> 
 def plot_confusion(results: Sequence[EvalResult], out: str | os.PathLike) -> Path:
     """Save mean class-to-class distance matrices (one panel per feature set) as PNG.
 
-    Each row is normalized by its largest entry so rows are comparable; dark
-    means near. Raises ValueError (user-facing) when matplotlib is missing.
+    Each row shows log distance scaled to [0, 1] between the row's smallest
+    and largest entry, so rows are comparable and one far class (lieDownFloor
+    is far from everything) does not wash out the rest; dark means near.
+    Raises ValueError (user-facing) when matplotlib is missing.
     """
     try:
         import matplotlib
@@ -331,10 +333,12 @@ def plot_confusion(results: Sequence[EvalResult], out: str | os.PathLike) -> Pat
     rows = int(np.ceil(n / cols))
     fig, axes = plt.subplots(rows, cols, figsize=(5.2 * cols, 4.8 * rows), squeeze=False)
     for ax, r in zip(axes.ravel(), results):
-        m = r.class_distance
-        with np.errstate(invalid="ignore"):
-            mm = m / np.nanmax(m, axis=1, keepdims=True)
-        ax.imshow(mm, cmap="gray", vmin=np.nanmin(mm), vmax=1.0)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            lm = np.log(r.class_distance)
+            lo = np.nanmin(lm, axis=1, keepdims=True)
+            hi = np.nanmax(lm, axis=1, keepdims=True)
+            mm = (lm - lo) / np.where(hi > lo, hi - lo, 1.0)
+        ax.imshow(mm, cmap="gray", vmin=0.0, vmax=1.0)
         short = [c[:14] for c in r.classes]
         ax.set_xticks(range(len(short)), short, rotation=90, fontsize=6)
         ax.set_yticks(range(len(short)), short, fontsize=6)
