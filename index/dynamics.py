@@ -454,6 +454,7 @@ def contact_wrenches(
     force_n: np.ndarray,
     moment_nm: np.ndarray,
     friction: float,
+    lateral_axis: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Distribute the external wrench over the active contact points.
 
@@ -468,6 +469,10 @@ def contact_wrenches(
     ----------
     points_m : (n, P, 3) contact points; weights : (n, P) activations in [0, 1]
     com_m, force_n, moment_nm : (n, 3) from ``whole_body_wrench``
+    lateral_axis : optional (n, 3) horizontal unit vector to the body's left;
+        the preferred force direction of every point is towards the COM in
+        the body's sagittal plane (its component along this axis removed),
+        None: towards the COM in 3-D
 
     Returns
     -------
@@ -489,19 +494,42 @@ def contact_wrenches(
     reg = np.diag([1e-6, 1e-6, 1e-6, 1e-4, 1e2, 1e-4])
     w = weights.copy()
     forces = np.zeros((n, p, 3))
+    # Per-point cost metric: a force along the preferred direction is cheap,
+    # the components across it cost c^-2 more (c = friction / 2). Preferred:
+    # from the point towards the whole-body COM in the sagittal plane. In
+    # walking each foot's ground reaction points close to the COM (the
+    # "virtual pivot" observation of gait biomechanics), so in double support
+    # the leading foot brakes and the trailing foot pushes (fore-aft shear
+    # ~0.1-0.2 body weight each), instead of both feet sharing the (nearly
+    # zero) net shear equally. Sideways the squeeze between two feet is not
+    # observable and measured medio-lateral shears are small, so that
+    # component stays vertical (no invented squeeze when standing). With one
+    # support the dynamics fix the force anyway. Without the extra cost
+    # across the line the minimum-norm solution also balances twist moments
+    # with opposed shears that the friction cone then cuts. The preferred
+    # direction is kept inside the friction cone (a point far from the COM,
+    # e.g. a hand beside a lying body, does not get a cheap horizontal push).
+    u = com_m[:, None, :] - points_m
+    if lateral_axis is not None:
+        side = np.asarray(lateral_axis, dtype=np.float64)[:, None, :]
+        u = u - side * np.einsum("npk,nqk->np", u, side)[..., None]
+    u_h = np.linalg.norm(u[..., [0, 2]], axis=-1)
+    u_y = np.maximum(u[..., 1], 1e-9)
+    squeeze = np.minimum(1.0, friction * u_y / np.maximum(u_h, 1e-12))
+    u = np.stack([u[..., 0] * squeeze, u_y, u[..., 2] * squeeze], axis=-1)
+    u = u / np.linalg.norm(u, axis=-1, keepdims=True)
+    c2 = (friction / 2) ** 2
+    metric = c2 * np.eye(3) + (1.0 - c2) * u[..., :, None] * u[..., None, :]  # (n, P, 3, 3)
     # Active set: drop the points that would pull and solve again (at most
     # P rounds, usually one or two), then nothing pulls.
-    # Horizontal components cost more than vertical ones (weight c^2 with
-    # c = friction / 2): without it the minimum-norm solution balances twist
-    # moments with opposed shear at heel and toe that the friction cone then
-    # cuts, breaking the force balance.
-    axis_w = np.array([(friction / 2) ** 2, 1.0, (friction / 2) ** 2])
-    a_flat = a.transpose(0, 2, 1, 3).reshape(n, 6, p * 3)  # (n, 6, 3P)
+    am = a @ metric  # (n, P, 6, 3)
+    a_flat = a.transpose(0, 2, 1, 3).reshape(n, 6, p * 3)
     for _ in range(p):
-        dw = w[..., None] * axis_w  # (n, P, 3)
-        ada = (a_flat * dw.reshape(n, 1, p * 3)) @ np.swapaxes(a_flat, 1, 2) + reg
-        y = np.linalg.solve(ada, b[..., None])[..., 0]
-        forces = dw * np.einsum("npij,ni->npj", a, y)
+        ad = am * w[:, :, None, None]  # A_i D_i with D_i = w_i metric_i
+        ad_flat = ad.transpose(0, 2, 1, 3).reshape(n, 6, p * 3)
+        ada = ad_flat @ np.swapaxes(a_flat, 1, 2) + reg
+        y = np.linalg.solve(ada, b[..., None])  # (n, 6, 1)
+        forces = (np.swapaxes(ad_flat, 1, 2) @ y).reshape(n, p, 3)  # D_i A_i^T y
         pulling = forces[..., 1] < 0.0
         if not pulling.any():
             break

@@ -309,7 +309,12 @@ def _physics_frames(
     # Forces act where the skin meets the floor, under the landmarks (joint centres).
     pts, _ = dyn.contact_points(kin.landmarks_m, kin.landmarks_vel_m_s, params.foot_half_width_m)
     sole = dyn.floor_projection(pts, levels[:, 0])
-    forces, residual = dyn.contact_wrenches(sole, weights, com, force, moment, params.friction)
+    # The body's left (heading frame x) bounds the preferred force directions
+    # to the sagittal plane (dynamics.contact_wrenches).
+    _, heading_axes = heading_frames(kin.landmarks_m, levels[:, 0])
+    forces, residual = dyn.contact_wrenches(
+        sole, weights, com, force, moment, params.friction, lateral_axis=heading_axes[:, 0]
+    )
     jf, jt, _ = dyn.newton_euler(body, kin, sole, forces)
     return Physics(
         time_s=np.asarray(time_s, dtype=np.float64),

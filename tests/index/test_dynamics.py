@@ -189,6 +189,28 @@ def test_contact_split_static_two_feet():
     assert np.all(f1[..., 1] >= 0) and res1[0, 1] == pytest.approx(-700.0, rel=1e-6)
 
 
+def test_contact_split_points_each_foot_at_the_com():
+    """Double support with no net shear (mid-stride): the leading foot brakes
+    and the trailing foot pushes, each force close to the line to the COM
+    (the gait observation the split is built on; the minimum-cost solution
+    need not be exactly radial), not two vertical forces."""
+    com = np.array([[0.05, 0.9, 0.0]])
+    force = np.array([[0.0, 716.0, 0.0]])
+    pts = np.zeros((1, len(dyn.CONTACT_NAMES), 3))
+    pts[0, 0] = [-0.30, 0.0, 0.0]  # trailing foot (walking along +x)
+    pts[0, 4] = [0.35, 0.0, 0.0]  # leading foot
+    w = np.zeros((1, len(dyn.CONTACT_NAMES)))
+    w[0, [0, 4]] = 1.0
+    # a wrench that forces through the COM explain exactly: no moment
+    f, res = dyn.contact_wrenches(pts, w, com, force, np.zeros((1, 3)), friction=0.8)
+    assert np.abs(res).max() < 1e-2
+    for i in (0, 4):
+        to_com = (com[0] - pts[0, i]) / np.linalg.norm(com[0] - pts[0, i])
+        angle_deg = np.degrees(np.arccos(f[0, i] @ to_com / np.linalg.norm(f[0, i])))
+        assert angle_deg < 5.0, (i, angle_deg)
+    assert f[0, 0, 0] > 0.1 * 716 / 2 and f[0, 4, 0] < -0.1 * 716 / 2
+
+
 def test_friction_cone_holds_on_real_clips(sample_dir):
     for path in [sample_dir / "cmu" / "02_01.bvh", next((sample_dir / "hdm05").glob("HDM_dg_jog*.amc"))]:
         ph = batch_physics(load_motion(path), FeatureConfig())

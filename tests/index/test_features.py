@@ -15,7 +15,8 @@ import numpy as np
 import pytest
 
 from index import features as F
-from index.body import JOINTS
+from index import dynamics as dyn
+from index.body import JOINTS, LANDMARK_NAMES
 from index.features import (
     FEATURE_SETS,
     FeatureConfig,
@@ -112,6 +113,77 @@ def test_walking_ankle_moment_in_literature_range(sample_dir, name):
     pf = [ph.joint_torques_nm[:, JOINTS.index(j), 0].max() / 73.0 for j in ("l_ankle", "r_ankle")]
     for v in pf:
         assert 0.8 < v < 2.5, (name, pf)
+
+
+def _walk_geometry(ph):
+    """Per side: floor force on the foot's heel and toe points (F', 3), its
+    centre of pressure (F', 3); and the unit walking direction (F', 3)."""
+    v = ph.com_vel_m_s.copy()
+    v[:, 1] = 0.0
+    fwd = v / np.maximum(np.linalg.norm(v, axis=1, keepdims=True), 1e-9)
+    force, cop = {}, {}
+    for s in "lr":
+        rows = [i for i, n in enumerate(ph.contact_names) if n[:2] == s + "_" and ("heel" in n or "toe" in n)]
+        f = ph.contact_forces_n[:, rows]
+        force[s] = f.sum(axis=1)
+        cop[s] = (ph.contact_points_m[:, rows] * f[..., 1:2]).sum(axis=1) / np.maximum(force[s][:, 1:2], 1e-9)
+    return force, cop, fwd
+
+
+def _lm(ph, name):
+    return ph.kin.landmarks_m[:, LANDMARK_NAMES.index(name)]
+
+
+@pytest.mark.parametrize("name", ["02_01", "07_01", "08_01"])
+def test_walking_double_support_split_and_hip_moments(sample_dir, name):
+    # Double support: the leading foot brakes, the trailing foot pushes (GRF
+    # of each foot towards the COM), and the hip sagittal moments there stay
+    # in the walking range (literature peaks 0.5-1.2 N m/kg; the split that
+    # gave both feet the same shear made 1.6-2.5).
+    ph = _phys(sample_dir / "cmu" / f"{name}.bvh")
+    force, _, fwd = _walk_geometry(ph)
+    inner = (ph.time_s > 0.3) & (ph.time_s < ph.time_s[-1] - 0.3)
+    ds = inner & (force["l"][:, 1] > 0.1 * BW_N) & (force["r"][:, 1] > 0.1 * BW_N)
+    assert ds.sum() >= 5, (name, ds.sum())
+    l_leads = ((_lm(ph, "l_ankle") - _lm(ph, "r_ankle")) * fwd).sum(axis=1) > 0
+    lead = np.where(l_leads, (force["l"] * fwd).sum(axis=1), (force["r"] * fwd).sum(axis=1))[ds]
+    trail = np.where(l_leads, (force["r"] * fwd).sum(axis=1), (force["l"] * fwd).sum(axis=1))[ds]
+    assert (lead < 0).mean() >= 0.9 and (trail > 0).mean() >= 0.9, (name, lead / BW_N, trail / BW_N)
+    hip = np.abs(ph.joint_torques_nm[ds][:, [JOINTS.index("l_hip"), JOINTS.index("r_hip")], 0]).max() / 73.0
+    assert 0.3 < hip < 1.2, (name, hip)
+
+
+@pytest.mark.parametrize("name", ["02_01", "07_01", "08_01"])
+def test_walking_knee_moment_follows_the_recorded_knee_geometry(sample_dir, name):
+    # The CMU walks peak at 1.5-1.9 N m/kg knee extension (literature 0.4-0.9)
+    # because the recorded knee is bent 40-55 deg at that instant (normal
+    # loading response 15-20 deg) and sits 5-15 cm ahead of the centre of
+    # pressure: (1) in single support the contact model puts the COP where
+    # the whole-body wrench alone puts it, (2) the Newton-Euler knee moment is
+    # the foot's ground reaction times its lever about the knee (shank and
+    # foot inertia are small), (3) the knee is that flexed at the peak.
+    ph = _phys(sample_dir / "cmu" / f"{name}.bvh")
+    force, cop, fwd = _walk_geometry(ph)
+    com, f_req, m_req = dyn.whole_body_wrench(ph.body, ph.kin)
+    y0 = ph.floor_m - com[:, 1]
+    implied = com + np.stack(
+        [(m_req[:, 2] + y0 * f_req[:, 0]) / f_req[:, 1], y0, (y0 * f_req[:, 2] - m_req[:, 0]) / f_req[:, 1]], axis=1
+    )
+    inner = (ph.time_s > 0.3) & (ph.time_s < ph.time_s[-1] - 0.3)
+    left_axis = np.cross(np.array([0.0, 1.0, 0.0]), fwd)  # body left (the knee torque is -extension about it, the GRF moment +extension)
+    for s, o in (("l", "r"), ("r", "l")):
+        single = inner & (force[s][:, 1] > 0.5 * BW_N) & (force[o][:, 1] < 1.0)
+        assert single.sum() >= 15, (name, s)
+        gap = np.abs(((cop[s] - implied) * fwd).sum(axis=1))[single]
+        assert np.median(gap) < 0.03, (name, s, np.median(gap))
+        knee_ext = -ph.joint_torques_nm[:, JOINTS.index(f"{s}_knee"), 0] / 73.0
+        k = int(np.argmax(np.where(single, knee_ext, -np.inf)))
+        lever = float(np.cross(cop[s][k] - _lm(ph, f"{s}_knee")[k], force[s][k]) @ left_axis[k]) / 73.0
+        assert abs(knee_ext[k] - lever) < 0.25, (name, s, knee_ext[k], lever)
+        th = _lm(ph, f"{s}_hip")[k] - _lm(ph, f"{s}_knee")[k]
+        sh = _lm(ph, f"{s}_ankle")[k] - _lm(ph, f"{s}_knee")[k]
+        flex = 180.0 - np.degrees(np.arccos(th @ sh / np.linalg.norm(th) / np.linalg.norm(sh)))
+        assert flex > 30.0, (name, s, flex)
 
 
 def test_legs_work_harder_than_wrists_and_neck(sample_dir):
