@@ -93,8 +93,9 @@ class MatcherConfig:
     #: times its pattern's length (None: any)
     max_warp: float | None = None
     #: upper bound of a calibrated threshold with normalize="spread": a
-    #: motionless stream at a pattern's centroid pose scores about 1
-    still_cap: float | None = 1.0
+    #: motionless stream at a pattern's centroid pose scores about 1 (a bit
+    #: above that is safe because min_activity rejects still segments)
+    still_cap: float | None = 1.1
     calibration_queries: int = 80
     calibration_patterns: int = 1500
     calibration_warp: tuple[float, float] = (0.8, 1.25)
@@ -332,8 +333,9 @@ def calibrate(index: Any, config: MatcherConfig | None = None) -> Calibration:
     * "youden": the value maximizing detected-known + rejected-unknown;
 
     times ``threshold_margin``, and with ``normalize="spread"`` at most
-    ``still_cap`` (1.0: a motionless stream at a pattern's centroid pose
-    scores about 1, so a looser threshold would accept standing still).
+    ``still_cap`` (a motionless stream at a pattern's centroid pose scores
+    about 1; the default 1.1 stays near that, ``min_activity`` rejects the
+    still segments a looser threshold would otherwise accept).
     Cost: queries x frames x pattern cells SPRING updates, a few seconds for
     the 128 HDM05 clips of two actors (docs/matching.md); the result is
     cached on the index object by the matcher.

@@ -240,7 +240,7 @@ def test_real_sample_clips_of_another_actor_are_recognized(sample_hdm05):
         t += len(f) + len(gap)
     frames = np.concatenate(parts)
     m = StreamMatcher(index, MatcherConfig())
-    assert 0 < m.threshold <= 1.0
+    assert 0 < m.threshold <= m.config.still_cap
     events = []
     for i, x in enumerate(frames):
         events += [r for r in m.push(i, i / 30.0, x) if r["type"] == "match"]
