@@ -360,11 +360,14 @@ def serve(
 
         def emit(reports: list[dict]) -> None:
             for rep in reports:
-                T.publish(pubs, rep)
-                for s in sinks:
-                    s.send(rep)
-                if json_out is not None:
-                    json_out.send(rep)
+                try:
+                    T.publish(pubs, rep)
+                    for s in sinks:
+                        s.send(rep)
+                    if json_out is not None:
+                        json_out.send(rep)
+                except Exception:  # one unsendable report must not stop the daemon
+                    log.exception("could not send a %r report of stream %r", rep.get("type"), rep.get("stream"))
 
         if install_signals and threading.current_thread() is threading.main_thread():
             for sig in (signal.SIGINT, signal.SIGTERM):

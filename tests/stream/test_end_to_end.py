@@ -46,6 +46,9 @@ def setup(request):
         key.update(src.read_bytes())
     cache = Path(request.config.cache.mkdir("torquematch_e2e"))
     path = cache / f"bd_bk_{key.hexdigest()[:16]}.tqm"
+    for old in cache.glob("bd_bk_*.tqm"):  # indexes of older feature code
+        if old != path:
+            old.unlink()
     ensure_index(path, train)
     return load_daemon_index(str(path)), [load_motion(p) for p in test], folder
 
