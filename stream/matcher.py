@@ -73,8 +73,12 @@ class MatcherConfig:
     window_overlap: float = 0.5
     #: SPRING step penalty for non-diagonal steps, times the pattern's spread
     step_penalty: float = 0.0
-    #: normalized distance: "spread" d / (m * spread) or "length" d / m
-    normalize: str = "spread"
+    #: normalized distance d / (m * scale_p): scale_p = "wrong": a quantile
+    #: (``wrong_quantile``) of pattern p's best d/m over the calibration
+    #: queries of other classes; "spread": its frames' mean distance to
+    #: their centroid; "length": 1
+    normalize: str = "wrong"
+    wrong_quantile: float = 0.1
     #: threshold on the normalized distance; None: calibrate from the index
     threshold: float | None = None
     #: "reject": reject ``reject_fraction`` of unknown-class actions (a
@@ -124,7 +128,9 @@ class MatcherConfig:
              "need 0 < window_s <= max_pattern_s"),
             (0 <= self.window_overlap < 1, "window_overlap must be in [0, 1)"),
             (self.threshold is None or self.threshold > 0, "threshold must be > 0"),
-            (self.normalize in ("spread", "length"), "normalize must be 'spread' or 'length'"),
+            (self.normalize in ("wrong", "spread", "length"),
+             "normalize must be 'wrong', 'spread' or 'length'"),
+            (0 < self.wrong_quantile < 1, "wrong_quantile must be in (0, 1)"),
             (self.step_penalty >= 0, "step_penalty must be >= 0"),
             (self.threshold_mode in ("reject", "youden", "quantile"),
              "threshold_mode must be 'reject', 'youden' or 'quantile'"),
@@ -275,6 +281,8 @@ class Calibration:
     seconds: float
     n_queries: int
     n_patterns: int
+    #: (P,) per-pattern scale: normalized distance = d / (m * scale_p)
+    scale: np.ndarray | None = None
 
     def summary(self) -> dict:
         c, w = self.correct[np.isfinite(self.correct)], self.wrong[np.isfinite(self.wrong)]
@@ -363,18 +371,18 @@ def calibrate(index: Any, config: MatcherConfig | None = None) -> Calibration:
     multi_actor = len(set(actors[labelled]) - {""}) > 1
     rate = index_rate_hz(index)
     max_q = int(round(2 * cfg.max_pattern_s * rate))
-    correct = np.full(len(queries), np.inf)
-    wrong = np.full(len(queries), np.inf)
-    n_used = 0
+    per_pattern = cfg.normalize == "wrong"
+    # scores[q, p]: best d / m of pattern p over warped query q (nan: not run)
+    scores = np.full((len(queries), len(pats)), np.nan)
+    allowed = np.zeros((len(queries), len(pats)), dtype=bool)  # for the threshold
     for qi, q in enumerate(queries):
-        if multi_actor:
-            allowed = actors[pats.motion] != actors[q]
+        allowed[qi] = (actors[pats.motion] != actors[q]) if multi_actor else (pats.motion != q)
+        if per_pattern:  # every pattern needs its normalizer: run them all
+            cand = np.flatnonzero(pats.motion != q)
         else:
-            allowed = pats.motion != q
-        cand = np.flatnonzero(allowed)
-        if cand.size > cfg.calibration_patterns:
-            cand = np.sort(rng.choice(cand, cfg.calibration_patterns, replace=False))
-        n_used = max(n_used, cand.size)
+            cand = np.flatnonzero(allowed[qi])
+            if cand.size > cfg.calibration_patterns:
+                cand = np.sort(rng.choice(cand, cfg.calibration_patterns, replace=False))
         xq = index.motion_features(q, scaled=True).astype(np.float64)[:max_q]
         xq = time_warp(xq, float(rng.uniform(*cfg.calibration_warp)))
         bank = SpringBank(index.n_dims, capacity=max(cand.size, 1))
@@ -385,19 +393,31 @@ def calibrate(index: Any, config: MatcherConfig | None = None) -> Calibration:
         for t, x in enumerate(xq):
             bank.step(x, t)
             np.minimum(best, bank.end_state()[0], out=best)
-        norm = best / pats.normalizer(cfg.normalize)[cand]
-        same = p_label[cand] == labels[q]
-        if same.any():
-            correct[qi] = norm[same].min()
-        if (~same).any():
-            wrong[qi] = norm[~same].min()
+        scores[qi, cand] = best / pats.length[cand]
+    q_label = labels[np.asarray(queries, dtype=np.int64)]
+    same = p_label[None, :] == q_label[:, None]
+    if per_pattern:
+        with np.errstate(all="ignore"):
+            wrong_scores = np.where(~same, scores, np.nan)
+            scale = np.nanquantile(wrong_scores, cfg.wrong_quantile, axis=0)
+        # patterns no wrong-class query reached: the spread, rescaled to match
+        ok = np.isfinite(scale) & (scale > 0)
+        ratio = float(np.median(scale[ok] / np.maximum(pats.spread[ok], 1e-9))) if ok.any() else 1.0
+        scale = np.where(ok, scale, np.maximum(pats.spread, 1e-9) * ratio)
+    else:
+        scale = pats.normalizer(cfg.normalize) / pats.length
+    norm = scores / scale[None, :]
+    use = allowed & np.isfinite(norm)
+    correct = np.where(use & same, norm, np.inf).min(axis=1)
+    wrong = np.where(use & ~same, norm, np.inf).min(axis=1)
     thr = _threshold_from(correct, wrong, cfg)
     return Calibration(thr, correct, wrong, cfg.threshold_mode, time.perf_counter() - t0,
-                       len(queries), int(n_used))
+                       len(queries), int(np.isfinite(scores).sum(axis=1).max()), scale)
 
 
 def _calibration_for(index: Any, cfg: MatcherConfig) -> Calibration:
-    key = (cfg.max_pattern_s, cfg.window_s, cfg.window_overlap, cfg.normalize, cfg.step_penalty, cfg.threshold_mode,
+    key = (cfg.max_pattern_s, cfg.window_s, cfg.window_overlap, cfg.normalize, cfg.wrong_quantile,
+           cfg.step_penalty, cfg.threshold_mode,
            cfg.reject_fraction, cfg.threshold_quantile, cfg.still_cap, cfg.threshold_margin, cfg.calibration_queries,
            cfg.calibration_patterns, tuple(cfg.calibration_warp), cfg.calibration_seed)
     cache = index.__dict__.setdefault("_torquematch_calibration", {})
@@ -490,13 +510,16 @@ class StreamMatcher:
         self.stream = stream
         self.rate_hz = index_rate_hz(index)
         self.patterns = _patterns_for(index, cfg)
-        self._norm = self.patterns.normalizer(cfg.normalize)
-        self._spread = self._norm / self.patterns.length
-        if cfg.threshold is None:
-            self.calibration: Calibration | None = _calibration_for(index, cfg)
-            self.threshold = self.calibration.threshold
+        self.calibration: Calibration | None = None
+        if cfg.threshold is None or cfg.normalize == "wrong":  # the scales need it too
+            self.calibration = _calibration_for(index, cfg)
+        self.threshold = float(cfg.threshold if cfg.threshold is not None
+                               else self.calibration.threshold)
+        if cfg.normalize == "wrong":
+            self._scale = np.asarray(self.calibration.scale, dtype=np.float64)
         else:
-            self.calibration, self.threshold = None, float(cfg.threshold)
+            self._scale = self.patterns.normalizer(cfg.normalize) / self.patterns.length
+        self._norm = self._scale * self.patterns.length  # d / _norm = normalized distance
         n_pat = len(self.patterns)
         self._labels = [m.get("label") for m in index.motions]
         self._names = [str(m.get("name", i)) for i, m in enumerate(index.motions)]
@@ -561,7 +584,7 @@ class StreamMatcher:
         if not stale.any():
             return
         _, score, _ = self.bank.best_positions(self.config.best_min_path)
-        keep = self.bank.pending_mask() | (score / self._spread[keys] <= self.threshold)
+        keep = self.bank.pending_mask() | (score / self._scale[keys] <= self.threshold)
         if force:
             keep = self.bank.pending_mask()
         for p in keys[stale & ~keep]:
@@ -640,7 +663,7 @@ class StreamMatcher:
         if len(self.bank) and cfg.top_n:
             keys = np.asarray(self.bank.keys, dtype=np.int64)
             pos, score, _ = self.bank.best_positions(cfg.best_min_path)
-            score = score / self._spread[keys]
+            score = score / self._scale[keys]
             ok = np.isfinite(score)
             keys, pos, score = keys[ok], pos[ok], score[ok]
             motion = self.patterns.motion[keys]

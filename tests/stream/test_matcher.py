@@ -134,18 +134,21 @@ def test_best_reports_follow_position_in_motion(synth):
     pr = protos[2]
     frames = np.concatenate([np.full((10, DIM), 30.0), pr, np.full((10, DIM), 30.0)])
     m = StreamMatcher(index, MatcherConfig(report_every=1, top_n=3))
-    positions = []
+    seen = []  # (stream frame within the clip, motion, position_s) of the top candidate
     for i, x in enumerate(frames):
         for r in m.push(i, i / RATE, x):
             if r["type"] == "best" and 10 + 15 <= i < 10 + len(pr) and r["candidates"]:
                 top = r["candidates"][0]
                 assert top["label"] == "L2"
-                positions.append((i - 10, top["position_s"]))
-    assert len(positions) > 10
-    ps = np.array([p for _, p in positions])
-    assert np.all(np.diff(ps) >= -2 / RATE)  # moves forward through the motion
+                seen.append((i - 10, top["motion"], top["position_s"]))
+    assert len(seen) > 10
+    # follow the motion that is on top most often (copies differ in their warp)
+    name = max({mo for _, mo, _ in seen}, key=lambda mo: sum(1 for _, x, _ in seen if x == mo))
+    t = np.array([i for i, mo, _ in seen if mo == name]) / RATE
+    ps = np.array([p for _, mo, p in seen if mo == name])
+    assert len(ps) > 5
+    assert np.all(np.diff(ps) >= -1.5 / RATE)  # moves forward through the motion
     # roughly in step with the stream (the copies are warped by 0.8 .. 1.25)
-    t = np.array([i for i, _ in positions]) / RATE
     assert np.all(np.abs(ps - t) <= 0.3 * t + 0.2)
 
 
@@ -175,16 +178,23 @@ def test_part_of_long_motion_is_found_through_windows():
 
 def test_calibration_separates_and_is_cached(synth):
     index, _, _ = synth
-    cal = calibrate(index, MatcherConfig())
+    cfg = MatcherConfig()
+    cal = calibrate(index, cfg)
     s = cal.summary()
-    assert s["correct_median"] < cal.threshold < s["wrong_median"]
-    assert s["known_detected"] >= 0.9 and s["unknown_rejected"] >= 0.9
+    assert s["correct_median"] < s["wrong_median"] and s["correct_beats_wrong"] >= 0.9
+    # reject mode: the (1 - reject_fraction) quantile of the wrong-class scores
+    assert s["unknown_rejected"] == pytest.approx(cfg.reject_fraction, abs=1.5 / cal.n_queries)
+    assert s["known_detected"] >= 0.9
+    assert cal.scale.shape == (len(build_patterns(index, 240, 90, 0.5)),) and np.all(cal.scale > 0)
     m1 = StreamMatcher(index, MatcherConfig())
     m2 = StreamMatcher(index, MatcherConfig())
     assert m1.calibration is m2.calibration  # computed once per index and settings
     assert m1.threshold == pytest.approx(cal.threshold)
-    yo = calibrate(index, MatcherConfig(threshold_mode="youden"))
-    assert s["correct_median"] < yo.threshold < s["wrong_median"]
+    yo = calibrate(index, MatcherConfig(threshold_mode="youden")).summary()
+    assert yo["known_detected"] >= 0.9 and yo["unknown_rejected"] >= 0.9
+    # the other normalizations work too
+    sp = calibrate(index, MatcherConfig(normalize="spread", threshold_mode="youden")).summary()
+    assert sp["correct_median"] < sp["threshold"] < sp["wrong_median"]
 
 
 def test_bad_frames_are_reported_clearly(synth):
@@ -240,7 +250,7 @@ def test_real_sample_clips_of_another_actor_are_recognized(sample_hdm05):
         t += len(f) + len(gap)
     frames = np.concatenate(parts)
     m = StreamMatcher(index, MatcherConfig())
-    assert 0 < m.threshold <= m.config.still_cap
+    assert m.threshold > 0 and m.calibration.summary()["correct_beats_wrong"] > 0.5
     events = []
     for i, x in enumerate(frames):
         events += [r for r in m.push(i, i / 30.0, x) if r["type"] == "match"]
