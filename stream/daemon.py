@@ -32,6 +32,7 @@ from .window import StreamWindow
 
 log = logging.getLogger("torquematch.daemon")
 
+MAX_MESSAGE_BYTES = 16 << 20  # a 1000-joint frame is ~60 kB; nothing legitimate comes near
 REPORT_TYPES = ("ready", "stream_start", "best", "match", "error", "stream_end", "features")
 
 
@@ -308,6 +309,7 @@ def serve(
     try:
         pull, in_ep = T.bind(ctx, zmq.PULL, zmq_in or T.DEFAULT_ZMQ_IN)
         pull.setsockopt(zmq.RCVHWM, 100000)
+        pull.setsockopt(zmq.MAXMSGSIZE, MAX_MESSAGE_BYTES)  # a peer sending more is disconnected
         socks.append(pull)
         pubs, pub_ep = T.bind(ctx, zmq.PUB, pub or T.DEFAULT_PUB)
         pubs.setsockopt(zmq.SNDHWM, 1000000)

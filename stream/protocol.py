@@ -276,6 +276,9 @@ class ChannelLayout:
     handful), never over joints or frames.
     """
 
+    #: for a unity_humanoid hello: skeleton bone b's rotation is ``rotations[unity_order[b]]``
+    unity_order: np.ndarray | None = None
+
     def __init__(self, skeleton: Skeleton, length_unit_m: float):
         self.skeleton = skeleton
         self.length_unit_m = float(length_unit_m)
@@ -525,7 +528,7 @@ def parse_frame(obj: dict, hello: Hello) -> Frame:
         ch = _float_array(obj["channels"], (hello.layout.n_channels,), "channels", sid)
         rot, pos = hello.layout.to_local(ch[None])
         return Frame(sid, seq, t, rot[0], pos[0])
-    order = getattr(hello.layout, "unity_order", None)
+    order = hello.layout.unity_order
     n_rot = len(order) if order is not None else skel.n_joints
     root = _float_array(_req(obj, "root_pos", sid), (3,), "root_pos", sid)
     q = _float_array(_req(obj, "rotations", sid), (n_rot, 4), "rotations", sid)

@@ -195,8 +195,8 @@ def bench_latency(db: Path, clips: list, n_streams: int, seconds: float) -> dict
             if wait > 0:
                 time.sleep(wait)
             for sid in encoded:
+                sent[(sid, f)] = time.perf_counter()  # stamped before the send: a GIL switch must not shorten it
                 push.send(encoded[sid][f])
-                sent[(sid, f)] = time.perf_counter()
         deadline = time.perf_counter() + 30
         expect = n_streams * (int(n / 120.0 * rate) - lag - 1)
         while len(recv) < expect and time.perf_counter() < deadline:
