@@ -50,7 +50,7 @@ def main(argv: list[str] | None = None) -> int:
     from eval_stream import machine
 
     print(f"machine: {machine()}")
-    print("SPRING bank, D = 30, us per frame (BLAS cost expansion; exact |y - x| in brackets)")
+    print("SPRING bank, D = 30, us per frame (cost by |y|^2 - 2 y.x + |x|^2; exact |y - x| in brackets)")
     print(f"{'P':>6} {'m':>6} {'cells':>8} {'us/frame':>10} {'ns/cell':>8}")
     for p in (10, 50, 200):
         for m in (100, 300):
@@ -88,10 +88,12 @@ def main(argv: list[str] | None = None) -> int:
         print(f"  {name:<26} mean {1e3 * per.mean():.2f}, median {1e3 * np.median(per):.2f}, "
               f"p99 {1e3 * np.quantile(per, 0.99):.2f}, max {1e3 * per.max():.1f} "
               f"(start-up incl. calibration {start:.1f} s)")
+    q = index.scale_features(frames[:1000])
     t0 = time.perf_counter()
-    _, idx = index.knn(index.scaled[:2000], 16)
-    print(f"  of which kNN alone (k=16, batched over 2000 poses): "
-          f"{1e3 * (time.perf_counter() - t0) / 2000:.3f} ms per query")
+    for x in q:
+        index.knn(x, 16)
+    print(f"  of which kNN alone (k=16, one query per frame, cKDTree): "
+          f"{1e3 * (time.perf_counter() - t0) / len(q):.3f} ms per query")
     return 0
 
 
