@@ -114,6 +114,9 @@ class MatcherConfig:
     threat_progress: float | None = 0.5
     #: reports overlapping by at least this fraction of the shorter are rivals
     overlap_fraction: float = 0.5
+    #: label vote among rival reports: mean of each label's vote_k best
+    #: distinct-motion distances (1: the single best report wins)
+    vote_k: int = 1
     top_n: int = 5
     report_every: int = 5
     #: shortest warping path a ``best`` entry may rest on, frames
@@ -436,6 +439,8 @@ class _Report:
     t1: int = field(compare=False)
     pattern: int = field(compare=False)
     distance: float = field(compare=False)
+    label: Any = field(compare=False, default=None)
+    motion: int = field(compare=False, default=-1)
 
 
 def _rivals(a0: int, a1: int, b0: int, b1: int, frac: float) -> bool:
@@ -452,10 +457,17 @@ class Recognizer:
     rivals arriving later). A report becomes final once ``hold`` ticks have
     passed since its end, no better rival is still waiting, and no pending
     SPRING candidate that could beat it overlaps it (waiting for those at
-    most ``max_hold`` ticks)."""
+    most ``max_hold`` ticks).
 
-    def __init__(self, hold: int, max_hold: int, overlap_fraction: float):
+    With ``vote_k > 1`` the final winner's label is decided by a vote among
+    it and its rivals: per label the mean of its ``vote_k`` best distances
+    from distinct motions (missing ones count as ``pad``); the event is the
+    best report of the winning label."""
+
+    def __init__(self, hold: int, max_hold: int, overlap_fraction: float,
+                 vote_k: int = 1, pad: float = 1.0):
         self.hold, self.max_hold, self.frac = hold, max_hold, overlap_fraction
+        self.vote_k, self.pad = vote_k, pad
         self.pool: list[_Report] = []
         self.emitted: list[tuple[int, int]] = []
 
@@ -469,9 +481,10 @@ class Recognizer:
         """Final reports of this tick. ``pending``: SPRING candidates not yet
         reported; ``threat(r) -> bool``: could a live path still beat r."""
         out: list[_Report] = []
+        spans: list[tuple[int, int]] = []  # winners' spans of this poll
         waiting: list[_Report] = []
         for r in sorted(self.pool):
-            if any(_rivals(r.t0, r.t1, e.t0, e.t1, self.frac) for e in out):
+            if any(_rivals(r.t0, r.t1, a, b, self.frac) for a, b in spans):
                 continue  # suppressed by a winner of this poll
             if not final:
                 age = tick - r.t1
@@ -482,13 +495,28 @@ class Recognizer:
                 if age < self.hold or blocked or danger:
                     waiting.append(r)
                     continue
-            out.append(r)
+            w = self._vote(r) if self.vote_k > 1 else r
+            out.append(w)
+            spans += [(r.t0, r.t1), (w.t0, w.t1)]
         self.pool = waiting
-        self.emitted.extend((r.t0, r.t1) for r in out)
+        self.emitted.extend(spans)
         # keep only emitted spans a future report could still overlap
         horizon = tick - 10 * max(self.max_hold, 1) - max((b - a for a, b in self.emitted), default=0)
         self.emitted = [(a, b) for a, b in self.emitted if b >= horizon]
         return sorted(out, key=lambda r: r.t0)
+
+    def _vote(self, r: _Report) -> _Report:
+        rivals = [x for x in self.pool if _rivals(r.t0, r.t1, x.t0, x.t1, self.frac)]
+        by_label: dict[Any, dict[int, _Report]] = {}
+        for x in rivals + [r]:
+            best = by_label.setdefault(x.label, {})
+            if x.motion not in best or x.norm < best[x.motion].norm:
+                best[x.motion] = x
+        def score(lb: Any) -> float:
+            d = sorted(x.norm for x in by_label[lb].values())[: self.vote_k]
+            return float(np.mean(d + [self.pad] * (self.vote_k - len(d))))
+        win = min(by_label, key=lambda lb: (score(lb), lb != r.label))
+        return min(by_label[win].values())
 
 
 # ---------------------------------------------------------------------------
@@ -535,7 +563,8 @@ class StreamMatcher:
         self._frames = array("q")
         self._tick = -1
         self._ended = False
-        self.recognizer = Recognizer(cfg.hold_frames, cfg.max_hold_frames, cfg.overlap_fraction)
+        self.recognizer = Recognizer(cfg.hold_frames, cfg.max_hold_frames, cfg.overlap_fraction,
+                                     cfg.vote_k, self.threshold)
         self.n_catchup = 0  # patterns added with catch-up so far (diagnostics)
         if cfg.all_patterns:
             for p in range(n_pat):
@@ -630,8 +659,10 @@ class StreamMatcher:
         return spread >= self.config.min_activity * float(self.patterns.spread[int(mt.key)])
 
     def _to_report(self, mt: Match) -> _Report:
-        return _Report(mt.distance / self._norm[int(mt.key)], mt.t_start, mt.t_end, int(mt.key),
-                       mt.distance)
+        p = int(mt.key)
+        i = int(self.patterns.motion[p])
+        return _Report(mt.distance / self._norm[p], mt.t_start, mt.t_end, p, mt.distance,
+                       self._labels[i], i)
 
     def _pending(self) -> list[_Report]:
         out = []

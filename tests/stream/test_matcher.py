@@ -263,3 +263,25 @@ def test_real_sample_clips_of_another_actor_are_recognized(sample_hdm05):
     for s0, s1, _ in truth:  # nothing fires in the held-pose gaps
         gap0, gap1 = s1 + 1, s1 + 30
         assert not [e for e in events if e["start_frame"] >= gap0 and e["end_frame"] <= gap1]
+
+
+def test_recognizer_suppresses_rivals_and_votes():
+    from stream.matcher import Recognizer, _Report
+
+    def reports():
+        return [_Report(0.50, 10, 40, 0, 15.0, "x", 1), _Report(0.55, 12, 42, 1, 16.0, "y", 2),
+                _Report(0.56, 8, 38, 2, 17.0, "y", 3), _Report(0.70, 60, 80, 3, 14.0, "x", 4)]
+    for k, want in ((1, "x"), (2, "y")):
+        rec = Recognizer(hold=5, max_hold=20, overlap_fraction=0.5, vote_k=k, pad=1.0)
+        for r in reports():
+            rec.add(r)
+        assert rec.poll(41, []) == []  # the best ends at 40: still held
+        out = rec.poll(47, [])  # the 10..42 group is final; 60..80 is not yet
+        assert [r.label for r in out] == [want]
+        rec.add(_Report(0.1, 20, 45, 5, 1.0, "z", 6))  # late rival of a final event: dropped
+        out = rec.poll(200, [])
+        assert [(r.t0, r.t1) for r in out] == [(60, 80)]
+    rec = Recognizer(hold=5, max_hold=20, overlap_fraction=0.5)
+    rec.add(_Report(0.5, 10, 40, 0, 15.0, "x", 1))
+    pending = [_Report(0.3, 30, 50, 1, 6.0, "y", 2)]  # could still beat it
+    assert rec.poll(50, pending) == [] and len(rec.poll(61, pending)) == 1  # max_hold reached
