@@ -44,7 +44,7 @@ import numpy as np
 from .spring import Match, SpringBank
 
 __all__ = ["MatcherConfig", "MatcherError", "PatternSet", "Calibration", "StreamMatcher",
-           "build_patterns", "calibrate", "index_rate_hz", "time_warp"]
+           "Recognizer", "build_patterns", "calibrate", "prepare", "index_rate_hz", "time_warp"]
 
 
 class MatcherError(ValueError):
@@ -416,6 +416,15 @@ def calibrate(index: Any, config: MatcherConfig | None = None) -> Calibration:
     thr = _threshold_from(correct, wrong, cfg)
     return Calibration(thr, correct, wrong, cfg.threshold_mode, time.perf_counter() - t0,
                        len(queries), int(np.isfinite(scores).sum(axis=1).max()), scale)
+
+
+def prepare(index: Any, config: MatcherConfig | None = None) -> Calibration:
+    """Build the patterns and run the calibration of ``index`` now (cached
+    on the index), so that the first stream's matcher starts instantly.
+    Call it when the daemon loads its index."""
+    cfg = config or MatcherConfig()
+    _patterns_for(index, cfg)
+    return _calibration_for(index, cfg)
 
 
 def _calibration_for(index: Any, cfg: MatcherConfig) -> Calibration:

@@ -186,9 +186,12 @@ def test_calibration_separates_and_is_cached(synth):
     assert s["unknown_rejected"] == pytest.approx(cfg.reject_fraction, abs=1.5 / cal.n_queries)
     assert s["known_detected"] >= 0.9
     assert cal.scale.shape == (len(build_patterns(index, 240, 90, 0.5)),) and np.all(cal.scale > 0)
+    from stream.matcher import prepare
+
+    pre = prepare(index, MatcherConfig())
     m1 = StreamMatcher(index, MatcherConfig())
     m2 = StreamMatcher(index, MatcherConfig())
-    assert m1.calibration is m2.calibration  # computed once per index and settings
+    assert m1.calibration is m2.calibration is pre  # computed once per index and settings
     assert m1.threshold == pytest.approx(cal.threshold)
     yo = calibrate(index, MatcherConfig(threshold_mode="youden")).summary()
     assert yo["known_detected"] >= 0.9 and yo["unknown_rejected"] >= 0.9
