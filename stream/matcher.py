@@ -24,13 +24,21 @@ segment matching only part of a long motion (a few steps of a long walk) is
 found: SPRING matches whole patterns only.
 
 Distances. Local cost is the Euclidean distance between scaled feature
-vectors. A match's *normalized distance* is ``d / m`` (SPRING distance over
-the pattern length in frames); the threshold is on it, so pattern p gets
-``eps_p = threshold * m_p``. Provisional ``best`` reports use the mean local
-cost along the current warping path (``d(t, i) / L(t, i)``).
+vectors. A match's *normalized distance* is ``d / (m * scale_p)``: SPRING
+distance over the pattern length in frames and over a per-pattern scale,
+by default the 10 % quantile of the pattern's best d/m against database
+motions of other classes (``normalize="wrong"``, from the calibration run),
+or its frames' spread ("spread"), or 1 ("length"). The threshold is on it,
+so pattern p gets ``eps_p = threshold * m_p * scale_p``. Provisional
+``best`` reports use the mean local cost along the current warping path
+over the same scale (``d(t, i) / (L(t, i) * scale_p)``).
 
-Threshold. Calibrated from the index itself (``calibrate``), cached on the
-index object; see ``calibrate`` and docs/matching.md.
+Filters. A report is dropped when its stream segment is more than
+``max_warp`` times shorter or longer than the pattern, or moves less than
+``min_activity`` times as much as the pattern (a still stream).
+
+Threshold. Calibrated from the index itself (``calibrate``, ``prepare``),
+cached on the index object; see ``calibrate`` and docs/matching.md.
 """
 from __future__ import annotations
 
@@ -333,10 +341,15 @@ def calibrate(index: Any, config: MatcherConfig | None = None) -> Calibration:
     streamed, as SPRING with no threshold (star-padded subsequence DTW),
     against the patterns of every *other actor* (when the index holds more
     than one; else of every other motion), at most ``calibration_patterns``
-    of them (random subset). Per query we keep the best whole-pattern
-    normalized distance over the stream among patterns of its own class
-    (``correct``) and of other classes (``wrong``: what an action of a class
-    absent from the index would score). Then
+    of them (random subset). With ``normalize="wrong"`` every query runs
+    against *all* patterns but its own motion instead (no cap), and each
+    pattern's scale is the ``wrong_quantile`` quantile of its best d/m over
+    the queries of other classes (patterns no such query reached get their
+    spread times the median scale/spread ratio). Per query we keep the best
+    whole-pattern normalized distance over the stream among the other
+    actors' patterns of its own class (``correct``) and of other classes
+    (``wrong``: what an action of a class absent from the index would
+    score). Then
 
     * "reject": the ``1 - reject_fraction`` quantile of ``wrong``, so that
       ``reject_fraction`` of unknown-class actions would be rejected;

@@ -297,7 +297,7 @@ def main(argv: list[str] | None = None) -> int:
           f"{args.feature_set}, scaling {args.scaling}; stream: actor {args.stream}, {len(truth)} clips, "
           f"{len(frames)} frames ({len(frames) / fcfg.rate_hz:.0f} s), gaps {args.gap_s} s")
     d = res["describe"]
-    print(f"matcher: threshold {d['threshold']:.4f} (d/m), {d['patterns']} patterns, settings "
+    print(f"matcher: threshold {d['threshold']:.4f} (normalized distance), {d['patterns']} patterns, settings "
           f"{ {k: v for k, v in dataclasses.asdict(mcfg).items() if v != getattr(MatcherConfig(), k)} }")
     if "calibration" in d:
         print(f"calibration: {d['calibration']}")
@@ -316,7 +316,7 @@ def main(argv: list[str] | None = None) -> int:
             mark = "ok " if c["pred"] == c["label"] else "ERR"
             dl = f"{c['delay_s']:.2f}" if c["delay_s"] is not None else "-"
             ds = f"{c['distance']:.3f}" if c["distance"] is not None else "-"
-            print(f"  {mark} {c['name']:<48} -> {c['pred']}  d/m {ds}  delay {dl}")
+            print(f"  {mark} {c['name']:<48} -> {c['pred']}  distance {ds}  delay {dl}")
     if args.json:
         out = dict(machine=machine(), args={k: str(v) for k, v in vars(args).items()},
                    matcher=d, score=sc, timing={k: v for k, v in res.items() if k != "events"},
