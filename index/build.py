@@ -69,6 +69,8 @@ def read_labels(path: str | os.PathLike) -> dict[str, str]:
         if len(row) < 2:
             raise LabelFileError(f"{path}, line {lineno}: expected 'path_or_name,label', found {','.join(row)!r}")
         key, label = row[0].strip(), row[1].strip()
+        if not key:  # e.g. an empty ",," line in CMU's trial table
+            continue
         if lineno == 1 and key.lower() in ("path", "name", "file", "path_or_name") and label.lower() == "label":
             continue
         out[key] = label
