@@ -42,6 +42,16 @@ def parse_variant(text: str) -> DistanceParams:
     return DistanceParams(**kw)
 
 
+def moving_average(x: np.ndarray, n: int) -> np.ndarray:
+    """Centred moving average of n frames along axis 0 (edges repeated)."""
+    if n <= 1:
+        return x
+    h = n // 2
+    xp = np.concatenate([np.repeat(x[:1], h, 0), x, np.repeat(x[-1:], n - 1 - h, 0)])
+    c = np.cumsum(np.vstack([np.zeros((1, x.shape[1])), xp]), axis=0)
+    return (c[n:] - c[:-n]) / n
+
+
 def r_precision(dist: np.ndarray, labels: np.ndarray, candidates: list | None = None) -> float:
     """Mean all-in R-precision of an all-pairs distance matrix, the query
     itself excluded; with candidates, only each query's candidates are ranked."""
@@ -66,6 +76,7 @@ def main() -> int:
     ap.add_argument("--scalings", default="none,zscore,group")
     ap.add_argument("--variants", default="none:1:n+m,none:0:n+m,none:1:path,none:0:path,cca:1:path:10:0.1,cca:1:n+m:10:1.0")
     ap.add_argument("--knn", default="16,64,256")
+    ap.add_argument("--smooth", default="1", help="experiment: centred moving average of N frames before DTW")
     args = ap.parse_args()
     variants = [parse_variant(v) for v in args.variants.split(",")]
     knn_ks = [int(k) for k in args.knn.split(",") if k]
@@ -76,11 +87,11 @@ def main() -> int:
         labels = np.array(raw.labels, dtype=object)
         feats = [np.hstack([p.motion_features(i, scaled=False) for p in parts]) for i in range(raw.n_motions)]
         config = raw.config if len(parts) == 1 else {"feature_set": s}
-        for scaling in args.scalings.split(","):
+        for scaling, smooth in [(a, int(b)) for a in args.scalings.split(",") for b in args.smooth.split(",")]:
             t0 = time.perf_counter()
             ix = TorqueIndex.from_features(feats, raw.motions, config, scaling=scaling)
             n = ix.n_motions
-            ys = [ix.motion_features(i).astype(np.float64) for i in range(n)]
+            ys = [moving_average(ix.motion_features(i).astype(np.float64), smooth) for i in range(n)]
             dists = [np.zeros((n, n)) for _ in variants]
             for q in range(n):
                 others = [j for j in range(n) if j != q]
@@ -93,7 +104,7 @@ def main() -> int:
             cands = {kk: [candidate_motions(ix, ys[q], kk, min_count=int((labels == labels[q]).sum()) - 1,
                                             exclude=[q])[0] for q in range(n)] for kk in knn_ks}
             mean_c = {kk: np.mean([len(c) for c in cands[kk]]) for kk in knn_ks}
-            print(f"{s} scaling {scaling} ({time.perf_counter() - t0:.0f} s); mean candidates per query: "
+            print(f"{s} scaling {scaling} smooth {smooth} ({time.perf_counter() - t0:.0f} s); mean candidates per query: "
                   + ", ".join(f"knn {kk}: {mean_c[kk]:.0f}" for kk in knn_ks))
             for v, d in zip(variants, dists):
                 txt = (f"    {v.spatial}:{int(v.velocity)}:{v.norm}"
