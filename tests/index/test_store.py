@@ -201,3 +201,20 @@ def test_from_features_rejects_inconsistent_input():
     bad[1, 2] = np.nan
     with pytest.raises(ValueError, match="non-finite features in motion.*b"):
         TorqueIndex.from_features([np.zeros((3, 30)), bad], [{"name": "a"}, {"name": "b"}], cfg)
+
+
+def test_refuses_configuration_this_version_does_not_know(small_index, tmp_path):
+    bad = tmp_path / "future.tqm"
+
+    def mutate(a):
+        meta = json.loads(bytes(a["metadata"]).decode())
+        meta["feature_config"]["warp_drive"] = 9
+        meta.pop("checksum_sha256")
+        from index.store import _checksum
+
+        meta["checksum_sha256"] = _checksum(a, meta)
+        a["metadata"] = np.frombuffer(json.dumps(meta).encode(), dtype=np.uint8)
+
+    _rewrite(small_index[0], bad, mutate)
+    with pytest.raises(IndexFileError, match="future.tqm: feature configuration not understood.*warp_drive"):
+        load_index(bad)
