@@ -11,7 +11,7 @@ actor bd; bd + bk; bd + bk + dg. Queries are actor dg's clips at 120 Hz.
 Latency: the daemon runs with --debug-features, so every feature frame gives
 a ``features`` report, published after the matcher handled that frame; the
 latency of feature frame k is its arrival at the subscriber minus the send
-time of the input frame that completed it (capture time t0 + (k + lag) / rate,
+time of the input frame that completed it (capture time t0 + max(k + lag, 2 lag) / rate,
 the feature filter's inherent lag of ``lag`` frames is not counted: it is
 capture time, reported separately). Clients send at real time (120 Hz per
 stream) so queueing shows only when the daemon cannot keep up.
@@ -214,7 +214,9 @@ def bench_latency(db: Path, clips: list, n_streams: int, seconds: float) -> dict
     step = int(round(120.0 / rate))
     lat = []
     for sid, k, now in recv:
-        f = (k + lag) * step  # the input frame whose arrival completed feature frame k
+        # the input frame whose arrival completed feature frame k (the first
+        # full window, 2 lag + 1 frames, also completes frames 0 .. lag)
+        f = max(k + lag, 2 * lag) * step
         if (sid, f) in sent:
             lat.append(now - sent[(sid, f)])
     return {"n": len(lat), "p50_ms": pct(lat, 50) * 1e3, "p99_ms": pct(lat, 99) * 1e3, "max_ms": max(lat) * 1e3 if lat else float("nan"),
