@@ -296,6 +296,8 @@ class Calibration:
     scale: np.ndarray | None = None
 
     def summary(self) -> dict:
+        if self.n_queries == 0:
+            return {"threshold": self.threshold, "mode": self.mode, "seconds": 0.0, "queries": 0}
         c, w = self.correct[np.isfinite(self.correct)], self.wrong[np.isfinite(self.wrong)]
         return {
             "threshold": self.threshold, "mode": self.mode, "seconds": round(self.seconds, 2),
@@ -447,7 +449,16 @@ def _calibration_for(index: Any, cfg: MatcherConfig) -> Calibration:
            cfg.calibration_patterns, tuple(cfg.calibration_warp), cfg.calibration_seed)
     cache = index.__dict__.setdefault("_torquematch_calibration", {})
     if key not in cache:
-        cache[key] = calibrate(index, cfg)
+        labels = {str(m.get("label")) for m in index.motions if m.get("label") not in (None, "")}
+        if len(labels) < 2:
+            # Nothing to calibrate against: fall back to the spread scale, on
+            # which a motionless stream scores about 1, and a threshold there.
+            pats = _patterns_for(index, cfg)
+            cache[key] = Calibration(float(cfg.still_cap or 1.0), np.zeros(0), np.zeros(0),
+                                     f"still (index has {len(labels)} labelled class(es))",
+                                     0.0, 0, 0, np.maximum(pats.spread, 1e-9))
+        else:
+            cache[key] = calibrate(index, cfg)
     return cache[key]
 
 

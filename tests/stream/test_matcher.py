@@ -288,3 +288,17 @@ def test_recognizer_suppresses_rivals_and_votes():
     rec.add(_Report(0.5, 10, 40, 0, 15.0, "x", 1))
     pending = [_Report(0.3, 30, 50, 1, 6.0, "y", 2)]  # could still beat it
     assert rec.poll(50, pending) == [] and len(rec.poll(61, pending)) == 1  # max_hold reached
+
+
+def test_unlabelled_index_falls_back_to_the_still_level():
+    index, protos, rng = _synthetic(seed=5, n_labels=3, per_label=2)
+    for mo in index.motions:
+        mo["label"] = None
+    m = StreamMatcher(index, MatcherConfig())
+    assert m.calibration.mode.startswith("still") and m.threshold == pytest.approx(1.1)
+    frames, truth = _stream(protos, rng, n_clips=3)
+    events, _, tail = _run(m, frames)
+    ev = events + tail
+    assert all(e["label"] is None for e in ev)
+    for s0, s1, _ in truth:  # still finds every copy, labels unknown
+        assert any(_overlap(e, s0, s1) >= 0.5 * (s1 - s0 + 1) for e in ev)
