@@ -103,7 +103,7 @@ class MatcherConfig:
     min_activity: float = 0.5
     #: a match's stream segment must be between 1/max_warp and max_warp
     #: times its pattern's length (None: any)
-    max_warp: float | None = 4.0
+    max_warp: float | None = 6.0
     #: upper bound of a calibrated threshold with normalize="spread": a
     #: motionless stream at a pattern's centroid pose scores about 1 (a bit
     #: above that is safe because min_activity rejects still segments)
