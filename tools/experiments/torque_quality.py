@@ -242,6 +242,33 @@ def main(argv: list[str] | None = None) -> int:
         for kind in ("T30static", "T30dynamic"):
             runs.append((f"base/{kind} {part} only", "base",
                          lambda f, r, js=js, kind=kind: ([x[:, joint_cols(js)] for x in f[kind]], f"T{3 * len(js)}")))
+    # Third round: joint weighting (small, noisy wrist torques get a full
+    # group's weight) and the longest window combined with smoothing.
+    no_wr = [j for j in T10_JOINTS if j not in ("l_wrist", "r_wrist")]
+    no_wr_neck = [j for j in no_wr if j != "neck"]
+    runs.append(("base/T30 without wrists (24)", "base",
+                 lambda f, r: ([x[:, joint_cols(no_wr)] for x in f["T30"]], "T24")))
+    runs.append(("base/T30 without wrists, neck (21)", "base",
+                 lambda f, r: ([x[:, joint_cols(no_wr_neck)] for x in f["T30"]], "T21")))
+    runs.append(("base/T30static gauss sigma 2", "base", lambda f, r: (smooth(f["T30static"], 2.0), "T30")))
+    runs.append(("h6p2/T30 gauss sigma 2", "h6p2", lambda f, r: (smooth(f["T30"], 2.0), "T30")))
+    # (h = 9 is not run: HDM05 has clips of 14 frames at 30 Hz, shorter than 2h+1.)
+    runs.append(("h6p2/T30static", "h6p2", lambda f, r: (f["T30static"], "T30")))
+    # Fourth round: keep the dynamics where they carry signal (upper body)
+    # and drop or damp them where they are mostly contact-split noise (legs).
+    leg_cols = joint_cols(legs)
+
+    def legs_damped(f, w):
+        out = []
+        for full, st in zip(f["T30"], f["T30static"]):
+            x = full.copy()
+            x[:, leg_cols] = st[:, leg_cols] + w * (full[:, leg_cols] - st[:, leg_cols])
+            out.append(x)
+        return out
+
+    runs.append(("base/T30 legs static, upper full", "base", lambda f, r: (legs_damped(f, 0.0), "T30")))
+    runs.append(("base/T30 legs static + 0.3 dynamic, upper full", "base", lambda f, r: (legs_damped(f, 0.3), "T30")))
+    runs.append(("h6p2/T30 legs static, upper full", "h6p2", lambda f, r: (legs_damped(f, 0.0), "T30")))
     for name in PHYSICS:
         if name != "base":
             runs.append((f"{name}/T30", name, lambda f, r: (f["T30"], "T30")))
