@@ -25,6 +25,13 @@ from .replay import Segment
 REPO = Path(__file__).resolve().parents[1]
 SAMPLE_HDM05 = REPO / "data" / "sample" / "hdm05"
 
+# The feature set of the demo's index: joint torques with joint positions.
+# Measured in-process (tools/eval_stream.py, index HDM05 bd+bk, stream dg,
+# 61 clips): T30 82 %, T30+P30 92 %; on the tuning split (index bd, stream
+# bk) T30 68 %, T30+P30 79 %. Torques alone confuse actions across actors
+# (docs/retrieval.md); the positions settle them.
+LIVE_FEATURE_SET = "T30+P30"
+
 
 @dataclass
 class ClipResult:
@@ -193,16 +200,25 @@ def demo_inputs(sample: Path = SAMPLE_HDM05) -> tuple[list[Path], list[Path]]:
     return index, test
 
 
-def ensure_index(path: Path, inputs: Sequence[Path], out: Any = sys.stdout) -> None:
-    """Build the index of ``inputs`` at ``path`` unless it exists."""
-    if path.is_file():
-        return
+def ensure_index(
+    path: Path, inputs: Sequence[Path], out: Any = sys.stdout, feature_set: str = LIVE_FEATURE_SET
+) -> None:
+    """Build the index of ``inputs`` at ``path`` unless a current one exists
+    (one built with ``feature_set`` and today's feature configuration)."""
     from index.build import build_index
     from index.features import FeatureConfig
+    from index.store import IndexFileError, load_index
 
+    config = FeatureConfig(feature_set=feature_set)
+    if path.is_file():
+        try:
+            load_index(str(path), expect_config=config)
+            return
+        except IndexFileError as exc:
+            print(f"rebuilding {path}: {exc}", file=out, flush=True)
     print(f"building the index of {len(inputs)} clips -> {path} ...", file=out, flush=True)
     path.parent.mkdir(parents=True, exist_ok=True)
-    build_index([str(p) for p in inputs], str(path), FeatureConfig(), progress=None)
+    build_index([str(p) for p in inputs], str(path), config, progress=None)
 
 
 def run_demo(index_path: Path, speed: float = 0.0, out: Any = sys.stdout) -> int:
