@@ -9,7 +9,14 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import sys
+
+# Our matrices are small (30-D features, 16 segments): a BLAS thread pool only
+# adds contention, measured ~10x slower CCA on 2 shared cores. Set before numpy
+# loads; a user's own setting wins.
+for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
 
 # (module, [subcommands]) in the order they appear in --help.
 _COMMAND_MODULES = [
