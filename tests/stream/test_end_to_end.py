@@ -25,16 +25,11 @@ REPO = Path(__file__).resolve().parents[2]
 pytestmark = pytest.mark.slow
 
 
-def _data_dir(request) -> Path:
-    try:
-        return request.getfixturevalue("shared_data") / "hdm05"
-    except pytest.skip.Exception:
-        return REPO / "data" / "sample" / "hdm05"
-
-
 @pytest.fixture(scope="module")
 def setup(request):
-    folder = _data_dir(request)
+    # The 90 % claim is about the 61 dg clips of the real data; the sample's 8
+    # clips are too few to measure it (tests/stream/test_demo.py covers them).
+    folder = request.getfixturevalue("shared_data") / "hdm05"
     train = sorted(p for p in folder.glob("HDM_*.amc") if p.name.startswith(("HDM_bd_", "HDM_bk_")))
     test = sorted(folder.glob("HDM_dg_*.amc"))
     assert train and test, f"no HDM05 clips in {folder}"
