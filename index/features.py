@@ -111,19 +111,20 @@ class FeatureConfig:
     body_mass_kg: float = 73.0
     filter_half_width: int = 3
     filter_polyorder: int = 2
-    contact_height_m: float = 0.07
-    contact_speed_m_s: float = 0.6
-    contact_speed_per_body_speed: float = 0.3
-    contact_softness_height_m: float = 0.01
-    contact_softness_speed_m_s: float = 0.1
-    clearance_hand_m: float = 0.05
-    clearance_knee_m: float = 0.07
-    clearance_pelvis_m: float = 0.15
-    clearance_back_m: float = 0.12
-    support_height_m: float = 0.08
-    support_fraction: float = 0.25
-    foot_half_width_m: float = dyn.FOOT_HALF_WIDTH_M
-    friction: float = 0.8
+    # the contact model's defaults live in one place, dynamics.ContactParams
+    contact_height_m: float = dyn.ContactParams.height_m
+    contact_speed_m_s: float = dyn.ContactParams.speed_m_s
+    contact_speed_per_body_speed: float = dyn.ContactParams.speed_per_body_speed
+    contact_softness_height_m: float = dyn.ContactParams.softness_height_m
+    contact_softness_speed_m_s: float = dyn.ContactParams.softness_speed_m_s
+    clearance_hand_m: float = dyn.ContactParams.clearance_hand_m
+    clearance_knee_m: float = dyn.ContactParams.clearance_knee_m
+    clearance_pelvis_m: float = dyn.ContactParams.clearance_pelvis_m
+    clearance_back_m: float = dyn.ContactParams.clearance_back_m
+    support_height_m: float = dyn.ContactParams.support_height_m
+    support_fraction: float = dyn.ContactParams.support_fraction
+    foot_half_width_m: float = dyn.ContactParams.foot_half_width_m
+    friction: float = dyn.ContactParams.friction
     floor_window_s: float = 1.0
 
     def __post_init__(self) -> None:

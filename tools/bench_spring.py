@@ -46,8 +46,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--feature-set", default="T30")
     ap.add_argument("--data", type=Path, default=REPO.parent / "shared" / "data" / "hdm05")
     args = ap.parse_args(argv)
-    sys.path.insert(0, str(REPO / "tools"))
-    from eval_stream import machine
+    from tools.machine import machine
 
     print(f"machine: {machine()}")
     print("SPRING bank, D = 30, us per frame (cost by |y|^2 - 2 y.x + |x|^2; exact |y - x| in brackets)")

@@ -21,7 +21,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import signal
 import subprocess
 import sys
@@ -36,24 +35,10 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from index.io import load_motion  # noqa: E402
+from tools.machine import machine  # noqa: E402
 from stream import protocol as P  # noqa: E402
 from stream.replay import stream_messages  # noqa: E402
 
-
-def machine() -> str:
-    cpu = "?"
-    try:
-        for line in open("/proc/cpuinfo"):
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    import msgpack
-    import zmq
-
-    return (f"{platform.node()} {platform.machine()} {cpu}, {os.cpu_count()} cores; Python {platform.python_version()}, "
-            f"numpy {np.__version__}, pyzmq {zmq.__version__}, msgpack {'.'.join(map(str, msgpack.version))}")  # fmt: skip
 
 
 def data_dir() -> Path:

@@ -30,7 +30,6 @@ import dataclasses
 import hashlib
 import json
 import os
-import platform
 import re
 import sys
 import time
@@ -47,21 +46,10 @@ from index.features import FeatureConfig, batch_features  # noqa: E402
 from index.io import load_motion  # noqa: E402
 from index.store import TorqueIndex  # noqa: E402
 from stream.matcher import MatcherConfig, StreamMatcher  # noqa: E402
+from tools.machine import machine  # noqa: E402
 
 _NAME = re.compile(r"HDM_(?P<actor>[a-z]+)_(?P<label>.+)_(?P<take>\d+)_\d+$")
 
-
-def machine() -> str:
-    cpu = platform.processor() or "?"
-    try:
-        for line in open("/proc/cpuinfo"):
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    return (f"{cpu}, {os.cpu_count()} cores, Python {platform.python_version()}, "
-            f"numpy {np.__version__}, {platform.system()} {platform.release()}")
 
 
 def list_clips(data: Path) -> list[dict]:

@@ -12,6 +12,7 @@ import zmq
 from index.features import FeatureConfig
 from stream import protocol as P
 from stream.daemon import Daemon, serve
+from stream.demo import ReportCollector
 
 
 @dataclass
@@ -96,37 +97,15 @@ class _Sink:
         pass
 
 
-class Collector:
-    """SUB socket on a thread, collecting every report."""
-
-    def __init__(self, address: str):
-        self.reports: list[dict] = []
-        self.lock = threading.Lock()
-        self._stop = threading.Event()
-        self.ctx = zmq.Context.instance()
-        self.sub = self.ctx.socket(zmq.SUB)
-        self.sub.setsockopt(zmq.RCVHWM, 1000000)
-        self.sub.setsockopt(zmq.SUBSCRIBE, b"")
-        self.sub.connect(address)
-        self.thread = threading.Thread(target=self._run, daemon=True)
-        self.thread.start()
-
-    def _run(self) -> None:
-        while not self._stop.is_set():
-            if self.sub.poll(50):
-                _topic, payload = self.sub.recv_multipart()
-                with self.lock:
-                    self.reports.append(P.decode_raw(payload))
+class Collector(ReportCollector):
+    """The demo's SUB collector, with waits that fail a test when they time out."""
 
     def wait_for(self, pred, timeout: float = 30.0) -> list[dict]:
         """Reports so far once ``pred(report)`` held for one of them (AssertionError after timeout)."""
-        deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline:
-            with self.lock:
-                if any(pred(r) for r in self.reports):
-                    return list(self.reports)
-            time.sleep(0.02)
-        raise AssertionError(f"no such report within {timeout} s; got {len(self.reports)} reports")
+        if not self.wait(pred, timeout):
+            raise AssertionError(f"no such report within {timeout} s; got {len(self.reports)} reports")
+        with self.lock:
+            return list(self.reports)
 
     def wait_subscribed(self, push_probe, timeout: float = 10.0) -> None:
         """PUB drops messages until the subscription is through: probe with
@@ -134,13 +113,6 @@ class Collector:
         deadline = time.monotonic() + timeout
         while time.monotonic() < deadline:
             push_probe()
-            time.sleep(0.05)
-            with self.lock:
-                if self.reports:
-                    return
+            if self.wait(lambda r: True, 0.05):
+                return
         raise AssertionError("subscription not established")
-
-    def close(self) -> None:
-        self._stop.set()
-        self.thread.join(5)
-        self.sub.close(0)
