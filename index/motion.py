@@ -98,6 +98,15 @@ class Skeleton:
         except ValueError:
             raise KeyError(f"no joint named {name!r} in skeleton") from None
 
+    def same_hierarchy(self, other: "Skeleton") -> bool:
+        """True when ``other`` has the same joints, parents and rest offsets
+        (channel layouts may differ)."""
+        return (
+            self.names == other.names
+            and np.array_equal(self.parents, other.parents)
+            and np.array_equal(self.offsets_m, other.offsets_m)
+        )
+
     def children(self, j: int) -> np.ndarray:
         return np.flatnonzero(self.parents == j)
 

@@ -172,9 +172,7 @@ class Hello:
         """True when ``other`` announces the same skeleton, units and axes."""
         a, b = self.skeleton, other.skeleton
         return (
-            a.names == b.names
-            and np.array_equal(a.parents, b.parents)
-            and np.array_equal(a.offsets_m, b.offsets_m)
+            a.same_hierarchy(b)
             and a.channels == b.channels
             and self.up_axis == other.up_axis
             and self.length_unit_m == other.length_unit_m

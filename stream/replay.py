@@ -66,11 +66,8 @@ def motion_label(motion: Motion) -> str | None:
 
 
 def _same_skeleton(a: Motion, b: Motion) -> bool:
-    sa, sb = a.skeleton, b.skeleton
     return (
-        sa.names == sb.names
-        and np.array_equal(sa.parents, sb.parents)
-        and np.array_equal(sa.offsets_m, sb.offsets_m)
+        a.skeleton.same_hierarchy(b.skeleton)
         and a.length_unit_m == b.length_unit_m
         and a.up_axis == b.up_axis
     )

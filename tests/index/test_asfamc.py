@@ -11,23 +11,9 @@ from index.asfamc import SkeletonNotFoundError, find_asf, read_amc, read_asf
 from index.bvh import read_bvh, write_bvh
 from index.kinematics import forward_kinematics, quat_to_matrix
 from index.motion import MotionFormatError
-
+from tests.index.rotations import rx as _rx, ry as _ry, rz as _rz
 INCH = 0.0254
 
-
-def _rx(a):
-    c, s = np.cos(np.radians(a)), np.sin(np.radians(a))
-    return np.array([[1, 0, 0], [0, c, -s], [0, s, c]])
-
-
-def _ry(a):
-    c, s = np.cos(np.radians(a)), np.sin(np.radians(a))
-    return np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]])
-
-
-def _rz(a):
-    c, s = np.cos(np.radians(a)), np.sin(np.radians(a))
-    return np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])
 
 
 _ASF = """# tiny skeleton

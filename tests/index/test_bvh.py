@@ -9,21 +9,7 @@ import pytest
 from index.bvh import infer_length_unit, read_bvh, skeleton_span, write_bvh
 from index.kinematics import forward_kinematics, quat_to_matrix
 from index.motion import MotionFormatError
-
-
-def _rx(a):
-    c, s = np.cos(np.radians(a)), np.sin(np.radians(a))
-    return np.array([[1, 0, 0], [0, c, -s], [0, s, c]])
-
-
-def _ry(a):
-    c, s = np.cos(np.radians(a)), np.sin(np.radians(a))
-    return np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]])
-
-
-def _rz(a):
-    c, s = np.cos(np.radians(a)), np.sin(np.radians(a))
-    return np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])
+from tests.index.rotations import rx as _rx, ry as _ry, rz as _rz
 
 
 _ELEM = {"X": _rx, "Y": _ry, "Z": _rz}
