@@ -12,6 +12,7 @@ from index.bvh import read_bvh, write_bvh
 from index.kinematics import forward_kinematics, quat_to_matrix
 from index.motion import MotionFormatError
 from tests.index.rotations import rx as _rx, ry as _ry, rz as _rz
+
 INCH = 0.0254
 
 
