@@ -89,23 +89,31 @@ def format_results(results: Sequence[ClipResult]) -> str:
     return "\n".join(lines)
 
 
-class BackgroundDaemon:
-    """``daemon.serve`` on a thread, loopback ephemeral ports (``endpoints``)."""
+class _Discard:
+    """A text sink for the daemon's ready line when nobody reads it."""
 
-    def __init__(self, daemon: Any, vmc: bool = False, vmc_idle_s: float = 1.0, **kw: Any):
+    def write(self, s: str) -> None:
+        pass
+
+    def flush(self) -> None:
+        pass
+
+
+class BackgroundDaemon:
+    """``daemon.serve`` on a thread, loopback ephemeral ports (``endpoints``).
+
+    ``vmc`` / ``osc_in`` open those inputs too; ``out`` receives what serve
+    prints (the ready line, JSON lines), discarded by default."""
+
+    def __init__(self, daemon: Any, vmc: bool = False, vmc_idle_s: float = 1.0, osc_in: bool = False,
+                 out: Any = None, **kw: Any):  # fmt: skip
         from .daemon import serve
 
         self.stop_event = threading.Event()
         self.ready = threading.Event()
         self.endpoints: dict = {}
         self.error: BaseException | None = None
-
-        class _Null:
-            def write(self, s: str) -> None:
-                pass
-
-            def flush(self) -> None:
-                pass
+        self.out = out if out is not None else _Discard()
 
         def on_ready(info: dict) -> None:
             self.endpoints = info
@@ -114,9 +122,9 @@ class BackgroundDaemon:
         def run() -> None:
             try:
                 serve(daemon, zmq_in="tcp://127.0.0.1:0", pub="tcp://127.0.0.1:0", vmc_port=0 if vmc else None,
-                      vmc_idle_s=vmc_idle_s, out=_Null(), stop_event=self.stop_event, install_signals=False,
-                      on_ready=on_ready, **kw)  # fmt: skip
-            except BaseException as exc:
+                      osc_in_port=0 if osc_in else None, vmc_idle_s=vmc_idle_s, out=self.out,
+                      stop_event=self.stop_event, install_signals=False, on_ready=on_ready, **kw)  # fmt: skip
+            except BaseException as exc:  # surfaced by start()
                 self.error = exc
                 self.ready.set()
 

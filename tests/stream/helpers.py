@@ -2,17 +2,13 @@
 a report collector. Loopback only, every wait bounded."""
 from __future__ import annotations
 
-import threading
 import time
 from dataclasses import dataclass, field
 from typing import Any
 
-import zmq
-
 from index.features import FeatureConfig
-from stream import protocol as P
-from stream.daemon import Daemon, serve
-from stream.demo import ReportCollector
+from stream.daemon import Daemon
+from stream.demo import BackgroundDaemon, ReportCollector
 
 
 @dataclass
@@ -41,31 +37,13 @@ class FakeMatcher:
                  "start_s": self.frames[0][1], "end_s": self.frames[-1][1]}]  # fmt: skip
 
 
-class DaemonThread:
-    """``serve`` on a thread with ephemeral loopback ports; ``endpoints`` once ready."""
+class DaemonThread(BackgroundDaemon):
+    """The demo's background daemon as a context manager whose start and stop
+    fail the test (bounded waits); what serve prints lands in ``out.lines``."""
 
     def __init__(self, daemon: Daemon, osc_in: bool = False, vmc: bool = False, **kw: Any):
-        self.daemon = daemon
-        self.stop_event = threading.Event()
-        self.ready = threading.Event()
-        self.endpoints: dict = {}
-        self.out = _Sink()
-        self.error: BaseException | None = None
-
-        def on_ready(info: dict) -> None:
-            self.endpoints = info
-            self.ready.set()
-
-        def run() -> None:
-            try:
-                serve(daemon, zmq_in="tcp://127.0.0.1:0", pub="tcp://127.0.0.1:0", osc_in_port=0 if osc_in else None,
-                      vmc_port=0 if vmc else None, out=self.out, stop_event=self.stop_event, install_signals=False,
-                      on_ready=on_ready, **kw)  # fmt: skip
-            except BaseException as exc:  # surfaced by start()/stop()
-                self.error = exc
-                self.ready.set()
-
-        self.thread = threading.Thread(target=run, daemon=True)
+        kw.setdefault("vmc_idle_s", 2.0)  # serve's own default
+        super().__init__(daemon, vmc=vmc, osc_in=osc_in, out=_Sink(), **kw)
 
     def __enter__(self) -> "DaemonThread":
         self.thread.start()

@@ -49,20 +49,8 @@ T10_JOINTS = [j for j, _ in F.FEATURE_SETS["T30"]]
 T10_IDX = np.array([JOINTS.index(j) for j in T10_JOINTS])
 
 
-def subtree_matrix() -> np.ndarray:
-    """(K, S) 0/1: segment s hangs below joint k (child segment k+1 included)."""
-    n = len(SEGMENT_PARENTS)
-    m = np.zeros((len(JOINT_CHILD_SEGMENT), n))
-    for k, child in enumerate(JOINT_CHILD_SEGMENT):
-        for s in range(n):
-            a = s
-            while a >= 0 and a != child:
-                a = SEGMENT_PARENTS[a]
-            m[k, s] = float(a == child)
-    return m
-
-
-SUB = subtree_matrix()
+# (K, S) 0/1: segment s hangs below joint k, as Newton-Euler uses it
+SUB = dyn._SUBTREE
 
 
 def chain_lever_m(body) -> np.ndarray:
