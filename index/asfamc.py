@@ -56,6 +56,7 @@ str), ``length_unit_inferred`` (False: the ASF states it), ``asf_path``,
 Files are read as bytes and decoded Latin-1 (HDM05 has a Latin-1 byte in the
 first comment line), CRLF or LF. Errors: ``MotionFormatError(path, msg, line)``.
 """
+
 from __future__ import annotations
 
 import math
@@ -66,8 +67,8 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from .motion import Motion, MotionFormatError, Skeleton
-from .errors import SkeletonNotFoundError
+from .errors import MotionFormatError, SkeletonNotFoundError
+from .motion import Motion, Skeleton
 
 __all__ = ["AsfBone", "AsfInfo", "SkeletonNotFoundError", "read_asf", "read_amc", "find_asf", "parse_hdm05_name"]
 
@@ -85,6 +86,8 @@ def _bvh_layout(dof: tuple[str, ...], moves: bool) -> tuple[str, ...]:
     if any(d.startswith("r") for d in dof):
         out += _BVH_ROT
     return out
+
+
 _DEFAULT_RATE_HZ = 120.0
 
 
@@ -169,8 +172,12 @@ class _AsfParser:
         self.name = name
         self.units = {"length": 1.0, "angle": "deg", "mass": 1.0}
         self.angle_scale = 1.0  # ASF angle unit -> degrees
-        self.root = {"order": ("tx", "ty", "tz", "rx", "ry", "rz"), "axis": "XYZ",
-                     "position": [0.0] * 3, "orientation": [0.0] * 3}
+        self.root = {
+            "order": ("tx", "ty", "tz", "rx", "ry", "rz"),
+            "axis": "XYZ",
+            "position": [0.0] * 3,
+            "orientation": [0.0] * 3,
+        }
         self.bones: dict[str, AsfBone] = {}
         self.hierarchy: dict[str, list[str]] = {}
         self.hier_line: dict[str, int] = {}
@@ -179,8 +186,12 @@ class _AsfParser:
         self.bone: dict | None = None  # the open begin/end bone block
         self.in_hier = False
         self.last_key: str | None = None
-        self._parsers = {":units": self._units, ":root": self._root, ":bonedata": self._bonedata,
-                         ":hierarchy": self._hierarchy}
+        self._parsers = {
+            ":units": self._units,
+            ":root": self._root,
+            ":bonedata": self._bonedata,
+            ":hierarchy": self._hierarchy,
+        }
 
     def error(self, message: str, line: int | None) -> MotionFormatError:
         return MotionFormatError(self.src, message, line)
@@ -282,9 +293,7 @@ class _AsfParser:
             bone["length"] = v
         elif key == "axis":
             if len(words) != 5 or sorted(words[4].upper()) != ["X", "Y", "Z"]:
-                raise self.error(
-                    f"axis must be three angles and an order like XYZ, found {' '.join(words[1:])!r}", ln
-                )
+                raise self.error(f"axis must be three angles and an order like XYZ, found {' '.join(words[1:])!r}", ln)
             bone["axis"] = (_floats(src, words[1:4], ln, "axis", 3), words[4].upper())
         elif key == "dof":
             dof = tuple(w.lower() for w in words[1:])
@@ -298,7 +307,7 @@ class _AsfParser:
             if key == "limits":
                 bone["limits"] = []
                 bone["limits_line"] = ln
-            bone["limits"].extend(self._limit_pairs(s[len("limits"):] if key == "limits" else s, ln))
+            bone["limits"].extend(self._limit_pairs(s[len("limits") :] if key == "limits" else s, ln))
             return "limits"
         elif key in ("bodymass", "cofmass"):
             _floats(src, words[1:], ln, key, 1)
@@ -539,7 +548,9 @@ def _amc_header(src: str, text: str) -> tuple[int, int, dict]:
                 elif key == ":RADIANS":
                     flags["angle"] = "rad"
                 else:
-                    raise MotionFormatError(src, f"unknown keyword {s.split()[0]!r} (:FULLY-SPECIFIED, :DEGREES, :RADIANS)", ln)
+                    raise MotionFormatError(
+                        src, f"unknown keyword {s.split()[0]!r} (:FULLY-SPECIFIED, :DEGREES, :RADIANS)", ln
+                    )
             else:
                 return pos, ln, flags
         pos = end + 1
@@ -618,9 +629,13 @@ def _amc_slow(src: str, text: str, first_line: int, dof_count: dict[str, int], o
         n = dof_count[bname]
         if len(words) - 1 != n:
             raise MotionFormatError(
-                src, f"frame {frame_numbers[-1]:.0f}, bone {bname!r}: expected {n} values (its dof), found {len(words) - 1}", ln
+                src,
+                f"frame {frame_numbers[-1]:.0f}, bone {bname!r}: expected {n} values (its dof), found {len(words) - 1}",
+                ln,
             )
-        current[col0[bname] : col0[bname] + n] = _floats(src, words[1:], ln, f"frame {frame_numbers[-1]:.0f}, bone {bname!r}")
+        current[col0[bname] : col0[bname] + n] = _floats(
+            src, words[1:], ln, f"frame {frame_numbers[-1]:.0f}, bone {bname!r}"
+        )
         present[order.index(bname)] = True
     if current is None:
         raise MotionFormatError(src, "no frames", first_line)
@@ -744,8 +759,14 @@ def read_amc(
                 positions[:, j] += (bone_vec[pb] - info.bones[pb].direction * info.bones[pb].length) * unit
 
     stem = path.stem
-    meta: dict = {"name": stem, "problems": problems, "length_unit_inferred": False, "asf_path": str(asf),
-                  "fully_specified": flags["fully_specified"], "angle_unit": angle}
+    meta: dict = {
+        "name": stem,
+        "problems": problems,
+        "length_unit_inferred": False,
+        "asf_path": str(asf),
+        "fully_specified": flags["fully_specified"],
+        "angle_unit": angle,
+    }
     hdm = parse_hdm05_name(stem)
     if hdm is not None:
         meta.update(actor=hdm["actor"], label=hdm["label"], take=hdm["take"])

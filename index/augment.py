@@ -21,6 +21,7 @@ nothing is faked at the feature level.
   left/right words swapped (``mirror_label``: ``kickLFront1Reps`` ->
   ``kickRFront1Reps``), since a mirrored left kick is a right kick.
 """
+
 from __future__ import annotations
 
 import multiprocessing
@@ -44,6 +45,7 @@ DEFAULT_WARPS = (0.8, 0.9, 1.1, 1.25)
 # ---------------------------------------------------------------------------
 # Time warp
 
+
 def time_warp(motion: Motion, factor: float) -> Motion:
     """``motion`` played ``factor`` times as long (F frames -> about factor * F),
     at the same frame rate; factor in (0, inf), 1.0 returns an equal copy."""
@@ -64,14 +66,16 @@ def time_warp(motion: Motion, factor: float) -> Motion:
 # ---------------------------------------------------------------------------
 # Mirror
 
+
 def _swap_word(a: str, b: str) -> Callable[[str], str]:
     def swap(n: str) -> str:
         return n.replace(a, "\0").replace(b, a).replace("\0", b)
+
     return swap
 
 
 def _swap_prefix(a: str, b: str) -> Callable[[str], str]:
-    return lambda n: b + n[len(a):] if n.startswith(a) else (a + n[len(b):] if n.startswith(b) else n)
+    return lambda n: b + n[len(a) :] if n.startswith(a) else (a + n[len(b) :] if n.startswith(b) else n)
 
 
 def _swap_suffix(a: str, b: str) -> Callable[[str], str]:
@@ -107,8 +111,10 @@ def mirror_partners(skeleton: Skeleton) -> np.ndarray:
 
     lmap = map_landmarks(skeleton)
     names = skeleton.names
-    pairs = [(names[lmap.driver_joint[f"l_{p}"]], names[lmap.driver_joint[f"r_{p}"]])
-             for p in ("hip", "shoulder", "knee", "elbow")]
+    pairs = [
+        (names[lmap.driver_joint[f"l_{p}"]], names[lmap.driver_joint[f"r_{p}"]])
+        for p in ("hip", "shoulder", "knee", "elbow")
+    ]
     index = {n: i for i, n in enumerate(names)}
     for rule in _SIDE_RULES:
         if not all(rule(a) == b and rule(b) == a for a, b in pairs):
@@ -116,12 +122,15 @@ def mirror_partners(skeleton: Skeleton) -> np.ndarray:
         partner = np.array([index.get(rule(n), i) for i, n in enumerate(names)], dtype=np.int64)
         parents = skeleton.parents
         ok = np.array_equal(partner[partner], np.arange(len(names)))
-        ok = ok and all(parents[partner[j]] == (partner[parents[j]] if parents[j] >= 0 else -1)
-                        for j in range(len(names)))
+        ok = ok and all(
+            parents[partner[j]] == (partner[parents[j]] if parents[j] >= 0 else -1) for j in range(len(names))
+        )
         if ok:
             return partner
-    raise MotionFormatError(f"cannot pair left and right joints of skeleton ({', '.join(names[:6])}, ...): "
-                            "no naming rule maps the left hip/shoulder/knee/elbow onto the right ones")
+    raise MotionFormatError(
+        f"cannot pair left and right joints of skeleton ({', '.join(names[:6])}, ...): "
+        "no naming rule maps the left hip/shoulder/knee/elbow onto the right ones"
+    )
 
 
 # Reflection across x = 0: positions (x, y, z) -> (-x, y, z); rotations M R M,
@@ -157,8 +166,24 @@ def mirror(motion: Motion) -> Motion:
 
 # Capitalised words of HDM05-style class names that begin with L or R but are
 # not a side marker ("1Reps", "Legs", ...).
-_LR_WORDS = ("Left", "Right", "Reps", "Rep", "Legs", "Leg", "Lie", "Low", "Rotate", "Run", "Raise", "Rope",
-             "Roll", "Lying", "Lunge", "Lift")
+_LR_WORDS = (
+    "Left",
+    "Right",
+    "Reps",
+    "Rep",
+    "Legs",
+    "Leg",
+    "Lie",
+    "Low",
+    "Rotate",
+    "Run",
+    "Raise",
+    "Rope",
+    "Roll",
+    "Lying",
+    "Lunge",
+    "Lift",
+)
 _SIDE_TOKEN = re.compile(r"(?<=[a-z0-9])([LR])")
 
 
@@ -167,8 +192,9 @@ def mirror_label(label: str) -> str:
     side markers swapped (``depositFloorR`` -> ``depositFloorL``,
     ``jogLeftCircle4StepsRstart`` -> ``jogRightCircle4StepsLstart``,
     ``wave-left-hand`` -> ``wave-right-hand``); symmetric labels unchanged."""
+
     def side(m: re.Match) -> str:
-        rest = label[m.start():]
+        rest = label[m.start() :]
         if any(rest.startswith(w) for w in _LR_WORDS):
             return m.group(1)
         return "R" if m.group(1) == "L" else "L"
@@ -180,8 +206,10 @@ def mirror_label(label: str) -> str:
 # ---------------------------------------------------------------------------
 # Copies through the pipeline
 
-def variants(motion: Motion, warps: Sequence[float] = DEFAULT_WARPS, mirrored: bool = True,
-             warp_mirrored: bool = True) -> list[tuple[str | None, Motion]]:
+
+def variants(
+    motion: Motion, warps: Sequence[float] = DEFAULT_WARPS, mirrored: bool = True, warp_mirrored: bool = True
+) -> list[tuple[str | None, Motion]]:
     """(augment tag or None for the original, motion) of the original and its
     copies: one per warp factor, the mirror, and (``warp_mirrored``) the mirror
     at every warp factor."""
@@ -222,11 +250,17 @@ def _process(job: _AugJob) -> tuple[str, list[tuple[np.ndarray, dict]] | str]:
             feats = np.asarray(batch_features(m, job.config), dtype=np.float32)
             lab = m.metadata.get("label")
             rec = {
-                "name": m.name, "label": None if lab is None else str(lab), "actor": m.metadata.get("actor"),
-                "source": source, "n_frames": int(m.n_frames), "rate_hz": float(m.rate_hz),
-                "n_poses": int(len(feats)), "source_format": m.source_format,
+                "name": m.name,
+                "label": None if lab is None else str(lab),
+                "actor": m.metadata.get("actor"),
+                "source": source,
+                "n_frames": int(m.n_frames),
+                "rate_hz": float(m.rate_hz),
+                "n_poses": int(len(feats)),
+                "source_format": m.source_format,
                 "body": body_info(feats, config_to_dict(job.config)),
-                "copy_of": None if tag is None else source, "augment": tag,
+                "copy_of": None if tag is None else source,
+                "augment": tag,
             }
             out.append((feats, rec))
         return job.path, out
@@ -265,8 +299,11 @@ def augmented_features(
             feats.append(f)
             recs.append(r)
         if progress and (n % 10 == 0 or n == total):
-            print(f"[{n}/{total}] {Path(path).name}: {len(res)} variants, {sum(len(f) for f in feats)} poses so far",
-                  file=progress, flush=True)
+            print(
+                f"[{n}/{total}] {Path(path).name}: {len(res)} variants, {sum(len(f) for f in feats)} poses so far",
+                file=progress,
+                flush=True,
+            )
 
     if jobs <= 1 or total <= 1:
         for n, job in enumerate(job_list, start=1):

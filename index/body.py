@@ -27,11 +27,12 @@ At run time a segment's world orientation is ``R_world[driver] @ R_align``
 (``R_align`` from this module, ``driver`` from the landmark map): at rest every
 world rotation is the identity, so ``R_align`` is simply the rest frame.
 """
+
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
-from typing import Mapping, Sequence
 
 import numpy as np
 
@@ -44,30 +45,62 @@ LANDMARK_NAMES: tuple[str, ...] = LANDMARKS
 
 #: Segments, root first; SEGMENT_PARENTS[i] < i.
 SEGMENTS: tuple[str, ...] = (
-    "lower_trunk", "mid_trunk", "upper_trunk", "head",
-    "l_upper_arm", "l_forearm", "l_hand",
-    "r_upper_arm", "r_forearm", "r_hand",
-    "l_thigh", "l_shank", "l_foot",
-    "r_thigh", "r_shank", "r_foot",
+    "lower_trunk",
+    "mid_trunk",
+    "upper_trunk",
+    "head",
+    "l_upper_arm",
+    "l_forearm",
+    "l_hand",
+    "r_upper_arm",
+    "r_forearm",
+    "r_hand",
+    "l_thigh",
+    "l_shank",
+    "l_foot",
+    "r_thigh",
+    "r_shank",
+    "r_foot",
 )
 SEGMENT_PARENTS: np.ndarray = np.array([-1, 0, 1, 2, 2, 4, 5, 2, 7, 8, 0, 10, 11, 0, 13, 14])
 
 #: (proximal, distal) landmark of every segment.
 SEGMENT_ENDPOINTS: tuple[tuple[str, str], ...] = (
-    ("pelvis", "waist"), ("waist", "chest"), ("chest", "neck"), ("neck", "head_top"),
-    ("l_shoulder", "l_elbow"), ("l_elbow", "l_wrist"), ("l_wrist", "l_hand_end"),
-    ("r_shoulder", "r_elbow"), ("r_elbow", "r_wrist"), ("r_wrist", "r_hand_end"),
-    ("l_hip", "l_knee"), ("l_knee", "l_ankle"), ("l_ankle", "l_toe"),
-    ("r_hip", "r_knee"), ("r_knee", "r_ankle"), ("r_ankle", "r_toe"),
+    ("pelvis", "waist"),
+    ("waist", "chest"),
+    ("chest", "neck"),
+    ("neck", "head_top"),
+    ("l_shoulder", "l_elbow"),
+    ("l_elbow", "l_wrist"),
+    ("l_wrist", "l_hand_end"),
+    ("r_shoulder", "r_elbow"),
+    ("r_elbow", "r_wrist"),
+    ("r_wrist", "r_hand_end"),
+    ("l_hip", "l_knee"),
+    ("l_knee", "l_ankle"),
+    ("l_ankle", "l_toe"),
+    ("r_hip", "r_knee"),
+    ("r_knee", "r_ankle"),
+    ("r_ankle", "r_toe"),
 )
 
 #: Joints: joint k connects segment k + 1 (child) to its parent segment.
 JOINTS: tuple[str, ...] = (
-    "waist", "chest", "neck",
-    "l_shoulder", "l_elbow", "l_wrist",
-    "r_shoulder", "r_elbow", "r_wrist",
-    "l_hip", "l_knee", "l_ankle",
-    "r_hip", "r_knee", "r_ankle",
+    "waist",
+    "chest",
+    "neck",
+    "l_shoulder",
+    "l_elbow",
+    "l_wrist",
+    "r_shoulder",
+    "r_elbow",
+    "r_wrist",
+    "l_hip",
+    "l_knee",
+    "l_ankle",
+    "r_hip",
+    "r_knee",
+    "r_ankle",
 )
 JOINT_CHILD_SEGMENT: np.ndarray = np.arange(1, len(SEGMENTS))
 JOINT_PARENT_SEGMENT: np.ndarray = SEGMENT_PARENTS[1:].copy()
@@ -334,11 +367,22 @@ def _neutral_relative() -> np.ndarray:
     straight legs, feet pointing forward."""
     left, up, fwd = np.eye(3)[0], np.eye(3)[1], np.eye(3)[2]
     direction = {
-        "lower_trunk": up, "mid_trunk": up, "upper_trunk": up, "head": up,
-        "l_upper_arm": left, "l_forearm": left, "l_hand": left,
-        "r_upper_arm": -left, "r_forearm": -left, "r_hand": -left,
-        "l_thigh": -up, "l_shank": -up, "l_foot": fwd,
-        "r_thigh": -up, "r_shank": -up, "r_foot": fwd,
+        "lower_trunk": up,
+        "mid_trunk": up,
+        "upper_trunk": up,
+        "head": up,
+        "l_upper_arm": left,
+        "l_forearm": left,
+        "l_hand": left,
+        "r_upper_arm": -left,
+        "r_forearm": -left,
+        "r_hand": -left,
+        "l_thigh": -up,
+        "l_shank": -up,
+        "l_foot": fwd,
+        "r_thigh": -up,
+        "r_shank": -up,
+        "r_foot": fwd,
     }
     frames = np.array([segment_frame(direction[s], segment_kind(s), left, fwd) for s in SEGMENTS])
     return np.swapaxes(frames[JOINT_PARENT_SEGMENT], -1, -2) @ frames[JOINT_CHILD_SEGMENT]

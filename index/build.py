@@ -19,6 +19,7 @@ Labels, first match wins:
 3. ``Motion.metadata["label"]`` set by the reader (HDM05 file names);
 4. otherwise the motion is kept with label None.
 """
+
 from __future__ import annotations
 
 import csv
@@ -27,20 +28,21 @@ import multiprocessing
 import os
 import sys
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Iterable, Sequence, TextIO
+from typing import Any, TextIO
 
 import numpy as np
 
-from .matching import ModelSettings, compute_matching
-from .store import DEFAULT_SCALING, TorqueIndex, config_to_dict, save_index
 from .errors import LabelFileError, TorquematchError, UsageError
 from .io import read_json_or_text
-
+from .matching import ModelSettings, compute_matching
+from .store import DEFAULT_SCALING, TorqueIndex, config_to_dict, save_index
 
 # ---------------------------------------------------------------------------
 # Labels
+
 
 def read_labels(path: str | os.PathLike) -> dict[str, str]:
     """``{path_or_name: label}`` from a CSV or JSON labels file."""
@@ -94,6 +96,7 @@ def sidecar_label(path: str | os.PathLike) -> str | None:
 
 # ---------------------------------------------------------------------------
 # Per-file work (runs in worker processes)
+
 
 def features_array(result: Any) -> np.ndarray:
     """The (F', D) array of whatever ``batch_features`` returns (an array or
@@ -155,7 +158,7 @@ def _process(job: _Job) -> tuple[str, np.ndarray | None, dict | str]:
         feats = np.asarray(features_array(result), dtype=np.float32)
         if feats.ndim != 2 or len(feats) == 0:
             return job.path, None, f"no features computed (shape {feats.shape})"
-        for f in ([feats] if multi is None else multi.values()):
+        for f in [feats] if multi is None else multi.values():
             if not np.all(np.isfinite(f)):
                 return job.path, None, "features contain NaN or inf"
         label = job.label if job.label_known else sidecar_label(job.path)
@@ -182,6 +185,7 @@ def _process(job: _Job) -> tuple[str, np.ndarray | None, dict | str]:
 
 
 # ---------------------------------------------------------------------------
+
 
 @dataclass
 class BuildReport:
@@ -236,8 +240,7 @@ def compute_features(
     jobs_list = []
     for path, given in files:
         known, label = _lookup_label(labels, path, given)
-        jobs_list.append(_Job(str(path), given, label, known, config,
-                              tuple(feature_sets) if feature_sets else None))
+        jobs_list.append(_Job(str(path), given, label, known, config, tuple(feature_sets) if feature_sets else None))
     feats: list[np.ndarray] = []
     recs: list[dict] = []
     total = len(jobs_list)
@@ -253,7 +256,11 @@ def compute_features(
         recs.append(rec)
         report.kept.append(path)
         if progress:
-            print(f"[{n}/{total}] {Path(path).name} ({rec['n_poses']} poses, label {rec['label']})", file=progress, flush=True)
+            print(
+                f"[{n}/{total}] {Path(path).name} ({rec['n_poses']} poses, label {rec['label']})",
+                file=progress,
+                flush=True,
+            )
 
     jobs = max(1, int(jobs))
     if ray is not None:  # the cluster's CPUs instead of local processes; same order, same results
@@ -307,13 +314,18 @@ def build_index(
     index.matching = compute_matching(index, matching)
     t_cal = time.perf_counter() - t_cal
     if progress:
-        print(f"matcher patterns and calibration: {len(index.matching.patterns)} patterns, {t_cal:.1f} s",
-              file=progress)
-    save_index(index, out, build_info={
-        "calibration_seconds": round(t_cal, 3),
-        "inputs": [str(Path(i).resolve()) for i in inputs],
-        "n_files": report.n_files,
-        "skipped": [{"path": p, "reason": r} for p, r in report.skipped],
-        "seconds": round(report.seconds, 3),
-    })
+        print(
+            f"matcher patterns and calibration: {len(index.matching.patterns)} patterns, {t_cal:.1f} s", file=progress
+        )
+    save_index(
+        index,
+        out,
+        build_info={
+            "calibration_seconds": round(t_cal, 3),
+            "inputs": [str(Path(i).resolve()) for i in inputs],
+            "n_files": report.n_files,
+            "skipped": [{"path": p, "reason": r} for p, r in report.skipped],
+            "seconds": round(report.seconds, 3),
+        },
+    )
     return index, report

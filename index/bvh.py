@@ -36,6 +36,7 @@ Motion.metadata keys set here:
 
 Errors are ``MotionFormatError(path, message, line)`` naming the line.
 """
+
 from __future__ import annotations
 
 import math
@@ -46,8 +47,9 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from .errors import MotionFormatError
 from .kinematics import rest_positions
-from .motion import Motion, MotionFormatError, Skeleton
+from .motion import Motion, Skeleton
 from .plausibility import MAX_JOINTS, MAX_NESTING, check_channel_values, check_rate
 
 __all__ = ["read_bvh", "write_bvh", "infer_length_unit", "skeleton_span", "euler_to_quat"]
@@ -91,7 +93,7 @@ def infer_length_unit(span_units: float) -> tuple[str, float]:
 
 
 def infer_up_axis(rest_pos: np.ndarray) -> str:
-    """"z" when the rest pose is clearly (1.5x) longest along z, else "y"."""
+    """ "z" when the rest pose is clearly (1.5x) longest along z, else "y"."""
     extent = np.ptp(rest_pos, axis=0)
     if extent[2] > 1.5 * max(extent[0], extent[1]):
         return "z"
@@ -209,7 +211,11 @@ def _parse_hierarchy(tk: _Tokens):
 
     def parse_joint(parent: int, kw_line: int, end_site: bool, depth: int = 0) -> None:
         if depth > MAX_NESTING or len(names) >= MAX_JOINTS:  # hostile files: no RecursionError, bounded size
-            what = f"joints nested more than {MAX_NESTING} deep" if depth > MAX_NESTING else f"more than {MAX_JOINTS} joints"
+            what = (
+                f"joints nested more than {MAX_NESTING} deep"
+                if depth > MAX_NESTING
+                else f"more than {MAX_JOINTS} joints"
+            )
             raise MotionFormatError(src, f"{what} (not a body)", kw_line)
         if end_site:
             base = f"{names[parent]}_end"
@@ -307,7 +313,9 @@ def _line_no(raw: bytes, offset: int) -> int:
     return raw.count(b"\n", 0, offset) + 1
 
 
-def _parse_frames(src: str, raw: bytes, start: int, n_channels: int, n_declared: int, problems: list[str]) -> np.ndarray:
+def _parse_frames(
+    src: str, raw: bytes, start: int, n_channels: int, n_declared: int, problems: list[str]
+) -> np.ndarray:
     """Parse the frame lines raw[start:] into an (F, C) array, vectorized.
 
     Token counts per line come from byte arithmetic (no Python loop per
@@ -405,7 +413,9 @@ def read_bvh(path: str | Path, length_unit_m: float | None = None) -> Motion:
             raise ValueError
     except ValueError:
         raise MotionFormatError(
-            src, f"Frames count must be a whole number, found {fm.group(1).decode('latin-1')!r}", _line_no(raw, fm.end() - 1)
+            src,
+            f"Frames count must be a whole number, found {fm.group(1).decode('latin-1')!r}",
+            _line_no(raw, fm.end() - 1),
         ) from None
     tm = _FTIME_RE.match(raw, fm.end())
     if tm is None:
@@ -564,8 +574,11 @@ def _writer_layout(motion: Motion) -> list[tuple[str, ...]]:
             if len(rot_axes) < 3 and (rot_axes or not_identity[j]):
                 # keep a 1- or 2-axis layout only if the rotations really are about those axes
                 full = _complete_order("".join(rot_axes))
-                if not rot_axes or np.abs(_as_euler(motion.local_rotations[:, j], full)[:, len(rot_axes):]).max() > 1e-9:
-                    chans = chans + [f"{a}rotation" for a in full[len(rot_axes):]]
+                if (
+                    not rot_axes
+                    or np.abs(_as_euler(motion.local_rotations[:, j], full)[:, len(rot_axes) :]).max() > 1e-9
+                ):
+                    chans = chans + [f"{a}rotation" for a in full[len(rot_axes) :]]
         layout.append(tuple(chans))
     return layout
 

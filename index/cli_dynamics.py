@@ -10,6 +10,7 @@ dynamics FILE [--skeleton ASF] [--rate 30] [--mass-kg 73] --json OUT
 features FILE --set T30 [--rate 30] [--skeleton ASF] [--mass-kg 73] --out OUT.npy|OUT.csv
     the (F', D) feature matrix; CSV with a header row of feature names.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -18,6 +19,7 @@ import json
 from pathlib import Path
 
 import numpy as np
+
 from .errors import UsageError
 
 __all__ = ["COMMANDS", "dynamics_report"]
@@ -25,11 +27,18 @@ __all__ = ["COMMANDS", "dynamics_report"]
 
 def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("file", metavar="FILE", help="motion file (.bvh, .amc)")
-    p.add_argument("--skeleton", metavar="ASF", default=None, help="ASF skeleton of an AMC file (default: found beside it)")
+    p.add_argument(
+        "--skeleton", metavar="ASF", default=None, help="ASF skeleton of an AMC file (default: found beside it)"
+    )
     p.add_argument("--rate", type=float, default=30.0, metavar="HZ", help="analysis (feature) rate, default 30")
     p.add_argument("--mass-kg", type=float, default=73.0, metavar="KG", help="body mass, default 73")
-    p.add_argument("--input-rate", type=float, default=None, metavar="HZ",
-                   help="frame rate of the file (override; AMC files carry none)")
+    p.add_argument(
+        "--input-rate",
+        type=float,
+        default=None,
+        metavar="HZ",
+        help="frame rate of the file (override; AMC files carry none)",
+    )
 
 
 def _add_dynamics(p: argparse.ArgumentParser) -> None:
@@ -69,15 +78,19 @@ def dynamics_report(motion, config) -> dict:
     for t in range(ph.time_s.shape[0]):
         touching = np.flatnonzero(ph.contacts[t])
         segs = list(dict.fromkeys(seg_of[p] for p in touching))
-        frames.append({
-            "time_s": round(float(ph.time_s[t]), 6),
-            "contacts": segs,
-            "contact_points": [ph.contact_names[p] for p in touching],
-            "ground_reaction_n": [round(float(v), 3) for v in ph.ground_reaction_n[t]],
-            "com_m": [round(float(v), 5) for v in ph.com_m[t]],
-            "torques_nm": {j: [round(float(v), 4) for v in ph.joint_torques_nm[t, k]] for k, j in enumerate(ph.joint_names)},
-            "residual": [round(float(v), 3) for v in ph.residual[t]],
-        })
+        frames.append(
+            {
+                "time_s": round(float(ph.time_s[t]), 6),
+                "contacts": segs,
+                "contact_points": [ph.contact_names[p] for p in touching],
+                "ground_reaction_n": [round(float(v), 3) for v in ph.ground_reaction_n[t]],
+                "com_m": [round(float(v), 5) for v in ph.com_m[t]],
+                "torques_nm": {
+                    j: [round(float(v), 4) for v in ph.joint_torques_nm[t, k]] for k, j in enumerate(ph.joint_names)
+                },
+                "residual": [round(float(v), 3) for v in ph.residual[t]],
+            }
+        )
     summary = {
         "file": motion.source_path,
         "frames": int(ph.time_s.shape[0]),
@@ -85,14 +98,16 @@ def dynamics_report(motion, config) -> dict:
         "duration_s": float(ph.time_s.shape[0] / config.rate_hz),
         "body_mass_kg": float(config.body_mass_kg),
         "mean_vertical_grf_over_body_weight": float(ph.ground_reaction_n[:, 1].mean() / weight_n),
-        "peak_torque_nm_per_kg": {j: float(mag[:, k].max() / config.body_mass_kg) for k, j in enumerate(ph.joint_names)},
+        "peak_torque_nm_per_kg": {
+            j: float(mag[:, k].max() / config.body_mass_kg) for k, j in enumerate(ph.joint_names)
+        },
         "flight_fraction": float((~ph.contacts.any(axis=1)).mean()),
         "residual_rms": {
             "force_n": float(np.sqrt((ph.residual[:, :3] ** 2).sum(axis=1).mean())),
             "moment_nm": float(np.sqrt((ph.residual[:, 3:] ** 2).sum(axis=1).mean())),
         },
         "frames_note": "torques in the parent segment frame (x left, y along the segment, z = x cross y); "
-                       "ground reaction and COM in the world frame, y up",
+        "ground reaction and COM in the world frame, y up",
         "config": config.to_dict(),
     }
     return {"summary": summary, "frames": frames}
@@ -107,8 +122,10 @@ def _run_dynamics(args) -> int:
     else:
         Path(args.json).write_text(text + "\n", encoding="utf-8")
         s = doc["summary"]
-        print(f"{args.json}: {s['frames']} frames at {s['rate_hz']:g} Hz, mean vertical GRF "
-              f"{s['mean_vertical_grf_over_body_weight']:.3f} body weights")
+        print(
+            f"{args.json}: {s['frames']} frames at {s['rate_hz']:g} Hz, mean vertical GRF "
+            f"{s['mean_vertical_grf_over_body_weight']:.3f} body weights"
+        )
     return 0
 
 
@@ -132,8 +149,14 @@ def _run_features(args) -> int:
 
 
 COMMANDS = {
-    "dynamics": ("inverse dynamics of a motion file: contacts, ground reaction, joint torques (JSON)",
-                 _add_dynamics, _run_dynamics),
-    "features": ("pose features (T5..T30, P15/P30, J15/J30, C3) of a motion file (.npy or .csv)",
-                 _add_features, _run_features),
+    "dynamics": (
+        "inverse dynamics of a motion file: contacts, ground reaction, joint torques (JSON)",
+        _add_dynamics,
+        _run_dynamics,
+    ),
+    "features": (
+        "pose features (T5..T30, P15/P30, J15/J30, C3) of a motion file (.npy or .csv)",
+        _add_features,
+        _run_features,
+    ),
 }

@@ -1,4 +1,5 @@
 """``torquematch build``, ``add``, ``remove``, ``query`` and ``eval``."""
+
 from __future__ import annotations
 
 import argparse
@@ -51,6 +52,7 @@ def _check_feature_set(name: str) -> None:
 
 # -- build -------------------------------------------------------------------
 
+
 def _add_build(p: argparse.ArgumentParser) -> None:
     p.add_argument("inputs", nargs="+", metavar="INPUT", help="motion files or folders (searched recursively)")
     p.add_argument("--out", required=True, metavar="DB", help="index file to write (.tqm)")
@@ -58,11 +60,19 @@ def _add_build(p: argparse.ArgumentParser) -> None:
     p.add_argument("--rate", type=float, default=None, metavar="HZ", help="feature rate in Hz (default 30)")
     p.add_argument("--mass-kg", type=float, default=None, help="body mass in kg (default 73)")
     p.add_argument("--labels", default=None, metavar="FILE", help="CSV path_or_name,label or JSON {name: label}")
-    p.add_argument("--scaling", choices=SCALINGS, default=DEFAULT_SCALING, help=f"feature scaling (default {DEFAULT_SCALING})")
+    p.add_argument(
+        "--scaling", choices=SCALINGS, default=DEFAULT_SCALING, help=f"feature scaling (default {DEFAULT_SCALING})"
+    )
     p.add_argument("--jobs", type=int, default=2, help="worker processes (default 2)")
-    p.add_argument("--ray", nargs="?", const="local", default=None, metavar="ADDRESS",
-                   help="per-file physics as Ray tasks on this cluster (no value: join or start a local one; "
-                        "needs the [cluster] extra) instead of --jobs processes")
+    p.add_argument(
+        "--ray",
+        nargs="?",
+        const="local",
+        default=None,
+        metavar="ADDRESS",
+        help="per-file physics as Ray tasks on this cluster (no value: join or start a local one; "
+        "needs the [cluster] extra) instead of --jobs processes",
+    )
 
 
 def _run_build(args: argparse.Namespace) -> int:
@@ -70,16 +80,21 @@ def _run_build(args: argparse.Namespace) -> int:
 
     _check_feature_set(args.features)
     config = make_config(args.features, args.rate, args.mass_kg)
-    index, report = build_index(args.inputs, args.out, config, labels=args.labels, jobs=args.jobs, scaling=args.scaling,
-                                ray=args.ray)
+    index, report = build_index(
+        args.inputs, args.out, config, labels=args.labels, jobs=args.jobs, scaling=args.scaling, ray=args.ray
+    )
     n_lab = sum(l is not None for l in index.labels)
-    print(f"wrote {args.out}: {index.n_motions} motions ({n_lab} labelled), {index.n_poses} poses, "
-          f"{index.n_dims}-D {args.features}, scaling {args.scaling}; "
-          f"{len(report.skipped)} of {report.n_files} files skipped, {report.seconds:.1f} s", file=sys.stderr)
+    print(
+        f"wrote {args.out}: {index.n_motions} motions ({n_lab} labelled), {index.n_poses} poses, "
+        f"{index.n_dims}-D {args.features}, scaling {args.scaling}; "
+        f"{len(report.skipped)} of {report.n_files} files skipped, {report.seconds:.1f} s",
+        file=sys.stderr,
+    )
     return 0
 
 
 # -- add / remove ------------------------------------------------------------
+
 
 def _add_add(p: argparse.ArgumentParser) -> None:
     p.add_argument("db", metavar="DB", help="index file (.tqm) to extend in place")
@@ -98,8 +113,11 @@ def _run_add(args: argparse.Namespace) -> int:
     save_index(new, args.db, build_info=new.metadata.get("build"))
     for path, reason in report.skipped:
         print(f"skipped {path}: {reason}", file=sys.stderr)
-    print(f"{args.db}: added {len(report.kept)} motion(s), now {new.n_motions} motions, {new.n_poses} poses "
-          f"({report.seconds:.1f} s)", file=sys.stderr)
+    print(
+        f"{args.db}: added {len(report.kept)} motion(s), now {new.n_motions} motions, {new.n_poses} poses "
+        f"({report.seconds:.1f} s)",
+        file=sys.stderr,
+    )
     return 0
 
 
@@ -115,12 +133,16 @@ def _run_remove(args: argparse.Namespace) -> int:
     index = load_index(args.db)
     new = with_matching(remove_motions(index, args.motions), index)
     save_index(new, args.db, build_info=new.metadata.get("build"))
-    print(f"{args.db}: removed {index.n_motions - new.n_motions} motion(s), now {new.n_motions} motions, "
-          f"{new.n_poses} poses", file=sys.stderr)
+    print(
+        f"{args.db}: removed {index.n_motions - new.n_motions} motion(s), now {new.n_motions} motions, "
+        f"{new.n_poses} poses",
+        file=sys.stderr,
+    )
     return 0
 
 
 # -- query -------------------------------------------------------------------
+
 
 def _add_query(p: argparse.ArgumentParser) -> None:
     p.add_argument("db", metavar="DB", help="index file (.tqm)")
@@ -153,9 +175,18 @@ def _run_query(args: argparse.Namespace) -> int:
         raise _user_error("-k and --knn must be at least 1")
     results = query_file(args.db, args.file, args.k, args.knn, _distance_params(args))
     if args.json:
-        print(json.dumps({"query": args.file, "results": [
-            {"motion": r["motion"], "label": r["label"], "source": r["source"], "distance": r["distance"]}
-            for r in results]}, indent=1))
+        print(
+            json.dumps(
+                {
+                    "query": args.file,
+                    "results": [
+                        {"motion": r["motion"], "label": r["label"], "source": r["source"], "distance": r["distance"]}
+                        for r in results
+                    ],
+                },
+                indent=1,
+            )
+        )
         return 0
     w = max([len(str(r["motion"])) for r in results] + [6])
     print(f"{'rank':>4}  {'motion':<{w}}  {'label':<30}  distance")
@@ -167,18 +198,36 @@ def _run_query(args: argparse.Namespace) -> int:
 def _add_distance_options(p: argparse.ArgumentParser) -> None:
     from .search import DEFAULT_DISTANCE as d
 
-    p.add_argument("--spatial", choices=("cca", "none"), default=d.spatial,
-                   help=f"spatial alignment after DTW (default {d.spatial})")
+    p.add_argument(
+        "--spatial",
+        choices=("cca", "none"),
+        default=d.spatial,
+        help=f"spatial alignment after DTW (default {d.spatial})",
+    )
     vel = p.add_mutually_exclusive_group()
-    vel.add_argument("--velocity", dest="velocity", action="store_true", default=d.velocity,
-                     help="S = (S1 + S2) / 2, the thesis form" + (" (default)" if d.velocity else ""))
-    vel.add_argument("--no-velocity", dest="velocity", action="store_false",
-                     help="S = S1, no frame-difference term" + ("" if d.velocity else " (default)"))
-    p.add_argument("--norm", choices=("n+m", "path"), default=d.norm,
-                   help=f"divide the distance sums by n+m or by the path length (default {d.norm})")
+    vel.add_argument(
+        "--velocity",
+        dest="velocity",
+        action="store_true",
+        default=d.velocity,
+        help="S = (S1 + S2) / 2, the thesis form" + (" (default)" if d.velocity else ""),
+    )
+    vel.add_argument(
+        "--no-velocity",
+        dest="velocity",
+        action="store_false",
+        help="S = S1, no frame-difference term" + ("" if d.velocity else " (default)"),
+    )
+    p.add_argument(
+        "--norm",
+        choices=("n+m", "path"),
+        default=d.norm,
+        help=f"divide the distance sums by n+m or by the path length (default {d.norm})",
+    )
     p.add_argument("--cca-reg", type=float, default=d.reg, help=f"CCA shrinkage in [0, 1] (default {d.reg})")
-    p.add_argument("--cca-components", type=int, default=d.n_components,
-                   help=f"CCA components (default {d.n_components})")
+    p.add_argument(
+        "--cca-components", type=int, default=d.n_components, help=f"CCA components (default {d.n_components})"
+    )
 
 
 def _distance_params(args: argparse.Namespace):
@@ -192,23 +241,38 @@ def _distance_params(args: argparse.Namespace):
 
 # -- eval --------------------------------------------------------------------
 
+
 def _add_eval(p: argparse.ArgumentParser) -> None:
     p.add_argument("inputs", nargs="+", metavar="INPUT", help="labelled motion files or folders")
     p.add_argument("--features", default="T15,T30,P15,P30,J15,J30,C3,T5,T10", help="comma-separated feature sets")
-    p.add_argument("--protocol", choices=("loao", "all"), default="loao",
-                   help="loao: the query's actor is removed from the database; all: only the query")
+    p.add_argument(
+        "--protocol",
+        choices=("loao", "all"),
+        default="loao",
+        help="loao: the query's actor is removed from the database; all: only the query",
+    )
     p.add_argument("-k", type=int, default=None, help="results per query (default: R, the number of relevant motions)")
-    p.add_argument("--knn", type=int, default=EVAL_KNN,
-                   help=f"neighbours per query pose (default {EVAL_KNN}, chosen on the all-in protocol)")
+    p.add_argument(
+        "--knn",
+        type=int,
+        default=EVAL_KNN,
+        help=f"neighbours per query pose (default {EVAL_KNN}, chosen on the all-in protocol)",
+    )
     p.add_argument("--scaling", choices=SCALINGS, default=DEFAULT_SCALING)
     _add_distance_options(p)
     p.add_argument("--labels", default=None, metavar="FILE")
     p.add_argument("--rate", type=float, default=None, metavar="HZ")
     p.add_argument("--mass-kg", type=float, default=None)
     p.add_argument("--jobs", type=int, default=2)
-    p.add_argument("--ray", nargs="?", const="local", default=None, metavar="ADDRESS",
-                   help="per-file physics as Ray tasks on this cluster (no value: join or start a local one; "
-                        "needs the [cluster] extra) instead of --jobs processes")
+    p.add_argument(
+        "--ray",
+        nargs="?",
+        const="local",
+        default=None,
+        metavar="ADDRESS",
+        help="per-file physics as Ray tasks on this cluster (no value: join or start a local one; "
+        "needs the [cluster] extra) instead of --jobs processes",
+    )
     p.add_argument("--cache", default=None, metavar="DIR", help="keep/reuse per-feature-set index files here")
     p.add_argument("--plot", default=None, metavar="OUT.png", help="confusion matrices of mean class distance")
     p.add_argument("--json", default=None, metavar="OUT", help="write all numbers as JSON")
@@ -222,17 +286,33 @@ def feature_code_hash() -> str:
 
     h = hashlib.sha256()
     here = Path(__file__).parent
-    for name in ("features.py", "dynamics.py", "body.py", "landmarks.py", "kinematics.py", "bvh.py", "asfamc.py", "io.py"):
+    for name in (
+        "features.py",
+        "dynamics.py",
+        "body.py",
+        "landmarks.py",
+        "kinematics.py",
+        "bvh.py",
+        "asfamc.py",
+        "io.py",
+    ):
         p = here / name
         if p.exists():
             h.update(p.read_bytes())
     return h.hexdigest()[:16]
 
 
-def feature_data(inputs: list[str], feature_sets: list[str], rate_hz: float | None = None,
-                 mass_kg: float | None = None, labels: str | None = None, jobs: int = 2,
-                 cache: str | None = None, progress=sys.stderr,
-                 ray: str | None = None) -> dict[str, tuple[list, list[dict], Any]]:
+def feature_data(
+    inputs: list[str],
+    feature_sets: list[str],
+    rate_hz: float | None = None,
+    mass_kg: float | None = None,
+    labels: str | None = None,
+    jobs: int = 2,
+    cache: str | None = None,
+    progress=sys.stderr,
+    ray: str | None = None,
+) -> dict[str, tuple[list, list[dict], Any]]:
     """{set: (raw features per motion, motion records, config)} for every file
     under inputs; one inverse-dynamics run per file serves all sets. With
     ``cache``, ``cache/<set>.tqm`` is reused when its sources, labels and
@@ -258,27 +338,37 @@ def feature_data(inputs: list[str], feature_sets: list[str], rate_hz: float | No
             except IndexFileError:
                 continue
             built = ix.metadata.get("build", {})
-            if (sorted(m["source"] for m in ix.motions) == want and built.get("labels") == labels
-                    and built.get("feature_code") == code):
+            if (
+                sorted(m["source"] for m in ix.motions) == want
+                and built.get("labels") == labels
+                and built.get("feature_code") == code
+            ):
                 if progress:
                     print(f"{s}: features from cache {cp}", file=progress)
                 out[s] = ([ix.motion_features(i, scaled=False) for i in range(ix.n_motions)], ix.motions, configs[s])
     missing = [s for s in feature_sets if s not in out]
     if missing:
         base = configs[missing[0]]
-        feats, recs, report = compute_features(inputs, base, labels, jobs, progress, files=files, feature_sets=missing,
-                                               ray=ray)
+        feats, recs, report = compute_features(
+            inputs, base, labels, jobs, progress, files=files, feature_sets=missing, ray=ray
+        )
         if report.skipped and progress:
-            print(f"skipped {len(report.skipped)} of {report.n_files} files: " +
-                  "; ".join(f"{p}: {r}" for p, r in report.skipped), file=progress)
+            print(
+                f"skipped {len(report.skipped)} of {report.n_files} files: "
+                + "; ".join(f"{p}: {r}" for p, r in report.skipped),
+                file=progress,
+            )
         if not feats:
             raise _user_error(f"no motion could be read from {', '.join(inputs)}")
         for s in missing:
             per = [f[s] for f in feats]
             out[s] = (per, recs, configs[s])
             if s in paths and not report.skipped:
-                save_index(TorqueIndex.from_features(per, recs, configs[s], scaling="none"), paths[s],
-                           build_info={"labels": labels, "feature_code": code})
+                save_index(
+                    TorqueIndex.from_features(per, recs, configs[s], scaling="none"),
+                    paths[s],
+                    build_info={"labels": labels, "feature_code": code},
+                )
     return {s: out[s] for s in feature_sets}
 
 
@@ -296,15 +386,26 @@ def _run_eval(args: argparse.Namespace) -> int:
             raise _user_error("--plot needs matplotlib (pip install 'torquematch[plot]')") from None
     results = []
     timing = {}
-    data = feature_data(args.inputs, sets, args.rate, args.mass_kg, args.labels, args.jobs, args.cache,
-                        ray=args.ray)
+    data = feature_data(args.inputs, sets, args.rate, args.mass_kg, args.labels, args.jobs, args.cache, ray=args.ray)
     for s in sets:
         feats, recs, config = data[s]
-        res = evaluate(feats, recs, config, protocol=args.protocol, k=args.k, knn_k=args.knn, scaling=args.scaling,
-                       params=_distance_params(args), feature_set=s)
+        res = evaluate(
+            feats,
+            recs,
+            config,
+            protocol=args.protocol,
+            k=args.k,
+            knn_k=args.knn,
+            scaling=args.scaling,
+            params=_distance_params(args),
+            feature_set=s,
+        )
         results.append(res)
-        print(f"{s}: mean R-precision {res.mean_r_precision:.3f}, mAP {res.mean_average_precision:.3f}, "
-              f"1-NN accuracy {res.accuracy_1nn:.3f} ({len(res.queries)} queries, {res.seconds:.1f} s)", file=sys.stderr)
+        print(
+            f"{s}: mean R-precision {res.mean_r_precision:.3f}, mAP {res.mean_average_precision:.3f}, "
+            f"1-NN accuracy {res.accuracy_1nn:.3f} ({len(res.queries)} queries, {res.seconds:.1f} s)",
+            file=sys.stderr,
+        )
         if args.timing:
             ix = TorqueIndex.from_features(feats, recs, config, scaling=args.scaling)
             timing[s] = {"n_poses": ix.n_poses, "ms": knn_timing(ix)}

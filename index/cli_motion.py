@@ -9,6 +9,7 @@ fk FILE [--skeleton ASF] --csv OUT
     length units; header ``Time,<joint>.X,<joint>.Y,<joint>.Z,...`` in
     skeleton order, Time in seconds from 0.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -23,9 +24,17 @@ __all__ = ["COMMANDS", "inspect_report"]
 
 def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("file", metavar="FILE", help="motion file (.bvh, .amc)")
-    p.add_argument("--skeleton", metavar="ASF", default=None, help="ASF skeleton of an AMC file (default: found beside it)")
+    p.add_argument(
+        "--skeleton", metavar="ASF", default=None, help="ASF skeleton of an AMC file (default: found beside it)"
+    )
     p.add_argument("--rate", type=float, default=None, metavar="HZ", help="frame rate override (AMC files have none)")
-    p.add_argument("--unit", type=float, default=None, metavar="M", help="metres per file length unit (default: inferred / from the ASF)")
+    p.add_argument(
+        "--unit",
+        type=float,
+        default=None,
+        metavar="M",
+        help="metres per file length unit (default: inferred / from the ASF)",
+    )
 
 
 def _add_inspect(p: argparse.ArgumentParser) -> None:
@@ -129,6 +138,10 @@ def _run_fk(args) -> int:
 
 
 COMMANDS = {
-    "inspect": ("Describe a motion file: rate, frames, units, joints, landmarks, problems.", _add_inspect, _run_inspect),
+    "inspect": (
+        "Describe a motion file: rate, frames, units, joints, landmarks, problems.",
+        _add_inspect,
+        _run_inspect,
+    ),
     "fk": ("Write world joint positions of a motion file to CSV (file units).", _add_fk, _run_fk),
 }

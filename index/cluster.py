@@ -10,6 +10,7 @@ join the cluster named by ``RAY_ADDRESS`` or started on this machine with
 ``ray start --head``, else start a local one; ``"auto"`` requires a running
 cluster; ``"HOST:PORT"`` (the head's GCS port, 6379 by default) joins that one.
 """
+
 from __future__ import annotations
 
 import os

@@ -12,6 +12,7 @@ World frame: y up, metres, seconds; gravity ``(0, -9.81, 0)`` m/s^2.
 Shapes: ``n`` frames, ``L`` landmarks (``body.LANDMARK_NAMES`` order), ``S`` = 16
 segments, ``K`` = 15 joints, ``P`` contact points.
 """
+
 from __future__ import annotations
 
 import functools
@@ -37,6 +38,7 @@ _SEG = {n: i for i, n in enumerate(SEGMENTS)}
 # --------------------------------------------------------------------------
 # Savitzky-Golay derivatives over a window of 2h + 1 frames
 # --------------------------------------------------------------------------
+
 
 def savgol_bank(half_width: int, polyorder: int, rate_hz: float) -> np.ndarray:
     """See ``_savgol_bank``; cached (a read-only array), it is the same for every clip."""
@@ -125,6 +127,7 @@ def trailing_low(x: np.ndarray, window: int, rank: int) -> np.ndarray:
 # Segment kinematics
 # --------------------------------------------------------------------------
 
+
 @dataclass
 class SegmentKinematics:
     """World-frame kinematics of the 16 segments at n frames.
@@ -164,9 +167,7 @@ def _skew(v: np.ndarray) -> np.ndarray:
     """(..., 3) -> (..., 3, 3) cross-product matrices."""
     z = np.zeros(v.shape[:-1])
     x, y, w = v[..., 0], v[..., 1], v[..., 2]
-    return np.stack(
-        [np.stack([z, -w, y], -1), np.stack([w, z, -x], -1), np.stack([-y, x, z], -1)], axis=-2
-    )
+    return np.stack([np.stack([z, -w, y], -1), np.stack([w, z, -x], -1), np.stack([-y, x, z], -1)], axis=-2)
 
 
 def orthonormalize(m: np.ndarray) -> np.ndarray:
@@ -301,8 +302,14 @@ class ContactParams:
     def clearances(self) -> np.ndarray:
         """(C - 4,) contact levels of the non-foot candidates, m."""
         return np.array(
-            [self.clearance_hand_m, self.clearance_hand_m, self.clearance_knee_m, self.clearance_knee_m,
-             self.clearance_pelvis_m, self.clearance_back_m]
+            [
+                self.clearance_hand_m,
+                self.clearance_hand_m,
+                self.clearance_knee_m,
+                self.clearance_knee_m,
+                self.clearance_pelvis_m,
+                self.clearance_back_m,
+            ]
         )
 
 
@@ -408,8 +415,13 @@ def contact_weights(
         (None: not used)"""
     floor = levels[:, 0:1]
     level = np.concatenate(
-        [levels[:, 1:2], levels[:, 2:3], levels[:, 1:2], levels[:, 2:3],
-         np.broadcast_to(params.clearances(), (levels.shape[0], len(CANDIDATES) - _N_FOOT_POINTS))],
+        [
+            levels[:, 1:2],
+            levels[:, 2:3],
+            levels[:, 1:2],
+            levels[:, 2:3],
+            np.broadcast_to(params.clearances(), (levels.shape[0], len(CANDIDATES) - _N_FOOT_POINTS)),
+        ],
         axis=1,
     )
     height = points_m[..., 1] - floor - level
@@ -436,6 +448,7 @@ def contact_weights(
 # --------------------------------------------------------------------------
 # Whole-body wrench and its distribution over the contacts
 # --------------------------------------------------------------------------
+
 
 def segment_wrenches(body: BodyModel, kin: SegmentKinematics) -> tuple[np.ndarray, np.ndarray]:
     """Net force (n, S, 3) N and net moment about each segment COM (n, S, 3) N m

@@ -18,11 +18,13 @@ exactly: same arrays, same scaling, same calibration
 motions go last, in the order given; a rebuild from a sorted file list may
 order motions differently, which changes nothing but motion numbers.
 """
+
 from __future__ import annotations
 
 import os
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Any, Sequence, TextIO
+from typing import Any, TextIO
 
 import numpy as np
 
@@ -44,7 +46,7 @@ def with_matching(index: TorqueIndex, like: TorqueIndex | None = None) -> Torque
 def motion_features(index: TorqueIndex) -> list[np.ndarray]:
     """The stored raw features of every motion, (F_i, D) float32 views."""
     s = index.motion_start
-    return [index.features[s[i]:s[i + 1]] for i in range(len(index.motions))]
+    return [index.features[s[i] : s[i + 1]] for i in range(len(index.motions))]
 
 
 def _rebuilt(index: TorqueIndex, feats: list[np.ndarray], recs: list[dict], change: dict) -> TorqueIndex:
@@ -62,8 +64,9 @@ def add_features(index: TorqueIndex, features: Sequence[np.ndarray], records: Se
         raise ValueError(f"{len(features)} feature arrays but {len(records)} records")
     for f, r in zip(features, records):
         if np.ndim(f) != 2 or np.shape(f)[1] != index.n_dims:
-            raise UsageError(f"{r.get('name')}: features of shape {np.shape(f)}, "
-                             f"the index has {index.n_dims} dimensions")
+            raise UsageError(
+                f"{r.get('name')}: features of shape {np.shape(f)}, the index has {index.n_dims} dimensions"
+            )
     names = {str(m.get("name")) for m in index.motions}
     dup = [str(r.get("name")) for r in records if str(r.get("name")) in names]
     if dup:

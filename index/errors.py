@@ -10,6 +10,7 @@ traceback.
 The stream-side classes live here too because ``stream`` imports ``index``,
 never the reverse: one module is the only place both can share.
 """
+
 from __future__ import annotations
 
 import os

@@ -25,15 +25,17 @@ R-precision. Metrics:
 * a class-to-class matrix of mean distance S (every query against every
   database motion, not only the candidates).
 """
+
 from __future__ import annotations
 
 import json
 import os
 import sys
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Sequence, TextIO
+from typing import Any, TextIO
 
 import numpy as np
 
@@ -46,6 +48,7 @@ PROTOCOLS = ("loao", "all")
 
 # ---------------------------------------------------------------------------
 # Metrics on one ranking
+
 
 def same_origin(motion: dict) -> str:
     """The clip a motion record comes from: ``copy_of`` for an augmented copy
@@ -84,7 +87,9 @@ def classification_scores(true_labels: Sequence[str], predicted: Sequence[str | 
         fp = int(np.sum((t != c) & (p == c)))
         fn = int(np.sum((t == c) & (p != c)))
         out[c] = {
-            "tp": tp, "fp": fp, "fn": fn,
+            "tp": tp,
+            "fp": fp,
+            "fn": fn,
             "precision": tp / (tp + fp) if tp + fp else 0.0,
             "recall": tp / (tp + fn) if tp + fn else 0.0,
         }
@@ -92,6 +97,7 @@ def classification_scores(true_labels: Sequence[str], predicted: Sequence[str | 
 
 
 # ---------------------------------------------------------------------------
+
 
 @dataclass
 class EvalResult:
@@ -116,17 +122,23 @@ class EvalResult:
 
     def to_dict(self) -> dict:
         return {
-            "feature_set": self.feature_set, "protocol": self.protocol, "settings": self.settings,
-            "n_queries": len(self.queries), "n_poses": self.n_poses,
+            "feature_set": self.feature_set,
+            "protocol": self.protocol,
+            "settings": self.settings,
+            "n_queries": len(self.queries),
+            "n_poses": self.n_poses,
             "mean_r_precision": self.mean_r_precision,
             "mean_average_precision": self.mean_average_precision,
             "mean_average_precision_full": self.mean_average_precision_full,
-            "mean_precision": self.mean_precision, "mean_recall": self.mean_recall,
+            "mean_precision": self.mean_precision,
+            "mean_recall": self.mean_recall,
             "accuracy_1nn": self.accuracy_1nn,
-            "per_class": self.per_class, "classification": self.classification,
+            "per_class": self.per_class,
+            "classification": self.classification,
             "classes": self.classes,
             "class_distance": None if self.class_distance is None else self.class_distance.tolist(),
-            "seconds": self.seconds, "queries": self.queries,
+            "seconds": self.seconds,
+            "queries": self.queries,
         }
 
 
@@ -183,9 +195,18 @@ def evaluate(
         db, ids = folds[key]
         return db, ids, {i for i in by_origin[origins[q]] if actors[i] != key}
 
-    result = EvalResult(feature_set=fs, protocol=protocol, settings={
-        "k": "R" if k is None else int(k), "knn_k": knn_k, "scaling": scaling, **params.to_dict(),
-    }, classes=classes, n_poses=full.n_poses)
+    result = EvalResult(
+        feature_set=fs,
+        protocol=protocol,
+        settings={
+            "k": "R" if k is None else int(k),
+            "knn_k": knn_k,
+            "scaling": scaling,
+            **params.to_dict(),
+        },
+        classes=classes,
+        n_poses=full.n_poses,
+    )
     queries = [i for i, l in enumerate(labels) if l is not None and motions[i].get("copy_of") is None]
     true_l, pred_l = [], []
     for n, q in enumerate(queries, start=1):
@@ -198,7 +219,11 @@ def evaluate(
         r = int(relevant.sum())
         if r == 0:
             if progress:
-                print(f"[{fs} {protocol} {n}/{len(queries)}] {motions[q].get('name')}: no relevant motion in the database, not scored", file=progress)
+                print(
+                    f"[{fs} {protocol} {n}/{len(queries)}] {motions[q].get('name')}: "
+                    "no relevant motion in the database, not scored",
+                    file=progress,
+                )
             continue
         kk = r if k is None else int(k)
         qs = db.scale_features(full.motion_features(q, scaled=False))
@@ -224,16 +249,32 @@ def evaluate(
             if lj in cidx:
                 dist_sum[qa, cidx[lj]] += dj
                 dist_cnt[qa, cidx[lj]] += 1
-        result.queries.append({
-            "query": motions[q].get("name"), "label": labels[q], "actor": actors[q],
-            "n_relevant": r, "k": kk, "n_candidates": int(len(cands)), "knn_k_used": used_k,
-            "precision": prec, "recall": rec, "r_precision": rprec, "average_precision": ap, "average_precision_full": ap_full,
-            "top1": db.motions[top].get("name"), "top1_label": pred,
-            "top1_distance": float(d_of[top]),
-        })
+        result.queries.append(
+            {
+                "query": motions[q].get("name"),
+                "label": labels[q],
+                "actor": actors[q],
+                "n_relevant": r,
+                "k": kk,
+                "n_candidates": int(len(cands)),
+                "knn_k_used": used_k,
+                "precision": prec,
+                "recall": rec,
+                "r_precision": rprec,
+                "average_precision": ap,
+                "average_precision_full": ap_full,
+                "top1": db.motions[top].get("name"),
+                "top1_label": pred,
+                "top1_distance": float(d_of[top]),
+            }
+        )
         if progress:
-            print(f"[{fs} {protocol} {n}/{len(queries)}] {motions[q].get('name')}: R-prec {rprec:.2f} AP {ap:.2f} "
-                  f"({len(cands)} candidates)", file=progress, flush=True)
+            print(
+                f"[{fs} {protocol} {n}/{len(queries)}] {motions[q].get('name')}: R-prec {rprec:.2f} AP {ap:.2f} "
+                f"({len(cands)} candidates)",
+                file=progress,
+                flush=True,
+            )
     qs_list = result.queries
     for c in classes:
         rows = [x for x in qs_list if x["label"] == c]
@@ -262,8 +303,10 @@ def evaluate(
 # ---------------------------------------------------------------------------
 # kNN timing (thesis Table 1)
 
-def knn_timing(index: TorqueIndex, ks: Sequence[int] = (16, 64), n_queries: int = 300,
-               noise: float = 0.05, seed: int = 0) -> dict[int, float]:
+
+def knn_timing(
+    index: TorqueIndex, ks: Sequence[int] = (16, 64), n_queries: int = 300, noise: float = 0.05, seed: int = 0
+) -> dict[int, float]:
     """Mean wall time in ms of one single-pose kNN query, per k.
 
     Query poses are database poses (drawn at random) plus Gaussian noise of
@@ -273,7 +316,7 @@ def knn_timing(index: TorqueIndex, ks: Sequence[int] = (16, 64), n_queries: int 
     rng = np.random.default_rng(seed)
     pick = rng.integers(0, index.n_poses, size=n_queries)
     q = index.scaled[pick].astype(np.float64) + noise * rng.standard_normal((n_queries, index.n_dims))
-    index.tree  # build outside the timing
+    _ = index.tree  # build outside the timing
     out = {}
     for k in ks:
         index.knn(q[0], k)  # warm up
@@ -287,6 +330,7 @@ def knn_timing(index: TorqueIndex, ks: Sequence[int] = (16, 64), n_queries: int 
 # ---------------------------------------------------------------------------
 # Output
 
+
 def format_report(results: Sequence[EvalResult], thesis: dict | None = None) -> str:
     """A plain-text report: summary per feature set and per-class tables."""
     lines = []
@@ -296,9 +340,11 @@ def format_report(results: Sequence[EvalResult], thesis: dict | None = None) -> 
     lines.append(f"protocol {proto}, {len(results[0].queries)} queries, settings {json.dumps(results[0].settings)}")
     lines.append(f"{'set':<8}{'R-prec':>8}{'mAP':>8}{'mAPfull':>8}{'P@k':>8}{'R@k':>8}{'1-NN':>8}")
     for r in results:
-        lines.append(f"{r.feature_set:<8}{r.mean_r_precision:8.3f}{r.mean_average_precision:8.3f}"
-                     f"{r.mean_average_precision_full:8.3f}"
-                     f"{r.mean_precision:8.3f}{r.mean_recall:8.3f}{r.accuracy_1nn:8.3f}")
+        lines.append(
+            f"{r.feature_set:<8}{r.mean_r_precision:8.3f}{r.mean_average_precision:8.3f}"
+            f"{r.mean_average_precision_full:8.3f}"
+            f"{r.mean_precision:8.3f}{r.mean_recall:8.3f}{r.accuracy_1nn:8.3f}"
+        )
     classes = results[0].classes
     lines.append("")
     lines.append("per class: retrieval precision@k / recall@k (mean over the class's queries)")
@@ -308,7 +354,7 @@ def format_report(results: Sequence[EvalResult], thesis: dict | None = None) -> 
         row = f"{c:<30}"
         for r in results:
             pc = r.per_class.get(c)
-            cell = "%.2f/%.2f" % (pc["precision"], pc["recall"]) if pc else "-"
+            cell = "{:.2f}/{:.2f}".format(pc["precision"], pc["recall"]) if pc else "-"
             row += f"{cell:>14}"
         lines.append(row)
     lines.append("")
@@ -318,7 +364,7 @@ def format_report(results: Sequence[EvalResult], thesis: dict | None = None) -> 
         row = f"{c:<30}"
         for r in results:
             cl = r.classification.get(c)
-            cell = "%d/%d %d/%d" % (cl["tp"], cl["tp"] + cl["fp"], cl["tp"], cl["tp"] + cl["fn"]) if cl else "-"
+            cell = f"{cl['tp']}/{cl['tp'] + cl['fp']} {cl['tp']}/{cl['tp'] + cl['fn']}" if cl else "-"
             row += f"{cell:>14}"
         lines.append(row)
     return "\n".join(lines)

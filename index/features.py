@@ -25,22 +25,22 @@ T5 joints ``l_wrist, r_wrist, l_ankle, r_ankle, neck``; T10 joints add
 
 Sets combine with "+": ``"T30+C3"``.
 """
+
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Callable
 
 import numpy as np
 
 from . import body as _body
 from . import dynamics as dyn
 from .body import JOINTS, SEGMENTS, BodyModel, body_model_from_landmarks
+from .errors import FeatureError
 from .kinematics import Z_UP_TO_Y_UP_MATRIX, forward_kinematics_matrices, heading_axes, resample
 from .landmarks import LANDMARKS, LandmarkMap, map_landmarks
 from .motion import Motion, Skeleton
-from .errors import FeatureError
-
 
 # --------------------------------------------------------------------------
 # Feature sets
@@ -61,8 +61,13 @@ FEATURE_SETS: dict[str, list[tuple[str, str]]] = {
     "J30": [(j, "angle") for j in _T10_JOINTS],
     "C3": [("com", "com")],
 }
-_KIND_SUFFIXES = {"tmag": ("t",), "tvec": ("tx", "ty", "tz"), "pos": ("px", "py", "pz"),
-                  "angle": ("jx", "jy", "jz"), "com": ("x", "y", "z")}
+_KIND_SUFFIXES = {
+    "tmag": ("t",),
+    "tvec": ("tx", "ty", "tz"),
+    "pos": ("px", "py", "pz"),
+    "angle": ("jx", "jy", "jz"),
+    "com": ("x", "y", "z"),
+}
 
 
 def _parse_set(feature_set: str) -> list[tuple[str, str]]:
@@ -93,8 +98,11 @@ def feature_dim(feature_set: str) -> int:
 #: file format, ``FeatureConfig.to_dict``): the thresholds of the contact test
 #: itself carry a ``contact_`` prefix, the other fields keep their names.
 _CONTACT_KEYS: dict[str, str] = {
-    name: ("contact_" + name if name in ("height_m", "speed_m_s", "speed_per_body_speed", "softness_height_m",
-                                         "softness_speed_m_s") else name)
+    name: (
+        "contact_" + name
+        if name in ("height_m", "speed_m_s", "speed_per_body_speed", "softness_height_m", "softness_speed_m_s")
+        else name
+    )
     for name in (f.name for f in dataclasses.fields(dyn.ContactParams))
 }
 
@@ -157,7 +165,7 @@ class FeatureConfig:
         return d
 
     @classmethod
-    def from_dict(cls, d: dict) -> "FeatureConfig":
+    def from_dict(cls, d: dict) -> FeatureConfig:
         """Inverse of ``to_dict``; unknown keys are an error (a config from
         another version must not be half understood)."""
         top = {f.name for f in dataclasses.fields(cls)} - {"contact"}
@@ -173,6 +181,7 @@ class FeatureConfig:
 # Resampling
 # --------------------------------------------------------------------------
 
+
 def _prepare_motion(motion: Motion, rate_hz: float) -> Motion:
     """Resample to the feature rate; the up axis is handled at world level."""
     if abs(motion.rate_hz - rate_hz) < 1e-9 * rate_hz:
@@ -183,6 +192,7 @@ def _prepare_motion(motion: Motion, rate_hz: float) -> Motion:
 # --------------------------------------------------------------------------
 # Physics over frames: the one code path
 # --------------------------------------------------------------------------
+
 
 @dataclass
 class Physics:
@@ -373,11 +383,13 @@ def joint_angles(segment_rotations: np.ndarray) -> np.ndarray:
 # The pose pipeline front end (skeleton -> raw landmark and segment arrays)
 # --------------------------------------------------------------------------
 
+
 class _Frontend:
     """Skeleton-constant state: landmark map, body model, filter bank, axes."""
 
-    def __init__(self, skeleton: Skeleton, config: FeatureConfig, up_axis: str,
-                 landmark_map: LandmarkMap | None = None):
+    def __init__(
+        self, skeleton: Skeleton, config: FeatureConfig, up_axis: str, landmark_map: LandmarkMap | None = None
+    ):
         if up_axis not in ("y", "z"):
             raise FeatureError(f"up axis must be 'y' or 'z', got {up_axis!r}")
         self.skeleton = skeleton
@@ -494,6 +506,7 @@ def batch_features(
 # Incremental driver
 # --------------------------------------------------------------------------
 
+
 @dataclass
 class _Request:
     """One feature frame to compute: the raw window around it and its floor history."""
@@ -521,8 +534,13 @@ class IncrementalFeatures:
     as one array computation (``push`` is ``stage`` + ``advance_features([self])``).
     """
 
-    def __init__(self, skeleton: Skeleton, config: FeatureConfig | None = None, up_axis: str = "y",
-                 landmark_map: LandmarkMap | None = None):
+    def __init__(
+        self,
+        skeleton: Skeleton,
+        config: FeatureConfig | None = None,
+        up_axis: str = "y",
+        landmark_map: LandmarkMap | None = None,
+    ):
         self.config = config or FeatureConfig()
         self._front = _Frontend(skeleton, self.config, up_axis, landmark_map)
         self._h = self.config.filter_half_width
@@ -610,9 +628,7 @@ class IncrementalFeatures:
         if self._n_pushed == 0:
             return out
         if self._n_pushed < self._w:
-            raise FeatureError(
-                f"stream ended after {self._n_pushed} frames; features need at least {self._w}"
-            )
+            raise FeatureError(f"stream ended after {self._n_pushed} frames; features need at least {self._w}")
         remaining = self._n_pushed - self._n_emitted
         if remaining <= 0:
             return out
@@ -623,8 +639,9 @@ class IncrementalFeatures:
         return out + _finite(done[0], 0, None, [self])
 
     # -- internals of advance_features
-    def _append(self, stream: int, landmarks: np.ndarray, rotations: np.ndarray, signals: np.ndarray,
-                out: list[_Request]) -> None:
+    def _append(
+        self, stream: int, landmarks: np.ndarray, rotations: np.ndarray, signals: np.ndarray, out: list[_Request]
+    ) -> None:
         """Add one raw frame to the window; the requests it completes go to ``out``."""
         if self._n_pushed == 0:
             self._lm = np.zeros((self._w,) + landmarks.shape)
@@ -643,8 +660,15 @@ class IncrementalFeatures:
     def _request(self, stream: int, position: int) -> _Request:
         frame = self._n_pushed - self._w + position
         end = len(self._sig) - (self._n_pushed - 1 - frame)  # one past the frame's signal
-        return _Request(stream, self._front, self._lm.copy(), self._rot.copy(), position, frame,
-                        self._sig[end - self._fw:end].copy())
+        return _Request(
+            stream,
+            self._front,
+            self._lm.copy(),
+            self._rot.copy(),
+            position,
+            frame,
+            self._sig[end - self._fw : end].copy(),
+        )
 
 
 def _compute(
@@ -661,10 +685,14 @@ def _compute(
         slot = {id(f): i for i, f in enumerate(fronts)}
         rows = np.array([slot[id(r.front)] for r in requests])
         stacked = _body.stack_bodies([f.body for f in fronts])
-        body = dataclasses.replace(stacked, **{
-            f.name: getattr(stacked, f.name)[rows]
-            for f in dataclasses.fields(BodyModel) if f.name != "reference_pose"
-        })
+        body = dataclasses.replace(
+            stacked,
+            **{
+                f.name: getattr(stacked, f.name)[rows]
+                for f in dataclasses.fields(BodyModel)
+                if f.name != "reference_pose"
+            },
+        )
     bank = fronts[0].bank
     positions = np.array([r.position for r in requests])
     frames = np.array([r.frame for r in requests])
@@ -684,8 +712,9 @@ def _physics_rows(phys: Physics, rows: np.ndarray, body: BodyModel | None) -> Ph
     values = {}
     for f in dataclasses.fields(phys):
         v = getattr(phys, f.name)
-        values[f.name] = kin if f.name == "kin" else body if f.name == "body" else (
-            v[rows] if isinstance(v, np.ndarray) else v)
+        values[f.name] = (
+            kin if f.name == "kin" else body if f.name == "body" else (v[rows] if isinstance(v, np.ndarray) else v)
+        )
     return Physics(**values)
 
 
@@ -742,8 +771,11 @@ def advance_features(
         for j, r in enumerate(requests):
             rows.setdefault(r.stream, []).append(j)
         for i, js in rows.items():
-            streams[i]._last = (np.array([requests[j].frame for j in js]), phys,
-                                np.array(js) if len(rows) > 1 else None)
+            streams[i]._last = (
+                np.array([requests[j].frame for j in js]),
+                phys,
+                np.array(js) if len(rows) > 1 else None,
+            )
     except Exception:
         done = {}
         for i in sorted({r.stream for r in requests}):
@@ -760,8 +792,12 @@ def advance_features(
     return results
 
 
-def _finite(items: list[tuple[int, np.ndarray]], i: int, on_error: Callable[[int, Exception], None] | None,
-            streams: list[IncrementalFeatures]) -> list[tuple[int, np.ndarray]]:
+def _finite(
+    items: list[tuple[int, np.ndarray]],
+    i: int,
+    on_error: Callable[[int, Exception], None] | None,
+    streams: list[IncrementalFeatures],
+) -> list[tuple[int, np.ndarray]]:
     """The feature frames with finite values; the others are stream i's error."""
     keep = [(k, v) for k, v in items if np.isfinite(v).all()]
     if len(keep) < len(items):
@@ -785,14 +821,15 @@ def _raw_group(
     out = {}
     start = 0
     for i, s, c in zip(ids, group, counts):
-        out[i] = (lm[start:start + c], rot[start:start + c], sig[start:start + c])
+        out[i] = (lm[start : start + c], rot[start : start + c], sig[start : start + c])
         start += c
         s._staged = []
     return out
 
 
-def _fail(on_error: Callable[[int, Exception], None] | None, i: int, exc: Exception,
-          streams: list[IncrementalFeatures]) -> None:
+def _fail(
+    on_error: Callable[[int, Exception], None] | None, i: int, exc: Exception, streams: list[IncrementalFeatures]
+) -> None:
     streams[i]._staged = []
     if on_error is None:
         raise exc

@@ -10,6 +10,7 @@ Metadata keys are the readers' (see index/bvh.py and index/asfamc.py):
 ``name``, ``label``, ``actor``, ``problems`` (list of str),
 ``length_unit_inferred``.
 """
+
 from __future__ import annotations
 
 import json
@@ -18,13 +19,19 @@ from pathlib import Path
 
 import numpy as np
 
+from .errors import TorquematchError, UnsupportedFileError
 from .kinematics import quat_multiply
 from .motion import Motion
-from .errors import TorquematchError, UnsupportedFileError
 from .plausibility import check_motion
 
-__all__ = ["MOTION_EXTENSIONS", "UnsupportedFileError", "load_motion", "iter_motion_files", "drop_rest_lead_in",
-           "read_json_or_text"]
+__all__ = [
+    "MOTION_EXTENSIONS",
+    "UnsupportedFileError",
+    "load_motion",
+    "iter_motion_files",
+    "drop_rest_lead_in",
+    "read_json_or_text",
+]
 
 MOTION_EXTENSIONS = (".bvh", ".amc")
 
@@ -83,7 +90,9 @@ def _read(path, skeleton, rate_hz, length_unit_m) -> Motion:
         raise UnsupportedFileError(
             f"{path} is an ASF skeleton without motion: give the AMC motion file instead (with --skeleton {path.name})"
         )
-    raise UnsupportedFileError(f"{path}: unsupported file type {ext or '(none)'!r}; supported: {', '.join(MOTION_EXTENSIONS)}")
+    raise UnsupportedFileError(
+        f"{path}: unsupported file type {ext or '(none)'!r}; supported: {', '.join(MOTION_EXTENSIONS)}"
+    )
 
 
 def iter_motion_files(inputs: Iterable[str | Path] | str | Path) -> list[Path]:

@@ -2,6 +2,7 @@
 
 The only Python loop is over joints (tens), never over frames (thousands).
 """
+
 from __future__ import annotations
 
 from dataclasses import replace

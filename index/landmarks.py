@@ -38,6 +38,7 @@ sources give comparable bodies):
 * ``toe`` = the toe joint's end site (toe tip) when it has a length, else the
   toe joint (toe base), else the foot's end site.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass, field
@@ -45,10 +46,10 @@ from pathlib import Path
 
 import numpy as np
 
+from .errors import LandmarkError
 from .io import read_json_or_text
 from .kinematics import rest_positions
 from .motion import Skeleton
-from .errors import LandmarkError
 
 LANDMARKS: tuple[str, ...] = (
     "pelvis",
@@ -105,7 +106,7 @@ def _sided(left: dict[str, list[str]], right_of) -> dict[str, list[str]]:
 
 
 def _swap_prefix(a: str, b: str):
-    return lambda n: b + n[len(a):] if n.startswith(a) else n
+    return lambda n: b + n[len(a) :] if n.startswith(a) else n
 
 
 def _lr_word(n: str) -> str:
@@ -407,7 +408,9 @@ class _Names:
 # --------------------------------------------------------------------------
 
 
-def _spine_points(skel: Skeleton, pelvis_j: int, neck_j: int, l_hip: int, r_hip: int) -> tuple[_Point, _Point, float] | str:
+def _spine_points(
+    skel: Skeleton, pelvis_j: int, neck_j: int, l_hip: int, r_hip: int
+) -> tuple[_Point, _Point, float] | str:
     """waist and chest along the spine chain, and the mid-hip - neck trunk length (m).
 
     Returns a reason string when the chain does not allow it.
@@ -432,7 +435,7 @@ def _spine_points(skel: Skeleton, pelvis_j: int, neck_j: int, l_hip: int, r_hip:
     if trunk <= 0.0:
         return "the neck is not above the hips along the spine"
     out = []
-    for name, frac in (("waist", WAIST_TRUNK_FRACTION), ("chest", CHEST_TRUNK_FRACTION)):
+    for _name, frac in (("waist", WAIST_TRUNK_FRACTION), ("chest", CHEST_TRUNK_FRACTION)):
         target = float(np.clip(s_mid + frac * trunk, 0.0, s[-1]))
         # The bone containing the target (skipping zero-length bones).
         k = int(np.clip(np.searchsorted(s, target, side="right") - 1, 0, len(bone) - 1))
@@ -442,7 +445,9 @@ def _spine_points(skel: Skeleton, pelvis_j: int, neck_j: int, l_hip: int, r_hip:
         # Driver: the nearer chain joint, whose bone holds most of the
         # segment that starts here.
         drv = chain[k + 1] if t > 0.5 else chain[k]
-        out.append(_between_point(skel, chain[k], chain[k + 1], t, drv, note=f"{frac:.3f} of mid-hip..neck along the spine"))
+        out.append(
+            _between_point(skel, chain[k], chain[k + 1], t, drv, note=f"{frac:.3f} of mid-hip..neck along the spine")
+        )
     return out[0], out[1], trunk
 
 
@@ -564,8 +569,9 @@ def _to_map(skel: Skeleton, pts: dict[str, _Point], source: str) -> LandmarkMap:
 
 
 def _read_user_map(path: Path) -> dict:
-    return read_json_or_text(path, "landmark map", "{landmark: joint}", LandmarkError,
-                             lambda text: _parse_user_map_text(path, text))
+    return read_json_or_text(
+        path, "landmark map", "{landmark: joint}", LandmarkError, lambda text: _parse_user_map_text(path, text)
+    )
 
 
 def _parse_user_map_text(path: Path, text: str) -> dict:
@@ -583,7 +589,8 @@ def _parse_user_map_text(path: Path, text: str) -> dict:
         if words and words[0] == "between":
             if len(words) != 4:
                 raise LandmarkError(
-                    f"{path}, line {lineno}: expected 'landmark = between JOINT_A JOINT_B FRACTION', found {raw.strip()!r}"
+                    f"{path}, line {lineno}: expected 'landmark = between "
+                    f"JOINT_A JOINT_B FRACTION', found {raw.strip()!r}"
                 )
             try:
                 frac = float(words[3])
@@ -624,8 +631,7 @@ def _resolve_user_map(
         j = names.find(name)
         if j is None:
             raise LandmarkError(
-                f"{where}, entry {entry!r}: no joint named {name!r} in the skeleton "
-                f"(joints: {', '.join(skel.names)})"
+                f"{where}, entry {entry!r}: no joint named {name!r} in the skeleton (joints: {', '.join(skel.names)})"
             )
         return j
 
@@ -646,7 +652,9 @@ def _resolve_user_map(
         if key in _USER_ROLE_KEYS:
             raise LandmarkError(f"{where}, entry {key!r}: must be a plain joint name")
         if not isinstance(spec, dict):
-            raise LandmarkError(f"{where}, entry {key!r}: expected a joint name or {{\"between\": [a, b], \"fraction\": f}}")
+            raise LandmarkError(
+                f'{where}, entry {key!r}: expected a joint name or {{"between": [a, b], "fraction": f}}'
+            )
         extra = set(spec) - {"joint", "between", "fraction", "driver"}
         if extra:
             raise LandmarkError(f"{where}, entry {key!r}: unknown field(s) {', '.join(sorted(extra))}")
@@ -800,8 +808,13 @@ def with_derived_toes(skeleton: Skeleton, user_map: dict | str | Path | None = N
         offsets.append((ell * (TOE_FORWARD_SHANK_FRACTION * forward - TOE_DOWN_SHANK_FRACTION * up))[None])
         ends.append(True)
         chans.append(())
-    return Skeleton(names=tuple(names), parents=np.array(parents), offsets_m=np.concatenate(offsets),
-                    is_end_site=np.array(ends), channels=tuple(chans))
+    return Skeleton(
+        names=tuple(names),
+        parents=np.array(parents),
+        offsets_m=np.concatenate(offsets),
+        is_end_site=np.array(ends),
+        channels=tuple(chans),
+    )
 
 
 def hip_joints(skeleton: Skeleton) -> tuple[int, int] | None:

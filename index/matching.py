@@ -32,6 +32,7 @@ Everything here depends only on the index and a few settings, so
 ``compute_matching(index, settings)`` runs all of it; ``MatchingData`` is what
 the file stores.
 """
+
 from __future__ import annotations
 
 import time
@@ -48,9 +49,24 @@ if TYPE_CHECKING:
 
     from .store import TorqueIndex
 
-__all__ = ["ModelSettings", "PatternSet", "CalibrationRecord", "Calibration", "MatchingData", "PoseSearch",
-           "build_patterns", "time_warp", "pick_queries", "score_scale_run", "score_threshold_run",
-           "pattern_scales", "query_distances", "threshold_from", "calibrate", "compute_matching"]
+__all__ = [
+    "ModelSettings",
+    "PatternSet",
+    "CalibrationRecord",
+    "Calibration",
+    "MatchingData",
+    "PoseSearch",
+    "build_patterns",
+    "time_warp",
+    "pick_queries",
+    "score_scale_run",
+    "score_threshold_run",
+    "pattern_scales",
+    "query_distances",
+    "threshold_from",
+    "calibrate",
+    "compute_matching",
+]
 
 
 class PoseSearch(Protocol):
@@ -88,17 +104,27 @@ class ModelSettings:
     threshold_margin: float = 1.0
     still_cap: float | None = 1.1
 
-    RUN_FIELDS = ("max_pattern_s", "window_s", "window_overlap", "step_penalty", "knn_k",
-                  "calibration_queries", "calibration_patterns", "calibration_warp", "calibration_seed",
-                  "scale_queries", "gate_stride", "gate_patterns")
+    RUN_FIELDS = (
+        "max_pattern_s",
+        "window_s",
+        "window_overlap",
+        "step_penalty",
+        "knn_k",
+        "calibration_queries",
+        "calibration_patterns",
+        "calibration_warp",
+        "calibration_seed",
+        "scale_queries",
+        "gate_stride",
+        "gate_patterns",
+    )
 
     def run_key(self) -> dict:
         """The fields a stored record must match to be reused, JSON-able."""
-        return {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(self).items()
-                if k in self.RUN_FIELDS}
+        return {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(self).items() if k in self.RUN_FIELDS}
 
     @classmethod
-    def from_dict(cls, d: dict) -> "ModelSettings":
+    def from_dict(cls, d: dict) -> ModelSettings:
         known = {f.name for f in fields(cls)}
         kw = {k: (tuple(v) if k == "calibration_warp" else v) for k, v in d.items() if k in known}
         return cls(**kw)
@@ -106,6 +132,7 @@ class ModelSettings:
 
 # ---------------------------------------------------------------------------
 # Patterns
+
 
 @dataclass
 class PatternSet:
@@ -135,20 +162,20 @@ class PatternSet:
             return self.length.astype(np.float64)
         return self.length * np.maximum(self.spread, 1e-9)
 
-    def data(self, index: "TorqueIndex", p: int) -> np.ndarray:
+    def data(self, index: TorqueIndex, p: int) -> np.ndarray:
         """Scaled features (m, D) of pattern p (a view)."""
         a = int(index.motion_start[self.motion[p]] + self.offset[p])
-        return index.scaled[a: a + int(self.length[p])]
+        return index.scaled[a : a + int(self.length[p])]
 
 
 def pattern_frames(settings: ModelSettings, rate_hz: float) -> tuple[int, int]:
     """(longest whole-motion pattern, window length), frames."""
-    return (max(1, int(round(settings.max_pattern_s * rate_hz))),
-            max(1, int(round(settings.window_s * rate_hz))))
+    return (max(1, int(round(settings.max_pattern_s * rate_hz))), max(1, int(round(settings.window_s * rate_hz))))
 
 
-def pose_pattern_table(motion_start: np.ndarray, motion: np.ndarray, offset: np.ndarray,
-                       length: np.ndarray) -> np.ndarray:
+def pose_pattern_table(
+    motion_start: np.ndarray, motion: np.ndarray, offset: np.ndarray, length: np.ndarray
+) -> np.ndarray:
     """(N, K) int64: the patterns covering each pose, -1 padded (vectorized)."""
     n_poses = int(motion_start[-1])
     pid = np.repeat(np.arange(len(motion)), length)
@@ -164,7 +191,7 @@ def pose_pattern_table(motion_start: np.ndarray, motion: np.ndarray, offset: np.
     return table
 
 
-def build_patterns(index: "TorqueIndex", max_frames: int, window_frames: int, overlap: float) -> PatternSet:
+def build_patterns(index: TorqueIndex, max_frames: int, window_frames: int, overlap: float) -> PatternSet:
     """Split the index's motions into SPRING patterns (see module doc)."""
     hop = max(1, int(round(window_frames * (1.0 - overlap))))
     motion, offset, length = [], [], []
@@ -190,8 +217,11 @@ def build_patterns(index: "TorqueIndex", max_frames: int, window_frames: int, ov
     cum = np.concatenate([np.zeros((1, y.shape[1])), np.cumsum(y, axis=0)])
     centroid = (cum[starts + length] - cum[starts]) / length[:, None]
     pid = np.repeat(np.arange(len(motion)), length)
-    rows = np.concatenate([np.arange(a, a + m) for a, m in zip(starts.tolist(), length.tolist())]) \
-        if len(motion) else np.zeros(0, dtype=np.int64)
+    rows = (
+        np.concatenate([np.arange(a, a + m) for a, m in zip(starts.tolist(), length.tolist())])
+        if len(motion)
+        else np.zeros(0, dtype=np.int64)
+    )
     dist = np.linalg.norm(y[rows] - centroid[pid], axis=1)
     spread = np.bincount(pid, weights=dist, minlength=len(motion)) / np.maximum(length, 1)
     table = pose_pattern_table(index.motion_start, motion, offset, length)
@@ -212,6 +242,7 @@ def time_warp(x: np.ndarray, factor: float) -> np.ndarray:
 
 # ---------------------------------------------------------------------------
 # The calibration record: two SPRING runs
+
 
 @dataclass
 class CalibrationRecord:
@@ -235,7 +266,7 @@ class CalibrationRecord:
     seconds: float = 0.0
 
 
-def _labels_actors(index: "TorqueIndex") -> tuple[np.ndarray, np.ndarray]:
+def _labels_actors(index: TorqueIndex) -> tuple[np.ndarray, np.ndarray]:
     labels = np.array([str(m.get("label")) if m.get("label") not in (None, "") else "" for m in index.motions])
     actors = np.array([str(m.get("actor") or "") for m in index.motions])
     return labels, actors
@@ -254,7 +285,7 @@ def pick_queries(labels: np.ndarray, n: int, rng: np.random.Generator) -> np.nda
     return np.asarray(out, dtype=np.int64)
 
 
-def _query_frames(index: "TorqueIndex", q: int, settings: ModelSettings, rng: np.random.Generator) -> np.ndarray:
+def _query_frames(index: TorqueIndex, q: int, settings: ModelSettings, rng: np.random.Generator) -> np.ndarray:
     max_q = int(round(2 * settings.max_pattern_s * index.rate_hz))
     xq = index.motion_features(q, scaled=True).astype(np.float64)[:max_q]
     return time_warp(xq, float(rng.uniform(*settings.calibration_warp)))
@@ -265,16 +296,21 @@ def _best_over(bank: SpringBank, xq: np.ndarray) -> np.ndarray:
     return bank.best_ends(xq)
 
 
-def _bank(index: "TorqueIndex", pats: PatternSet, ids: np.ndarray, settings: ModelSettings) -> SpringBank:
+def _bank(index: TorqueIndex, pats: PatternSet, ids: np.ndarray, settings: ModelSettings) -> SpringBank:
     bank = SpringBank(index.n_dims, capacity=max(len(ids), 1))
     for p in ids.tolist():
-        bank.add_pattern(p, pats.data(index, p), eps=-1.0,  # never reports: plain subsequence DTW
-                         penalty=settings.step_penalty * float(pats.spread[p]))
+        bank.add_pattern(
+            p,
+            pats.data(index, p),
+            eps=-1.0,  # never reports: plain subsequence DTW
+            penalty=settings.step_penalty * float(pats.spread[p]),
+        )
     return bank
 
 
-def score_scale_run(index: "TorqueIndex", pats: PatternSet, settings: ModelSettings,
-                    rng: np.random.Generator, chunk: int = 256) -> tuple[np.ndarray, np.ndarray]:
+def score_scale_run(
+    index: TorqueIndex, pats: PatternSet, settings: ModelSettings, rng: np.random.Generator, chunk: int = 256
+) -> tuple[np.ndarray, np.ndarray]:
     """Step 1: every pattern against ``scale_queries`` warped motions of other
     classes. Returns (queries (P, K) int64, best d/m (P, K))."""
     labels, _ = _labels_actors(index)
@@ -292,7 +328,7 @@ def score_scale_run(index: "TorqueIndex", pats: PatternSet, settings: ModelSetti
         frames = [_query_frames(index, int(q), settings, rng) for q in draw]
         members = members[np.argsort(pats.length[members], kind="stable")]  # similar lengths: little padding
         for a in range(0, members.size, chunk):
-            ids = members[a: a + chunk]
+            ids = members[a : a + chunk]
             bank = _bank(index, pats, ids, settings)
             for j, (q, xq) in enumerate(zip(draw.tolist(), frames)):
                 q_ids[ids, j] = q
@@ -300,8 +336,14 @@ def score_scale_run(index: "TorqueIndex", pats: PatternSet, settings: ModelSetti
     return q_ids, scores
 
 
-def _gate(pats: PatternSet, tree: "cKDTree", tree_poses: np.ndarray, xq: np.ndarray, allowed: np.ndarray,
-          settings: ModelSettings) -> np.ndarray:
+def _gate(
+    pats: PatternSet,
+    tree: cKDTree,
+    tree_poses: np.ndarray,
+    xq: np.ndarray,
+    allowed: np.ndarray,
+    settings: ModelSettings,
+) -> np.ndarray:
     """Patterns the kNN gating of the warped query ``xq`` would make live,
     among ``allowed`` (P,) bool, most hit first, at most ``gate_patterns``.
     ``tree`` holds only poses a query may be matched to (``tree_poses``)."""
@@ -313,8 +355,9 @@ def _gate(pats: PatternSet, tree: "cKDTree", tree_poses: np.ndarray, xq: np.ndar
     return ids[np.argsort(-counts, kind="stable")][: settings.gate_patterns]
 
 
-def score_threshold_run(index: "TorqueIndex", pats: PatternSet, settings: ModelSettings,
-                        rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+def score_threshold_run(
+    index: TorqueIndex, pats: PatternSet, settings: ModelSettings, rng: np.random.Generator
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Step 2: ``calibration_queries`` warped motions, each against the
     patterns of other actors that its kNN gating makes live plus
     ``calibration_patterns`` random ones. Returns (queries (Q,), ptr (Q+1,),
@@ -331,8 +374,11 @@ def score_threshold_run(index: "TorqueIndex", pats: PatternSet, settings: ModelS
     queries = pick_queries(labels, settings.calibration_queries, rng)
     names = sorted(set(actors[labels != ""]) - {""})
     # group per motion: 0/1 for the two actor groups, -1 for an unknown actor (allowed for both)
-    group = np.array([names.index(a) % 2 if a in names else -1 for a in actors]) if len(names) > 1 \
+    group = (
+        np.array([names.index(a) % 2 if a in names else -1 for a in actors])
+        if len(names) > 1
         else np.full(len(actors), -1)
+    )
     trees: dict[int, tuple[cKDTree, np.ndarray]] = {}
     ptr, pat_ids, scores = [0], [], []
     for q in queries.tolist():
@@ -353,16 +399,22 @@ def score_threshold_run(index: "TorqueIndex", pats: PatternSet, settings: ModelS
         pat_ids.append(ids)
         scores.append(best / pats.length[ids])
         ptr.append(ptr[-1] + ids.size)
-    cat = (lambda xs, dt: np.concatenate(xs).astype(dt) if xs else np.zeros(0, dtype=dt))
+
+    def cat(xs: list[np.ndarray], dt: type) -> np.ndarray:
+        return np.concatenate(xs).astype(dt) if xs else np.zeros(0, dtype=dt)
+
     return queries, np.asarray(ptr, dtype=np.int64), cat(pat_ids, np.int64), cat(scores, np.float64)
 
 
-def calibrate(index: "TorqueIndex", pats: PatternSet, settings: ModelSettings) -> CalibrationRecord:
+def calibrate(index: TorqueIndex, pats: PatternSet, settings: ModelSettings) -> CalibrationRecord:
     """Both runs (seeded by ``calibration_seed``)."""
     t0 = time.perf_counter()
     rng = np.random.default_rng(settings.calibration_seed)
-    sq, ss = score_scale_run(index, pats, settings, rng) if settings.normalize == "wrong" else (
-        np.full((len(pats), 0), -1, dtype=np.int64), np.full((len(pats), 0), np.nan))
+    sq, ss = (
+        score_scale_run(index, pats, settings, rng)
+        if settings.normalize == "wrong"
+        else (np.full((len(pats), 0), -1, dtype=np.int64), np.full((len(pats), 0), np.nan))
+    )
     queries, ptr, pattern, score = score_threshold_run(index, pats, settings, rng)
     return CalibrationRecord(sq, ss, queries, ptr, pattern, score, time.perf_counter() - t0)
 
@@ -370,8 +422,10 @@ def calibrate(index: "TorqueIndex", pats: PatternSet, settings: ModelSettings) -
 # ---------------------------------------------------------------------------
 # Reading the record: scales, per-query distances, threshold
 
-def pattern_scales(pats: PatternSet, rec: CalibrationRecord | None, normalize: str,
-                   wrong_quantile: float) -> np.ndarray:
+
+def pattern_scales(
+    pats: PatternSet, rec: CalibrationRecord | None, normalize: str, wrong_quantile: float
+) -> np.ndarray:
     """(P,) per-pattern scale, normalized distance = d / (m * scale_p).
     "wrong": the ``wrong_quantile`` quantile of the pattern's best d/m in the
     scale run (patterns with none: their spread times the median
@@ -391,8 +445,9 @@ def pattern_scales(pats: PatternSet, rec: CalibrationRecord | None, normalize: s
     return np.where(ok, scale, spread * ratio)
 
 
-def query_distances(index: "TorqueIndex", pats: PatternSet, rec: CalibrationRecord,
-                    scale: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def query_distances(
+    index: TorqueIndex, pats: PatternSet, rec: CalibrationRecord, scale: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
     """(correct, wrong), each (Q,): per threshold-run query the best
     normalized distance of a scored pattern of its own class / of another
     class (inf when none)."""
@@ -422,13 +477,16 @@ def threshold_from(correct: np.ndarray, wrong: np.ndarray, s: ModelSettings) -> 
         # then uses the reject rule, which needs only the wrong-class
         # distances (docs/matching.md, "Small indexes").
         if w.size == 0:
-            raise MatcherError("calibration: no query had a pattern of any other motion to compare with; "
-                               "set MatcherConfig.threshold")
+            raise MatcherError(
+                "calibration: no query had a pattern of any other motion to compare with; set MatcherConfig.threshold"
+            )
         mode = "reject"
     if mode == "reject":
         if w.size == 0:
-            raise MatcherError("calibration: the index holds a single class, nothing to reject; "
-                               "use threshold_mode='quantile' or set MatcherConfig.threshold")
+            raise MatcherError(
+                "calibration: the index holds a single class, nothing to reject; "
+                "use threshold_mode='quantile' or set MatcherConfig.threshold"
+            )
         thr = float(np.quantile(w, 1.0 - s.reject_fraction))
     elif mode == "quantile":
         thr = float(np.quantile(c, s.threshold_quantile))
@@ -470,8 +528,11 @@ class Calibration:
             return {"threshold": self.threshold, "mode": self.mode, "seconds": 0.0, "queries": 0}
         c, w = self.correct[np.isfinite(self.correct)], self.wrong[np.isfinite(self.wrong)]
         return {
-            "threshold": self.threshold, "mode": self.mode, "seconds": round(self.seconds, 2),
-            "queries": self.n_queries, "patterns": self.n_patterns,
+            "threshold": self.threshold,
+            "mode": self.mode,
+            "seconds": round(self.seconds, 2),
+            "queries": self.n_queries,
+            "patterns": self.n_patterns,
             "correct_median": float(np.median(c)) if c.size else None,
             "wrong_median": float(np.median(w)) if w.size else None,
             "known_detected": float(np.mean(self.correct <= self.threshold)),
@@ -490,7 +551,7 @@ class MatchingData:
     patterns: PatternSet
     record: CalibrationRecord | None
 
-    def calibration(self, index: "TorqueIndex", s: ModelSettings) -> Calibration:
+    def calibration(self, index: TorqueIndex, s: ModelSettings) -> Calibration:
         """Scales and threshold for settings ``s`` (same run fields)."""
         pats, rec = self.patterns, self.record
         scale = pattern_scales(pats, rec, s.normalize, s.wrong_quantile)
@@ -498,15 +559,31 @@ class MatchingData:
             # Nothing to calibrate against: the spread scale, on which a
             # motionless stream scores about 1, and a threshold there.
             n = len({lb for lb in _labels_actors(index)[0] if lb})
-            return Calibration(float(s.still_cap or 1.0), np.zeros(0), np.zeros(0), np.maximum(pats.spread, 1e-9),
-                               f"still (index has {n} labelled class(es))", 0.0, 0, 0)
+            return Calibration(
+                float(s.still_cap or 1.0),
+                np.zeros(0),
+                np.zeros(0),
+                np.maximum(pats.spread, 1e-9),
+                f"still (index has {n} labelled class(es))",
+                0.0,
+                0,
+                0,
+            )
         correct, wrong = query_distances(index, pats, rec, scale)
         n_pat = int(np.diff(rec.ptr).max()) if len(rec.queries) else 0
-        return Calibration(threshold_from(correct, wrong, s), correct, wrong, scale, s.threshold_mode,
-                           rec.seconds, len(rec.queries), n_pat)
+        return Calibration(
+            threshold_from(correct, wrong, s),
+            correct,
+            wrong,
+            scale,
+            s.threshold_mode,
+            rec.seconds,
+            len(rec.queries),
+            n_pat,
+        )
 
 
-def compute_matching(index: "TorqueIndex", settings: ModelSettings | None = None) -> MatchingData:
+def compute_matching(index: TorqueIndex, settings: ModelSettings | None = None) -> MatchingData:
     """Patterns and calibration record of ``index`` (what ``build`` stores)."""
     s = settings or ModelSettings()
     pats = build_patterns(index, *pattern_frames(s, index.rate_hz), s.window_overlap)

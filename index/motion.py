@@ -25,13 +25,13 @@ Conventions (every reader produces these, every algorithm assumes them):
 * ``up_axis`` is the source's up axis ("y" or "z"); kinematics.normalize_root
   turns everything into y up.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
-from .errors import MotionFormatError
 
 
 @dataclass(frozen=True)
@@ -84,7 +84,7 @@ class Skeleton:
         except ValueError:
             raise KeyError(f"no joint named {name!r} in skeleton") from None
 
-    def same_hierarchy(self, other: "Skeleton") -> bool:
+    def same_hierarchy(self, other: Skeleton) -> bool:
         """True when ``other`` has the same joints, parents and rest offsets
         (channel layouts may differ)."""
         return (
@@ -167,7 +167,7 @@ class Motion:
             return os.path.splitext(os.path.basename(self.source_path))[0]
         return "motion"
 
-    def frames(self, start: int, stop: int | None = None, step: int = 1) -> "Motion":
+    def frames(self, start: int, stop: int | None = None, step: int = 1) -> Motion:
         """A new Motion holding frames ``start:stop:step`` (rate scaled by 1/step)."""
         sl = slice(start, stop, step)
         return replace(

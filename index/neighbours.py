@@ -31,6 +31,7 @@ so an approximate search is allowed if it keeps the neighbours that matter;
 docs/retrieval.md "Candidate search at scale" has the measurements
 (tools/bench_scale.py).
 """
+
 from __future__ import annotations
 
 from collections.abc import Callable
@@ -61,8 +62,7 @@ class Searcher(Protocol):
     name: str
     nbytes: int
 
-    def query(self, x: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
-        ...
+    def query(self, x: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]: ...
 
 
 class _KnnAlias:
@@ -110,8 +110,13 @@ class PCASearcher(_KnnAlias):
     """kd-tree over the first ``n_components`` principal axes, ``candidates``
     x k candidates per query re-ranked exactly in all D dimensions."""
 
-    def __init__(self, features: np.ndarray, n_components: int = PCA_COMPONENTS,
-                 candidates: float = PCA_CANDIDATES, leafsize: int = 16):
+    def __init__(
+        self,
+        features: np.ndarray,
+        n_components: int = PCA_COMPONENTS,
+        candidates: float = PCA_CANDIDATES,
+        leafsize: int = 16,
+    ):
         from scipy.spatial import cKDTree
 
         self.data = np.asarray(features)
@@ -166,8 +171,9 @@ class HNSWSearcher(_KnnAlias):
     """faiss-cpu HNSW (IndexHNSWFlat, L2): ``m`` links per node, ``ef_search``
     candidates kept while searching."""
 
-    def __init__(self, features: np.ndarray, m: int = 16, ef_construction: int = 64, ef_search: int = 48,
-                 threads: int | None = 1):
+    def __init__(
+        self, features: np.ndarray, m: int = 16, ef_construction: int = 64, ef_search: int = 48, threads: int | None = 1
+    ):
         try:
             import faiss
         except ImportError:
@@ -194,8 +200,9 @@ class HNSWSearcher(_KnnAlias):
         return np.asarray(faiss.serialize_index(self.index), dtype=np.uint8)
 
     @classmethod
-    def from_bytes(cls, features: np.ndarray, blob: np.ndarray, ef_search: int = 48,
-                   threads: int | None = 1) -> HNSWSearcher:
+    def from_bytes(
+        cls, features: np.ndarray, blob: np.ndarray, ef_search: int = 48, threads: int | None = 1
+    ) -> HNSWSearcher:
         """A searcher from ``to_bytes`` output over the same ``features``."""
         try:
             import faiss
@@ -207,8 +214,9 @@ class HNSWSearcher(_KnnAlias):
         self.data = np.ascontiguousarray(features, dtype=np.float32)
         self.index = faiss.deserialize_index(np.asarray(blob, dtype=np.uint8))
         if self.index.ntotal != len(self.data) or self.index.d != self.data.shape[1]:
-            raise ValueError(f"stored HNSW graph holds {self.index.ntotal} x {self.index.d}, "
-                             f"the features are {self.data.shape}")
+            raise ValueError(
+                f"stored HNSW graph holds {self.index.ntotal} x {self.index.d}, the features are {self.data.shape}"
+            )
         self.index.hnsw.efSearch = int(ef_search)
         m = int(self.index.hnsw.nb_neighbors(1))
         self.name = f"hnsw-m{m}-ef{ef_search}"
@@ -273,8 +281,9 @@ def benchmark_methods() -> list[tuple[str, Callable[[np.ndarray], Any]]]:
     for eps in (0.5, 0.75, 1.0, 2.0):
         out.append((f"cKDTree eps {eps:g}", lambda f, eps=eps: build(f, "eps", eps=eps)))
     for c, m in ((8, 4), (12, 8)):
-        out.append((f"PCA-{c} kd-tree, {m}k re-ranked", lambda f, c=c, m=m: build(f, "pca", n_components=c,
-                                                                                   candidates=m)))
+        out.append(
+            (f"PCA-{c} kd-tree, {m}k re-ranked", lambda f, c=c, m=m: build(f, "pca", n_components=c, candidates=m))
+        )
     # efSearch is a query-time setting: one graph per features array serves every ef.
     graphs: dict[int, Any] = {}
 

@@ -8,6 +8,7 @@ resampling that never ends. ``io.load_motion`` calls ``check_motion`` on
 every motion it reads; the BVH reader applies the nesting and value limits
 while parsing.
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -51,7 +52,9 @@ def check_motion(motion: Motion) -> None:
     if big.any():
         f, jj, a = np.argwhere(big)[0].tolist()
         raise MotionFormatError(
-            src, f"frame {f}, joint {motion.skeleton.names[jj]!r}: position {lp[f, jj, a]:.6g} m is beyond +-{MAX_POSITION_M:g} m"
+            src,
+            f"frame {f}, joint {motion.skeleton.names[jj]!r}: position "
+            f"{lp[f, jj, a]:.6g} m is beyond +-{MAX_POSITION_M:g} m",
         )
     if not np.isfinite(motion.local_rotations).all():
         f = int(np.argwhere(~np.isfinite(motion.local_rotations))[0][0])

@@ -24,10 +24,12 @@ row's local costs, D(i, j) = S_j + min_{k<=j}(a_k - S_{k-1}), one
 as a padded (C, m_max) batch; the step taken into every cell is kept as int8
 so paths are traced back for every candidate at once.
 """
+
 from __future__ import annotations
 
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
-from typing import Any, Iterable, Sequence
+from typing import Any
 
 import numpy as np
 
@@ -42,6 +44,7 @@ CCA_REG = 0.1
 
 # ---------------------------------------------------------------------------
 # DTW
+
 
 def _dtw_batch(x: np.ndarray, ys: Sequence[np.ndarray]) -> tuple[np.ndarray, list[np.ndarray]]:
     """DTW of x (n, D) against each y_c (m_c, D); returns total costs (C,) and
@@ -158,6 +161,7 @@ def dtw_path(x: np.ndarray, y: np.ndarray) -> tuple[float, np.ndarray]:
 # ---------------------------------------------------------------------------
 # CCA
 
+
 def cca_projections(
     x: np.ndarray, y: np.ndarray, n_components: int = CCA_COMPONENTS, reg: float = CCA_REG
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -267,8 +271,13 @@ class DistanceParams:
             raise ValueError("CCA needs at least one component")
 
     def to_dict(self) -> dict:
-        return {"spatial": self.spatial, "velocity": self.velocity, "norm": self.norm,
-                "cca_components": self.n_components, "cca_reg": self.reg}
+        return {
+            "spatial": self.spatial,
+            "velocity": self.velocity,
+            "norm": self.norm,
+            "cca_components": self.n_components,
+            "cca_reg": self.reg,
+        }
 
 
 DEFAULT_DISTANCE = DistanceParams()
@@ -323,8 +332,12 @@ def _cca_batch(x: np.ndarray, y: np.ndarray, mask: np.ndarray, n_components: int
     return xc @ a - yc @ b
 
 
-def aligned_distance_batch(xs: Sequence[np.ndarray], ys: Sequence[np.ndarray], params: DistanceParams = DEFAULT_DISTANCE,
-                           lengths_nm: np.ndarray | None = None) -> np.ndarray:
+def aligned_distance_batch(
+    xs: Sequence[np.ndarray],
+    ys: Sequence[np.ndarray],
+    params: DistanceParams = DEFAULT_DISTANCE,
+    lengths_nm: np.ndarray | None = None,
+) -> np.ndarray:
     """Distance S (C,) of DTW-aligned pairs xs[c], ys[c] (L_c, D), all at once.
 
     lengths_nm : (C,) n + m of the original clips, needed for norm "n+m".
@@ -361,15 +374,26 @@ def cca_distance_batch(
 def plain_distance(x_aligned: np.ndarray, y_aligned: np.ndarray) -> tuple[float, float, float]:
     """Like ``cca_distance`` without the spatial alignment (identity projections)."""
     s1 = float(np.linalg.norm(x_aligned - y_aligned, axis=1).mean())
-    s2 = float(np.linalg.norm(np.diff(x_aligned, axis=0) - np.diff(y_aligned, axis=0), axis=1).mean()) if len(x_aligned) > 1 else 0.0
+    s2 = (
+        float(np.linalg.norm(np.diff(x_aligned, axis=0) - np.diff(y_aligned, axis=0), axis=1).mean())
+        if len(x_aligned) > 1
+        else 0.0
+    )
     return 0.5 * (s1 + s2), s1, s2
 
 
 # ---------------------------------------------------------------------------
 # Query
 
-def candidate_motions(index, query_scaled: np.ndarray, knn_k: int, min_count: int = 1,
-                      exclude: Iterable[int] | None = None, searcher: Any = None) -> tuple[np.ndarray, int]:
+
+def candidate_motions(
+    index,
+    query_scaled: np.ndarray,
+    knn_k: int,
+    min_count: int = 1,
+    exclude: Iterable[int] | None = None,
+    searcher: Any = None,
+) -> tuple[np.ndarray, int]:
     """Motions owning any of the ``knn_k`` nearest poses of any query pose.
 
     Poses of excluded motions are not neighbours at all: the tree is asked
@@ -408,8 +432,9 @@ def candidate_motions(index, query_scaled: np.ndarray, knn_k: int, min_count: in
         k *= 2
 
 
-def rank_motions(index, query_scaled: np.ndarray, motion_ids: Sequence[int],
-                 params: DistanceParams = DEFAULT_DISTANCE) -> np.ndarray:
+def rank_motions(
+    index, query_scaled: np.ndarray, motion_ids: Sequence[int], params: DistanceParams = DEFAULT_DISTANCE
+) -> np.ndarray:
     """Distance S (one per motion in ``motion_ids``) of the scaled query
     (T, D) to each listed database motion: DTW path, then ``params``."""
     motion_ids = list(motion_ids)
@@ -462,11 +487,13 @@ def query_motion(
     results = []
     for o in order:
         m = index.motions[int(cands[o])]
-        results.append({
-            "motion": m.get("name"),
-            "label": m.get("label"),
-            "source": m.get("source"),
-            "distance": float(dist[o]),
-            "index": int(cands[o]),
-        })
+        results.append(
+            {
+                "motion": m.get("name"),
+                "label": m.get("label"),
+                "source": m.get("source"),
+                "distance": float(dist[o]),
+                "index": int(cands[o]),
+            }
+        )
     return results

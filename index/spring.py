@@ -50,13 +50,15 @@ Besides d and s, every cell carries the number of cells on its warping path
 (``path length`` L, star cell excluded), so a match can be normalized by
 either the pattern length m or the path length.
 """
+
 from __future__ import annotations
 
 import math
+from collections.abc import Hashable, Iterable
 from dataclasses import dataclass
-from typing import Hashable, Iterable
 
 import numpy as np
+
 from .errors import SpringError
 
 __all__ = ["Match", "SpringBank", "SpringError"]
@@ -128,8 +130,13 @@ class SpringBank:
             ln[:n, :w] = self._len[:n]
         self._y, self._yy, self._pad, self._d, self._s, self._len = y, yy, pad, d, s, ln
         per_slot = {
-            "_m": (np.int64, 0), "_eps": (np.float64, 0.0), "_pen": (np.float64, 0.0), "_dmin": (np.float64, np.inf),
-            "_ts": (np.int64, 0), "_te": (np.int64, 0), "_lmin": (np.int64, 0),
+            "_m": (np.int64, 0),
+            "_eps": (np.float64, 0.0),
+            "_pen": (np.float64, 0.0),
+            "_dmin": (np.float64, np.inf),
+            "_ts": (np.int64, 0),
+            "_te": (np.int64, 0),
+            "_lmin": (np.int64, 0),
         }
         for name, (dtype, fill) in per_slot.items():
             arr = np.full(cap, fill, dtype=dtype)
@@ -162,8 +169,7 @@ class SpringBank:
         """(P,) pattern lengths m, slot order."""
         return self._m[: len(self._keys)].copy()
 
-    def add_pattern(self, key: Hashable, pattern: np.ndarray, eps: float,
-                    penalty: float = 0.0) -> None:
+    def add_pattern(self, key: Hashable, pattern: np.ndarray, eps: float, penalty: float = 0.0) -> None:
         """Add pattern ``(m, D)`` under ``key`` with report threshold ``eps``
         (on the unnormalized distance; ``inf`` allowed, negative: never
         reports, the bank then computes plain star-padded subsequence DTW).
@@ -174,8 +180,7 @@ class SpringBank:
             raise SpringError(f"pattern {key!r} is already in the bank")
         y = np.asarray(pattern, dtype=np.float64)
         if y.ndim != 2 or y.shape[1] != self.dim or y.shape[0] < 1:
-            raise SpringError(
-                f"pattern {key!r}: expected shape (m >= 1, {self.dim}), got {y.shape}")
+            raise SpringError(f"pattern {key!r}: expected shape (m >= 1, {self.dim}), got {y.shape}")
         if not np.all(np.isfinite(y)):
             raise SpringError(f"pattern {key!r}: contains NaN or inf")
         eps = float(eps)
@@ -223,8 +228,9 @@ class SpringBank:
     def _pending_at(self, r: int) -> Match | None:
         if not np.isfinite(self._dmin[r]):
             return None
-        return Match(self._keys[r], float(self._dmin[r]), int(self._ts[r]),
-                     int(self._te[r]), int(self._m[r]), int(self._lmin[r]))
+        return Match(
+            self._keys[r], float(self._dmin[r]), int(self._ts[r]), int(self._te[r]), int(self._m[r]), int(self._lmin[r])
+        )
 
     def remove_pattern(self, key: Hashable, flush: bool = False) -> Match | None:
         """Remove ``key``. With ``flush`` its pending candidate (if any) is
@@ -234,8 +240,7 @@ class SpringBank:
         out = self._pending_at(r) if flush else None
         last = len(self._keys) - 1
         if r != last:  # swap-remove keeps live slots contiguous
-            for name in ("_y", "_yy", "_pad", "_d", "_s", "_len", "_m", "_eps", "_pen",
-                         "_dmin", "_ts", "_te", "_lmin"):
+            for name in ("_y", "_yy", "_pad", "_d", "_s", "_len", "_m", "_eps", "_pen", "_dmin", "_ts", "_te", "_lmin"):
                 arr = getattr(self, name)
                 arr[r] = arr[last]
             moved = self._keys[last]
@@ -245,15 +250,14 @@ class SpringBank:
         del self._slot[key]
         return out
 
-    def adopt(self, other: "SpringBank") -> None:
+    def adopt(self, other: SpringBank) -> None:
         """Move every pattern of ``other`` (with its full SPRING state) into
         this bank. Both must have stepped the same last tick (or ``other``
         none at all): used to add patterns that were caught up on history."""
         if other.dim != self.dim:
             raise SpringError(f"cannot adopt a bank of dimension {other.dim} into {self.dim}")
         if other._t_last is not None and other._t_last != self._t_last:
-            raise SpringError(
-                f"cannot adopt a bank at tick {other._t_last} into one at tick {self._t_last}")
+            raise SpringError(f"cannot adopt a bank at tick {other._t_last} into one at tick {self._t_last}")
         for r, key in enumerate(other._keys):
             m = int(other._m[r])
             self.add_pattern(key, other._y[r, :m], float(other._eps[r]), float(other._pen[r]))
@@ -286,8 +290,7 @@ class SpringBank:
         tick, in slot order."""
         x = np.asarray(x, dtype=np.float64)
         if x.shape != (self.dim,):
-            raise SpringError(f"tick {t}: expected a feature vector of shape ({self.dim},), "
-                              f"got {x.shape}")
+            raise SpringError(f"tick {t}: expected a feature vector of shape ({self.dim},), got {x.shape}")
         if not np.isfinite(x).all():
             raise SpringError(f"tick {t}: feature vector contains NaN or inf")
         t = int(t)
@@ -386,7 +389,7 @@ class SpringBank:
         best = np.empty(p)
         order = np.argsort(self._m[:p], kind="stable")  # similar lengths together: little padding
         for g in range(0, p, group):
-            rows = order[g: g + group]
+            rows = order[g : g + group]
             best[rows] = self._best_ends_rows(rows, xs)
         return best
 
@@ -405,7 +408,7 @@ class SpringBank:
         yy = self._yy[rows, :w].reshape(1, p * w)
         chunk = max(1, (1 << 22) // (p * w))  # local costs of many frames at once: one matrix product
         for t0 in range(0, len(xs), chunk):
-            xc = xs[t0: t0 + chunk]
+            xc = xs[t0 : t0 + chunk]
             c2 = yy - 2.0 * (xc @ y.T) + np.einsum("td,td->t", xc, xc)[:, None]
             cs = np.sqrt(np.maximum(c2, 0.0)).reshape(len(xc), p, w)
             cs[:, pad] = 0.0
@@ -462,8 +465,7 @@ class SpringBank:
         """(P,) bool: pattern holds a candidate not yet reported."""
         return np.isfinite(self._dmin[: len(self._keys)])
 
-    def best_positions(self, min_path_length: int = 1
-                       ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def best_positions(self, min_path_length: int = 1) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Where in each pattern the stream is now.
 
         Returns ``(i, score, start)``, each (P,): the cell i (0-based) of the

@@ -36,19 +36,21 @@ Scaling methods (``SCALINGS``):
 Offsets cancel in every Euclidean distance the method uses; only the scales
 change which poses are near each other.
 """
+
 from __future__ import annotations
 
 import datetime
 import hashlib
-import io
 import json
 import os
 import re
 import zipfile
+from collections.abc import Iterable, Sequence
 from pathlib import Path
-from typing import Any, Iterable, Sequence
+from typing import Any
 
 import numpy as np
+
 from .errors import IndexFileError
 from .matching import CalibrationRecord, MatchingData, ModelSettings, PatternSet, pose_pattern_table
 from .validate import check_archive, check_contents, parse_metadata
@@ -80,6 +82,7 @@ def _tool_version() -> str:
 
 # ---------------------------------------------------------------------------
 # Feature configuration glue (index/features.py owns FeatureConfig)
+
 
 def config_to_dict(config: Any) -> dict:
     """A plain JSON-able dict of a FeatureConfig (or of a dict)."""
@@ -114,6 +117,7 @@ def config_differences(stored: dict, expected: dict) -> list[str]:
 
 # ---------------------------------------------------------------------------
 # Scaling
+
 
 def _group_key(name: str) -> str:
     """``"l_wrist.tx"`` -> ``"l_wrist.t*"``, ``"com.y"`` -> ``"com.*"``,
@@ -169,7 +173,9 @@ def feature_groups(feature_set: str, n_dims: int) -> np.ndarray:
     return np.arange(n_dims, dtype=np.int64)  # unknown layout: per dimension
 
 
-def compute_scaling(features: np.ndarray, method: str, groups: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+def compute_scaling(
+    features: np.ndarray, method: str, groups: np.ndarray | None = None
+) -> tuple[np.ndarray, np.ndarray]:
     """Offset and scale (D,) float64 for ``scaled = (x - offset) / scale``.
 
     features : (N, D) raw features of the whole database
@@ -204,6 +210,7 @@ def compute_scaling(features: np.ndarray, method: str, groups: np.ndarray | None
 
 # ---------------------------------------------------------------------------
 # The in-memory index
+
 
 class TorqueIndex:
     """All poses of a motion database, raw and scaled, with a kd-tree on demand.
@@ -268,7 +275,7 @@ class TorqueIndex:
         config: Any,
         scaling: str = DEFAULT_SCALING,
         metadata: dict | None = None,
-    ) -> "TorqueIndex":
+    ) -> TorqueIndex:
         """An in-memory index from per-motion feature arrays (F_i, D); the
         scaling is computed on all of them."""
         if len(features_per_motion) != len(motions):
@@ -283,7 +290,12 @@ class TorqueIndex:
         motion_start = np.concatenate([[0], np.cumsum(lengths)]).astype(np.int64)
         feats = np.concatenate([np.asarray(f, dtype=np.float32) for f in features_per_motion], axis=0).reshape(-1, d)
         if not np.all(np.isfinite(feats)):
-            bad = sorted({int(i) for i in np.searchsorted(motion_start, np.flatnonzero(~np.isfinite(feats).all(1)), side="right") - 1})
+            bad = sorted(
+                {
+                    int(i)
+                    for i in np.searchsorted(motion_start, np.flatnonzero(~np.isfinite(feats).all(1)), side="right") - 1
+                }
+            )
             names = [str(motions[i].get("name", i)) for i in bad[:5]]
             raise ValueError(f"non-finite features in motion(s) {', '.join(names)}")
         pose_motion = np.repeat(np.arange(len(motions), dtype=np.int32), lengths)
@@ -335,7 +347,7 @@ class TorqueIndex:
             return ((x.astype(np.float64) - self.offset) / self.scale).astype(np.float32)
         out = np.empty(x.shape, dtype=np.float32)
         for a in range(0, len(x), _SCALE_ROWS):  # cache-sized blocks: the same values, less memory traffic
-            out[a: a + _SCALE_ROWS] = (x[a: a + _SCALE_ROWS].astype(np.float64) - self.offset) / self.scale
+            out[a : a + _SCALE_ROWS] = (x[a : a + _SCALE_ROWS].astype(np.float64) - self.offset) / self.scale
         return out
 
     def motion_features(self, i: int, scaled: bool = True) -> np.ndarray:
@@ -371,7 +383,7 @@ class TorqueIndex:
             idx = idx[..., None]
         return dist, idx
 
-    def subset(self, motion_indices: Iterable[int], scaling: str | None = None) -> "TorqueIndex":
+    def subset(self, motion_indices: Iterable[int], scaling: str | None = None) -> TorqueIndex:
         """A new in-memory index of some motions (scaling recomputed on them)."""
         sel = [int(i) for i in motion_indices]
         return TorqueIndex.from_features(
@@ -382,8 +394,10 @@ class TorqueIndex:
         )
 
     def __repr__(self) -> str:
-        return (f"TorqueIndex({self.n_motions} motions, {self.n_poses} poses, "
-                f"{self.n_dims}-D {self.config_dict.get('feature_set', '?')}, scaling {self.scaling})")
+        return (
+            f"TorqueIndex({self.n_motions} motions, {self.n_poses} poses, "
+            f"{self.n_dims}-D {self.config_dict.get('feature_set', '?')}, scaling {self.scaling})"
+        )
 
 
 def _config_or_dict(d: dict) -> Any:
@@ -397,6 +411,7 @@ def _config_or_dict(d: dict) -> Any:
 
 # ---------------------------------------------------------------------------
 # File I/O
+
 
 def _checksum(arrays: dict[str, np.ndarray], meta_without_checksum: dict) -> str:
     h = hashlib.sha256()
@@ -445,10 +460,19 @@ def save_index(index: TorqueIndex, path: str | os.PathLike, build_info: dict | N
         pats, rec = md.patterns, md.record
         arrays.update(pat_motion=pats.motion, pat_offset=pats.offset, pat_length=pats.length, pat_spread=pats.spread)
         if rec is not None:
-            arrays.update(cal_scale_queries=rec.scale_queries, cal_scale_scores=rec.scale_scores,
-                          cal_queries=rec.queries, cal_ptr=rec.ptr, cal_pattern=rec.pattern, cal_score=rec.score)
-        matching = {"settings": md.settings.run_key(), "calibrated": rec is not None,
-                    "seconds": round(rec.seconds, 3) if rec is not None else 0.0}
+            arrays.update(
+                cal_scale_queries=rec.scale_queries,
+                cal_scale_scores=rec.scale_scores,
+                cal_queries=rec.queries,
+                cal_ptr=rec.ptr,
+                cal_pattern=rec.pattern,
+                cal_score=rec.score,
+            )
+        matching = {
+            "settings": md.settings.run_key(),
+            "calibrated": rec is not None,
+            "seconds": round(rec.seconds, 3) if rec is not None else 0.0,
+        }
     meta = {
         "format": FORMAT_NAME,
         "format_version": FORMAT_VERSION,
@@ -515,7 +539,11 @@ def load_index(path: str | os.PathLike, expect_config: Any = None) -> TorqueInde
         with np.load(path, allow_pickle=False) as npz:
             names = set(npz.files)
             if "metadata" not in names:
-                raise IndexFileError(path, f"not a torquematch index (an .npz without metadata; holds {', '.join(sorted(names)) or 'nothing'})")
+                raise IndexFileError(
+                    path,
+                    "not a torquematch index (an .npz without metadata; "
+                    f"holds {', '.join(sorted(names)) or 'nothing'})",
+                )
             arrays = {}
             blob = npz["metadata"]
             missing = [a for a in _ARRAYS if a not in names]
@@ -562,9 +590,16 @@ def load_index(path: str | os.PathLike, expect_config: Any = None) -> TorqueInde
     try:
         scaling = meta.get("scaling", {}).get("method", "none")
         index = TorqueIndex(
-            arrays["features"], arrays["pose_motion"], arrays["pose_frame"], arrays["motion_start"],
-            arrays["scale_offset"], arrays["scale_scale"], meta.get("motions", []),
-            cfg, metadata=meta, scaling=scaling,
+            arrays["features"],
+            arrays["pose_motion"],
+            arrays["pose_frame"],
+            arrays["motion_start"],
+            arrays["scale_offset"],
+            arrays["scale_scale"],
+            meta.get("motions", []),
+            cfg,
+            metadata=meta,
+            scaling=scaling,
         )
     except (ValueError, TypeError) as exc:
         raise IndexFileError(path, f"inconsistent contents: {exc}") from None
@@ -591,20 +626,35 @@ def _load_matching(path: Path, index: TorqueIndex, arrays: dict, info: Any) -> M
         settings = ModelSettings.from_dict(dict(info.get("settings") or {}))
         motion, offset, length = (np.asarray(arrays[a], dtype=np.int64) for a in _PATTERN_ARRAYS[:3])
         spread = np.asarray(arrays["pat_spread"], dtype=np.float64)
-        n = np.diff(index.motion_start)[motion] if motion.size and motion.max() < index.n_motions and motion.min() >= 0 \
+        n = (
+            np.diff(index.motion_start)[motion]
+            if motion.size and motion.max() < index.n_motions and motion.min() >= 0
             else None
-        if n is None or not (motion.shape == offset.shape == length.shape == spread.shape) \
-                or np.any(length < 1) or np.any(offset < 0) or np.any(offset + length > n):
+        )
+        if (
+            n is None
+            or not (motion.shape == offset.shape == length.shape == spread.shape)
+            or np.any(length < 1)
+            or np.any(offset < 0)
+            or np.any(offset + length > n)
+        ):
             raise ValueError("patterns do not fit the index's motions")
-        pats = PatternSet(motion, offset, length, spread, pose_pattern_table(index.motion_start, motion, offset, length))
+        pats = PatternSet(
+            motion, offset, length, spread, pose_pattern_table(index.motion_start, motion, offset, length)
+        )
         rec = None
         if info.get("calibrated"):
             if not all(a in arrays for a in _RECORD_ARRAYS):
                 raise ValueError("calibration record incomplete")
-            rec = CalibrationRecord(*(np.asarray(arrays[a]) for a in _RECORD_ARRAYS),
-                                    seconds=float(info.get("seconds") or 0.0))
-            if rec.scale_scores.shape[0] != len(motion) or rec.ptr.shape != (len(rec.queries) + 1,) \
-                    or rec.pattern.shape != rec.score.shape or (rec.pattern.size and rec.pattern.max() >= len(motion)):
+            rec = CalibrationRecord(
+                *(np.asarray(arrays[a]) for a in _RECORD_ARRAYS), seconds=float(info.get("seconds") or 0.0)
+            )
+            if (
+                rec.scale_scores.shape[0] != len(motion)
+                or rec.ptr.shape != (len(rec.queries) + 1,)
+                or rec.pattern.shape != rec.score.shape
+                or (rec.pattern.size and rec.pattern.max() >= len(motion))
+            ):
                 raise ValueError("calibration record does not fit the patterns")
     except (ValueError, TypeError, AttributeError) as exc:
         raise IndexFileError(path, f"inconsistent matcher data: {exc}") from None

@@ -15,6 +15,7 @@ it). ``store.load_index`` calls them:
 
 Each raises ``IndexFileError`` naming the file and what is wrong.
 """
+
 from __future__ import annotations
 
 import json
@@ -43,9 +44,13 @@ def check_archive(path: str | os.PathLike) -> None:
                 total += info.file_size
                 if total > MAX_INDEX_BYTES:
                     raise IndexFileError(path, f"declares {total} bytes of arrays (limit {MAX_INDEX_BYTES})")
-                if info.compress_type != zipfile.ZIP_STORED and info.file_size > MAX_INFLATION * max(info.compress_size, 1) + (1 << 20):
+                if info.compress_type != zipfile.ZIP_STORED and info.file_size > MAX_INFLATION * max(
+                    info.compress_size, 1
+                ) + (1 << 20):
                     raise IndexFileError(
-                        path, f"member {info.filename!r} inflates {info.compress_size} -> {info.file_size} bytes (a zip bomb?)"
+                        path,
+                        f"member {info.filename!r} inflates {info.compress_size} "
+                        f"-> {info.file_size} bytes (a zip bomb?)",
                     )
                 if info.filename.endswith(".npy"):
                     with zf.open(info) as fh:
@@ -72,7 +77,9 @@ def _check_npy_header(path: Path, info: zipfile.ZipInfo, fh: Any) -> None:
     header = fh.tell() if hasattr(fh, "tell") else None
     stored = info.file_size - header if header is not None else None
     if stored is not None and declared != stored:
-        raise IndexFileError(path, f"member {name!r} declares shape {list(shape)} ({declared} bytes) but stores {stored} bytes")
+        raise IndexFileError(
+            path, f"member {name!r} declares shape {list(shape)} ({declared} bytes) but stores {stored} bytes"
+        )
 
 
 def parse_metadata(path: str | os.PathLike, blob: Any) -> dict:
@@ -108,7 +115,9 @@ def check_contents(path: str | os.PathLike, arrays: dict[str, np.ndarray], meta:
         if a.dtype.kind != "f" or not np.isfinite(a).all():
             raise IndexFileError(path, f"{key} holds a non-finite or non-float value")
     if not (arrays["scale_scale"] > 0).all():
-        raise IndexFileError(path, f"scale_scale holds a value <= 0 at dimension {int(np.argmin(arrays['scale_scale']))}")
+        raise IndexFileError(
+            path, f"scale_scale holds a value <= 0 at dimension {int(np.argmin(arrays['scale_scale']))}"
+        )
     ms = arrays["motion_start"]
     pm = arrays["pose_motion"]
     pf = arrays["pose_frame"]
@@ -123,7 +132,9 @@ def check_contents(path: str | os.PathLike, arrays: dict[str, np.ndarray], meta:
     expected = np.repeat(np.arange(m), np.diff(ms))
     if not np.array_equal(pm, expected):
         i = int(np.argmax(pm != expected))
-        raise IndexFileError(path, f"pose_motion[{i}] = {int(pm[i])} disagrees with motion_start (motion {int(expected[i])})")
+        raise IndexFileError(
+            path, f"pose_motion[{i}] = {int(pm[i])} disagrees with motion_start (motion {int(expected[i])})"
+        )
     if np.any(pf < 0):
         raise IndexFileError(path, "pose_frame holds a negative frame")
     cfg = meta.get("feature_config")

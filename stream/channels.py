@@ -7,6 +7,7 @@ joint's offset. The arithmetic is the BVH reader's own
 (``index.bvh.channels_to_local``), so a wire frame carrying a file's channel
 row decodes exactly like the file.
 """
+
 from __future__ import annotations
 
 import numpy as np

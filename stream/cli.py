@@ -5,6 +5,7 @@ Each subcommand lives beside the code it drives, in a module exposing
 fills an ``argparse`` parser and ``run(args) -> int`` returns the exit code.
 Modules are imported only when needed so that ``--help`` stays fast.
 """
+
 from __future__ import annotations
 
 import argparse

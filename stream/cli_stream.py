@@ -1,4 +1,5 @@
 """``torquematch serve | replay | listen | demo``."""
+
 from __future__ import annotations
 
 import argparse
@@ -7,68 +8,159 @@ import time
 from pathlib import Path
 from typing import Any
 
+from ..index.errors import UsageError
 from .limits import DEFAULT_IDLE_S, DEFAULT_MAX_STREAMS
 from .transports import DEFAULT_PUB, DEFAULT_UDP_HOST, DEFAULT_VMC_PORT, DEFAULT_ZMQ_IN
-from ..index.errors import UsageError
-
-
 
 # --------------------------------------------------------------------------- serve
 
 
 def _serve_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--index", required=True, metavar="DB", help="index file built by `torquematch build` (.tqm)")
-    p.add_argument("--zmq-in", default=DEFAULT_ZMQ_IN, metavar="ADDR", help=f"ZeroMQ PULL address to bind (default {DEFAULT_ZMQ_IN})")
-    p.add_argument("--pub", default=DEFAULT_PUB, metavar="ADDR", help=f"ZeroMQ PUB address for reports (default {DEFAULT_PUB})")
-    p.add_argument("--osc-in", type=int, default=None, metavar="PORT", help="also take /torquematch/* OSC on this UDP port")
+    p.add_argument(
+        "--zmq-in",
+        default=DEFAULT_ZMQ_IN,
+        metavar="ADDR",
+        help=f"ZeroMQ PULL address to bind (default {DEFAULT_ZMQ_IN})",
+    )
+    p.add_argument(
+        "--pub", default=DEFAULT_PUB, metavar="ADDR", help=f"ZeroMQ PUB address for reports (default {DEFAULT_PUB})"
+    )
+    p.add_argument(
+        "--osc-in", type=int, default=None, metavar="PORT", help="also take /torquematch/* OSC on this UDP port"
+    )
     g = p.add_mutually_exclusive_group()
-    g.add_argument("--vmc-port", type=int, default=DEFAULT_VMC_PORT, metavar="PORT", help=f"VMC receiver UDP port (default {DEFAULT_VMC_PORT})")
+    g.add_argument(
+        "--vmc-port",
+        type=int,
+        default=DEFAULT_VMC_PORT,
+        metavar="PORT",
+        help=f"VMC receiver UDP port (default {DEFAULT_VMC_PORT})",
+    )
     g.add_argument("--no-vmc", action="store_true", help="no VMC receiver")
-    p.add_argument("--vmc-host", default=DEFAULT_UDP_HOST, metavar="ADDR",
-                   help=f"address the VMC receiver binds (default {DEFAULT_UDP_HOST}; 0.0.0.0: every interface)")
-    p.add_argument("--osc-host", default=DEFAULT_UDP_HOST, metavar="ADDR",
-                   help=f"address the --osc-in receiver binds (default {DEFAULT_UDP_HOST})")
-    p.add_argument("--landmarks", default=None, metavar="FILE",
-                   help="landmark map (JSON or 'landmark = joint' lines) for stream skeletons no built-in map covers")
-    p.add_argument("--vmc-stream", default=None, metavar="NAME", help="stream id for VMC input (default vmc:<sender host>:<port>)")
-    p.add_argument("--vmc-idle", type=float, default=2.0, metavar="S", help="end a VMC stream silent this long (default 2 s)")
+    p.add_argument(
+        "--vmc-host",
+        default=DEFAULT_UDP_HOST,
+        metavar="ADDR",
+        help=f"address the VMC receiver binds (default {DEFAULT_UDP_HOST}; 0.0.0.0: every interface)",
+    )
+    p.add_argument(
+        "--osc-host",
+        default=DEFAULT_UDP_HOST,
+        metavar="ADDR",
+        help=f"address the --osc-in receiver binds (default {DEFAULT_UDP_HOST})",
+    )
+    p.add_argument(
+        "--landmarks",
+        default=None,
+        metavar="FILE",
+        help="landmark map (JSON or 'landmark = joint' lines) for stream skeletons no built-in map covers",
+    )
+    p.add_argument(
+        "--vmc-stream", default=None, metavar="NAME", help="stream id for VMC input (default vmc:<sender host>:<port>)"
+    )
+    p.add_argument(
+        "--vmc-idle", type=float, default=2.0, metavar="S", help="end a VMC stream silent this long (default 2 s)"
+    )
     p.add_argument("--osc-out", default=None, metavar="HOST:PORT", help="also send reports as OSC")
     p.add_argument("--jsonl", action="store_true", help="also print reports as JSON lines on stdout")
     p.add_argument("--debug-features", action="store_true", help="also publish every feature frame (features reports)")
-    p.add_argument("--max-gap", type=float, default=1.0, metavar="S", help="restart a stream after a capture-time gap this long (default 1 s)")
-    p.add_argument("--max-streams", type=int, default=DEFAULT_MAX_STREAMS, metavar="N",
-                   help=f"open streams at most; more are refused as too_many_streams (default {DEFAULT_MAX_STREAMS})")
-    p.add_argument("--idle", type=float, default=DEFAULT_IDLE_S, metavar="S",
-                   help=f"end a stream that sent nothing for S seconds, any transport (default {DEFAULT_IDLE_S:g}; 0: never)")
-    p.add_argument("--health", type=float, default=10.0, metavar="S", help="a health report every S seconds (default 10; 0: none)")
-    p.add_argument("--curve-secret", default=None, metavar="FILE",
-                   help="CURVE-encrypt and authenticate the ZeroMQ sockets with this server certificate (.key_secret)")
-    p.add_argument("--curve-clients", default=None, metavar="DIR", help="with --curve-secret: public certificates of allowed clients")
-    p.add_argument("--threshold", type=float, default=None, metavar="X",
-                   help="fixed match threshold on the normalized distance (default: calibrated on the index)")
-    p.add_argument("--matcher-config", default=None, metavar="FILE.toml",
-                   help="matcher settings, a [matcher] table of MatcherConfig fields (docs/matching.md)")
-    p.add_argument("--record-dir", default=None, metavar="DIR",
-                   help="save live recordings (record_start/record_stop) here as BVH and add them to the index")
+    p.add_argument(
+        "--max-gap",
+        type=float,
+        default=1.0,
+        metavar="S",
+        help="restart a stream after a capture-time gap this long (default 1 s)",
+    )
+    p.add_argument(
+        "--max-streams",
+        type=int,
+        default=DEFAULT_MAX_STREAMS,
+        metavar="N",
+        help=f"open streams at most; more are refused as too_many_streams (default {DEFAULT_MAX_STREAMS})",
+    )
+    p.add_argument(
+        "--idle",
+        type=float,
+        default=DEFAULT_IDLE_S,
+        metavar="S",
+        help=f"end a stream that sent nothing for S seconds, any transport (default {DEFAULT_IDLE_S:g}; 0: never)",
+    )
+    p.add_argument(
+        "--health", type=float, default=10.0, metavar="S", help="a health report every S seconds (default 10; 0: none)"
+    )
+    p.add_argument(
+        "--curve-secret",
+        default=None,
+        metavar="FILE",
+        help="CURVE-encrypt and authenticate the ZeroMQ sockets with this server certificate (.key_secret)",
+    )
+    p.add_argument(
+        "--curve-clients",
+        default=None,
+        metavar="DIR",
+        help="with --curve-secret: public certificates of allowed clients",
+    )
+    p.add_argument(
+        "--threshold",
+        type=float,
+        default=None,
+        metavar="X",
+        help="fixed match threshold on the normalized distance (default: calibrated on the index)",
+    )
+    p.add_argument(
+        "--matcher-config",
+        default=None,
+        metavar="FILE.toml",
+        help="matcher settings, a [matcher] table of MatcherConfig fields (docs/matching.md)",
+    )
+    p.add_argument(
+        "--record-dir",
+        default=None,
+        metavar="DIR",
+        help="save live recordings (record_start/record_stop) here as BVH and add them to the index",
+    )
     p.add_argument("--quiet", action="store_true", help="log warnings only")
     # live view and physics feed (stream.view, stream.physics_feed)
-    p.add_argument("--http", default=None, metavar="[HOST:]PORT",
-                   help="serve the live view page here (host default 127.0.0.1)")
-    p.add_argument("--physics", action="store_true",
-                   help="publish physics reports per feature frame and status reports "
-                        "(PUB, OSC /torquematch/physics/*)")
-    p.add_argument("--physics-half-width", type=int, default=None, metavar="H",
-                   help="physics from a second pipeline with this Savitzky-Golay half width (less look-ahead, noisier; "
-                        "default: the index's, 3 frames = 100 ms at 30 Hz)")
+    p.add_argument(
+        "--http", default=None, metavar="[HOST:]PORT", help="serve the live view page here (host default 127.0.0.1)"
+    )
+    p.add_argument(
+        "--physics",
+        action="store_true",
+        help="publish physics reports per feature frame and status reports (PUB, OSC /torquematch/physics/*)",
+    )
+    p.add_argument(
+        "--physics-half-width",
+        type=int,
+        default=None,
+        metavar="H",
+        help="physics from a second pipeline with this Savitzky-Golay half width (less look-ahead, noisier; "
+        "default: the index's, 3 frames = 100 ms at 30 Hz)",
+    )
     # streams sharded over Ray actors (docs/scaling.md); stream/executor.py has the queue policies
-    p.add_argument("--ray", nargs="?", const="local", default=None, metavar="ADDRESS",
-                   help="run the streams on Ray workers (no value: join or start a local cluster; "
-                        "needs the [cluster] extra)")
+    p.add_argument(
+        "--ray",
+        nargs="?",
+        const="local",
+        default=None,
+        metavar="ADDRESS",
+        help="run the streams on Ray workers (no value: join or start a local cluster; needs the [cluster] extra)",
+    )
     p.add_argument("--workers", type=int, default=None, metavar="N", help="Ray worker actors (default 2; with --ray)")
-    p.add_argument("--queue-max", type=int, default=10_000, metavar="N",
-                   help="messages queued per worker before --overload applies (default 10000; with --ray)")
-    p.add_argument("--overload", choices=("block", "drop-oldest"), default="block",
-                   help="a full worker queue blocks the senders (default) or drops its oldest frames, counted")
+    p.add_argument(
+        "--queue-max",
+        type=int,
+        default=10_000,
+        metavar="N",
+        help="messages queued per worker before --overload applies (default 10000; with --ray)",
+    )
+    p.add_argument(
+        "--overload",
+        choices=("block", "drop-oldest"),
+        default="block",
+        help="a full worker queue blocks the senders (default) or drops its oldest frames, counted",
+    )
 
 
 def matcher_config_from_args(config_file: str | None, threshold: float | None) -> Any:
@@ -100,12 +192,24 @@ def _make_daemon(index_path: str, debug_features: bool = False, max_gap_s: float
 
         read_landmark_map(landmarks)  # a bad file fails here, naming its line; streams name it too
     index = load_daemon_index(index_path)
-    daemon = Daemon(index, matcher_config, debug_features=debug_features, max_gap_s=max_gap_s, landmark_map=landmarks,
-                    record_dir=record_dir, index_info=index_info(index, Path(index_path).resolve()), **limits)  # fmt: skip
+    daemon = Daemon(
+        index,
+        matcher_config,
+        debug_features=debug_features,
+        max_gap_s=max_gap_s,
+        landmark_map=landmarks,
+        record_dir=record_dir,
+        index_info=index_info(index, Path(index_path).resolve()),
+        **limits,
+    )
     # the matcher's patterns and threshold calibration, once per index: before "ready"
     daemon.prepare()
     logging.getLogger("torquematch.daemon").info(
-        "index %s: %d poses, %d motions, loaded in %.2f s", index_path, index.n_poses, len(index.motions), time.perf_counter() - t
+        "index %s: %d poses, %d motions, loaded in %.2f s",
+        index_path,
+        index.n_poses,
+        len(index.motions),
+        time.perf_counter() - t,
     )
     return daemon
 
@@ -159,8 +263,13 @@ def _run_serve(args: argparse.Namespace) -> int:
             view_server = ViewServer(state, host, port).start()
             sink = state.feed
             logging.getLogger("torquematch.view").info("live view at %s", view_server.url)
-        daemon = LiveFeed(daemon, physics=args.physics, status_every_s=0.5 if args.physics else 0.0, sink=sink,
-                          physics_half_width=args.physics_half_width)
+        daemon = LiveFeed(
+            daemon,
+            physics=args.physics,
+            status_every_s=0.5 if args.physics else 0.0,
+            sink=sink,
+            physics_half_width=args.physics_half_width,
+        )
     try:
         return _serve_sockets(daemon, args, executor)
     finally:
@@ -196,17 +305,33 @@ def _serve_sockets(daemon: Any, args: argparse.Namespace, executor: Any = None) 
 
 def _replay_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("files", nargs="+", metavar="FILE", help="BVH or AMC files, played one after another")
-    p.add_argument("--to", default=DEFAULT_ZMQ_IN, metavar="ADDR", help=f"ZeroMQ address to PUSH to (default {DEFAULT_ZMQ_IN}); 'none' for no ZeroMQ")
+    p.add_argument(
+        "--to",
+        default=DEFAULT_ZMQ_IN,
+        metavar="ADDR",
+        help=f"ZeroMQ address to PUSH to (default {DEFAULT_ZMQ_IN}); 'none' for no ZeroMQ",
+    )
     p.add_argument("--vmc", default=None, metavar="HOST:PORT", help="also (or, with --to none, only) send VMC bundles")
     p.add_argument("--osc", default=None, metavar="HOST:PORT", help="also send /torquematch/* OSC")
     p.add_argument("--speed", type=float, default=1.0, help="1 real time, 2 twice as fast, 0 as fast as possible")
     p.add_argument("--loop", action="store_true", help="start over after the last file (Ctrl-C to stop)")
     p.add_argument("--stream", default="replay", metavar="NAME", help="stream id (default replay)")
-    p.add_argument("--skeleton", default=None, metavar="ASF", help="ASF skeleton for AMC files (default: found beside them)")
-    p.add_argument("--mass-kg", type=float, default=None, metavar="KG",
-                   help="the performer's body mass, sent in the hello (default: the index's, 73 kg)")
-    p.add_argument("--segments", default=None, metavar="FILE.json",
-                   help="write where each file sits on the stream clock (truth for `plot`)")
+    p.add_argument(
+        "--skeleton", default=None, metavar="ASF", help="ASF skeleton for AMC files (default: found beside them)"
+    )
+    p.add_argument(
+        "--mass-kg",
+        type=float,
+        default=None,
+        metavar="KG",
+        help="the performer's body mass, sent in the hello (default: the index's, 73 kg)",
+    )
+    p.add_argument(
+        "--segments",
+        default=None,
+        metavar="FILE.json",
+        help="write where each file sits on the stream clock (truth for `plot`)",
+    )
 
 
 def _run_replay(args: argparse.Namespace) -> int:
@@ -234,7 +359,10 @@ def _run_replay(args: argparse.Namespace) -> int:
     dest = [f"stream {res.stream!r}"] if (to or args.osc) else []
     if args.vmc:
         dest.append("VMC (the daemon names that stream)")
-    print(f"replayed {res.frames} frames of {len(args.files)} file(s) as {' and '.join(dest)} in {res.wall_s:.2f} s", file=sys.stderr)
+    print(
+        f"replayed {res.frames} frames of {len(args.files)} file(s) as {' and '.join(dest)} in {res.wall_s:.2f} s",
+        file=sys.stderr,
+    )
     return 0
 
 
@@ -246,7 +374,9 @@ def format_report(r: dict) -> str:
     sid = r.get("stream")
     kind = r.get("type")
     if kind == "best":
-        cands = " | ".join(f"{c.get('label')} {c.get('distance', float('nan')):.3f}" for c in r.get("candidates", [])[:3])
+        cands = " | ".join(
+            f"{c.get('label')} {c.get('distance', float('nan')):.3f}" for c in r.get("candidates", [])[:3]
+        )
         return f"[{sid}] {r.get('time_s', 0.0):8.2f} s  best: {cands}"
     if kind == "match":
         return (f"[{sid}] MATCH {r.get('label')}  {r.get('start_s', 0.0):.2f}-{r.get('end_s', 0.0):.2f} s  "
@@ -256,12 +386,17 @@ def format_report(r: dict) -> str:
     if kind == "stream_start":
         return f"[{sid}] started: {r.get('joints')} joints"
     if kind == "stream_end":
-        return f"[{sid}] ended: {r.get('frames_in')} frames in, {r.get('features_out')} feature frames, {r.get('errors')} errors"
+        return (
+            f"[{sid}] ended: {r.get('frames_in')} frames in, {r.get('features_out')} feature frames, "
+            f"{r.get('errors')} errors"
+        )
     return f"[{sid}] {kind}"
 
 
 def _listen_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--from", dest="source", default=DEFAULT_PUB, metavar="ADDR", help=f"daemon PUB address (default {DEFAULT_PUB})")
+    p.add_argument(
+        "--from", dest="source", default=DEFAULT_PUB, metavar="ADDR", help=f"daemon PUB address (default {DEFAULT_PUB})"
+    )
     p.add_argument("--jsonl", action="store_true", help="print JSON lines")
     p.add_argument("--type", action="append", default=None, metavar="TYPE", help="only these report types (repeatable)")
     p.add_argument("--count", type=int, default=None, metavar="N", help="exit after N reports")
@@ -329,8 +464,12 @@ def _run_listen(args: argparse.Namespace) -> int:
 
 
 def _demo_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--index", default=None, metavar="PATH",
-                   help="index to use or build (default: beside the shipped sample, or in ~/.cache/torquematch)")
+    p.add_argument(
+        "--index",
+        default=None,
+        metavar="PATH",
+        help="index to use or build (default: beside the shipped sample, or in ~/.cache/torquematch)",
+    )
     p.add_argument("--speed", type=float, default=0.0, help="replay speed (default 0: as fast as possible)")
 
 

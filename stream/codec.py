@@ -6,6 +6,7 @@ shape the schema gives. ``encode`` writes numpy float arrays as extension 1,
 which is what makes a 31-joint frame cost microseconds instead of hundreds of
 them; ``decode_raw`` turns extension 1 back into flat numpy arrays.
 """
+
 from __future__ import annotations
 
 import threading

@@ -15,6 +15,7 @@ is None is left out to keep it None. Read with the standard library's
 ``tomllib`` (Python >= 3.11) or ``tomli`` (its backport, a dependency on
 Python 3.10 only).
 """
+
 from __future__ import annotations
 
 import dataclasses

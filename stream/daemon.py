@@ -22,6 +22,7 @@ calibration), so the Daemon only queues them as ``requests`` for whoever runs
 it (stream/server.py does them on a worker thread) and serves the result with
 ``swap_index`` between two messages.
 """
+
 from __future__ import annotations
 
 import logging
@@ -30,9 +31,10 @@ import sys
 import time
 import traceback
 from collections import Counter, OrderedDict
+from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 
@@ -57,8 +59,18 @@ class Recording:
     positions_m: list = field(default_factory=list)  # (J, 3) each
 
 
-REPORT_TYPES = ("ready", "stream_start", "best", "match", "error", "warning", "stream_end", "features",
-                "record", "index")
+REPORT_TYPES = (
+    "ready",
+    "stream_start",
+    "best",
+    "match",
+    "error",
+    "warning",
+    "stream_end",
+    "features",
+    "record",
+    "index",
+)
 #: stream ids remembered while their frames are dropped (oldest forgotten first)
 MAX_DROPPING_STREAMS = 1024
 
@@ -314,8 +326,12 @@ class Daemon:
         matcher = self.matcher_factory(self.index, self.matcher_config, hello.stream)
         return StreamState(hello, window, matcher, time.time(), session, self.clock())
 
-    def _feed(self, st: StreamState, items: list[tuple[int, float, np.ndarray]],
-              neighbours: list[np.ndarray | None] | None = None) -> list[dict]:
+    def _feed(
+        self,
+        st: StreamState,
+        items: list[tuple[int, float, np.ndarray]],
+        neighbours: list[np.ndarray | None] | None = None,
+    ) -> list[dict]:
         """Feature frames into the stream's matcher (with their kNN when
         ``neighbours`` has them, ``matcher.knn_many``); the reports. A frame
         whose features are not finite is refused with an error report."""
@@ -323,8 +339,14 @@ class Daemon:
         sid = st.hello.stream
         for j, (frame_index, t_s, feats) in enumerate(items):
             if not np.all(np.isfinite(feats)):  # finite but extreme poses overflow; the matcher must never see it
-                out.extend(self._error(None, sid, "non_finite",
-                                       f"features of resampled frame {frame_index} are not finite (extreme pose values)"))  # fmt: skip
+                out.extend(
+                    self._error(
+                        None,
+                        sid,
+                        "non_finite",
+                        f"features of resampled frame {frame_index} are not finite (extreme pose values)",
+                    )
+                )
                 continue
             st.features_out += 1
             if self.debug_features:
@@ -332,21 +354,30 @@ class Daemon:
                             "time_s": t_s, "features": feats})  # fmt: skip
             done_at = st.window.completed_at(frame_index)
             nb = neighbours[j] if neighbours is not None else None
-            reports = st.matcher.push(frame_index, t_s, feats) if nb is None else \
-                st.matcher.push(frame_index, t_s, feats, neighbours=nb)
+            reports = (
+                st.matcher.push(frame_index, t_s, feats)
+                if nb is None
+                else st.matcher.push(frame_index, t_s, feats, neighbours=nb)
+            )
             out.extend(self._tag(self._open_set(reports, st.matcher), st, done_at))
         return out
 
-    def _neighbours(self, states: list[StreamState], items: list[list[tuple[int, float, np.ndarray]]]
-                    ) -> list[list[np.ndarray | None] | None]:
+    def _neighbours(
+        self, states: list[StreamState], items: list[list[tuple[int, float, np.ndarray]]]
+    ) -> list[list[np.ndarray | None] | None]:
         """One kNN search for every finite feature frame of the batch whose
         stream has a ``StreamMatcher`` (``matcher.knn_many``); None for the
         others (their matchers search, or not, themselves; ``_feed`` refuses
         non-finite frames). A failing search leaves every stream to search on its own."""
         from .matcher import StreamMatcher, knn_many
 
-        rows = [(i, j) for i, st in enumerate(states) if isinstance(st.matcher, StreamMatcher)
-                for j in range(len(items[i])) if np.all(np.isfinite(items[i][j][2]))]
+        rows = [
+            (i, j)
+            for i, st in enumerate(states)
+            if isinstance(st.matcher, StreamMatcher)
+            for j in range(len(items[i]))
+            if np.all(np.isfinite(items[i][j][2]))
+        ]
         out: list[list[np.ndarray | None] | None] = [None] * len(states)
         if len(rows) < 2:
             return out
@@ -492,7 +523,9 @@ class Daemon:
         except P.ProtocolError as exc:
             if isinstance(obj, dict) and obj.get("type") == "hello" and sid is not None and sid not in self.streams \
                     and exc.code not in ("not_owner", "too_many_streams"):  # fmt: skip
-                d = self._drop(sid, f"its hello was rejected ({exc.code}: {L.clip(exc.message)})", hello=_fingerprint(obj))
+                d = self._drop(
+                    sid, f"its hello was rejected ({exc.code}: {L.clip(exc.message)})", hello=_fingerprint(obj)
+                )
                 d.code = exc.code
             return out + self._error(exc, exc.stream if exc.stream is not None else sid)
         except RecursionError:  # a deeply nested value reached a repr or a recursive check
@@ -580,8 +613,10 @@ class Daemon:
         if lo <= height <= hi:
             return []
         sid = st.hello.stream
-        msg = (f"the skeleton stands {height:.3g} m tall with length_unit_m {st.hello.length_unit_m:g}, outside "
-               f"{lo:g}..{hi:g} m for a person: are the units right?")
+        msg = (
+            f"the skeleton stands {height:.3g} m tall with length_unit_m {st.hello.length_unit_m:g}, outside "
+            f"{lo:g}..{hi:g} m for a person: are the units right?"
+        )
         log.warning("stream %r: suspect_units: %s", sid, msg)
         return [{"v": P.VERSION, "type": "warning", "stream": sid, "code": "suspect_units", "message": msg,
                  "height_m": float(height)}]  # fmt: skip
@@ -593,7 +628,9 @@ class Daemon:
         check_owner(st.session, obj, sid, "frame")
         fr = P.parse_frame(obj, st.hello)
         if abs(fr.t_s) > MAX_ABS_TIME_S:  # checked before any state changes: see window.MAX_ABS_TIME_S
-            raise P.ProtocolError("bad_value", f"t {fr.t_s!r} s is beyond +-{MAX_ABS_TIME_S:g} s (a nanosecond clock?)", sid)
+            raise P.ProtocolError(
+                "bad_value", f"t {fr.t_s!r} s is beyond +-{MAX_ABS_TIME_S:g} s (a nanosecond clock?)", sid
+            )
         why = L.implausible_pose(fr.local_positions_m)
         if why is not None:
             raise P.ProtocolError("bad_value", why, sid)
@@ -652,8 +689,9 @@ class Daemon:
         label = P.parse_record_start(obj, sid)
         st = self.streams.get(sid)
         if st is None:
-            raise P.ProtocolError("unknown_stream", "record_start for a stream that is not open (send its hello first)",
-                                  sid)
+            raise P.ProtocolError(
+                "unknown_stream", "record_start for a stream that is not open (send its hello first)", sid
+            )
         if self.record_dir is None:
             raise P.ProtocolError("bad_record", "this daemon records nothing (start serve with --record-dir DIR)", sid)
         out = self._save_recording(st) if st.recording is not None else []  # a new take ends the previous one
@@ -690,8 +728,14 @@ class Daemon:
         with open(self.record_dir / "labels.csv", "a", encoding="utf-8") as fh:  # `build DIR --labels` reads it
             fh.write(f"{path.name},{rec.label}\n")
         self.requests.append({"action": "add", "path": str(path), "label": rec.label, "stream": sid})
-        log.info("stream %r: recording %r saved to %s (%d frames)%s", sid, rec.label, path, motion.n_frames,
-                 f" ({why})" if why else "")
+        log.info(
+            "stream %r: recording %r saved to %s (%d frames)%s",
+            sid,
+            rec.label,
+            path,
+            motion.n_frames,
+            f" ({why})" if why else "",
+        )
         return [{"v": P.VERSION, "type": "record", "stream": sid, "state": "saved", "label": rec.label,
                  "path": str(path), "frames": motion.n_frames, "rate_hz": motion.rate_hz,
                  "duration_s": motion.duration_s}]  # fmt: skip

@@ -3,13 +3,15 @@ bk, serve it on a background daemon, replay actor dg's clips (not in the
 index) through ZeroMQ, and print what was recognized (scored by
 stream/harness.py).
 """
+
 from __future__ import annotations
 
 import os
 import sys
 import time
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 from ..sample import HDM05_DIR, SAMPLE_DIR
 from .harness import BackgroundDaemon, ReportCollector, format_results, score

@@ -39,6 +39,7 @@ until its next ``hello``, which opens it afresh on a live worker (the slot is
 respawned with a new worker when the backend can). Other workers' streams
 lose nothing.
 """
+
 from __future__ import annotations
 
 import hashlib
@@ -413,8 +414,13 @@ class ShardedExecutor:
                 del q[i]
                 self.dropped[sid] += 1
                 if self.dropped[sid] % OVERLOAD_REPORT_EVERY == 1:
-                    self._ready.append(self._error(sid, "overload", f"worker {slot} overloaded: {self.dropped[sid]} "
-                                                                     "frame(s) of this stream dropped so far"))
+                    self._ready.append(
+                        self._error(
+                            sid,
+                            "overload",
+                            f"worker {slot} overloaded: {self.dropped[sid]} frame(s) of this stream dropped so far",
+                        )
+                    )
                 return True
         return False  # only hello/end queued: keep them (bounded by the streams' own count)
 
@@ -547,8 +553,13 @@ class ShardedExecutor:
         for sid in streams:
             self.owner.pop(sid, None)
             self.lost.add(sid)
-            self._ready.append(self._error(sid, "worker_lost", f"worker {slot} died ({reason}); the stream's state "
-                                                                "is lost: send hello to start it again"))
+            self._ready.append(
+                self._error(
+                    sid,
+                    "worker_lost",
+                    f"worker {slot} died ({reason}); the stream's state is lost: send hello to start it again",
+                )
+            )
         s.alive = bool(self.backend.respawn(slot))
         if not self.alive():
             log.error("no live worker left")
@@ -566,5 +577,10 @@ class ShardedExecutor:
             if now - s.warned_s > 5.0:
                 s.warned_s = now
                 age = (time.perf_counter() - s.inflight[0].sent_s) if s.inflight else 0.0
-                log.warning("worker %d backlog %d messages (bound %d, oldest batch %.1f s): stalled or overloaded",
-                            slot, s.backlog(), self.queue_max, age)
+                log.warning(
+                    "worker %d backlog %d messages (bound %d, oldest batch %.1f s): stalled or overloaded",
+                    slot,
+                    s.backlog(),
+                    self.queue_max,
+                    age,
+                )

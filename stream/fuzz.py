@@ -7,9 +7,11 @@ extreme times and sequence numbers, and foreign ``end`` / ``frame`` /
 ``hello`` messages aimed at a victim stream id. ``osc_packets`` and
 ``vmc_packets`` yield UDP datagrams for the OSC and VMC inputs.
 """
+
 from __future__ import annotations
 
-from typing import Any, Iterator
+from collections.abc import Iterator
+from typing import Any
 
 import msgpack
 import numpy as np
@@ -38,10 +40,19 @@ def _pack(obj: Any) -> bytes:
 def _random_value(rng: np.random.Generator) -> Any:
     k = int(rng.integers(12))
     return [
-        None, True, int(rng.choice(HOSTILE_INTS)), float(rng.choice(HOSTILE_TIMES)), float("nan"), "x" * int(rng.integers(0, 5000)),
-        b"\x00" * int(rng.integers(0, 100)), [], {}, _nested(int(rng.integers(1, 500))),
-        {"a": [1, 2, {"b": None}]}, list(rng.normal(size=int(rng.integers(0, 40)))),
-    ][k]  # fmt: skip
+        None,
+        True,
+        int(rng.choice(HOSTILE_INTS)),
+        float(rng.choice(HOSTILE_TIMES)),
+        float("nan"),
+        "x" * int(rng.integers(0, 5000)),
+        b"\x00" * int(rng.integers(0, 100)),
+        [],
+        {},
+        _nested(int(rng.integers(1, 500))),
+        {"a": [1, 2, {"b": None}]},
+        list(rng.normal(size=int(rng.integers(0, 40)))),
+    ][k]
 
 
 def zmq_messages(rng: np.random.Generator, n: int, hello: dict, frame: dict, victim: str) -> Iterator[bytes]:
@@ -50,7 +61,19 @@ def zmq_messages(rng: np.random.Generator, n: int, hello: dict, frame: dict, vic
     # an attacker does not know the victim's session token (stream.ownership)
     hello = {k: v for k, v in hello.items() if k != "session"}
     frame = {k: v for k, v in frame.items() if k != "session"}
-    fields = ("v", "type", "stream", "seq", "t", "channels", "root_pos", "rotations", "positions", "skeleton", "session")
+    fields = (
+        "v",
+        "type",
+        "stream",
+        "seq",
+        "t",
+        "channels",
+        "root_pos",
+        "rotations",
+        "positions",
+        "skeleton",
+        "session",
+    )
     for i in range(n):
         kind = int(rng.integers(10))
         sid = victim if rng.random() < 0.3 else f"fz{int(rng.integers(0, 1 << 30))}"
@@ -67,7 +90,14 @@ def zmq_messages(rng: np.random.Generator, n: int, hello: dict, frame: dict, vic
             if k == 0:
                 yield _pack(P.end_message(victim))
             elif k == 1:
-                yield _pack({**frame, "stream": victim, "seq": int(rng.choice(HOSTILE_INTS)), "t": float(rng.choice(HOSTILE_TIMES))})
+                yield _pack(
+                    {
+                        **frame,
+                        "stream": victim,
+                        "seq": int(rng.choice(HOSTILE_INTS)),
+                        "t": float(rng.choice(HOSTILE_TIMES)),
+                    }
+                )
             elif k == 2:
                 yield _pack({**hello, "stream": victim, "length_unit_m": float(rng.uniform(0.001, 10))})
             else:
@@ -97,7 +127,9 @@ def zmq_messages(rng: np.random.Generator, n: int, hello: dict, frame: dict, vic
         elif kind == 6:  # deep nesting in the envelope
             yield _pack({"v": _nested(int(rng.integers(10, 1000))), "type": "frame", "stream": sid})
         elif kind == 7:  # huge strings
-            yield _pack({"v": 1, "type": "x" * int(rng.integers(1000, 200_000)), "stream": "y" * int(rng.integers(1, 200_000))})
+            yield _pack(
+                {"v": 1, "type": "x" * int(rng.integers(1000, 200_000)), "stream": "y" * int(rng.integers(1, 200_000))}
+            )
         elif kind == 8:  # a wrong-shaped pose
             m = {**frame, "stream": sid, "seq": i, "t": float(i)}
             m["rotations"] = np.asarray(rng.normal(size=int(rng.integers(0, 200))))
@@ -117,8 +149,14 @@ def _osc(address: str, args: list) -> bytes:
 
 def _osc_arg(rng: np.random.Generator) -> Any:
     k = int(rng.integers(6))
-    return [float(rng.choice([1e30, -1e30, 0.5, float("inf"), float("nan")])), int(rng.integers(-(2**31), 2**31 - 1)),
-            "s" * int(rng.integers(0, 300)), b"\x00\x01" * int(rng.integers(0, 50)), True, float(rng.normal())][k]  # fmt: skip
+    return [
+        float(rng.choice([1e30, -1e30, 0.5, float("inf"), float("nan")])),
+        int(rng.integers(-(2**31), 2**31 - 1)),
+        "s" * int(rng.integers(0, 300)),
+        b"\x00\x01" * int(rng.integers(0, 50)),
+        True,
+        float(rng.normal()),
+    ][k]
 
 
 def osc_packets(rng: np.random.Generator, n: int) -> Iterator[bytes]:

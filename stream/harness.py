@@ -9,14 +9,16 @@ event (the capture time of the stream's newest frame when it was reported)
 minus the clip's last frame time: how long after the clip ended, in capture
 time, the final answer came (negative: before the clip ended).
 """
+
 from __future__ import annotations
 
 import threading
 import time
 from collections import Counter
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 from . import protocol as P
 from .replay import Segment
@@ -121,7 +123,7 @@ class BackgroundDaemon:
 
         self.thread = threading.Thread(target=run, name="torquematch-daemon", daemon=True)
 
-    def start(self, timeout: float = 60.0) -> "BackgroundDaemon":
+    def start(self, timeout: float = 60.0) -> BackgroundDaemon:
         self.thread.start()
         if not self.ready.wait(timeout):
             raise TimeoutError("daemon not ready")

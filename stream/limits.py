@@ -4,12 +4,14 @@ error-report volume, bookkeeping kept per stream id, implausible poses.
 Everything here is small and socket-free so the daemon and the transports
 share it (and tests can drive it with a fake clock).
 """
+
 from __future__ import annotations
 
 import reprlib
 import time
 from collections import Counter, OrderedDict
-from typing import Any, Callable, Hashable
+from collections.abc import Callable, Hashable
+from typing import Any
 
 import numpy as np
 

@@ -41,26 +41,49 @@ Filters. A report is dropped when its stream segment is more than
 ``max_warp`` times shorter or longer than the pattern, or moves less than
 ``min_activity`` times as much as the pattern (a still stream).
 """
+
 from __future__ import annotations
 
 import logging
 import math
 import time
 from array import array
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field, fields, replace
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 
 from ..index import neighbours
 from ..index.errors import MatcherError
-from ..index.matching import (Calibration, MatchingData, ModelSettings, PatternSet, PoseSearch, build_patterns,
-                              compute_matching, pattern_frames, time_warp)
+from ..index.matching import (
+    Calibration,
+    MatchingData,
+    ModelSettings,
+    PatternSet,
+    PoseSearch,
+    build_patterns,
+    compute_matching,
+    pattern_frames,
+    time_warp,
+)
 from ..index.spring import Match, SpringBank
 from ..index.store import TorqueIndex
 
-__all__ = ["MatcherConfig", "MatcherError", "MatcherModel", "MatcherFactory", "PatternSet", "Calibration",
-           "StreamMatcher", "Recognizer", "build_patterns", "calibrate", "prepare", "time_warp"]
+__all__ = [
+    "MatcherConfig",
+    "MatcherError",
+    "MatcherModel",
+    "MatcherFactory",
+    "PatternSet",
+    "Calibration",
+    "StreamMatcher",
+    "Recognizer",
+    "build_patterns",
+    "calibrate",
+    "prepare",
+    "time_warp",
+]
 
 log = logging.getLogger("torquematch.matcher")
 
@@ -166,24 +189,28 @@ class MatcherConfig:
             (self.candidate_lifetime >= 0, "candidate_lifetime must be >= 0"),
             (self.max_candidates >= 0, "max_candidates must be >= 0"),
             (self.max_new >= 1, "max_new must be >= 1"),
-            (self.window_s > 0 and self.max_pattern_s >= self.window_s,
-             "need 0 < window_s <= max_pattern_s"),
+            (self.window_s > 0 and self.max_pattern_s >= self.window_s, "need 0 < window_s <= max_pattern_s"),
             (0 <= self.window_overlap < 1, "window_overlap must be in [0, 1)"),
             (self.threshold is None or self.threshold > 0, "threshold must be > 0"),
-            (self.normalize in ("wrong", "spread", "length"),
-             "normalize must be 'wrong', 'spread' or 'length'"),
+            (self.normalize in ("wrong", "spread", "length"), "normalize must be 'wrong', 'spread' or 'length'"),
             (0 < self.wrong_quantile < 1, "wrong_quantile must be in (0, 1)"),
             (self.step_penalty >= 0, "step_penalty must be >= 0"),
-            (self.threshold_mode in ("reject", "youden", "quantile"),
-             "threshold_mode must be 'reject', 'youden' or 'quantile'"),
+            (
+                self.threshold_mode in ("reject", "youden", "quantile"),
+                "threshold_mode must be 'reject', 'youden' or 'quantile'",
+            ),
             (0 <= self.reject_fraction < 1, "reject_fraction must be in [0, 1)"),
             (0 < self.threshold_quantile <= 1, "threshold_quantile must be in (0, 1]"),
             (self.threshold_margin > 0, "threshold_margin must be > 0"),
-            (self.scale_queries >= 1 and self.calibration_queries >= 1 and self.calibration_patterns >= 0,
-             "need scale_queries >= 1, calibration_queries >= 1, calibration_patterns >= 0"),
+            (
+                self.scale_queries >= 1 and self.calibration_queries >= 1 and self.calibration_patterns >= 0,
+                "need scale_queries >= 1, calibration_queries >= 1, calibration_patterns >= 0",
+            ),
             (self.gate_stride >= 1 and self.gate_patterns >= 0, "need gate_stride >= 1, gate_patterns >= 0"),
-            (self.hold_frames >= 0 and self.max_hold_frames >= self.hold_frames,
-             "need 0 <= hold_frames <= max_hold_frames"),
+            (
+                self.hold_frames >= 0 and self.max_hold_frames >= self.hold_frames,
+                "need 0 <= hold_frames <= max_hold_frames",
+            ),
             (0 < self.overlap_fraction <= 1, "overlap_fraction must be in (0, 1]"),
             (self.top_n >= 0 and self.report_every >= 1, "need top_n >= 0, report_every >= 1"),
         ]
@@ -198,6 +225,7 @@ class MatcherConfig:
 
 # ---------------------------------------------------------------------------
 # The prepared model: constant per index and settings, shared by all streams
+
 
 @dataclass
 class MatcherModel:
@@ -249,8 +277,9 @@ def _matching_for(index: TorqueIndex, cfg: MatcherConfig) -> tuple[MatchingData,
         md = compute_matching(index, want)
     else:
         md = MatchingData(want, build_patterns(index, *pattern_frames(want, index.rate_hz), want.window_overlap), None)
-    log.info("matcher patterns%s computed in %.2f s", " and calibration" if need_calibration else "",
-             time.perf_counter() - t)
+    log.info(
+        "matcher patterns%s computed in %.2f s", " and calibration" if need_calibration else "", time.perf_counter() - t
+    )
     return md, "computed"
 
 
@@ -277,14 +306,24 @@ def prepare(index: TorqueIndex, config: MatcherConfig | None = None, search: Pos
         search = neighbours.build(index.scaled, cfg.search, **params)  # built now, not on the first frame
     rate = index.rate_hz
     return MatcherModel(
-        index=index, config=cfg, patterns=pats, calibration=calibration, threshold=threshold, scale=scale,
-        norm=scale * pats.length, rate_hz=rate, labels=[m.get("label") for m in index.motions],
+        index=index,
+        config=cfg,
+        patterns=pats,
+        calibration=calibration,
+        threshold=threshold,
+        scale=scale,
+        norm=scale * pats.length,
+        rate_hz=rate,
+        labels=[m.get("label") for m in index.motions],
         names=[str(m.get("name", i)) for i, m in enumerate(index.motions)],
         # offsets count poses, which are at the index rate: dividing by a 120 Hz source file's rate
         # made position_s and motion_offset_s 4x too small
         motion_rate=[float(rate)] * len(index.motions),
         length_s=[float(n) / rate for n in np.diff(np.asarray(index.motion_start))],
-        search=search if search is not None else index, prepare_s=time.perf_counter() - t0, source=source)
+        search=search if search is not None else index,
+        prepare_s=time.perf_counter() - t0,
+        source=source,
+    )
 
 
 def calibrate(index: TorqueIndex, config: MatcherConfig | None = None) -> Calibration:
@@ -311,12 +350,13 @@ class MatcherFactory:
             self.model = m = prepare(index, cfg, self.search)
         return m
 
-    def __call__(self, index: TorqueIndex, config: MatcherConfig | None, stream: str) -> "StreamMatcher":
+    def __call__(self, index: TorqueIndex, config: MatcherConfig | None, stream: str) -> StreamMatcher:
         return StreamMatcher(self.prepare(index, config), stream=stream)
 
 
 # ---------------------------------------------------------------------------
 # Recognizer
+
 
 @dataclass(order=True)
 class _Report:
@@ -367,8 +407,7 @@ class Recognizer:
     from distinct motions (missing ones count as ``pad``); the event is the
     best report of the winning label."""
 
-    def __init__(self, hold: int, max_hold: int, overlap_fraction: float,
-                 vote_k: int = 1, pad: float = 1.0):
+    def __init__(self, hold: int, max_hold: int, overlap_fraction: float, vote_k: int = 1, pad: float = 1.0):
         self.hold, self.max_hold, self.frac = hold, max_hold, overlap_fraction
         self.vote_k, self.pad = vote_k, pad
         self.pool: list[_Report] = []
@@ -379,8 +418,9 @@ class Recognizer:
             return  # a rival was already final
         self.pool.append(r)
 
-    def poll(self, tick: int, pending: list[_Report], final: bool = False,
-             threat: Callable[[_Report], bool] | None = None) -> list[_Report]:
+    def poll(
+        self, tick: int, pending: list[_Report], final: bool = False, threat: Callable[[_Report], bool] | None = None
+    ) -> list[_Report]:
         """Final reports of this tick. ``pending``: SPRING candidates not yet
         reported; ``threat(r) -> bool``: could a live path still beat r."""
         out: list[_Report] = []
@@ -393,8 +433,8 @@ class Recognizer:
                 age = tick - r.t1
                 blocked = any(_rivals(r.t0, r.t1, w.t0, w.t1, self.frac) for w in waiting)
                 danger = age < self.max_hold and (
-                    any(p.norm < r.norm and p.t0 <= r.t1 for p in pending)
-                    or (threat is not None and threat(r)))
+                    any(p.norm < r.norm and p.t0 <= r.t1 for p in pending) or (threat is not None and threat(r))
+                )
                 if age < self.hold or blocked or danger:
                     waiting.append(r)
                     continue
@@ -418,16 +458,18 @@ class Recognizer:
             best = by_label.setdefault(x.label, {})
             if x.motion not in best or x.norm < best[x.motion].norm:
                 best[x.motion] = x
+
         def score(lb: Any) -> float:
             d = sorted(x.norm for x in by_label[lb].values())[: self.vote_k]
             return float(np.mean(d + [self.pad] * (self.vote_k - len(d))))
+
         win = min(by_label, key=lambda lb: (score(lb), lb != r.label))
         return min(by_label[win].values())
 
 
-
 # ---------------------------------------------------------------------------
 # The matcher
+
 
 class StreamMatcher:
     """Recognizes motions of an index in one stream of feature frames.
@@ -439,8 +481,7 @@ class StreamMatcher:
     stream : name used in error messages
     """
 
-    def __init__(self, model: MatcherModel | TorqueIndex, config: MatcherConfig | None = None,
-                 stream: str = "stream"):
+    def __init__(self, model: MatcherModel | TorqueIndex, config: MatcherConfig | None = None, stream: str = "stream"):
         if isinstance(model, TorqueIndex):
             model = prepare(model, config)
         elif config is not None and config != model.config:
@@ -457,7 +498,7 @@ class StreamMatcher:
         self._norm = model.norm  # d / _norm = normalized distance
         n_pat = len(self.patterns)
         self.bank = SpringBank(self.index.n_dims, capacity=min(max(n_pat, 1), 256))
-        self._last_hit = np.full(n_pat, -(10 ** 12), dtype=np.int64)
+        self._last_hit = np.full(n_pat, -(10**12), dtype=np.int64)
         longest = int(self.patterns.length.max()) if n_pat else 1
         hist_s = cfg.history_s if cfg.history_s is not None else 2.5 * longest / self.rate_hz
         self._hist_len = max(1, int(round(hist_s * self.rate_hz)))
@@ -467,8 +508,9 @@ class StreamMatcher:
         self._frames = array("q")
         self._tick = -1
         self._ended = False
-        self.recognizer = Recognizer(cfg.hold_frames, cfg.max_hold_frames, cfg.overlap_fraction,
-                                     cfg.vote_k, self.threshold)
+        self.recognizer = Recognizer(
+            cfg.hold_frames, cfg.max_hold_frames, cfg.overlap_fraction, cfg.vote_k, self.threshold
+        )
         self.n_catchup = 0  # patterns added with catch-up so far (diagnostics)
         self.n_catchup_frames = 0  # history frames replayed into them (diagnostics)
         if cfg.all_patterns:
@@ -477,9 +519,12 @@ class StreamMatcher:
 
     # -- candidates -----------------------------------------------------------
     def _add_live(self, p: int, bank: SpringBank | None = None) -> None:
-        (bank or self.bank).add_pattern(p, self.model.pattern_data(p),
-                                        eps=self.threshold * float(self._norm[p]),
-                                        penalty=self.config.step_penalty * float(self.patterns.spread[p]))
+        (bank or self.bank).add_pattern(
+            p,
+            self.model.pattern_data(p),
+            eps=self.threshold * float(self._norm[p]),
+            penalty=self.config.step_penalty * float(self.patterns.spread[p]),
+        )
 
     def _hits(self, x: np.ndarray, neighbours: np.ndarray | None = None) -> np.ndarray:
         """Patterns hit by the kNN of scaled frame ``x`` (or its given
@@ -555,7 +600,7 @@ class StreamMatcher:
             self.bank.remove_pattern(int(p))
 
     # -- reports ---------------------------------------------------------------
-    def _threat_fn(self) -> Callable[["_Report"], bool] | None:
+    def _threat_fn(self) -> Callable[[_Report], bool] | None:
         """r -> bool: some live partial path, at least ``threat_progress`` of
         its pattern in and started before r ends, scores better than r so far
         (normalized like a match, over the cells it has covered)."""
@@ -572,6 +617,7 @@ class StreamMatcher:
 
         def threat(r: _Report) -> bool:
             return bool(np.any((start <= r.t1) & (score < r.norm)))
+
         return threat
 
     def _active(self, mt: Match) -> bool:
@@ -596,8 +642,7 @@ class StreamMatcher:
     def _to_report(self, mt: Match) -> _Report:
         p = int(mt.key)
         i = int(self.patterns.motion[p])
-        return _Report(mt.distance / self._norm[p], mt.t_start, mt.t_end, p, mt.distance,
-                       self.model.labels[i], i)
+        return _Report(mt.distance / self._norm[p], mt.t_start, mt.t_end, p, mt.distance, self.model.labels[i], i)
 
     def _pending(self) -> list[_Report]:
         out = []
@@ -649,16 +694,22 @@ class StreamMatcher:
             for k in sel:
                 i = int(motion[k])
                 frame = int(self.patterns.offset[keys[k]] + pos[k])
-                cands.append({"motion": self.model.names[i], "label": self.model.labels[i],
-                              "position_s": frame / self.model.motion_rate[i],
-                              "length_s": self.model.length_s[i],
-                              "distance": float(score[k])})
+                cands.append(
+                    {
+                        "motion": self.model.names[i],
+                        "label": self.model.labels[i],
+                        "position_s": frame / self.model.motion_rate[i],
+                        "length_s": self.model.length_s[i],
+                        "distance": float(score[k]),
+                    }
+                )
         t = float(self._times[self._tick]) if self._tick >= 0 else 0.0
         return {"type": "best", "time_s": t, "candidates": cands}
 
     # -- the stream -------------------------------------------------------------
-    def push(self, frame_index: int, t_s: float, features: np.ndarray,
-             neighbours: np.ndarray | None = None) -> list[dict]:
+    def push(
+        self, frame_index: int, t_s: float, features: np.ndarray, neighbours: np.ndarray | None = None
+    ) -> list[dict]:
         """One feature frame (D,) raw, at stream time ``t_s`` (s); returns the
         reports it triggers (``best`` every ``report_every`` frames, ``match``
         events when final). ``neighbours``: this frame's kNN pose indices (k,)
@@ -667,19 +718,25 @@ class StreamMatcher:
             raise MatcherError(f"stream {self.stream}: frame {frame_index} after end()")
         x_raw = np.asarray(features, dtype=np.float64)
         if x_raw.shape != (self.index.n_dims,):
-            raise MatcherError(f"stream {self.stream}, frame {frame_index}: expected "
-                               f"{self.index.n_dims} features, got shape {x_raw.shape}")
+            raise MatcherError(
+                f"stream {self.stream}, frame {frame_index}: expected "
+                f"{self.index.n_dims} features, got shape {x_raw.shape}"
+            )
         if not np.all(np.isfinite(x_raw)):
             raise MatcherError(f"stream {self.stream}, frame {frame_index}: features contain NaN or inf")
         t_s = float(t_s)
         if not math.isfinite(t_s) or (self._times and t_s < self._times[-1]):
-            raise MatcherError(f"stream {self.stream}, frame {frame_index}: time {t_s} s "
-                               f"goes back from {self._times[-1] if self._times else 0.0} s")
+            raise MatcherError(
+                f"stream {self.stream}, frame {frame_index}: time {t_s} s "
+                f"goes back from {self._times[-1] if self._times else 0.0} s"
+            )
         with np.errstate(over="ignore", invalid="ignore"):
             x = self.index.scale_features(x_raw).astype(np.float64)
         if not np.all(np.isfinite(x)):  # finite but huge: overflows the scaled float32
-            raise MatcherError(f"stream {self.stream}, frame {frame_index}: features out of range "
-                               f"(max |x| {float(np.abs(x_raw).max()):.3g})")
+            raise MatcherError(
+                f"stream {self.stream}, frame {frame_index}: features out of range "
+                f"(max |x| {float(np.abs(x_raw).max()):.3g})"
+            )
         # Every check is above: from here on the frame is consumed as a whole
         # (a failure after the tick advanced left the bank a tick behind).
         self._tick += 1
@@ -694,8 +751,7 @@ class StreamMatcher:
         for mt in reports:
             if self._active(mt):
                 self.recognizer.add(self._to_report(mt))
-        out = [self._event(r) for r in self.recognizer.poll(self._tick, self._pending(),
-                                                             threat=self._threat_fn())]
+        out = [self._event(r) for r in self.recognizer.poll(self._tick, self._pending(), threat=self._threat_fn())]
         if self._tick % self.config.report_every == 0:
             self._evict()
             out.append(self.best())
@@ -718,9 +774,14 @@ class StreamMatcher:
 
     def describe(self) -> dict:
         """Settings and calibration, for logs and docs."""
-        d = {"config": asdict(self.config), "threshold": self.threshold,
-             "patterns": len(self.patterns), "rate_hz": self.rate_hz,
-             "prepare_s": round(self.model.prepare_s, 3), "source": self.model.source}
+        d = {
+            "config": asdict(self.config),
+            "threshold": self.threshold,
+            "patterns": len(self.patterns),
+            "rate_hz": self.rate_hz,
+            "prepare_s": round(self.model.prepare_s, 3),
+            "source": self.model.source,
+        }
         if self.calibration is not None:
             d["calibration"] = self.calibration.summary()
         return d

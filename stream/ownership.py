@@ -10,9 +10,11 @@ original behaviour, kept for old clients). The VMC receiver owns its streams
 with a per-sender session, so a peer on another transport cannot inject into
 them. An identical re-sent hello with the same session stays a no-op.
 """
+
 from __future__ import annotations
 
 import secrets
+
 from ..index.errors import ProtocolError
 from .limits import MAX_SESSION_LEN
 

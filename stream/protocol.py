@@ -49,6 +49,7 @@ This module is the schema: validation (``parse_*``) and builders
 (``*_message``). ``encode`` and ``decode_raw`` (stream/codec.py) are
 re-exported here so that one import serves a client.
 """
+
 from __future__ import annotations
 
 import math
@@ -104,7 +105,7 @@ class Hello:
     #: (the sender lists bones in its own order, the skeleton in hierarchy order)
     bone_order: np.ndarray | None = field(default=None, compare=False, repr=False)
 
-    def same_stream_setup(self, other: "Hello") -> bool:
+    def same_stream_setup(self, other: Hello) -> bool:
         """True when ``other`` announces the same skeleton, units and axes."""
         a, b = self.skeleton, other.skeleton
         return (
@@ -159,7 +160,9 @@ def _float_array(value: Any, shape: tuple[int, ...], what: str, stream: str | No
         raise ProtocolError("bad_schema", f"{what} must be an array of numbers, got {type(value).__name__}", stream)
     n = math.prod(shape)
     if arr.size != n or (arr.ndim > 1 and arr.shape != shape):
-        raise ProtocolError("wrong_size", f"{what} has {arr.size} values {list(arr.shape)}, expected {n} {list(shape)}", stream)
+        raise ProtocolError(
+            "wrong_size", f"{what} has {arr.size} values {list(arr.shape)}, expected {n} {list(shape)}", stream
+        )
     arr = arr.reshape(shape)
     if not np.isfinite(arr).all():  # the method: np.all's dispatch costs more than the test on a frame
         bad = np.argwhere(~np.isfinite(arr))[0].tolist()
@@ -179,7 +182,9 @@ def _number(value: Any, what: str, stream: str | None) -> float:
 def _stream_id(msg: dict) -> str:
     sid = msg.get("stream")
     if not isinstance(sid, str) or not sid or len(sid) > MAX_STREAM_ID_LEN:
-        raise ProtocolError("bad_schema", f"'stream' must be a non-empty string of at most {MAX_STREAM_ID_LEN} characters")
+        raise ProtocolError(
+            "bad_schema", f"'stream' must be a non-empty string of at most {MAX_STREAM_ID_LEN} characters"
+        )
     return sid
 
 
@@ -192,10 +197,14 @@ def parse_envelope(obj: Any) -> tuple[str, str]:
     if "v" not in obj:  # a missing field, like any other (docs/streaming.md); bad_version is for v != 1
         raise ProtocolError("bad_schema", f"message lacks field 'v' (the protocol version, {VERSION})", sid)
     if v != VERSION:
-        raise ProtocolError("bad_version", f"protocol version {safe_repr(v)} not supported (this daemon speaks v{VERSION})", sid)
+        raise ProtocolError(
+            "bad_version", f"protocol version {safe_repr(v)} not supported (this daemon speaks v{VERSION})", sid
+        )
     mtype = obj.get("type")
     if mtype not in MESSAGE_TYPES:
-        raise ProtocolError("unknown_type", f"message type {safe_repr(mtype)} is not one of {', '.join(MESSAGE_TYPES)}", sid)
+        raise ProtocolError(
+            "unknown_type", f"message type {safe_repr(mtype)} is not one of {', '.join(MESSAGE_TYPES)}", sid
+        )
     if mtype == "reload":  # addressed to the daemon, not to a stream
         return mtype, sid or ""
     return mtype, _stream_id(obj)
@@ -205,8 +214,9 @@ def parse_record_start(obj: dict, sid: str) -> str:
     """The label of a record_start message (non-empty, at most MAX_LABEL_LEN characters)."""
     label = _req(obj, "label", sid)
     if not isinstance(label, str) or not label.strip() or len(label) > MAX_LABEL_LEN:
-        raise ProtocolError("bad_schema", f"record_start 'label' must be a non-empty string of at most "
-                                          f"{MAX_LABEL_LEN} characters", sid)
+        raise ProtocolError(
+            "bad_schema", f"record_start 'label' must be a non-empty string of at most {MAX_LABEL_LEN} characters", sid
+        )
     return label.strip()
 
 
@@ -244,17 +254,34 @@ def parse_hello(obj: dict) -> Hello:
     preset = obj.get("preset")
     if preset is not None:
         if preset != UNITY_PRESET:
-            raise ProtocolError("bad_skeleton", f"unknown skeleton preset {safe_repr(preset)} (known: {UNITY_PRESET})", sid)
+            raise ProtocolError(
+                "bad_skeleton", f"unknown skeleton preset {safe_repr(preset)} (known: {UNITY_PRESET})", sid
+            )
         joints = _req(obj, "joints", sid)
-        if not isinstance(joints, list) or not all(isinstance(n, str) for n in joints) or not 0 < len(joints) <= MAX_JOINTS:
+        if (
+            not isinstance(joints, list)
+            or not all(isinstance(n, str) for n in joints)
+            or not 0 < len(joints) <= MAX_JOINTS
+        ):
             raise ProtocolError("bad_schema", "'joints' must be a non-empty list of bone names", sid)
         offsets = _float_array(_req(obj, "offsets", sid), (len(joints), 3), "offsets", sid) * unit
         try:
             skel, order = unity_skeleton(joints, offsets)
         except ValueError as exc:
             raise ProtocolError("bad_skeleton", f"{UNITY_PRESET}: {exc}", sid) from None
-        return Hello(sid, skel, up, unit, rate, ChannelLayout(skel, unit), preset, obj, body_mass_kg=mass,
-                     height_m=height, bone_order=order)
+        return Hello(
+            sid,
+            skel,
+            up,
+            unit,
+            rate,
+            ChannelLayout(skel, unit),
+            preset,
+            obj,
+            body_mass_kg=mass,
+            height_m=height,
+            bone_order=order,
+        )
     sk = _req(obj, "skeleton", sid)
     if not isinstance(sk, dict):
         raise ProtocolError("bad_schema", "'skeleton' must be a map", sid)
@@ -269,7 +296,9 @@ def parse_hello(obj: dict) -> Hello:
         raise ProtocolError("wrong_size", f"skeleton.parents has {len(parents)} entries for {j} joints", sid)
     offsets = _float_array(_req(sk, "offsets", sid), (j, 3), "skeleton.offsets", sid)
     channels = sk.get("channels", [[] for _ in range(j)])
-    if not isinstance(channels, list) or not all(isinstance(c, list) and all(isinstance(x, str) for x in c) for c in channels):
+    if not isinstance(channels, list) or not all(
+        isinstance(c, list) and all(isinstance(x, str) for x in c) for c in channels
+    ):
         raise ProtocolError("bad_schema", "skeleton.channels must be a list of lists of channel names", sid)
     if len(channels) != j:
         raise ProtocolError("wrong_size", f"skeleton.channels has {len(channels)} entries for {j} joints", sid)

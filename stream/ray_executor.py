@@ -22,6 +22,7 @@ next hello.
 Serialization: messages travel as the wire bytes, reports as dicts, both by
 Ray's own serializer between our own processes; nothing is read from files.
 """
+
 from __future__ import annotations
 
 import logging
@@ -72,8 +73,11 @@ class RayShardWorker(ShardWorker):
 
     def info(self) -> dict:
         # the arrays are read-only views of the object store when shared (not copies)
-        return {**super().info(), "setup_s": self.setup_s,
-                "index_shared": not self.daemon.index.features.flags.writeable}
+        return {
+            **super().info(),
+            "setup_s": self.setup_s,
+            "index_shared": not self.daemon.index.features.flags.writeable,
+        }
 
     def ping(self) -> bool:
         return True

@@ -12,19 +12,20 @@ translation on ``Hips``, position channels on every joint).
 Destinations: ZeroMQ PUSH (``to``), VMC (``vmc``, OSC bundles, see
 stream/vmc_send.py) and/or OSC (``osc``, /torquematch/* with float32 values).
 """
+
 from __future__ import annotations
 
 import logging
 import threading
 import time
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Iterable, Iterator, Sequence
+from typing import Any
 
 import numpy as np
 
 from ..index.motion import Motion
-
 from . import protocol as P
 
 log = logging.getLogger("torquematch.replay")
@@ -72,11 +73,7 @@ def motion_label(motion: Motion) -> str | None:
 
 
 def _same_skeleton(a: Motion, b: Motion) -> bool:
-    return (
-        a.skeleton.same_hierarchy(b.skeleton)
-        and a.length_unit_m == b.length_unit_m
-        and a.up_axis == b.up_axis
-    )
+    return a.skeleton.same_hierarchy(b.skeleton) and a.length_unit_m == b.length_unit_m and a.up_axis == b.up_axis
 
 
 def moving_joints(motion: Motion) -> bool:
@@ -112,13 +109,16 @@ def stream_messages(
         if prev is None or not _same_skeleton(prev, m):
             if prev is not None:
                 yield P.end_message(stream)
-            hello = P.hello_message(stream, m.skeleton, m.length_unit_m, m.up_axis, m.rate_hz,
-                                    body_mass_kg=body_mass_kg)
+            hello = P.hello_message(
+                stream, m.skeleton, m.length_unit_m, m.up_axis, m.rate_hz, body_mass_kg=body_mass_kg
+            )
             t_hello = t_next
             yield hello
         times = t_next + np.arange(m.n_frames) / m.rate_hz
         if segments is not None:
-            segments.append(Segment(m.source_path or m.name, motion_label(m), float(times[0]), float(times[-1]), m.n_frames))
+            segments.append(
+                Segment(m.source_path or m.name, motion_label(m), float(times[0]), float(times[-1]), m.n_frames)
+            )
         local = m.local_positions_m / m.length_unit_m
         root = local[:, 0]
         # joints translated by the file (not only the root): their positions must travel too
@@ -128,8 +128,14 @@ def stream_messages(
                 t_hello = float(times[f])
                 yield hello
             seq += 1
-            yield P.frame_message(stream, seq, float(times[f]), root_pos=root[f], rotations=m.local_rotations[f],
-                                  positions=local[f] if moves else None)
+            yield P.frame_message(
+                stream,
+                seq,
+                float(times[f]),
+                root_pos=root[f],
+                rotations=m.local_rotations[f],
+                positions=local[f] if moves else None,
+            )
         t_next = float(times[-1]) + 1.0 / m.rate_hz
         prev = m
     if prev is not None:
@@ -238,7 +244,9 @@ def replay(
         while True:
             if vmc:
                 for m in ms:
-                    seg = Segment(m.source_path or m.name, motion_label(m), t0, t0 + (m.n_frames - 1) / m.rate_hz, m.n_frames)
+                    seg = Segment(
+                        m.source_path or m.name, motion_label(m), t0, t0 + (m.n_frames - 1) / m.rate_hz, m.n_frames
+                    )
                     result.segments.append(seg)
                     t0 = send_vmc(m, speed=speed, t0_s=t0, stop=stop, client=vmc_client)
                     result.frames += m.n_frames

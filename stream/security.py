@@ -10,6 +10,7 @@ allowed when their public certificate is in the clients folder. A client sets
 as usual; without them its connection is refused by the handshake and no
 message of it reaches the daemon.
 """
+
 from __future__ import annotations
 
 import ipaddress
@@ -74,7 +75,7 @@ def is_loopback(address: str) -> bool:
     """True for tcp://127.x / [::1] / localhost, ipc:// and inproc:// addresses."""
     if not address.startswith("tcp://"):
         return True
-    host = address[len("tcp://"):].rsplit(":", 1)[0].strip("[]")
+    host = address[len("tcp://") :].rsplit(":", 1)[0].strip("[]")
     if host == "localhost":
         return True
     try:

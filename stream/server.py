@@ -14,6 +14,7 @@ Daemon's slow requests (reload, adding a recording) run on one worker thread
 through a ``teach.IndexKeeper`` while the streams are served on the old
 index; the result is swapped in by the poll loop, between two messages.
 """
+
 from __future__ import annotations
 
 import json
@@ -23,16 +24,16 @@ import signal
 import sys
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any, Callable
+from typing import Any
 
+from ..index.errors import TorquematchError
 from . import protocol as P
 from . import transports as T
 from .daemon import Daemon
 from .executor import as_executor
 from .teach import IndexKeeper, factory_prepare
-
-from ..index.errors import TorquematchError
 
 log = logging.getLogger("torquematch.daemon")
 
@@ -151,8 +152,9 @@ class Server:
         if vmc_port is not None:
             from .vmc import VmcReceiver
 
-            r = VmcReceiver(vmc_port, self.forward, stream=vmc_stream, idle_end_s=vmc_idle_s,
-                            host=self._hosts["vmc"]).start()
+            r = VmcReceiver(
+                vmc_port, self.forward, stream=vmc_stream, idle_end_s=vmc_idle_s, host=self._hosts["vmc"]
+            ).start()
             self._receivers.append(r)
             self.endpoints["vmc"] = f"udp://{r.host}:{r.port}"
         if self._osc_out:
@@ -330,9 +332,22 @@ class Server:
         self.emit(self.executor.drain(deadline))
         left = self._discard_waiting()
         if left:
-            log.warning("shutdown: %d message(s) not processed (drain limit %g s reached after %d)", left, drain_s, served)
-        self.emit([{"v": P.VERSION, "type": "health", "stream": None, "shutdown": True, "drained": served,
-                    "not_processed": left, **{k: v for k, v in self.daemon.health().items() if k not in ("v", "type", "stream")}}])  # fmt: skip
+            log.warning(
+                "shutdown: %d message(s) not processed (drain limit %g s reached after %d)", left, drain_s, served
+            )
+        self.emit(
+            [
+                {
+                    "v": P.VERSION,
+                    "type": "health",
+                    "stream": None,
+                    "shutdown": True,
+                    "drained": served,
+                    "not_processed": left,
+                    **{k: v for k, v in self.daemon.health().items() if k not in ("v", "type", "stream")},
+                }
+            ]
+        )
         self.emit(self.executor.close_all(deadline + drain_s))
         self.daemon.take_requests()  # recordings saved at the end are in --record-dir; not added now
         self._stop_worker(max(0.0, deadline - time.monotonic()))
@@ -374,7 +389,7 @@ class Server:
             self._curve_server.stop()
         self.ctx.term()
 
-    def __enter__(self) -> "Server":
+    def __enter__(self) -> Server:
         return self
 
     def __exit__(self, *exc: Any) -> None:

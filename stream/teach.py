@@ -8,12 +8,14 @@ returns the ready index and its ``index_info``; the caller swaps it in with
 streams are served meanwhile on the old index. Requests run one at a time, in
 order, each on the result of the previous one.
 """
+
 from __future__ import annotations
 
 import logging
 import time
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 log = logging.getLogger("torquematch.daemon")
 
@@ -86,8 +88,9 @@ class IndexKeeper:
         info = {**index_info(index, self.path), "reason": reason, "seconds": round(time.perf_counter() - t0, 3)}
         if action == "add":
             info["added"] = str(request["path"])
-        log.info("index ready (%s): %d motions, %d poses in %.2f s", reason, info["motions"], info["poses"],
-                 info["seconds"])
+        log.info(
+            "index ready (%s): %d motions, %d poses in %.2f s", reason, info["motions"], info["poses"], info["seconds"]
+        )
         return index, info
 
     def _load(self) -> Any:

@@ -29,6 +29,7 @@ OSC out (``--osc-out HOST:PORT``):
 * ``/torquematch/record  s:stream  s:state  s:label  s:path``
 * ``/torquematch/index  s:path  s:checksum  i:motions  i:poses``
 """
+
 from __future__ import annotations
 
 import ipaddress
@@ -39,12 +40,13 @@ import socket
 import sys
 import threading
 import time
-from typing import Any, Callable, TextIO
+from collections.abc import Callable
+from typing import Any, TextIO
 
 import numpy as np
 
-from . import protocol as P
 from ..index.errors import TransportError
+from . import protocol as P
 
 log = logging.getLogger("torquematch.transports")
 
@@ -203,7 +205,7 @@ class OscUdpReceiver:
         self._stop = threading.Event()
         self.thread = threading.Thread(target=self._run, name=f"torquematch-{name}", daemon=True)
 
-    def start(self) -> "OscUdpReceiver":
+    def start(self) -> OscUdpReceiver:
         self.thread.start()
         return self
 
@@ -220,7 +222,7 @@ class OscUdpReceiver:
                     log.exception("%s: tick failed", self.name)
             try:
                 data, sender = self.sock.recvfrom(65536)
-            except socket.timeout:
+            except TimeoutError:
                 continue
             except OSError:
                 break
@@ -249,7 +251,7 @@ def osc_to_messages(address: str, params: list) -> list[dict] | None:
     """
     if not address.startswith(OSC_PREFIX):
         return None
-    kind = address[len(OSC_PREFIX):]
+    kind = address[len(OSC_PREFIX) :]
     if kind == "reload":
         return [P.reload_message()]
     if not params or not isinstance(params[0], str):
@@ -290,8 +292,8 @@ def osc_to_messages(address: str, params: list) -> list[dict] | None:
         elif isinstance(values, np.ndarray) and kind == "frame_qp":
             j = max((len(values) - 3) // 7, 0)  # 3 + 4J + 3J values (the daemon checks J)
             msg["root_pos"] = values[:3]
-            msg["rotations"] = values[3:3 + 4 * j]
-            msg["positions"] = values[3 + 4 * j:]
+            msg["rotations"] = values[3 : 3 + 4 * j]
+            msg["positions"] = values[3 + 4 * j :]
         elif isinstance(values, np.ndarray):
             msg["root_pos"] = values[:3]
             msg["rotations"] = values[3:]
@@ -318,7 +320,12 @@ class OscOut:
         if kind == "best":
             args: list[Any] = [sid, float(report.get("time_s", 0.0))]
             for c in report.get("candidates", []):
-                args += [str(c.get("label")), str(c.get("motion")), float(c.get("position_s", 0.0)), float(c.get("distance", 0.0))]
+                args += [
+                    str(c.get("label")),
+                    str(c.get("motion")),
+                    float(c.get("position_s", 0.0)),
+                    float(c.get("distance", 0.0)),
+                ]
         elif kind == "match":
             args = [sid, str(report.get("label")), str(report.get("motion")), float(report.get("distance", 0.0)),
                     float(report.get("start_s", 0.0)), float(report.get("end_s", 0.0))]  # fmt: skip

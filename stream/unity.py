@@ -11,6 +11,7 @@ Hips, the spine joints between it and the neck -> Spine/Chest/UpperChest,
 landmark joints -> limbs, the hand end -> MiddleProximal), each bone at its
 joint's world position with that joint's world rotation.
 """
+
 from __future__ import annotations
 
 from typing import Any

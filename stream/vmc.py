@@ -26,18 +26,18 @@ restarted) ends the stream and starts a new one.
 
 The sender (a Motion played as VMC) is stream/vmc_send.py.
 """
+
 from __future__ import annotations
 
 import logging
 import socket
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Callable
 
 import numpy as np
 
 from ..index.kinematics import quat_apply, quat_multiply
-
 from . import protocol as P
 from .ownership import new_session, with_session
 from .transports import OscUdpReceiver
@@ -140,8 +140,11 @@ class VmcAssembler:
     def _complete(self, s: _Sender, t_clock: float) -> list[dict]:
         out: list[dict] = []
         if s.t_origin is not None and t_clock - s.t_origin < s.last_t - CLOCK_RESTART_S:
-            log.info("VMC stream %r: sender clock went back %.1f s: a new stream", s.stream,
-                     s.last_t - (t_clock - s.t_origin))
+            log.info(
+                "VMC stream %r: sender clock went back %.1f s: a new stream",
+                s.stream,
+                s.last_t - (t_clock - s.t_origin),
+            )
             out.append(P.end_message(s.stream))
             s.joints, s.t_origin, s.last_t = None, None, None
         t = t_clock - s.t_origin if s.t_origin is not None else 0.0
@@ -212,7 +215,7 @@ class VmcReceiver:
         if out:
             self.forward(out)
 
-    def start(self) -> "VmcReceiver":
+    def start(self) -> VmcReceiver:
         self.udp.start()
         return self
 

@@ -6,6 +6,7 @@ floor under the hips), every bone's ``/VMC/Ext/Bone/Pos`` local pose,
 are placed on HumanBodyBones by ``unity.motion_to_unity``; the receiver is
 stream/vmc.py.
 """
+
 from __future__ import annotations
 
 import threading

@@ -10,9 +10,11 @@ falls within ``SNAP_S`` of an input *is* that input, so when the input rate is
 an integer multiple of the index rate and timestamps are exact, the outputs
 are exactly the decimated frames, as offline.
 """
+
 from __future__ import annotations
 
-from typing import Any, Callable
+from collections.abc import Callable
+from typing import Any
 
 import numpy as np
 
@@ -28,7 +30,13 @@ MAX_OUTPUTS_PER_INPUT = 1024  # resampled frames one input may produce (the daem
 
 
 def _interpolate(
-    t_a: float, rot_a: np.ndarray, pos_a: np.ndarray, t_b: float, rot_b: np.ndarray, pos_b: np.ndarray, t_out: np.ndarray
+    t_a: float,
+    rot_a: np.ndarray,
+    pos_a: np.ndarray,
+    t_b: float,
+    rot_b: np.ndarray,
+    pos_b: np.ndarray,
+    t_out: np.ndarray,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Poses at times t_out (K,) between input a and input b: (K, J, 4), (K, J, 3),
     by the offline resampler's arithmetic (index.kinematics), so both agree."""
@@ -141,7 +149,7 @@ class StreamWindow:
         # derived toe end sites: identity rotation, rest offset (they only follow their foot)
         n_extra = full.n_joints - skeleton.n_joints
         self._pad_rot = np.tile([0.0, 0.0, 0.0, 1.0], (n_extra, 1)) if n_extra else None
-        self._pad_pos = full.offsets_m[skeleton.n_joints:] if n_extra else None
+        self._pad_pos = full.offsets_m[skeleton.n_joints :] if n_extra else None
         factory = features_factory or _feature_class()
         self.features = factory(full, config, up_axis=up_axis, landmark_map=lmap)
         self._batchable = hasattr(self.features, "stage")
@@ -163,7 +171,9 @@ class StreamWindow:
     def _times(self, items: list[tuple[int, np.ndarray]]) -> list[tuple[int, float, np.ndarray]]:
         return [(int(i), self.resampler.out_time(int(i)), np.asarray(f, dtype=np.float64)) for i, f in items]
 
-    def push(self, t_s: float, local_rotations: np.ndarray, local_positions_m: np.ndarray) -> list[tuple[int, float, np.ndarray]]:
+    def push(
+        self, t_s: float, local_rotations: np.ndarray, local_positions_m: np.ndarray
+    ) -> list[tuple[int, float, np.ndarray]]:
         self.stage(t_s, local_rotations, local_positions_m)
         return advance_windows([self])[0]
 
@@ -218,8 +228,10 @@ def advance_windows(
 
     out: list[list[tuple[int, float, np.ndarray]]] = []
     batch = [i for i, w in enumerate(windows) if w._batchable]
-    computed = advance_features([windows[i].features for i in batch], on_error=(
-        None if on_error is None else (lambda j, exc: on_error(batch[j], exc))))
+    computed = advance_features(
+        [windows[i].features for i in batch],
+        on_error=(None if on_error is None else (lambda j, exc: on_error(batch[j], exc))),
+    )
     by_window = dict(zip(batch, computed))
     for i, w in enumerate(windows):
         items = by_window.get(i, [])

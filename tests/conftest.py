@@ -3,6 +3,7 @@
 Tests that need ``../shared/data`` use the ``shared_data`` fixture; without it
 they are skipped with a reason naming the missing folder, never passed.
 """
+
 from __future__ import annotations
 
 import os

@@ -11,6 +11,7 @@ Prints the machine, then
 
 Defaults to the shipped sample (data/sample: 9 CMU BVH + 24 HDM05 AMC).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -51,8 +52,10 @@ def main() -> int:
 
     import scipy
 
-    print(f"machine: {platform.platform()}, {platform.processor() or platform.machine()}, "
-          f"{os.cpu_count()} cpus, python {platform.python_version()}, numpy {np.__version__}, scipy {scipy.__version__}")
+    print(
+        f"machine: {platform.platform()}, {platform.processor() or platform.machine()}, "
+        f"{os.cpu_count()} cpus, python {platform.python_version()}, numpy {np.__version__}, scipy {scipy.__version__}"
+    )
     cfg = FeatureConfig(feature_set=a.set)
     motions = [load_motion(p) for p in _files(a.paths)]
     batch_features(motions[0], cfg)  # warm up (scipy.signal import, caches)
@@ -63,8 +66,10 @@ def main() -> int:
         t0 = time.perf_counter()
         poses = sum(batch_features(m, cfg).shape[0] for m in motions)
         best = min(best, time.perf_counter() - t0)
-    print(f"batch {a.set}: {len(motions)} clips, {poses} poses at {cfg.rate_hz:g} Hz in {best:.3f} s "
-          f"-> {poses / best:,.0f} poses/s (best of {a.repeat})")
+    print(
+        f"batch {a.set}: {len(motions)} clips, {poses} poses at {cfg.rate_hz:g} Hz in {best:.3f} s "
+        f"-> {poses / best:,.0f} poses/s (best of {a.repeat})"
+    )
 
     per_frame = []
     frames = 0
@@ -79,9 +84,11 @@ def main() -> int:
         per_frame.append(dt / r.n_frames)
         frames += r.n_frames
     us = 1e6 * np.array(per_frame)
-    print(f"incremental {a.set}: {frames} frames over {len(per_frame)} clips, "
-          f"{us.mean():.0f} us/frame mean (clip range {us.min():.0f}-{us.max():.0f}); "
-          f"lag {cfg.lag_frames} frames = {1000 * cfg.lag_frames / cfg.rate_hz:.0f} ms")
+    print(
+        f"incremental {a.set}: {frames} frames over {len(per_frame)} clips, "
+        f"{us.mean():.0f} us/frame mean (clip range {us.min():.0f}-{us.max():.0f}); "
+        f"lag {cfg.lag_frames} frames = {1000 * cfg.lag_frames / cfg.rate_hz:.0f} ms"
+    )
     return 0
 
 

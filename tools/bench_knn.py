@@ -20,6 +20,7 @@ beforehand, mean over --queries calls.
 
 Usage: bench_knn.py [INPUT...] [--sets C3,T5,...] [--cache DIR] [--json OUT]
 """
+
 from __future__ import annotations
 
 import argparse
@@ -95,8 +96,11 @@ def main() -> int:
     warps = [float(w) for w in args.warps.split(",") if w]
     data = feature_data(args.inputs, sets, jobs=args.jobs, cache=args.cache)
     # Growth stages: real; + 0.8x/1.25x warps + mirror; + every warp and mirror.
-    stages = [("real", [], False), ("real+warp0.8/1.25+mirror", [0.8, 1.25], True),
-              ("real+all warps+mirror", warps, True)]
+    stages = [
+        ("real", [], False),
+        ("real+warp0.8/1.25+mirror", [0.8, 1.25], True),
+        ("real+all warps+mirror", warps, True),
+    ]
     if args.no_mirror:
         stages = [(n.replace("+mirror", ""), w, False) for n, w, _ in stages]
     rows = []
@@ -110,20 +114,38 @@ def main() -> int:
                 grown += [time_warp(f, w) for f in feats]
             if mirror:
                 grown += [g[:, perm] * signs for g in list(grown)]
-            ix = TorqueIndex.from_features(grown, [{"name": str(i)} for i in range(len(grown))], config,
-                                           scaling=DEFAULT_SCALING)
+            ix = TorqueIndex.from_features(
+                grown, [{"name": str(i)} for i in range(len(grown))], config, scaling=DEFAULT_SCALING
+            )
             t0 = time.perf_counter()
-            ix.tree
+            _ = ix.tree  # build the kd-tree (lazy) inside the timing
             build_s = time.perf_counter() - t0
             ms = knn_timing(ix, ks=(16, 64), n_queries=args.queries)
-            rows.append({"db": name, "set": s, "n_poses": ix.n_poses, "n_motions": ix.n_motions,
-                         "ms_k16": ms[16], "ms_k64": ms[64], "tree_build_s": build_s})
+            rows.append(
+                {
+                    "db": name,
+                    "set": s,
+                    "n_poses": ix.n_poses,
+                    "n_motions": ix.n_motions,
+                    "ms_k16": ms[16],
+                    "ms_k64": ms[64],
+                    "tree_build_s": build_s,
+                }
+            )
             print(f"{name:<28}{s:<6}{ix.n_poses:>9}{ms[16]:>10.3f}{ms[64]:>10.3f}{build_s:>9.2f}", flush=True)
     if args.json:
         with open(args.json, "w") as fh:
-            json.dump({"rows": rows, "machine": platform.processor() or platform.machine(),
-                       "cpus": os.cpu_count(), "python": platform.python_version(),
-                       "inputs": args.inputs}, fh, indent=1)
+            json.dump(
+                {
+                    "rows": rows,
+                    "machine": platform.processor() or platform.machine(),
+                    "cpus": os.cpu_count(),
+                    "python": platform.python_version(),
+                    "inputs": args.inputs,
+                },
+                fh,
+                indent=1,
+            )
     return 0
 
 

@@ -17,6 +17,7 @@ Copies of the same clips make the large index easy to recognize from and
 hard to gate (many near-identical candidates): a stress test of the
 candidate bounds, not an accuracy benchmark.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -36,12 +37,12 @@ REPO = Path(__file__).resolve().parents[1]
 if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
+from tools.eval_stream import _parse_set, build_stream, list_clips, load_features, score  # noqa: E402
+from tools.machine import machine  # noqa: E402
 from torquematch.index.features import FeatureConfig  # noqa: E402
 from torquematch.index.matching import compute_matching, time_warp  # noqa: E402
 from torquematch.index.store import TorqueIndex, load_index, save_index  # noqa: E402
 from torquematch.stream.matcher import MatcherConfig, StreamMatcher, prepare  # noqa: E402
-from tools.eval_stream import _parse_set, build_stream, list_clips, load_features, score  # noqa: E402
-from tools.machine import machine  # noqa: E402
 
 
 def grown_index(clips: list[dict], n_poses: int, cfg: FeatureConfig, seed: int = 0) -> TorqueIndex:
@@ -51,8 +52,16 @@ def grown_index(clips: list[dict], n_poses: int, cfg: FeatureConfig, seed: int =
         for c in clips:
             f = c["features"] if copy == 0 else time_warp(c["features"], rng.uniform(0.8, 1.25))
             feats.append(f)
-            motions.append(dict(name=f"{c['name']}#{copy}", label=c["label"], actor=c["actor"],
-                                source=c["path"], n_frames=len(f), rate_hz=cfg.rate_hz))
+            motions.append(
+                dict(
+                    name=f"{c['name']}#{copy}",
+                    label=c["label"],
+                    actor=c["actor"],
+                    source=c["path"],
+                    n_frames=len(f),
+                    rate_hz=cfg.rate_hz,
+                )
+            )
             total += len(f)
             if total >= n_poses:
                 break
@@ -103,14 +112,17 @@ def main(argv: list[str] | None = None) -> int:
             t_load = time.perf_counter() - t
             model = prepare(loaded, mcfg)
             t_ready = time.perf_counter() - t
-        head = (f"{index.n_poses:>8} poses, {index.n_motions} motions, {len(model.patterns)} patterns: "
-                f"build-side patterns+calibration {t_match:.1f} s; file {size_mb:.0f} MB; "
-                f"load {t_load:.2f} s, load+prepare {t_ready:.2f} s ({model.source})")
+        head = (
+            f"{index.n_poses:>8} poses, {index.n_motions} motions, {len(model.patterns)} patterns: "
+            f"build-side patterns+calibration {t_match:.1f} s; file {size_mb:.0f} MB; "
+            f"load {t_load:.2f} s, load+prepare {t_ready:.2f} s ({model.source})"
+        )
         print(head, flush=True)
         runs = [("bounded (settings)", model)]
         if args.peer:  # the candidate policy before the bounds: every hit motion, no cap
-            runs.append(("unbounded peer", prepare(loaded, replace(mcfg, knn_motions=0, max_candidates=0,
-                                                                   max_new=10 ** 9))))
+            runs.append(
+                ("unbounded peer", prepare(loaded, replace(mcfg, knn_motions=0, max_candidates=0, max_new=10**9)))
+            )
         for name, mod in runs:
             print(f"    {name}: {stream_once(mod, frames, truth, gaps, fcfg.rate_hz)}", flush=True)
     return 0
@@ -145,11 +157,13 @@ def stream_once(model, frames: np.ndarray, truth: list, gaps: list, rate_hz: flo
         model.search = search
     sc = score(events, truth, gaps, rate_hz)
     n = len(frames)
-    return (f"per frame mean {1e3 * per.mean():.2f} ms (kNN {1e3 * knn_s / n:.2f} ms, matcher without kNN "
-            f"{1e3 * (per.sum() - knn_s) / n:.2f} ms), p99 {1e3 * np.quantile(per, 0.99):.2f} ms; "
-            f"live mean {live.mean():.0f} max {live.max():.0f}; catch-up {m.n_catchup} patterns, "
-            f"{m.n_catchup_frames / n:.0f} pattern-frames per frame; accuracy {sc['correct']}/{sc['clips']}, "
-            f"extra {sc['extra_events']}")
+    return (
+        f"per frame mean {1e3 * per.mean():.2f} ms (kNN {1e3 * knn_s / n:.2f} ms, matcher without kNN "
+        f"{1e3 * (per.sum() - knn_s) / n:.2f} ms), p99 {1e3 * np.quantile(per, 0.99):.2f} ms; "
+        f"live mean {live.mean():.0f} max {live.max():.0f}; catch-up {m.n_catchup} patterns, "
+        f"{m.n_catchup_frames / n:.0f} pattern-frames per frame; accuracy {sc['correct']}/{sc['clips']}, "
+        f"extra {sc['extra_events']}"
+    )
     return 0
 
 

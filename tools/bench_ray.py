@@ -30,6 +30,7 @@ one unbatched call.
 The machine has 2 cores shared with other engineers: figures are noisy, and Ray
 with 2 workers runs 3 busy processes (front door + 2 workers) on 2 cores.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -140,7 +141,7 @@ def paced(ex, msgs: list[bytes], rate: float, sample_memory) -> dict:
             memory = sample_memory()
     ex.drain(None)
     if sharded:
-        lat = list(ex.latencies)[-len(msgs):]
+        lat = list(ex.latencies)[-len(msgs) :]
     lat_ms, lag_ms = np.asarray(lat) * 1e3, np.asarray(lag) * 1e3
     return {"rate": rate, "p50_ms": float(np.percentile(lat_ms, 50)), "p99_ms": float(np.percentile(lat_ms, 99)),
             "front_door_lag_p99_ms": float(np.percentile(lag_ms, 99)), "memory": memory}  # fmt: skip
@@ -193,8 +194,11 @@ def main() -> int:
     arrays_mb = sum(v.nbytes for v in vars(index).values() if isinstance(v, np.ndarray)) / 2**20
     msgs = messages(query_clips(), args.streams, args.clips)
     n_frames = sum(P.decode_raw(m)["type"] == "frame" for m in msgs)
-    print(f"index {index_path.name}: {index.n_poses} poses, {index.n_motions} motions, arrays {arrays_mb:.1f} MB; "
-          f"{len(msgs)} messages ({n_frames} frames at 120 Hz) on {args.streams} streams", flush=True)
+    print(
+        f"index {index_path.name}: {index.n_poses} poses, {index.n_motions} motions, arrays {arrays_mb:.1f} MB; "
+        f"{len(msgs)} messages ({n_frames} frames at 120 Hz) on {args.streams} streams",
+        flush=True,
+    )
 
     t = time.perf_counter()
     for m in msgs:
@@ -235,11 +239,14 @@ def main() -> int:
         rate = args.load * float(np.median(sat["in-process"]))
         for name, ex in executors.items():
             if isinstance(ex, ShardedExecutor):
+
                 def mem(ex=ex):
                     return ex.worker_info()
             else:
+
                 def mem():
                     return [{"pid": os.getpid(), **memory_info()}]
+
             pac = paced(ex, msgs, rate, mem)
             med = float(np.median(sat[name]))
             front_us, worker_us = (float(np.median([c[i] for c in cpu[name]])) for i in (0, 1))
@@ -264,8 +271,11 @@ def main() -> int:
     c = results["configs"]
     speedup = c["ray x2"]["saturation_median"] / c["ray x1"]["saturation_median"]
     results["speedup_2_over_1"] = speedup
-    print(f"ray x2 / ray x1 saturation: {speedup:.2f}x (goal >= 1.7x); ray x1 / in-process: "
-          f"{c['ray x1']['saturation_median'] / c['in-process']['saturation_median']:.2f}x", flush=True)
+    print(
+        f"ray x2 / ray x1 saturation: {speedup:.2f}x (goal >= 1.7x); ray x1 / in-process: "
+        f"{c['ray x1']['saturation_median'] / c['in-process']['saturation_median']:.2f}x",
+        flush=True,
+    )
 
     # Ray's own cost per message: no-op workers, same messages, same batching
     over = {}
@@ -284,9 +294,12 @@ def main() -> int:
     rtt_ms = (time.perf_counter() - t) / 200 * 1e3
     backend.shutdown()
     results["overhead"] = {"us_per_msg_by_batch": over, "round_trip_ms": rtt_ms, "peek_us": peek_us}
-    print(f"Ray's own cost (no-op workers): {over[1]:.0f} us/msg unbatched, {over[args.batch]:.1f} us/msg in batches "
-          f"of {args.batch} (front door routing peek {peek_us:.1f} us of it); one call round trip {rtt_ms:.2f} ms; "
-          f"ray.init {init_s:.1f} s", flush=True)
+    print(
+        f"Ray's own cost (no-op workers): {over[1]:.0f} us/msg unbatched, {over[args.batch]:.1f} us/msg in batches "
+        f"of {args.batch} (front door routing peek {peek_us:.1f} us of it); one call round trip {rtt_ms:.2f} ms; "
+        f"ray.init {init_s:.1f} s",
+        flush=True,
+    )
     ray.shutdown()
     if args.json:
         Path(args.json).write_text(json.dumps(results, indent=1, default=float))

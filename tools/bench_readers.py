@@ -7,6 +7,7 @@ Prints the machine (platform, CPU count, Python, numpy) and, per file, the
 best and median wall time of ``load_motion`` over the repeats, then the
 time of ``write_bvh`` on the synthetic motion.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -31,7 +32,13 @@ def synthetic_bvh(path: Path, n_frames: int = 10_000, n_joints: int = 30, seed: 
     """A chain-and-branches BVH: root 6 channels, 29 joints x 3 channels (ZXY),
     values printed with 6 decimals like real exporters."""
     rng = np.random.default_rng(seed)
-    lines = ["HIERARCHY", "ROOT j0", "{", "\tOFFSET 0 0 0", "\tCHANNELS 6 Xposition Yposition Zposition Zrotation Xrotation Yrotation"]
+    lines = [
+        "HIERARCHY",
+        "ROOT j0",
+        "{",
+        "\tOFFSET 0 0 0",
+        "\tCHANNELS 6 Xposition Yposition Zposition Zrotation Xrotation Yrotation",
+    ]
     # five limbs of six joints hanging off the root
     depth = 1
     for j in range(1, n_joints):
@@ -42,7 +49,12 @@ def synthetic_bvh(path: Path, n_frames: int = 10_000, n_joints: int = 30, seed: 
                 depth -= 1
                 lines.append("\t" * depth + "}")
         ind = "\t" * depth
-        lines += [f"{ind}JOINT j{j}", f"{ind}{{", f"{ind}\tOFFSET {rng.uniform(-10, 10):.4f} 10 0", f"{ind}\tCHANNELS 3 Zrotation Xrotation Yrotation"]
+        lines += [
+            f"{ind}JOINT j{j}",
+            f"{ind}{{",
+            f"{ind}\tOFFSET {rng.uniform(-10, 10):.4f} 10 0",
+            f"{ind}\tCHANNELS 3 Zrotation Xrotation Yrotation",
+        ]
         depth += 1
     lines.append("\t" * depth + "End Site")
     lines.append("\t" * depth + "{ OFFSET 0 5 0 }")
@@ -87,7 +99,10 @@ def main() -> int:
         print(f"{'file':<44} {'size':>9} {'frames':>7} {'joints':>6} {'best s':>8} {'median s':>8}")
         for f in files:
             best, med, m = bench(f, args.repeat)
-            print(f"{f.name:<44} {f.stat().st_size / 1024:>7.0f}KB {m.n_frames:>7} {m.skeleton.n_joints:>6} {best:>8.3f} {med:>8.3f}")
+            print(
+                f"{f.name:<44} {f.stat().st_size / 1024:>7.0f}KB {m.n_frames:>7} "
+                f"{m.skeleton.n_joints:>6} {best:>8.3f} {med:>8.3f}"
+            )
         times = []
         for _ in range(max(1, args.repeat // 2)):
             t = time.perf_counter()

@@ -30,6 +30,7 @@ machine line and the load average are printed with them).
 Usage: bench_scale.py [INPUT...] [--sizes 10000,50000,300000] [--warps 10]
                       [--only pool,sizes,knn] [--cache DIR] [--json OUT]
 """
+
 from __future__ import annotations
 
 import argparse
@@ -91,6 +92,7 @@ def warp_factors(n: int) -> list[float]:
 # ---------------------------------------------------------------------------
 # Measurements
 
+
 class Ctx:
     """What the measurements share: arguments, the pool, the indexes per size."""
 
@@ -109,19 +111,26 @@ def measure_pool(ctx: Ctx) -> None:
     args = ctx.args
     files = [p for p, _ in list_inputs(args.inputs)]
     warps = warp_factors(args.warps)
-    key = hashlib.sha256(json.dumps([[str(f) for f in files], warps, config_to_dict(ctx.config), FORMAT_VERSION],
-                                    sort_keys=True).encode()).hexdigest()[:12]
+    key = hashlib.sha256(
+        json.dumps(
+            [[str(f) for f in files], warps, config_to_dict(ctx.config), FORMAT_VERSION], sort_keys=True
+        ).encode()
+    ).hexdigest()[:12]
     path = ctx.cache / f"pool-{key}.tqm"
     if path.exists():
         t0 = time.perf_counter()
         ctx.pool = load_index(path)
         info = ctx.pool.metadata.get("build", {})
-        say(f"pool: cached {path} ({ctx.pool.n_poses} poses, {ctx.pool.n_motions} motions), "
-            f"loaded in {time.perf_counter() - t0:.1f} s; built at {info.get('poses_per_s', '?')} poses/s")
+        say(
+            f"pool: cached {path} ({ctx.pool.n_poses} poses, {ctx.pool.n_motions} motions), "
+            f"loaded in {time.perf_counter() - t0:.1f} s; built at {info.get('poses_per_s', '?')} poses/s"
+        )
         ctx.results["pool"] = {"cached": True, "n_poses": ctx.pool.n_poses, **info}
         return
-    say(f"pool: {len(files)} files x {2 * (1 + len(warps))} variants (warps {', '.join(f'{w:.3f}' for w in warps)}, "
-        f"mirrored), jobs {args.jobs} ...")
+    say(
+        f"pool: {len(files)} files x {2 * (1 + len(warps))} variants (warps {', '.join(f'{w:.3f}' for w in warps)}, "
+        f"mirrored), jobs {args.jobs} ..."
+    )
     t0 = time.perf_counter()
     # Held-out actor's clips are queries only: no copies of them are computed.
     held = [f for f in files if f.name.startswith(f"HDM_{HELD_OUT_ACTOR}_")]
@@ -134,8 +143,14 @@ def measure_pool(ctx: Ctx) -> None:
     n = int(sum(len(f) for f in feats))
     for p, r in skipped:
         say(f"  skipped {p}: {r}")
-    info = {"seconds": round(secs, 1), "poses_per_s": round(n / secs), "n_files": len(files),
-            "n_skipped": len(skipped), "warps": warps, "jobs": args.jobs}
+    info = {
+        "seconds": round(secs, 1),
+        "poses_per_s": round(n / secs),
+        "n_files": len(files),
+        "n_skipped": len(skipped),
+        "warps": warps,
+        "jobs": args.jobs,
+    }
     ctx.pool = TorqueIndex.from_features(feats, recs, ctx.config)
     save_index(ctx.pool, path, build_info=info)
     say(f"pool: {n} poses, {len(recs)} motions in {secs:.1f} s = {n / secs:.0f} poses/s (physics, {args.jobs} jobs)")
@@ -166,8 +181,10 @@ def measure_sizes(ctx: Ctx) -> None:
     rows = []
     for size in ctx.args.sizes:
         if size > cum[-1]:
-            say(f"size {size}: the pool has only {int(cum[-1])} poses outside actor {HELD_OUT_ACTOR}; "
-                f"raise --warps (skipped)")
+            say(
+                f"size {size}: the pool has only {int(cum[-1])} poses outside actor {HELD_OUT_ACTOR}; "
+                f"raise --warps (skipped)"
+            )
             continue
         take = order[: int(np.searchsorted(cum, size)) + 1]
         # o2: _order v2, f2: index format 2
@@ -189,13 +206,23 @@ def measure_sizes(ctx: Ctx) -> None:
         ctx.paths[size] = path
         if t_match is None:
             t_match = idx.metadata.get("build", {}).get("matching_s")
-        row = {"size": size, "matching_s": t_match, "n_poses": idx.n_poses, "n_motions": idx.n_motions, "assemble_s": round(t_build, 2),
-               "file_mb": round(path.stat().st_size / 2**20, 1), "load_s": round(t_load, 3),
-               "rss_mb": round(rss_mb(), 1), "load_rss_mb": round(rss_mb() - rss0, 1)}
+        row = {
+            "size": size,
+            "matching_s": t_match,
+            "n_poses": idx.n_poses,
+            "n_motions": idx.n_motions,
+            "assemble_s": round(t_build, 2),
+            "file_mb": round(path.stat().st_size / 2**20, 1),
+            "load_s": round(t_load, 3),
+            "rss_mb": round(rss_mb(), 1),
+            "load_rss_mb": round(rss_mb() - rss0, 1),
+        }
         rows.append(row)
-        say(f"size {size}: {idx.n_poses} poses, {idx.n_motions} motions; matcher patterns and calibration "
+        say(
+            f"size {size}: {idx.n_poses} poses, {idx.n_motions} motions; matcher patterns and calibration "
             f"{t_match} s; assemble+save {t_build:.2f} s, "
-            f"file {row['file_mb']} MB, load {t_load:.3f} s, RSS {row['rss_mb']} MB (+{row['load_rss_mb']})")
+            f"file {row['file_mb']} MB, load {t_load:.3f} s, RSS {row['rss_mb']} MB (+{row['load_rss_mb']})"
+        )
     ctx.results["sizes"] = rows
 
 
@@ -221,7 +248,7 @@ def _time_queries(s: neighbours.Searcher, q: np.ndarray, batch: int, budget_s: f
     while True:
         t0 = time.perf_counter()
         for i in range(0, n, batch):
-            s.query(q[i: i + batch], K)
+            s.query(q[i : i + batch], K)
         best = min(best, time.perf_counter() - t0)
         if time.perf_counter() - t_start > budget_s:
             break
@@ -246,10 +273,14 @@ def measure_knn(ctx: Ctx) -> None:
         q = _queries(ctx, idx, ctx.args.queries)
         data = idx.scaled
         exact_idx = None
-        say(f"\nkNN at {idx.n_poses} poses, {idx.n_dims}-D, k = {K}, {len(q)} held-out query poses "
-            f"(load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores)")
-        say(f"{'method':<34} {'build s':>8} {'load s':>7} {'MB':>7} {'1 q ms':>8} {'8 ms/q':>8} {'32 ms/q':>8} "
-            f"{'64 ms/q':>8} {'recall':>7} {'motions':>7}")
+        say(
+            f"\nkNN at {idx.n_poses} poses, {idx.n_dims}-D, k = {K}, {len(q)} held-out query poses "
+            f"(load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores)"
+        )
+        say(
+            f"{'method':<34} {'build s':>8} {'load s':>7} {'MB':>7} {'1 q ms':>8} {'8 ms/q':>8} {'32 ms/q':>8} "
+            f"{'64 ms/q':>8} {'recall':>7} {'motions':>7}"
+        )
         for name, make in methods:
             try:
                 rss0 = rss_mb()
@@ -272,14 +303,23 @@ def measure_knn(ctx: Ctx) -> None:
                 t0 = time.perf_counter()
                 type(s).from_bytes(data, blob, ef_search=s.index.hnsw.efSearch)
                 t_load = time.perf_counter() - t0
-            row = {"size": size, "n_poses": idx.n_poses, "method": name, "build_s": round(t_build, 3),
-                   "load_s": None if t_load is None else round(t_load, 3),
-                   "memory_mb": round(mem, 1), "recall16": round(recall, 4), "motion_recall16": round(mrecall, 4),
-                   **{f"ms_per_query_b{b}": round(t, 4) for b, t in times.items()}}
+            row = {
+                "size": size,
+                "n_poses": idx.n_poses,
+                "method": name,
+                "build_s": round(t_build, 3),
+                "load_s": None if t_load is None else round(t_load, 3),
+                "memory_mb": round(mem, 1),
+                "recall16": round(recall, 4),
+                "motion_recall16": round(mrecall, 4),
+                **{f"ms_per_query_b{b}": round(t, 4) for b, t in times.items()},
+            }
             rows.append(row)
             load = f"{t_load:7.3f}" if t_load is not None else f"{'-':>7}"
-            say(f"{name:<34} {t_build:8.3f} {load} {mem:7.1f} {times[1]:8.4f} {times[8]:8.4f} {times[32]:8.4f} "
-                f"{times[64]:8.4f} {recall:7.4f} {mrecall:7.4f}")
+            say(
+                f"{name:<34} {t_build:8.3f} {load} {mem:7.1f} {times[1]:8.4f} {times[8]:8.4f} {times[32]:8.4f} "
+                f"{times[64]:8.4f} {recall:7.4f} {mrecall:7.4f}"
+            )
             del s
     ctx.results["knn"] = rows
 
@@ -305,9 +345,25 @@ def measure_serve(ctx: Ctx) -> None:
     say("\nserve: spawn -> ready line")
     for size, path in sorted(ctx.paths.items()):
         t0 = time.perf_counter()
-        proc = subprocess.Popen([sys.executable, "-m", "torquematch.stream.cli", "serve", "--index", str(path),
-                                 "--zmq-in", "tcp://127.0.0.1:0", "--pub", "tcp://127.0.0.1:0", "--no-vmc", "--quiet"],
-                                stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+        proc = subprocess.Popen(
+            [
+                sys.executable,
+                "-m",
+                "torquematch.stream.cli",
+                "serve",
+                "--index",
+                str(path),
+                "--zmq-in",
+                "tcp://127.0.0.1:0",
+                "--pub",
+                "tcp://127.0.0.1:0",
+                "--no-vmc",
+                "--quiet",
+            ],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.DEVNULL,
+            text=True,
+        )
         try:
             line = proc.stdout.readline()
             ready_s = time.perf_counter() - t0
@@ -352,7 +408,7 @@ def _throughput(path: Path, clips: list, n_streams: int, matcher: dict, frames_p
     batch = SocketSettings().batch
     t = time.perf_counter()
     for i in range(0, len(seq), batch):
-        d.handle_batch(seq[i:i + batch])
+        d.handle_batch(seq[i : i + batch])
     wall = time.perf_counter() - t
     feats = sum(st.features_out for st in d.streams.values()) - feats0
     return {"input_fps": len(seq) / wall, "feature_fps": feats / wall, "ms_per_feature": 1e3 * wall / max(feats, 1)}
@@ -370,8 +426,10 @@ def measure_throughput(ctx: Ctx) -> None:
                 per_stream = max(240, ctx.args.frames // n)
                 r = _throughput(path, clips, n, cfg, per_stream)
                 rows.append({"size": size, "matcher": name, "streams": n, **r})
-                say(f"{size:>8} {name:<14} {n:>7} {r['input_fps']:>11.0f} {r['feature_fps']:>12.0f} "
-                    f"{r['ms_per_feature']:>10.2f}")
+                say(
+                    f"{size:>8} {name:<14} {n:>7} {r['input_fps']:>11.0f} {r['feature_fps']:>12.0f} "
+                    f"{r['ms_per_feature']:>10.2f}"
+                )
     ctx.results["throughput"] = rows
 
 
@@ -384,8 +442,10 @@ def measure_latency(ctx: Ctx) -> None:
     for size, path in sorted(ctx.paths.items()):
         r = bench_latency(path, clips, 8, ctx.args.latency_s)
         rows.append({"size": size, **r})
-        say(f"  {size:>8} poses: p50 {r['p50_ms']:.1f} ms, p99 {r['p99_ms']:.1f} ms, max {r['max_ms']:.1f} ms "
-            f"({r['received']} of {r['expected']} feature frames)")
+        say(
+            f"  {size:>8} poses: p50 {r['p50_ms']:.1f} ms, p99 {r['p99_ms']:.1f} ms, max {r['max_ms']:.1f} ms "
+            f"({r['received']} of {r['expected']} feature frames)"
+        )
     ctx.results["latency"] = rows
 
 
@@ -433,8 +493,14 @@ MEASUREMENTS: dict[str, Callable[[Ctx], None]] = {
     "latency": measure_latency,
     "accuracy": measure_accuracy,
 }
-NEEDS = {"sizes": ["pool"], "knn": ["pool", "sizes"], "serve": ["pool", "sizes"], "throughput": ["pool", "sizes"],
-         "latency": ["pool", "sizes"], "accuracy": ["pool", "sizes"]}
+NEEDS = {
+    "sizes": ["pool"],
+    "knn": ["pool", "sizes"],
+    "serve": ["pool", "sizes"],
+    "throughput": ["pool", "sizes"],
+    "latency": ["pool", "sizes"],
+    "accuracy": ["pool", "sizes"],
+}
 
 
 def main(argv: list[str] | None = None) -> int:

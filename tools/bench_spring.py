@@ -10,6 +10,7 @@ rules), on smooth random-walk data. Matcher: milliseconds per ``push``
 index of HDM05 actors bd+bk streaming actor dg (tools/eval_stream.py's
 setup; features cached there).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -59,6 +60,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.no_index:
         return 0
     from eval_stream import build_stream, list_clips, load_features
+
     from torquematch.index.features import FeatureConfig
     from torquematch.index.store import TorqueIndex
     from torquematch.stream.matcher import MatcherConfig, StreamMatcher
@@ -70,12 +72,17 @@ def main(argv: list[str] | None = None) -> int:
     index = TorqueIndex.from_features(
         [c["features"] for c in ic],
         [dict(name=c["name"], label=c["label"], actor=c["actor"], rate_hz=fcfg.rate_hz) for c in ic],
-        fcfg)
+        fcfg,
+    )
     frames, _, _ = build_stream([c for c in clips if c["actor"] == "dg"], fcfg.rate_hz, 1.0, 0)
-    print(f"\nStreamMatcher on HDM05 bd+bk ({index.n_motions} clips, {index.n_poses} poses, "
-          f"{args.feature_set}), stream dg ({len(frames)} frames), ms per push")
-    for name, cfg in (("kNN candidates (default)", MatcherConfig()),
-                      ("all patterns live", MatcherConfig(all_patterns=True))):
+    print(
+        f"\nStreamMatcher on HDM05 bd+bk ({index.n_motions} clips, {index.n_poses} poses, "
+        f"{args.feature_set}), stream dg ({len(frames)} frames), ms per push"
+    )
+    for name, cfg in (
+        ("kNN candidates (default)", MatcherConfig()),
+        ("all patterns live", MatcherConfig(all_patterns=True)),
+    ):
         t0 = time.perf_counter()
         m = StreamMatcher(index, cfg)
         start = time.perf_counter() - t0
@@ -84,15 +91,19 @@ def main(argv: list[str] | None = None) -> int:
             a = time.perf_counter()
             m.push(i, i / fcfg.rate_hz, x)
             per[i] = time.perf_counter() - a
-        print(f"  {name:<26} mean {1e3 * per.mean():.2f}, median {1e3 * np.median(per):.2f}, "
-              f"p99 {1e3 * np.quantile(per, 0.99):.2f}, max {1e3 * per.max():.1f} "
-              f"(start-up incl. calibration {start:.1f} s)")
+        print(
+            f"  {name:<26} mean {1e3 * per.mean():.2f}, median {1e3 * np.median(per):.2f}, "
+            f"p99 {1e3 * np.quantile(per, 0.99):.2f}, max {1e3 * per.max():.1f} "
+            f"(start-up incl. calibration {start:.1f} s)"
+        )
     q = index.scale_features(frames[:1000])
     t0 = time.perf_counter()
     for x in q:
         index.knn(x, 16)
-    print(f"  of which kNN alone (k=16, one query per frame, cKDTree): "
-          f"{1e3 * (time.perf_counter() - t0) / len(q):.3f} ms per query")
+    print(
+        f"  of which kNN alone (k=16, one query per frame, cKDTree): "
+        f"{1e3 * (time.perf_counter() - t0) / len(q):.3f} ms per query"
+    )
     return 0
 
 

@@ -24,6 +24,7 @@ the feature filter's inherent lag of ``lag`` frames is not counted: it is
 capture time, reported separately). Clients send at real time (120 Hz per
 stream) so queueing shows only when the daemon cannot keep up.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -42,11 +43,10 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from torquematch.index.io import load_motion  # noqa: E402
 from tools.machine import machine  # noqa: E402
+from torquematch.index.io import load_motion  # noqa: E402
 from torquematch.stream import protocol as P  # noqa: E402
 from torquematch.stream.replay import stream_messages  # noqa: E402
-
 
 
 def data_dir() -> Path:
@@ -99,8 +99,10 @@ def bench_codec(clip) -> None:
         obj = P.decode_raw(cdata)
         P.parse_frame(obj, hello)
     cdec = (time.perf_counter() - t) / n
-    print(f"codec, {sk.n_joints}-joint frame ({len(data)} bytes rotations form, {len(cdata)} bytes channels form): "
-          f"encode {enc * 1e6:.1f} us, decode+validate {dec * 1e6:.1f} us (channels form {cdec * 1e6:.1f} us)")  # fmt: skip
+    print(
+        f"codec, {sk.n_joints}-joint frame ({len(data)} bytes rotations form, {len(cdata)} bytes channels form): "
+        f"encode {enc * 1e6:.1f} us, decode+validate {dec * 1e6:.1f} us (channels form {cdec * 1e6:.1f} us)"
+    )
 
 
 # --------------------------------------------------------------------------- in-process throughput
@@ -111,7 +113,7 @@ def _stream_bytes(clips: list, n_streams: int, seconds: float) -> list[list[byte
     stream i plays the clips from clip i on (streams differ), one after another."""
     out = []
     for i in range(n_streams):
-        order = clips[i % len(clips):] + clips[: i % len(clips)]
+        order = clips[i % len(clips) :] + clips[: i % len(clips)]
         ms = []
         for m in stream_messages(order, f"s{i}"):
             if m["type"] == "end" or (m["type"] == "frame" and m["t"] >= seconds):
@@ -144,7 +146,7 @@ def bench_throughput(db: Path, clips: list, n_streams: int, seconds: float, batc
         d.handle_bytes(s[0])
     seq = [b for group in zip(*[s[1:] for s in per]) for b in group]
     handle_batch = getattr(d, "handle_batch", None) if batch > 1 else None
-    chunks = [seq[i:i + batch] for i in range(0, len(seq), batch)] if handle_batch else [[b] for b in seq]
+    chunks = [seq[i : i + batch] for i in range(0, len(seq), batch)] if handle_batch else [[b] for b in seq]
     per_chunk = np.empty(len(chunks))
     t, c = time.perf_counter(), time.process_time()
     for i, chunk in enumerate(chunks):
@@ -258,7 +260,7 @@ def bench_latency(db: Path, clips: list, n_streams: int, seconds: float) -> dict
         th.start()
         push = ctx.socket(zmq.PUSH)
         push.connect(ready["zmq_in"])
-        for sid, ms in msgs.items():
+        for ms in msgs.values():
             push.send(P.encode(ms[0]))
         time.sleep(0.5)
         encoded = {sid: [P.encode(m) for m in ms[1:]] for sid, ms in msgs.items()}
@@ -289,8 +291,14 @@ def bench_latency(db: Path, clips: list, n_streams: int, seconds: float) -> dict
         f = max(k + lag, 2 * lag) * step
         if (sid, f) in sent:
             lat.append(now - sent[(sid, f)])
-    return {"n": len(lat), "p50_ms": pct(lat, 50) * 1e3, "p99_ms": pct(lat, 99) * 1e3, "max_ms": max(lat) * 1e3 if lat else float("nan"),
-            "received": len(recv), "expected": expect}  # fmt: skip
+    return {
+        "n": len(lat),
+        "p50_ms": pct(lat, 50) * 1e3,
+        "p99_ms": pct(lat, 99) * 1e3,
+        "max_ms": max(lat) * 1e3 if lat else float("nan"),
+        "received": len(recv),
+        "expected": expect,
+    }
 
 
 def _index_sets(spec: str) -> list[tuple[str, ...]]:
@@ -306,8 +314,12 @@ def main() -> int:
     ap.add_argument("--streams", default="1,8,32,64", help="stream counts of the throughput runs")
     ap.add_argument("--latency-streams", default="8", help="stream counts of the real-time latency runs")
     ap.add_argument("--indexes", default="bd,bd+bk+dg", help="actor sets of the indexes, e.g. bd,bd+bk,bd+bk+dg")
-    ap.add_argument("--index-file", action="append", default=[],
-                    help="also an existing .tqm (e.g. a 300k-pose index of tools/bench_scale.py); repeatable")
+    ap.add_argument(
+        "--index-file",
+        action="append",
+        default=[],
+        help="also an existing .tqm (e.g. a 300k-pose index of tools/bench_scale.py); repeatable",
+    )
     ap.add_argument("--batch", type=int, default=256, help="messages per handle_batch in process (server default)")
     ap.add_argument("--no-zmq-saturation", action="store_true", help="skip the flat-out ZeroMQ runs")
     args = ap.parse_args()
@@ -328,38 +340,55 @@ def main() -> int:
     dbs = [build(work, a, folder) for a in sets if a != ("",)] + [Path(p) for p in args.index_file]
     from torquematch.index.store import load_index
 
-    print(f"\nin-process, one core, {args.tp_seconds:g} s of 120 Hz capture per stream, 30 Hz features "
-          f"(batches of <= {args.batch} messages): feature frames/s")
+    print(
+        f"\nin-process, one core, {args.tp_seconds:g} s of 120 Hz capture per stream, 30 Hz features "
+        f"(batches of <= {args.batch} messages): feature frames/s"
+    )
     for db in dbs:
         idx = load_index(str(db))
         for n in streams:
             r = bench_throughput(db, clips, n, args.tp_seconds, args.batch)
             per = r["per_chunk"]
-            print(f"  index {db.stem:22s} {idx.n_poses:6d} poses, {n:3d} stream(s): {r['feature_fps']:7.0f} feature frames/s "
-                  f"wall ({r['feature_fps_cpu']:7.0f} per CPU s; {r['input_fps']:7.0f} input frames/s = "
-                  f"{r['input_fps'] / 120:.1f} real-time 120 Hz streams); {'batch' if r['batched'] else 'message'} "
-                  f"p50 {pct(per, 50) * 1e3:.2f} ms p99 {pct(per, 99) * 1e3:.2f} ms", flush=True)  # fmt: skip
+            print(
+                f"  index {db.stem:22s} {idx.n_poses:6d} poses, {n:3d} stream(s): "
+                f"{r['feature_fps']:7.0f} feature frames/s "
+                f"wall ({r['feature_fps_cpu']:7.0f} per CPU s; {r['input_fps']:7.0f} input frames/s = "
+                f"{r['input_fps'] / 120:.1f} real-time 120 Hz streams); {'batch' if r['batched'] else 'message'} "
+                f"p50 {pct(per, 50) * 1e3:.2f} ms p99 {pct(per, 99) * 1e3:.2f} ms",
+                flush=True,
+            )
     if not args.no_zmq_saturation:
         print("\nthrough ZeroMQ, daemon process, every stream pushed flat out: feature frames/s")
         for db in dbs:
             idx = load_index(str(db))
             for n in streams:
                 r = bench_saturation_zmq(db, clips, n, args.tp_seconds)
-                print(f"  index {db.stem:22s} {idx.n_poses:6d} poses, {n:3d} stream(s): {r['feature_fps']:7.0f} feature frames/s "
-                      f"({r['received']}/{r['expected']} in {r['wall_s']:.1f} s)", flush=True)  # fmt: skip
+                print(
+                    f"  index {db.stem:22s} {idx.n_poses:6d} poses, {n:3d} stream(s): "
+                    f"{r['feature_fps']:7.0f} feature frames/s "
+                    f"({r['received']}/{r['expected']} in {r['wall_s']:.1f} s)",
+                    flush=True,
+                )
     print(f"\nlatency through ZeroMQ (daemon process, {args.seconds:g} s of capture per run, clients at 120 Hz each):")
     lat_streams = [1, 2] if args.quick else [int(x) for x in args.latency_streams.split(",")]
     for db in dbs:
         idx = load_index(str(db))
         for n in lat_streams:
             r = bench_latency(db, clips, n, args.seconds)
-            print(f"  index {db.stem:22s} {idx.n_poses:6d} poses, {n} stream(s): p50 {r['p50_ms']:6.2f} ms  "
-                  f"p99 {r['p99_ms']:7.2f} ms  max {r['max_ms']:7.1f} ms  ({r['received']}/{r['expected']} feature frames)", flush=True)  # fmt: skip
+            print(
+                f"  index {db.stem:22s} {idx.n_poses:6d} poses, {n} stream(s): p50 {r['p50_ms']:6.2f} ms  "
+                f"p99 {r['p99_ms']:7.2f} ms  max {r['max_ms']:7.1f} ms "
+                f" ({r['received']}/{r['expected']} feature frames)",
+                flush=True,
+            )
     from torquematch.index.features import FeatureConfig
 
     cfg = FeatureConfig()
     print(f"load average after the run (1, 5, 15 min): {' '.join(f'{x:.2f}' for x in os.getloadavg())}")
-    print(f"\n(plus the feature filter's inherent lag: {cfg.lag_frames} frames = {cfg.lag_frames / cfg.rate_hz * 1e3:.0f} ms of capture time)")
+    print(
+        f"\n(plus the feature filter's inherent lag: {cfg.lag_frames} frames "
+        f"= {cfg.lag_frames / cfg.rate_hz * 1e3:.0f} ms of capture time)"
+    )
     return 0
 
 

@@ -12,6 +12,7 @@ Per clip, the final match overlapping it most decides (``stream.demo.score``).
 
     .venv/bin/python tools/eval_live_bandai.py [--data ../shared/data/bandai] [--vmc-speed 4]
 """
+
 from __future__ import annotations
 
 import argparse
@@ -23,6 +24,7 @@ REPO = Path(__file__).resolve().parents[1]
 if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
+from tools.machine import machine  # noqa: E402
 from torquematch.index.build import compute_features, sidecar_label  # noqa: E402
 from torquematch.index.features import FeatureConfig  # noqa: E402
 from torquematch.index.io import load_motion  # noqa: E402
@@ -31,7 +33,6 @@ from torquematch.stream.daemon import Daemon, setup_logging  # noqa: E402
 from torquematch.stream.demo import LIVE_FEATURE_SET  # noqa: E402
 from torquematch.stream.harness import BackgroundDaemon, ReportCollector, score  # noqa: E402
 from torquematch.stream.replay import replay  # noqa: E402
-from tools.machine import machine  # noqa: E402
 
 
 def _serve(index, jobs: list[tuple[str, list, list]], vmc_speed: float) -> list[tuple[str, list, dict]]:
@@ -106,34 +107,41 @@ def main(argv: list[str] | None = None) -> int:
     feats, recs, _ = compute_features([str(f) for f in files], cfg, progress=None)
     motions = [load_motion(f) for f in files]
     labels = [sidecar_label(f) for f in files]
-    print(f"data: {len(files)} Bandai clips from {args.data}, {cfg.feature_set}; "
-          f"features in {time.perf_counter() - t0:.0f} s")
+    print(
+        f"data: {len(files)} Bandai clips from {args.data}, {cfg.feature_set}; "
+        f"features in {time.perf_counter() - t0:.0f} s"
+    )
     rows: dict[str, list] = {"replay": [], "vmc": [], "self-replay": [], "self-vmc": []}
     infos: dict[str, list] = {k: [] for k in rows}
     for i in range(len(files)):  # leave one out: the index holds the 15 other clips
         keep = [j for j in range(len(files)) if j != i]
         index = TorqueIndex.from_features([feats[j] for j in keep], [recs[j] for j in keep], cfg)
-        for how, results, info in _serve(index, [("replay", [motions[i]], [labels[i]]),
-                                                 ("vmc", [motions[i]], [labels[i]])], args.vmc_speed):
+        for how, results, info in _serve(
+            index, [("replay", [motions[i]], [labels[i]]), ("vmc", [motions[i]], [labels[i]])], args.vmc_speed
+        ):
             rows[how] += results
             infos[how].append(info)
     # every clip streamed against the index of all 16 (it is in there: a sanity check)
     full = TorqueIndex.from_features(feats, recs, cfg)
-    for name, (_, results, info) in zip(("self-replay", "self-vmc"), _serve(
-            full, [("replay", motions, labels), ("vmc", motions, labels)], args.vmc_speed)):
+    for name, (_, results, info) in zip(
+        ("self-replay", "self-vmc"),
+        _serve(full, [("replay", motions, labels), ("vmc", motions, labels)], args.vmc_speed),
+    ):
         rows[name] += results
         infos[name].append(info)
     for how, results in rows.items():
         ok = sum(r.correct for r in results)
         dists = sorted(r.distance for r in results if r.correct and r.distance is not None)
         inf = infos[how]
-        print(f"{how:12s}: {ok}/{len(results)} recognized = {100.0 * ok / max(1, len(results)):.0f} %; median distance "
-              f"of the correct {dists[len(dists) // 2] if dists else float('nan'):.4g}; streams opened "
-              f"{sum(x['streams'] for x in inf)} for {len(inf)} sender run(s); frames "
-              f"{sum(x['frames_in'] for x in inf)}/{sum(x['frames_sent'] for x in inf)}; error reports "
-              f"{sum(x['errors'] for x in inf)}; match start_s range "
-              f"{min((s for x in inf for s in x['start_s']), default=float('nan')):.2f}.."
-              f"{max((s for x in inf for s in x['start_s']), default=float('nan')):.2f}")
+        print(
+            f"{how:12s}: {ok}/{len(results)} recognized = {100.0 * ok / max(1, len(results)):.0f} %; median distance "
+            f"of the correct {dists[len(dists) // 2] if dists else float('nan'):.4g}; streams opened "
+            f"{sum(x['streams'] for x in inf)} for {len(inf)} sender run(s); frames "
+            f"{sum(x['frames_in'] for x in inf)}/{sum(x['frames_sent'] for x in inf)}; error reports "
+            f"{sum(x['errors'] for x in inf)}; match start_s range "
+            f"{min((s for x in inf for s in x['start_s']), default=float('nan')):.2f}.."
+            f"{max((s for x in inf for s in x['start_s']), default=float('nan')):.2f}"
+        )
         if args.per_clip:
             for r in results:
                 d = f"{r.distance:.4g}" if r.distance is not None else "-"

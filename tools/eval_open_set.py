@@ -24,6 +24,7 @@ fit a loaded machine. Features come from eval_stream's cache.
     .venv/bin/python tools/eval_open_set.py --thresholds 0.6,0.8,1.0,1.2 --json /tmp/open.json
     .venv/bin/python tools/eval_open_set.py --plot docs/img/open_set.png   # needs the plot extra
 """
+
 from __future__ import annotations
 
 import argparse
@@ -37,7 +38,6 @@ from pathlib import Path
 for _v in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_v, "1")
 
-import numpy as np  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 if str(REPO) not in sys.path:
@@ -56,8 +56,9 @@ _STATE: dict = {}
 def _split(job: tuple[str, str]) -> list[dict]:
     """One (held-out actor, left-out class) split at every threshold."""
     actor, left_out = job
-    clips, fcfg, thresholds, base, gap_s, seed, post_hoc, per_class = (_STATE[k] for k in (
-        "clips", "fcfg", "thresholds", "base", "gap_s", "seed", "post_hoc", "per_class"))
+    clips, fcfg, thresholds, base, gap_s, seed, post_hoc, per_class = (
+        _STATE[k] for k in ("clips", "fcfg", "thresholds", "base", "gap_s", "seed", "post_hoc", "per_class")
+    )
     idx_clips = [c for c in clips if c["actor"] != actor and c["label"] != left_out]
     st_clips = [c for c in clips if c["actor"] == actor]
     if per_class:
@@ -109,8 +110,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--cache", type=Path, default=Path("/tmp/torquematch_eval_cache"))
     ap.add_argument("--jobs", type=int, default=2)
     ap.add_argument("--post-hoc", action="store_true", help="one run per split, smaller thresholds cut its matches")
-    ap.add_argument("--known-per-class", type=int, default=0, metavar="N",
-                    help="stream N clips per known class (0: all)")
+    ap.add_argument(
+        "--known-per-class", type=int, default=0, metavar="N", help="stream N clips per known class (0: all)"
+    )
     ap.add_argument("--json", type=Path)
     ap.add_argument("--plot", type=Path, help="write the curve (PNG, matplotlib)")
     args = ap.parse_args(argv)
@@ -136,11 +138,13 @@ def main(argv: list[str] | None = None) -> int:
         for j in jobs:
             rows += _split(j)
     print(f"machine: {machine()}")
-    print(f"HDM05 {args.data}: {len(clips)} clips; left-out classes {len(classes)}; "
-          f"held-out actors {', '.join(actors)}; "
-          f"{len(jobs)} splits (actor x left-out class), {args.feature_set}, {time.perf_counter() - t0:.0f} s"
-          + (f"; {args.known_per_class} clip(s) per known class streamed" if args.known_per_class else "")
-          + ("; thresholds below the largest: post-hoc cut" if args.post_hoc else ""))
+    print(
+        f"HDM05 {args.data}: {len(clips)} clips; left-out classes {len(classes)}; "
+        f"held-out actors {', '.join(actors)}; "
+        f"{len(jobs)} splits (actor x left-out class), {args.feature_set}, {time.perf_counter() - t0:.0f} s"
+        + (f"; {args.known_per_class} clip(s) per known class streamed" if args.known_per_class else "")
+        + ("; thresholds below the largest: post-hoc cut" if args.post_hoc else "")
+    )
     curve = []
     for thr in thresholds:
         rs = [r for r in rows if r["threshold"] == thr]
@@ -150,8 +154,10 @@ def main(argv: list[str] | None = None) -> int:
         curve.append(dict(threshold=thr, known=k, known_recognized=ko / max(k, 1), unknown=u,
                           unknown_rejected=ur / max(u, 1), used_min=min(used), used_max=max(used)))  # fmt: skip
         name = f"{thr:g}" if thr != "cal" else f"cal ({min(used):.2f}..{max(used):.2f})"
-        print(f"threshold {name:>18}: known recognized {ko}/{k} = {100 * ko / max(k, 1):5.1f} %, "
-              f"unknown rejected {ur}/{u} = {100 * ur / max(u, 1):5.1f} %")
+        print(
+            f"threshold {name:>18}: known recognized {ko}/{k} = {100 * ko / max(k, 1):5.1f} %, "
+            f"unknown rejected {ur}/{u} = {100 * ur / max(u, 1):5.1f} %"
+        )
     if args.json:
         args.json.write_text(json.dumps(dict(machine=machine(), curve=curve, rows=rows), indent=1))
     if args.plot:

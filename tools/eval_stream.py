@@ -24,13 +24,13 @@ Features are cached (``--cache``, default /tmp/torquematch_eval_cache), keyed
 by the feature configuration and the source of the modules that compute
 features (``index.cli_index.feature_code_hash``).
 """
+
 from __future__ import annotations
 
 import argparse
 import dataclasses
 import hashlib
 import json
-import os
 import re
 import sys
 import time
@@ -43,15 +43,14 @@ REPO = Path(__file__).resolve().parents[1]
 if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
+from tools.machine import machine  # noqa: E402
 from torquematch.index.cli_index import feature_code_hash  # noqa: E402
 from torquematch.index.features import FeatureConfig, batch_features  # noqa: E402
 from torquematch.index.io import load_motion  # noqa: E402
 from torquematch.index.store import TorqueIndex  # noqa: E402
 from torquematch.stream.matcher import MatcherConfig, StreamMatcher  # noqa: E402
-from tools.machine import machine  # noqa: E402
 
 _NAME = re.compile(r"HDM_(?P<actor>[a-z]+)_(?P<label>.+)_(?P<take>\d+)_\d+$")
-
 
 
 def list_clips(data: Path) -> list[dict]:
@@ -85,20 +84,24 @@ def _features_job(args: tuple[str, dict, float, str]) -> tuple[str, str]:
         n = int(round((hold_s + 0.5) * motion.rate_hz))
         last = motion.frames(motion.n_frames - 1)
         held = dataclasses.replace(
-            last, local_rotations=np.repeat(last.local_rotations, n, axis=0),
-            local_positions_m=np.repeat(last.local_positions_m, n, axis=0))
+            last,
+            local_rotations=np.repeat(last.local_rotations, n, axis=0),
+            local_positions_m=np.repeat(last.local_positions_m, n, axis=0),
+        )
         g = batch_features(held, config)
         np.save(Path(out_dir) / f"{name}.hold.npy", g.astype(np.float64))
     return path, name
 
 
-def load_features(clips: list[dict], config: FeatureConfig, cache: Path, hold_s: float,
-                  jobs: int) -> None:
+def load_features(clips: list[dict], config: FeatureConfig, cache: Path, hold_s: float, jobs: int) -> None:
     """Fill clip["features"] (F, D) and clip["hold"] (G, D) from the cache,
     computing what is missing."""
     d = _cache_dir(cache, config, hold_s)
-    todo = [c for c in clips if not (d / f"{c['name']}.npy").exists()
-            or (hold_s > 0 and not (d / f"{c['name']}.hold.npy").exists())]
+    todo = [
+        c
+        for c in clips
+        if not (d / f"{c['name']}.npy").exists() or (hold_s > 0 and not (d / f"{c['name']}.hold.npy").exists())
+    ]
     if todo:
         t0 = time.perf_counter()
         jobs_args = [(c["path"], config.to_dict(), hold_s, str(d)) for c in todo]
@@ -108,8 +111,9 @@ def load_features(clips: list[dict], config: FeatureConfig, cache: Path, hold_s:
         else:
             for a in jobs_args:
                 _features_job(a)
-        print(f"features of {len(todo)} clips computed in {time.perf_counter() - t0:.1f} s "
-              f"(cache {d})", file=sys.stderr)
+        print(
+            f"features of {len(todo)} clips computed in {time.perf_counter() - t0:.1f} s (cache {d})", file=sys.stderr
+        )
     for c in clips:
         c["features"] = np.load(d / f"{c['name']}.npy", allow_pickle=False)
         if hold_s > 0:
@@ -157,8 +161,15 @@ def score(events: list[dict], truth: list[tuple], gaps: list[tuple], rate_hz: fl
         delay = events[best]["time_s"] - s1 if best is not None else None
         if best is not None:
             assigned.setdefault(best, []).append(ci)
-        per_clip.append(dict(name=name, label=lb, pred=pred, delay_s=delay,
-                             distance=events[best]["distance"] if best is not None else None))
+        per_clip.append(
+            dict(
+                name=name,
+                label=lb,
+                pred=pred,
+                delay_s=delay,
+                distance=events[best]["distance"] if best is not None else None,
+            )
+        )
     gap_events = 0
     for e in events:
         ln = e["end_s"] - e["start_s"] + 1.0 / rate_hz
@@ -175,13 +186,19 @@ def score(events: list[dict], truth: list[tuple], gaps: list[tuple], rate_hz: fl
         conf[c["label"]][c["pred"] if c["pred"] is not None else "(none)"] += 1
     delays = np.array([c["delay_s"] for c in per_clip if c["delay_s"] is not None])
     return dict(
-        clips=len(truth), correct=correct, accuracy=correct / max(len(truth), 1),
-        missed=sum(1 for c in per_clip if c["pred"] is None), events=len(events),
-        gap_events=gap_events, extra_events=extra, events_shared_by_clips=shared,
+        clips=len(truth),
+        correct=correct,
+        accuracy=correct / max(len(truth), 1),
+        missed=sum(1 for c in per_clip if c["pred"] is None),
+        events=len(events),
+        gap_events=gap_events,
+        extra_events=extra,
+        events_shared_by_clips=shared,
         delay_median_s=float(np.median(delays)) if delays.size else None,
         delay_p90_s=float(np.quantile(delays, 0.9)) if delays.size else None,
         delay_max_s=float(delays.max()) if delays.size else None,
-        confusion=conf, per_clip=per_clip,
+        confusion=conf,
+        per_clip=per_clip,
     )
 
 
@@ -203,12 +220,17 @@ def run_stream(index: TorqueIndex, mcfg: MatcherConfig, frames: np.ndarray, rate
             else:
                 n_best += 1
     events += matcher.end()
-    return dict(events=events, n_best=n_best, startup_s=t_start,
-                ms_per_frame=1e3 * float(per_frame.mean()),
-                ms_per_frame_p99=1e3 * float(np.quantile(per_frame, 0.99)),
-                ms_per_frame_max=1e3 * float(per_frame.max()),
-                live_mean=float(live.mean()), live_max=int(live.max()),
-                describe=matcher.describe())
+    return dict(
+        events=events,
+        n_best=n_best,
+        startup_s=t_start,
+        ms_per_frame=1e3 * float(per_frame.mean()),
+        ms_per_frame_p99=1e3 * float(np.quantile(per_frame, 0.99)),
+        ms_per_frame_max=1e3 * float(per_frame.max()),
+        live_mean=float(live.mean()),
+        live_max=int(live.max()),
+        describe=matcher.describe(),
+    )
 
 
 def _parse_set(items: list[str]) -> dict:
@@ -252,8 +274,8 @@ def normalize_torques(clips: list[dict], config: FeatureConfig, how: str) -> Non
     """Divide the torque dimensions (T sets) of clip["features"] and ["hold"]
     in place by the body mass ("kg") or by mass times the actor's stature
     ("kg_m": median toe-to-head span at frame 0 over the actor's clips)."""
-    from torquematch.index.features import feature_names
     from tools.experiments.body_norm import stature_m
+    from torquematch.index.features import feature_names
 
     torque = np.array([n.split(".")[-1].startswith("t") for n in feature_names(config.feature_set)])
     per_actor: dict[str, float] = {}
@@ -280,15 +302,18 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--scaling", default="group")
     ap.add_argument("--gap-s", type=float, default=1.0, help="held-pose gap between clips, s")
     ap.add_argument("--seed", type=int, default=0, help="clip order of the stream")
-    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                    help="MatcherConfig field (repeatable)")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="MatcherConfig field (repeatable)")
     ap.add_argument("--cache", type=Path, default=Path("/tmp/torquematch_eval_cache"))
     ap.add_argument("--jobs", type=int, default=2)
     ap.add_argument("--json", type=Path, help="write the full result here")
     ap.add_argument("--per-clip", action="store_true", help="print every clip")
-    ap.add_argument("--torque-norm", choices=("none", "kg", "kg_m"), default="none",
-                    help="divide the torque dimensions by the body mass (kg) or by mass and the actor's stature "
-                         "(kg_m; tools/experiments/body_norm.py)")
+    ap.add_argument(
+        "--torque-norm",
+        choices=("none", "kg", "kg_m"),
+        default="none",
+        help="divide the torque dimensions by the body mass (kg) or by mass and the actor's stature "
+        "(kg_m; tools/experiments/body_norm.py)",
+    )
     args = ap.parse_args(argv)
 
     fcfg = FeatureConfig(feature_set=args.feature_set)
@@ -300,33 +325,51 @@ def main(argv: list[str] | None = None) -> int:
     load_features(clips, fcfg, args.cache, args.gap_s, args.jobs)
     if args.torque_norm != "none":
         normalize_torques(clips, fcfg, args.torque_norm)
-    motions = [dict(name=c["name"], label=c["label"], actor=c["actor"], source=c["path"],
-                    n_frames=len(c["features"]), rate_hz=fcfg.rate_hz) for c in idx_clips]
-    index = TorqueIndex.from_features([c["features"] for c in idx_clips], motions, fcfg,
-                                      scaling=args.scaling)
+    motions = [
+        dict(
+            name=c["name"],
+            label=c["label"],
+            actor=c["actor"],
+            source=c["path"],
+            n_frames=len(c["features"]),
+            rate_hz=fcfg.rate_hz,
+        )
+        for c in idx_clips
+    ]
+    index = TorqueIndex.from_features([c["features"] for c in idx_clips], motions, fcfg, scaling=args.scaling)
     frames, truth, gaps = build_stream(st_clips, fcfg.rate_hz, args.gap_s, args.seed)
     mcfg = MatcherConfig(**_parse_set(args.set))
     res = run_stream(index, mcfg, frames, fcfg.rate_hz)
     sc = score(res["events"], truth, gaps, fcfg.rate_hz)
 
     print(f"machine: {machine()}")
-    print(f"index: actors {'+'.join(args.index)}, {index.n_motions} clips, {index.n_poses} poses, "
-          f"{args.feature_set}, scaling {args.scaling}; stream: actor {args.stream}, {len(truth)} clips, "
-          f"{len(frames)} frames ({len(frames) / fcfg.rate_hz:.0f} s), gaps {args.gap_s} s")
+    print(
+        f"index: actors {'+'.join(args.index)}, {index.n_motions} clips, {index.n_poses} poses, "
+        f"{args.feature_set}, scaling {args.scaling}; stream: actor {args.stream}, {len(truth)} clips, "
+        f"{len(frames)} frames ({len(frames) / fcfg.rate_hz:.0f} s), gaps {args.gap_s} s"
+    )
     d = res["describe"]
-    print(f"matcher: threshold {d['threshold']:.4f} (normalized distance), {d['patterns']} patterns, settings "
-          f"{ {k: v for k, v in dataclasses.asdict(mcfg).items() if v != getattr(MatcherConfig(), k)} }")
+    print(
+        f"matcher: threshold {d['threshold']:.4f} (normalized distance), {d['patterns']} patterns, settings "
+        f"{ {k: v for k, v in dataclasses.asdict(mcfg).items() if v != getattr(MatcherConfig(), k)} }"
+    )
     if "calibration" in d:
         print(f"calibration: {d['calibration']}")
-    print(f"accuracy {sc['correct']}/{sc['clips']} = {100 * sc['accuracy']:.1f} %, missed {sc['missed']}, "
-          f"events {sc['events']}, gap events {sc['gap_events']}, extra events {sc['extra_events']}, "
-          f"events shared by 2+ clips {sc['events_shared_by_clips']}")
+    print(
+        f"accuracy {sc['correct']}/{sc['clips']} = {100 * sc['accuracy']:.1f} %, missed {sc['missed']}, "
+        f"events {sc['events']}, gap events {sc['gap_events']}, extra events {sc['extra_events']}, "
+        f"events shared by 2+ clips {sc['events_shared_by_clips']}"
+    )
     if sc["delay_median_s"] is not None:
-        print(f"delay after clip end: median {sc['delay_median_s']:.2f} s, p90 {sc['delay_p90_s']:.2f} s, "
-              f"max {sc['delay_max_s']:.2f} s")
-    print(f"time per frame: mean {res['ms_per_frame']:.2f} ms, p99 {res['ms_per_frame_p99']:.2f} ms, "
-          f"max {res['ms_per_frame_max']:.1f} ms; live candidates mean {res['live_mean']:.0f}, "
-          f"max {res['live_max']}; start-up (incl. calibration) {res['startup_s']:.1f} s")
+        print(
+            f"delay after clip end: median {sc['delay_median_s']:.2f} s, p90 {sc['delay_p90_s']:.2f} s, "
+            f"max {sc['delay_max_s']:.2f} s"
+        )
+    print(
+        f"time per frame: mean {res['ms_per_frame']:.2f} ms, p99 {res['ms_per_frame_p99']:.2f} ms, "
+        f"max {res['ms_per_frame_max']:.1f} ms; live candidates mean {res['live_mean']:.0f}, "
+        f"max {res['live_max']}; start-up (incl. calibration) {res['startup_s']:.1f} s"
+    )
     print_confusion(sc["confusion"])
     if args.per_clip:
         for c in sc["per_clip"]:
@@ -335,9 +378,14 @@ def main(argv: list[str] | None = None) -> int:
             ds = f"{c['distance']:.3f}" if c["distance"] is not None else "-"
             print(f"  {mark} {c['name']:<48} -> {c['pred']}  distance {ds}  delay {dl}")
     if args.json:
-        out = dict(machine=machine(), args={k: str(v) for k, v in vars(args).items()},
-                   matcher=d, score=sc, timing={k: v for k, v in res.items() if k != "events"},
-                   events=res["events"])
+        out = dict(
+            machine=machine(),
+            args={k: str(v) for k, v in vars(args).items()},
+            matcher=d,
+            score=sc,
+            timing={k: v for k, v in res.items() if k != "events"},
+            events=res["events"],
+        )
         args.json.write_text(json.dumps(out, indent=1, default=str))
     return 0
 

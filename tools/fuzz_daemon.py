@@ -10,6 +10,7 @@ SIGTERM), its RSS start / max / end, error reports by code (``internal``
 must be 0), how many were rate-limited, the size of its log, and whether the
 legitimate stream got the same final matches as alone (in-process reference).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -38,12 +39,31 @@ from torquematch.stream.daemon import Daemon, load_daemon_index  # noqa: E402
 from torquematch.stream.ownership import new_session, with_session  # noqa: E402
 from torquematch.stream.replay import stream_messages  # noqa: E402
 
-BONES = ("Hips", "Spine", "Head", "LeftUpperArm", "LeftLowerArm", "LeftHand", "RightUpperArm", "RightLowerArm",
-         "RightHand", "LeftUpperLeg", "LeftLowerLeg", "LeftFoot", "RightUpperLeg", "RightLowerLeg", "RightFoot")  # fmt: skip
+BONES = (
+    "Hips",
+    "Spine",
+    "Head",
+    "LeftUpperArm",
+    "LeftLowerArm",
+    "LeftHand",
+    "RightUpperArm",
+    "RightLowerArm",
+    "RightHand",
+    "LeftUpperLeg",
+    "LeftLowerLeg",
+    "LeftFoot",
+    "RightUpperLeg",
+    "RightLowerLeg",
+    "RightFoot",
+)
 
 
 def _matches(reports) -> list[tuple]:
-    return [(r["label"], r["start_frame"], r["end_frame"]) for r in reports if r["type"] == "match" and r.get("stream") == "legit"]
+    return [
+        (r["label"], r["start_frame"], r["end_frame"])
+        for r in reports
+        if r["type"] == "match" and r.get("stream") == "legit"
+    ]
 
 
 def main() -> None:
@@ -66,8 +86,23 @@ def main() -> None:
 
     log_path = args.work / "fuzz_daemon.stderr"
     with open(log_path, "w") as log:
-        cmd = [sys.executable, "-m", "torquematch.stream.cli", "serve", "--index", str(index_path), "--zmq-in",
-               "tcp://127.0.0.1:0", "--pub", "tcp://127.0.0.1:0", "--osc-in", "0", "--vmc-port", "0", "--jsonl"]  # fmt: skip
+        cmd = [
+            sys.executable,
+            "-m",
+            "torquematch.stream.cli",
+            "serve",
+            "--index",
+            str(index_path),
+            "--zmq-in",
+            "tcp://127.0.0.1:0",
+            "--pub",
+            "tcp://127.0.0.1:0",
+            "--osc-in",
+            "0",
+            "--vmc-port",
+            "0",
+            "--jsonl",
+        ]
         proc = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.PIPE, stderr=log, text=True)
         ready = None
         while ready is None:

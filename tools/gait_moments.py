@@ -9,6 +9,7 @@ ankle +x = plantarflexion, knee -x = extension, hip +x = extension.
 
     .venv/bin/python tools/gait_moments.py [--plot docs/img/name.png] CLIP ...
 """
+
 from __future__ import annotations
 
 import argparse
@@ -123,7 +124,6 @@ def main() -> None:
         plot_knee_evidence(args.clips, cfg, args.knee_plot)
 
 
-
 def knee_geometry(phys, side: str) -> dict[str, np.ndarray]:
     """Per frame, one leg: knee flexion angle (deg, between hip->knee and
     knee->ankle), horizontal distance of the knee ahead of the foot's model
@@ -191,7 +191,13 @@ def plot_knee_evidence(clips: list[str], config: FeatureConfig, out_png: str) ->
         a.set_title("levers (left foot loaded)")
         a = ax[row, 2]
         a.plot(t, mo, "k", label="knee extension moment (Newton-Euler)")
-        a.plot(t, g["lever_knee_ext_nm"] / config.body_mass_kg, "tab:purple", ls="--", label="foot GRF x lever about the knee")
+        a.plot(
+            t,
+            g["lever_knee_ext_nm"] / config.body_mass_kg,
+            "tab:purple",
+            ls="--",
+            label="foot GRF x lever about the knee",
+        )
         a.axhspan(0.4, 0.9, color="tab:green", alpha=0.3, label="literature peak 0.4-0.9")
         a.set_title("knee moment, N m/kg")
         for a in ax[row]:

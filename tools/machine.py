@@ -1,4 +1,5 @@
 """One line naming the machine a benchmark ran on (printed by every tools/ script)."""
+
 from __future__ import annotations
 
 import os
@@ -18,5 +19,7 @@ def machine() -> str:
                     break
     except OSError:
         pass
-    return (f"{cpu}, {os.cpu_count()} cores, {platform.system()} {platform.release()} {platform.machine()}, "
-            f"Python {platform.python_version()}, numpy {np.__version__}")
+    return (
+        f"{cpu}, {os.cpu_count()} cores, {platform.system()} {platform.release()} {platform.machine()}, "
+        f"Python {platform.python_version()}, numpy {np.__version__}"
+    )

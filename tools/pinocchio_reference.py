@@ -32,6 +32,7 @@ the data moves the torques (a model question, not an implementation check).
 Usage: pinocchio_reference.py [CLIP ...]   (default: the sample walk, hop and
 jog plus a shared lie-down clip when present)
 """
+
 from __future__ import annotations
 
 import argparse
@@ -84,8 +85,10 @@ def spherical_model(body: B.BodyModel) -> pin.Model:
             jid = model.addJoint(p + 1, pin.JointModelSpherical(), placement, B.SEGMENTS[s])
         assert jid == s + 1
         model.appendBodyToJoint(
-            jid, pin.Inertia(float(body.segment_mass_kg[s]), levers[s], np.diag(body.inertia_kgm2[s])),
-            pin.SE3.Identity())
+            jid,
+            pin.Inertia(float(body.segment_mass_kg[s]), levers[s], np.diag(body.inertia_kgm2[s])),
+            pin.SE3.Identity(),
+        )
     return model
 
 
@@ -101,13 +104,21 @@ def free_model(body: B.BodyModel) -> pin.Model:
         jid = model.addJoint(p + 1, pin.JointModelFreeFlyer(), pin.SE3.Identity(), B.SEGMENTS[s])
         assert jid == s + 1
         model.appendBodyToJoint(
-            jid, pin.Inertia(float(body.segment_mass_kg[s]), levers[s], np.diag(body.inertia_kgm2[s])),
-            pin.SE3.Identity())
+            jid,
+            pin.Inertia(float(body.segment_mass_kg[s]), levers[s], np.diag(body.inertia_kgm2[s])),
+            pin.SE3.Identity(),
+        )
     return model
 
 
-def _fext(model: pin.Model, rot: np.ndarray, origin: np.ndarray, segments: np.ndarray,
-          points_m: np.ndarray, forces_n: np.ndarray) -> list:
+def _fext(
+    model: pin.Model,
+    rot: np.ndarray,
+    origin: np.ndarray,
+    segments: np.ndarray,
+    points_m: np.ndarray,
+    forces_n: np.ndarray,
+) -> list:
     """Contact forces (world, at world points) as Pinocchio local joint forces.
 
     rot (S, 3, 3), origin (S, 3) body frames of one frame; points/forces (P, 3)."""
@@ -122,6 +133,7 @@ def _fext(model: pin.Model, rot: np.ndarray, origin: np.ndarray, segments: np.nd
 # --------------------------------------------------------------------------
 # Synthetic rigid motion: Pinocchio state -> our SegmentKinematics inputs
 # --------------------------------------------------------------------------
+
 
 def random_states(model: pin.Model, n: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """n independent random (q, v, a) of ``spherical_model``: random
@@ -184,8 +196,9 @@ def _point_kinematics(frame: pin.SE3, vel: pin.Motion, acc: pin.Motion, local: n
     return pos, rot @ v_p.linear, rot @ (a_p.linear + np.cross(v_p.angular, v_p.linear))
 
 
-def pinocchio_kinematics(model: pin.Model, body: B.BodyModel, qs: np.ndarray, vs: np.ndarray,
-                         acc: np.ndarray) -> PinKinematics:
+def pinocchio_kinematics(
+    model: pin.Model, body: B.BodyModel, qs: np.ndarray, vs: np.ndarray, acc: np.ndarray
+) -> PinKinematics:
     """Forward kinematics of n states of ``spherical_model`` (gravity-free
     accelerations), in our world-array layout."""
     data = model.createData()
@@ -212,8 +225,7 @@ def pinocchio_kinematics(model: pin.Model, body: B.BodyModel, qs: np.ndarray, vs
     w_hat = _skew(out["omega"])
     a_hat = _skew(out["alpha"])
     rot_d = np.stack([rot, w_hat @ rot, (a_hat + w_hat @ w_hat) @ rot])
-    return PinKinematics(rot, out["origin"], out["omega"], out["alpha"], out["com"], out["cv"], out["ca"],
-                         lmd, rot_d)
+    return PinKinematics(rot, out["origin"], out["omega"], out["alpha"], out["com"], out["cv"], out["ca"], lmd, rot_d)
 
 
 def _skew(v: np.ndarray) -> np.ndarray:
@@ -223,8 +235,16 @@ def _skew(v: np.ndarray) -> np.ndarray:
     return m
 
 
-def rnea_spherical(model: pin.Model, pk: PinKinematics, qs: np.ndarray, vs: np.ndarray, acc: np.ndarray,
-                   points_m: np.ndarray, forces_n: np.ndarray, segments: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def rnea_spherical(
+    model: pin.Model,
+    pk: PinKinematics,
+    qs: np.ndarray,
+    vs: np.ndarray,
+    acc: np.ndarray,
+    points_m: np.ndarray,
+    forces_n: np.ndarray,
+    segments: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray]:
     """Pinocchio inverse dynamics of ``spherical_model`` states with contact forces.
 
     Returns tau (n, nv) (root 6: force, moment at the pelvis in the root
@@ -245,6 +265,7 @@ def rnea_spherical(model: pin.Model, pk: PinKinematics, qs: np.ndarray, vs: np.n
 # --------------------------------------------------------------------------
 # Our kinematics -> 6-DoF tree state (exact conversion)
 # --------------------------------------------------------------------------
+
 
 @dataclass
 class FreeState:
@@ -284,8 +305,9 @@ def free_state(kin: dyn.SegmentKinematics) -> FreeState:
     a_o = kin.com_acc_m_s2 - np.cross(al, r) - np.cross(w, np.cross(w, r))
     rt = np.swapaxes(rot, -1, -2)
     body_v = np.concatenate([np.einsum("nsij,nsj->nsi", rt, v_o), np.einsum("nsij,nsj->nsi", rt, w)], -1)
-    body_a = np.concatenate([np.einsum("nsij,nsj->nsi", rt, a_o - np.cross(w, v_o)),
-                             np.einsum("nsij,nsj->nsi", rt, al)], -1)
+    body_a = np.concatenate(
+        [np.einsum("nsij,nsj->nsi", rt, a_o - np.cross(w, v_o)), np.einsum("nsij,nsj->nsi", rt, al)], -1
+    )
     levers = np.einsum("nsij,nsj->nsi", rt, r)
     q = np.zeros((n, 7 * N_SEG))
     v = np.zeros((n, 6 * N_SEG))
@@ -302,9 +324,9 @@ def free_state(kin: dyn.SegmentKinematics) -> FreeState:
                 rel = frames[p].inverse() * frames[s]
                 v_j = vel[s] - rel.actInv(vel[p])
                 a_j = accel[s] - rel.actInv(accel[p]) - vel[s].cross(v_j)
-            q[i, 7 * s:7 * s + 7] = pin.SE3ToXYZQUAT(rel)
-            v[i, 6 * s:6 * s + 6] = v_j.vector
-            a[i, 6 * s:6 * s + 6] = a_j.vector
+            q[i, 7 * s : 7 * s + 7] = pin.SE3ToXYZQUAT(rel)
+            v[i, 6 * s : 6 * s + 6] = v_j.vector
+            a[i, 6 * s : 6 * s + 6] = a_j.vector
     return FreeState(q, v, a, levers, origin, body_v, body_a)
 
 
@@ -330,8 +352,9 @@ class FreeCheck:
     tau: np.ndarray
 
 
-def run_free(body: B.BodyModel, kin: dyn.SegmentKinematics, points_m: np.ndarray, forces_n: np.ndarray,
-             segments: np.ndarray) -> FreeCheck:
+def run_free(
+    body: B.BodyModel, kin: dyn.SegmentKinematics, points_m: np.ndarray, forces_n: np.ndarray, segments: np.ndarray
+) -> FreeCheck:
     """Drive ``free_model`` with our kinematics: check its forward kinematics
     against ours, then inverse dynamics with our contact forces as fext."""
     model = free_model(body)
@@ -342,13 +365,17 @@ def run_free(body: B.BodyModel, kin: dyn.SegmentKinematics, points_m: np.ndarray
     tau = np.zeros((n, model.nv))
     for i in range(n):
         for s in range(N_SEG):
-            model.inertias[s + 1] = pin.Inertia(float(body.segment_mass_kg[s]), st.levers_m[i, s],
-                                                np.diag(body.inertia_kgm2[s]))
+            model.inertias[s + 1] = pin.Inertia(
+                float(body.segment_mass_kg[s]), st.levers_m[i, s], np.diag(body.inertia_kgm2[s])
+            )
         pin.forwardKinematics(model, data, st.q[i], st.v[i], st.a[i])
         for s in range(N_SEG):
             m_s, v_s, a_s = data.oMi[s + 1], data.v[s + 1], data.a[s + 1]
-            err["pose"] = max(err["pose"], np.abs(m_s.rotation - kin.rotation[i, s]).max(),
-                              np.abs(m_s.translation - st.origin_m[i, s]).max())
+            err["pose"] = max(
+                err["pose"],
+                np.abs(m_s.rotation - kin.rotation[i, s]).max(),
+                np.abs(m_s.translation - st.origin_m[i, s]).max(),
+            )
             _, cv, ca = _point_kinematics(m_s, v_s, a_s, st.levers_m[i, s])
             err["cv"] = max(err["cv"], np.abs(cv - kin.com_vel_m_s[i, s]).max())
             err["ca"] = max(err["ca"], np.abs(ca - kin.com_acc_m_s2[i, s]).max())
@@ -359,8 +386,7 @@ def run_free(body: B.BodyModel, kin: dyn.SegmentKinematics, points_m: np.ndarray
     return FreeCheck(err["pose"], err["cv"], err["ca"], err["w"], err["al"], tau)
 
 
-def ours_in_body_frames(kin: dyn.SegmentKinematics, jf: np.ndarray, jt: np.ndarray,
-                        root_res: np.ndarray) -> np.ndarray:
+def ours_in_body_frames(kin: dyn.SegmentKinematics, jf: np.ndarray, jt: np.ndarray, root_res: np.ndarray) -> np.ndarray:
     """Our newton_euler output as (n, S, 6) wrenches comparable to Pinocchio's:
     per segment [force, moment about its proximal landmark] in its body frame;
     segment 0 is the root residual (ours is about the root COM: shifted)."""
@@ -420,10 +446,15 @@ def check_physics(body: B.BodyModel, phys) -> ClipReport:
         max_force_n=max_f,
         torque_rel=float(np.linalg.norm(diff[:, 1:, 3:], axis=-1).max() / max_t),
         force_rel=float(np.linalg.norm(diff[:, 1:, :3], axis=-1).max() / max_f),
-        root_rel=float(max(np.linalg.norm(diff[:, 0, :3], axis=-1).max() / weight,
-                           np.linalg.norm(diff[:, 0, 3:], axis=-1).max() / max_t)),
-        fk=dict(pose=chk.fk_pose, com_vel=chk.fk_com_vel, com_acc=chk.fk_com_acc,
-                omega=chk.fk_omega, alpha=chk.fk_alpha),
+        root_rel=float(
+            max(
+                np.linalg.norm(diff[:, 0, :3], axis=-1).max() / weight,
+                np.linalg.norm(diff[:, 0, 3:], axis=-1).max() / max_t,
+            )
+        ),
+        fk=dict(
+            pose=chk.fk_pose, com_vel=chk.fk_com_vel, com_acc=chk.fk_com_acc, omega=chk.fk_omega, alpha=chk.fk_alpha
+        ),
     )
 
 
@@ -462,9 +493,17 @@ def check_rigid_replay(body: B.BodyModel, phys) -> SyntheticReport:
     return check_rigid_states(body, model, q, v, a, points_m=phys.contact_points_m, forces_n=phys.contact_forces_n)
 
 
-def check_rigid_states(body: B.BodyModel, model: pin.Model, qs: np.ndarray, vs: np.ndarray, acc: np.ndarray,
-                       points_m: np.ndarray | None = None, forces_n: np.ndarray | None = None,
-                       rng: np.random.Generator | None = None, force_scale_n: float = 300.0) -> SyntheticReport:
+def check_rigid_states(
+    body: B.BodyModel,
+    model: pin.Model,
+    qs: np.ndarray,
+    vs: np.ndarray,
+    acc: np.ndarray,
+    points_m: np.ndarray | None = None,
+    forces_n: np.ndarray | None = None,
+    rng: np.random.Generator | None = None,
+    force_scale_n: float = 300.0,
+) -> SyntheticReport:
     """Ours vs rnea on given states of ``spherical_model``; contact forces
     given (world, at world points), or random at our contact points."""
     n = len(qs)
@@ -492,8 +531,12 @@ def check_rigid_states(body: B.BodyModel, model: pin.Model, qs: np.ndarray, vs: 
         kin_err=kin_err,
         torque_rel=float(np.linalg.norm(theirs_m - ours[:, 1:, 3:], axis=-1).max() / max_t),
         force_rel=float(np.linalg.norm(jf_pin[:, 1:] - ours[:, 1:, :3], axis=-1).max() / max_f),
-        root_rel=float(max(np.linalg.norm(tau[:, :3] - ours[:, 0, :3], axis=-1).max() / max_f,
-                           np.linalg.norm(tau[:, 3:6] - ours[:, 0, 3:], axis=-1).max() / max_t)),
+        root_rel=float(
+            max(
+                np.linalg.norm(tau[:, :3] - ours[:, 0, :3], axis=-1).max() / max_f,
+                np.linalg.norm(tau[:, 3:6] - ours[:, 0, 3:], axis=-1).max() / max_t,
+            )
+        ),
     )
 
 
@@ -517,14 +560,21 @@ def spherical_state(body: B.BodyModel, kin: dyn.SegmentKinematics) -> tuple[np.n
         a_j = np.einsum("nij,nj->ni", rt[:, s], kin.alpha_rad_s2[:, s] - kin.alpha_rad_s2[:, p]) - np.cross(w_loc, v_j)
         for i in range(n):
             rel = place.T @ rt[i, p] @ rot[i, s]
-            q[i, 7 + 4 * (s - 1):7 + 4 * s] = pin.Quaternion(orthogonal(rel)).coeffs()
-        v[:, 6 + 3 * (s - 1):6 + 3 * s] = v_j
-        a[:, 6 + 3 * (s - 1):6 + 3 * s] = a_j
+            q[i, 7 + 4 * (s - 1) : 7 + 4 * s] = pin.Quaternion(orthogonal(rel)).coeffs()
+        v[:, 6 + 3 * (s - 1) : 6 + 3 * s] = v_j
+        a[:, 6 + 3 * (s - 1) : 6 + 3 * s] = a_j
     return q, v, a
 
 
-def _rigid_com(model: pin.Model, q: np.ndarray, v: np.ndarray, a: np.ndarray, levers: np.ndarray,
-               kin: dyn.SegmentKinematics, what: str) -> np.ndarray:
+def _rigid_com(
+    model: pin.Model,
+    q: np.ndarray,
+    v: np.ndarray,
+    a: np.ndarray,
+    levers: np.ndarray,
+    kin: dyn.SegmentKinematics,
+    what: str,
+) -> np.ndarray:
     """(n, S, 3) rigid-tree COM velocity or acceleration minus ours."""
     data = model.createData()
     out = np.zeros((q.shape[0], N_SEG, 3))
@@ -565,9 +615,13 @@ def rigid_gap(body: B.BodyModel, phys, skip_frames: int = 0) -> dict:
     ca_gap = float(np.linalg.norm(_rigid_com(model, q, v, a, levers, kin, "acc")[keep], axis=-1).max())
     gap = np.linalg.norm(torques - ours, axis=-1)[keep] / scale  # (n', K)
     per_joint = gap.max(axis=0)
-    return dict(com_vel_gap=cv_gap, com_acc_gap=ca_gap, torque_rel=float(per_joint.max()),
-                torque_rel_median=float(np.median(gap.max(axis=1))),
-                per_joint={j: float(x) for j, x in zip(B.JOINTS, per_joint)})
+    return dict(
+        com_vel_gap=cv_gap,
+        com_acc_gap=ca_gap,
+        torque_rel=float(per_joint.max()),
+        torque_rel_median=float(np.median(gap.max(axis=1))),
+        per_joint={j: float(x) for j, x in zip(B.JOINTS, per_joint)},
+    )
 
 
 def physics_of(path: str | Path, config=None):
@@ -599,31 +653,43 @@ def main(argv: list[str] | None = None) -> int:
     for c in clips:
         body, phys = physics_of(c)
         syn = check_synthetic(body)
-        print(f"{Path(c).name} synthetic rigid states: torque rel {syn.torque_rel:.2e}, force rel "
-              f"{syn.force_rel:.2e}, root rel {syn.root_rel:.2e}, kinematics "
-              f"{', '.join(f'{k} {v:.1e}' for k, v in syn.kin_err.items())}")
+        print(
+            f"{Path(c).name} synthetic rigid states: torque rel {syn.torque_rel:.2e}, force rel "
+            f"{syn.force_rel:.2e}, root rel {syn.root_rel:.2e}, kinematics "
+            f"{', '.join(f'{k} {v:.1e}' for k, v in syn.kin_err.items())}"
+        )
         rr = check_rigid_replay(body, phys)
-        print(f"{Path(c).name} clip made rigid, spherical tree: torque rel {rr.torque_rel:.2e}, force rel "
-              f"{rr.force_rel:.2e}, root rel {rr.root_rel:.2e}, kinematics max "
-              f"{max(rr.kin_err.values()):.1e}")
+        print(
+            f"{Path(c).name} clip made rigid, spherical tree: torque rel {rr.torque_rel:.2e}, force rel "
+            f"{rr.force_rel:.2e}, root rel {rr.root_rel:.2e}, kinematics max "
+            f"{max(rr.kin_err.values()):.1e}"
+        )
         gap = rigid_gap(body, phys, args.skip)
-        print(f"{Path(c).name} rigid spherical tree vs our data: COM vel gap {gap['com_vel_gap']:.3f} m/s, "
-              f"COM acc gap {gap['com_acc_gap']:.2f} m/s^2, torque rel max {gap['torque_rel']:.3f} "
-              f"median frame {gap['torque_rel_median']:.3f} "
-              f"(worst {max(gap['per_joint'], key=gap['per_joint'].get)})")
+        print(
+            f"{Path(c).name} rigid spherical tree vs our data: COM vel gap {gap['com_vel_gap']:.3f} m/s, "
+            f"COM acc gap {gap['com_acc_gap']:.2f} m/s^2, torque rel max {gap['torque_rel']:.3f} "
+            f"median frame {gap['torque_rel_median']:.3f} "
+            f"(worst {max(gap['per_joint'], key=gap['per_joint'].get)})"
+        )
         body, phys = physics_of(c)
         rep = check_physics(body, phys)
-        print(f"{Path(c).name}: {rep.frames} frames, max torque {rep.max_torque_nm:.1f} N m, "
-              f"torque rel {rep.torque_rel:.2e}, force rel {rep.force_rel:.2e}, root rel {rep.root_rel:.2e}, "
-              f"fk {', '.join(f'{k} {v:.1e}' for k, v in rep.fk.items())}")
+        print(
+            f"{Path(c).name}: {rep.frames} frames, max torque {rep.max_torque_nm:.1f} N m, "
+            f"torque rel {rep.torque_rel:.2e}, force rel {rep.force_rel:.2e}, root rel {rep.root_rel:.2e}, "
+            f"fk {', '.join(f'{k} {v:.1e}' for k, v in rep.fk.items())}"
+        )
     return 0
 
 
 def default_clips() -> list[str]:
     sample = REPO / "data" / "sample"
-    clips = [sample / "cmu" / "02_01.bvh", sample / "hdm05" / "HDM_bd_hopBothLegs1hops_005_120.amc",
-             sample / "hdm05" / "HDM_bd_jogLeftCircle4StepsRstart_001_120.amc",
-             sample / "cmu" / "13_11.bvh", sample / "hdm05" / "HDM_dg_squat1Reps_033_120.amc"]
+    clips = [
+        sample / "cmu" / "02_01.bvh",
+        sample / "hdm05" / "HDM_bd_hopBothLegs1hops_005_120.amc",
+        sample / "hdm05" / "HDM_bd_jogLeftCircle4StepsRstart_001_120.amc",
+        sample / "cmu" / "13_11.bvh",
+        sample / "hdm05" / "HDM_dg_squat1Reps_033_120.amc",
+    ]
     lie = REPO.parent / "shared" / "data" / "hdm05" / "HDM_bd_lieDownFloor_001_120.amc"
     if lie.exists():
         clips.append(lie)

@@ -7,6 +7,7 @@ before numpy is imported, hence this wrapper.
 
 Usage: tools/run_eval.py [eval options...]   (same as `torquematch eval`)
 """
+
 from __future__ import annotations
 
 import os

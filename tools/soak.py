@@ -11,6 +11,7 @@ Latency of a report: its arrival at the subscriber minus the wall time its
 queueing and processing delay, not the feature filter's lag. The index
 defaults to HDM05 bd + bk (../shared/data, else the sample), built if needed.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -171,15 +172,33 @@ def main() -> None:
     sent = sum(s.sent_frames for s in senders)
     got = sum(e["frames_in"] for e in ends.values())
     after30 = [(t, r) for t, r in rss if t >= 30.0]
-    slope = np.polyfit([t for t, _ in after30], [r for _, r in after30], 1)[0] * 60 if len(after30) >= 3 else float("nan")
-    print(json.dumps({
-        "streams": args.streams, "seconds": args.seconds, "frames_sent": sent, "frames_in": got, "frames_lost": sent - got,
-        "stream_ends": len(ends), "daemon_alive_at_end": alive, "exit_code": proc.returncode, "errors": errors,
-        "rss_mb_start": round(rss[0][1], 1), "rss_mb_end": round(rss[-1][1], 1), "rss_mb_max": round(max(r for _, r in rss), 1),
-        "rss_mb_per_min_after_30s": round(float(slope), 2), "reports_timed": len(latencies),
-        "latency_s_p50": round(float(np.percentile(lat, 50)), 3), "latency_s_p99": round(float(np.percentile(lat, 99)), 3),
-        "max_behind_s": max((e.get("max_behind_s", 0.0) for e in ends.values()), default=None),
-    }, indent=1))  # fmt: skip
+    slope = (
+        np.polyfit([t for t, _ in after30], [r for _, r in after30], 1)[0] * 60 if len(after30) >= 3 else float("nan")
+    )
+    print(
+        json.dumps(
+            {
+                "streams": args.streams,
+                "seconds": args.seconds,
+                "frames_sent": sent,
+                "frames_in": got,
+                "frames_lost": sent - got,
+                "stream_ends": len(ends),
+                "daemon_alive_at_end": alive,
+                "exit_code": proc.returncode,
+                "errors": errors,
+                "rss_mb_start": round(rss[0][1], 1),
+                "rss_mb_end": round(rss[-1][1], 1),
+                "rss_mb_max": round(max(r for _, r in rss), 1),
+                "rss_mb_per_min_after_30s": round(float(slope), 2),
+                "reports_timed": len(latencies),
+                "latency_s_p50": round(float(np.percentile(lat, 50)), 3),
+                "latency_s_p99": round(float(np.percentile(lat, 99)), 3),
+                "max_behind_s": max((e.get("max_behind_s", 0.0) for e in ends.values()), default=None),
+            },
+            indent=1,
+        )
+    )
 
 
 if __name__ == "__main__":

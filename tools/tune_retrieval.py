@@ -12,6 +12,7 @@ Usage: tune_retrieval.py CACHE_DIR [--sets T30,P30,J30] [--scalings none,zscore,
 A variant is spatial:velocity(0/1):norm[:cca_components:cca_reg].
 CACHE_DIR holds <set>.tqm files written by `torquematch eval --cache`.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -74,7 +75,9 @@ def main() -> int:
     ap.add_argument("cache")
     ap.add_argument("--sets", default="T30,P30,J30")
     ap.add_argument("--scalings", default="none,zscore,group")
-    ap.add_argument("--variants", default="none:1:n+m,none:0:n+m,none:1:path,none:0:path,cca:1:path:10:0.1,cca:1:n+m:10:1.0")
+    ap.add_argument(
+        "--variants", default="none:1:n+m,none:0:n+m,none:1:path,none:0:path,cca:1:path:10:0.1,cca:1:n+m:10:1.0"
+    )
     ap.add_argument("--knn", default="16,64,256")
     ap.add_argument("--smooth", default="1", help="experiment: centred moving average of N frames before DTW")
     args = ap.parse_args()
@@ -101,15 +104,24 @@ def main() -> int:
                 nm = np.array([len(ys[q]) + len(ys[j]) for j in others], dtype=np.float64)
                 for v, d in zip(variants, dists):
                     d[q, others] = aligned_distance_batch(xas, yas, v, nm)
-            cands = {kk: [candidate_motions(ix, ys[q], kk, min_count=int((labels == labels[q]).sum()) - 1,
-                                            exclude=[q])[0] for q in range(n)] for kk in knn_ks}
+            cands = {
+                kk: [
+                    candidate_motions(ix, ys[q], kk, min_count=int((labels == labels[q]).sum()) - 1, exclude=[q])[0]
+                    for q in range(n)
+                ]
+                for kk in knn_ks
+            }
             mean_c = {kk: np.mean([len(c) for c in cands[kk]]) for kk in knn_ks}
-            print(f"{s} scaling {scaling} smooth {smooth} ({time.perf_counter() - t0:.0f} s); mean candidates per query: "
-                  + ", ".join(f"knn {kk}: {mean_c[kk]:.0f}" for kk in knn_ks))
+            print(
+                f"{s} scaling {scaling} smooth {smooth} ({time.perf_counter() - t0:.0f} s); mean candidates per query: "
+                + ", ".join(f"knn {kk}: {mean_c[kk]:.0f}" for kk in knn_ks)
+            )
             for v, d in zip(variants, dists):
-                txt = (f"    {v.spatial}:{int(v.velocity)}:{v.norm}"
-                       + (f":{v.n_components}:{v.reg}" if v.spatial == "cca" else "")
-                       + f"  exhaustive {r_precision(d, labels):.3f}")
+                txt = (
+                    f"    {v.spatial}:{int(v.velocity)}:{v.norm}"
+                    + (f":{v.n_components}:{v.reg}" if v.spatial == "cca" else "")
+                    + f"  exhaustive {r_precision(d, labels):.3f}"
+                )
                 for kk in knn_ks:
                     txt += f"  knn {kk}: {r_precision(d, labels, cands[kk]):.3f}"
                 print(txt)

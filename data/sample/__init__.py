@@ -3,6 +3,7 @@
 Installed as package data, so the demo and the quick start work from a plain
 wheel as well as from a checkout.
 """
+
 from __future__ import annotations
 
 from pathlib import Path

@@ -1,4 +1,5 @@
 """Hand-written elementary rotation matrices (degrees), an oracle for the readers' tests."""
+
 import numpy as np
 
 

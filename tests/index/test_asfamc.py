@@ -1,4 +1,5 @@
 """ASF/AMC reader: hand-computed bones, rest-pose oracle, real files, errors."""
+
 from __future__ import annotations
 
 import re
@@ -7,14 +8,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from tests.index.rotations import rx as _rx
+from tests.index.rotations import ry as _ry
 from torquematch.index.asfamc import SkeletonNotFoundError, find_asf, read_amc, read_asf
 from torquematch.index.bvh import read_bvh, write_bvh
+from torquematch.index.errors import MotionFormatError
 from torquematch.index.kinematics import forward_kinematics, quat_to_matrix
-from torquematch.index.motion import MotionFormatError
-from tests.index.rotations import rx as _rx, ry as _ry, rz as _rz
 
 INCH = 0.0254
-
 
 
 _ASF = """# tiny skeleton
@@ -142,7 +143,9 @@ def test_rest_pose_matches_asf_directions(sample_dir: Path, tmp_path: Path) -> N
             continue
         d, length = bones[parent]
         for k in kids:
-            np.testing.assert_allclose(pos[names.index(k)], pos[names.index(parent)] + d / np.linalg.norm(d) * length, atol=1e-9)
+            np.testing.assert_allclose(
+                pos[names.index(k)], pos[names.index(parent)] + d / np.linalg.norm(d) * length, atol=1e-9
+            )
 
 
 def _check_amc(m) -> None:
@@ -226,8 +229,18 @@ def _line(text: str, needle: str) -> int:
     "case,edit,needle,expect",
     [
         ("keyword", lambda t: t.replace("     length 2.0", "     lenght 2.0"), "lenght", "unknown keyword 'lenght'"),
-        ("number", lambda t: t.replace("direction 1 0 0\n     length 2.0", "direction 1 O 0\n     length 2.0"), "1 O 0", "not a number: 'O'"),
-        ("limits", lambda t: t.replace("    limits (-180.0 180.0)\n           (-180.0 180.0)", "    limits (-180.0 180.0)"), "LAST_LIMITS", "2 dof but 1 limits"),
+        (
+            "number",
+            lambda t: t.replace("direction 1 0 0\n     length 2.0", "direction 1 O 0\n     length 2.0"),
+            "1 O 0",
+            "not a number: 'O'",
+        ),
+        (
+            "limits",
+            lambda t: t.replace("    limits (-180.0 180.0)\n           (-180.0 180.0)", "    limits (-180.0 180.0)"),
+            "LAST_LIMITS",
+            "2 dof but 1 limits",
+        ),
         ("truncated", lambda t: t[: t.index("    dof rz rx")], None, "file ends inside the bone"),
         ("section", lambda t: t.replace(":hierarchy", ":hierachy"), ":hierachy", "unknown keyword ':hierachy'"),
     ],
@@ -265,7 +278,9 @@ def test_malformed_amc(tmp_path: Path, case, edit, needle, expect) -> None:
         read_amc(p, asf)
     msg = str(info.value)
     assert str(p) in msg and expect in msg, msg
-    assert info.value.line == _line(text, needle) if case != "truncated" else info.value.line == len(text.split("\n")), msg
+    assert (
+        info.value.line == _line(text, needle) if case != "truncated" else info.value.line == len(text.split("\n"))
+    ), msg
 
 
 def test_translation_and_length_dofs(tmp_path: Path) -> None:

@@ -1,6 +1,7 @@
 """Motion-level copies: the mirror is exact on real clips (features equal the
 original's with left and right swapped and the reflected axes negated), time
 warps resample the motion, labels follow the mirror."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -37,8 +38,9 @@ def _mirror_columns(feature_set: str) -> tuple[np.ndarray, np.ndarray]:
     return np.array(perm), np.array(sign)
 
 
-@pytest.mark.parametrize("clip", ["hdm05/HDM_bd_kickLFront1Reps_003_120.amc",
-                                  "hdm05/HDM_dg_grabHighR_016_120.amc", "cmu/02_01.bvh"])
+@pytest.mark.parametrize(
+    "clip", ["hdm05/HDM_bd_kickLFront1Reps_003_120.amc", "hdm05/HDM_dg_grabHighR_016_120.amc", "cmu/02_01.bvh"]
+)
 def test_mirrored_clip_features_are_the_swapped_originals(sample_dir, clip):
     m = load_motion(sample_dir / clip)
     mm = mirror(m)
@@ -86,15 +88,22 @@ def test_time_warp_resamples_the_motion(sample_dir):
         time_warp(m, 0.0)
 
 
-@pytest.mark.parametrize("label, mirrored", [
-    ("depositFloorR", "depositFloorL"), ("kickLFront1Reps", "kickRFront1Reps"),
-    ("elbowToKnee1RepsLelbowStart", "elbowToKnee1RepsRelbowStart"),
-    ("jogLeftCircle4StepsRstart", "jogRightCircle4StepsLstart"), ("sneak2StepsLStart", "sneak2StepsRStart"),
-    ("hopBothLegs1hops", "hopBothLegs1hops"), ("squat1Reps", "squat1Reps"), ("lieDownFloor", "lieDownFloor"),
-    ("rotateArmsBothBackward1Reps", "rotateArmsBothBackward1Reps"),
-    ("dataset-2_wave-left-hand", "dataset-2_wave-right-hand"),
-    ("dataset-2_walk-turn-right", "dataset-2_walk-turn-left"),
-])
+@pytest.mark.parametrize(
+    "label, mirrored",
+    [
+        ("depositFloorR", "depositFloorL"),
+        ("kickLFront1Reps", "kickRFront1Reps"),
+        ("elbowToKnee1RepsLelbowStart", "elbowToKnee1RepsRelbowStart"),
+        ("jogLeftCircle4StepsRstart", "jogRightCircle4StepsLstart"),
+        ("sneak2StepsLStart", "sneak2StepsRStart"),
+        ("hopBothLegs1hops", "hopBothLegs1hops"),
+        ("squat1Reps", "squat1Reps"),
+        ("lieDownFloor", "lieDownFloor"),
+        ("rotateArmsBothBackward1Reps", "rotateArmsBothBackward1Reps"),
+        ("dataset-2_wave-left-hand", "dataset-2_wave-right-hand"),
+        ("dataset-2_walk-turn-right", "dataset-2_walk-turn-left"),
+    ],
+)
 def test_mirror_label(label, mirrored):
     assert mirror_label(label) == mirrored
     assert mirror_label(mirrored) == label
@@ -103,8 +112,14 @@ def test_mirror_label(label, mirrored):
 def test_augmented_features_mark_copies(sample_dir):
     files = [sample_dir / "hdm05/HDM_bd_grabHighR_004_120.amc", sample_dir / "hdm05/missing.amc"]
     feats, recs, skipped = augmented_features(files, FeatureConfig(), warps=(0.8, 1.25), jobs=1, progress=None)
-    assert [r["augment"] for r in recs] == [None, "warp0.80", "warp1.25", "mirror", "mirror+warp0.80",
-                                           "mirror+warp1.25"]
+    assert [r["augment"] for r in recs] == [
+        None,
+        "warp0.80",
+        "warp1.25",
+        "mirror",
+        "mirror+warp0.80",
+        "mirror+warp1.25",
+    ]
     assert recs[0]["copy_of"] is None and all(r["copy_of"] == recs[0]["source"] for r in recs[1:])
     assert [r["label"] for r in recs] == ["grabHighR"] * 3 + ["grabHighL"] * 3
     assert len(feats[2]) > len(feats[0]) > len(feats[1])

@@ -1,4 +1,5 @@
 """Body model: de Leva parameters, rest-pose lengths, segment frames, on real skeletons."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -18,7 +19,7 @@ def test_tables_are_consistent():
     assert len(B.SEGMENTS) == 16 and len(B.JOINTS) == 15
     assert np.all(B.SEGMENT_PARENTS[1:] < np.arange(1, 16))
     # joint k joins child segment k+1 at that segment's proximal landmark
-    for k, j in enumerate(B.JOINTS):
+    for k, _j in enumerate(B.JOINTS):
         assert B.SEGMENT_ENDPOINTS[k + 1][0] == B.JOINT_LANDMARKS[k]
     assert set(B.JOINT_LANDMARKS) <= set(B.LANDMARK_NAMES)
     # de Leva mass fractions of the whole body sum to 1
@@ -58,8 +59,11 @@ def test_hdm05_body_models(sample_dir, actor):
 
 def test_segment_long_axes_follow_the_landmarks(sample_dir, shared_data):
     """R_world[driver] @ r_align keeps y along proximal -> distal in every frame."""
-    paths = [sample_dir / "cmu" / "02_01.bvh", next((sample_dir / "hdm05").glob("HDM_bd_throw*.amc")),
-             shared_data / "bandai" / "dataset-2_walk_normal_001.bvh"]
+    paths = [
+        sample_dir / "cmu" / "02_01.bvh",
+        next((sample_dir / "hdm05").glob("HDM_bd_throw*.amc")),
+        shared_data / "bandai" / "dataset-2_walk_normal_001.bvh",
+    ]
     for path in paths:
         ph = batch_physics(load_motion(path), FeatureConfig())
         lm = ph.kin.landmarks_m
@@ -85,8 +89,11 @@ def test_frames_are_anatomical_on_every_rig(sample_dir, shared_data):
     anatomical, so its frames come from the reference pose)."""
     from torquematch.index.features import heading_frames
 
-    paths = [sample_dir / "cmu" / "07_01.bvh", next((sample_dir / "hdm05").glob("HDM_bk_jog*.amc")),
-             shared_data / "bandai" / "dataset-2_walk_normal_002.bvh"]
+    paths = [
+        sample_dir / "cmu" / "07_01.bvh",
+        next((sample_dir / "hdm05").glob("HDM_bk_jog*.amc")),
+        shared_data / "bandai" / "dataset-2_walk_normal_002.bvh",
+    ]
     idx = {s: i for i, s in enumerate(B.SEGMENTS)}
     for path in paths:
         m, front = _front(path)
@@ -96,7 +103,9 @@ def test_frames_are_anatomical_on_every_rig(sample_dir, shared_data):
         for seg in ("lower_trunk", "upper_trunk", "l_thigh", "r_thigh", "l_shank", "r_shank"):
             assert np.median(x_in_heading[:, idx[seg], 0]) > 0.8, (path.name, seg)
     assert _front(shared_data / "bandai" / "dataset-2_walk_normal_002.bvh")[1].body is None  # fitted on frame 0
-    assert not B.is_anatomical_rest(_front(shared_data / "bandai" / "dataset-2_walk_normal_002.bvh")[1].rest_landmarks_m)
+    assert not B.is_anatomical_rest(
+        _front(shared_data / "bandai" / "dataset-2_walk_normal_002.bvh")[1].rest_landmarks_m
+    )
 
 
 def test_bad_inputs_raise_clear_errors():

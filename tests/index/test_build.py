@@ -1,4 +1,5 @@
 """Building an index from real sample clips: labels, skipped files, CLI."""
+
 from __future__ import annotations
 
 import io
@@ -8,7 +9,7 @@ import shutil
 import numpy as np
 import pytest
 
-from torquematch.index.build import build_index, read_labels, sidecar_label, LabelFileError
+from torquematch.index.build import LabelFileError, build_index, read_labels, sidecar_label
 from torquematch.index.store import load_index
 
 
@@ -16,8 +17,13 @@ from torquematch.index.store import load_index
 def clip_dir(sample_dir, tmp_path_factory):
     d = tmp_path_factory.mktemp("clips")
     hdm = sample_dir / "hdm05"
-    for name in ("HDM_bd.asf", "HDM_bk.asf", "HDM_bd_squat1Reps_003_120.amc",
-                 "HDM_bk_squat1Reps_019_120.amc", "HDM_bd_kickLFront1Reps_003_120.amc"):
+    for name in (
+        "HDM_bd.asf",
+        "HDM_bk.asf",
+        "HDM_bd_squat1Reps_003_120.amc",
+        "HDM_bk_squat1Reps_019_120.amc",
+        "HDM_bd_kickLFront1Reps_003_120.amc",
+    ):
         shutil.copy(hdm / name, d / name)
     shutil.copy(sample_dir / "cmu" / "02_01.bvh", d / "02_01.bvh")
     # a broken BVH: header cut in the middle

@@ -1,4 +1,5 @@
 """BVH reader/writer: hand-computed kinematics, real files, round trips, errors."""
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -6,11 +7,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from tests.index.rotations import rx as _rx
+from tests.index.rotations import ry as _ry
+from tests.index.rotations import rz as _rz
 from torquematch.index.bvh import infer_length_unit, read_bvh, skeleton_span, write_bvh
+from torquematch.index.errors import MotionFormatError
 from torquematch.index.kinematics import forward_kinematics, quat_to_matrix
-from torquematch.index.motion import MotionFormatError
-from tests.index.rotations import rx as _rx, ry as _ry, rz as _rz
-
 
 _ELEM = {"X": _rx, "Y": _ry, "Z": _rz}
 
@@ -87,7 +89,9 @@ def test_hand_computed_world_positions(tmp_path: Path, order: str) -> None:
         x2 = x1 + r1 @ np.array([0.0, 0.5, 0.1])
         x3 = x2 + r2 @ np.array([0.0, 0.2, 0.05])
         np.testing.assert_allclose(pos[f], np.stack([x0, x1, x2, x3]), atol=1e-9)
-        np.testing.assert_allclose(quat_to_matrix(motion.local_rotations[f, 1]), _euler(order, fr["spine_r"]), atol=1e-12)
+        np.testing.assert_allclose(
+            quat_to_matrix(motion.local_rotations[f, 1]), _euler(order, fr["spine_r"]), atol=1e-12
+        )
 
 
 def test_unit_inference() -> None:
@@ -189,7 +193,11 @@ def test_round_trip_bandai(shared_data: Path, tmp_path: Path) -> None:
 
 
 def test_more_frame_lines_than_declared_is_a_problem(tmp_path: Path) -> None:
-    text = _three_joint_bvh("ZXY", [{"root_p": [0, 1, 0], "root_r": [0, 0, 0], "spine_r": [1, 2, 3], "spine_p": [0, 1, 0], "head_r": [0, 0, 0]}] * 3)
+    text = _three_joint_bvh(
+        "ZXY",
+        [{"root_p": [0, 1, 0], "root_r": [0, 0, 0], "spine_r": [1, 2, 3], "spine_p": [0, 1, 0], "head_r": [0, 0, 0]}]
+        * 3,
+    )
     text = text.replace("Frames: 3", "Frames:\t2").replace("Frame Time: 0.0333333", "Frame Time:0.01\r\n\r\n")
     p = tmp_path / "extra.bvh"
     p.write_text(text, newline="")
@@ -198,7 +206,10 @@ def test_more_frame_lines_than_declared_is_a_problem(tmp_path: Path) -> None:
     assert "3 frame lines found" in m.metadata["problems"][0]
 
 
-_GOOD = _three_joint_bvh("ZXY", [{"root_p": [0, 1, 0], "root_r": [0, 0, 0], "spine_r": [1, 2, 3], "spine_p": [0, 1, 0], "head_r": [0, 0, 0]}] * 3)
+_GOOD = _three_joint_bvh(
+    "ZXY",
+    [{"root_p": [0, 1, 0], "root_r": [0, 0, 0], "spine_r": [1, 2, 3], "spine_p": [0, 1, 0], "head_r": [0, 0, 0]}] * 3,
+)
 
 
 def _line_of(text: str, needle: str) -> int:
@@ -208,11 +219,27 @@ def _line_of(text: str, needle: str) -> int:
 @pytest.mark.parametrize(
     "case,edit,expect",
     [
-        ("keyword", lambda t: t.replace("\tOFFSET 0.1 0.2 0.3", "\tOFSET 0.1 0.2 0.3"), ("unknown keyword 'OFSET'", "OFSET")),
+        (
+            "keyword",
+            lambda t: t.replace("\tOFFSET 0.1 0.2 0.3", "\tOFSET 0.1 0.2 0.3"),
+            ("unknown keyword 'OFSET'", "OFSET"),
+        ),
         ("number", lambda t: t.replace("OFFSET 0.0 0.5 0.1", "OFFSET 0.0 0,5 0.1"), ("'0,5'", "0,5")),
-        ("channels", lambda t: t.replace("CHANNELS 3 Zrotation", "CHANNELS 3 Qrotation"), ("unknown channel", "Qrotation")),
-        ("braces", lambda t: t.replace("\t\t\t}\r\n\t\t}\r\n\t}\r\n}", "\t\t\t}\r\n\t\t}\r\n\t}\r\n}\r\n}"), ("unbalanced braces", None)),
-        ("braces_missing", lambda t: t.replace("\t}\r\n}\r\nMOTION", "\t}\r\nMOTION"), ("HIERARCHY ends before the '}' closing joint 'hips'", None)),
+        (
+            "channels",
+            lambda t: t.replace("CHANNELS 3 Zrotation", "CHANNELS 3 Qrotation"),
+            ("unknown channel", "Qrotation"),
+        ),
+        (
+            "braces",
+            lambda t: t.replace("\t\t\t}\r\n\t\t}\r\n\t}\r\n}", "\t\t\t}\r\n\t\t}\r\n\t}\r\n}\r\n}"),
+            ("unbalanced braces", None),
+        ),
+        (
+            "braces_missing",
+            lambda t: t.replace("\t}\r\n}\r\nMOTION", "\t}\r\nMOTION"),
+            ("HIERARCHY ends before the '}' closing joint 'hips'", None),
+        ),
         ("missing_motion", lambda t: t[: t.index("MOTION")], ("no 'MOTION'", None)),
         ("truncated", lambda t: t[: t.rindex("0.0 1.0")], ("expected 15 channel values, found", "LAST")),
         ("short_frames", lambda t: t.replace("Frames: 3", "Frames: 5"), ("'Frames: 5' was declared", "LAST")),
@@ -258,14 +285,36 @@ def test_z_up_rest_pose_is_detected(tmp_path: Path) -> None:
 
 
 def test_writer_keeps_or_extends_short_rotation_layouts(tmp_path: Path) -> None:
-    text = "\n".join([
-        "HIERARCHY", "ROOT r", "{", "OFFSET 0 0 0", "CHANNELS 3 Xposition Yposition Zposition",
-        "JOINT a", "{", "OFFSET 0 1 0", "CHANNELS 1 Zrotation",
-        "JOINT b", "{", "OFFSET 0 1 0", "CHANNELS 2 Xrotation Yrotation",
-        "End Site", "{", "OFFSET 0 1 0", "}", "}", "}", "}",
-        "MOTION", "Frames: 2", "Frame Time: 0.5",
-        "0 0 0 10 20 30", "1 2 3 -40 50 -60", "",
-    ])
+    text = "\n".join(
+        [
+            "HIERARCHY",
+            "ROOT r",
+            "{",
+            "OFFSET 0 0 0",
+            "CHANNELS 3 Xposition Yposition Zposition",
+            "JOINT a",
+            "{",
+            "OFFSET 0 1 0",
+            "CHANNELS 1 Zrotation",
+            "JOINT b",
+            "{",
+            "OFFSET 0 1 0",
+            "CHANNELS 2 Xrotation Yrotation",
+            "End Site",
+            "{",
+            "OFFSET 0 1 0",
+            "}",
+            "}",
+            "}",
+            "}",
+            "MOTION",
+            "Frames: 2",
+            "Frame Time: 0.5",
+            "0 0 0 10 20 30",
+            "1 2 3 -40 50 -60",
+            "",
+        ]
+    )
     src = tmp_path / "short.bvh"
     src.write_text(text)
     a = read_bvh(src, length_unit_m=1.0)

@@ -1,4 +1,5 @@
 """``torquematch dynamics`` and ``torquematch features`` on real files."""
+
 from __future__ import annotations
 
 import csv

@@ -1,4 +1,5 @@
 """torquematch inspect / fk, run in-process."""
+
 from __future__ import annotations
 
 import json
@@ -19,7 +20,12 @@ def test_inspect_json(sample_dir: Path, capsys) -> None:
     assert rep["format"] == "asf/amc" and rep["frames"] == m.n_frames and rep["rate_hz"] == 120.0
     assert rep["length_unit_m"] == m.length_unit_m and rep["length_unit_inferred"] is False
     assert [j["name"] for j in rep["joints"]] == list(m.skeleton.names)
-    assert rep["joints"][2] == {"name": "lfemur", "parent": "lhipjoint", "channels": ["Zrotation", "Xrotation", "Yrotation"], "end_site": False}
+    assert rep["joints"][2] == {
+        "name": "lfemur",
+        "parent": "lhipjoint",
+        "channels": ["Zrotation", "Xrotation", "Yrotation"],
+        "end_site": False,
+    }
     assert rep["metadata"]["label"] == "kickLFront1Reps"
     assert rep["landmarks"] is None or isinstance(rep["landmarks"], dict)
 
@@ -41,7 +47,11 @@ def test_fk_csv(sample_dir: Path, tmp_path: Path) -> None:
     assert main(["fk", str(f), "--csv", str(out)]) == 0
     m = load_motion(f)
     header = out.read_text().split("\n", 1)[0].split(",")
-    assert header[0] == "Time" and header[1:4] == [f"{m.skeleton.names[0]}.X", f"{m.skeleton.names[0]}.Y", f"{m.skeleton.names[0]}.Z"]
+    assert header[0] == "Time" and header[1:4] == [
+        f"{m.skeleton.names[0]}.X",
+        f"{m.skeleton.names[0]}.Y",
+        f"{m.skeleton.names[0]}.Z",
+    ]
     assert len(header) == 1 + 3 * m.skeleton.n_joints
     table = np.loadtxt(out, delimiter=",", skiprows=1)
     assert table.shape == (m.n_frames, len(header))

@@ -1,5 +1,6 @@
 """index/cluster.py: a clear error without Ray; ``build --ray`` (Ray tasks)
 gives the same features and records as the process pool."""
+
 from __future__ import annotations
 
 import sys

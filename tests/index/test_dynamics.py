@@ -1,4 +1,5 @@
 """Dynamics building blocks: filters, floor, contact split, Newton-Euler (pendulum)."""
+
 from __future__ import annotations
 
 import dataclasses
@@ -40,7 +41,7 @@ def test_window_derivatives_on_a_window_equal_the_clip():
     bank = dyn.savgol_bank(3, 2, 30.0)
     full = dyn.window_derivatives(x, bank, np.arange(40))
     for t in (3, 17, 36):
-        win = dyn.window_derivatives(x[t - 3:t + 4], bank, np.array([3]))
+        win = dyn.window_derivatives(x[t - 3 : t + 4], bank, np.array([3]))
         np.testing.assert_allclose(win[:, 0], full[:, t], rtol=0, atol=1e-12)
     head = dyn.window_derivatives(x[:7], bank, np.arange(4))
     np.testing.assert_allclose(head, full[:, :4], atol=1e-12)
@@ -72,8 +73,9 @@ def _pendulum_body(body: B.BodyModel, mass_kg: float, length_m: float, com_frac:
     lengths[seg] = length_m
     com = body.com_fraction.copy()
     com[seg] = com_frac
-    return dataclasses.replace(body, segment_mass_kg=masses, inertia_kgm2=inertia, segment_length_m=lengths,
-                               com_fraction=com, mass_kg=mass_kg)
+    return dataclasses.replace(
+        body, segment_mass_kg=masses, inertia_kgm2=inertia, segment_length_m=lengths, com_fraction=com, mass_kg=mass_kg
+    )
 
 
 def _rx(theta: np.ndarray) -> np.ndarray:
@@ -113,16 +115,29 @@ def test_pendulum_exact_kinematics(hdm_body):
     d = frac * ell
     u = rot[:, seg, :, 1]  # (0, -cos, -sin)
     du = np.stack([np.zeros(n), np.sin(theta) * th_d, -np.cos(theta) * th_d], 1)
-    ddu = np.stack([np.zeros(n), np.sin(theta) * th_dd + np.cos(theta) * th_d**2,
-                    -np.cos(theta) * th_dd + np.sin(theta) * th_d**2], 1)
+    ddu = np.stack(
+        [
+            np.zeros(n),
+            np.sin(theta) * th_dd + np.cos(theta) * th_d**2,
+            -np.cos(theta) * th_dd + np.sin(theta) * th_d**2,
+        ],
+        1,
+    )
     zeros = np.zeros((n, 16, 3))
     com, vel, acc = zeros.copy(), zeros.copy(), zeros.copy()
     com[:, seg], vel[:, seg], acc[:, seg] = d * u, d * du, d * ddu
     omega, alpha = zeros.copy(), zeros.copy()
     omega[:, seg, 0], alpha[:, seg, 0] = th_d, th_dd
-    kin = dyn.SegmentKinematics(rotation=rot, omega_rad_s=omega, alpha_rad_s2=alpha, com_m=com,
-                                com_vel_m_s=vel, com_acc_m_s2=acc, landmarks_m=lm,
-                                landmarks_vel_m_s=np.zeros_like(lm))
+    kin = dyn.SegmentKinematics(
+        rotation=rot,
+        omega_rad_s=omega,
+        alpha_rad_s2=alpha,
+        com_m=com,
+        com_vel_m_s=vel,
+        com_acc_m_s2=acc,
+        landmarks_m=lm,
+        landmarks_vel_m_s=np.zeros_like(lm),
+    )
     pts = np.zeros((n, len(dyn.CONTACT_NAMES), 3))
     jf, jt, root = dyn.newton_euler(body, kin, pts, np.zeros_like(pts))
     k = B.JOINTS.index("l_elbow")
@@ -150,8 +165,9 @@ def test_pendulum_through_the_filters(hdm_body):
     lm, rot = _pendulum_raw(theta, ell)
     bank = dyn.savgol_bank(3, 2, rate)
     frames = np.arange(90)
-    kin = dyn.segment_kinematics(body, dyn.window_derivatives(lm, bank, frames),
-                                 dyn.window_derivatives(rot, bank, frames))
+    kin = dyn.segment_kinematics(
+        body, dyn.window_derivatives(lm, bank, frames), dyn.window_derivatives(rot, bank, frames)
+    )
     seg = B.SEGMENTS.index("l_forearm")
     np.testing.assert_allclose(kin.omega_rad_s[3:-3, seg, 0], 0.9 * w * np.cos(w * t[3:-3]), atol=0.03 * 0.9 * w)
     pts = np.zeros((90, len(dyn.CONTACT_NAMES), 3))

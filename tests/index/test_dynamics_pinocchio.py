@@ -14,6 +14,7 @@ The reference models and conversions live in tools/pinocchio_reference.py
 * an analytic case (standing still, rest pose) and a sensitivity check (the
   comparison notices a 5 % inertia error and a contact on the wrong segment).
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -121,8 +122,9 @@ def test_standing_still_rest_pose(sample_dir):
     moment = np.cross(com - kin.landmarks_m[0, ref.PROX[leg[0]]], body.segment_mass_kg[leg, None] * [0, g, 0]).sum(0)
     np.testing.assert_allclose(jt[0, hip], moment, atol=1e-9)  # balances gravity about the hip
     np.testing.assert_allclose(res[0, :3], [0.0, g * body.mass_kg, 0.0], atol=1e-9)
-    tau, _ = ref.rnea_spherical(model, pk, q, zeros, zeros, np.zeros((1, n_pts, 3)), np.zeros((1, n_pts, 3)),
-                                dyn.CONTACT_SEGMENTS)
+    tau, _ = ref.rnea_spherical(
+        model, pk, q, zeros, zeros, np.zeros((1, n_pts, 3)), np.zeros((1, n_pts, 3)), dyn.CONTACT_SEGMENTS
+    )
     ours = ref.ours_in_body_frames(kin, jf, jt, res)
     np.testing.assert_allclose(tau[0, 6:].reshape(-1, 3), ours[0, 1:, 3:], atol=1e-9)
     np.testing.assert_allclose(tau[0, :6], ours[0, 0], atol=1e-9)

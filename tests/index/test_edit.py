@@ -1,4 +1,5 @@
 """index.edit and `torquematch add` / `remove`: the same index as a rebuild."""
+
 from __future__ import annotations
 
 import numpy as np

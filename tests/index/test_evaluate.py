@@ -1,11 +1,16 @@
 """Evaluation metrics recomputed by hand on tiny hand-made rankings."""
+
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
 from torquematch.index.evaluate import (
-    average_precision, classification_scores, evaluate, knn_timing, precision_recall_at_k,
+    average_precision,
+    classification_scores,
+    evaluate,
+    knn_timing,
+    precision_recall_at_k,
 )
 from torquematch.index.search import DistanceParams
 from torquematch.index.store import TorqueIndex
@@ -59,7 +64,9 @@ def _toy(n_per=3):
 def test_evaluate_on_a_toy_set_all_in():
     feats, recs = _toy()
     cfg = {"feature_set": "toy"}
-    res = evaluate(feats, recs, cfg, protocol="all", scaling="none", params=DistanceParams("none"), knn_k=4, progress=None)
+    res = evaluate(
+        feats, recs, cfg, protocol="all", scaling="none", params=DistanceParams("none"), knn_k=4, progress=None
+    )
     byname = {q["query"]: q for q in res.queries}
     # c0's two fellow c's are its nearest: R = 2, R-precision 1
     assert byname["c0"]["n_relevant"] == 2 and byname["c0"]["r_precision"] == 1.0
@@ -68,7 +75,10 @@ def test_evaluate_on_a_toy_set_all_in():
     # over the exhaustive ranking the b's come 4th and 5th (after a0, a1, a2)
     assert byname["b0"]["average_precision_full"] == pytest.approx((1 / 4 + 2 / 5) / 2)
     # the kNN stage (4 neighbours per pose) never brings b1, b2 in: they count as not retrieved
-    assert byname["b0"]["n_candidates"] >= 2 and byname["b0"]["average_precision"] <= byname["b0"]["average_precision_full"]
+    assert (
+        byname["b0"]["n_candidates"] >= 2
+        and byname["b0"]["average_precision"] <= byname["b0"]["average_precision_full"]
+    )
     # a0: R = 2 (a1, a2) but b0 is as close as they are, so R-precision is 1/2 or 1
     assert byname["a0"]["n_relevant"] == 2
     assert res.classification["b"]["fn"] >= 1 and res.classification["a"]["fp"] >= 1
@@ -79,8 +89,16 @@ def test_evaluate_on_a_toy_set_all_in():
 
 def test_evaluate_leave_one_actor_out_removes_the_actor():
     feats, recs = _toy()
-    res = evaluate(feats, recs, {"feature_set": "toy"}, protocol="loao", scaling="none", params=DistanceParams("none"),
-                   knn_k=4, progress=None)
+    res = evaluate(
+        feats,
+        recs,
+        {"feature_set": "toy"},
+        protocol="loao",
+        scaling="none",
+        params=DistanceParams("none"),
+        knn_k=4,
+        progress=None,
+    )
     # actors: i=0,2 -> x, i=1 -> y. Query a0 (x) sees only a1 (y) as relevant.
     byname = {q["query"]: q for q in res.queries}
     assert byname["a0"]["n_relevant"] == 1 and byname["a1"]["n_relevant"] == 2
@@ -95,11 +113,27 @@ def test_a_querys_own_copies_are_never_hits():
     # A near-identical copy of b0 (say, time-warped): it would be b0's best hit.
     b0 = next(i for i, r in enumerate(recs) if r["name"] == "b0")
     feats.append(feats[b0] * 1.001)
-    recs.append({"name": "b0~w1.10", "label": "b", "actor": "x", "source": recs[b0]["source"],
-                 "copy_of": recs[b0]["source"], "augment": "warp1.10"})
+    recs.append(
+        {
+            "name": "b0~w1.10",
+            "label": "b",
+            "actor": "x",
+            "source": recs[b0]["source"],
+            "copy_of": recs[b0]["source"],
+            "augment": "warp1.10",
+        }
+    )
     for protocol in ("all", "loao"):
-        res = evaluate(feats, recs, {"feature_set": "toy"}, protocol=protocol, scaling="none",
-                       params=DistanceParams("none"), knn_k=4, progress=None)
+        res = evaluate(
+            feats,
+            recs,
+            {"feature_set": "toy"},
+            protocol=protocol,
+            scaling="none",
+            params=DistanceParams("none"),
+            knn_k=4,
+            progress=None,
+        )
         byname = {q["query"]: q for q in res.queries}
         assert "b0~w1.10" not in byname  # copies are not queries either
         # b0 still looks like an 'a' and its copy neither counts as relevant nor is returned
@@ -111,8 +145,17 @@ def test_a_querys_own_copies_are_never_hits():
 
 def test_fixed_k_gives_distinct_precision_and_recall():
     feats, recs = _toy()
-    res = evaluate(feats, recs, {"feature_set": "toy"}, protocol="all", k=4, scaling="none", params=DistanceParams("none"),
-                   knn_k=4, progress=None)
+    res = evaluate(
+        feats,
+        recs,
+        {"feature_set": "toy"},
+        protocol="all",
+        k=4,
+        scaling="none",
+        params=DistanceParams("none"),
+        knn_k=4,
+        progress=None,
+    )
     c0 = next(q for q in res.queries if q["query"] == "c0")
     assert c0["k"] == 4 and c0["precision"] == 0.5 and c0["recall"] == 1.0
 

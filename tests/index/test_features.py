@@ -7,6 +7,7 @@ than wrists and neck. Then the contract: dimensions, no NaN on every real
 clip, incremental == batch frame for frame, invariance to where the actor
 stands and faces and to the up axis.
 """
+
 from __future__ import annotations
 
 import json
@@ -14,9 +15,10 @@ import json
 import numpy as np
 import pytest
 
-from torquematch.index import features as F
 from torquematch.index import dynamics as dyn
+from torquematch.index import features as F
 from torquematch.index.body import JOINTS, LANDMARK_NAMES
+from torquematch.index.errors import TorquematchError
 from torquematch.index.features import (
     FEATURE_SETS,
     FeatureConfig,
@@ -29,7 +31,6 @@ from torquematch.index.features import (
 )
 from torquematch.index.io import load_motion
 from torquematch.index.kinematics import quat_apply, quat_multiply, resample
-from torquematch.index.errors import TorquematchError
 
 BW_N = 73.0 * 9.81
 ALL_SET = "T5+T10+T15+T30+P15+P30+J15+J30+C3"
@@ -46,6 +47,7 @@ def _hdm(sample_dir, pattern):
 # --------------------------------------------------------------------------
 # Physics on real data
 # --------------------------------------------------------------------------
+
 
 def _quiet_frames(ph) -> np.ndarray:
     """Frames standing still: COM slower than 5 cm/s for 7 frames around, and
@@ -90,8 +92,15 @@ def _flight_frames(ph) -> np.ndarray:
     lm = F._LM_INDEX
     y = ph.kin.landmarks_m[..., 1] - ph.floor_m[:, None]
     ankle_lvl, toe_lvl = ph.foot_levels_m[:, 0], ph.foot_levels_m[:, 1]
-    above = np.stack([y[:, lm["l_ankle"]] - ankle_lvl, y[:, lm["r_ankle"]] - ankle_lvl,
-                      y[:, lm["l_toe"]] - toe_lvl, y[:, lm["r_toe"]] - toe_lvl], axis=1)
+    above = np.stack(
+        [
+            y[:, lm["l_ankle"]] - ankle_lvl,
+            y[:, lm["r_ankle"]] - ankle_lvl,
+            y[:, lm["l_toe"]] - toe_lvl,
+            y[:, lm["r_toe"]] - toe_lvl,
+        ],
+        axis=1,
+    )
     return above.min(axis=1) > 0.09
 
 
@@ -171,7 +180,9 @@ def test_walking_knee_moment_follows_the_recorded_knee_geometry(sample_dir, name
         [(m_req[:, 2] + y0 * f_req[:, 0]) / f_req[:, 1], y0, (y0 * f_req[:, 2] - m_req[:, 0]) / f_req[:, 1]], axis=1
     )
     inner = (ph.time_s > 0.3) & (ph.time_s < ph.time_s[-1] - 0.3)
-    left_axis = np.cross(np.array([0.0, 1.0, 0.0]), fwd)  # body left (the knee torque is -extension about it, the GRF moment +extension)
+    left_axis = np.cross(
+        np.array([0.0, 1.0, 0.0]), fwd
+    )  # body left (the knee torque is -extension about it, the GRF moment +extension)
     for s, o in (("l", "r"), ("r", "l")):
         single = inner & (force[s][:, 1] > 0.5 * BW_N) & (force[o][:, 1] < 1.0)
         assert single.sum() >= 15, (name, s)
@@ -200,6 +211,7 @@ def test_legs_work_harder_than_wrists_and_neck(sample_dir):
 # --------------------------------------------------------------------------
 # Contract
 # --------------------------------------------------------------------------
+
 
 def test_feature_set_dimensions_and_names():
     dims = {"T5": 5, "T10": 10, "T15": 15, "T30": 30, "P15": 15, "P30": 30, "J15": 15, "J30": 30, "C3": 3}
@@ -291,8 +303,11 @@ def _assert_same(a, b, rtol):
 
 def test_incremental_equals_batch_on_each_format(sample_dir, shared_data):
     cfg = FeatureConfig(feature_set=ALL_SET)
-    paths = [sample_dir / "cmu" / "13_11.bvh", next(iter(_hdm(sample_dir, "kickLFront"))),
-             shared_data / "bandai" / "dataset-2_run_normal_001.bvh"]
+    paths = [
+        sample_dir / "cmu" / "13_11.bvh",
+        next(iter(_hdm(sample_dir, "kickLFront"))),
+        shared_data / "bandai" / "dataset-2_run_normal_001.bvh",
+    ]
     for path in paths:
         m = resample(load_motion(path), cfg.rate_hz)
         _assert_same(_stream(m, cfg), batch_features(m, cfg), 1e-9)
@@ -396,11 +411,16 @@ def test_many_streams_in_one_computation_equal_each_stream_alone(sample_dir, sha
     a = np.radians(90.0)
     zup = _move_world(zup, np.array([np.sin(a / 2), 0.0, 0.0, np.cos(a / 2)]), np.zeros(3))
     zup.up_axis = "z"
-    clips = [resample(load_motion(p), 30.0) for p in (
-        sample_dir / "cmu" / "13_11.bvh", next(iter(_hdm(sample_dir, "kickLFront"))),
-        shared_data / "bandai" / "dataset-2_run_normal_001.bvh", sample_dir / "cmu" / "02_01.bvh",
-        sorted((shared_data / "hdm05").glob("HDM_dg_jog*.amc"))[0],
-    )] + [zup]
+    clips = [
+        resample(load_motion(p), 30.0)
+        for p in (
+            sample_dir / "cmu" / "13_11.bvh",
+            next(iter(_hdm(sample_dir, "kickLFront"))),
+            shared_data / "bandai" / "dataset-2_run_normal_001.bvh",
+            sample_dir / "cmu" / "02_01.bvh",
+            sorted((shared_data / "hdm05").glob("HDM_dg_jog*.amc"))[0],
+        )
+    ] + [zup]
     starts = [0, 3, 0, 11, 5, 2]  # round at which each stream starts
     per_round = [1, 1, 2, 1, 3, 1]  # frames staged per round
     n = [min(c.n_frames, 60) for c in clips]
@@ -449,8 +469,10 @@ def test_last_physics_of_a_shared_computation_is_the_streams_own(sample_dir):
     """After advance_features over two streams (CMU and HDM05 skeletons), each
     stream's last_physics holds its own frames, as the stream alone computes them."""
     cfg = FeatureConfig()
-    clips = [resample(load_motion(p), 30.0).frames(0, 12) for p in
-             (sample_dir / "cmu" / "02_01.bvh", next(iter(_hdm(sample_dir, "kickLFront"))))]
+    clips = [
+        resample(load_motion(p), 30.0).frames(0, 12)
+        for p in (sample_dir / "cmu" / "02_01.bvh", next(iter(_hdm(sample_dir, "kickLFront"))))
+    ]
     shared = [IncrementalFeatures(c.skeleton, cfg) for c in clips]
     alone = [IncrementalFeatures(c.skeleton, cfg) for c in clips]
     for f in range(12):

@@ -1,4 +1,5 @@
 """index.io: dispatch by extension and file discovery."""
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -84,7 +85,7 @@ def test_read_json_or_text_one_reader_for_small_user_files(tmp_path):
         return read_json_or_text(p, "test map", "{a: b}", LandmarkError, lines)
 
     (tmp_path / "m.json").write_text('{"a": "b"}', encoding="utf-8")
-    (tmp_path / "m.txt").write_text("\ufeff  {\"a\": 1}", encoding="utf-8")  # BOM, then JSON
+    (tmp_path / "m.txt").write_text('\ufeff  {"a": 1}', encoding="utf-8")  # BOM, then JSON
     (tmp_path / "t.txt").write_text("a=b\nc=d\n", encoding="utf-8")
     assert read(tmp_path / "m.json") == {"a": "b"}
     assert read(tmp_path / "m.txt") == {"a": 1}
@@ -92,10 +93,12 @@ def test_read_json_or_text_one_reader_for_small_user_files(tmp_path):
     (tmp_path / "bad.json").write_text('{"a":\n', encoding="utf-8")
     (tmp_path / "list.json").write_text("[1]", encoding="utf-8")
     (tmp_path / "latin.txt").write_bytes(b"a=\xe9")
-    for name, message in (("bad.json", r"bad\.json, line 2: invalid JSON"),
-                          ("list.json", r"list\.json: test map must be a JSON object \{a: b\}"),
-                          ("latin.txt", r"latin\.txt: test map is not UTF-8"),
-                          ("missing.txt", r"missing\.txt: test map not found")):
+    for name, message in (
+        ("bad.json", r"bad\.json, line 2: invalid JSON"),
+        ("list.json", r"list\.json: test map must be a JSON object \{a: b\}"),
+        ("latin.txt", r"latin\.txt: test map is not UTF-8"),
+        ("missing.txt", r"missing\.txt: test map not found"),
+    ):
         with pytest.raises(LandmarkError, match=message):
             read(tmp_path / name)
     with pytest.raises(LandmarkError, match="cannot read test map"):

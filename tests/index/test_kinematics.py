@@ -1,4 +1,5 @@
 """Resampling, slerp, axis change, root normalization, heading frames."""
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -11,11 +12,11 @@ from torquematch.index.io import load_motion
 from torquematch.index.kinematics import (
     facing_directions,
     forward_kinematics,
+    normalize_root,
     quat_slerp,
     resample,
     resample_times,
     to_y_up,
-    normalize_root,
     world_to_heading_frame,
 )
 from torquematch.index.landmarks import map_landmarks
@@ -196,7 +197,6 @@ def test_normalize_root_without_hips_uses_root_z_axis():
 
 
 def test_facing_directions_fill_degenerate_frames():
-    skel = chain_skeleton(("root", "lhip", "rhip", "x"))
     x = np.zeros((4, 4, 3))
     x[:, 1] = [[1, 0, 0], [0, 1, 0], [0, 0, 1], [0, 1, 0]]  # left hip
     # Frames 1 and 3: hip line vertical (lying on the side): no facing of their own.

@@ -1,4 +1,5 @@
 """Landmark maps: built-in conventions, user maps, errors, anatomy on real clips."""
+
 from __future__ import annotations
 
 import json
@@ -7,18 +8,19 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from torquematch.index.errors import TorquematchError
 from torquematch.index.kinematics import facing_directions, forward_kinematics, normalize_root
 from torquematch.index.landmarks import LANDMARKS, LandmarkError, map_landmarks
 from torquematch.index.motion import Motion, Skeleton
-from torquematch.index.errors import TorquematchError
-
 
 # --------------------------------------------------------------------------
 # Synthetic skeletons
 # --------------------------------------------------------------------------
 
 
-def make_skeleton(bones: list[tuple[str, str | None, tuple[float, float, float]]], ends: dict[str, tuple] = ()) -> Skeleton:
+def make_skeleton(
+    bones: list[tuple[str, str | None, tuple[float, float, float]]], ends: dict[str, tuple] = ()
+) -> Skeleton:
     """Skeleton from (name, parent name, offset m) in topological order; ``ends``
     adds end sites ``<joint>_end`` with the given offsets."""
     names, parents, offsets, is_end = [], [], [], []
@@ -33,7 +35,9 @@ def make_skeleton(bones: list[tuple[str, str | None, tuple[float, float, float]]
         offsets.append(off)
         is_end.append(True)
     # Keep topological order: end sites appended after their parents is fine.
-    return Skeleton(tuple(names), np.array(parents), np.array(offsets, float), np.array(is_end), tuple(() for _ in names))
+    return Skeleton(
+        tuple(names), np.array(parents), np.array(offsets, float), np.array(is_end), tuple(() for _ in names)
+    )
 
 
 def unity_bones(prefix: str = "") -> list:
@@ -170,7 +174,11 @@ def user_map_for(rename: dict[str, str]) -> dict:
     m = {
         "neck": rename["Neck"],
         "head": rename["Head"],
-        "pelvis": {"between": [rename["LeftUpperLeg"], rename["RightUpperLeg"]], "fraction": 0.5, "driver": rename["Hips"]},
+        "pelvis": {
+            "between": [rename["LeftUpperLeg"], rename["RightUpperLeg"]],
+            "fraction": 0.5,
+            "driver": rename["Hips"],
+        },
     }
     for side, s in (("Left", "l_"), ("Right", "r_")):
         m[s + "shoulder"] = rename[side + "UpperArm"]
@@ -349,7 +357,10 @@ def test_real_skeletons_map_and_are_anatomically_sane(real_motions):
 
 
 def test_user_map_completes_a_builtin_map():
-    bones = [(n.replace("LeftLowerLeg", "LKnee"), p.replace("LeftLowerLeg", "LKnee") if p else None, o) for n, p, o in unity_bones()]
+    bones = [
+        (n.replace("LeftLowerLeg", "LKnee"), p.replace("LeftLowerLeg", "LKnee") if p else None, o)
+        for n, p, o in unity_bones()
+    ]
     skel = make_skeleton(bones)
     with pytest.raises(LandmarkError, match=r"landmark\(s\) l_knee onto .*20 of 21 mapped"):
         map_landmarks(skel)
@@ -402,6 +413,7 @@ def test_feet_without_toes_get_derived_toe_tips_near_the_real_ones(sample_dir):
     off = bare.offsets_m.copy()
     legs = [bare.names.index(n) for n in ("ltibia", "lfoot", "rtibia", "rfoot")]
     off[legs] *= -1.0
-    odd = Skeleton(names=bare.names, parents=bare.parents, offsets_m=off, is_end_site=bare.is_end_site,
-                   channels=bare.channels)
+    odd = Skeleton(
+        names=bare.names, parents=bare.parents, offsets_m=off, is_end_site=bare.is_end_site, channels=bare.channels
+    )
     assert with_derived_toes(odd) is odd

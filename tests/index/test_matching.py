@@ -1,4 +1,5 @@
 """index.matching's threshold rule for small indexes (issue 12, part 4)."""
+
 from __future__ import annotations
 
 import numpy as np

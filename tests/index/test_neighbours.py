@@ -1,5 +1,6 @@
 """The search structures of index.neighbours against brute force: shapes,
 exactness where promised, the eps and PCA bounds, the optional faiss HNSW."""
+
 from __future__ import annotations
 
 import numpy as np

@@ -1,6 +1,7 @@
 """Hostile motion files (issue 11, item 7): deep nesting, absurd values and
 frame times are refused with one line naming the file, by every command
 that reads motions (they all go through io.load_motion)."""
+
 from __future__ import annotations
 
 import re
@@ -13,7 +14,13 @@ from torquematch.index.plausibility import MAX_NESTING
 
 
 def _deep_bvh(path, depth: int):
-    lines = ["HIERARCHY", "ROOT r", "{", "OFFSET 0 0 0", "CHANNELS 6 Xposition Yposition Zposition Zrotation Xrotation Yrotation"]
+    lines = [
+        "HIERARCHY",
+        "ROOT r",
+        "{",
+        "OFFSET 0 0 0",
+        "CHANNELS 6 Xposition Yposition Zposition Zrotation Xrotation Yrotation",
+    ]
     for i in range(depth):
         lines += [f"JOINT j{i}", "{", "OFFSET 0 1 0", "CHANNELS 3 Zrotation Xrotation Yrotation"]
     lines += ["End Site", "{", "OFFSET 0 1 0", "}"] + ["}"] * (depth + 1)

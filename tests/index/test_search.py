@@ -1,12 +1,18 @@
 """DTW against a brute-force reference, CCA on a known linear relation, and
 the two-stage query on real sample clips."""
+
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
 from torquematch.index.search import (
-    candidate_motions, cca_distance, cca_projections, dtw_batch, dtw_path, query_motion,
+    candidate_motions,
+    cca_distance,
+    cca_projections,
+    dtw_batch,
+    dtw_path,
+    query_motion,
 )
 from torquematch.index.store import TorqueIndex
 
@@ -103,8 +109,11 @@ def _sample_index(sample_dir, feature_set="T30"):
     from torquematch.index.build import compute_features
     from torquematch.index.features import FeatureConfig
 
-    files = sorted((sample_dir / "hdm05").glob("*squat*.amc")) + sorted((sample_dir / "hdm05").glob("*kick*.amc")) \
+    files = (
+        sorted((sample_dir / "hdm05").glob("*squat*.amc"))
+        + sorted((sample_dir / "hdm05").glob("*kick*.amc"))
         + sorted((sample_dir / "hdm05").glob("*rotateArms*.amc"))
+    )
     cfg = FeatureConfig(feature_set=feature_set)
     feats, recs, rep = compute_features([], cfg, jobs=1, progress=None, files=[(f, str(f)) for f in files])
     assert not rep.skipped

@@ -1,4 +1,5 @@
 """SPRING bank against a plain-Python transcription of the ICDE 2007 pseudo code."""
+
 from __future__ import annotations
 
 import math
@@ -6,8 +7,8 @@ import math
 import numpy as np
 import pytest
 
-from torquematch.index.spring import Match, SpringBank, SpringError
 from torquematch.index.errors import TorquematchError
+from torquematch.index.spring import Match, SpringBank, SpringError
 
 
 class ReferenceSpring:
@@ -145,7 +146,7 @@ def test_reports_are_disjoint_and_repeats_found():
     dim = 4
     pattern = rng.normal(size=(10, dim))
     pieces, truth, t = [], [], 0
-    for k in range(6):
+    for _k in range(6):
         gap = rng.normal(scale=2.0, size=(int(rng.integers(3, 15)), dim)) + 5
         pieces.append(gap)
         t += len(gap)
@@ -157,7 +158,7 @@ def test_reports_are_disjoint_and_repeats_found():
     bank.add_pattern(0, pattern, eps=0.3 * 10)
     got = bank.run(stream) + bank.flush()
     spans = sorted((mt.t_start, mt.t_end) for mt in got)
-    for (a0, a1), (b0, b1) in zip(spans, spans[1:]):
+    for (_a0, a1), (b0, _b1) in zip(spans, spans[1:]):
         assert a1 < b0
     assert len(spans) == len(truth)
     for (s0, s1), (u0, u1) in zip(spans, truth):
@@ -279,8 +280,7 @@ def test_step_penalty_matches_reference():
     lengths = [3, 9, 16]
     patterns = [rng.normal(size=(m, dim)) for m in lengths]
     stream = rng.normal(size=(150, dim))
-    n = _compare_run(patterns, [2.0 * m for m in lengths], stream, exact=False, rtol=1e-7,
-                     penalty=[0.3, 1.0, 0.0])
+    n = _compare_run(patterns, [2.0 * m for m in lengths], stream, exact=False, rtol=1e-7, penalty=[0.3, 1.0, 0.0])
     assert n > 5
     # integer data and penalty: exact ties, exact arithmetic
     patterns = [rng.integers(0, 3, size=(m, 1)).astype(float) for m in (2, 5, 8)]

@@ -1,4 +1,5 @@
 """The .tqm index file: round trip and refusal of bad files."""
+
 from __future__ import annotations
 
 import json
@@ -9,7 +10,12 @@ import pytest
 
 from torquematch.index.errors import TorquematchError
 from torquematch.index.store import (
-    FORMAT_VERSION, IndexFileError, TorqueIndex, compute_scaling, feature_groups, load_index,
+    FORMAT_VERSION,
+    IndexFileError,
+    TorqueIndex,
+    compute_scaling,
+    feature_groups,
+    load_index,
     write_index,
 )
 
@@ -33,8 +39,15 @@ def small_index(tmp_path):
     scale = np.repeat(np.array([0.5, 80.0, 3.0, 120.0, 1.0, 0.2, 40.0, 9.0, 2.0, 60.0]), 3)
     feats = [rng.normal(size=(n, 30)) * scale + 5.0 for n in (40, 55, 17)]
     motions = [
-        {"name": f"m{i}", "label": lab, "actor": act, "source": f"/data/m{i}.bvh", "n_frames": 4 * len(f),
-         "rate_hz": 120.0, "body": {"body_mass_kg": 73.0}}
+        {
+            "name": f"m{i}",
+            "label": lab,
+            "actor": act,
+            "source": f"/data/m{i}.bvh",
+            "n_frames": 4 * len(f),
+            "rate_hz": 120.0,
+            "body": {"body_mass_kg": 73.0},
+        }
         for i, (f, lab, act) in enumerate(zip(feats, ["walk", None, "run"], ["a", "b", "a"]))
     ]
     path = tmp_path / "db.tqm"
@@ -53,7 +66,9 @@ def test_round_trip_exact(small_index):
     assert np.array_equal(ix.pose_motion[38:42], [0, 0, 1, 1]) and ix.pose_frame[41] == 1
     assert np.array_equal(ix.offset, written.offset) and np.array_equal(ix.scale, written.scale)
     assert np.array_equal(ix.motion_features(1, scaled=False), feats[1].astype(np.float32))
-    np.testing.assert_allclose(ix.motion_features(2), (feats[2].astype(np.float32) - ix.offset) / ix.scale, rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(
+        ix.motion_features(2), (feats[2].astype(np.float32) - ix.offset) / ix.scale, rtol=1e-5, atol=1e-5
+    )
     assert ix.labels == ["walk", None, "run"]
     assert [m["name"] for m in ix.motions] == ["m0", "m1", "m2"]
     assert ix.motions[2]["actor"] == "a" and ix.motions[0]["rate_hz"] == 120.0 and ix.motions[1]["n_frames"] == 220
@@ -174,8 +189,11 @@ def test_refuses_wrong_version(small_index, tmp_path):
     # a version-1 file (no matcher data) names the build command that remakes it
     old = tmp_path / "v1.tqm"
     _with_version(small_index[0], old, 1, build={"inputs": ["/data/clips"]})
-    with pytest.raises(IndexFileError, match=r"v1.tqm: index format version 1.*rebuild it: "
-                                             r"`torquematch build /data/clips --features T30 --out .*v1.tqm`"):
+    with pytest.raises(
+        IndexFileError,
+        match=r"v1.tqm: index format version 1.*rebuild it: "
+        r"`torquematch build /data/clips --features T30 --out .*v1.tqm`",
+    ):
         load_index(old)
 
 
@@ -187,8 +205,9 @@ def test_matcher_data_round_trip(tmp_path):
 
     rng = np.random.default_rng(4)
     feats = [np.cumsum(rng.normal(size=(n, 6)), axis=0) for n in (40, 50, 300, 45, 60, 35)]
-    motions = [{"name": f"m{i}", "label": "ab"[i % 2], "actor": "xy"[(i // 2) % 2], "rate_hz": 30.0}
-               for i in range(len(feats))]
+    motions = [
+        {"name": f"m{i}", "label": "ab"[i % 2], "actor": "xy"[(i // 2) % 2], "rate_hz": 30.0} for i in range(len(feats))
+    ]
     index = TorqueIndex.from_features(feats, motions, {"feature_set": "T5", "rate_hz": 30.0}, scaling="zscore")
     index.matching = compute_matching(index, ModelSettings(scale_queries=3, calibration_queries=4))
     path = save_index(index, tmp_path / "m.tqm")
@@ -228,7 +247,11 @@ def test_refuses_other_configuration(small_index):
     other = dict(_cfg_dict(cfg))
     other["feature_set"] = "P30"
     other["rate_hz"] = 60.0
-    with pytest.raises(IndexFileError, match=r"another feature configuration: feature_set: index has 'T30', expected 'P30'; rate_hz: index has 30.0, expected 60.0"):
+    with pytest.raises(
+        IndexFileError,
+        match=r"another feature configuration: feature_set: index has 'T30', expected 'P30'; "
+        r"rate_hz: index has 30.0, expected 60.0",
+    ):
         load_index(path, expect_config=other)
     assert load_index(path, expect_config=_cfg_dict(cfg)).n_motions == 3
 

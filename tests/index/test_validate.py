@@ -1,6 +1,7 @@
 """Index files whose checksum was recomputed after tampering (issue 11, item
 6): each is refused with one IndexFileError line naming the file, before a
 query or the daemon can trip over it, and before large allocations."""
+
 from __future__ import annotations
 
 import json
@@ -107,7 +108,9 @@ CASES = [
 ]
 
 
-@pytest.mark.parametrize("mutate,why", CASES, ids=[c[0].__name__ if c[0].__name__ != "mutate" else f"rate{i}" for i, c in enumerate(CASES)])
+@pytest.mark.parametrize(
+    "mutate,why", CASES, ids=[c[0].__name__ if c[0].__name__ != "mutate" else f"rate{i}" for i, c in enumerate(CASES)]
+)
 def test_resigned_bad_contents_are_refused(good, tmp_path, mutate, why):
     path = _tampered(good, tmp_path, mutate)
     with pytest.raises(IndexFileError, match=why) as err:

@@ -1,5 +1,6 @@
 """Shared pieces of the stream tests: a fake matcher, a daemon on a thread,
 a report collector. Loopback only, every wait bounded."""
+
 from __future__ import annotations
 
 import time
@@ -27,7 +28,13 @@ class FakeMatcher:
     def push(self, frame_index: int, t_s: float, features) -> list[dict]:
         self.frames.append((frame_index, t_s))
         if frame_index % 10 == 0:
-            return [{"type": "best", "time_s": t_s, "candidates": [{"motion": "m", "label": "x", "position_s": 0.0, "distance": 1.0}]}]
+            return [
+                {
+                    "type": "best",
+                    "time_s": t_s,
+                    "candidates": [{"motion": "m", "label": "x", "position_s": 0.0, "distance": 1.0}],
+                }
+            ]
         return []
 
     def end(self) -> list[dict]:
@@ -45,7 +52,7 @@ class DaemonThread(BackgroundDaemon):
         kw.setdefault("vmc_idle_s", 2.0)  # serve's own default
         super().__init__(daemon, vmc=vmc, osc_in=osc_in, out=kw.pop("out", None) or _Sink(), **kw)
 
-    def __enter__(self) -> "DaemonThread":
+    def __enter__(self) -> DaemonThread:
         self.thread.start()
         assert self.ready.wait(30), "daemon not ready within 30 s"
         if self.error:

@@ -1,4 +1,5 @@
 """The ``torquematch`` entry point: --version, help, usage errors."""
+
 from __future__ import annotations
 
 import re

@@ -1,4 +1,5 @@
 """The matcher config file (TOML) and serve --threshold."""
+
 from __future__ import annotations
 
 import pytest
@@ -16,8 +17,12 @@ def _write(tmp_path, text: str):
 
 
 def test_a_matcher_table_sets_fields(tmp_path):
-    cfg = load_matcher_config(_write(tmp_path, "# live\n[matcher]\nthreshold = 1\nhold_frames = 4\n"
-                                               "calibration_warp = [0.9, 1.1]\nall_patterns = true\n"))
+    cfg = load_matcher_config(
+        _write(
+            tmp_path,
+            "# live\n[matcher]\nthreshold = 1\nhold_frames = 4\ncalibration_warp = [0.9, 1.1]\nall_patterns = true\n",
+        )
+    )
     assert cfg.threshold == 1.0 and isinstance(cfg.threshold, float)
     assert cfg.hold_frames == 4 and cfg.calibration_warp == (0.9, 1.1) and cfg.all_patterns is True
     assert cfg.knn_k == MatcherConfig().knn_k  # the rest: defaults

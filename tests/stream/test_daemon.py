@@ -1,18 +1,19 @@
 """The daemon: bad streams are rejected and counted while good ones are served,
 in-process and over ZeroMQ; streaming features equal offline ones through the
 socket; shutdown flushes open streams."""
+
 from __future__ import annotations
 
 import numpy as np
 import pytest
 import zmq
 
+from tests.stream.helpers import Collector, DaemonThread, FakeIndex, FakeMatcher
 from torquematch.index.features import FeatureConfig, batch_features
 from torquematch.index.io import load_motion
 from torquematch.stream import protocol as P
 from torquematch.stream.daemon import Daemon
 from torquematch.stream.replay import replay, stream_messages
-from tests.stream.helpers import Collector, DaemonThread, FakeIndex, FakeMatcher
 
 
 @pytest.fixture(scope="module")
@@ -32,10 +33,24 @@ def _bad_stream_messages(good_clip) -> list[bytes]:
     J = sk.n_joints
     out = [b"\x93not msgpack at all \xc1", P.encode([1, 2, 3])]
     # a skeleton without limbs: landmarks cannot be mapped
-    out.append(P.encode({"v": 1, "type": "hello", "stream": "bad",
-                         "skeleton": {"names": ["a", "b"], "parents": [-1, 0], "offsets": [[0, 0, 0], [0, 1, 0]],
-                                      "channels": [["Xposition", "Yposition", "Zposition", "Zrotation", "Xrotation", "Yrotation"], []]}}))  # fmt: skip
-    out.append(P.encode(P.frame_message("bad", 1, 0.0, root_pos=np.zeros(3), rotations=np.tile([0, 0, 0, 1.0], (J, 1)))))  # unknown_stream
+    out.append(
+        P.encode(
+            {
+                "v": 1,
+                "type": "hello",
+                "stream": "bad",
+                "skeleton": {
+                    "names": ["a", "b"],
+                    "parents": [-1, 0],
+                    "offsets": [[0, 0, 0], [0, 1, 0]],
+                    "channels": [["Xposition", "Yposition", "Zposition", "Zrotation", "Xrotation", "Yrotation"], []],
+                },
+            }
+        )
+    )
+    out.append(
+        P.encode(P.frame_message("bad", 1, 0.0, root_pos=np.zeros(3), rotations=np.tile([0, 0, 0, 1.0], (J, 1))))
+    )  # unknown_stream
     out.append(P.encode(P.hello_message("bad", sk, good_clip.length_unit_m)))
     rot = good_clip.local_rotations[0].copy()
     root = good_clip.local_positions_m[0, 0] / good_clip.length_unit_m
@@ -50,7 +65,14 @@ def _bad_stream_messages(good_clip) -> list[bytes]:
     return out
 
 
-EXPECTED_BAD = {"bad_skeleton": 1, "unknown_stream": 1, "non_finite": 1, "wrong_size": 1, "out_of_order": 2, "bad_version": 1}
+EXPECTED_BAD = {
+    "bad_skeleton": 1,
+    "unknown_stream": 1,
+    "non_finite": 1,
+    "wrong_size": 1,
+    "out_of_order": 2,
+    "bad_version": 1,
+}
 
 
 def _interleave(good: list[bytes], bad: list[bytes]) -> list[bytes]:
@@ -153,8 +175,8 @@ def test_errors_over_zeromq_and_shutdown_flushes_open_streams(clips):
 def test_channel_stream_of_a_bvh_gives_its_offline_features(sample_dir):
     """A client sending a BVH file's own channel lines (what Axis Neuron-style
     senders stream) gets the features the index would compute from the file."""
-    from torquematch.index.bvh import read_bvh
     from tests.stream.test_protocol import _bvh_channel_rows
+    from torquematch.index.bvh import read_bvh
 
     path = sample_dir / "cmu" / "13_11.bvh"
     motion = read_bvh(path)
@@ -248,6 +270,8 @@ def test_best_reports_carry_relative_distance_and_an_open_set_state(clips, thres
     best = [r for r in out if r["type"] == "best"]
     assert best and all(r["state"] == state and r["threshold"] == threshold for r in best)
     assert all(c["relative_distance"] == pytest.approx(1.0 / threshold) for r in best for c in r["candidates"])
+
+
 class _EchoMatcher:
     """A matcher whose every report carries a value of the features it got,
     so that any change in a stream's features shows in its reports."""
@@ -270,8 +294,12 @@ def _hostile_stream(hdm: list, cmu) -> list[bytes]:
     msgs = [m for m in stream_messages(hdm, "b") if m["type"] != "end"]
     out = [P.encode(m) for m in msgs[:80]]
     fr = msgs[80]
-    nan = {**fr, "rotations": np.where(np.arange(np.size(fr["rotations"])).reshape(np.shape(fr["rotations"])) == 5,
-                                        np.nan, fr["rotations"])}
+    nan = {
+        **fr,
+        "rotations": np.where(
+            np.arange(np.size(fr["rotations"])).reshape(np.shape(fr["rotations"])) == 5, np.nan, fr["rotations"]
+        ),
+    }
     out += [P.encode(nan), P.encode({**fr, "rotations": np.asarray(fr["rotations"])[:-2]}), P.encode(msgs[10])]
     for m in msgs[80:100]:
         out.append(P.encode({**m, "root_pos": np.asarray(m["root_pos"]) * 1e306}))
@@ -283,8 +311,11 @@ def _hostile_stream(hdm: list, cmu) -> list[bytes]:
 
 
 def _reports_of(reports, stream):
-    return [{k: (np.asarray(v).tolist() if k == "features" else v) for k, v in r.items()}
-            for r in reports if r.get("stream") == stream]
+    return [
+        {k: (np.asarray(v).tolist() if k == "features" else v) for k, v in r.items()}
+        for r in reports
+        if r.get("stream") == stream
+    ]
 
 
 def test_batched_streams_stay_independent(clips, sample_dir):
@@ -311,7 +342,7 @@ def test_batched_streams_stay_independent(clips, sample_dir):
     with np.errstate(all="ignore"):  # should an absurd pose get through, its physics overflows
         while i < len(mixed):
             n = sizes[len(reports) % len(sizes)]
-            reports.append(d.handle_batch(mixed[i:i + n]))
+            reports.append(d.handle_batch(mixed[i : i + n]))
             i += n
     flat = [r for rs in reports for r in rs]
     assert _reports_of(flat, "a") == _reports_of(ref, "a")
@@ -334,8 +365,16 @@ def sample_index(sample_dir):
     for p in sorted((sample_dir / "hdm05").glob("HDM_b[dk]_*.amc")):
         mo = load_motion(p)
         feats.append(batch_features(mo, cfg))
-        motions.append(dict(name=p.stem, label=mo.metadata["label"], actor=mo.metadata["actor"],
-                            source=str(p), n_frames=len(feats[-1]), rate_hz=cfg.rate_hz))
+        motions.append(
+            dict(
+                name=p.stem,
+                label=mo.metadata["label"],
+                actor=mo.metadata["actor"],
+                source=str(p),
+                n_frames=len(feats[-1]),
+                rate_hz=cfg.rate_hz,
+            )
+        )
     return TorqueIndex.from_features(feats, motions, cfg)
 
 
@@ -368,7 +407,7 @@ def test_batched_knn_and_matchers_give_each_stream_its_own_reports(sample_index,
     with np.errstate(all="ignore"):
         while i < len(mixed):
             n = sizes[len(reports) % len(sizes)]
-            reports.append(d.handle_batch(mixed[i:i + n]))
+            reports.append(d.handle_batch(mixed[i : i + n]))
             i += n
     flat = [r for rs in reports for r in rs]
     assert _reports_of(flat, "a") == _reports_of(ref, "a")

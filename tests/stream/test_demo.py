@@ -1,6 +1,7 @@
 """`torquematch demo` on the shipped sample alone: builds the index of actors
 bd and bk, serves it, replays actor dg's 8 clips through ZeroMQ and scores the
 final matches. Runs without ../shared."""
+
 from __future__ import annotations
 
 import io

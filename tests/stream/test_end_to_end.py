@@ -5,6 +5,7 @@ msgpack client written here from the documented schema (docs/streaming.md),
 and through the VMC sender (python-osc over UDP). The final match overlapping
 each clip most must carry the clip's class for at least 90 % of the clips.
 """
+
 from __future__ import annotations
 
 import hashlib
@@ -92,7 +93,7 @@ def test_dg_clips_are_recognized_through_three_clients(setup):
         r_zmq = replay(motions=groups[0], to=bg.endpoints["zmq_in"], speed=0, stream="replay")
         segs_plain = _plain_client(bg.endpoints["zmq_in"], groups[1], "plain")
         r_vmc = replay(motions=groups[2], to=None, vmc=f"127.0.0.1:{vmc_port}", speed=10.0, stream="vmc")
-        ended = lambda s: (lambda r: r.get("type") == "stream_end" and r.get("stream") == s)  # noqa: E731
+        ended = lambda s: lambda r: r.get("type") == "stream_end" and r.get("stream") == s  # noqa: E731
         for s in ("replay", "plain", "vmc"):
             assert col.wait(ended(s), 120.0), f"stream {s} did not end"
     finally:
@@ -111,12 +112,18 @@ def test_dg_clips_are_recognized_through_three_clients(setup):
             assert end["frames_in"] == sum(s.n_frames for s in segs) and end["errors"] == 0
     allr = [r for v in results.values() for r in v]
     n_ok = sum(r.correct for r in allr)
-    print(f"\nindex: {len(index.motions)} motions, {index.n_poses} poses from {folder}; {len(allr)} dg clips; {wall:.1f} s")
+    print(
+        f"\nindex: {len(index.motions)} motions, {index.n_poses} "
+        f"poses from {folder}; {len(allr)} dg clips; {wall:.1f} s"
+    )
     print("confusion (true -> recognized: count):")
     for (t, p), n in sorted(confusion(allr).items()):
         print(f"  {t:32s} -> {p:32s} {n}")
     delays = sorted(r.delay_s for r in allr if r.correct and r.delay_s is not None)
     if delays:
-        print(f"detection delay, clip end to final event: median {delays[len(delays) // 2]:+.2f} s, max {delays[-1]:+.2f} s")
+        print(
+            "detection delay, clip end to final event: median "
+            f"{delays[len(delays) // 2]:+.2f} s, max {delays[-1]:+.2f} s"
+        )
     print(f"accuracy over the three clients: {n_ok}/{len(allr)} = {n_ok / len(allr):.1%}")
     assert n_ok >= 0.9 * len(allr), f"recognized {n_ok} of {len(allr)} dg clips ({n_ok / len(allr):.0%}), need 90 %"

@@ -2,6 +2,7 @@
 sharded over workers get the in-process daemon's reports, in order; a killed
 worker costs only its own streams, which restart from their next hello; a
 stalled worker shows as backlog, and a full queue blocks or drops-and-counts."""
+
 from __future__ import annotations
 
 import os

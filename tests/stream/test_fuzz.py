@@ -4,6 +4,7 @@ up, answer every bad message with a clear code (never ``internal``), keep its
 bookkeeping and memory bounded, and give the legitimate stream exactly the
 final matches it gets alone. The long fuzzer and the soak are
 tools/fuzz_daemon.py and tools/soak.py (figures in docs/streaming.md)."""
+
 from __future__ import annotations
 
 import hashlib
@@ -47,7 +48,11 @@ def setup(request, sample_dir):
 
 
 def _matches(reports: list[dict]) -> list[tuple]:
-    return [(r["label"], r["start_frame"], r["end_frame"]) for r in reports if r["type"] == "match" and r.get("stream") == "legit"]
+    return [
+        (r["label"], r["start_frame"], r["end_frame"])
+        for r in reports
+        if r["type"] == "match" and r.get("stream") == "legit"
+    ]
 
 
 def _alone(index, legit: list[dict]) -> list[tuple]:
@@ -135,7 +140,11 @@ def test_loopback_fuzz_on_every_transport(setup):
         assert srv.thread.is_alive() and srv.error is None
         with col.lock:
             mine = [r for r in col.reports if r.get("stream") == "legit"]
-        assert got == ref, [(r["type"], r.get("code"), r.get("message", "")[:80], r.get("frames_in")) for r in mine if r["type"] != "best"][:20]
+        assert got == ref, [
+            (r["type"], r.get("code"), r.get("message", "")[:80], r.get("frames_in"))
+            for r in mine
+            if r["type"] != "best"
+        ][:20]
         with col.lock:
             internal = [r for r in col.reports if r.get("code") == "internal"]
         assert not internal, internal[:3]

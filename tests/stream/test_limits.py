@@ -1,6 +1,7 @@
 """Bounds on what one message or one peer can make the daemon do (issue 11):
 resampling work per frame, open streams, idle streams, echoed text, error
 bookkeeping and report volume, extreme values, deep nesting."""
+
 from __future__ import annotations
 
 import logging
@@ -9,6 +10,7 @@ import threading
 import numpy as np
 import pytest
 
+from tests.stream.helpers import FakeIndex, FakeMatcher
 from torquematch.index.errors import ResampleError
 from torquematch.index.io import load_motion
 from torquematch.stream import limits as L
@@ -16,7 +18,6 @@ from torquematch.stream import protocol as P
 from torquematch.stream.daemon import Daemon
 from torquematch.stream.replay import stream_messages
 from torquematch.stream.window import MAX_ABS_TIME_S, Resampler
-from tests.stream.helpers import FakeIndex, FakeMatcher
 
 
 @pytest.fixture(scope="module")

@@ -1,4 +1,5 @@
 """StreamMatcher: candidates, recognizer and reports, on synthetic and real data."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -6,8 +7,7 @@ import pytest
 
 from torquematch.index.errors import TorquematchError
 from torquematch.index.store import TorqueIndex
-from torquematch.stream.matcher import (MatcherConfig, MatcherError, StreamMatcher, build_patterns,
-                            calibrate, time_warp)
+from torquematch.stream.matcher import MatcherConfig, MatcherError, StreamMatcher, build_patterns, calibrate, time_warp
 
 DIM = 10
 RATE = 30.0
@@ -27,10 +27,17 @@ def _synthetic(seed: int = 0, n_labels: int = 5, per_label: int = 4, long_label:
             f = time_warp(pr, rng.uniform(0.8, 1.25)) + rng.normal(scale=0.3, size=(1, DIM))
             f = f + rng.normal(scale=0.15, size=f.shape)
             feats.append(f)
-            motions.append(dict(name=f"m{lb}_{k}", label=f"L{lb}", actor="ab"[k % 2],
-                                source=f"m{lb}_{k}.amc", n_frames=len(f), rate_hz=RATE))
-    index = TorqueIndex.from_features(feats, motions, {"feature_set": "T10", "rate_hz": RATE},
-                                      scaling="zscore")
+            motions.append(
+                dict(
+                    name=f"m{lb}_{k}",
+                    label=f"L{lb}",
+                    actor="ab"[k % 2],
+                    source=f"m{lb}_{k}.amc",
+                    n_frames=len(f),
+                    rate_hz=RATE,
+                )
+            )
+    index = TorqueIndex.from_features(feats, motions, {"feature_set": "T10", "rate_hz": RATE}, scaling="zscore")
     return index, protos, rng
 
 
@@ -66,7 +73,7 @@ def _overlap(e, s0, s1):
 
 def _check_recognized(events, truth):
     spans = sorted((e["start_frame"], e["end_frame"]) for e in events)
-    for (a0, a1), (b0, b1) in zip(spans, spans[1:]):
+    for (_a0, a1), (b0, _b1) in zip(spans, spans[1:]):
         assert a1 < b0, f"events overlap: {spans}"
     assert len(events) == len(truth)
     for s0, s1, lb in truth:
@@ -94,7 +101,10 @@ def test_recognizes_warped_copies_with_right_labels(synth):
     # the kNN-gated matcher agrees with SPRING over every pattern
     m_all = StreamMatcher(index, MatcherConfig(all_patterns=True))
     ev_all, _, tail_all = _run(m_all, frames)
-    key = lambda e: (e["motion"], e["start_frame"], e["end_frame"])
+
+    def key(e):
+        return (e["motion"], e["start_frame"], e["end_frame"])
+
     assert sorted(map(key, events + tail)) == sorted(map(key, ev_all + tail_all))
 
 
@@ -164,7 +174,7 @@ def test_part_of_long_motion_is_found_through_windows():
         assert sel.sum() >= 2 and np.all(pats.length[sel] == 60)
         covered = np.zeros(n, bool)
         for o in pats.offset[sel]:
-            covered[o:o + 60] = True
+            covered[o : o + 60] = True
         assert covered.all()
     # every pose knows its covering patterns
     assert np.all((pats.pose_patterns >= 0).sum(axis=1) >= 1)
@@ -253,16 +263,27 @@ def sample_hdm05(sample_dir):
     for p in sorted((sample_dir / "hdm05").glob("HDM_b[dk]_*.amc")):
         mo = load_motion(p)
         feats.append(batch_features(mo, cfg))
-        motions.append(dict(name=p.stem, label=mo.metadata["label"], actor=mo.metadata["actor"],
-                            source=str(p), n_frames=len(feats[-1]), rate_hz=cfg.rate_hz))
+        motions.append(
+            dict(
+                name=p.stem,
+                label=mo.metadata["label"],
+                actor=mo.metadata["actor"],
+                source=str(p),
+                n_frames=len(feats[-1]),
+                rate_hz=cfg.rate_hz,
+            )
+        )
     index = TorqueIndex.from_features(feats, motions, cfg)
     stream = []
     for cls in ("jogLeftCircle4StepsRstart", "squat1Reps"):
         (p,) = (sample_dir / "hdm05").glob(f"HDM_dg_{cls}_*.amc")
         mo = load_motion(p)
         last = mo.frames(mo.n_frames - 1)
-        held = dataclasses.replace(last, local_rotations=np.repeat(last.local_rotations, 150, 0),
-                                   local_positions_m=np.repeat(last.local_positions_m, 150, 0))
+        held = dataclasses.replace(
+            last,
+            local_rotations=np.repeat(last.local_rotations, 150, 0),
+            local_positions_m=np.repeat(last.local_positions_m, 150, 0),
+        )
         stream.append((cls, batch_features(mo, cfg), batch_features(held, cfg)[-30:]))
     return index, stream
 
@@ -287,7 +308,7 @@ def test_real_sample_clips_of_another_actor_are_recognized(sample_hdm05):
         assert over, f"no event on the dg {cls} clip"
         best = max(over, key=lambda e: _overlap(e, s0, s1))
         assert best["label"] == cls and best["motion"].startswith("HDM_b")
-    for s0, s1, _ in truth:  # nothing fires in the held-pose gaps
+    for _s0, s1, _ in truth:  # nothing fires in the held-pose gaps
         gap0, gap1 = s1 + 1, s1 + 30
         assert not [e for e in events if e["start_frame"] >= gap0 and e["end_frame"] <= gap1]
 
@@ -296,8 +317,13 @@ def test_recognizer_suppresses_rivals_and_votes():
     from torquematch.stream.matcher import Recognizer, _Report
 
     def reports():
-        return [_Report(0.50, 10, 40, 0, 15.0, "x", 1), _Report(0.55, 12, 42, 1, 16.0, "y", 2),
-                _Report(0.56, 8, 38, 2, 17.0, "y", 3), _Report(0.70, 60, 80, 3, 14.0, "x", 4)]
+        return [
+            _Report(0.50, 10, 40, 0, 15.0, "x", 1),
+            _Report(0.55, 12, 42, 1, 16.0, "y", 2),
+            _Report(0.56, 8, 38, 2, 17.0, "y", 3),
+            _Report(0.70, 60, 80, 3, 14.0, "x", 4),
+        ]
+
     for k, want in ((1, "x"), (2, "y")):
         rec = Recognizer(hold=5, max_hold=20, overlap_fraction=0.5, vote_k=k, pad=1.0)
         for r in reports():
@@ -346,8 +372,10 @@ def test_final_matches_are_disjoint_even_when_actions_share_frames():
     b = b - b[0] + shared[-1]
     pat_a, pat_b = np.concatenate([a, shared]), np.concatenate([shared, b])
     feats = [pat_a + rng.normal(scale=0.1, size=pat_a.shape), pat_b + rng.normal(scale=0.1, size=pat_b.shape)]
-    motions = [dict(name=f"m{k}", label=f"L{k}", actor="a", source=f"m{k}.amc", n_frames=len(f), rate_hz=RATE)
-               for k, f in enumerate(feats)]
+    motions = [
+        dict(name=f"m{k}", label=f"L{k}", actor="a", source=f"m{k}.amc", n_frames=len(f), rate_hz=RATE)
+        for k, f in enumerate(feats)
+    ]
     index = TorqueIndex.from_features(feats, motions, {"feature_set": "T10", "rate_hz": RATE}, scaling="zscore")
     gap = np.full((20, DIM), 50.0) + rng.normal(scale=0.1, size=(20, DIM))
     frames = np.concatenate([gap, a, shared, b, gap])
@@ -355,5 +383,5 @@ def test_final_matches_are_disjoint_even_when_actions_share_frames():
     events, _, tail = _run(m, frames)
     spans = sorted((e["start_frame"], e["end_frame"], e["label"]) for e in events + tail)
     assert {s[2] for s in spans} == {"L0", "L1"}  # both actions found
-    for (a0, a1, _), (b0, b1, _) in zip(spans, spans[1:]):
+    for (_a0, a1, _), (b0, _b1, _) in zip(spans, spans[1:]):
         assert a1 < b0, f"final matches overlap: {spans}"

@@ -1,17 +1,18 @@
 """Stream ownership (issue 11, item 2): a stream opened with a session token
 accepts frames, hellos and ends only with that token; anything else is
 rejected as not_owner and leaves the stream exactly as it was."""
+
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
+from tests.stream.helpers import FakeIndex, FakeMatcher
 from torquematch.index.io import load_motion
 from torquematch.stream import protocol as P
 from torquematch.stream.daemon import Daemon
 from torquematch.stream.ownership import new_session, with_session
 from torquematch.stream.replay import stream_messages
-from tests.stream.helpers import FakeIndex, FakeMatcher
 
 
 @pytest.fixture(scope="module")
@@ -127,7 +128,7 @@ def test_foreign_messages_in_a_batch_cannot_touch_an_owned_stream(clips):
     mixed.append(good[-1])
     d = _daemon()
     d.limiter.burst = 100
-    reports = [r for i in range(0, len(mixed), 64) for r in d.handle_batch(mixed[i:i + 64])]
+    reports = [r for i in range(0, len(mixed), 64) for r in d.handle_batch(mixed[i : i + 64])]
     assert [r["code"] for r in reports if r["type"] == "error"] == ["not_owner"] * 8
     mine = [r for r in reports if r["type"] != "error"]
     assert _signature(mine) == _signature(ref)

@@ -1,5 +1,6 @@
 """Wire schema v1: codec round trips, every error code, and channel decoding
 that agrees with the BVH reader on real files."""
+
 from __future__ import annotations
 
 import msgpack
@@ -7,8 +8,8 @@ import numpy as np
 import pytest
 
 from torquematch.index.bvh import read_bvh
-from torquematch.stream import protocol as P
 from torquematch.index.errors import TorquematchError
+from torquematch.stream import protocol as P
 
 
 def _bvh_channel_rows(path) -> np.ndarray:
@@ -90,7 +91,9 @@ def test_unity_preset_orders_bones_by_hierarchy():
              "RightLowerArm", "RightHand", "LeftUpperLeg", "LeftLowerLeg", "RightUpperLeg", "RightLowerLeg",
              "RightFoot", "Neck"]  # fmt: skip
     offsets = np.arange(len(bones) * 3, dtype=float).reshape(-1, 3)
-    h = _decode({"v": 1, "type": "hello", "stream": "vmc", "preset": "unity_humanoid", "joints": bones, "offsets": offsets})
+    h = _decode(
+        {"v": 1, "type": "hello", "stream": "vmc", "preset": "unity_humanoid", "joints": bones, "offsets": offsets}
+    )
     sk = h.skeleton
     assert sk.names[0] == "Hips" and sk.n_joints == len(bones)
     # Chest/UpperChest absent: Neck and the upper arms hang from Spine
@@ -145,7 +148,10 @@ def test_every_error_code(cmu):
     assert _code(P.parse_frame, odd_ext, h) == "bad_schema"  # 3 bytes are not float64s
     assert _code(P.parse_hello, {**hello, "length_unit_m": 0}) == "bad_value"
     assert _code(P.parse_hello, {**hello, "skeleton": {**hello["skeleton"], "parents": [0] * J}}) == "bad_skeleton"
-    assert _code(P.parse_hello, {**hello, "skeleton": {**hello["skeleton"], "channels": [["Wrotation"]] * J}}) == "bad_skeleton"
+    assert (
+        _code(P.parse_hello, {**hello, "skeleton": {**hello["skeleton"], "channels": [["Wrotation"]] * J}})
+        == "bad_skeleton"
+    )
     assert _code(P.parse_hello, {**hello, "skeleton": {**hello["skeleton"], "parents": [-1]}}) == "wrong_size"
     assert _code(P.parse_hello, {"v": 1, "type": "hello", "stream": "u", "preset": "unity_humanoid",
                                  "joints": ["Hips"], "offsets": [[0, 0, 0]]}) == "bad_skeleton"  # fmt: skip

@@ -3,6 +3,7 @@ unseen clips (actor dg) replayed on 4 streams give every stream the same final
 matches as the in-process daemon; the workers map the index from the object
 store (read-only, not copied); a killed worker costs only its own streams.
 Skipped with a reason when Ray (the [cluster] extra) is not installed."""
+
 from __future__ import annotations
 
 import hashlib
@@ -44,7 +45,9 @@ def setup(request, sample_dir):
     index = load_daemon_index(str(path))
     motions = [load_motion(p) for p in test]
     assert len(motions) >= 8
-    per_stream = {s: [P.encode(m) for m in stream_messages(motions[2 * i:2 * i + 2], s)] for i, s in enumerate(STREAMS)}
+    per_stream = {
+        s: [P.encode(m) for m in stream_messages(motions[2 * i : 2 * i + 2], s)] for i, s in enumerate(STREAMS)
+    }
     longest = max(len(v) for v in per_stream.values())
     msgs = [v[k] for k in range(longest) for v in per_stream.values() if k < len(v)]  # round-robin
     daemon = Daemon(index)

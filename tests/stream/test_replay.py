@@ -1,5 +1,6 @@
 """replay: files -> messages on one stream clock; and the command line as a
 user runs it: serve, listen and replay as separate processes on loopback."""
+
 from __future__ import annotations
 
 import json
@@ -80,14 +81,50 @@ def test_serve_listen_replay_and_sigterm(sample_dir, tmp_path):
         listen = _cli("listen", "--from", ready["pub"], "--jsonl", "--type", "stream_end", "--type", "match",
                       "--count", "200", "--timeout", "30")  # fmt: skip
         time.sleep(1.0)  # let the subscription reach the PUB socket
-        clips = [str(h.parent / "hdm05" / n) for n in ("HDM_dg_squat1Reps_033_120.amc", "HDM_dg_kickLFront1Reps_017_120.amc")]
-        rp = subprocess.run([sys.executable, "-m", "torquematch.stream.cli", "replay", *clips, "--to", ready["zmq_in"],
-                             "--speed", "0", "--stream", "cli"], cwd=REPO, capture_output=True, text=True, timeout=60)  # fmt: skip
+        clips = [
+            str(h.parent / "hdm05" / n) for n in ("HDM_dg_squat1Reps_033_120.amc", "HDM_dg_kickLFront1Reps_017_120.amc")
+        ]
+        rp = subprocess.run(
+            [
+                sys.executable,
+                "-m",
+                "torquematch.stream.cli",
+                "replay",
+                *clips,
+                "--to",
+                ready["zmq_in"],
+                "--speed",
+                "0",
+                "--stream",
+                "cli",
+            ],
+            cwd=REPO,
+            capture_output=True,
+            text=True,
+            timeout=60,
+        )
         assert rp.returncode == 0, rp.stderr
         assert "replayed 288 frames of 2 file(s)" in rp.stderr
         # a second stream left open: SIGTERM must end it and publish its end
-        rp2 = subprocess.run([sys.executable, "-m", "torquematch.stream.cli", "replay", clips[0], "--to", ready["zmq_in"],
-                              "--speed", "0", "--stream", "open"], cwd=REPO, capture_output=True, text=True, timeout=60)  # fmt: skip
+        rp2 = subprocess.run(
+            [
+                sys.executable,
+                "-m",
+                "torquematch.stream.cli",
+                "replay",
+                clips[0],
+                "--to",
+                ready["zmq_in"],
+                "--speed",
+                "0",
+                "--stream",
+                "open",
+            ],
+            cwd=REPO,
+            capture_output=True,
+            text=True,
+            timeout=60,
+        )
         assert rp2.returncode == 0
         serve.send_signal(signal.SIGTERM)  # frames still queued are served, then "open" is ended
         out, err = serve.communicate(timeout=30)
@@ -110,8 +147,13 @@ def test_serve_listen_replay_and_sigterm(sample_dir, tmp_path):
 
 
 def test_cli_errors_are_one_line(tmp_path):
-    r = subprocess.run([sys.executable, "-m", "torquematch.stream.cli", "serve", "--index", str(tmp_path / "none.tqm"), "--no-vmc"],
-                       cwd=REPO, capture_output=True, text=True, timeout=60)  # fmt: skip
+    r = subprocess.run(
+        [sys.executable, "-m", "torquematch.stream.cli", "serve", "--index", str(tmp_path / "none.tqm"), "--no-vmc"],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert r.returncode == 1 and r.stderr.count("\n") == 1 and "none.tqm" in r.stderr
     r = subprocess.run([sys.executable, "-m", "torquematch.stream.cli", "replay", str(tmp_path / "x.bvh")], cwd=REPO,
                        capture_output=True, text=True, timeout=60)  # fmt: skip

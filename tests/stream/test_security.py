@@ -1,6 +1,7 @@
 """CURVE on the daemon's ZeroMQ sockets (issue 11, item 8): an allowed client
 is served, a client without the keys never reaches the daemon; binding
 beyond loopback without CURVE is warned about."""
+
 from __future__ import annotations
 
 import logging
@@ -10,11 +11,11 @@ import pytest
 import zmq
 import zmq.auth
 
+from tests.stream.helpers import FakeIndex, FakeMatcher
 from torquematch.index.errors import TransportError
 from torquematch.stream.daemon import Daemon
 from torquematch.stream.security import Curve, is_loopback, warn_if_exposed
 from torquematch.stream.server import Server
-from tests.stream.helpers import FakeIndex, FakeMatcher
 
 LOOPBACK = "tcp://127.0.0.1:0"
 
@@ -73,7 +74,11 @@ def test_bad_key_files_are_one_line(tmp_path):
 
 def test_non_loopback_binds_without_curve_are_warned(caplog):
     assert is_loopback("tcp://127.0.0.1:5555") and is_loopback("tcp://[::1]:5") and is_loopback("ipc:///tmp/x")
-    assert not is_loopback("tcp://0.0.0.0:5555") and not is_loopback("tcp://*:5555") and not is_loopback("tcp://10.1.2.3:1")
+    assert (
+        not is_loopback("tcp://0.0.0.0:5555")
+        and not is_loopback("tcp://*:5555")
+        and not is_loopback("tcp://10.1.2.3:1")
+    )
     with caplog.at_level(logging.WARNING, logger="torquematch.daemon"):
         warn_if_exposed("tcp://0.0.0.0:5555", None)
         warn_if_exposed("tcp://127.0.0.1:5555", None)

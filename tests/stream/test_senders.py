@@ -2,6 +2,7 @@
 every position channel of the file; a sender re-sends its hello so that a
 daemon restart costs it at most the re-send interval; one VMC sender is one
 stream on its own clock; VMC skeletons without toes are served."""
+
 from __future__ import annotations
 
 import threading
@@ -11,6 +12,7 @@ import numpy as np
 import pytest
 import zmq
 
+from tests.stream.helpers import Collector, DaemonThread, FakeIndex, FakeMatcher
 from torquematch.index.features import FeatureConfig, batch_features
 from torquematch.index.io import load_motion
 from torquematch.index.landmarks import DERIVED_TOE_SUFFIX, with_derived_toes
@@ -19,7 +21,6 @@ from torquematch.stream.daemon import Daemon
 from torquematch.stream.replay import replay, stream_messages
 from torquematch.stream.unity import motion_to_unity, ours_to_unity, unity_local_poses
 from torquematch.stream.vmc import VmcAssembler, VmcReceiver
-from tests.stream.helpers import Collector, DaemonThread, FakeIndex, FakeMatcher
 
 
 def _daemon(**kw) -> Daemon:
@@ -95,7 +96,7 @@ def test_hello_is_resent_every_interval_and_is_a_no_op(sample_dir):
     assert outs[-1][-1]["type"] == "stream_end" and outs[-1][-1]["frames_in"] == m.n_frames
     # a daemon that missed the start (restarted) picks the stream up at the next hello
     late = _daemon()
-    reps = [r for x in msgs[hellos[1] - 5:] for r in late.handle_message(x)]
+    reps = [r for x in msgs[hellos[1] - 5 :] for r in late.handle_message(x)]
     unknown = [r for r in reps if r["type"] == "error" and r["code"] == "unknown_stream"]
     assert len(unknown) <= 1  # one report, not one per frame
     assert reps[-1]["type"] == "stream_end"
@@ -115,15 +116,22 @@ def test_replay_survives_a_daemon_restart(sample_dir):
             col = Collector(a.endpoints["pub"])
             probe.connect(endpoint)
             col.wait_subscribed(lambda: probe.send(b"\xc1"))
-            sender = threading.Thread(target=replay, kwargs=dict(
-                motions=clips, to=endpoint, speed=1.0, loop=True, stream="r", hello_every_s=0.25, stop=stop))
+            sender = threading.Thread(
+                target=replay,
+                kwargs=dict(
+                    motions=clips, to=endpoint, speed=1.0, loop=True, stream="r", hello_every_s=0.25, stop=stop
+                ),
+            )
             sender.start()
             col.wait_for(lambda r: r.get("type") == "features" and r.get("stream") == "r", timeout=30)
             col.close()
         with DaemonThread(_daemon(), zmq_in=endpoint) as b:  # the restarted daemon, same address
             col = Collector(b.endpoints["pub"])
             col.wait_subscribed(lambda: probe.send(b"\xc1"))
-            n_features = lambda r: r.get("type") == "features" and r.get("stream") == "r" and r["frame_index"] >= 10
+
+            def n_features(r):
+                return r.get("type") == "features" and r.get("stream") == "r" and r["frame_index"] >= 10
+
             reps = col.wait_for(n_features, timeout=30)
             col.close()
     finally:

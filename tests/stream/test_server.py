@@ -1,6 +1,7 @@
 """The socket server: its named settings reach the sockets, bursts are
 bounded, shutdown publishes the final reports of open streams. Loopback only,
 every wait bounded."""
+
 from __future__ import annotations
 
 import io
@@ -9,11 +10,11 @@ import time
 
 import zmq
 
+from tests.stream.helpers import FakeIndex, FakeMatcher
 from torquematch.index.io import load_motion
 from torquematch.stream import protocol as P
 from torquematch.stream.daemon import Daemon
 from torquematch.stream.server import Server, SocketSettings
-from tests.stream.helpers import FakeIndex, FakeMatcher
 
 LOOPBACK = "tcp://127.0.0.1:0"
 

@@ -5,9 +5,8 @@ was not, on a stream that stayed open across the index swap.
 
 Uses the shipped sample (data/sample/hdm05: 8 classes, actors bd, bk, dg).
 """
-from __future__ import annotations
 
-from pathlib import Path
+from __future__ import annotations
 
 import numpy as np
 import pytest
@@ -17,7 +16,7 @@ from torquematch.index.bvh import read_bvh
 from torquematch.index.io import load_motion
 from torquematch.index.store import load_index
 from torquematch.stream import protocol as P
-from torquematch.stream.daemon import Daemon, recorded_motion, Recording
+from torquematch.stream.daemon import Daemon, Recording, recorded_motion
 from torquematch.stream.demo import ensure_index
 from torquematch.stream.harness import BackgroundDaemon, ReportCollector, score
 from torquematch.stream.matcher import prepare
@@ -122,8 +121,9 @@ def test_record_one_clip_then_another_actor_is_recognized(without_x, tmp_path):
         with col.lock:
             reports = list(col.reports)
         assert _recognized(reports, after, "probe", frame_s) == X
-        assert not [r for r in reports if r.get("type") == "error"
-                    and r.get("stream") is not None], [r for r in reports if r.get("type") == "error"]
+        assert not [r for r in reports if r.get("type") == "error" and r.get("stream") is not None], [
+            r for r in reports if r.get("type") == "error"
+        ]
     finally:
         tx.close()
         col.close()

@@ -1,4 +1,5 @@
 """Transports: OSC in (replay --osc) and OSC out, JSON lines, address parsing."""
+
 from __future__ import annotations
 
 import json
@@ -9,12 +10,12 @@ import time
 import pytest
 from pythonosc.osc_packet import OscPacket
 
+from tests.stream.helpers import Collector, DaemonThread, FakeIndex, FakeMatcher
 from torquematch.index.io import load_motion
 from torquematch.stream import protocol as P
 from torquematch.stream import transports as T
 from torquematch.stream.daemon import Daemon
 from torquematch.stream.replay import replay
-from tests.stream.helpers import Collector, DaemonThread, FakeIndex, FakeMatcher
 
 
 def test_parse_host_port():
@@ -50,7 +51,7 @@ def test_osc_in_and_osc_out_and_jsonl(sample_dir):
         while not stop.is_set():
             try:
                 data, _ = out_sock.recvfrom(65536)
-            except socket.timeout:
+            except TimeoutError:
                 continue
             osc_got.extend((m.message.address, list(m.message.params)) for m in OscPacket(data).messages)
 

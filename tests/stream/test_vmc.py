@@ -1,5 +1,6 @@
 """VMC: python-osc bundles over UDP loopback from a real clip are parsed into a
 Unity-humanoid stream whose poses reproduce the clip's joints."""
+
 from __future__ import annotations
 
 import threading
@@ -95,7 +96,9 @@ def test_assembler_without_time_messages_ignores_noise_and_completes_per_datagra
     assert out[0]["stream"] == "vmc:127.0.0.1:40000"
     session = out[0]["session"]  # the sender's owner token, on every message of its stream
     assert all(m["session"] == session for m in out)
-    assert a.idle(now=100.5) == [] and a.idle(now=200.0) == [{**P.end_message("vmc:127.0.0.1:40000"), "session": session}]
+    assert a.idle(now=100.5) == [] and a.idle(now=200.0) == [
+        {**P.end_message("vmc:127.0.0.1:40000"), "session": session}
+    ]
 
 
 def test_real_osc_bundle_from_python_osc_is_parsed():

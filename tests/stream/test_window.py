@@ -1,4 +1,5 @@
 """Resampling by capture timestamps: 120 and 60 Hz inputs, jitter, drops."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -48,7 +49,7 @@ def test_60hz_with_jitter_and_a_dropped_frame_interpolates_by_time(clip):
     from scipy.spatial.transform import Rotation, Slerp
 
     rots, poss = clip.local_rotations[idx], clip.local_positions_m[idx]
-    for k, t, r, p in out:
+    for _k, t, r, p in out:
         b = int(np.searchsorted(times, t - 1e-6))
         if abs(times[b] - t) <= 1e-6:
             assert np.array_equal(r, rots[b])

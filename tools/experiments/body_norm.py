@@ -15,6 +15,7 @@ and T30+P30, torques:
 Usage: tools/experiments/body_norm.py [--data DIR] [--cache FILE.npz] [--jobs N]
 Prints the machine line, per-actor statures, and mean R-precision / mAP.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -62,6 +63,7 @@ def load(data: Path, cache: Path, jobs: int) -> tuple[list, list, list, list]:
 
 def main() -> int:
     from machine import machine
+
     from torquematch.index.evaluate import evaluate
     from torquematch.index.features import FeatureConfig
 
@@ -75,8 +77,10 @@ def main() -> int:
     t, p, recs, stat = load(args.data, args.cache, args.jobs)
     actors = sorted({r["actor"] for r in recs})
     per_actor = {a: float(np.median([s for s, r in zip(stat, recs) if r["actor"] == a])) for a in actors}
-    print("stature proxy (toe-to-head span at frame 0, median per actor):",
-          ", ".join(f"{a} {h:.3f} m" for a, h in per_actor.items()))
+    print(
+        "stature proxy (toe-to-head span at frame 0, median per actor):",
+        ", ".join(f"{a} {h:.3f} m" for a, h in per_actor.items()),
+    )
     mass = FeatureConfig().body_mass_kg
     norms = {"N m": lambda T, h: T, "N m/kg": lambda T, h: T / mass, "N m/(kg m)": lambda T, h: T / (mass * h)}
     for fs in ("T30", "T30+P30"):
@@ -86,8 +90,10 @@ def main() -> int:
                 tt = f(np.asarray(t[i], dtype=np.float64), per_actor[r["actor"]])
                 feats.append(tt if fs == "T30" else np.concatenate([tt, p[i]], axis=1))
             res = evaluate(feats, recs, FeatureConfig(feature_set=fs), protocol="loao", knn_k=args.knn, progress=None)
-            print(f"{fs:8s} {name:11s} mean R-precision {res.mean_r_precision:.4f}  "
-                  f"mAP {res.mean_average_precision:.4f}", flush=True)
+            print(
+                f"{fs:8s} {name:11s} mean R-precision {res.mean_r_precision:.4f}  mAP {res.mean_average_precision:.4f}",
+                flush=True,
+            )
     return 0
 
 

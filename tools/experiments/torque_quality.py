@@ -21,6 +21,7 @@ come, so an interrupted run still leaves its figures.
 Usage: tools/experiments/torque_quality.py /work/shared/data/hdm05 \
     --cache /tmp/tq_quality --out /tmp/tq_quality/results.json [--only NAME,...]
 """
+
 from __future__ import annotations
 
 import os
@@ -41,7 +42,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
 from torquematch.index import dynamics as dyn  # noqa: E402
 from torquematch.index import features as F  # noqa: E402
-from torquematch.index.body import JOINT_CHILD_SEGMENT, JOINT_PARENT_SEGMENT, JOINTS, SEGMENT_PARENTS  # noqa: E402
+from torquematch.index.body import JOINT_CHILD_SEGMENT, JOINTS, SEGMENT_PARENTS  # noqa: E402
 from torquematch.index.evaluate import evaluate  # noqa: E402
 from torquematch.index.io import iter_motion_files, load_motion  # noqa: E402
 
@@ -81,12 +82,18 @@ def static_torques_parent_nm(phys: F.Physics, friction: float) -> np.ndarray:
     wrench (M g up, zero moment about the COM)."""
     kin = phys.kin
     z = np.zeros_like(kin.omega_rad_s)
-    kin0 = dataclasses.replace(kin, omega_rad_s=z, alpha_rad_s2=z, com_vel_m_s=np.zeros_like(kin.com_vel_m_s),
-                               com_acc_m_s2=np.zeros_like(kin.com_acc_m_s2))
+    kin0 = dataclasses.replace(
+        kin,
+        omega_rad_s=z,
+        alpha_rad_s2=z,
+        com_vel_m_s=np.zeros_like(kin.com_vel_m_s),
+        com_acc_m_s2=np.zeros_like(kin.com_acc_m_s2),
+    )
     com, force, moment = dyn.whole_body_wrench(phys.body, kin0)
     _, axes = F.heading_frames(kin.landmarks_m, phys.floor_m)
-    forces, _ = dyn.contact_wrenches(phys.contact_points_m, phys.contact_weights, com, force, moment,
-                                     friction, lateral_axis=axes[:, 0])
+    forces, _ = dyn.contact_wrenches(
+        phys.contact_points_m, phys.contact_weights, com, force, moment, friction, lateral_axis=axes[:, 0]
+    )
     _, jt, _ = dyn.newton_euler(phys.body, kin0, phys.contact_points_m, forces)
     return dyn.torques_in_parent_frame(kin0, jt)
 
@@ -189,8 +196,13 @@ def run_one(feats, recs, set_name: str) -> dict:
     cfg = {"feature_set": "T10" if set_name == "T10" else ("P30" if set_name == "P30" else f"T{d}")}
     r = evaluate(feats, recs, cfg, protocol="loao", knn_k=256, scaling="group", progress=None, feature_set=set_name)
     per_class = {c: round(v["r_precision"], 3) for c, v in r.per_class.items()}
-    return {"r_precision": r.mean_r_precision, "accuracy_1nn": r.accuracy_1nn,
-            "map_exhaustive": r.mean_average_precision_full, "seconds": r.seconds, "per_class": per_class}
+    return {
+        "r_precision": r.mean_r_precision,
+        "accuracy_1nn": r.accuracy_1nn,
+        "map_exhaustive": r.mean_average_precision_full,
+        "seconds": r.seconds,
+        "per_class": per_class,
+    }
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -213,8 +225,7 @@ def main(argv: list[str] | None = None) -> int:
         runs.append((f"base/{s}", "base", lambda f, r, s=s: (f[s], s)))
     for sig in (1.0, 2.0):
         runs.append((f"base/T30 gauss sigma {sig:g}", "base", lambda f, r, sig=sig: (smooth(f["T30"], sig), "T30")))
-    runs.append(("base/T30 per-actor z (diagnostic)", "base",
-                 lambda f, r: (per_actor_standardize(f["T30"], r), "T30")))
+    runs.append(("base/T30 per-actor z (diagnostic)", "base", lambda f, r: (per_actor_standardize(f["T30"], r), "T30")))
     legs = ["l_ankle", "r_ankle", "l_knee", "r_knee"]
     upper = [j for j in T10_JOINTS if j not in legs]
     runs.append(("base/T30 legs only (12)", "base", lambda f, r: ([x[:, joint_cols(legs)] for x in f["T30"]], "T12")))
@@ -222,22 +233,43 @@ def main(argv: list[str] | None = None) -> int:
     # Second round: where does the useful signal sit (static vs dynamic part,
     # legs vs upper body), and can the dynamic part be kept but damped?
     runs.append(("base/T30 gauss sigma 3", "base", lambda f, r: (smooth(f["T30"], 3.0), "T30")))
-    runs.append(("base/T30static + gauss2(dynamic)", "base",
-                 lambda f, r: ([a + b for a, b in zip(f["T30static"], smooth(f["T30dynamic"], 2.0))], "T30")))
-    runs.append(("base/T30static + 0.5 dynamic", "base",
-                 lambda f, r: ([a + 0.5 * b for a, b in zip(f["T30static"], f["T30dynamic"])], "T30")))
+    runs.append(
+        (
+            "base/T30static + gauss2(dynamic)",
+            "base",
+            lambda f, r: ([a + b for a, b in zip(f["T30static"], smooth(f["T30dynamic"], 2.0))], "T30"),
+        )
+    )
+    runs.append(
+        (
+            "base/T30static + 0.5 dynamic",
+            "base",
+            lambda f, r: ([a + 0.5 * b for a, b in zip(f["T30static"], f["T30dynamic"])], "T30"),
+        )
+    )
     for part, js in (("legs", legs), ("upper", upper)):
         for kind in ("T30static", "T30dynamic"):
-            runs.append((f"base/{kind} {part} only", "base",
-                         lambda f, r, js=js, kind=kind: ([x[:, joint_cols(js)] for x in f[kind]], f"T{3 * len(js)}")))
+            runs.append(
+                (
+                    f"base/{kind} {part} only",
+                    "base",
+                    lambda f, r, js=js, kind=kind: ([x[:, joint_cols(js)] for x in f[kind]], f"T{3 * len(js)}"),
+                )
+            )
     # Third round: joint weighting (small, noisy wrist torques get a full
     # group's weight) and the longest window combined with smoothing.
     no_wr = [j for j in T10_JOINTS if j not in ("l_wrist", "r_wrist")]
     no_wr_neck = [j for j in no_wr if j != "neck"]
-    runs.append(("base/T30 without wrists (24)", "base",
-                 lambda f, r: ([x[:, joint_cols(no_wr)] for x in f["T30"]], "T24")))
-    runs.append(("base/T30 without wrists, neck (21)", "base",
-                 lambda f, r: ([x[:, joint_cols(no_wr_neck)] for x in f["T30"]], "T21")))
+    runs.append(
+        ("base/T30 without wrists (24)", "base", lambda f, r: ([x[:, joint_cols(no_wr)] for x in f["T30"]], "T24"))
+    )
+    runs.append(
+        (
+            "base/T30 without wrists, neck (21)",
+            "base",
+            lambda f, r: ([x[:, joint_cols(no_wr_neck)] for x in f["T30"]], "T21"),
+        )
+    )
     runs.append(("base/T30static gauss sigma 2", "base", lambda f, r: (smooth(f["T30static"], 2.0), "T30")))
     runs.append(("h6p2/T30 gauss sigma 2", "h6p2", lambda f, r: (smooth(f["T30"], 2.0), "T30")))
     # (h = 9 is not run: HDM05 has clips of 14 frames at 30 Hz, shorter than 2h+1.)
@@ -275,8 +307,12 @@ def main(argv: list[str] | None = None) -> int:
         res = run_one(x, recs, set_name)
         results[run_name] = res
         out.write_text(json.dumps(results, indent=1))
-        print(f"{run_name}: R-prec {res['r_precision']:.3f} 1-NN {res['accuracy_1nn']:.3f} "
-              f"mAPx {res['map_exhaustive']:.3f} ({res['seconds']:.0f} s)", file=sys.stderr, flush=True)
+        print(
+            f"{run_name}: R-prec {res['r_precision']:.3f} 1-NN {res['accuracy_1nn']:.3f} "
+            f"mAPx {res['map_exhaustive']:.3f} ({res['seconds']:.0f} s)",
+            file=sys.stderr,
+            flush=True,
+        )
     return 0
 
 
