@@ -63,6 +63,7 @@ __all__ = [
     "score_threshold_run",
     "pattern_scales",
     "query_distances",
+    "class_distances",
     "threshold_from",
     "calibrate",
     "compute_matching",
@@ -461,6 +462,28 @@ def query_distances(
     np.minimum.at(correct, qi[same & fin], norm[same & fin])
     np.minimum.at(wrong, qi[~same & fin], norm[~same & fin])
     return correct, wrong
+
+
+def class_distances(
+    index: TorqueIndex, pats: PatternSet, rec: CalibrationRecord, scale: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, list[str]]:
+    """Per threshold-run query the best normalized distance of a scored
+    pattern of every class: (D (Q, C) float64, inf where the query scored no
+    pattern of that class; own (Q,) int64, the column of the query's own
+    class; the C class names). What the open-set statistics read: a query's
+    own column is a known-class match, the other columns what an action of a
+    class absent from the index would see (leave its class out)."""
+    labels, _ = _labels_actors(index)
+    names = sorted(set(labels.tolist()) - {""})
+    col = {lb: i for i, lb in enumerate(names)}
+    qi = np.repeat(np.arange(len(rec.queries)), np.diff(rec.ptr))
+    norm = rec.score / scale[rec.pattern]
+    p_lab = labels[pats.motion[rec.pattern]]
+    keep = np.isfinite(norm) & (p_lab != "")
+    d = np.full((len(rec.queries), len(names)), np.inf)
+    np.minimum.at(d, (qi[keep], np.array([col[x] for x in p_lab[keep]], dtype=np.int64)), norm[keep])
+    own = np.array([col.get(str(labels[q]), -1) for q in rec.queries.tolist()], dtype=np.int64)
+    return d, own, names
 
 
 def threshold_from(correct: np.ndarray, wrong: np.ndarray, s: ModelSettings) -> float:

@@ -181,6 +181,10 @@ class MatcherConfig:
     report_every: int = 5
     #: shortest warping path a ``best`` entry may rest on, frames
     best_min_path: int = 8
+    #: open set: a final match needs its distance at most ``class_margin`` times
+    #: that of the best rival of another class (or the threshold, when no other
+    #: class came within it); None: off
+    class_margin: float | None = None
 
     def __post_init__(self) -> None:
         checks = [
@@ -213,6 +217,7 @@ class MatcherConfig:
             ),
             (0 < self.overlap_fraction <= 1, "overlap_fraction must be in (0, 1]"),
             (self.top_n >= 0 and self.report_every >= 1, "need top_n >= 0, report_every >= 1"),
+            (self.class_margin is None or 0 < self.class_margin <= 1, "class_margin must be in (0, 1]"),
         ]
         for ok, msg in checks:
             if not ok:
@@ -257,6 +262,8 @@ class MatcherModel:
     prepare_s: float = 0.0
     #: where the patterns and calibration came from: "file" or "computed"
     source: str = "file"
+    #: the recognizer's class margin (``MatcherConfig.class_margin``; None: off)
+    margin: float | None = None
 
     def pattern_data(self, p: int) -> np.ndarray:
         """Scaled features (m, D) of pattern p."""
@@ -323,6 +330,7 @@ def prepare(index: TorqueIndex, config: MatcherConfig | None = None, search: Pos
         search=search if search is not None else index,
         prepare_s=time.perf_counter() - t0,
         source=source,
+        margin=cfg.class_margin,
     )
 
 
@@ -367,6 +375,11 @@ class _Report:
     distance: float = field(compare=False)
     label: Any = field(compare=False, default=None)
     motion: int = field(compare=False, default=-1)
+    #: set when final: the best rival of another label (distance, label; inf/None: none
+    #: within the threshold) and the distinct motions of its own label among its rivals
+    runner_up: float = field(compare=False, default=math.inf)
+    runner_up_label: Any = field(compare=False, default=None)
+    support: int = field(compare=False, default=1)
 
 
 def _rivals(a0: int, a1: int, b0: int, b1: int, frac: float) -> bool:
@@ -407,9 +420,17 @@ class Recognizer:
     from distinct motions (missing ones count as ``pad``); the event is the
     best report of the winning label."""
 
-    def __init__(self, hold: int, max_hold: int, overlap_fraction: float, vote_k: int = 1, pad: float = 1.0):
+    def __init__(
+        self,
+        hold: int,
+        max_hold: int,
+        overlap_fraction: float,
+        vote_k: int = 1,
+        pad: float = 1.0,
+        margin: float | None = None,
+    ):
         self.hold, self.max_hold, self.frac = hold, max_hold, overlap_fraction
-        self.vote_k, self.pad = vote_k, pad
+        self.vote_k, self.pad, self.margin = vote_k, pad, margin
         self.pool: list[_Report] = []
         self.emitted: list[tuple[int, int]] = []
 
@@ -439,17 +460,28 @@ class Recognizer:
                     waiting.append(r)
                     continue
             # final matches are disjoint: a non-rival overlap is trimmed off the later / worse one
-            w = _outside(self._vote(r) if self.vote_k > 1 else r, self.emitted + spans)
+            w = _outside(self._context(self._vote(r) if self.vote_k > 1 else r), self.emitted + spans)
             if w is None:
                 continue
-            out.append(w)
             spans += [(r.t0, r.t1), (w.t0, w.t1)]
+            if self.margin is not None and w.norm > self.margin * min(w.runner_up, self.pad):
+                continue  # open set: no class clearly closer than the others, so no match (its rivals stay suppressed)
+            out.append(w)
         self.pool = waiting
         self.emitted.extend(spans)
         # keep only emitted spans a future report could still overlap
         horizon = tick - 10 * max(self.max_hold, 1) - max((b - a for a, b in self.emitted), default=0)
         self.emitted = [(a, b) for a, b in self.emitted if b >= horizon]
         return sorted(out, key=lambda r: r.t0)
+
+    def _context(self, r: _Report) -> _Report:
+        """``r`` with its rivals' summary (``runner_up``, ``support``)."""
+        rivals = [x for x in self.pool if x is not r and _rivals(r.t0, r.t1, x.t0, x.t1, self.frac)]
+        other = min((x for x in rivals if x.label != r.label), default=None)
+        support = len({x.motion for x in rivals if x.label == r.label} | {r.motion})
+        if other is None:
+            return replace(r, support=support)
+        return replace(r, runner_up=other.norm, runner_up_label=other.label, support=support)
 
     def _vote(self, r: _Report) -> _Report:
         rivals = [x for x in self.pool if _rivals(r.t0, r.t1, x.t0, x.t1, self.frac)]
@@ -509,7 +541,7 @@ class StreamMatcher:
         self._tick = -1
         self._ended = False
         self.recognizer = Recognizer(
-            cfg.hold_frames, cfg.max_hold_frames, cfg.overlap_fraction, cfg.vote_k, self.threshold
+            cfg.hold_frames, cfg.max_hold_frames, cfg.overlap_fraction, cfg.vote_k, self.threshold, model.margin
         )
         self.n_catchup = 0  # patterns added with catch-up so far (diagnostics)
         self.n_catchup_frames = 0  # history frames replayed into them (diagnostics)
@@ -663,6 +695,10 @@ class StreamMatcher:
             "end_frame": int(self._frames[r.t1]),
             "motion_offset_s": float(self.patterns.offset[r.pattern] / self.model.motion_rate[i]),
             "time_s": float(self._times[self._tick]) if self._tick >= 0 else 0.0,
+            # open set: the best rival of another class (None: none within the threshold)
+            "runner_up_label": r.runner_up_label,
+            "runner_up_distance": float(r.runner_up) if math.isfinite(r.runner_up) else None,
+            "support": int(r.support),
         }
 
     def best(self) -> dict:

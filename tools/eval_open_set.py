@@ -43,12 +43,14 @@ REPO = Path(__file__).resolve().parents[1]
 if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
+import numpy as np  # noqa: E402
+
 from tools.eval_stream import _parse_set, build_stream, list_clips, load_features, run_stream, score  # noqa: E402
 from tools.machine import machine  # noqa: E402
 from torquematch.index.features import FeatureConfig  # noqa: E402
-from torquematch.index.matching import compute_matching  # noqa: E402
+from torquematch.index.matching import class_distances, compute_matching  # noqa: E402
 from torquematch.index.store import TorqueIndex  # noqa: E402
-from torquematch.stream.matcher import MatcherConfig  # noqa: E402
+from torquematch.stream.matcher import MatcherConfig, prepare  # noqa: E402
 
 _STATE: dict = {}
 
@@ -74,6 +76,8 @@ def _split(job: tuple[str, str]) -> list[dict]:
     index = TorqueIndex.from_features([c["features"] for c in idx_clips], motions, fcfg, scaling="group")
     index.matching = compute_matching(index, MatcherConfig(**base).model_settings())  # once per split, as build does
     frames, truth, gaps = build_stream(st_clips, fcfg.rate_hz, gap_s, seed)
+    if _STATE.get("dump"):
+        return [_dump_split(actor, left_out, index, base, frames, truth, gaps, fcfg.rate_hz, max(thresholds))]
     out = []
     runs = {}
     if post_hoc:
@@ -97,6 +101,34 @@ def _split(job: tuple[str, str]) -> list[dict]:
     return out
 
 
+def _dump_split(actor, left_out, index, base, frames, truth, gaps, rate_hz, top) -> dict:
+    """One run at threshold ``top``; every final event with what the open-set
+    rules read (tools/open_set_curve.py): distance, the best rival of another
+    class, support, and the pattern's wrong-class p-value (share of the
+    pattern's scale-run distances to other classes at or below the match's);
+    plus the index's own calibration (per query, best distance per class)."""
+    mcfg = MatcherConfig(**{**base, "threshold": float(top)})
+    model = prepare(index, mcfg)
+    res = run_stream(index, mcfg, frames, rate_hz)
+    pats, rec = model.patterns, index.matching.record
+    wrong = rec.scale_scores / model.scale[:, None]
+    name_idx = {str(m.get("name")): i for i, m in enumerate(index.motions)}
+    events = []
+    for e in res["events"]:
+        i = name_idx[e["motion"]]
+        off = int(round(e["motion_offset_s"] * rate_hz))
+        p = int(np.flatnonzero((pats.motion == i) & (pats.offset == off))[0])
+        w = wrong[p][np.isfinite(wrong[p])]
+        pv = float((np.sum(w <= e["distance"]) + 1) / (w.size + 1))
+        events.append({k: e[k] for k in ("label", "distance", "start_s", "end_s", "time_s", "runner_up_distance",
+                                          "runner_up_label", "support")} | {"p_wrong": pv})  # fmt: skip
+    d, own, names = class_distances(index, pats, rec, model.scale)
+    cal_thr = model.calibration.threshold if model.calibration is not None else None
+    return dict(actor=actor, left_out=left_out, top=float(top), calibrated_threshold=cal_thr, truth=truth,
+                gaps=gaps, events=events, cal=dict(d=np.where(np.isfinite(d), d, -1.0).round(5).tolist(),
+                own=own.tolist(), names=names))  # fmt: skip
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--data", type=Path, default=REPO.parent / "shared" / "data" / "hdm05")
@@ -113,6 +145,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument(
         "--known-per-class", type=int, default=0, metavar="N", help="stream N clips per known class (0: all)"
     )
+    ap.add_argument("--dump", type=Path, help="one run per split at the largest threshold, raw events to this JSON "
+                    "(for tools/open_set_curve.py)")  # fmt: skip
     ap.add_argument("--json", type=Path)
     ap.add_argument("--plot", type=Path, help="write the curve (PNG, matplotlib)")
     args = ap.parse_args(argv)
@@ -125,7 +159,7 @@ def main(argv: list[str] | None = None) -> int:
         classes = [c for c in classes if c in args.classes.split(",")]
     thresholds = [t if t == "cal" else float(t) for t in args.thresholds.split(",")]
     _STATE.update(clips=clips, fcfg=fcfg, thresholds=thresholds, base=_parse_set(args.set), gap_s=args.gap_s,
-                  seed=args.seed, post_hoc=args.post_hoc, per_class=args.known_per_class)  # fmt: skip
+                  seed=args.seed, post_hoc=args.post_hoc, per_class=args.known_per_class, dump=args.dump)  # fmt: skip
     jobs = [(a, c) for a in actors for c in classes]
     t0 = time.perf_counter()
     rows: list[dict] = []
@@ -133,10 +167,16 @@ def main(argv: list[str] | None = None) -> int:
         with get_context("fork").Pool(args.jobs) as pool:
             for r in pool.imap_unordered(_split, jobs):
                 rows += r
-                print(f"  {r[0]['actor']} without {r[0]['left_out']}: {json.dumps(r)}", file=sys.stderr, flush=True)
+                brief = r if not args.dump else [{k: r[0][k] for k in ("actor", "left_out", "calibrated_threshold")}]
+                print(f"  {r[0]['actor']} without {r[0]['left_out']}: {json.dumps(brief)}", file=sys.stderr, flush=True)
     else:
         for j in jobs:
             rows += _split(j)
+    if args.dump:
+        args.dump.write_text(json.dumps(dict(machine=machine(), feature_set=args.feature_set, data=str(args.data),
+                                             known_per_class=args.known_per_class, set=args.set, splits=rows)))  # fmt: skip
+        print(f"machine: {machine()}\n{len(rows)} splits -> {args.dump}, {time.perf_counter() - t0:.0f} s")
+        return 0
     print(f"machine: {machine()}")
     print(
         f"HDM05 {args.data}: {len(clips)} clips; left-out classes {len(classes)}; "
