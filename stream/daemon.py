@@ -433,10 +433,12 @@ class Daemon:
         ``relative_distance`` (its normalized distance over the matcher's
         threshold: <= 1 is close enough for a match, the same meaning on every
         index) and ``state`` "known" (the best candidate is within the
-        threshold) or "unknown" (nothing in the index is close)."""
+        threshold) or "unknown" (nothing in the index is close). ``StreamMatcher.best()``
+        sets these itself (with each candidate's ``confidence`` and the
+        ``class_margin`` rule); this fills them in for other matchers."""
         thr = getattr(matcher, "threshold", None)
         for r in reports:
-            if r.get("type") != "best" or not thr:
+            if r.get("type") != "best" or not thr or "state" in r:  # StreamMatcher.best() sets them itself
                 continue
             for c in r.get("candidates", []):
                 c["relative_distance"] = float(c["distance"]) / float(thr)

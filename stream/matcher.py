@@ -264,6 +264,20 @@ class MatcherModel:
     source: str = "file"
     #: the recognizer's class margin (``MatcherConfig.class_margin``; None: off)
     margin: float | None = None
+    #: sorted best wrong-class distances of the calibration queries (what an action
+    #: of a class absent from the index scores): the ``confidence`` scale; None: no calibration
+    wrong_sorted: np.ndarray | None = None
+
+    def confidence(self, distance: np.ndarray | float) -> np.ndarray | float | None:
+        """Share of the index's own calibration queries of *other* classes
+        (leave-one-actor-out, what an unknown action would score) whose best
+        match was farther than ``distance``: near 1, nothing unknown comes
+        this close; near 0, unknown actions usually do. The same meaning on
+        every calibrated index; None without a calibration."""
+        w = self.wrong_sorted
+        if w is None or not w.size:
+            return None
+        return 1.0 - np.searchsorted(w, distance, side="left") / w.size
 
     def pattern_data(self, p: int) -> np.ndarray:
         """Scaled features (m, D) of pattern p."""
@@ -331,7 +345,15 @@ def prepare(index: TorqueIndex, config: MatcherConfig | None = None, search: Pos
         prepare_s=time.perf_counter() - t0,
         source=source,
         margin=cfg.class_margin,
+        wrong_sorted=_wrong_sorted(calibration),
     )
+
+
+def _wrong_sorted(calibration: Calibration | None) -> np.ndarray | None:
+    if calibration is None or not calibration.wrong.size:
+        return None
+    w = np.asarray(calibration.wrong, dtype=np.float64)
+    return np.sort(w[np.isfinite(w)])
 
 
 def calibrate(index: TorqueIndex, config: MatcherConfig | None = None) -> Calibration:
@@ -730,6 +752,7 @@ class StreamMatcher:
             for k in sel:
                 i = int(motion[k])
                 frame = int(self.patterns.offset[keys[k]] + pos[k])
+                conf = self.model.confidence(float(score[k]))
                 cands.append(
                     {
                         "motion": self.model.names[i],
@@ -737,10 +760,26 @@ class StreamMatcher:
                         "position_s": frame / self.model.motion_rate[i],
                         "length_s": self.model.length_s[i],
                         "distance": float(score[k]),
+                        "relative_distance": float(score[k]) / self.threshold,
+                        "confidence": None if conf is None else float(conf),
                     }
                 )
         t = float(self._times[self._tick]) if self._tick >= 0 else 0.0
-        return {"type": "best", "time_s": t, "candidates": cands}
+        return {"type": "best", "time_s": t, "candidates": cands, "threshold": self.threshold,
+                "state": self._open_state(cands)}  # fmt: skip
+
+    def _open_state(self, cands: list[dict]) -> str:
+        """ "known" when the best candidate is within the threshold and, with
+        ``class_margin``, clearly ahead of the best candidate of another class
+        (the rule final matches follow); else "unknown": nothing in the index
+        is close enough to call."""
+        if not cands or cands[0]["distance"] > self.threshold:
+            return "unknown"
+        margin = self.model.margin
+        if margin is None:
+            return "known"
+        other = min((c["distance"] for c in cands if c["label"] != cands[0]["label"]), default=math.inf)
+        return "known" if cands[0]["distance"] <= margin * min(other, self.threshold) else "unknown"
 
     # -- the stream -------------------------------------------------------------
     def push(

@@ -55,6 +55,21 @@ from torquematch.stream.matcher import MatcherConfig, prepare  # noqa: E402
 _STATE: dict = {}
 
 
+def list_bandai(data: Path) -> list[dict]:
+    """Bandai clips (BVH + sidecar label); the take number (``_001``, ``_002``)
+    plays the held-out actor: the index holds the other take."""
+    from torquematch.index.build import sidecar_label
+
+    out = []
+    for p in sorted(data.glob("*.bvh")):
+        label = sidecar_label(p)
+        if label:
+            out.append(dict(path=str(p), name=p.stem, actor=p.stem.rsplit("_", 1)[-1], label=label))
+    if not out:
+        raise SystemExit(f"{data}: no labelled Bandai clips (X.bvh + X.json + content_label.txt)")
+    return out
+
+
 def _split(job: tuple[str, str]) -> list[dict]:
     """One (held-out actor, left-out class) split at every threshold."""
     actor, left_out = job
@@ -132,6 +147,7 @@ def _dump_split(actor, left_out, index, base, frames, truth, gaps, rate_hz, top)
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--data", type=Path, default=REPO.parent / "shared" / "data" / "hdm05")
+    ap.add_argument("--bandai", action="store_true", help="--data is the Bandai folder (BVH + sidecar labels)")
     ap.add_argument("--feature-set", default="T30")
     ap.add_argument("--thresholds", default="0.6,0.8,1.0,1.2,cal", help="comma-separated; 'cal': the calibrated one")
     ap.add_argument("--actors", default=None, help="held-out actors (default: every actor)")
@@ -151,7 +167,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--plot", type=Path, help="write the curve (PNG, matplotlib)")
     args = ap.parse_args(argv)
     fcfg = FeatureConfig(feature_set=args.feature_set)
-    clips = list_clips(args.data)
+    clips = list_bandai(args.data) if args.bandai else list_clips(args.data)
     load_features(clips, fcfg, args.cache, args.gap_s, args.jobs)
     actors = args.actors.split(",") if args.actors else sorted({c["actor"] for c in clips})
     classes = sorted({c["label"] for c in clips})
@@ -179,7 +195,7 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     print(f"machine: {machine()}")
     print(
-        f"HDM05 {args.data}: {len(clips)} clips; left-out classes {len(classes)}; "
+        f"{'Bandai' if args.bandai else 'HDM05'} {args.data}: {len(clips)} clips; left-out classes {len(classes)}; "
         f"held-out actors {', '.join(actors)}; "
         f"{len(jobs)} splits (actor x left-out class), {args.feature_set}, {time.perf_counter() - t0:.0f} s"
         + (f"; {args.known_per_class} clip(s) per known class streamed" if args.known_per_class else "")

@@ -163,6 +163,32 @@ def test_best_reports_follow_position_in_motion(synth):
     assert np.all(np.abs(ps - t) <= 0.3 * t + 0.2)
 
 
+def test_best_reports_carry_a_calibrated_confidence_and_an_open_set_state(synth):
+    from torquematch.stream.matcher import prepare
+
+    index, protos, _ = synth
+    model = prepare(index, MatcherConfig(report_every=1, top_n=3))
+    w = model.wrong_sorted
+    assert w is not None and w.size and np.all(np.diff(w) >= 0)
+    # the share of the calibration's wrong-class queries farther away: 1 below all, 0 above all, monotone
+    assert model.confidence(0.0) == 1.0 and model.confidence(w[-1] + 1.0) == 0.0
+    assert np.all(np.diff(model.confidence(np.linspace(0, w[-1] + 1, 50))) <= 0)
+    still = np.full((40, DIM), 30.0)  # far from every motion
+    frames = np.concatenate([still, protos[2], still])
+    m = StreamMatcher(model)
+    states = {}
+    for i, x in enumerate(frames):
+        for r in m.push(i, i / RATE, x):
+            if r["type"] == "best":
+                assert r["threshold"] == m.threshold and r["state"] in ("known", "unknown")
+                for c in r["candidates"]:
+                    assert c["relative_distance"] == pytest.approx(c["distance"] / m.threshold)
+                    assert 0.0 <= c["confidence"] <= 1.0
+                states.setdefault("in" if 40 + 20 <= i < 40 + len(protos[2]) else "out", []).append(r["state"])
+    assert states["out"][:5] == ["unknown"] * 5  # nothing yet: unknown
+    assert states["in"].count("known") > 0.5 * len(states["in"])
+
+
 def test_part_of_long_motion_is_found_through_windows():
     index, protos, rng = _synthetic(seed=3, n_labels=4, per_label=2, long_label=1)
     cfg = MatcherConfig(max_pattern_s=4.0, window_s=2.0, window_overlap=0.5)
@@ -338,6 +364,28 @@ def test_recognizer_suppresses_rivals_and_votes():
     rec.add(_Report(0.5, 10, 40, 0, 15.0, "x", 1))
     pending = [_Report(0.3, 30, 50, 1, 6.0, "y", 2)]  # could still beat it
     assert rec.poll(50, pending) == [] and len(rec.poll(61, pending)) == 1  # max_hold reached
+
+
+def test_final_reports_carry_their_runner_up_and_the_class_margin_rejects_close_calls():
+    from torquematch.stream.matcher import Recognizer, _Report
+
+    def run(margin, reports):
+        rec = Recognizer(hold=0, max_hold=0, overlap_fraction=0.5, pad=1.0, margin=margin)
+        for r in reports:
+            rec.add(r)
+        return rec.poll(100, [])
+
+    close = [_Report(0.50, 10, 40, 0, 15.0, "x", 1), _Report(0.52, 11, 41, 1, 15.0, "x", 2),
+             _Report(0.60, 12, 42, 2, 16.0, "y", 3)]  # fmt: skip
+    (r,) = run(None, close)
+    assert (r.label, r.runner_up, r.runner_up_label, r.support) == ("x", 0.60, "y", 2)
+    assert run(0.9, close) and not run(0.8, close)  # 0.50 vs 0.8 * 0.60 = 0.48: too close to call
+    # no rival of another class: the threshold (pad) stands in for the runner-up
+    (r,) = run(None, [_Report(0.9, 10, 40, 0, 15.0, "x", 1)])
+    assert r.runner_up == float("inf") and r.runner_up_label is None and r.support == 1
+    assert run(0.95, [_Report(0.9, 10, 40, 0, 15.0, "x", 1)]) and not run(0.85, [_Report(0.9, 10, 40, 0, 15.0, "x", 1)])
+    # a rejected winner still suppresses its rivals: no second-best label in its place
+    assert run(0.8, close) == [] and run(0.8, close[2:]) != []
 
 
 def test_unlabelled_index_falls_back_to_the_still_level():
