@@ -513,11 +513,14 @@ def threshold_from(correct: np.ndarray, wrong: np.ndarray, s: ModelSettings) -> 
         thr = float(np.quantile(w, 1.0 - s.reject_fraction))
     elif mode == "quantile":
         thr = float(np.quantile(c, s.threshold_quantile))
-    else:  # Youden: maximize detected-known + rejected-unknown
+    else:  # on the calibration's own known (correct) and unknown (wrong) distances
         cand = np.unique(np.concatenate([c, w]))
         det = np.searchsorted(np.sort(c), cand, side="right") / c.size
         rej = 1.0 - np.searchsorted(np.sort(w), cand, side="right") / max(w.size, 1)
-        thr = float(cand[np.argmax(det + rej)])
+        if mode == "equal":  # equal error: detected-known share = rejected-unknown share
+            thr = float(cand[np.argmin(np.abs(det - rej))])
+        else:  # Youden: maximize detected-known + rejected-unknown
+            thr = float(cand[np.argmax(det + rej)])
     thr *= s.threshold_margin
     if s.normalize == "spread" and s.still_cap is not None:
         thr = min(thr, s.still_cap)

@@ -137,7 +137,9 @@ class MatcherConfig:
     #: "reject": reject ``reject_fraction`` of unknown-class actions (a
     #: quantile of the wrong-class distances); "quantile": detect
     #: ``threshold_quantile`` of known-class actions (a quantile of the
-    #: correct-class distances); "youden": best split of the two
+    #: correct-class distances); "youden": best split of the two (most
+    #: detected-known plus rejected-unknown); "equal": where the shares of
+    #: detected known and rejected unknown actions are equal (equal error)
     threshold_mode: str = _SETTINGS.threshold_mode
     reject_fraction: float = _SETTINGS.reject_fraction
     threshold_quantile: float = _SETTINGS.threshold_quantile
@@ -182,8 +184,8 @@ class MatcherConfig:
     #: shortest warping path a ``best`` entry may rest on, frames
     best_min_path: int = 8
     #: open set: a final match needs its distance at most ``class_margin`` times
-    #: that of the best rival of another class (or the threshold, when no other
-    #: class came within it); None: off
+    #: that of its best rival of another class (when one came within the
+    #: threshold): two classes about as close are "unknown", not a guess; None: off
     class_margin: float | None = None
 
     def __post_init__(self) -> None:
@@ -200,8 +202,8 @@ class MatcherConfig:
             (0 < self.wrong_quantile < 1, "wrong_quantile must be in (0, 1)"),
             (self.step_penalty >= 0, "step_penalty must be >= 0"),
             (
-                self.threshold_mode in ("reject", "youden", "quantile"),
-                "threshold_mode must be 'reject', 'youden' or 'quantile'",
+                self.threshold_mode in ("reject", "youden", "equal", "quantile"),
+                "threshold_mode must be 'reject', 'youden', 'equal' or 'quantile'",
             ),
             (0 <= self.reject_fraction < 1, "reject_fraction must be in [0, 1)"),
             (0 < self.threshold_quantile <= 1, "threshold_quantile must be in (0, 1]"),
@@ -486,8 +488,8 @@ class Recognizer:
             if w is None:
                 continue
             spans += [(r.t0, r.t1), (w.t0, w.t1)]
-            if self.margin is not None and w.norm > self.margin * min(w.runner_up, self.pad):
-                continue  # open set: no class clearly closer than the others, so no match (its rivals stay suppressed)
+            if self.margin is not None and w.norm > self.margin * w.runner_up:
+                continue  # open set: another class is about as close, too close to call (its rivals stay suppressed)
             out.append(w)
         self.pool = waiting
         self.emitted.extend(spans)
@@ -779,7 +781,7 @@ class StreamMatcher:
         if margin is None:
             return "known"
         other = min((c["distance"] for c in cands if c["label"] != cands[0]["label"]), default=math.inf)
-        return "known" if cands[0]["distance"] <= margin * min(other, self.threshold) else "unknown"
+        return "known" if other > self.threshold or cands[0]["distance"] <= margin * other else "unknown"
 
     # -- the stream -------------------------------------------------------------
     def push(

@@ -189,8 +189,9 @@ def main(argv: list[str] | None = None) -> int:
         for j in jobs:
             rows += _split(j)
     if args.dump:
-        args.dump.write_text(json.dumps(dict(machine=machine(), feature_set=args.feature_set, data=str(args.data),
-                                             known_per_class=args.known_per_class, set=args.set, splits=rows)))  # fmt: skip
+        meta = dict(machine=machine(), feature_set=args.feature_set, data=str(args.data),
+                    known_per_class=args.known_per_class, set=args.set)  # fmt: skip
+        args.dump.write_text(json.dumps(meta | {"splits": rows}))
         print(f"machine: {machine()}\n{len(rows)} splits -> {args.dump}, {time.perf_counter() - t0:.0f} s")
         return 0
     print(f"machine: {machine()}")

@@ -5,25 +5,24 @@ keeps or drops each final match after the fact, the clips are scored again
 (``tools.eval_stream.score``: per clip the kept match overlapping it most) and
 pooled: *known recognized* (clips of classes in the index carrying their
 class) and *unknown rejected* (clips of the left-out class with no match).
-Rules, on a match of normalized distance d:
+A match of normalized distance d is kept when
 
-* ``distance``: d <= t (the plain threshold);
-* ``margin``: d <= t and d <= r * min(runner-up, t), the runner-up being the
-  best rival match of another class (``class_margin`` in the matcher);
-* ``support``: d <= t and at least k distinct motions of its class among
-  its rivals;
-* ``calibrated``: the margin rule with (t, r) chosen per index on its own
-  calibration record (``index.matching.class_distances``: each threshold-run
-  query's best distance per class; its own class is a known match, the
-  others with its own class left out an unknown one), no stream data used.
+* d <= t, with t either fixed (the curve over the threshold) or chosen by a
+  threshold mode on the split's index alone, from its own calibration record
+  (``index.matching.threshold_from`` on the per-query correct / wrong
+  distances the dump carries: "reject" 0.2 as today, "reject" 0.5,
+  "youden", "equal");
+* and, with a class margin r, d <= r * (the distance of its best rival of
+  another class), when it has one (``MatcherConfig.class_margin``).
 
-The post-hoc cut is an approximation of running the matcher at t (with a
-smaller epsilon SPRING may end a match elsewhere, and a rival the large
-threshold let win could lose). Cross-validation over actors: the settings of
-each rule are chosen on the splits of two held-out actors (objective: the
-smaller of known - 95 % and unknown - 90 %) and reported on the third.
+The post-hoc cut approximates running the matcher at t (with a smaller
+epsilon SPRING may end a match elsewhere, and a rival that a large threshold
+let win could lose). Cross-validation over actors: the (mode, margin) pair,
+or the fixed (t, margin) pair, is chosen on the splits of two held-out actors
+(objective: the smaller of known - 95 % and unknown - 90 %) and reported on
+the third; the pooled result of the three folds is printed.
 
-    .venv/bin/python tools/open_set_curve.py /tmp/os12/tp_top13.json --plot docs/img/open_set_hdm05.png
+    .venv/bin/python tools/open_set_curve.py /tmp/open.json --plot docs/img/open_set_hdm05.png
 """
 
 from __future__ import annotations
@@ -41,161 +40,111 @@ if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
 from tools.eval_stream import score  # noqa: E402
+from torquematch.index.matching import ModelSettings, threshold_from  # noqa: E402
 
 RATE_HZ = 30.0
 THRESHOLDS = [float(round(x, 2)) for x in np.arange(0.5, 1.31, 0.05)]
-MARGINS = [0.6, 0.7, 0.75, 0.8, 0.85, 0.9, 0.95, 1.0]
-SUPPORTS = [1, 2, 3, 4, 5, 6]
+MARGINS = [None, 0.95, 0.9, 0.85, 0.8, 0.75]
+MODES = {
+    "reject 0.2 (default)": dict(threshold_mode="reject", reject_fraction=0.2),
+    "reject 0.5": dict(threshold_mode="reject", reject_fraction=0.5),
+    "youden": dict(threshold_mode="youden"),
+    "equal": dict(threshold_mode="equal"),
+}
 GOAL = (0.95, 0.90)
 
 
-def keep_distance(e: dict, t: float) -> bool:
-    return e["distance"] <= t
+def keep(e: dict, t: float, r: float | None) -> bool:
+    """The matcher's rule: within the threshold, and clearly ahead of a rival of another class."""
+    if e["distance"] > t:
+        return False
+    ru = e["runner_up_distance"]
+    return r is None or ru is None or e["distance"] <= r * ru
 
 
-def keep_margin(e: dict, t: float, r: float) -> bool:
-    ru = e["runner_up_distance"] if e["runner_up_distance"] is not None else np.inf
-    return e["distance"] <= t and e["distance"] <= r * min(ru, t)
-
-
-def keep_support(e: dict, t: float, k: int) -> bool:
-    return e["distance"] <= t and e["support"] >= k
-
-
-def split_counts(s: dict, keep) -> tuple[int, int, int, int]:
-    """(known clips, recognized, unknown clips, rejected) of one split under ``keep``."""
-    events = [e for e in s["events"] if keep(e)]
+def split_counts(s: dict, t: float, r: float | None) -> tuple[int, int, int, int]:
+    """(known clips, recognized, unknown clips, rejected) of one split."""
+    events = [e for e in s["events"] if keep(e, t, r)]
     sc = score(events, [tuple(x) for x in s["truth"]], [tuple(g) for g in s["gaps"]], RATE_HZ)
     known = [c for c in sc["per_clip"] if c["label"] != s["left_out"]]
     unknown = [c for c in sc["per_clip"] if c["label"] == s["left_out"]]
-    return (
-        len(known),
-        sum(c["pred"] == c["label"] for c in known),
-        len(unknown),
-        sum(c["pred"] is None for c in unknown),
-    )
+    return len(known), sum(c["pred"] == c["label"] for c in known), len(unknown), sum(c["pred"] is None for c in unknown)
 
 
-def pooled(splits: list[dict], keep_of) -> tuple[float, float, int, int]:
-    """(known recognized, unknown rejected, known clips, unknown clips) pooled;
-    ``keep_of(split) -> keep(event)``."""
-    k = ko = u = ur = 0
-    for s in splits:
-        a, b, c, d = split_counts(s, keep_of(s))
-        k, ko, u, ur = k + a, ko + b, u + c, ur + d
-    return ko / max(k, 1), ur / max(u, 1), k, u
+def rates(counts: list[tuple[int, int, int, int]]) -> dict:
+    k, ko, u, ur = (sum(c[i] for c in counts) for i in range(4))
+    return dict(known=ko / max(k, 1), unknown=ur / max(u, 1), known_clips=k, unknown_clips=u)
 
 
-def objective(known: float, unknown: float) -> float:
-    return min(known - GOAL[0], unknown - GOAL[1])
+def objective(r: dict) -> float:
+    return min(r["known"] - GOAL[0], r["unknown"] - GOAL[1])
 
 
-def calibration_rates(cal: dict, t: float, r: float) -> tuple[float, float]:
-    """The margin rule (t, r) on an index's own calibration queries: share of
-    known-class queries accepted with their own class, share of left-out
-    (own class removed) queries rejected."""
+def calibration_distances(cal: dict) -> tuple[np.ndarray, np.ndarray]:
+    """(correct, wrong) per calibration query, as ``index.matching.query_distances``."""
     d = np.asarray(cal["d"], dtype=np.float64)
     d[d < 0] = np.inf
     own = np.asarray(cal["own"])
-    ok = (own >= 0) & np.isfinite(d[np.arange(len(d)), np.maximum(own, 0)])
-    d, own = d[ok], own[ok]
-    if not len(d):
-        return 0.0, 0.0
     rows = np.arange(len(d))
-    mine = d[rows, own]
+    correct = np.where(own >= 0, d[rows, np.maximum(own, 0)], np.inf)
     others = d.copy()
-    others[rows, own] = np.inf
-    srt = np.sort(others, axis=1)
-    best_other, second_other = srt[:, 0], (srt[:, 1] if srt.shape[1] > 1 else np.full(len(d), np.inf))
-    known_ok = (mine < best_other) & (mine <= t) & (mine <= r * np.minimum(best_other, t))
-    accept_unknown = (best_other <= t) & (best_other <= r * np.minimum(second_other, t))
-    return float(known_ok.mean()), float(1.0 - accept_unknown.mean())
+    others[rows[own >= 0], own[own >= 0]] = np.inf
+    return correct, others.min(axis=1) if d.shape[1] else np.full(len(d), np.inf)
 
 
-def choose_calibrated(cal: dict) -> tuple[float, float]:
-    """(t, r) maximizing the objective on the index's own calibration."""
-    grid = [(objective(*calibration_rates(cal, t, r)), -t, r, t) for t, r in product(THRESHOLDS, MARGINS)]
-    best = max(grid)
-    return best[3], best[2]
+def mode_threshold(s: dict, mode: dict) -> float:
+    return threshold_from(*calibration_distances(s["cal"]), ModelSettings(**mode))
 
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("dump", type=Path)
-    ap.add_argument("--json", type=Path, help="write curves and cross-validated results")
+    ap.add_argument("--json", type=Path, help="write the curves and the cross-validated results")
     ap.add_argument("--plot", type=Path, help="write the curves (PNG, matplotlib)")
     args = ap.parse_args(argv)
     dump = json.loads(args.dump.read_text())
     splits = dump["splits"]
     actors = sorted({s["actor"] for s in splits})
-    print(f"dump {args.dump}: {dump['feature_set']}, {len(splits)} splits, held-out actors {', '.join(actors)}, "
-          f"run at threshold {splits[0]['top']}, measured on {dump['machine']}")  # fmt: skip
-    out: dict = {"feature_set": dump["feature_set"], "machine": dump["machine"], "curves": {}, "cv": {}}
-
-    rules = {
-        "distance": (lambda t: lambda s: lambda e: keep_distance(e, t), [(t,) for t in THRESHOLDS]),
-        "margin": (
-            lambda t, r: lambda s: lambda e: keep_margin(e, t, r),
-            [(t, r) for t, r in product(THRESHOLDS, MARGINS)],
-        ),
-        "support": (
-            lambda t, k: lambda s: lambda e: keep_support(e, t, k),
-            [(t, k) for t, k in product(THRESHOLDS, SUPPORTS)],
-        ),
-    }
-    table: dict[str, dict[str, dict[tuple, tuple]]] = {}
-    for name, (make, grid) in rules.items():
-        table[name] = {a: {p: pooled([s for s in splits if s["actor"] == a], make(*p)) for p in grid} for a in actors}
-    # curves over t, all actors pooled, each rule at its best second parameter (pooled)
-    for name, (make, grid) in rules.items():
-        curve = []
-        for p in grid:
-            k = sum(table[name][a][p][0] * table[name][a][p][2] for a in actors)
-            kn = sum(table[name][a][p][2] for a in actors)
-            u = sum(table[name][a][p][1] * table[name][a][p][3] for a in actors)
-            un = sum(table[name][a][p][3] for a in actors)
-            curve.append(dict(params=list(p), known=k / kn, unknown=u / un))
-        out["curves"][name] = curve
-    # cross-validation: choose on two actors, report on the third
-    for name, (make, grid) in rules.items() if len(actors) > 1 else ():
-        k = kn = u = un = 0.0
-        chosen = {}
+    print(f"{args.dump}: {dump['feature_set']}, {len(splits)} splits, held-out actors {', '.join(actors)}, "
+          f"run at threshold {splits[0]['top']}; measured on {dump['machine']}")  # fmt: skip
+    # per actor and setting: the counts of its splits
+    fixed = {(t, r): {a: [split_counts(s, t, r) for s in splits if s["actor"] == a] for a in actors}
+             for t, r in product(THRESHOLDS, MARGINS)}  # fmt: skip
+    thr = {(s["actor"], s["left_out"]): {m: mode_threshold(s, kw) for m, kw in MODES.items()} for s in splits}
+    modes = {(m, r): {a: [split_counts(s, thr[(s["actor"], s["left_out"])][m], r) for s in splits
+                          if s["actor"] == a] for a in actors} for m, r in product(MODES, MARGINS)}  # fmt: skip
+    pool = lambda table, key, who: rates([c for a in who for c in table[key][a]])  # noqa: E731
+    out: dict = {"feature_set": dump["feature_set"], "machine": dump["machine"], "splits": len(splits)}
+    out["curve"] = [dict(threshold=t, margin=r, **pool(fixed, (t, r), actors)) for t, r in fixed]
+    out["modes"] = []
+    for m, r in modes:
+        ts = [thr[k][m] for k in thr]
+        per_actor = {a: pool(modes, (m, r), [a]) for a in actors}
+        out["modes"].append(dict(mode=m, margin=r, t_min=min(ts), t_max=max(ts), **pool(modes, (m, r), actors),
+                                 per_actor=per_actor))  # fmt: skip
+    out["cv"] = {}
+    for name, table in (("fixed threshold and margin", fixed), ("threshold mode and margin", modes)):
+        if len(actors) < 2:
+            break
+        counts, chosen = [], {}
         for a in actors:
             train = [b for b in actors if b != a]
+            key = max(table, key=lambda k, tr=tuple(train), tb=table: objective(pool(tb, k, tr)))
+            chosen[a] = list(key)
+            counts += table[key][a]
+        out["cv"][name] = dict(chosen=chosen, **rates(counts))
 
-            def pooled_train(p: tuple) -> float:
-                kk = sum(table[name][b][p][0] * table[name][b][p][2] for b in train)
-                kkn = sum(table[name][b][p][2] for b in train)
-                uu = sum(table[name][b][p][1] * table[name][b][p][3] for b in train)
-                uun = sum(table[name][b][p][3] for b in train)
-                return objective(kk / kkn, uu / uun)
-
-            p = max(grid, key=pooled_train)
-            chosen[a] = list(p)
-            ko, ur, kc, uc = table[name][a][p]
-            k, kn, u, un = k + ko * kc, kn + kc, u + ur * uc, un + uc
-        out["cv"][name] = dict(chosen=chosen, known=k / kn, unknown=u / un, known_clips=kn, unknown_clips=un)
-    # the per-index calibrated margin rule: no stream data used for the choice
-    params = {id(s): choose_calibrated(s["cal"]) for s in splits}
-    ko, ur, kc, uc = pooled(splits, lambda s: lambda e, p=params[id(s)]: keep_margin(e, *p))
-    ts = [p[0] for p in params.values()]
-    rs = [p[1] for p in params.values()]
-    out["cv"]["calibrated"] = dict(known=ko, unknown=ur, known_clips=kc, unknown_clips=uc,
-                                   t_range=[min(ts), max(ts)], r_range=[min(rs), max(rs)])  # fmt: skip
-    # and the index's calibrated threshold (reject mode) as the matcher uses it today
-    ko, ur, kc, uc = pooled(splits, lambda s: lambda e, t=s["calibrated_threshold"]: keep_distance(e, t))
-    out["cv"]["calibrated threshold (today)"] = dict(known=ko, unknown=ur, known_clips=kc, unknown_clips=uc)
-
-    for name, c in out["curves"].items():
-        best = max(c, key=lambda x: objective(x["known"], x["unknown"]))
-        print(f"{name:>10}: best pooled point {best['params']}: known {100 * best['known']:.1f} %, "
-              f"unknown rejected {100 * best['unknown']:.1f} % (chosen on the test data: optimistic)")  # fmt: skip
+    for row in out["modes"]:
+        if row["margin"] in (None, 0.85):
+            pa = ", ".join(f"{a} {100 * v['known']:.0f}/{100 * v['unknown']:.0f}" for a, v in row["per_actor"].items())
+            print(f"mode {row['mode']:>20}, margin {row['margin']!s:>4}: t {row['t_min']:.2f}..{row['t_max']:.2f}: "
+                  f"known {100 * row['known']:5.1f} %, unknown rejected {100 * row['unknown']:5.1f} % ({pa})")  # fmt: skip
+    best = max(out["curve"], key=objective)
+    print(f"best fixed point (chosen on the test data, optimistic): t {best['threshold']}, margin {best['margin']}: "
+          f"known {100 * best['known']:.1f} %, unknown rejected {100 * best['unknown']:.1f} %")  # fmt: skip
     for name, c in out["cv"].items():
-        extra = f", chosen {c['chosen']}" if "chosen" in c else ""
-        if "t_range" in c:
-            extra = f", t {c['t_range']}, r {c['r_range']}"
-        print(f"CV {name:>28}: known {100 * c['known']:.1f} % of {c['known_clips']:.0f}, "
-              f"unknown rejected {100 * c['unknown']:.1f} % of {c['unknown_clips']:.0f}{extra}")  # fmt: skip
+        print(f"cross-validated {name}: known {100 * c['known']:.1f} % of {c['known_clips']}, unknown rejected "
+              f"{100 * c['unknown']:.1f} % of {c['unknown_clips']}; chosen per held-out actor {c['chosen']}")  # fmt: skip
     if args.json:
         args.json.write_text(json.dumps(out, indent=1))
     if args.plot:
@@ -211,32 +160,35 @@ def plot(out: dict, path: Path) -> None:
 
     fig, axes = plt.subplots(1, 2, figsize=(10, 3.8))
     ax = axes[0]
-    c = out["curves"]["distance"]
-    x = [p["params"][0] for p in c]
-    ax.plot(x, [100 * p["known"] for p in c], "o-", ms=3, label="known recognized, distance only")
-    ax.plot(x, [100 * p["unknown"] for p in c], "s-", ms=3, label="unknown rejected, distance only")
-    cm = out["curves"]["margin"]
-    r_best = max(cm, key=lambda p: objective(p["known"], p["unknown"]))["params"][1]
-    cm = [p for p in cm if p["params"][1] == r_best]
-    ax.plot(x, [100 * p["known"] for p in cm], "o--", ms=3, label=f"known, margin {r_best}")
-    ax.plot(x, [100 * p["unknown"] for p in cm], "s--", ms=3, label=f"unknown, margin {r_best}")
+    for r, ls in ((None, "-"), (0.85, "--")):
+        c = [p for p in out["curve"] if p["margin"] == r]
+        x = [p["threshold"] for p in c]
+        tag = "distance only" if r is None else f"class margin {r}"
+        ax.plot(x, [100 * p["known"] for p in c], "o" + ls, color="C0", ms=3, label=f"known recognized, {tag}")
+        ax.plot(x, [100 * p["unknown"] for p in c], "s" + ls, color="C1", ms=3, label=f"unknown rejected, {tag}")
     ax.axhline(95, color="C0", ls=":", lw=0.8)
     ax.axhline(90, color="C1", ls=":", lw=0.8)
-    ax.set_xlabel("threshold t on the normalized distance")
+    ax.set_xlabel("threshold t on the normalized distance (fixed)")
     ax.set_ylabel("% of held-out-actor clips")
     ax.legend(fontsize=7)
     ax.grid(alpha=0.3)
     ax = axes[1]
-    for name, mk in (("distance", "o-"), ("margin", "."), ("support", "x")):
-        pts = out["curves"][name]
-        ax.plot([100 * p["unknown"] for p in pts], [100 * p["known"] for p in pts], mk, ms=3, label=name)
+    for r, mk in ((None, "o-"), (0.85, "s--")):
+        c = [p for p in out["curve"] if p["margin"] == r]
+        ax.plot([100 * p["unknown"] for p in c], [100 * p["known"] for p in c], mk, ms=3,
+                label="fixed t" + ("" if r is None else f", margin {r}"))  # fmt: skip
+    for row in out["modes"]:
+        if row["margin"] in (None, 0.85):
+            ax.plot(100 * row["unknown"], 100 * row["known"], "k^" if row["margin"] is None else "kv", ms=5)
+            ax.annotate(row["mode"].split(" (")[0] + ("" if row["margin"] is None else " +m"),
+                        (100 * row["unknown"], 100 * row["known"]), fontsize=6)  # fmt: skip
     ax.axvline(90, color="k", ls=":", lw=0.8)
     ax.axhline(95, color="k", ls=":", lw=0.8)
     ax.set_xlabel("% unknown rejected")
     ax.set_ylabel("% known recognized")
     ax.legend(fontsize=7)
     ax.grid(alpha=0.3)
-    fig.suptitle(f"HDM05 open set, {out['feature_set']}, leave one actor and one class out", fontsize=9)
+    fig.suptitle(f"open set, {out['feature_set']}, leave one actor and one class out ({out['splits']} splits)", fontsize=9)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
 

@@ -232,6 +232,8 @@ def test_calibration_separates_and_is_cached(synth):
     assert not [k for k in vars(index) if "torquematch" in k]  # nothing cached on the index
     yo = calibrate(index, MatcherConfig(threshold_mode="youden")).summary()
     assert yo["known_detected"] >= 0.9 and yo["unknown_rejected"] >= 0.9
+    eq = calibrate(index, MatcherConfig(threshold_mode="equal")).summary()  # equal error
+    assert eq["known_detected"] >= 0.9 and abs(eq["known_detected"] - eq["unknown_rejected"]) <= 2.0 / cal.n_queries
     # the other normalizations work too
     sp = calibrate(index, MatcherConfig(normalize="spread", threshold_mode="youden")).summary()
     assert sp["correct_median"] < sp["threshold"] < sp["wrong_median"]
@@ -380,10 +382,10 @@ def test_final_reports_carry_their_runner_up_and_the_class_margin_rejects_close_
     (r,) = run(None, close)
     assert (r.label, r.runner_up, r.runner_up_label, r.support) == ("x", 0.60, "y", 2)
     assert run(0.9, close) and not run(0.8, close)  # 0.50 vs 0.8 * 0.60 = 0.48: too close to call
-    # no rival of another class: the threshold (pad) stands in for the runner-up
+    # no rival of another class: nothing to be ambiguous with, the threshold alone decides
     (r,) = run(None, [_Report(0.9, 10, 40, 0, 15.0, "x", 1)])
     assert r.runner_up == float("inf") and r.runner_up_label is None and r.support == 1
-    assert run(0.95, [_Report(0.9, 10, 40, 0, 15.0, "x", 1)]) and not run(0.85, [_Report(0.9, 10, 40, 0, 15.0, "x", 1)])
+    assert run(0.5, [_Report(0.9, 10, 40, 0, 15.0, "x", 1)])
     # a rejected winner still suppresses its rivals: no second-best label in its place
     assert run(0.8, close) == [] and run(0.8, close[2:]) != []
 
