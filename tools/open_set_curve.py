@@ -48,6 +48,8 @@ MARGINS = [None, 0.95, 0.9, 0.85, 0.8, 0.75]
 MODES = {
     "reject 0.2 (default)": dict(threshold_mode="reject", reject_fraction=0.2),
     "reject 0.5": dict(threshold_mode="reject", reject_fraction=0.5),
+    "reject 0.8": dict(threshold_mode="reject", reject_fraction=0.8),
+    "reject 0.9": dict(threshold_mode="reject", reject_fraction=0.9),
     "youden": dict(threshold_mode="youden"),
     "equal": dict(threshold_mode="equal"),
 }
@@ -68,7 +70,12 @@ def split_counts(s: dict, t: float, r: float | None) -> tuple[int, int, int, int
     sc = score(events, [tuple(x) for x in s["truth"]], [tuple(g) for g in s["gaps"]], RATE_HZ)
     known = [c for c in sc["per_clip"] if c["label"] != s["left_out"]]
     unknown = [c for c in sc["per_clip"] if c["label"] == s["left_out"]]
-    return len(known), sum(c["pred"] == c["label"] for c in known), len(unknown), sum(c["pred"] is None for c in unknown)
+    return (
+        len(known),
+        sum(c["pred"] == c["label"] for c in known),
+        len(unknown),
+        sum(c["pred"] is None for c in unknown),
+    )
 
 
 def rates(counts: list[tuple[int, int, int, int]]) -> dict:
@@ -94,6 +101,34 @@ def calibration_distances(cal: dict) -> tuple[np.ndarray, np.ndarray]:
 
 def mode_threshold(s: dict, mode: dict) -> float:
     return threshold_from(*calibration_distances(s["cal"]), ModelSettings(**mode))
+
+
+def confidence_check(splits: list[dict], levels=(0.5, 0.8, 0.9, 0.95)) -> dict:
+    """Does ``MatcherModel.confidence`` mean the same on every index? It is the
+    share of the index's own wrong-class calibration queries farther than a
+    distance, so an unknown action (a class left out) should reach confidence
+    >= c about 1 - c of the time on any index. Per level: the share of unknown
+    clips whose deciding match (no match: confidence 0) reaches it, pooled and
+    per held-out actor, and the share of known clips recognized with it."""
+    rows = []  # (actor, is_unknown, correct, confidence)
+    for s in splits:
+        _, wrong = calibration_distances(s["cal"])
+        w = np.sort(wrong[np.isfinite(wrong)])
+        sc = score(s["events"], [tuple(x) for x in s["truth"]], [tuple(g) for g in s["gaps"]], RATE_HZ)
+        for c in sc["per_clip"]:
+            conf = 0.0 if c["distance"] is None else 1.0 - np.searchsorted(w, c["distance"], side="left") / w.size
+            rows.append((s["actor"], c["label"] == s["left_out"], c["pred"] == c["label"], conf))
+    actors = sorted({r[0] for r in rows})
+    out = {}
+    for lv in levels:
+        unk = [r for r in rows if r[1]]
+        kn = [r for r in rows if not r[1]]
+        out[str(lv)] = dict(
+            unknown=float(np.mean([r[3] >= lv for r in unk])),
+            unknown_per_actor={a: float(np.mean([r[3] >= lv for r in unk if r[0] == a])) for a in actors},
+            known=float(np.mean([r[2] and r[3] >= lv for r in kn])),
+        )
+    return out
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -134,17 +169,27 @@ def main(argv: list[str] | None = None) -> int:
             counts += table[key][a]
         out["cv"][name] = dict(chosen=chosen, **rates(counts))
 
+    out["confidence"] = confidence_check(splits)
     for row in out["modes"]:
         if row["margin"] in (None, 0.85):
             pa = ", ".join(f"{a} {100 * v['known']:.0f}/{100 * v['unknown']:.0f}" for a, v in row["per_actor"].items())
-            print(f"mode {row['mode']:>20}, margin {row['margin']!s:>4}: t {row['t_min']:.2f}..{row['t_max']:.2f}: "
-                  f"known {100 * row['known']:5.1f} %, unknown rejected {100 * row['unknown']:5.1f} % ({pa})")  # fmt: skip
+            pa = "known/unknown per actor: " + pa
+            tr = f"t {row['t_min']:.2f}..{row['t_max']:.2f}"
+            kn, un = 100 * row["known"], 100 * row["unknown"]
+            print(f"mode {row['mode']:>20}, margin {row['margin']!s:>4}: {tr}: "
+                  f"known {kn:5.1f} %, unknown rejected {un:5.1f} % ({pa})")  # fmt: skip
     best = max(out["curve"], key=objective)
     print(f"best fixed point (chosen on the test data, optimistic): t {best['threshold']}, margin {best['margin']}: "
           f"known {100 * best['known']:.1f} %, unknown rejected {100 * best['unknown']:.1f} %")  # fmt: skip
     for name, c in out["cv"].items():
-        print(f"cross-validated {name}: known {100 * c['known']:.1f} % of {c['known_clips']}, unknown rejected "
-              f"{100 * c['unknown']:.1f} % of {c['unknown_clips']}; chosen per held-out actor {c['chosen']}")  # fmt: skip
+        print(f"cross-validated {name}: known {100 * c['known']:.1f} % of {c['known_clips']}, "
+              f"unknown rejected {100 * c['unknown']:.1f} % of {c['unknown_clips']}; "
+              f"chosen per held-out actor {c['chosen']}")  # fmt: skip
+    for c, row in out["confidence"].items():
+        per = ", ".join(f"{a} {100 * v:.0f} %" for a, v in row["unknown_per_actor"].items())
+        print(f"confidence >= {c}: unknown clips {100 * row['unknown']:.1f} % "
+              f"(calibrated: {100 * (1 - float(c)):.0f} %; per actor {per}), "
+              f"known clips recognized at it {100 * row['known']:.1f} %")  # fmt: skip
     if args.json:
         args.json.write_text(json.dumps(out, indent=1))
     if args.plot:
@@ -188,7 +233,9 @@ def plot(out: dict, path: Path) -> None:
     ax.set_ylabel("% known recognized")
     ax.legend(fontsize=7)
     ax.grid(alpha=0.3)
-    fig.suptitle(f"open set, {out['feature_set']}, leave one actor and one class out ({out['splits']} splits)", fontsize=9)
+    fig.suptitle(
+        f"open set, {out['feature_set']}, leave one actor and one class out ({out['splits']} splits)", fontsize=9
+    )
     fig.tight_layout()
     fig.savefig(path, dpi=120)
 
