@@ -80,28 +80,49 @@ class PoseSearch(Protocol):
 
 @dataclass(frozen=True)
 class ModelSettings:
-    """Settings the index-derived matcher data depends on (see
-    ``stream.matcher.MatcherConfig`` for their meaning). ``RUN_FIELDS`` change
-    the SPRING runs; the others only how their record is read."""
+    """Settings the index-derived matcher data (patterns, scales, threshold)
+    depends on; ``stream.matcher.MatcherConfig`` extends them with the live
+    settings. Times in seconds. ``RUN_FIELDS`` change the SPRING runs of the
+    calibration; the others only how their record is read."""
 
+    #: patterns: whole motions up to this long, longer ones cut into windows
+    #: of ``window_s`` overlapping by ``window_overlap``
     max_pattern_s: float = 8.0
     window_s: float = 3.0
     window_overlap: float = 0.5
+    #: SPRING step penalty for non-diagonal steps, times the pattern's spread
     step_penalty: float = 0.0
+    #: poses per kNN query
     knn_k: int = 16
+    #: threshold run: queries, random patterns per query besides the gated ones
     calibration_queries: int = 80
     calibration_patterns: int = 32
     calibration_warp: tuple[float, float] = (0.8, 1.25)
     calibration_seed: int = 0
+    #: scale run: other-class motions every pattern is scored against
     scale_queries: int = 24
+    #: threshold run's gating: kNN of every gate_stride-th query frame, at
+    #: most gate_patterns patterns per query
     gate_stride: int = 3
     gate_patterns: int = 64
+    #: normalized distance d / (m * scale_p): scale_p = "wrong": a quantile
+    #: (``wrong_quantile``) of pattern p's best d/m against the scale run's
+    #: motions of other classes; "spread": its frames' mean distance to
+    #: their centroid; "length": 1
     normalize: str = "wrong"
     wrong_quantile: float = 0.1
+    #: "reject": reject ``reject_fraction`` of unknown-class actions (a
+    #: quantile of the wrong-class distances); "quantile": detect
+    #: ``threshold_quantile`` of known-class actions (a quantile of the
+    #: correct-class distances); "youden": best split of the two
     threshold_mode: str = "reject"
     reject_fraction: float = 0.2
     threshold_quantile: float = 0.95
+    #: multiplies the calibrated threshold
     threshold_margin: float = 1.0
+    #: upper bound of a calibrated threshold with normalize="spread": a
+    #: motionless stream at a pattern's centroid pose scores about 1 (a bit
+    #: above that is safe because min_activity rejects still segments)
     still_cap: float | None = 1.1
 
     RUN_FIELDS = (

@@ -10,8 +10,7 @@ replace them by the module; import them from their module.
 
 from __future__ import annotations
 
-import importlib
-from typing import Any
+from ..index._exports import lazy_exports
 
 # public name -> the submodule that defines it
 _EXPORTS: dict[str, str] = {
@@ -49,18 +48,4 @@ _EXPORTS: dict[str, str] = {
     "TransportError": "..index.errors",
 }
 
-__all__ = sorted(_EXPORTS)
-
-
-def __getattr__(name: str) -> Any:
-    module = _EXPORTS.get(name)
-    if module is None:
-        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-    relative = module if module.startswith(".") else f".{module}"
-    value = getattr(importlib.import_module(relative, __name__), name)
-    globals()[name] = value  # cache: the next lookup does not come here
-    return value
-
-
-def __dir__() -> list[str]:
-    return sorted(set(globals()) | set(__all__))
+__all__, __getattr__, __dir__ = lazy_exports(__name__, _EXPORTS, globals())

@@ -88,16 +88,13 @@ __all__ = [
 log = logging.getLogger("torquematch.matcher")
 
 
-# The defaults of the settings the index's stored matcher data depends on have
-# one home, index.matching.ModelSettings (index never imports stream).
-_SETTINGS = ModelSettings()
+@dataclass(frozen=True)
+class MatcherConfig(ModelSettings):
+    """Matcher settings: the index-dependent ones inherited from
+    ``index.matching.ModelSettings`` (their one home, since index never
+    imports stream) plus the live ones below (times in frames of the index
+    rate unless ``_s``)."""
 
-
-@dataclass
-class MatcherConfig:
-    """Matcher settings (times in frames of the index rate unless ``_s``)."""
-
-    knn_k: int = _SETTINGS.knn_k
     #: at most this many distinct motions per frame become or stay candidates
     #: (the nearest first, by their best kNN neighbour; 0: every hit motion)
     knn_motions: int = 8
@@ -121,49 +118,14 @@ class MatcherConfig:
     history_s: float | None = None
     #: a new candidate replays this many times its pattern length of history
     catchup_factor: float = 2.0
-    max_pattern_s: float = _SETTINGS.max_pattern_s
-    window_s: float = _SETTINGS.window_s
-    window_overlap: float = _SETTINGS.window_overlap
-    #: SPRING step penalty for non-diagonal steps, times the pattern's spread
-    step_penalty: float = _SETTINGS.step_penalty
-    #: normalized distance d / (m * scale_p): scale_p = "wrong": a quantile
-    #: (``wrong_quantile``) of pattern p's best d/m against the scale run's
-    #: motions of other classes; "spread": its frames' mean distance to
-    #: their centroid; "length": 1
-    normalize: str = _SETTINGS.normalize
-    wrong_quantile: float = _SETTINGS.wrong_quantile
     #: threshold on the normalized distance; None: calibrated (index.matching)
     threshold: float | None = None
-    #: "reject": reject ``reject_fraction`` of unknown-class actions (a
-    #: quantile of the wrong-class distances); "quantile": detect
-    #: ``threshold_quantile`` of known-class actions (a quantile of the
-    #: correct-class distances); "youden": best split of the two
-    threshold_mode: str = _SETTINGS.threshold_mode
-    reject_fraction: float = _SETTINGS.reject_fraction
-    threshold_quantile: float = _SETTINGS.threshold_quantile
-    #: multiplies the calibrated threshold
-    threshold_margin: float = _SETTINGS.threshold_margin
     #: a match needs a stream segment moving at least this many times as
     #: much as its pattern (mean distance of frames to their centroid); 0: off
     min_activity: float = 0.5
     #: a match's stream segment must be between 1/max_warp and max_warp
     #: times its pattern's length (None: any)
     max_warp: float | None = 6.0
-    #: upper bound of a calibrated threshold with normalize="spread": a
-    #: motionless stream at a pattern's centroid pose scores about 1 (a bit
-    #: above that is safe because min_activity rejects still segments)
-    still_cap: float | None = _SETTINGS.still_cap
-    #: threshold run: queries, random patterns per query besides the gated ones
-    calibration_queries: int = _SETTINGS.calibration_queries
-    calibration_patterns: int = _SETTINGS.calibration_patterns
-    calibration_warp: tuple[float, float] = _SETTINGS.calibration_warp
-    calibration_seed: int = _SETTINGS.calibration_seed
-    #: scale run: other-class motions every pattern is scored against
-    scale_queries: int = _SETTINGS.scale_queries
-    #: threshold run's gating: kNN of every gate_stride-th query frame, at
-    #: most gate_patterns patterns per query
-    gate_stride: int = _SETTINGS.gate_stride
-    gate_patterns: int = _SETTINGS.gate_patterns
     #: recognizer: frames a report waits after its end before it can be final
     hold_frames: int = 8
     #: and at most this long for pending SPRING candidates that could beat it
