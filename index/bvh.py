@@ -42,6 +42,7 @@ from __future__ import annotations
 import math
 import re
 import warnings
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -484,17 +485,28 @@ def read_bvh(path: str | Path, length_unit_m: float | None = None) -> Motion:
     )
 
 
-def _channels_to_local(
-    values: np.ndarray, channels: list[tuple[str, ...]], offsets_m: np.ndarray, unit_m: float
-) -> tuple[np.ndarray, np.ndarray]:
-    """Channel values (F, C) -> local rotations (F, J, 4), positions (F, J, 3) m.
+@dataclass(frozen=True)
+class ChannelPlan:
+    """Where each channel goes, worked out once per channel layout (a file's
+    or a stream's hello) so that decoding frames is array indexing only.
 
-    Joints are grouped by rotation order so scipy is called once per order."""
-    n_frames = values.shape[0]
-    n_joints = len(channels)
-    rotations = np.zeros((n_frames, n_joints, 4))
-    rotations[..., 3] = 1.0
-    positions = np.broadcast_to(offsets_m, (n_frames, n_joints, 3)).copy()
+    position_cols, position_joints, position_axes : (n,) int, value column ->
+        (joint, axis) of the local position
+    rotation_groups : per Euler order, (joints (k,), value columns (k, len(order)))
+    """
+
+    n_joints: int
+    position_cols: np.ndarray
+    position_joints: np.ndarray
+    position_axes: np.ndarray
+    rotation_groups: tuple[tuple[str, np.ndarray, np.ndarray], ...]
+
+
+def channel_plan(channels: list[tuple[str, ...]]) -> ChannelPlan:
+    """Canonical channel names per joint ("Xposition", "Zrotation", ...) ->
+    a ``ChannelPlan``; joints are grouped by rotation order so that the
+    conversion runs once per order."""
+    pos_cols, pos_joints, pos_axes = [], [], []
     groups: dict[str, list[tuple[int, list[int]]]] = {}
     col = 0
     for j, chans in enumerate(channels):
@@ -502,22 +514,43 @@ def _channels_to_local(
         order = ""
         for c in chans:
             if c.endswith("position"):
-                positions[:, j, _AXIS[c[0]]] = values[:, col] * unit_m
+                pos_cols.append(col)
+                pos_joints.append(j)
+                pos_axes.append(_AXIS[c[0]])
             else:
                 rot_cols.append(col)
                 order += c[0]
             col += 1
         if order:
             groups.setdefault(order, []).append((j, rot_cols))
-    for order, members in groups.items():
-        joints = [j for j, _ in members]
-        cols = np.array([c for _, c in members])  # (k, n)
-        angles = values[:, cols]  # (F, k, n)
-        rotations[:, joints] = euler_to_quat(order, angles)
+    rot = tuple(
+        (order, np.array([j for j, _ in m], dtype=np.int64), np.array([c for _, c in m], dtype=np.int64))
+        for order, m in groups.items()
+    )
+    cols, joints, axes = (np.array(v, dtype=np.int64) for v in (pos_cols, pos_joints, pos_axes))
+    return ChannelPlan(len(channels), cols, joints, axes, rot)
+
+
+def apply_channel_plan(
+    values: np.ndarray, plan: ChannelPlan, offsets_m: np.ndarray, unit_m: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """Channel values (F, C) -> local rotations (F, J, 4) quaternions (x, y, z, w),
+    positions (F, J, 3) m (the offsets where a joint has no position channel)."""
+    n_frames = values.shape[0]
+    rotations = np.zeros((n_frames, plan.n_joints, 4))
+    rotations[..., 3] = 1.0
+    positions = np.broadcast_to(offsets_m, (n_frames, plan.n_joints, 3)).copy()
+    positions[:, plan.position_joints, plan.position_axes] = values[:, plan.position_cols] * unit_m
+    for order, joints, cols in plan.rotation_groups:
+        rotations[:, joints] = euler_to_quat(order, values[:, cols])  # (F, k, len(order))
     return rotations, positions
 
 
-channels_to_local = _channels_to_local  # public: stream.channels decodes wire frames with the reader's arithmetic
+def _channels_to_local(
+    values: np.ndarray, channels: list[tuple[str, ...]], offsets_m: np.ndarray, unit_m: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """Channel values (F, C) -> local rotations (F, J, 4), positions (F, J, 3) m."""
+    return apply_channel_plan(values, channel_plan(channels), offsets_m, unit_m)
 
 
 # --------------------------------------------------------------------------

@@ -4,7 +4,7 @@ Channel semantics are BVH's: rotations in degrees, applied intrinsically in
 the listed order (``Zrotation Xrotation Yrotation`` is Rz * Rx * Ry);
 position channels, in file units, replace the corresponding component of the
 joint's offset. The arithmetic is the BVH reader's own
-(``index.bvh.channels_to_local``), so a wire frame carrying a file's channel
+(``index.bvh.channel_plan`` / ``apply_channel_plan``), so a wire frame carrying a file's channel
 row decodes exactly like the file.
 """
 
@@ -26,9 +26,9 @@ class ChannelLayout:
     """
 
     def __init__(self, skeleton: Skeleton, length_unit_m: float):
-        from ..index.bvh import channels_to_local  # here, not at the top: the reader pulls in scipy (slow --help)
+        from ..index.bvh import apply_channel_plan, channel_plan  # here: the reader pulls in scipy (slow --help)
 
-        self._channels_to_local = channels_to_local
+        self._apply = apply_channel_plan
         self.skeleton = skeleton
         self.length_unit_m = float(length_unit_m)
         canonical = []
@@ -39,9 +39,10 @@ class ChannelLayout:
             canonical.append(tuple(_CANONICAL[c.lower()] for c in chans))
         self.channels: list[tuple[str, ...]] = canonical
         self.n_channels = sum(len(c) for c in canonical)
+        self._plan = channel_plan(canonical)  # once per hello: decoding a frame is indexing only
 
     def to_local(self, channels: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Channel values (F, C) (degrees, file units) -> local rotations (F, J, 4)
         quaternions (x, y, z, w) and local positions (F, J, 3) in m."""
         ch = np.asarray(channels, dtype=np.float64)
-        return self._channels_to_local(ch, self.channels, self.skeleton.offsets_m, self.length_unit_m)
+        return self._apply(ch, self._plan, self.skeleton.offsets_m, self.length_unit_m)
