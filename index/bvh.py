@@ -119,10 +119,13 @@ def euler_to_quat(order: str, angles_deg: np.ndarray) -> np.ndarray:
     angles_deg = np.asarray(angles_deg, dtype=np.float64)
     half = np.radians(angles_deg) * 0.5
     sin, cos = np.sin(half), np.cos(half)
+    order = order.upper()
+    if len(order) == 3 and len(set(order)) == 3:
+        return _three_axis_quat(order, sin, cos)
     zero = np.zeros(angles_deg.shape[:-1])
     v = [zero, zero, zero]
     w = np.ones(angles_deg.shape[:-1])
-    for k, axis in enumerate(order.upper()):
+    for k, axis in enumerate(order):
         # q <- q * (sin * e_b, cos): w' = w c - v_b s, v' = c v + s w e_b + s (v x e_b)
         b = _AXIS[axis]
         s, c = sin[..., k], cos[..., k]
@@ -134,6 +137,22 @@ def euler_to_quat(order: str, angles_deg: np.ndarray) -> np.ndarray:
         nv[b2] = v[b2] * c - v[b1] * s  # (v x e_b)[b2] = -v[b1]
         v, w = nv, new_w
     return np.stack([v[0], v[1], v[2], w], axis=-1)
+
+
+def _three_axis_quat(order: str, sin: np.ndarray, cos: np.ndarray) -> np.ndarray:
+    """q_a * q_b * q_c in closed form for three distinct axes a, b, c (the
+    usual BVH case): a handful of array operations, so one frame of a live
+    stream converts fast too. ``sin``, ``cos`` (..., 3) of the half angles."""
+    a, b, c = (_AXIS[x] for x in order)
+    p = 1.0 if (b - a) % 3 == 1 else -1.0  # +1: (a, b, c) a cyclic permutation of (x, y, z)
+    sa, sb, sc = np.moveaxis(sin, -1, 0).copy()  # contiguous planes: large batches stay fast
+    ca, cb, cc = np.moveaxis(cos, -1, 0).copy()
+    cbc, sbs, cbs, sbc = cb * cc, sb * sc, cb * sc, sb * cc
+    q = [None, None, None, ca * cbc - p * sa * sbs]
+    q[a] = sa * cbc + p * ca * sbs
+    q[b] = ca * sbc - p * sa * cbs
+    q[c] = ca * cbs + p * sa * sbc
+    return np.stack(q, axis=-1)
 
 
 # --------------------------------------------------------------------------
