@@ -101,3 +101,51 @@ class Collector(ReportCollector):
             if self.wait(lambda r: True, 0.05):
                 return
         raise AssertionError("subscription not established")
+
+
+def sample_t30_index(sample_dir, pattern: str = "HDM_b[dk]_*.amc"):
+    """An in-memory T30 index of the shipped HDM05 sample's clips matching
+    ``pattern`` (default: actors bd and bk)."""
+    from torquematch.index.features import batch_features
+    from torquematch.index.io import load_motion
+    from torquematch.index.store import TorqueIndex
+
+    cfg = FeatureConfig(feature_set="T30")
+    feats, motions = [], []
+    for p in sorted((sample_dir / "hdm05").glob(pattern)):
+        mo = load_motion(p)
+        feats.append(batch_features(mo, cfg))
+        meta = mo.metadata
+        motions.append(
+            dict(name=p.stem, label=meta["label"], actor=meta["actor"], source=str(p), n_frames=len(feats[-1]))
+        )
+        motions[-1]["rate_hz"] = cfg.rate_hz
+    return TorqueIndex.from_features(feats, motions, cfg)
+
+
+def collect_vmc(send, timeout_s: float = 15.0, **receiver_kw) -> list[dict]:
+    """Start a VMC receiver on a free loopback port, call ``send(port)``, and
+    return the messages it forwarded until its stream's ``end`` (or timeout)."""
+    import threading
+
+    from torquematch.stream.vmc import VmcReceiver
+
+    got: list[dict] = []
+    lock = threading.Lock()
+
+    def forward(msgs):
+        with lock:
+            got.extend(msgs)
+
+    rx = VmcReceiver(0, forward, **receiver_kw).start()
+    try:
+        send(rx.port)
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            with lock:
+                if got and got[-1]["type"] == "end":
+                    break
+            time.sleep(0.05)
+    finally:
+        rx.stop()
+    return got

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import zmq
 
-from tests.stream.helpers import Collector, DaemonThread, FakeIndex, FakeMatcher
+from tests.stream.helpers import Collector, DaemonThread, FakeIndex, FakeMatcher, sample_t30_index
 from torquematch.index.features import FeatureConfig, batch_features
 from torquematch.index.io import load_motion
 from torquematch.stream import protocol as P
@@ -358,24 +358,7 @@ def test_batched_streams_stay_independent(clips, sample_dir):
 @pytest.fixture(scope="module")
 def sample_index(sample_dir):
     """An in-memory T30 index of the shipped HDM05 sample's actors bd and bk."""
-    from torquematch.index.store import TorqueIndex
-
-    cfg = FeatureConfig()
-    feats, motions = [], []
-    for p in sorted((sample_dir / "hdm05").glob("HDM_b[dk]_*.amc")):
-        mo = load_motion(p)
-        feats.append(batch_features(mo, cfg))
-        motions.append(
-            dict(
-                name=p.stem,
-                label=mo.metadata["label"],
-                actor=mo.metadata["actor"],
-                source=str(p),
-                n_frames=len(feats[-1]),
-                rate_hz=cfg.rate_hz,
-            )
-        )
-    return TorqueIndex.from_features(feats, motions, cfg)
+    return sample_t30_index(sample_dir)
 
 
 def test_batched_knn_and_matchers_give_each_stream_its_own_reports(sample_index, clips, sample_dir):

@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from tests.stream.helpers import sample_t30_index
 from torquematch.index.errors import TorquematchError
 from torquematch.index.store import TorqueIndex
 from torquematch.stream.matcher import MatcherConfig, MatcherError, StreamMatcher, build_patterns, calibrate, time_warp
@@ -259,21 +260,7 @@ def sample_hdm05(sample_dir):
     from torquematch.index.io import load_motion
 
     cfg = FeatureConfig(feature_set="T30")
-    feats, motions = [], []
-    for p in sorted((sample_dir / "hdm05").glob("HDM_b[dk]_*.amc")):
-        mo = load_motion(p)
-        feats.append(batch_features(mo, cfg))
-        motions.append(
-            dict(
-                name=p.stem,
-                label=mo.metadata["label"],
-                actor=mo.metadata["actor"],
-                source=str(p),
-                n_frames=len(feats[-1]),
-                rate_hz=cfg.rate_hz,
-            )
-        )
-    index = TorqueIndex.from_features(feats, motions, cfg)
+    index = sample_t30_index(sample_dir)
     stream = []
     for cls in ("jogLeftCircle4StepsRstart", "squat1Reps"):
         (p,) = (sample_dir / "hdm05").glob(f"HDM_dg_{cls}_*.amc")

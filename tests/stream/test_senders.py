@@ -6,13 +6,12 @@ stream on its own clock; VMC skeletons without toes are served."""
 from __future__ import annotations
 
 import threading
-import time
 
 import numpy as np
 import pytest
 import zmq
 
-from tests.stream.helpers import Collector, DaemonThread, FakeIndex, FakeMatcher
+from tests.stream.helpers import Collector, DaemonThread, FakeIndex, FakeMatcher, collect_vmc
 from torquematch.index.features import FeatureConfig, batch_features
 from torquematch.index.io import load_motion
 from torquematch.index.landmarks import DERIVED_TOE_SUFFIX, with_derived_toes
@@ -20,7 +19,7 @@ from torquematch.stream import protocol as P
 from torquematch.stream.daemon import Daemon
 from torquematch.stream.replay import replay, stream_messages
 from torquematch.stream.unity import motion_to_unity, ours_to_unity, unity_local_poses
-from torquematch.stream.vmc import VmcAssembler, VmcReceiver
+from torquematch.stream.vmc import VmcAssembler
 
 
 def _daemon(**kw) -> Daemon:
@@ -150,25 +149,7 @@ def test_replay_survives_a_daemon_restart(sample_dir):
 
 
 def _collect_vmc(send, idle_end_s: float = 0.5) -> list[dict]:
-    got: list[dict] = []
-    lock = threading.Lock()
-
-    def forward(msgs):
-        with lock:
-            got.extend(msgs)
-
-    rx = VmcReceiver(0, forward, idle_end_s=idle_end_s).start()
-    try:
-        send(rx.port)
-        deadline = time.monotonic() + 15
-        while time.monotonic() < deadline:
-            with lock:
-                if got and got[-1]["type"] == "end":
-                    break
-            time.sleep(0.05)
-    finally:
-        rx.stop()
-    return got
+    return collect_vmc(send, 15.0, idle_end_s=idle_end_s)
 
 
 def test_replay_vmc_of_several_files_is_one_stream(sample_dir):

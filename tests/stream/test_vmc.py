@@ -3,7 +3,6 @@ Unity-humanoid stream whose poses reproduce the clip's joints."""
 
 from __future__ import annotations
 
-import threading
 import time
 
 import numpy as np
@@ -11,6 +10,7 @@ import pytest
 from pythonosc.osc_message_builder import OscMessageBuilder
 from pythonosc.udp_client import UDPClient
 
+from tests.stream.helpers import collect_vmc
 from torquematch.index.io import load_motion
 from torquematch.index.kinematics import forward_kinematics_arrays
 from torquematch.index.landmarks import map_landmarks
@@ -26,25 +26,9 @@ def clip(sample_dir):
 
 
 def _receive(clip, **send_kw) -> list[dict]:
-    got: list[dict] = []
-    lock = threading.Lock()
-
-    def forward(msgs):
-        with lock:
-            got.extend(msgs)
-
-    rx = VmcReceiver(0, forward, stream="vmc-test", idle_end_s=0.5).start()
-    try:
-        send_vmc(clip, "127.0.0.1", rx.port, speed=8.0, **send_kw)
-        deadline = time.monotonic() + 10
-        while time.monotonic() < deadline:
-            with lock:
-                if got and got[-1]["type"] == "end":
-                    break
-            time.sleep(0.05)
-    finally:
-        rx.stop()
-    return got
+    return collect_vmc(
+        lambda port: send_vmc(clip, "127.0.0.1", port, speed=8.0, **send_kw), 10.0, stream="vmc-test", idle_end_s=0.5
+    )
 
 
 def test_handedness_flip_is_a_mirror_and_its_own_inverse():
