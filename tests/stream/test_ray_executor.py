@@ -91,6 +91,8 @@ def _run(ex, msgs, kill_at=None, victim_stream="p0"):
     out.extend(ex.drain(None))
     got: dict = {s: [] for s in STREAMS}
     for r in out:
+        if r.get("type") == "health":  # wall-clock driven (health_s): a loaded machine gets some, an idle one none
+            continue
         got[r["stream"]].append(_no_wall(r))
     return got, victim
 
