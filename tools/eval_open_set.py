@@ -21,7 +21,16 @@ elsewhere, and a rival that was suppressed may survive). ``--known-per-class
 N`` streams only N clips of each known class (all of the left-out one), to
 fit a loaded machine. Features come from eval_stream's cache.
 
+With ``--dump FILE`` the matcher runs once per split at the largest
+threshold and every final match is written with its best rival of another
+class, its support and the index's own calibration distances, for
+``tools/open_set_curve.py`` (rules cut post hoc: cheap, but a poor
+approximation of a run at the smaller threshold, docs/matching.md section 7).
+``--bandai`` reads the Bandai folder instead (the take plays the actor).
+
     .venv/bin/python tools/eval_open_set.py --thresholds 0.6,0.8,1.0,1.2 --json /tmp/open.json
+    .venv/bin/python tools/eval_open_set.py --feature-set T30+P30 --thresholds cal \
+        --set reject_fraction=0.9 --set class_margin=0.85   # the recommended open-set setting
     .venv/bin/python tools/eval_open_set.py --plot docs/img/open_set.png   # needs the plot extra
 """
 
