@@ -513,6 +513,7 @@ class StreamMatcher:
         )
         self.n_catchup = 0  # patterns added with catch-up so far (diagnostics)
         self.n_catchup_frames = 0  # history frames replayed into them (diagnostics)
+        self.n_catchup_steps = 0  # catch-up bank steps (one per history frame per catch-up run)
         if cfg.all_patterns:
             for p in range(n_pat):
                 self._add_live(p)
@@ -570,6 +571,7 @@ class StreamMatcher:
         self.bank.adopt(tmp)
         self.n_catchup += len(new)
         self.n_catchup_frames += n * len(new)
+        self.n_catchup_steps += n
         return reports
 
     def _make_room(self, n: int) -> None:

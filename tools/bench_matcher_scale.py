@@ -74,6 +74,14 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--data", type=Path, default=REPO.parent / "shared" / "data" / "hdm05")
     ap.add_argument("--feature-set", default="T30+P30")
     ap.add_argument("--sizes", type=int, nargs="+", default=[10000, 300000])
+    ap.add_argument(
+        "--index",
+        type=Path,
+        nargs="+",
+        default=[],
+        help="stream through these built .tqm files instead of growing indexes (e.g. tools/bench_scale.py's cache)",
+    )
+    ap.add_argument("--cprofile", type=Path, help="profile the streaming of the first size into this file")
     ap.add_argument("--frames", type=int, default=0, help="stream only this many frames (0: all)")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="MatcherConfig field")
     ap.add_argument("--peer", action="store_true", help="also stream with the unbounded candidate policy")
@@ -89,6 +97,8 @@ def main(argv: list[str] | None = None) -> int:
         frames = frames[: args.frames]
         truth = [t for t in truth if t[1] * fcfg.rate_hz < args.frames]
     mcfg = MatcherConfig(**_parse_set(args.set))
+    if args.index:
+        return stream_built(args, clips, mcfg)
     if args.profile:
         index = grown_index(idx_clips, args.sizes[0], fcfg)
         import cProfile
@@ -128,6 +138,35 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
+def stream_built(args: argparse.Namespace, clips: list[dict], mcfg: MatcherConfig) -> int:
+    """Stream actor dg's clips (batch features of the index's own feature
+    config) through each built index of ``--index``."""
+    print(f"machine: {machine()}; load average {os.getloadavg()[0]:.1f} (shared machine: noisy)")
+    print(f"matcher settings: {_parse_set(args.set) or 'defaults'}")
+    for k, path in enumerate(args.index):
+        t = time.perf_counter()
+        index = load_index(path)
+        model = prepare(index, mcfg)
+        t_ready = time.perf_counter() - t
+        dg = [dict(c) for c in clips if c["actor"] == "dg"]
+        load_features(dg, index.config, args.cache, 1.0, 2)
+        frames, truth, gaps = build_stream(dg, index.rate_hz, 1.0, 0)
+        if args.frames:
+            frames = frames[: args.frames]
+            truth = [t for t in truth if t[1] * index.rate_hz < args.frames]
+        print(
+            f"{path.name}: {index.n_poses} poses, {index.n_motions} motions, {len(model.patterns)} patterns, "
+            f"{index.config.feature_set}; load+prepare {t_ready:.2f} s ({model.source}); stream {len(frames)} frames",
+            flush=True,
+        )
+        if args.cprofile and k == 0:
+            import cProfile
+
+            cProfile.runctx("stream_once(model, frames, truth, gaps, index.rate_hz)", globals(), locals(), args.cprofile)
+        print(f"    {stream_once(model, frames, truth, gaps, index.rate_hz)}", flush=True)
+    return 0
+
+
 def stream_once(model, frames: np.ndarray, truth: list, gaps: list, rate_hz: float) -> str:
     """Stream ``frames`` through one matcher of ``model``; the cost line."""
     m = StreamMatcher(model, stream="bench")
@@ -145,26 +184,30 @@ def stream_once(model, frames: np.ndarray, truth: list, gaps: list, rate_hz: flo
     model.search = Timed()
     per = np.empty(len(frames))
     live = np.empty(len(frames))
+    caught = np.zeros(len(frames), dtype=bool)
     events = []
+    steps = 0
     try:
         for i, x in enumerate(frames):
             a = time.perf_counter()
             events += [r for r in m.push(i, i / rate_hz, x) if r["type"] == "match"]
             per[i] = time.perf_counter() - a
             live[i] = m.n_live
+            caught[i] = m.n_catchup_steps != steps
+            steps = m.n_catchup_steps
         events += m.end()
     finally:
         model.search = search
+    events = [e if e["label"] is not None else {**e, "label": "(unlabelled)"} for e in events]  # e.g. CMU clips
     sc = score(events, truth, gaps, rate_hz)
     n = len(frames)
     return (
         f"per frame mean {1e3 * per.mean():.2f} ms (kNN {1e3 * knn_s / n:.2f} ms, matcher without kNN "
         f"{1e3 * (per.sum() - knn_s) / n:.2f} ms), p99 {1e3 * np.quantile(per, 0.99):.2f} ms; "
         f"live mean {live.mean():.0f} max {live.max():.0f}; catch-up {m.n_catchup} patterns, "
-        f"{m.n_catchup_frames / n:.0f} pattern-frames per frame; accuracy {sc['correct']}/{sc['clips']}, "
+        f"{m.n_catchup_frames / n:.0f} pattern-frames and {m.n_catchup_steps / n:.1f} bank steps per frame, on {caught.mean():.0%} of the frames; accuracy {sc['correct']}/{sc['clips']}, "
         f"extra {sc['extra_events']}"
     )
-    return 0
 
 
 if __name__ == "__main__":
