@@ -96,6 +96,13 @@ class SpringBank:
     dim : feature dimension D
     capacity : initial number of pattern slots (grows by doubling)
     exact_cost : compute |y - x| directly instead of the BLAS expansion
+
+    Storage. Every pattern's cells lie back to back in one flat array of
+    cells (no padding to the longest pattern: a bank of 8 s and 1 s patterns
+    does not pay 8 s for each); the per-pattern values (threshold, candidate
+    match) are in slot order, the order of ``keys``. A removed pattern's
+    cells stay dead in place until they outnumber the live ones, then the
+    cells are compacted.
     """
 
     def __init__(self, dim: int, capacity: int = 16, exact_cost: bool = False):
@@ -106,44 +113,96 @@ class SpringBank:
         self._keys: list[Hashable] = []
         self._slot: dict[Hashable, int] = {}
         self._t_last: int | None = None
-        self._alloc(max(int(capacity), 1), 1)
+        self._n = 0  # cells in use (live and dead)
+        self._n_dead = 0
+        self._grid_cache: tuple[np.ndarray, np.ndarray] | None = None
+        cap = max(int(capacity), 1)
+        self._alloc_slots(cap)
+        self._alloc_cells(cap * 32)
 
     # ------------------------------------------------------------------ storage
-    def _alloc(self, cap: int, width: int) -> None:
-        """(Re)allocate every per-slot array to ``cap`` slots x ``width`` cells,
-        keeping the first len(keys) slots."""
-        n = len(self._keys)
-        old = getattr(self, "_y", None)
-        y = np.zeros((cap, width, self.dim))
-        yy = np.zeros((cap, width))
-        pad = np.ones((cap, width), dtype=bool)
-        d = np.full((cap, width), np.inf)
-        s = np.zeros((cap, width), dtype=np.int64)
-        ln = np.zeros((cap, width), dtype=np.int64)
-        if old is not None and n:
-            w = self._y.shape[1]
-            y[:n, :w] = self._y[:n]
-            yy[:n, :w] = self._yy[:n]
-            pad[:n, :w] = self._pad[:n]
-            d[:n, :w] = self._d[:n]
-            s[:n, :w] = self._s[:n]
-            ln[:n, :w] = self._len[:n]
-        self._y, self._yy, self._pad, self._d, self._s, self._len = y, yy, pad, d, s, ln
-        per_slot = {
-            "_m": (np.int64, 0),
-            "_eps": (np.float64, 0.0),
-            "_pen": (np.float64, 0.0),
-            "_dmin": (np.float64, np.inf),
-            "_ts": (np.int64, 0),
-            "_te": (np.int64, 0),
-            "_lmin": (np.int64, 0),
-        }
-        for name, (dtype, fill) in per_slot.items():
+    _CELL = {  # per cell: dtype, fill of a free cell
+        "_yy": (np.float64, 0.0),
+        "_d": (np.float64, np.inf),
+        "_s": (np.int64, 0),
+        "_len": (np.int64, 0),
+        "_cpen": (np.float64, 0.0),
+        "_first": (np.bool_, True),  # first cell of a pattern (dead cells count as first: they reset nothing)
+        "_dead": (np.bool_, True),
+        "_cslot": (np.int64, -1),  # the slot owning the cell, -1 dead
+    }
+    _SLOT = {
+        "_start": (np.int64, 0),
+        "_m": (np.int64, 0),
+        "_eps": (np.float64, 0.0),
+        "_pen": (np.float64, 0.0),
+        "_dmin": (np.float64, np.inf),
+        "_ts": (np.int64, 0),
+        "_te": (np.int64, 0),
+        "_lmin": (np.int64, 0),
+    }
+
+    def _alloc_cells(self, cap: int) -> None:
+        n = self._n
+        y = np.zeros((cap, self.dim))
+        if n:
+            y[:n] = self._y[:n]
+        self._y = y
+        for name, (dtype, fill) in self._CELL.items():
             arr = np.full(cap, fill, dtype=dtype)
-            if old is not None and n:
+            if n:
                 arr[:n] = getattr(self, name)[:n]
             setattr(self, name, arr)
-        self._ar = np.arange(width)
+
+    def _alloc_slots(self, cap: int) -> None:
+        n = len(self._keys)
+        for name, (dtype, fill) in self._SLOT.items():
+            arr = np.full(cap, fill, dtype=dtype)
+            if n:
+                arr[:n] = getattr(self, name)[:n]
+            setattr(self, name, arr)
+
+    def _compact(self) -> None:
+        """Drop the dead cells: live patterns' cells move together, in slot order."""
+        p = len(self._keys)
+        cells = self._cells(np.arange(p))
+        for name in ("_y", *self._CELL):
+            arr = getattr(self, name)
+            kept = arr[cells].copy()
+            fill = self._CELL[name][1] if name != "_y" else 0.0
+            arr[: self._n] = fill
+            arr[: len(cells)] = kept
+        m = self._m[:p]
+        self._start[:p] = np.cumsum(m) - m
+        self._cslot[: len(cells)] = np.repeat(np.arange(p), m)
+        self._n, self._n_dead = len(cells), 0
+        self._grid_cache = None
+
+    def _cells(self, slots: np.ndarray) -> np.ndarray:
+        """Cell indices of ``slots``, pattern after pattern."""
+        m = self._m[slots]
+        if not m.size:
+            return np.zeros(0, dtype=np.int64)
+        off = np.repeat(self._start[slots] - (np.cumsum(m) - m), m)
+        return np.arange(int(m.sum())) + off
+
+    def _grid(self) -> tuple[np.ndarray, np.ndarray]:
+        """(P, M) cell index of pattern row r, cell i (clipped) and the (P, M) padding mask."""
+        if self._grid_cache is None:
+            p = len(self._keys)
+            m = self._m[:p]
+            w = int(m.max()) if p else 1
+            ar = np.arange(w)
+            pad = ar[None, :] >= m[:, None]
+            idx = self._start[:p, None] + np.minimum(ar[None, :], np.maximum(m[:, None] - 1, 0))
+            self._grid_cache = (idx, pad)
+        return self._grid_cache
+
+    def _padded(self, flat: np.ndarray, fill) -> np.ndarray:
+        idx, pad = self._grid()
+        out = flat[idx]
+        out[pad] = fill
+        return out
 
     @property
     def keys(self) -> list[Hashable]:
@@ -153,6 +212,11 @@ class SpringBank:
     @property
     def n_patterns(self) -> int:
         return len(self._keys)
+
+    @property
+    def n_cells(self) -> int:
+        """Live cells: the sum of the pattern lengths (what a step costs)."""
+        return self._n - self._n_dead
 
     @property
     def t_last(self) -> int | None:
@@ -168,6 +232,12 @@ class SpringBank:
     def lengths(self) -> np.ndarray:
         """(P,) pattern lengths m, slot order."""
         return self._m[: len(self._keys)].copy()
+
+    def pattern(self, key: Hashable) -> np.ndarray:
+        """The pattern (m, D) of ``key`` (a copy)."""
+        r = self._index(key)
+        a = int(self._start[r])
+        return self._y[a : a + int(self._m[r])].copy()
 
     def add_pattern(self, key: Hashable, pattern: np.ndarray, eps: float, penalty: float = 0.0) -> None:
         """Add pattern ``(m, D)`` under ``key`` with report threshold ``eps``
@@ -189,20 +259,32 @@ class SpringBank:
         penalty = float(penalty)
         if not penalty >= 0 or math.isinf(penalty):
             raise SpringError(f"pattern {key!r}: penalty must be finite and >= 0, got {penalty}")
+        self._append(key, y, np.einsum("ij,ij->i", y, y), eps, penalty)
+
+    def _append(self, key: Hashable, y: np.ndarray, yy: np.ndarray, eps: float, penalty: float) -> int:
+        """Add a checked pattern with its |y|^2 per cell; returns its slot."""
         m = y.shape[0]
         n = len(self._keys)
-        cap, width = self._y.shape[:2]
-        if n == cap or m > width:
-            self._alloc(cap * 2 if n == cap else cap, max(width, m))
-        self._y[n] = 0.0
-        self._y[n, :m] = y
-        self._yy[n] = 0.0
-        self._yy[n, :m] = np.einsum("ij,ij->i", y, y)
-        self._pad[n] = True
-        self._pad[n, :m] = False
-        self._d[n] = np.inf
-        self._s[n] = 0
-        self._len[n] = 0
+        if n == len(self._m):
+            self._alloc_slots(2 * n)
+        if self._n + m > len(self._d):
+            if self._n_dead > max(256, self._n - self._n_dead):
+                self._compact()
+            if self._n + m > len(self._d):
+                self._alloc_cells(max(2 * len(self._d), self._n + m))
+        a, b = self._n, self._n + m
+        self._y[a:b] = y
+        self._yy[a:b] = yy
+        self._d[a:b] = np.inf
+        self._s[a:b] = 0
+        self._len[a:b] = 0
+        self._cpen[a:b] = penalty
+        self._first[a:b] = False
+        self._first[a] = True
+        self._dead[a:b] = False
+        self._cslot[a:b] = n
+        self._n = b
+        self._start[n] = a
         self._m[n] = m
         self._eps[n] = eps
         self._pen[n] = penalty
@@ -210,6 +292,8 @@ class SpringBank:
         self._ts[n] = self._te[n] = self._lmin[n] = 0
         self._keys.append(key)
         self._slot[key] = n
+        self._grid_cache = None
+        return n
 
     def set_eps(self, key: Hashable, eps: float) -> None:
         """Change the report threshold of one pattern (takes effect next tick)."""
@@ -238,16 +322,27 @@ class SpringBank:
         pattern is gone); otherwise it is discarded."""
         r = self._index(key)
         out = self._pending_at(r) if flush else None
+        a, m = int(self._start[r]), int(self._m[r])
+        self._dead[a : a + m] = True
+        self._first[a : a + m] = True
+        self._d[a : a + m] = np.inf
+        self._cslot[a : a + m] = -1
+        self._n_dead += m
         last = len(self._keys) - 1
-        if r != last:  # swap-remove keeps live slots contiguous
-            for name in ("_y", "_yy", "_pad", "_d", "_s", "_len", "_m", "_eps", "_pen", "_dmin", "_ts", "_te", "_lmin"):
+        if r != last:  # swap-remove keeps the slots contiguous
+            for name in self._SLOT:
                 arr = getattr(self, name)
                 arr[r] = arr[last]
             moved = self._keys[last]
             self._keys[r] = moved
             self._slot[moved] = r
+            b = int(self._start[r])
+            self._cslot[b : b + int(self._m[r])] = r
         self._keys.pop()
         del self._slot[key]
+        if not self._keys:
+            self._n = self._n_dead = 0
+        self._grid_cache = None
         return out
 
     def adopt(self, other: SpringBank) -> None:
@@ -259,35 +354,40 @@ class SpringBank:
         if other._t_last is not None and other._t_last != self._t_last:
             raise SpringError(f"cannot adopt a bank at tick {other._t_last} into one at tick {self._t_last}")
         for r, key in enumerate(other._keys):
-            m = int(other._m[r])
-            self.add_pattern(key, other._y[r, :m], float(other._eps[r]), float(other._pen[r]))
-            n = self._slot[key]
-            self._d[n, :m] = other._d[r, :m]
-            self._s[n, :m] = other._s[r, :m]
-            self._len[n, :m] = other._len[r, :m]
+            if key in self._slot:
+                raise SpringError(f"pattern {key!r} is already in the bank")
+            a, m = int(other._start[r]), int(other._m[r])
+            cells = slice(a, a + m)
+            n = self._append(key, other._y[cells], other._yy[cells], float(other._eps[r]), float(other._pen[r]))
+            b = int(self._start[n])
+            self._d[b : b + m] = other._d[cells]
+            self._s[b : b + m] = other._s[cells]
+            self._len[b : b + m] = other._len[cells]
             for name in ("_dmin", "_ts", "_te", "_lmin"):
                 getattr(self, name)[n] = getattr(other, name)[r]
 
     # ------------------------------------------------------------------ stepping
-    def local_costs(self, x: np.ndarray) -> np.ndarray:
-        """(P, M) Euclidean distances from ``x`` (D,) to every pattern cell
-        (padding cells 0)."""
-        p = len(self._keys)
-        y = self._y[:p]
+    def _costs(self, x: np.ndarray) -> np.ndarray:
+        """(N,) Euclidean distance of ``x`` (D,) to every cell in use (dead cells 0)."""
+        n = self._n
+        y = self._y[:n]
         if self.exact_cost:
-            c = np.sqrt(np.einsum("pmd,pmd->pm", y - x, y - x))
+            c = np.sqrt(np.einsum("nd,nd->n", y - x, y - x))
         else:
             # einsum, not BLAS: a matrix-vector product this small gains nothing
             # from BLAS threads and suffers badly from them on a busy machine
-            c2 = self._yy[:p] - 2.0 * np.einsum("pmd,d->pm", y, x) + x @ x
-            c = np.sqrt(np.maximum(c2, 0.0))
-        c[self._pad[:p]] = 0.0
+            c2 = self._yy[:n] - 2.0 * np.einsum("nd,d->n", y, x) + x @ x
+            c = np.sqrt(np.maximum(c2, 0.0, out=c2), out=c2)
+        if self._n_dead:
+            c[self._dead[:n]] = 0.0
         return c
 
-    def step(self, x: np.ndarray, t: int) -> list[Match]:
-        """Advance every pattern by the stream frame ``x`` (D,) at tick ``t``
-        (ticks strictly increasing, gaps allowed). Returns the reports of this
-        tick, in slot order."""
+    def local_costs(self, x: np.ndarray) -> np.ndarray:
+        """(P, M) Euclidean distances from ``x`` (D,) to every pattern cell
+        (padding cells 0)."""
+        return self._padded(self._costs(np.asarray(x, dtype=np.float64)), 0.0)
+
+    def _check_frame(self, x: np.ndarray, t: int) -> tuple[np.ndarray, int]:
         x = np.asarray(x, dtype=np.float64)
         if x.shape != (self.dim,):
             raise SpringError(f"tick {t}: expected a feature vector of shape ({self.dim},), got {x.shape}")
@@ -296,77 +396,112 @@ class SpringBank:
         t = int(t)
         if self._t_last is not None and t <= self._t_last:
             raise SpringError(f"tick {t} does not follow tick {self._t_last}")
+        return x, t
+
+    def step(self, x: np.ndarray, t: int) -> list[Match]:
+        """Advance every pattern by the stream frame ``x`` (D,) at tick ``t``
+        (ticks strictly increasing, gaps allowed). Returns the reports of this
+        tick, in slot order."""
+        x, t = self._check_frame(x, t)
         self._t_last = t
-        p = len(self._keys)
-        if p == 0:
+        if not self._keys:
             return []
-        w = self._y.shape[1]
-        c = self.local_costs(x)
-        dp, sp, lp = self._d[:p], self._s[:p], self._len[:p]
+        return self._advance(self._costs(x), t)
 
-        # a_i = min(d(t-1, i) + pen, d(t-1, i-1)), vertical wins ties; a_1 = star.
-        pen = self._pen[:p, None]
-        a = np.empty((p, w))
-        a_s = np.empty((p, w), dtype=np.int64)
-        a_l = np.empty((p, w), dtype=np.int64)
-        a[:, 0], a_s[:, 0], a_l[:, 0] = 0.0, t, 0
-        if w > 1:
-            up = dp[:, 1:] + pen
-            vert = up <= dp[:, :-1]
-            a[:, 1:] = np.where(vert, up, dp[:, :-1])
-            a_s[:, 1:] = np.where(vert, sp[:, 1:], sp[:, :-1])
-            a_l[:, 1:] = np.where(vert, lp[:, 1:], lp[:, :-1])
+    def _advance(self, c: np.ndarray, t: int) -> list[Match]:
+        """One tick over the flat cells with local costs ``c`` (N,)."""
+        n = self._n
+        dp, sp, lp = self._d[:n], self._s[:n], self._len[:n]
+        first, pen = self._first[:n], self._cpen[:n]
 
-        # With a horizontal penalty the scan runs on e = d + pen and costs
-        # c + pen: e_i = (c_i + pen) + min(e_{i-1}, a_i); then d = e - pen.
-        s_cum = np.cumsum(c + pen, axis=1) if self._pen[:p].any() else np.cumsum(c, axis=1)
-        v = a.copy()
-        v[:, 1:] -= s_cum[:, :-1]
-        run = np.minimum.accumulate(v, axis=1)
+        # a_i = min(d(t-1, i) + pen, d(t-1, i-1)), vertical wins ties; a_1 = star (0, start t).
+        up = dp + pen
+        diag = np.empty(n)
+        diag[0] = np.inf
+        diag[1:] = dp[:-1]
+        vert = up <= diag
+        a = np.where(vert, up, diag)
+        src = np.arange(n) - ~vert  # the cell a_i came from at t-1
+        a_s = sp[src]
+        a_l = lp[src]
+        a[first] = 0.0
+        a_s[first] = t
+        a_l[first] = 0
+
+        # The min-plus scan e_i = (c_i + pen) + min(e_{i-1}, a_i) over all
+        # cells at once: with S the running sum of c + pen over the flat array,
+        # d_i = S_i + min_{j <= i} (a_j - S_{j-1}) - pen. The running minimum
+        # needs no reset per pattern: at a pattern's first cell a_j = 0, and
+        # every earlier j has a_j >= 0 and costs >= 0 in between, so nothing
+        # before it can be lower (with float rounding too: the sum is monotone).
+        s_cum = np.cumsum(c + pen)
+        v = a
+        v[1:] -= s_cum[:-1]
+        run = np.minimum.accumulate(v)
         d = s_cum + run - pen
-        lowered = np.ones((p, w), dtype=bool)
-        lowered[:, 1:] = v[:, 1:] < run[:, :-1]
-        j = np.maximum.accumulate(np.where(lowered, self._ar, 0), axis=1)
-        s = np.take_along_axis(a_s, j, axis=1)
-        ln = np.take_along_axis(a_l, j, axis=1) + (self._ar - j + 1)
-        d[self._pad[:p]] = np.inf
+        lowered = np.empty(n, dtype=bool)
+        lowered[0] = True
+        np.less(v[1:], run[:-1], out=lowered[1:])
+        lowered |= first
+        ar = np.arange(n)
+        j = np.maximum.accumulate(np.where(lowered, ar, 0))
+        s = a_s[j]
+        ln = a_l[j] + (ar - j + 1)
+        if self._n_dead:
+            d[self._dead[:n]] = np.inf
 
         reports: list[Match] = []
+        p = len(self._keys)
         dmin, eps = self._dmin[:p], self._eps[:p]
         pend = np.flatnonzero(np.isfinite(dmin) & (dmin <= eps))  # holds a candidate
         if pend.size:
-            te = self._te[pend]
-            done = ((d[pend] >= dmin[pend, None]) | (s[pend] > te[:, None])).all(axis=1)
-            for r in pend[done]:
+            cells = self._cells(pend)
+            owner = np.repeat(np.arange(pend.size), self._m[pend])
+            beat = (d[cells] < dmin[pend][owner]) & (s[cells] <= self._te[pend][owner])
+            done = np.bincount(owner[beat], minlength=pend.size) == 0
+            for k in np.flatnonzero(done):
+                r = int(pend[k])
                 reports.append(self._pending_at(r))
-                d[r, s[r] <= self._te[r]] = np.inf
+                a0, m = int(self._start[r]), int(self._m[r])
+                seg = slice(a0, a0 + m)
+                d[seg][s[seg] <= self._te[r]] = np.inf
                 dmin[r] = np.inf
 
-        ar_p = np.arange(p)
-        last = self._m[:p] - 1
-        d_end = d[ar_p, last]
+        last = self._start[:p] + self._m[:p] - 1
+        d_end = d[last]
         cand = np.flatnonzero((d_end <= eps) & (d_end < dmin))
         if cand.size:
             dmin[cand] = d_end[cand]
-            self._ts[cand] = s[cand, last[cand]]
+            self._ts[cand] = s[last[cand]]
             self._te[cand] = t
-            self._lmin[cand] = ln[cand, last[cand]]
+            self._lmin[cand] = ln[last[cand]]
 
-        self._d[:p], self._s[:p], self._len[:p] = d, s, ln
+        self._d[:n], self._s[:n], self._len[:n] = d, s, ln
         return reports
 
     def run(self, xs: np.ndarray, ts: Iterable[int] | None = None) -> list[Match]:
         """Step through frames ``xs`` (T, D) at ticks ``ts`` (default
-        ``t_last + 1 ...``); returns all reports in order."""
+        ``t_last + 1 ...``); returns all reports in order. The same ticks as
+        ``step`` one by one; the frames are checked once."""
         xs = np.asarray(xs, dtype=np.float64)
         if xs.ndim != 2:
             raise SpringError(f"expected frames of shape (T, {self.dim}), got {xs.shape}")
         if ts is None:
             t0 = 0 if self._t_last is None else self._t_last + 1
             ts = range(t0, t0 + len(xs))
+        ts = [int(t) for t in ts]
+        if len(ts) != len(xs):
+            return [m for x, t in zip(xs, ts) for m in self.step(x, t)]  # the old zip semantics
+        if not len(xs):
+            return []
+        self._check_frame(xs[0], ts[0])
+        if xs.shape[1] != self.dim or not np.isfinite(xs).all() or any(b <= a for a, b in zip(ts, ts[1:])):
+            return [m for x, t in zip(xs, ts) for m in self.step(x, t)]  # step names the bad tick
         out: list[Match] = []
         for x, t in zip(xs, ts):
-            out.extend(self.step(x, t))
+            self._t_last = t
+            if self._keys:
+                out.extend(self._advance(self._costs(x), t))
         return out
 
     def best_ends(self, xs: np.ndarray, group: int = 64) -> np.ndarray:
@@ -398,14 +533,18 @@ class SpringBank:
         p, w = len(rows), int(self._m[rows].max())
         pen = self._pen[rows, None]
         has_pen = bool(pen.any())
-        pad = self._pad[rows, :w]
+        ar = np.arange(w)
+        pad = ar[None, :] >= self._m[rows, None]
+        cell = self._start[rows, None] + np.minimum(ar[None, :], self._m[rows, None] - 1)
         last = self._m[rows] - 1
         ar_p = np.arange(p)
         d = np.full((p, w), np.inf)
         a = np.empty((p, w))
         best = np.full(p, np.inf)
-        y = self._y[rows, :w].reshape(p * w, self.dim)
-        yy = self._yy[rows, :w].reshape(1, p * w)
+        y = self._y[cell]
+        y[pad] = 0.0
+        y = y.reshape(p * w, self.dim)
+        yy = np.where(pad, 0.0, self._yy[cell]).reshape(1, p * w)
         chunk = max(1, (1 << 22) // (p * w))  # local costs of many frames at once: one matrix product
         for t0 in range(0, len(xs), chunk):
             xc = xs[t0 : t0 + chunk]
@@ -439,27 +578,34 @@ class SpringBank:
         """(d, s, L) of ``key`` at the last tick, each (m,): d(t, 1..m), start
         ticks and path lengths (after the report rule's reset)."""
         r = self._index(key)
-        m = int(self._m[r])
-        return self._d[r, :m].copy(), self._s[r, :m].copy(), self._len[r, :m].copy()
+        seg = slice(int(self._start[r]), int(self._start[r] + self._m[r]))
+        return self._d[seg].copy(), self._s[seg].copy(), self._len[seg].copy()
 
     def state(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """Read-only views of the last column of every pattern: d, s, L, each
-        (P, M) padded with d = inf, and the lengths m (P,). Slot order."""
+        """The last column of every pattern: d, s, L, each (P, M) padded with
+        d = inf, and the lengths m (P,). Slot order. Read-only (copies)."""
         p = len(self._keys)
-        views = (self._d[:p], self._s[:p], self._len[:p], self._m[:p])
-        out = []
-        for v in views:
-            v = v.view()
+        if not p:
+            return np.full((0, 1), np.inf), np.zeros((0, 1), np.int64), np.zeros((0, 1), np.int64), self._m[:0].copy()
+        out = (self._padded(self._d, np.inf), self._padded(self._s, 0), self._padded(self._len, 0), self._m[:p].copy())
+        for v in out:
             v.flags.writeable = False
-            out.append(v)
-        return tuple(out)
+        return out
+
+    def cell_state(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """The last column of every live cell, flat (no padding): d, s, L, the
+        cell's slot and its position i (0-based) in the pattern, each (N,)."""
+        n = self._n
+        live = ~self._dead[:n]
+        slot = self._cslot[:n][live]
+        pos = np.flatnonzero(live) - self._start[slot]
+        return self._d[:n][live], self._s[:n][live], self._len[:n][live], slot, pos
 
     def end_state(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(d(t, m), s(t, m), L(t, m)) per pattern, each (P,), slot order."""
         p = len(self._keys)
-        last = self._m[:p] - 1
-        ar = np.arange(p)
-        return self._d[ar, last].copy(), self._s[ar, last].copy(), self._len[ar, last].copy()
+        last = self._start[:p] + self._m[:p] - 1
+        return self._d[last].copy(), self._s[last].copy(), self._len[last].copy()
 
     def pending_mask(self) -> np.ndarray:
         """(P,) bool: pattern holds a candidate not yet reported."""
@@ -473,9 +619,13 @@ class SpringBank:
         ``min_path_length`` cells long, that score (mean local cost along the
         path; inf when no such path) and the path's start tick."""
         p = len(self._keys)
-        d, ln = self._d[:p], self._len[:p]
+        if not p:
+            z = np.zeros(0, dtype=np.int64)
+            return z, np.zeros(0), z
+        idx, pad = self._grid()
+        d, ln = self._d[idx], self._len[idx]
         with np.errstate(invalid="ignore", divide="ignore"):
-            score = np.where(ln >= min_path_length, d / np.maximum(ln, 1), np.inf)
-        i = np.argmin(score, axis=1) if p else np.zeros(0, dtype=np.int64)
+            score = np.where((ln >= min_path_length) & ~pad, d / np.maximum(ln, 1), np.inf)
+        i = np.argmin(score, axis=1)
         ar = np.arange(p)
-        return i, score[ar, i], self._s[ar, i]
+        return i, score[ar, i], self._s[idx[ar, i]]

@@ -520,7 +520,9 @@ class StreamMatcher:
 
     # -- candidates -----------------------------------------------------------
     def _add_live(self, p: int, bank: SpringBank | None = None) -> None:
-        (bank or self.bank).add_pattern(
+        # not `bank or self.bank`: an empty SpringBank is falsy (len 0), which sent every new
+        # candidate straight into the live bank and replayed the history into an empty one
+        (self.bank if bank is None else bank).add_pattern(
             p,
             self.model.pattern_data(p),
             eps=self.threshold * float(self._norm[p]),
@@ -609,13 +611,12 @@ class StreamMatcher:
         frac = self.config.threat_progress
         if frac is None or not len(self.bank) or not self.recognizer.pool:
             return None
-        d, s, _, m = self.bank.state()
+        d, s, _, slot, pos = self.bank.cell_state()  # flat over the live cells: no padding
         keys = np.asarray(self.bank.keys, dtype=np.int64)
-        cells = np.arange(1, d.shape[1] + 1)
-        with np.errstate(invalid="ignore"):
-            so_far = d / (cells * (self._norm[keys] / self.patterns.length[keys])[:, None])
-        ok = (cells >= frac * m[:, None]) & np.isfinite(d)
-        score, start = so_far[ok], s[ok]
+        cells = pos + 1
+        ok = (cells >= frac * self.bank.lengths()[slot]) & np.isfinite(d)
+        per_cell = (self._norm[keys] / self.patterns.length[keys])[slot[ok]]
+        score, start = d[ok] / (cells[ok] * per_cell), s[ok]
 
         def threat(r: _Report) -> bool:
             return bool(np.any((start <= r.t1) & (score < r.norm)))

@@ -322,7 +322,7 @@ def test_best_ends_equals_the_minimum_end_distance_of_step(penalty):
     ref = SpringBank(3)
     for k in bank.keys:
         d, _, _ = bank.column(k)
-        ref.add_pattern(k, bank._y[bank._slot[k], : len(d)], eps=-1.0, penalty=penalty)
+        ref.add_pattern(k, bank.pattern(k), eps=-1.0, penalty=penalty)
     want = np.full(4, np.inf)
     for t, x in enumerate(xs):
         ref.step(x, t)
