@@ -181,6 +181,20 @@ class MatcherConfig:
     report_every: int = 5
     #: shortest warping path a ``best`` entry may rest on, frames
     best_min_path: int = 8
+    #: how much history a new candidate replays: "hit": ``catchup_factor``
+    #: times the cells of its pattern up to the pose the kNN hit (the stream
+    #: is about there in the pattern now, so the action started about that
+    #: long ago, or up to catchup_factor times longer ago when performed
+    #: slower); "length": catchup_factor times the whole pattern
+    catchup_from: str = "hit"
+    #: at most this many history frames per catch-up (0: the whole history);
+    #: with ``catchup_every`` it bounds the catch-up work per frame whatever
+    #: the index size
+    catchup_frames: int = 0
+    #: new candidates wait and are caught up together at most once every
+    #: this many frames (the replay includes the frames they waited, so their
+    #: SPRING state is the same; their reports come up to that much later)
+    catchup_every: int = 1
 
     def __post_init__(self) -> None:
         checks = [
@@ -213,6 +227,8 @@ class MatcherConfig:
             ),
             (0 < self.overlap_fraction <= 1, "overlap_fraction must be in (0, 1]"),
             (self.top_n >= 0 and self.report_every >= 1, "need top_n >= 0, report_every >= 1"),
+            (self.catchup_from in ("hit", "length"), "catchup_from must be 'hit' or 'length'"),
+            (self.catchup_frames >= 0 and self.catchup_every >= 1, "need catchup_frames >= 0, catchup_every >= 1"),
         ]
         for ok, msg in checks:
             if not ok:
@@ -514,6 +530,9 @@ class StreamMatcher:
         self.n_catchup = 0  # patterns added with catch-up so far (diagnostics)
         self.n_catchup_frames = 0  # history frames replayed into them (diagnostics)
         self.n_catchup_steps = 0  # catch-up bank steps (one per history frame per catch-up run)
+        self._waiting: dict[int, tuple[int, int]] = {}  # new candidates not yet caught up: tick and cell of the hit
+        pats = self.patterns
+        self._first_pose = np.asarray(self.index.motion_start)[pats.motion] + pats.offset  # each pattern's first pose
         if cfg.all_patterns:
             for p in range(n_pat):
                 self._add_live(p)
@@ -543,19 +562,35 @@ class StreamMatcher:
             _, first = np.unique(motion, return_index=True)
             keep = motion[np.sort(first)][:cap]
             idx = idx[np.isin(motion, keep)]
-        hits = self.patterns.pose_patterns[idx].ravel()
-        hits = hits[hits >= 0]
+        table = self.patterns.pose_patterns[idx]
+        hits = table.ravel()
+        pose = np.repeat(idx, table.shape[1])
+        ok = hits >= 0
+        hits, pose = hits[ok], pose[ok]
         _, first = np.unique(hits, return_index=True)
-        return hits[np.sort(first)]
+        first = np.sort(first)
+        hits = hits[first]
+        return hits, pose[first] - self._first_pose[hits]
 
-    def _admit(self, hits: np.ndarray) -> list[Match]:
+    def _admit(self, hits: np.ndarray, cells: np.ndarray) -> list[Match]:
         """Make hit patterns live, catching new ones up on the history. At
-        most ``max_new`` new ones per frame and ``max_candidates`` live."""
+        most ``max_new`` new ones per catch-up (the nearest first) and
+        ``max_candidates`` live; new ones wait up to ``catchup_every`` frames
+        to be caught up together. ``cells``: where in each hit pattern the
+        kNN hit it."""
+        cfg = self.config
         self._last_hit[hits] = self._tick
-        new = [int(p) for p in hits if p not in self.bank][: self.config.max_new]
-        if not new:
+        for p, i in zip(hits.tolist(), cells.tolist()):
+            if p not in self.bank and p not in self._waiting and len(self._waiting) < cfg.max_new:
+                self._waiting[p] = (self._tick, i)
+        if not self._waiting or (
+            len(self._waiting) < cfg.max_new
+            and self._tick - min(t for t, _ in self._waiting.values()) + 1 < cfg.catchup_every
+        ):
             return []
-        cap = self.config.max_candidates
+        waiting, self._waiting = self._waiting, {}
+        new = list(waiting)
+        cap = cfg.max_candidates
         if cap and len(self.bank) + len(new) > cap:
             self._make_room(len(self.bank) + len(new) - cap)
             new = new[: max(0, cap - len(self.bank))]
@@ -564,9 +599,14 @@ class StreamMatcher:
         tmp = SpringBank(self.index.n_dims, capacity=len(new))
         for p in new:
             self._add_live(p, tmp)
+        if cfg.catchup_from == "hit":  # cells into the pattern when hit, plus the frames it waited since
+            need = max(cfg.catchup_factor * (i + 1) + (self._tick - t) for t, i in (waiting[p] for p in new))
+        else:
+            need = cfg.catchup_factor * int(self.patterns.length[new].max())
+        n = min(self._n_hist, int(np.ceil(need)))
+        if cfg.catchup_frames:
+            n = min(n, cfg.catchup_frames)
         reports: list[Match] = []
-        longest_new = int(self.patterns.length[new].max())
-        n = min(self._n_hist, int(np.ceil(self.config.catchup_factor * longest_new)))
         if n:
             order = (np.arange(n) + (self._tick - n)) % self._hist_len  # ring positions, oldest first
             reports = tmp.run(self._hist[order], ts=range(self._tick - n, self._tick))
@@ -747,7 +787,7 @@ class StreamMatcher:
         self._frames.append(int(frame_index))
         reports: list[Match] = []
         if not self.config.all_patterns:
-            reports += self._admit(self._hits(x, neighbours))
+            reports += self._admit(*self._hits(x, neighbours))
         reports += self.bank.step(x, self._tick)
         self._hist[self._tick % self._hist_len] = x
         self._n_hist = min(self._n_hist + 1, self._hist_len)

@@ -162,7 +162,9 @@ def stream_built(args: argparse.Namespace, clips: list[dict], mcfg: MatcherConfi
         if args.cprofile and k == 0:
             import cProfile
 
-            cProfile.runctx("stream_once(model, frames, truth, gaps, index.rate_hz)", globals(), locals(), args.cprofile)
+            cProfile.runctx(
+                "stream_once(model, frames, truth, gaps, index.rate_hz)", globals(), locals(), args.cprofile
+            )
         print(f"    {stream_once(model, frames, truth, gaps, index.rate_hz)}", flush=True)
     return 0
 
