@@ -498,10 +498,24 @@ class SpringBank:
         if xs.shape[1] != self.dim or not np.isfinite(xs).all() or any(b <= a for a, b in zip(ts, ts[1:])):
             return [m for x, t in zip(xs, ts) for m in self.step(x, t)]  # step names the bad tick
         out: list[Match] = []
-        for x, t in zip(xs, ts):
-            self._t_last = t
-            if self._keys:
-                out.extend(self._advance(self._costs(x), t))
+        if not self._keys:
+            self._t_last = ts[-1]
+            return out
+        # the local costs of a chunk of frames as one matrix product (the cells do not change during a run)
+        n = self._n
+        chunk = max(1, (1 << 21) // max(n, 1))
+        for a in range(0, len(xs), chunk):
+            xc = xs[a : a + chunk]
+            if self.exact_cost:
+                cs = [self._costs(x) for x in xc]
+            else:
+                c2 = self._yy[:n] - 2.0 * (xc @ self._y[:n].T) + np.einsum("td,td->t", xc, xc)[:, None]
+                cs = np.sqrt(np.maximum(c2, 0.0, out=c2), out=c2)
+                if self._n_dead:
+                    cs[:, self._dead[:n]] = 0.0
+            for c, t in zip(cs, ts[a : a + chunk]):
+                self._t_last = t
+                out.extend(self._advance(c, t))
         return out
 
     def best_ends(self, xs: np.ndarray, group: int = 64) -> np.ndarray:
