@@ -530,6 +530,7 @@ class StreamMatcher:
         self.n_catchup = 0  # patterns added with catch-up so far (diagnostics)
         self.n_catchup_frames = 0  # history frames replayed into them (diagnostics)
         self.n_catchup_steps = 0  # catch-up bank steps (one per history frame per catch-up run)
+        self.n_catchup_cells = 0  # SPRING cells updated in catch-up (steps x cells of the new patterns)
         self._waiting: dict[int, tuple[int, int]] = {}  # new candidates not yet caught up: tick and cell of the hit
         pats = self.patterns
         self._first_pose = np.asarray(self.index.motion_start)[pats.motion] + pats.offset  # each pattern's first pose
@@ -614,6 +615,7 @@ class StreamMatcher:
         self.n_catchup += len(new)
         self.n_catchup_frames += n * len(new)
         self.n_catchup_steps += n
+        self.n_catchup_cells += n * tmp.n_cells
         return reports
 
     def _make_room(self, n: int) -> None:
@@ -688,6 +690,10 @@ class StreamMatcher:
         return _Report(mt.distance / self._norm[p], mt.t_start, mt.t_end, p, mt.distance, self.model.labels[i], i)
 
     def _pending(self) -> list[_Report]:
+        """Pending SPRING candidates as reports; none needed while the
+        recognizer holds nothing (they only hold reports back)."""
+        if not self.recognizer.pool:
+            return []
         out = []
         for p in np.asarray(self.bank.keys, dtype=np.int64)[self.bank.pending_mask()]:
             out.append(self._to_report(self.bank.pending(int(p))))

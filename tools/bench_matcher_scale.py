@@ -178,9 +178,9 @@ def stream_once(model, frames: np.ndarray, truth: list, gaps: list, rate_hz: flo
     class Timed:  # the matcher's kNN, timed
         def knn(self, x, k):
             nonlocal knn_s
-            a = time.perf_counter()
+            a = time.process_time()
             out = search.knn(x, k)
-            knn_s += time.perf_counter() - a
+            knn_s += time.process_time() - a
             return out
 
     model.search = Timed()
@@ -188,26 +188,29 @@ def stream_once(model, frames: np.ndarray, truth: list, gaps: list, rate_hz: flo
     live = np.empty(len(frames))
     caught = np.zeros(len(frames), dtype=bool)
     events = []
-    steps = 0
+    steps = cells = 0
+    wall = time.perf_counter()
     try:
         for i, x in enumerate(frames):
-            a = time.perf_counter()
+            a = time.process_time()
             events += [r for r in m.push(i, i / rate_hz, x) if r["type"] == "match"]
-            per[i] = time.perf_counter() - a
+            per[i] = time.process_time() - a
             live[i] = m.n_live
+            cells += int(m.bank.lengths().sum())
             caught[i] = m.n_catchup_steps != steps
             steps = m.n_catchup_steps
         events += m.end()
+        wall = time.perf_counter() - wall
     finally:
         model.search = search
     events = [e if e["label"] is not None else {**e, "label": "(unlabelled)"} for e in events]  # e.g. CMU clips
     sc = score(events, truth, gaps, rate_hz)
     n = len(frames)
     return (
-        f"per frame mean {1e3 * per.mean():.2f} ms (kNN {1e3 * knn_s / n:.2f} ms, matcher without kNN "
+        f"CPU per frame mean {1e3 * per.mean():.2f} ms (wall {1e3 * wall / n:.2f}; kNN {1e3 * knn_s / n:.2f} ms, matcher without kNN "
         f"{1e3 * (per.sum() - knn_s) / n:.2f} ms), p99 {1e3 * np.quantile(per, 0.99):.2f} ms; "
-        f"live mean {live.mean():.0f} max {live.max():.0f}; catch-up {m.n_catchup} patterns, "
-        f"{m.n_catchup_frames / n:.0f} pattern-frames and {m.n_catchup_steps / n:.1f} bank steps per frame, on {caught.mean():.0%} of the frames; accuracy {sc['correct']}/{sc['clips']}, "
+        f"live mean {live.mean():.0f} max {live.max():.0f} ({cells / n:.0f} cells); catch-up {m.n_catchup} patterns, "
+        f"{m.n_catchup_frames / n:.0f} pattern-frames, {getattr(m, 'n_catchup_cells', 0) / n:.0f} cells and {m.n_catchup_steps / n:.1f} bank steps per frame, on {caught.mean():.0%} of the frames; accuracy {sc['correct']}/{sc['clips']}, "
         f"extra {sc['extra_events']}"
     )
 
