@@ -116,6 +116,7 @@ class SpringBank:
         self._n = 0  # cells in use (live and dead)
         self._n_dead = 0
         self._grid_cache: tuple[np.ndarray, np.ndarray] | None = None
+        self._ar = np.arange(0)
         cap = max(int(capacity), 1)
         self._alloc_slots(cap)
         self._alloc_cells(cap * 32)
@@ -411,22 +412,21 @@ class SpringBank:
     def _advance(self, c: np.ndarray, t: int) -> list[Match]:
         """One tick over the flat cells with local costs ``c`` (N,)."""
         n = self._n
-        dp, sp, lp = self._d[:n], self._s[:n], self._len[:n]
-        first, pen = self._first[:n], self._cpen[:n]
+        p = len(self._keys)
+        starts = self._start[:p]  # each pattern's first cell
+        dp, sp, lp, pen = self._d[:n], self._s[:n], self._len[:n], self._cpen[:n]
 
         # a_i = min(d(t-1, i) + pen, d(t-1, i-1)), vertical wins ties; a_1 = star (0, start t).
-        up = dp + pen
-        diag = np.empty(n)
-        diag[0] = np.inf
-        diag[1:] = dp[:-1]
-        vert = up <= diag
-        a = np.where(vert, up, diag)
-        src = np.arange(n) - ~vert  # the cell a_i came from at t-1
-        a_s = sp[src]
-        a_l = lp[src]
-        a[first] = 0.0
-        a_s[first] = t
-        a_l[first] = 0
+        a = dp + pen
+        a_s = sp.copy()
+        a_l = lp.copy()
+        diag = a[1:] > dp[:-1]  # the diagonal predecessor is strictly better
+        np.copyto(a[1:], dp[:-1], where=diag)
+        np.copyto(a_s[1:], sp[:-1], where=diag)
+        np.copyto(a_l[1:], lp[:-1], where=diag)
+        a[starts] = 0.0
+        a_s[starts] = t
+        a_l[starts] = 0
 
         # The min-plus scan e_i = (c_i + pen) + min(e_{i-1}, a_i) over all
         # cells at once: with S the running sum of c + pen over the flat array,
@@ -434,24 +434,28 @@ class SpringBank:
         # needs no reset per pattern: at a pattern's first cell a_j = 0, and
         # every earlier j has a_j >= 0 and costs >= 0 in between, so nothing
         # before it can be lower (with float rounding too: the sum is monotone).
-        s_cum = np.cumsum(c + pen)
+        c += pen
+        s_cum = np.cumsum(c, out=c)
         v = a
         v[1:] -= s_cum[:-1]
         run = np.minimum.accumulate(v)
-        d = s_cum + run - pen
         lowered = np.empty(n, dtype=bool)
         lowered[0] = True
         np.less(v[1:], run[:-1], out=lowered[1:])
-        lowered |= first
-        ar = np.arange(n)
+        lowered[starts] = True
+        ar = self._arange(n)
         j = np.maximum.accumulate(np.where(lowered, ar, 0))
-        s = a_s[j]
-        ln = a_l[j] + (ar - j + 1)
+        d = np.add(s_cum, run, out=dp)
+        d -= pen
+        s = np.take(a_s, j, out=sp)
+        ln = np.take(a_l, j, out=lp)
+        ln -= j
+        ln += ar
+        ln += 1
         if self._n_dead:
             d[self._dead[:n]] = np.inf
 
         reports: list[Match] = []
-        p = len(self._keys)
         dmin, eps = self._dmin[:p], self._eps[:p]
         pend = np.flatnonzero(np.isfinite(dmin) & (dmin <= eps))  # holds a candidate
         if pend.size:
@@ -467,7 +471,7 @@ class SpringBank:
                 d[seg][s[seg] <= self._te[r]] = np.inf
                 dmin[r] = np.inf
 
-        last = self._start[:p] + self._m[:p] - 1
+        last = starts + self._m[:p] - 1
         d_end = d[last]
         cand = np.flatnonzero((d_end <= eps) & (d_end < dmin))
         if cand.size:
@@ -475,9 +479,13 @@ class SpringBank:
             self._ts[cand] = s[last[cand]]
             self._te[cand] = t
             self._lmin[cand] = ln[last[cand]]
-
-        self._d[:n], self._s[:n], self._len[:n] = d, s, ln
         return reports
+
+    def _arange(self, n: int) -> np.ndarray:
+        """0 .. n-1, kept between ticks."""
+        if len(self._ar) < n:
+            self._ar = np.arange(max(n, 2 * len(self._ar)))
+        return self._ar[:n]
 
     def run(self, xs: np.ndarray, ts: Iterable[int] | None = None) -> list[Match]:
         """Step through frames ``xs`` (T, D) at ticks ``ts`` (default
