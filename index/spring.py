@@ -629,6 +629,12 @@ class SpringBank:
         last = self._start[:p] + self._m[:p] - 1
         return self._d[last].copy(), self._s[last].copy(), self._len[last].copy()
 
+    def pending_arrays(self) -> tuple[list[Hashable], np.ndarray, np.ndarray]:
+        """The pending candidates at once: their keys, distances d_min and start ticks, (Q,) each."""
+        p = len(self._keys)
+        r = np.flatnonzero(np.isfinite(self._dmin[:p]))
+        return [self._keys[i] for i in r.tolist()], self._dmin[r], self._ts[r]
+
     def pending_mask(self) -> np.ndarray:
         """(P,) bool: pattern holds a candidate not yet reported."""
         return np.isfinite(self._dmin[: len(self._keys)])

@@ -50,7 +50,7 @@ import time
 from array import array
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field, fields, replace
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -104,8 +104,10 @@ class MatcherConfig:
     #: frames a candidate stays live without a kNN hit
     candidate_lifetime: int = 30
     #: cap on live candidate patterns (0: no cap); when full, stale then
-    #: worst-scoring non-pending candidates make room
-    max_candidates: int = 256
+    #: worst-scoring non-pending candidates make room. With max_new,
+    #: catchup_frames and catchup_every it bounds the SPRING work per frame
+    #: by settings, not by the index size (docs/streaming.md "At scale")
+    max_candidates: int = 96
     #: at most this many new candidates (each caught up on history) per frame
     max_new: int = 16
     #: run SPRING over every pattern of the index, no kNN gating
@@ -190,11 +192,11 @@ class MatcherConfig:
     #: at most this many history frames per catch-up (0: the whole history);
     #: with ``catchup_every`` it bounds the catch-up work per frame whatever
     #: the index size
-    catchup_frames: int = 0
+    catchup_frames: int = 90
     #: new candidates wait and are caught up together at most once every
     #: this many frames (the replay includes the frames they waited, so their
     #: SPRING state is the same; their reports come up to that much later)
-    catchup_every: int = 1
+    catchup_every: int = 4
 
     def __post_init__(self) -> None:
         checks = [
@@ -385,6 +387,14 @@ class _Report:
     motion: int = field(compare=False, default=-1)
 
 
+class _Pending(NamedTuple):
+    """A pending SPRING candidate as the recognizer sees it: normalized
+    distance so far and start tick (what could still beat a report)."""
+
+    norm: float
+    t0: int
+
+
 def _rivals(a0: int, a1: int, b0: int, b1: int, frac: float) -> bool:
     inter = min(a1, b1) - max(a0, b0) + 1
     return inter > 0 and inter >= frac * min(a1 - a0 + 1, b1 - b0 + 1)
@@ -435,7 +445,11 @@ class Recognizer:
         self.pool.append(r)
 
     def poll(
-        self, tick: int, pending: list[_Report], final: bool = False, threat: Callable[[_Report], bool] | None = None
+        self,
+        tick: int,
+        pending: list[_Report] | list[_Pending],
+        final: bool = False,
+        threat: Callable[[_Report], bool] | None = None,
     ) -> list[_Report]:
         """Final reports of this tick. ``pending``: SPRING candidates not yet
         reported; ``threat(r) -> bool``: could a live path still beat r."""
@@ -689,15 +703,14 @@ class StreamMatcher:
         i = int(self.patterns.motion[p])
         return _Report(mt.distance / self._norm[p], mt.t_start, mt.t_end, p, mt.distance, self.model.labels[i], i)
 
-    def _pending(self) -> list[_Report]:
+    def _pending(self) -> list[_Pending]:
         """Pending SPRING candidates as reports; none needed while the
         recognizer holds nothing (they only hold reports back)."""
         if not self.recognizer.pool:
             return []
-        out = []
-        for p in np.asarray(self.bank.keys, dtype=np.int64)[self.bank.pending_mask()]:
-            out.append(self._to_report(self.bank.pending(int(p))))
-        return out
+        keys, dmin, ts = self.bank.pending_arrays()
+        norm = dmin / self._norm[np.asarray(keys, dtype=np.int64)]
+        return [_Pending(a, b) for a, b in zip(norm.tolist(), ts.tolist())]
 
     def _event(self, r: _Report) -> dict:
         i = int(self.patterns.motion[r.pattern])
