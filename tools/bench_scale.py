@@ -406,19 +406,28 @@ def _throughput(path: Path, clips: list, n_streams: int, matcher: dict, frames_p
     seq = [b for group in zip(*[s[1:] for s in per]) for b in group]
     feats0 = sum(st.features_out for st in d.streams.values())
     batch = SocketSettings().batch
-    t = time.perf_counter()
+    t, cpu = time.perf_counter(), time.process_time()
     for i in range(0, len(seq), batch):
         d.handle_batch(seq[i : i + batch])
-    wall = time.perf_counter() - t
+    wall, cpu = time.perf_counter() - t, time.process_time() - cpu
     feats = sum(st.features_out for st in d.streams.values()) - feats0
-    return {"input_fps": len(seq) / wall, "feature_fps": feats / wall, "ms_per_feature": 1e3 * wall / max(feats, 1)}
+    return {
+        "input_fps": len(seq) / wall,
+        "feature_fps": feats / wall,
+        "ms_per_feature": 1e3 * wall / max(feats, 1),
+        # CPU time of this process: the steadier figure on a shared machine
+        "feature_per_cpu_s": feats / max(cpu, 1e-9),
+    }
 
 
 def measure_throughput(ctx: Ctx) -> None:
     clips = _held_out_clips(ctx)[:8]
     rows = []
     say("\nthroughput at saturation, one core, in-process (Daemon.handle_batch): 120 Hz input, features at 30 Hz")
-    say(f"{'poses':>8} {'matcher':<14} {'streams':>7} {'input fr/s':>11} {'feature fr/s':>12} {'ms/feature':>10}")
+    say(
+        f"{'poses':>8} {'matcher':<14} {'streams':>7} {'input fr/s':>11} {'feature fr/s':>12} {'ms/feature':>10} "
+        f"{'feature fr/CPU s':>16}"
+    )
     for size, path in sorted(ctx.paths.items()):
         for name, cfg in _peers(ctx):
             counts = (1, 8, 32, 64) if name == "default" else (8,)
@@ -428,7 +437,7 @@ def measure_throughput(ctx: Ctx) -> None:
                 rows.append({"size": size, "matcher": name, "streams": n, **r})
                 say(
                     f"{size:>8} {name:<14} {n:>7} {r['input_fps']:>11.0f} {r['feature_fps']:>12.0f} "
-                    f"{r['ms_per_feature']:>10.2f}"
+                    f"{r['ms_per_feature']:>10.2f} {r['feature_per_cpu_s']:>16.0f}"
                 )
     ctx.results["throughput"] = rows
 

@@ -330,3 +330,50 @@ def test_best_ends_equals_the_minimum_end_distance_of_step(penalty):
     assert np.allclose(got, want, rtol=1e-12, atol=1e-12)
     assert np.allclose(bank.best_ends(xs, group=3), want, rtol=1e-12, atol=1e-12)  # groups of similar length
     assert bank.t_last is None and np.all(np.isinf(bank.state()[0]))
+
+
+def test_flat_cells_survive_many_removals_and_compaction():
+    """Patterns of mixed lengths added and removed at random (dead cells,
+    compaction, regrowth) evolve exactly as each pattern alone in a fresh bank
+    started at the same tick."""
+    rng = np.random.default_rng(14)
+    dim = 4
+    stream = np.cumsum(rng.normal(scale=0.3, size=(300, dim)), axis=0)
+    bank = SpringBank(dim, capacity=2)
+    born: dict[int, int] = {}
+    pats: dict[int, np.ndarray] = {}
+    key = 0
+    for t, x in enumerate(stream):
+        if rng.random() < 0.3:
+            m = int(rng.integers(1, 40))
+            pats[key] = stream[max(0, t - m) : max(0, t - m) + m] + rng.normal(scale=0.05, size=(m, dim))
+            if len(pats[key]) == 0:
+                pats[key] = rng.normal(size=(1, dim))
+            bank.add_pattern(key, pats[key], eps=0.5 * len(pats[key]), penalty=0.1)
+            born[key] = t
+            key += 1
+        if len(bank) > 3 and rng.random() < 0.3:
+            gone = bank.keys[int(rng.integers(len(bank)))]
+            bank.remove_pattern(gone)
+            del born[gone]
+        bank.step(x, t)
+    assert key > 60 and len(bank) >= 1
+    d_all, s_all, ln_all, m_all = bank.state()
+    dd, ss, _, slot, pos = bank.cell_state()
+    assert dd.size == bank.n_cells == int(m_all.sum())
+    for r, k in enumerate(bank.keys):
+        alone = SpringBank(dim)
+        alone.add_pattern(k, pats[k], eps=0.5 * len(pats[k]), penalty=0.1)
+        alone.run(stream[born[k] :], ts=range(born[k], len(stream)))
+        for got, want in zip(bank.column(k), alone.column(k)):
+            np.testing.assert_allclose(got, want, rtol=1e-9)
+        m = int(m_all[r])
+        np.testing.assert_allclose(d_all[r, :m], bank.column(k)[0])
+        assert np.all(np.isinf(d_all[r, m:]))
+        np.testing.assert_allclose(np.sort(dd[slot == r]), np.sort(bank.column(k)[0]))
+        assert sorted(pos[slot == r].tolist()) == list(range(m))
+    keys, dmin, ts = bank.pending_arrays()
+    assert keys == [k for k, p in zip(bank.keys, bank.pending_mask()) if p]
+    for k, dm, t0 in zip(keys, dmin, ts):
+        mt = bank.pending(k)
+        assert (mt.distance, mt.t_start) == (dm, t0)

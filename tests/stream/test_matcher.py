@@ -385,3 +385,36 @@ def test_final_matches_are_disjoint_even_when_actions_share_frames():
     assert {s[2] for s in spans} == {"L0", "L1"}  # both actions found
     for (_a0, a1, _), (b0, _b1, _) in zip(spans, spans[1:]):
         assert a1 < b0, f"final matches overlap: {spans}"
+
+
+@pytest.mark.parametrize("every", [1, 4])
+def test_new_candidates_are_caught_up_on_the_history(synth, every):
+    """A candidate admitted at tick t carries SPRING paths that start before t
+    (its catch-up replayed the history). Until issue 9's second pass the
+    catch-up bank was empty (``bank or self.bank`` with a falsy empty bank),
+    so every new candidate started at the current tick."""
+    index, protos, _ = synth
+    frames, truth = _stream(protos, np.random.default_rng(21), n_clips=4, gap=30)
+    cfg = MatcherConfig(catchup_every=every, report_every=1)
+    m = StreamMatcher(index, cfg)
+    early = 0
+    events = []
+    for i, x in enumerate(frames):
+        before = set(m.bank.keys)
+        events += [r for r in m.push(i, i / RATE, x) if r["type"] == "match"]
+        for p in set(m.bank.keys) - before:
+            _, start, _ = m.bank.column(p)
+            early += int(start.min() < i)
+    events += m.end()
+    assert m.n_catchup > 0 and m.n_catchup_cells > 0
+    assert early > 0
+    # the work is bounded by the settings: at most one replay of catchup_frames per catchup_every frames
+    assert m.n_catchup_steps <= cfg.catchup_frames * (len(frames) // every + 1)
+    _check_recognized(events, truth)
+
+
+def test_catchup_settings_are_checked():
+    with pytest.raises(MatcherError, match="catchup_from"):
+        MatcherConfig(catchup_from="start")
+    with pytest.raises(MatcherError, match="catchup_every"):
+        MatcherConfig(catchup_every=0)
