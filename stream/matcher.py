@@ -10,11 +10,13 @@ Per frame (features at the index's rate, raw, as
 2. kNN in the index (``MatcherModel.search``, ``TorqueIndex.knn`` by
    default): the patterns owning the returned poses of the ``knn_motions``
    nearest distinct motions become or stay *candidates*;
-3. a candidate entering now (at most ``max_new`` per frame) is caught up on
-   the recent history (``catchup_factor`` times its length) before it joins
-   the live SPRING bank, so that a match may start before the first kNN hit
-   (the hit usually lands mid-action); the live bank holds at most
-   ``max_candidates`` patterns (the worst-scoring non-pending ones make room);
+3. new candidates (at most ``max_new``, gathered over up to
+   ``catchup_every`` frames) are caught up together on the recent history
+   (``catchup_factor`` times the cells of the pattern before its kNN hit, at
+   most ``catchup_frames``) before they join the live SPRING bank, so that a
+   match may start before the first kNN hit (the hit usually lands
+   mid-action); the live bank holds at most ``max_candidates`` patterns (the
+   worst-scoring non-pending ones make room);
 4. one SPRING tick over all live candidates (``index.spring.SpringBank``);
 5. SPRING reports go to the recognizer, which turns overlapping reports of
    different patterns into one final ``match`` event per action;
@@ -105,7 +107,8 @@ class MatcherConfig(ModelSettings):
     #: catchup_frames and catchup_every it bounds the SPRING work per frame
     #: by settings, not by the index size (docs/streaming.md "At scale")
     max_candidates: int = 96
-    #: at most this many new candidates (each caught up on history) per frame
+    #: at most this many new candidates per catch-up (the nearest first;
+    #: caught up on history together)
     max_new: int = 16
     #: run SPRING over every pattern of the index, no kNN gating
     all_patterns: bool = False
@@ -118,7 +121,8 @@ class MatcherConfig(ModelSettings):
     search_eps: float = 0.5
     #: catch-up history for new candidates, s (None: 2.5 x the longest pattern)
     history_s: float | None = None
-    #: a new candidate replays this many times its pattern length of history
+    #: a new candidate replays this many times the cells of its pattern up
+    #: to its kNN hit (or its whole length, ``catchup_from``) of history
     catchup_factor: float = 2.0
     #: threshold on the normalized distance; None: calibrated (index.matching)
     threshold: float | None = None

@@ -207,11 +207,12 @@ def stream_once(model, frames: np.ndarray, truth: list, gaps: list, rate_hz: flo
     sc = score(events, truth, gaps, rate_hz)
     n = len(frames)
     return (
-        f"CPU per frame mean {1e3 * per.mean():.2f} ms (wall {1e3 * wall / n:.2f}; kNN {1e3 * knn_s / n:.2f} ms, matcher without kNN "
-        f"{1e3 * (per.sum() - knn_s) / n:.2f} ms), p99 {1e3 * np.quantile(per, 0.99):.2f} ms; "
+        f"CPU per frame mean {1e3 * per.mean():.2f} ms (wall {1e3 * wall / n:.2f}; kNN {1e3 * knn_s / n:.2f} ms, "
+        f"matcher without kNN {1e3 * (per.sum() - knn_s) / n:.2f} ms), p99 {1e3 * np.quantile(per, 0.99):.2f} ms; "
         f"live mean {live.mean():.0f} max {live.max():.0f} ({cells / n:.0f} cells); catch-up {m.n_catchup} patterns, "
-        f"{m.n_catchup_frames / n:.0f} pattern-frames, {getattr(m, 'n_catchup_cells', 0) / n:.0f} cells and {m.n_catchup_steps / n:.1f} bank steps per frame, on {caught.mean():.0%} of the frames; accuracy {sc['correct']}/{sc['clips']}, "
-        f"extra {sc['extra_events']}"
+        f"{m.n_catchup_frames / n:.0f} pattern-frames, {getattr(m, 'n_catchup_cells', 0) / n:.0f} cells and "
+        f"{m.n_catchup_steps / n:.1f} bank steps per frame, on {caught.mean():.0%} of the frames; "
+        f"accuracy {sc['correct']}/{sc['clips']}, extra {sc['extra_events']}"
     )
 
 
