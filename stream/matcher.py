@@ -163,6 +163,10 @@ class MatcherConfig(ModelSettings):
     #: this many frames (the replay includes the frames they waited, so their
     #: SPRING state is the same; their reports come up to that much later)
     catchup_every: int = 4
+    #: at most this many pattern cells (frames) caught up per replay, the
+    #: nearest new candidates first (at least one; 0: no cap): the replay
+    #: costs its frames times these cells
+    catchup_cells: int = 0
 
     def __post_init__(self) -> None:
         checks = [
@@ -196,7 +200,10 @@ class MatcherConfig(ModelSettings):
             (0 < self.overlap_fraction <= 1, "overlap_fraction must be in (0, 1]"),
             (self.top_n >= 0 and self.report_every >= 1, "need top_n >= 0, report_every >= 1"),
             (self.catchup_from in ("hit", "length"), "catchup_from must be 'hit' or 'length'"),
-            (self.catchup_frames >= 0 and self.catchup_every >= 1, "need catchup_frames >= 0, catchup_every >= 1"),
+            (
+                self.catchup_frames >= 0 and self.catchup_every >= 1 and self.catchup_cells >= 0,
+                "need catchup_frames >= 0, catchup_every >= 1, catchup_cells >= 0",
+            ),
         ]
         for ok, msg in checks:
             if not ok:
@@ -571,6 +578,9 @@ class StreamMatcher:
             return []
         waiting, self._waiting = self._waiting, {}
         new = list(waiting)
+        if cfg.catchup_cells:  # nearest first while the cells fit (the rest wait for their next hit)
+            used = np.cumsum(self.patterns.length[new])
+            new = new[: max(1, int(np.searchsorted(used, cfg.catchup_cells, side="right")))]
         cap = cfg.max_candidates
         if cap and len(self.bank) + len(new) > cap:
             self._make_room(len(self.bank) + len(new) - cap)
