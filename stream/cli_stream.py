@@ -230,39 +230,50 @@ def _run_serve(args: argparse.Namespace) -> int:
     setup_logging(logging.WARNING if args.quiet else logging.INFO)
     if args.ray is None and args.workers is not None:
         raise UsageError("--workers needs --ray (without it the streams run in this process)")
-    if args.ray is not None and (args.http or args.physics):
-        raise UsageError("--http and --physics run beside the front door's daemon: not with --ray yet")
     if args.record_dir is not None and Path(args.record_dir).exists() and not Path(args.record_dir).is_dir():
         raise UsageError(f"--record-dir {args.record_dir} is not a folder")
-    if args.ray is not None and args.record_dir is not None:
-        raise UsageError("--record-dir teaches the front door's index: not with --ray yet")
     mcfg = matcher_config_from_args(args.matcher_config, args.threshold)
     daemon = _make_daemon(args.index, args.debug_features, args.max_gap, args.landmarks, args.record_dir, mcfg,
                           max_streams=args.max_streams, idle_s=args.idle or None,
                           health_s=args.health or None)  # fmt: skip
-    # --- sharded on Ray (docs/scaling.md): the executor runs the streams, the daemon here only answers "ready"
+    # --- live view: served by this process (the front door); its reports come from the daemon here,
+    # or with --ray from the workers (ShardedExecutor.view_sink)
+    view_server = sink = None
+    if args.http:
+        from .view import ViewServer, ViewState, parse_http
+
+        host, port = parse_http(args.http)
+        state = ViewState()
+        view_server = ViewServer(state, host, port).start()
+        sink = state.feed
+        logging.getLogger("torquematch.view").info("live view at %s", view_server.url)
+    # --- sharded on Ray (docs/scaling.md): the executor runs the streams, the daemon here answers "ready",
+    # runs reloads and recordings (broadcast to the workers) and its clock's health reports
     executor = None
     if args.ray is not None:
+        from .physics_feed import LiveFeed
         from .ray_executor import ray_executor
 
-        executor = ray_executor(daemon.index, args.workers or 2, args.ray,
-                                daemon_kwargs={"debug_features": args.debug_features, "max_gap_s": args.max_gap,
-                                               "landmark_map": daemon.landmark_map},
-                                queue_max=args.queue_max, policy=args.overload)  # fmt: skip
-    # --- live view / physics feed: LiveFeed stands in for the daemon in the socket loop
-    view_server = None
-    if args.http or args.physics:
+        LiveFeed(daemon, physics_half_width=args.physics_half_width)  # a bad --physics-half-width fails here
+        # physics and status are made where the windows are: a LiveFeed in every worker
+        feed = {"physics": args.physics, "status_every_s": 0.5 if args.physics else 0.0, "view": bool(args.http),
+                "physics_half_width": args.physics_half_width} if (args.http or args.physics) else None  # fmt: skip
+        try:
+            executor = ray_executor(daemon.index, args.workers or 2, args.ray, feed=feed,
+                                    daemon_kwargs={"matcher_config": mcfg, "debug_features": args.debug_features,
+                                                   "max_gap_s": args.max_gap, "landmark_map": daemon.landmark_map,
+                                                   "record_dir": args.record_dir, "max_streams": args.max_streams,
+                                                   "idle_s": args.idle or None, "health_s": None},
+                                    queue_max=args.queue_max, policy=args.overload)  # fmt: skip
+        except BaseException:
+            if view_server is not None:
+                view_server.stop()
+            raise
+        executor.view_sink = sink
+    # --- physics feed in this process: LiveFeed stands in for the daemon in the socket loop
+    elif args.http or args.physics:
         from .physics_feed import LiveFeed
 
-        sink = None
-        if args.http:
-            from .view import ViewServer, ViewState, parse_http
-
-            host, port = parse_http(args.http)
-            state = ViewState()
-            view_server = ViewServer(state, host, port).start()
-            sink = state.feed
-            logging.getLogger("torquematch.view").info("live view at %s", view_server.url)
         daemon = LiveFeed(
             daemon,
             physics=args.physics,

@@ -32,6 +32,26 @@ Either way a stalled worker is visible: ``stats()`` gives each worker's
 backlog (queued + in flight) and the age of its oldest batch, and a warning is
 logged when a backlog passes half the bound.
 
+Work on a worker. Each call hands a worker a batch of messages; the worker
+runs every run of consecutive wire messages through ``Daemon.handle_batch``
+(one feature computation and one kNN search across its streams per call, as
+the in-process daemon does per poll), so Ray's per-call cost is paid once per
+batch, not per message.
+
+Teaching and reloads. The front door runs the slow part (``teach.IndexKeeper``:
+re-read the file, add a recording, prepare the matcher) once; the new index is
+then broadcast (``swap_index``): a control item queued behind every worker's
+messages, so each worker swaps between two messages, as the in-process daemon
+does. Recordings are made on the worker that owns the stream and come back to
+the front door as requests (``take_requests``); a ``reload`` message is taken
+by the front door itself.
+
+Side reports. Worker calls may return two envelopes besides reports, taken out
+here before anything is emitted: ``{"type": REQUEST_ENVELOPE, "request": ...}``
+(a worker's queued slow request) and ``{"type": VIEW_ENVELOPE, "reports": ...}``
+(what a worker's ``physics_feed.LiveFeed`` gave its view sink: handed to
+``view_sink`` in the front door, which serves the live view).
+
 Faults. A worker that dies (``WorkerLost`` from its backend) costs only its own
 streams: each gets an ``error`` report (code ``worker_lost``), its queued
 messages are discarded, further frames of it are dropped silently (counted)
@@ -62,6 +82,9 @@ log = logging.getLogger("torquematch.daemon")
 POLICIES = ("block", "drop-oldest")
 OVERLOAD_REPORT_EVERY = 100  # one overload error report per this many dropped frames of a stream
 LATENCY_SAMPLES = 200_000  # latency samples kept (a ring) for stats()
+# envelopes a worker's reply may carry besides reports (taken out by ShardedExecutor, never emitted)
+REQUEST_ENVELOPE = "_request"
+VIEW_ENVELOPE = "_view"
 
 
 class Executor(Protocol):
@@ -108,6 +131,12 @@ class InProcessExecutor:
         if handle is None:
             return [r for data in batch for r in self.daemon.handle_bytes(data)]
         return handle(batch)
+
+    def take_requests(self) -> list[dict]:
+        return []  # the Server takes the daemon's own
+
+    def swap_index(self, index: Any, info: dict | None = None, model: Any = None) -> list[dict]:
+        return self.daemon.swap_index(index, info, model)
 
     def poll(self) -> list[dict]:
         return []
@@ -157,6 +186,14 @@ def choose_worker(stream: str, alive: list[int]) -> int:
     return max(alive, key=lambda w: stable_hash(f"{stream}|{w}"))
 
 
+def _is_reload(data: bytes) -> bool:
+    """A well-formed reload message (a malformed one goes to a worker, whose Daemon reports it)."""
+    try:
+        return P.parse_envelope(P.decode_raw(data))[0] == "reload"
+    except P.ProtocolError:
+        return False
+
+
 def _peek(data: bytes) -> tuple[str | None, str | None]:
     """(stream id, message type) of an encoded message, (None, None) when
     unreadable (the worker's Daemon then reports the error)."""
@@ -178,17 +215,63 @@ class WorkerLost(Exception):
 
 
 class ShardWorker:
-    """Runs on a worker (a thread, or a Ray actor): one Daemon; batches of wire
-    messages in, their reports out, in order. ``None`` in a batch means
-    "end every open stream" (shutdown)."""
+    """Runs on a worker (a thread, or a Ray actor): one Daemon; batches of items
+    in, their reports out, in order. An item is a wire message (bytes), ``None``
+    ("end every open stream": shutdown) or a ``swap_item`` (serve a new index
+    from here on). Consecutive wire messages go through ``Daemon.handle_batch``
+    together (batched features and kNN across the worker's streams).
 
-    def __init__(self, daemon: Daemon):
+    feed : ``physics_feed.LiveFeed`` options ({"physics", "status_every_s",
+        "view", "physics_half_width"}): the daemon is wrapped in a LiveFeed
+        (physics and status reports made here, where the windows are); with
+        ``view`` what it gives its sink comes back as one VIEW_ENVELOPE per call.
+    """
+
+    def __init__(self, daemon: Daemon, feed: dict | None = None):
+        self._view: list[dict] = []
+        if feed:
+            from .physics_feed import LiveFeed
+
+            sink = self._view.extend if feed.get("view") else None
+            daemon = LiveFeed(daemon, physics=bool(feed.get("physics")), status_every_s=float(feed.get(
+                "status_every_s", 0.0)), sink=sink, physics_half_width=feed.get("physics_half_width"))  # fmt: skip
         self.daemon = daemon
 
-    def handle(self, items: list[bytes | None]) -> list[dict]:
+    def handle(self, items: list[Any]) -> list[dict]:
         out: list[dict] = []
-        for data in items:
-            out.extend(self.daemon.close_all() if data is None else self.daemon.handle_bytes(data))
+        run: list[bytes] = []  # consecutive wire messages: one handle_batch
+        for item in items:
+            if isinstance(item, (bytes, bytearray, memoryview)):
+                run.append(bytes(item))
+                continue
+            if run:
+                out.extend(self.daemon.handle_batch(run))
+                run = []
+            out.extend(self.daemon.close_all() if item is None else self._swap(item))
+        if run:
+            out.extend(self.daemon.handle_batch(run))
+        # slow requests (a recording to add) are the front door's to run: sent back with the reports
+        out.extend({"type": REQUEST_ENVELOPE, "request": r} for r in self.daemon.take_requests())
+        if self._view:
+            out.append({"type": VIEW_ENVELOPE, "reports": self._view[:]})
+            self._view.clear()
+        return out
+
+    def shared_index(self, payload: Any) -> Any:
+        """The index a swap item carries (here: the index itself; Ray: a reference to its shared state)."""
+        return payload
+
+    def _swap(self, item: tuple) -> list[dict]:
+        _, payload, info, slot = item
+        try:
+            out = self.daemon.swap_index(self.shared_index(payload), info)
+        except Exception as exc:  # a worker that cannot swap keeps serving the index it has
+            log.exception("worker %s could not swap the index", slot)
+            why = f"worker {slot} still serves the previous index: {type(exc).__name__}: {exc}"
+            return [{"v": P.VERSION, "type": "error", "stream": None, "code": "reload_failed", "message": why}]
+        for r in out:
+            if r.get("type") == "index":
+                r["worker"] = slot  # one index report per worker
         return out
 
     def info(self) -> dict:
@@ -196,6 +279,11 @@ class ShardWorker:
         (``cpu_s``, all threads of the process) of this worker."""
         return {"pid": os.getpid(), "open_streams": len(self.daemon.streams), "cpu_s": time.process_time(),
                 **memory_info()}  # fmt: skip
+
+
+def swap_item(payload: Any, info: dict | None, slot: int) -> tuple:
+    """The control item that makes a ShardWorker serve a new index (``payload``: ``Backend.share_index``'s)."""
+    return ("swap", payload, dict(info or {}), slot)
 
 
 def memory_info() -> dict:
@@ -218,7 +306,9 @@ class Backend(Protocol):
     ``timeout`` s for one, None: forever); ``result(handle)`` its
     reports or raises WorkerLost; ``wait(handle, timeout)`` blocks until it
     finished (False on timeout); ``respawn(slot)`` replaces a dead worker
-    (False when it cannot)."""
+    (False when it cannot); ``share_index(index)`` makes ``index`` what the
+    workers (and respawned ones) serve and returns the payload of the swap
+    item that tells a worker so."""
 
     n_workers: int
 
@@ -227,6 +317,7 @@ class Backend(Protocol):
     def result(self, handle: Any) -> list[dict]: ...
     def wait(self, handle: Any, timeout: float | None) -> bool: ...
     def respawn(self, slot: int) -> bool: ...
+    def share_index(self, index: Any) -> Any: ...
     def info(self, slot: int) -> dict: ...
     def shutdown(self) -> None: ...
 
@@ -238,11 +329,13 @@ class ThreadBackend:
     pending and later calls raise WorkerLost until ``respawn``);
     ``pause(slot)`` / ``resume(slot)`` a stalled one."""
 
-    def __init__(self, daemon_factory: Callable[[], Daemon], n_workers: int):
+    def __init__(self, daemon_factory: Callable[[], Daemon], n_workers: int, feed: dict | None = None):
         self.daemon_factory = daemon_factory
         self.n_workers = int(n_workers)
+        self.feed = feed
+        self.index: Any = None  # set by share_index: what a respawned worker serves
         self._pools = [ThreadPoolExecutor(1, thread_name_prefix=f"shard{i}") for i in range(self.n_workers)]
-        self._workers = [ShardWorker(daemon_factory()) for _ in range(self.n_workers)]
+        self._workers = [self._new_worker() for _ in range(self.n_workers)]
         self._dead = [False] * self.n_workers
         self._gates = [threading.Event() for _ in range(self.n_workers)]
         for g in self._gates:
@@ -280,10 +373,20 @@ class ThreadBackend:
     def resume(self, slot: int) -> None:
         self._gates[slot].set()
 
+    def _new_worker(self) -> ShardWorker:
+        daemon = self.daemon_factory()
+        if self.index is not None:
+            daemon.swap_index(self.index)
+        return ShardWorker(daemon, self.feed)
+
     def respawn(self, slot: int) -> bool:
-        self._workers[slot] = ShardWorker(self.daemon_factory())
+        self._workers[slot] = self._new_worker()
         self._dead[slot] = False
         return True
+
+    def share_index(self, index: Any) -> Any:
+        self.index = index
+        return index
 
     def info(self, slot: int) -> dict:
         return {"open_streams": len(self._workers[slot].daemon.streams)}
@@ -350,6 +453,10 @@ class ShardedExecutor:
         self.errors: Counter = Counter()  # error reports made here, per stream
         self.latencies: deque = deque(maxlen=LATENCY_SAMPLES)  # submit -> reports back, s
         self._ready: list[dict] = []  # reports collected while blocking in submit
+        self.requests: list[dict] = []  # slow requests (reload, add a recording) for the Server to run
+        #: the live view's in-process sink (the front door serves the view): gets every report and
+        #: what the workers' LiveFeeds gave their sinks (physics of every few frames, status)
+        self.view_sink: Callable[[list[dict]], None] | None = None
 
     # ------------------------------------------------------------------ routing
     def alive(self) -> list[int]:
@@ -378,6 +485,9 @@ class ShardedExecutor:
     def submit(self, data: bytes | None, _slot: int | None = None) -> list[dict]:
         if _slot is None:
             sid, mtype = _peek(data)
+            if mtype == "reload" and _is_reload(data):  # addressed to the daemon: the front door runs it
+                self.requests.append({"action": "reload"})
+                return self._take_ready()
             slot = self._route(sid, mtype)
             if slot is None:
                 return self._take_ready()
@@ -423,6 +533,26 @@ class ShardedExecutor:
                     )
                 return True
         return False  # only hello/end queued: keep them (bounded by the streams' own count)
+
+    def take_requests(self) -> list[dict]:
+        """The slow requests (reload, add a recording) the workers and the
+        front door queued, oldest first; clears them (Server.service_requests runs them)."""
+        out, self.requests = self.requests, []
+        return out
+
+    def swap_index(self, index: Any, info: dict | None = None, model: Any = None) -> list[dict]:
+        """Serve ``index`` on every worker from now on: the index is shared once
+        (``backend.share_index``: Ray puts it in the object store) and a swap
+        item is queued behind each live worker's messages, so every stream swaps
+        between two of its messages. The workers' reports (their streams' pending
+        final matches, one ``index`` report per worker) come back through
+        ``poll``. ``model`` (prepared here) is not shipped: each worker prepares
+        its own, as at start."""
+        payload = self.backend.share_index(index)
+        self.index, self.feature_config = index, index.config
+        for i in self.alive():
+            self.submit(swap_item(payload, info, i), _slot=i)
+        return self._take_ready()
 
     def poll(self) -> list[dict]:
         for i in range(len(self.slots)):
@@ -538,7 +668,17 @@ class ShardedExecutor:
         now = time.perf_counter()
         self.latencies.extend(now - t for t in batch.submitted)
         s.done += len(batch.submitted)
-        self._ready.extend(reports)
+        plain = []
+        for r in reports:
+            kind = r.get("type")
+            if kind == REQUEST_ENVELOPE:
+                self.requests.append(r["request"])
+            elif kind == VIEW_ENVELOPE:
+                if self.view_sink is not None:
+                    self.view_sink(r["reports"])
+            else:
+                plain.append(r)
+        self._ready.extend(plain)
 
     def _worker_died(self, slot: int, reason: str) -> None:
         s = self.slots[slot]
@@ -567,8 +707,11 @@ class ShardedExecutor:
     def _error(self, sid: str | None, code: str, message: str) -> dict:
         self.errors[sid] += 1
         log.warning("stream %r: %s: %s", sid, code, message)
-        return {"v": P.VERSION, "type": "error", "stream": sid, "code": code, "message": message,
-                "errors": int(self.errors[sid])}  # fmt: skip
+        rep = {"v": P.VERSION, "type": "error", "stream": sid, "code": code, "message": message,
+               "errors": int(self.errors[sid])}  # fmt: skip
+        if self.view_sink is not None:  # made here, not by a worker: the view hears of it too
+            self.view_sink([rep])
+        return rep
 
     def _warn_backlog(self, slot: int) -> None:
         s = self.slots[slot]

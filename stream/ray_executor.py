@@ -59,9 +59,12 @@ def index_from_state(state: dict) -> Any:
 
 
 class RayShardWorker(ShardWorker):
-    """A Ray actor: a Daemon over the shared index (state from the object store)."""
+    """A Ray actor: a Daemon over the shared index (state from the object store).
 
-    def __init__(self, state: dict, daemon_kwargs: dict):
+    feed : LiveFeed options (ShardWorker): physics, status and the view's reports made here
+    """
+
+    def __init__(self, state: dict, daemon_kwargs: dict, feed: dict | None = None):
         index = index_from_state(state)
         daemon = Daemon(index, **daemon_kwargs)
         t = time.perf_counter()
@@ -69,7 +72,14 @@ class RayShardWorker(ShardWorker):
         # structure over the shared scaled array, built here once per worker, before the first frame
         daemon.prepare()
         self.setup_s = time.perf_counter() - t
-        super().__init__(daemon)
+        super().__init__(daemon, feed)
+
+    def shared_index(self, payload: Any) -> Any:
+        """A swap item's index: a reference to its state in the object store
+        (RayBackend.share_index), mapped without a copy as at start."""
+        import ray
+
+        return index_from_state(ray.get(payload))
 
     def info(self) -> dict:
         # the arrays are read-only views of the object store when shared (not copies)
@@ -92,11 +102,13 @@ class RayBackend:
         debug_features, max_gap_s)
     worker_cpus : Ray CPUs reserved per actor (0.5 lets 2 actors share a core)
     worker_cls : the actor class (default RayShardWorker; benchmarks pass a no-op
-        one with the same ``(state, daemon_kwargs)`` constructor)
+        one with the same ``(state, daemon_kwargs, feed)`` constructor)
+    feed : LiveFeed options for every worker (ShardWorker; None: none)
     """
 
     def __init__(self, index: Any, n_workers: int, address: str | None = None, daemon_kwargs: dict | None = None,
-                 worker_cpus: float = 1.0, start_timeout_s: float = 120.0, worker_cls: type | None = None):  # fmt: skip
+                 worker_cpus: float = 1.0, start_timeout_s: float = 120.0, worker_cls: type | None = None,
+                 feed: dict | None = None):  # fmt: skip
         import os
 
         if n_workers < 1:
@@ -104,6 +116,7 @@ class RayBackend:
         self.ray = ray = ray_init(address, num_cpus=max(os.cpu_count() or 1, int(n_workers * worker_cpus + 0.999)))
         self.n_workers = int(n_workers)
         self.daemon_kwargs = dict(daemon_kwargs or {})
+        self.feed = dict(feed) if feed else None
         t = time.perf_counter()
         self.index_ref = ray.put(index_state(index))  # once: every actor on a node maps the same copy
         self.put_s = time.perf_counter() - t
@@ -117,7 +130,13 @@ class RayBackend:
             raise ClusterError(f"Ray workers did not start within {start_timeout_s:.0f} s: {exc}") from None
 
     def _spawn(self) -> Any:
-        return self._cls.remote(self.index_ref, self.daemon_kwargs)
+        return self._cls.remote(self.index_ref, self.daemon_kwargs, self.feed)
+
+    def share_index(self, index: Any) -> Any:
+        """Put ``index`` in the object store once (as at start); respawned actors
+        start on it; the reference is the swap item's payload."""
+        self.index_ref = self.ray.put(index_state(index))
+        return self.index_ref
 
     def call(self, slot: int, items: list[bytes | None]) -> Any:
         return self.actors[slot].handle.remote(items)
@@ -168,9 +187,10 @@ class RayBackend:
 
 
 def ray_executor(index: Any, n_workers: int = 2, address: str | None = None, daemon_kwargs: dict | None = None,
-                 worker_cpus: float = 1.0, **executor_kwargs: Any) -> ShardedExecutor:  # fmt: skip
+                 worker_cpus: float = 1.0, feed: dict | None = None,
+                 **executor_kwargs: Any) -> ShardedExecutor:  # fmt: skip
     """A ShardedExecutor over ``n_workers`` Ray actors (see RayBackend);
     ``executor_kwargs`` are ShardedExecutor's (queue_max, batch_max,
     max_inflight, policy)."""
-    backend = RayBackend(index, n_workers, address, daemon_kwargs, worker_cpus)
+    backend = RayBackend(index, n_workers, address, daemon_kwargs, worker_cpus, feed=feed)
     return ShardedExecutor(backend, index, name=f"ray x{n_workers}", **executor_kwargs)

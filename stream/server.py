@@ -269,8 +269,13 @@ class Server:
                                 else str(exc)))  # fmt: skip
 
     def service_requests(self) -> None:
-        """Hand the Daemon's queued requests to the worker; swap in what it finished."""
+        """Hand the Daemon's (and the executor's workers') queued requests to the
+        worker thread; swap in what it finished: on the daemon here, and on
+        every worker of a sharded executor (a broadcast, ShardedExecutor.swap_index)."""
         reqs = self.daemon.take_requests()
+        take = getattr(self.executor, "take_requests", None)
+        if take is not None:
+            reqs.extend(take())
         if self.reload_wanted:
             self.reload_wanted = False
             reqs.append({"action": "reload"})
@@ -290,11 +295,21 @@ class Server:
                     why = f"{req.get('action')} failed, still serving the previous index: {info}"
                     self.emit(self.daemon._error(None, req.get("stream"), "reload_failed", why))
                 else:
-                    self.emit(self.daemon.swap_index(index, *info))
+                    self.emit(self._swap(index, *info))
             except ValueError as exc:
                 self.emit(self.daemon._error(None, req.get("stream"), "reload_failed", str(exc)))
             finally:
                 self.pending_requests -= 1
+
+    def _swap(self, index: Any, info: dict, model: Any) -> list[dict]:
+        """Serve ``index`` from now on (ValueError when it cannot be swapped in)."""
+        swap = getattr(self.executor, "swap_index", None)
+        if swap is None or getattr(self.executor, "daemon", None) is self.daemon:  # in-process: one daemon
+            return self.daemon.swap_index(index, info, model)
+        # sharded: the front door's daemon first (it checks the index and names it in the ready report;
+        # it has no stream, its one index report is left out), then the broadcast to every worker
+        self.daemon.swap_index(index, info, model)
+        return swap(index, info, model)
 
     def wait_idle(self, timeout_s: float) -> bool:
         """Wait until every request handed to the worker was served (from another thread); True if so."""
@@ -350,6 +365,7 @@ class Server:
         )
         self.emit(self.executor.close_all(deadline + drain_s))
         self.daemon.take_requests()  # recordings saved at the end are in --record-dir; not added now
+        getattr(self.executor, "take_requests", list)()
         self._stop_worker(max(0.0, deadline - time.monotonic()))
 
     def _stop_worker(self, timeout_s: float) -> None:

@@ -203,3 +203,129 @@ def test_server_with_a_sharded_executor_over_zeromq(clip):
         assert all(r["frames_in"] == clip.n_frames for r in ends)
     finally:
         ex.close()
+
+
+class _SpyDaemon(Daemon):
+    """Counts the messages of each handle_batch call."""
+
+    def __init__(self, *a, **kw):
+        super().__init__(*a, **kw)
+        self.batches: list[int] = []
+
+    def handle_batch(self, messages):
+        self.batches.append(len(messages))
+        return super().handle_batch(messages)
+
+
+def _spy() -> _SpyDaemon:
+    return _SpyDaemon(FakeIndex(), matcher_factory=FakeMatcher, clock=lambda: 0.0)
+
+
+def test_a_worker_runs_consecutive_messages_through_one_handle_batch(clip):
+    from torquematch.stream.executor import ShardWorker
+
+    msgs = _interleaved(clip, STREAMS[:2])
+    worker = ShardWorker(_spy())
+    got = worker.handle(msgs[:40]) + worker.handle(msgs[40:-3] + [None] + msgs[-3:])
+    # the shutdown item splits the second call's messages in two runs; the last 3 hit closed streams
+    assert worker.daemon.batches == [40, len(msgs) - 43, 3]
+    ref = _daemon()
+    expected = [r for m in msgs[:-3] for r in ref.handle_bytes(m)] + ref.close_all()
+    expected += [r for m in msgs[-3:] for r in ref.handle_bytes(m)]
+    assert _by_stream(got) == _by_stream(expected)
+
+
+def test_queued_messages_reach_a_worker_as_batches_and_keep_their_order(clip):
+    msgs = _interleaved(clip)
+    backend = ThreadBackend(_spy, 2)
+    ex = ShardedExecutor(backend, FakeIndex(), batch_max=8, max_inflight=1)
+    try:
+        backend.pause(0)
+        backend.pause(1)
+        out: list[dict] = []
+        for m in msgs[:200]:  # the workers are stalled: their queues fill, batches of 8 wait to be sent
+            out.extend(ex.submit(m))
+        backend.resume(0)
+        backend.resume(1)
+        for m in msgs[200:]:
+            out.extend(ex.submit(m) + ex.poll())
+        out.extend(ex.drain(None))
+        sizes = [n for w in backend._workers for n in w.daemon.batches]
+        assert sum(sizes) == len(msgs) and max(sizes) == 8, sizes[:20]
+        ref = _daemon()
+        assert _by_stream(out) == _by_stream([r for m in msgs for r in ref.handle_bytes(m)])
+    finally:
+        ex.close()
+
+
+def _index(tag: str) -> FakeIndex:
+    idx = FakeIndex()
+    idx.config_dict = {}  # what Daemon.swap_index compares (the feature configuration)
+    idx.tag = tag
+    return idx
+
+
+def test_reload_is_the_front_doors_and_a_new_index_reaches_every_worker_in_order(clip):
+    old, new = _index("old"), _index("new")
+    backend = ThreadBackend(lambda: Daemon(old, matcher_factory=FakeMatcher, clock=lambda: 0.0), 2)
+    ex = ShardedExecutor(backend, old)
+    msgs = _interleaved(clip, STREAMS, hello_every_s=None)
+    half = len(msgs) // 2
+    try:
+        out: list[dict] = []
+        for m in msgs[:half]:
+            out.extend(ex.submit(m) + ex.poll())
+        out.extend(ex.submit(P.encode(P.reload_message())))
+        assert ex.take_requests() == [{"action": "reload"}] and ex.take_requests() == []
+        out.extend(ex.swap_index(new, {"path": "x.tqm"}))
+        for m in msgs[half:]:
+            out.extend(ex.submit(m) + ex.poll())
+        out.extend(ex.drain(None))
+        assert all(w.daemon.index is new for w in backend._workers)
+        idx = [r for r in out if r["type"] == "index"]
+        assert sorted(r["worker"] for r in idx) == [0, 1] and all(r["path"] == "x.tqm" for r in idx)
+        assert sum(r["streams"] for r in idx) == len(STREAMS), "every stream was open at the swap"
+        got = _by_stream(out)
+        for s in STREAMS:  # the swap ends each stream's old matcher (a match) and the stream goes on
+            assert [r["type"] for r in got[s]].count("match") == 2, s
+            assert got[s][-1]["type"] == "stream_end" and got[s][-1]["frames_in"] == clip.n_frames
+        assert not [r for r in out if r["type"] == "error"]
+        backend.kill(0)
+        backend.respawn(0)
+        assert backend._workers[0].daemon.index is new, "a respawned worker serves the latest index"
+    finally:
+        ex.close()
+
+
+def _no_delay(r: dict) -> dict:
+    return {k: v for k, v in r.items() if k not in ("delay_s", "compute_s", "wall_s")}
+
+
+def test_physics_and_the_view_come_from_the_workers(clip):
+    """serve --ray --physics --http: each worker's LiveFeed makes the physics
+    and status of its streams; physics reports equal the in-process feed's;
+    the front door's view sink gets what the workers' sinks got, never emitted."""
+    from torquematch.stream.physics_feed import LiveFeed
+
+    msgs = _interleaved(clip, STREAMS[:4])
+    ref = LiveFeed(_daemon(), physics=True)
+    expected = _by_stream([r for m in msgs for r in ref.handle_bytes(m)])
+    feed = {"physics": True, "status_every_s": 0.5, "view": True}
+    ex = ShardedExecutor(ThreadBackend(_daemon, 2, feed=feed), FakeIndex())
+    seen: list[dict] = []
+    ex.view_sink = seen.extend
+    try:
+        out = _run(ex, msgs)
+        assert not [r for r in out if r["type"].startswith("_")], "envelopes are never emitted"
+        got = _by_stream(out)
+        for s in STREAMS[:4]:
+            phys = [_no_delay(r) for r in got[s] if r["type"] == "physics"]
+            assert phys and phys == [_no_delay(r) for r in expected[s] if r["type"] == "physics"], s
+        assert [r for r in out if r["type"] == "status"], "status reports published with --physics"
+        view = _by_stream(seen)
+        assert set(STREAMS[:4]) <= set(view) and any(r["type"] == "status" for r in seen)
+        for s in STREAMS[:4]:
+            assert [r["type"] for r in view[s]].count("stream_end") == 1
+            assert any(r["type"] == "physics" for r in view[s])
+    finally:
+        ex.close()

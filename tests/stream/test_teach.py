@@ -8,6 +8,8 @@ Uses the shipped sample (data/sample/hdm05: 8 classes, actors bd, bk, dg).
 
 from __future__ import annotations
 
+import time
+
 import numpy as np
 import pytest
 import zmq
@@ -77,7 +79,12 @@ def _recognized(reports: list[dict], seg: Segment, stream: str, frame_s: float) 
     return score([seg], matches, frame_s)[0].recognized
 
 
-def test_record_one_clip_then_another_actor_is_recognized(without_x, tmp_path):
+@pytest.mark.parametrize("workers", [0, 2], ids=["in-process", "2-thread-workers"])
+def test_record_one_clip_then_another_actor_is_recognized(without_x, tmp_path, workers):
+    """In process, and sharded over 2 workers (stream/executor.py; Ray's
+    backend shares this logic): the recording is made on the teacher's worker,
+    added by the front door, and the new index broadcast to every worker (one
+    index report each) while the probe stream stays open on its worker."""
     path, folder = without_x
     work = tmp_path / "served.tqm"
     work.write_bytes(path.read_bytes())
@@ -89,7 +96,13 @@ def test_record_one_clip_then_another_actor_is_recognized(without_x, tmp_path):
     teacher = load_motion(next(folder.glob(f"HDM_bd_{X}_*.amc")))
     probe = load_motion(next(folder.glob(f"HDM_dg_{X}_*.amc")))
     frame_s = 1.0 / index.config.rate_hz
-    bg = BackgroundDaemon(daemon).start()
+    executor = None
+    if workers:
+        from torquematch.stream.executor import ShardedExecutor, ThreadBackend, choose_worker
+
+        assert choose_worker("probe", [0, 1]) != choose_worker("teacher", [0, 1]), "the test wants 2 workers used"
+        executor = ShardedExecutor(ThreadBackend(lambda: Daemon(index, record_dir=rec_dir), workers), index)
+    bg = BackgroundDaemon(daemon, executor=executor).start()
     col = ReportCollector(bg.endpoints["pub"])
     tx = _Sender(bg.endpoints["zmq_in"])
     try:
@@ -103,15 +116,29 @@ def test_record_one_clip_then_another_actor_is_recognized(without_x, tmp_path):
         tx.clip("teacher", teacher)
         tx.send(P.record_stop_message("teacher"))
         tx.send(P.end_message("teacher"))
-        assert col.wait(lambda r: r.get("type") == "index", 180), "no index report after the recording"
+        n_index = max(1, workers)  # one index report per worker
+
+        def _index_reports() -> list[dict]:
+            with col.lock:
+                return [r for r in col.reports if r.get("type") == "index"]
+
+        deadline = time.monotonic() + 180
+        while len(_index_reports()) < n_index and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert _index_reports(), "no index report after the recording"
         with col.lock:
             reports = list(col.reports)
         saved = [r for r in reports if r.get("type") == "record" and r.get("state") == "saved"]
         assert len(saved) == 1 and saved[0]["label"] == X and saved[0]["stream"] == "teacher"
-        idx_rep = next(r for r in reports if r.get("type") == "index")
-        assert idx_rep["motions"] == len(index.motions) + 1 and X in idx_rep["labels"]
-        assert idx_rep["path"] == str(work) and idx_rep["streams"] == 1  # the probe stream, still open
-        assert idx_rep["checksum"] == load_index(work).metadata["checksum_sha256"]  # saved to the served file
+        idx_reps = _index_reports()
+        assert len(idx_reps) == n_index
+        if workers:
+            assert sorted(r["worker"] for r in idx_reps) == list(range(workers))
+        for idx_rep in idx_reps:
+            assert idx_rep["motions"] == len(index.motions) + 1 and X in idx_rep["labels"]
+            assert idx_rep["path"] == str(work)
+            assert idx_rep["checksum"] == load_index(work).metadata["checksum_sha256"]  # saved to the served file
+        assert sum(r["streams"] for r in idx_reps) == 1  # the probe stream, still open
         assert not [r for r in reports if r.get("type") == "stream_end" and r.get("stream") == "probe"]
         assert _recognized(reports, before, "probe", frame_s) != X
         # 3. the same stream goes on: dg's squat again, now recognized
