@@ -415,6 +415,7 @@ class _Slot:
     inflight: deque = field(default_factory=deque)  # _Batch, oldest first
     alive: bool = True
     messages: int = 0  # handed to this worker
+    calls: int = 0  # batches (calls) handed to it: messages / calls is its mean batch
     done: int = 0  # whose reports came back
     deaths: int = 0
     warned_s: float = 0.0
@@ -596,7 +597,8 @@ class ShardedExecutor:
         for i, s in enumerate(self.slots):
             workers.append({
                 "slot": i, "alive": s.alive, "backlog": s.backlog(), "queued": len(s.queue),
-                "inflight_batches": len(s.inflight), "messages": s.messages, "done": s.done, "deaths": s.deaths,
+                "inflight_batches": len(s.inflight), "messages": s.messages, "calls": s.calls, "done": s.done,
+                "deaths": s.deaths,
                 "oldest_batch_age_s": (now - s.inflight[0].sent_s) if s.inflight else 0.0,
                 "streams": sum(1 for v in self.owner.values() if v == i),
             })  # fmt: skip
@@ -632,6 +634,7 @@ class ShardedExecutor:
             handle = self.backend.call(slot, [it[0] for it in items])
             s.inflight.append(_Batch(handle, [it[1] for it in items], time.perf_counter(), {it[2] for it in items}))
             s.messages += n
+            s.calls += 1
 
     def _collect_all(self) -> None:
         heads = {s.inflight[0].handle: i for i, s in enumerate(self.slots) if s.inflight}

@@ -138,3 +138,34 @@ def test_a_killed_ray_worker_costs_only_its_own_streams(cluster, setup):
         assert got2[s] == expected[s]
     finally:
         ex.close()
+
+
+def test_a_reloaded_index_reaches_both_ray_workers_through_the_object_store(cluster, setup):
+    """ShardedExecutor.swap_index on Ray: the new index is put in the object
+    store once, each worker maps it (read-only) and swaps between two messages;
+    every stream stays open across the swap and ends with all its frames."""
+    from torquematch.stream.ray_executor import index_from_state, index_state, ray_executor
+
+    index, msgs, expected = setup
+    ex = ray_executor(index, 2, batch_max=16)
+    try:
+        half = len(msgs) // 2
+        out: list[dict] = []
+        for m in msgs[:half]:
+            out.extend(ex.submit(m) + ex.poll())
+        again = index_from_state(index_state(index))  # another index object with the same arrays (a reload)
+        out.extend(ex.swap_index(again, {"path": "reloaded.tqm", "motions": len(again.motions)}))
+        for m in msgs[half:]:
+            out.extend(ex.submit(m) + ex.poll())
+        out.extend(ex.drain(None))
+        idx = [r for r in out if r["type"] == "index"]
+        assert sorted(r["worker"] for r in idx) == [0, 1] and all(r["path"] == "reloaded.tqm" for r in idx)
+        assert sum(r["streams"] for r in idx) == len(STREAMS)
+        assert not [r for r in out if r["type"] == "error"], [r for r in out if r["type"] == "error"]
+        for s in STREAMS:
+            ends = [r for r in out if r["type"] == "stream_end" and r["stream"] == s]
+            want = [r for r in expected[s] if r["type"] == "stream_end"]
+            assert [e["frames_in"] for e in ends] == [w["frames_in"] for w in want], s
+        assert all(w["index_shared"] for w in ex.worker_info()), "the swapped index is mapped, not copied"
+    finally:
+        ex.close()
