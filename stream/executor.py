@@ -194,12 +194,18 @@ def _is_reload(data: bytes) -> bool:
         return False
 
 
+def _skip_ext(code: int, data: bytes) -> None:
+    return None  # routing reads the envelope only: no numpy array is made of a frame's payload
+
+
 def _peek(data: bytes) -> tuple[str | None, str | None]:
     """(stream id, message type) of an encoded message, (None, None) when
     unreadable (the worker's Daemon then reports the error)."""
+    import msgpack
+
     try:
-        obj = P.decode_raw(data)
-    except P.ProtocolError:
+        obj = msgpack.unpackb(data, raw=False, ext_hook=_skip_ext, strict_map_key=False)
+    except Exception:  # noqa: BLE001  msgpack raises several types on garbage; the worker reports it
         return None, None
     if not isinstance(obj, dict):
         return None, None
@@ -504,19 +510,27 @@ class ShardedExecutor:
             self.dropped_lost += 1
             return self._take_ready()
         s.queue.append((data, time.perf_counter(), sid, mtype == "frame"))
-        if len(s.queue) >= self.batch_max:  # a full batch: make room in flight if a call finished, then send
-            while s.inflight and len(s.inflight) >= self.max_inflight and self.backend.ready([s.inflight[0].handle]):
-                self._finish_head(slot)
-            self._send(slot)
-        self._warn_backlog(slot)
+        n = len(s.queue)
+        if n >= self.batch_max:  # a full batch waits
+            if len(s.inflight) < self.max_inflight:
+                self._send(slot)
+            elif n % self.batch_max == 0:
+                # calls in flight are full: see whether the oldest finished, once per batch of messages (not
+                # per message: asking Ray costs ~0.1-0.3 ms of CPU, more than routing a message)
+                self._collect(slot, block=False)
+                self._send(slot)
+        if n + self.max_inflight * self.batch_max > self.queue_max // 2:  # the backlog may be past half the bound
+            self._warn_backlog(slot)
         return self._take_ready()
 
     def submit_batch(self, batch: list[bytes]) -> list[dict]:
-        """Each message routed to its worker in turn (workers batch their own calls)."""
+        """Each message routed to its worker in turn, then one look at every
+        worker's calls (collect what finished, send what is queued), as poll does."""
         out: list[dict] = []
         for data in batch:
             out.extend(self.submit(data))
-        return out
+        self._pump()
+        return out + self._take_ready()
 
     def _drop_oldest(self, slot: int) -> bool:
         q = self.slots[slot].queue
@@ -556,12 +570,17 @@ class ShardedExecutor:
         return self._take_ready()
 
     def poll(self) -> list[dict]:
+        self._pump()
+        return self._take_ready()
+
+    def _pump(self) -> None:
+        """Send what is queued, collect every finished call (one look at all
+        workers), send again into the room that made."""
         for i in range(len(self.slots)):
             self._send(i)
         self._collect_all()
         for i in range(len(self.slots)):
             self._send(i)
-        return self._take_ready()
 
     def busy(self) -> bool:
         return any(s.queue or s.inflight for s in self.slots)

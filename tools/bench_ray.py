@@ -2,23 +2,31 @@
 """Streams sharded on Ray, side by side in one run: the in-process executor,
 Ray with 1 worker and with 2 workers, on the same index and the same messages.
 
-    .venv/bin/python tools/bench_ray.py [--index DB] [--streams 4] [--json OUT]
+    .venv/bin/python tools/bench_ray.py                 # ~2-3 min on a quiet 2-core machine
+    .venv/bin/python tools/bench_ray.py --repeat 5 --json /tmp/bench_ray.json
 
 Index: ``--index`` or the demo's sample index (data/sample, actors bd + bk,
 T30+P30, built into --work when missing). Messages: actor dg's clips (shared
 data when present, else the sample's), spread over ``--streams`` streams,
-interleaved round-robin, encoded once before timing. No sockets: the
-executors are driven the way Server.dispatch drives them (submit + poll), so
-the figures are the per-stream side and the front door's routing, not ZeroMQ.
+interleaved round-robin, encoded once before timing (so no sender can be the
+limit: the front door takes the next message from memory). No sockets: the
+executors are driven the way Server.dispatch drives them (``submit_batch`` of
+what one poll read, up to SocketSettings.batch = 256 messages, then ``poll``),
+so the figures are the per-stream side and the front door's decode, routing and
+Ray calls, not ZeroMQ's receive (a few µs per message).
 
 Measured per configuration:
 
 * saturation: every message submitted as fast as possible, then drained;
-  messages/s = all messages / wall time;
-* latency at a paced load: the messages sent at a fixed total rate (``--load``
-  times the in-process saturation rate), latency = reports back - scheduled send
-  time, p50/p99 (in-process: the handling delay plus any wait behind a slow
-  message; Ray: submit -> reports back plus the front door's lag behind the schedule);
+  messages/s = all messages / wall time; rounds interleaved between the
+  configurations (the machine's load drifts), median reported;
+* where the time went, per configuration: CPU µs per message of the front
+  door (this process) and of the workers (their process CPU time), the cores
+  each actually got (rate x CPU per message), the mean batch per worker call,
+  and a verdict: front door bound, workers bound, or starved by the machine;
+* latency at a paced load: ``--load`` times the slowest configuration's
+  saturation rate, the same for all, for ``--paced-s`` seconds; latency =
+  reports back - scheduled send time, p50/p99;
 * memory per worker: resident (RSS, shared object-store pages included) and
   private MB of each worker process, with its streams open.
 
@@ -27,8 +35,10 @@ nothing (a no-op actor), i.e. what the front door and Ray spend per message
 (routing peek, batching, serialization, the actor call), plus the round trip of
 one unbatched call.
 
-The machine has 2 cores shared with other engineers: figures are noisy, and Ray
-with 2 workers runs 3 busy processes (front door + 2 workers) on 2 cores.
+The machine line, the load average and CPU pressure (/proc/pressure/cpu) are
+printed before and after: on a shared machine the wall-clock figures follow
+the other users' load; the CPU-per-message figures do not. Ray with 2 workers
+runs 3 busy processes (front door + 2 workers) on 2 cores.
 """
 
 from __future__ import annotations
@@ -93,30 +103,69 @@ def messages(clips: list[Path], n_streams: int, per_stream: int) -> list[bytes]:
     return [v[k] for k in range(longest) for v in per if k < len(v)]
 
 
-def saturation(ex, msgs: list[bytes], burst: int = 100) -> dict:
-    """As Server.run under a full socket: bursts of messages, a poll after each.
-    Also CPU time per message (µs) of the front door (this process) and of the
-    workers (their process CPU time; in-process: this process is the worker):
-    what a message costs whatever the other engineers' load does to wall time."""
+def load_line() -> str:
+    """Load average and CPU pressure (share of time some runnable task waited for a core)."""
+    la = os.getloadavg()
+    pressure = "?"
+    try:
+        with open("/proc/pressure/cpu") as f:
+            some = f.readline().split()
+        pressure = dict(kv.split("=") for kv in some[1:])["avg10"] + " %"
+    except (OSError, KeyError, ValueError, IndexError):
+        pass
+    return f"load average {la[0]:.2f} {la[1]:.2f} {la[2]:.2f} (1/5/15 min) on {os.cpu_count()} cores; " \
+           f"CPU pressure avg10 {pressure}; {time.strftime('%Y-%m-%d %H:%M:%S UTC', time.gmtime())}"  # fmt: skip
+
+
+def cpu_pressure_total() -> float | None:
+    """Cumulative µs during which some runnable task waited for a core (Linux PSI), None elsewhere."""
+    try:
+        with open("/proc/pressure/cpu") as f:
+            return float(f.readline().split("total=")[1])
+    except (OSError, IndexError, ValueError):
+        return None
+
+
+def _worker_totals(ex) -> tuple[float, int, int]:
+    """Workers' CPU seconds so far, messages and calls handed to them."""
+    if not isinstance(ex, ShardedExecutor):
+        return 0.0, 0, 0
+    per = ex.stats()["per_worker"]
+    return sum(w["cpu_s"] for w in ex.worker_info()), sum(w["messages"] for w in per), sum(w["calls"] for w in per)
+
+
+def saturation(ex, msgs: list[bytes], chunk: int = 256) -> dict:
+    """As Server.run under a full socket: what one poll reads (``chunk``
+    messages) handed over with submit_batch, then a poll. Also CPU time per
+    message (µs) of the front door (this process) and of the workers (their
+    process CPU time; in-process: this process is the worker), the cores each
+    got, and the mean batch per worker call."""
     sharded = isinstance(ex, ShardedExecutor)
-    w0 = sum(w["cpu_s"] for w in ex.worker_info()) if sharded else 0.0
+    w0, m0, c0_calls = _worker_totals(ex)
     c0 = time.process_time()
+    p0 = cpu_pressure_total()
     t = time.perf_counter()
     n_rep = 0
-    for k, m in enumerate(msgs):
-        n_rep += len(ex.submit(m))
-        if k % burst == burst - 1:
-            n_rep += len(ex.poll())
+    for k in range(0, len(msgs), chunk):
+        n_rep += len(ex.submit_batch(msgs[k : k + chunk]))
+        n_rep += len(ex.poll())
     n_rep += len(ex.drain(None))
     dt = time.perf_counter() - t
+    p1 = cpu_pressure_total()
     front = (time.process_time() - c0) / len(msgs) * 1e6
-    worker = (sum(w["cpu_s"] for w in ex.worker_info()) - w0) / len(msgs) * 1e6 if sharded else front
-    return {"seconds": dt, "msgs_per_s": len(msgs) / dt, "reports": n_rep,
-            "front_cpu_us": front if sharded else 0.0, "worker_cpu_us": worker}  # fmt: skip
+    w1, m1, c1_calls = _worker_totals(ex)
+    worker = (w1 - w0) / len(msgs) * 1e6 if sharded else front
+    rate = len(msgs) / dt
+    return {"seconds": dt, "msgs_per_s": rate, "reports": n_rep, "front_cpu_us": front if sharded else 0.0,
+            "worker_cpu_us": worker, "front_cores": rate * front / 1e6 if sharded else 0.0,
+            "worker_cores": rate * worker / 1e6,
+            "mean_batch": (m1 - m0) / max(1, c1_calls - c0_calls) if sharded else float(chunk),
+            "cpu_pressure": (p1 - p0) / 1e6 / dt if p0 is not None and p1 is not None else None}  # fmt: skip
 
 
 def paced(ex, msgs: list[bytes], rate: float, sample_memory) -> dict:
-    """Send at ``rate`` messages/s; latency = reports back - scheduled send time."""
+    """Send at ``rate`` messages/s (one message per poll, as a socket at that
+    rate gives them); latency = reports back - scheduled send time."""
     sharded = isinstance(ex, ShardedExecutor)
     if sharded:
         ex.latencies.clear()
@@ -133,18 +182,19 @@ def paced(ex, msgs: list[bytes], rate: float, sample_memory) -> dict:
                 ex.poll()
             time.sleep(min(0.0005, due - now))
         lag.append(time.perf_counter() - due)
-        ex.submit(m)
+        ex.submit_batch([m])
         ex.poll()
         if not sharded:
             lat.append(time.perf_counter() - due)
         if k == len(msgs) // 2:
             memory = sample_memory()
     ex.drain(None)
-    if sharded:
-        lat = list(ex.latencies)[-len(msgs) :]
+    if sharded:  # submit -> reports back, plus how late the front door submitted it
+        lat = [a + b for a, b in zip(list(ex.latencies)[-len(msgs) :], lag)]
     lat_ms, lag_ms = np.asarray(lat) * 1e3, np.asarray(lag) * 1e3
-    return {"rate": rate, "p50_ms": float(np.percentile(lat_ms, 50)), "p99_ms": float(np.percentile(lat_ms, 99)),
-            "front_door_lag_p99_ms": float(np.percentile(lag_ms, 99)), "memory": memory}  # fmt: skip
+    return {"rate": rate, "messages": len(msgs), "p50_ms": float(np.percentile(lat_ms, 50)),
+            "p99_ms": float(np.percentile(lat_ms, 99)), "front_door_lag_p99_ms": float(np.percentile(lag_ms, 99)),
+            "memory": memory}  # fmt: skip
 
 
 def _prepared(daemon: Daemon) -> Daemon:
@@ -155,7 +205,7 @@ def _prepared(daemon: Daemon) -> Daemon:
 class NoopWorker:
     """A Ray actor that takes the batches and does nothing (Ray's own cost)."""
 
-    def __init__(self, state: dict, daemon_kwargs: dict):
+    def __init__(self, state: dict, daemon_kwargs: dict, feed: dict | None = None):
         pass
 
     def handle(self, items: list) -> list:
@@ -168,18 +218,42 @@ class NoopWorker:
         return {"pid": os.getpid(), "cpu_s": time.process_time(), **memory_info()}
 
 
+def verdict(n_workers: int, r: dict) -> str:
+    """Which resource bounded a saturation round: a full core (the front door's
+    or the workers'), the machine (our processes waited for a core: CPU
+    pressure high), or our own pipeline (cores free, nobody waiting: the
+    workers idle between batches)."""
+    if n_workers == 0:
+        full, could = r["worker_cores"] > 0.85, 1
+    else:
+        if r["front_cores"] > 0.85:
+            return "front door bound (its one core is full)"
+        full, could = r["worker_cores"] / n_workers > 0.85, min(os.cpu_count() or 1, n_workers)
+    got = r["front_cores"] + r["worker_cores"]
+    if full:
+        return f"workers bound (their core(s) full: {r['worker_cores']:.2f})"
+    pressure = r.get("cpu_pressure")
+    why = f"CPU pressure {pressure:.0%}" if pressure is not None else "CPU pressure unknown"
+    if pressure is not None and pressure < 0.2:
+        return f"pipeline: {got:.2f} cores used of {could}, {why} (workers wait for batches)"
+    return f"starved by the machine: {got:.2f} cores used of {could}, {why}"
+
+
 def main() -> int:
+    t_start = time.perf_counter()
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--index", default=None, help="index to serve (default: the demo's sample index)")
     ap.add_argument("--work", default="/tmp/torquematch_bench_ray", help="where the sample index is built")
     ap.add_argument("--streams", type=int, default=4)
     ap.add_argument("--clips", type=int, default=4, help="dg clips each stream plays, one after another")
-    ap.add_argument("--repeat", type=int, default=3, help="saturation runs per configuration, interleaved (median)")
-    ap.add_argument("--load", type=float, default=0.5, help="paced load, fraction of in-process saturation")
-    ap.add_argument("--batch", type=int, default=64, help="ShardedExecutor batch_max")
+    ap.add_argument("--repeat", type=int, default=3, help="saturation rounds per configuration, interleaved (median)")
+    ap.add_argument("--load", type=float, default=0.5, help="paced load, fraction of the slowest saturation rate")
+    ap.add_argument("--paced-s", type=float, default=6.0, help="seconds of paced sending per configuration")
+    ap.add_argument("--batch", type=int, default=64, help="ShardedExecutor batch_max (messages per worker call)")
     ap.add_argument("--json", default=None, metavar="OUT")
     args = ap.parse_args()
-    print(machine(), flush=True)
+    print("machine:", machine(), flush=True)
+    print("before:", load_line(), flush=True)
 
     from torquematch.stream.demo import demo_inputs, ensure_index
     from torquematch.stream.ray_executor import RayBackend, ray_executor
@@ -196,7 +270,7 @@ def main() -> int:
     n_frames = sum(P.decode_raw(m)["type"] == "frame" for m in msgs)
     print(
         f"index {index_path.name}: {index.n_poses} poses, {index.n_motions} motions, arrays {arrays_mb:.1f} MB; "
-        f"{len(msgs)} messages ({n_frames} frames at 120 Hz) on {args.streams} streams",
+        f"{len(msgs)} messages ({n_frames} frames at 120 Hz, pre-encoded) on {args.streams} streams",
         flush=True,
     )
 
@@ -211,32 +285,48 @@ def main() -> int:
     # 4 logical CPUs: the 1- and 2-worker actors (1 CPU each) exist side by side, idle when not measured
     ray.init(num_cpus=4, include_dashboard=False, log_to_driver=False)
     init_s = time.perf_counter() - t
-    results: dict = {"machine": machine(), "index": str(index_path), "n_poses": index.n_poses, "messages": len(msgs),
-                     "frames": n_frames, "streams": args.streams, "ray_init_s": init_s, "peek_us": peek_us,
-                     "index_arrays_mb": arrays_mb, "configs": {}}  # fmt: skip
+    results: dict = {"machine": machine(), "load_before": load_line(), "index": str(index_path),
+                     "n_poses": index.n_poses, "messages": len(msgs), "frames": n_frames, "streams": args.streams,
+                     "ray_init_s": init_s, "peek_us": peek_us, "index_arrays_mb": arrays_mb, "batch_max": args.batch,
+                     "configs": {}}  # fmt: skip
 
     makers = {
-        "in-process": lambda: InProcessExecutor(_prepared(Daemon(index))),
-        "ray x1": lambda: ray_executor(index, 1, batch_max=args.batch),
-        "ray x2": lambda: ray_executor(index, 2, batch_max=args.batch),
+        "in-process": (0, lambda: InProcessExecutor(_prepared(Daemon(index)))),
+        "ray x1": (1, lambda: ray_executor(index, 1, batch_max=args.batch)),
+        "ray x2": (2, lambda: ray_executor(index, 2, batch_max=args.batch)),
     }
     executors, setup = {}, {}
-    for name, make in makers.items():
+    for name, (_, make) in makers.items():
         t = time.perf_counter()
         executors[name] = make()
         setup[name] = time.perf_counter() - t
-    sat: dict = {name: [] for name in makers}
-    cpu: dict = {name: [] for name in makers}
+    rounds: dict = {name: [] for name in makers}
     try:
         for r in range(args.repeat):  # interleaved: the machine's load drifts, each round sees the same drift
             for name, ex in executors.items():
-                res = saturation(ex, msgs)
-                sat[name].append(res["msgs_per_s"])
-                # cores the workers actually got = rate x CPU per message: below 1 per worker, the machine starved them
-                cores = res["msgs_per_s"] * res["worker_cpu_us"] / 1e6
-                cpu[name].append((res["front_cpu_us"], res["worker_cpu_us"], cores))
-            print(f"round {r + 1}: " + ", ".join(f"{n} {v[-1]:.0f}" for n, v in sat.items()) + " msg/s", flush=True)
-        rate = args.load * float(np.median(sat["in-process"]))
+                rounds[name].append(saturation(ex, msgs))
+            print(f"round {r + 1}: " + ", ".join(f"{n} {v[-1]['msgs_per_s']:.0f}" for n, v in rounds.items())
+                  + " msg/s", flush=True)  # fmt: skip
+        medians = {n: float(np.median([x["msgs_per_s"] for x in v])) for n, v in rounds.items()}
+        rate = args.load * min(medians.values())
+        n_paced = max(50, min(len(msgs), int(rate * args.paced_s)))
+        print(f"\n{'':11s} {'saturation msg/s':>24s} | CPU us/msg front, workers | cores got front, workers "
+              f"| batch | bounded by", flush=True)  # fmt: skip
+        for name in executors:
+            n_workers = makers[name][0]
+            med_round = sorted(rounds[name], key=lambda x: x["msgs_per_s"])[len(rounds[name]) // 2]
+            sat = [x["msgs_per_s"] for x in rounds[name]]
+            front_us = float(np.median([x["front_cpu_us"] for x in rounds[name]]))
+            worker_us = float(np.median([x["worker_cpu_us"] for x in rounds[name]]))
+            print(f"{name:11s} {medians[name]:7.0f} ({min(sat):5.0f}-{max(sat):5.0f}) median | "
+                  f"{front_us:6.1f} {worker_us:7.1f} | {med_round['front_cores']:.2f} {med_round['worker_cores']:.2f} "
+                  f"| {med_round['mean_batch']:5.1f} | {verdict(n_workers, med_round)}", flush=True)  # fmt: skip
+            results["configs"][name] = {"workers": n_workers, "setup_s": setup[name], "rounds": rounds[name],
+                                        "saturation_median": medians[name], "front_cpu_us_per_msg": front_us,
+                                        "worker_cpu_us_per_msg": worker_us,
+                                        "verdict": verdict(n_workers, med_round)}  # fmt: skip
+        print(f"\npaced at {rate:.0f} msg/s ({args.load:g} x the slowest saturation), {n_paced} messages each:",
+              flush=True)  # fmt: skip
         for name, ex in executors.items():
             if isinstance(ex, ShardedExecutor):
 
@@ -247,23 +337,14 @@ def main() -> int:
                 def mem():
                     return [{"pid": os.getpid(), **memory_info()}]
 
-            pac = paced(ex, msgs, rate, mem)
-            med = float(np.median(sat[name]))
-            front_us, worker_us = (float(np.median([c[i] for c in cpu[name]])) for i in (0, 1))
-            results["configs"][name] = {"setup_s": setup[name], "saturation_msgs_per_s": sat[name],
-                                        "saturation_median": med, "paced": pac,
-                                        "front_cpu_us_per_msg": front_us,
-                                        "worker_cpu_us_per_msg": worker_us}  # fmt: skip
-            cores = [c[2] for c in cpu[name]]
-            results["configs"][name]["worker_cores_used"] = cores
-            print(f"{name:11s} CPU per message (median of rounds): front door {front_us:6.1f} us, "
-                  f"workers {worker_us:7.1f} us; cores the workers got: "
-                  + ", ".join(f"{c:.2f}" for c in cores), flush=True)  # fmt: skip
+            pac = paced(ex, msgs[:n_paced], rate, mem)
+            ex.close_all()  # the paced prefix leaves its streams open
+            results["configs"][name]["paced"] = pac
             w = pac["memory"] or []
-            print(f"{name:11s} setup {setup[name]:4.1f} s | saturation median {med:6.1f} msg/s "
-                  f"({min(sat[name]):.0f}-{max(sat[name]):.0f}) | paced {rate:5.1f} msg/s: p50 {pac['p50_ms']:6.2f} ms "
-                  f"p99 {pac['p99_ms']:7.2f} ms (front-door lag p99 {pac['front_door_lag_p99_ms']:.2f} ms) | "
-                  "per worker RSS " + ", ".join(f"{x.get('rss_mb', 0):.0f}" for x in w) + " MB, private "
+            print(f"{name:11s} setup {setup[name]:4.1f} s | latency p50 {pac['p50_ms']:6.2f} ms p99 "
+                  f"{pac['p99_ms']:7.2f} ms (front-door lag p99 {pac['front_door_lag_p99_ms']:.2f} ms) | "
+                  + ("per worker" if isinstance(ex, ShardedExecutor) else "whole process")
+                  + " RSS " + ", ".join(f"{x.get('rss_mb', 0):.0f}" for x in w) + " MB, private "
                   + ", ".join(f"{x.get('private_mb', 0):.0f}" for x in w) + " MB", flush=True)  # fmt: skip
     finally:
         for ex in executors.values():
@@ -271,18 +352,27 @@ def main() -> int:
     c = results["configs"]
     speedup = c["ray x2"]["saturation_median"] / c["ray x1"]["saturation_median"]
     results["speedup_2_over_1"] = speedup
+    # what the CPU figures allow on this machine's cores, whatever the load did to the wall clock
+    x1_us = c["ray x1"]["front_cpu_us_per_msg"] + c["ray x1"]["worker_cpu_us_per_msg"]
+    x2_w, x2_f = c["ray x2"]["worker_cpu_us_per_msg"], c["ray x2"]["front_cpu_us_per_msg"]
+    cores = os.cpu_count() or 1
+    ceiling_1 = 1e6 / max(c["ray x1"]["worker_cpu_us_per_msg"], c["ray x1"]["front_cpu_us_per_msg"])
+    ceiling_2 = min(2e6 / x2_w, 1e6 / max(x2_f, 1e-9), cores * 1e6 / (x2_w + x2_f))
     print(
-        f"ray x2 / ray x1 saturation: {speedup:.2f}x (goal >= 1.7x); ray x1 / in-process: "
-        f"{c['ray x1']['saturation_median'] / c['in-process']['saturation_median']:.2f}x",
+        f"\nray x2 / ray x1 saturation: {speedup:.2f}x measured (goal >= 1.7x); ray x1 / in-process "
+        f"{c['ray x1']['saturation_median'] / c['in-process']['saturation_median']:.2f}x. From the CPU figures on "
+        f"{cores} free cores: ray x1 <= {ceiling_1:.0f} msg/s, ray x2 <= {ceiling_2:.0f} msg/s "
+        f"({ceiling_2 / ceiling_1:.2f}x)",
         flush=True,
     )
+    results["cpu_ceiling_msgs_per_s"] = {"ray x1": ceiling_1, "ray x2": ceiling_2}
 
     # Ray's own cost per message: no-op workers, same messages, same batching
     over = {}
-    for batch in (1, args.batch):
+    for batch, subset in ((1, msgs[:1000]), (args.batch, msgs)):
         ex = ShardedExecutor(RayBackend(index, 1, worker_cls=NoopWorker), index, batch_max=batch, max_inflight=2)
         try:
-            best = max(saturation(ex, msgs)["msgs_per_s"] for _ in range(args.repeat))
+            best = max(saturation(ex, subset)["msgs_per_s"] for _ in range(max(1, min(args.repeat, 2))))
         finally:
             ex.close()
         over[batch] = 1e6 / best
@@ -293,14 +383,20 @@ def main() -> int:
         ray.get(actor.handle.remote([msgs[0]]))
     rtt_ms = (time.perf_counter() - t) / 200 * 1e3
     backend.shutdown()
-    results["overhead"] = {"us_per_msg_by_batch": over, "round_trip_ms": rtt_ms, "peek_us": peek_us}
+    in_us = c["in-process"]["worker_cpu_us_per_msg"]
+    results["overhead"] = {"us_per_msg_by_batch": over, "round_trip_ms": rtt_ms, "peek_us": peek_us,
+                           "ray_x1_cpu_minus_in_process_us": x1_us - in_us}  # fmt: skip
     print(
-        f"Ray's own cost (no-op workers): {over[1]:.0f} us/msg unbatched, {over[args.batch]:.1f} us/msg in batches "
-        f"of {args.batch} (front door routing peek {peek_us:.1f} us of it); one call round trip {rtt_ms:.2f} ms; "
-        f"ray.init {init_s:.1f} s",
+        f"Ray's own cost per message: {over[args.batch]:.1f} us wall through no-op workers in batches of "
+        f"{args.batch} ({over[1]:.0f} us unbatched; routing peek {peek_us:.1f} us of it); one call round trip "
+        f"{rtt_ms:.2f} ms; CPU per message ray x1 (front + worker) {x1_us:.0f} us vs in-process {in_us:.0f} us: "
+        f"{x1_us - in_us:+.0f} us; ray.init {init_s:.1f} s",
         flush=True,
     )
     ray.shutdown()
+    results["load_after"] = load_line()
+    results["wall_s"] = time.perf_counter() - t_start
+    print("after:", results["load_after"], f"; benchmark wall time {results['wall_s']:.0f} s", flush=True)
     if args.json:
         Path(args.json).write_text(json.dumps(results, indent=1, default=float))
     return 0
