@@ -242,8 +242,16 @@ class ShardWorker:
             daemon = LiveFeed(daemon, physics=bool(feed.get("physics")), status_every_s=float(feed.get(
                 "status_every_s", 0.0)), sink=sink, physics_half_width=feed.get("physics_half_width"))  # fmt: skip
         self.daemon = daemon
+        self.handle_cpu_s = 0.0  # CPU time spent inside handle (this thread): the rest of cpu_s is the runtime's
 
     def handle(self, items: list[Any]) -> list[dict]:
+        t0 = time.thread_time()
+        try:
+            return self._handle(items)
+        finally:
+            self.handle_cpu_s += time.thread_time() - t0
+
+    def _handle(self, items: list[Any]) -> list[dict]:
         out: list[dict] = []
         run: list[bytes] = []  # consecutive wire messages: one handle_batch
         for item in items:
@@ -281,10 +289,11 @@ class ShardWorker:
         return out
 
     def info(self) -> dict:
-        """pid, open streams, memory (``memory_info``) and CPU time used so far
-        (``cpu_s``, all threads of the process) of this worker."""
+        """pid, open streams, memory (``memory_info``) and CPU time used so far:
+        ``cpu_s`` all threads of the process, ``handle_cpu_s`` inside ``handle``
+        (the daemon's work; the difference is the worker runtime's, e.g. Ray's)."""
         return {"pid": os.getpid(), "open_streams": len(self.daemon.streams), "cpu_s": time.process_time(),
-                **memory_info()}  # fmt: skip
+                "handle_cpu_s": self.handle_cpu_s, **memory_info()}  # fmt: skip
 
 
 def swap_item(payload: Any, info: dict | None, slot: int) -> tuple:

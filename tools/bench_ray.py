@@ -126,12 +126,14 @@ def cpu_pressure_total() -> float | None:
         return None
 
 
-def _worker_totals(ex) -> tuple[float, int, int]:
-    """Workers' CPU seconds so far, messages and calls handed to them."""
+def _worker_totals(ex) -> tuple[float, float, int, int]:
+    """Workers' CPU seconds so far (whole processes, and inside handle), messages and calls handed to them."""
     if not isinstance(ex, ShardedExecutor):
-        return 0.0, 0, 0
+        return 0.0, 0.0, 0, 0
     per = ex.stats()["per_worker"]
-    return sum(w["cpu_s"] for w in ex.worker_info()), sum(w["messages"] for w in per), sum(w["calls"] for w in per)
+    info = ex.worker_info()
+    return (sum(w["cpu_s"] for w in info), sum(w.get("handle_cpu_s", 0.0) for w in info),
+            sum(w["messages"] for w in per), sum(w["calls"] for w in per))  # fmt: skip
 
 
 def saturation(ex, msgs: list[bytes], chunk: int = 256) -> dict:
@@ -141,7 +143,7 @@ def saturation(ex, msgs: list[bytes], chunk: int = 256) -> dict:
     process CPU time; in-process: this process is the worker), the cores each
     got, and the mean batch per worker call."""
     sharded = isinstance(ex, ShardedExecutor)
-    w0, m0, c0_calls = _worker_totals(ex)
+    w0, h0, m0, c0_calls = _worker_totals(ex)
     c0 = time.process_time()
     p0 = cpu_pressure_total()
     t = time.perf_counter()
@@ -153,41 +155,48 @@ def saturation(ex, msgs: list[bytes], chunk: int = 256) -> dict:
     dt = time.perf_counter() - t
     p1 = cpu_pressure_total()
     front = (time.process_time() - c0) / len(msgs) * 1e6
-    w1, m1, c1_calls = _worker_totals(ex)
+    w1, h1, m1, c1_calls = _worker_totals(ex)
     worker = (w1 - w0) / len(msgs) * 1e6 if sharded else front
+    handle = (h1 - h0) / len(msgs) * 1e6 if sharded else front
     rate = len(msgs) / dt
     return {"seconds": dt, "msgs_per_s": rate, "reports": n_rep, "front_cpu_us": front if sharded else 0.0,
-            "worker_cpu_us": worker, "front_cores": rate * front / 1e6 if sharded else 0.0,
-            "worker_cores": rate * worker / 1e6,
+            "worker_cpu_us": worker, "worker_handle_cpu_us": handle,
+            "front_cores": rate * front / 1e6 if sharded else 0.0, "worker_cores": rate * worker / 1e6,
             "mean_batch": (m1 - m0) / max(1, c1_calls - c0_calls) if sharded else float(chunk),
             "cpu_pressure": (p1 - p0) / 1e6 / dt if p0 is not None and p1 is not None else None}  # fmt: skip
 
 
-def paced(ex, msgs: list[bytes], rate: float, sample_memory) -> dict:
-    """Send at ``rate`` messages/s (one message per poll, as a socket at that
-    rate gives them); latency = reports back - scheduled send time."""
+def paced(ex, msgs: list[bytes], rate: float, sample_memory, chunk: int = 256) -> dict:
+    """Messages arrive at ``rate`` messages/s (message k at t0 + k / rate); as
+    Server.run reads a socket, every loop hands over what has arrived by then
+    (at most ``chunk``) with submit_batch, then polls. Latency = reports back -
+    arrival: in-process, the end of the submit_batch that handled it; sharded,
+    the executor's submit -> reports back plus how late the submit was."""
     sharded = isinstance(ex, ShardedExecutor)
     if sharded:
         ex.latencies.clear()
     lat, lag = [], []
     memory = None
     t0 = time.perf_counter() + 0.05
-    for k, m in enumerate(msgs):
-        due = t0 + k / rate
-        while True:
-            now = time.perf_counter()
-            if now >= due:
-                break
+    k = 0
+    while k < len(msgs):
+        now = time.perf_counter()
+        n = min(len(msgs), int((now - t0) * rate) + 1, k + chunk) - k  # arrived by now, not yet handed over
+        if n <= 0:
             if sharded:
                 ex.poll()
-            time.sleep(min(0.0005, due - now))
-        lag.append(time.perf_counter() - due)
-        ex.submit_batch([m])
+            time.sleep(min(0.0005, max(0.0, t0 + k / rate - now)))
+            continue
+        due = [t0 + (k + i) / rate for i in range(n)]
+        lag.extend(now - d for d in due)
+        ex.submit_batch(msgs[k : k + n])
         ex.poll()
         if not sharded:
-            lat.append(time.perf_counter() - due)
-        if k == len(msgs) // 2:
+            done = time.perf_counter()
+            lat.extend(done - d for d in due)
+        if k <= len(msgs) // 2 < k + n:
             memory = sample_memory()
+        k += n
     ex.drain(None)
     if sharded:  # submit -> reports back, plus how late the front door submitted it
         lat = [a + b for a, b in zip(list(ex.latencies)[-len(msgs) :], lag)]
@@ -246,7 +255,7 @@ def main() -> int:
     ap.add_argument("--work", default="/tmp/torquematch_bench_ray", help="where the sample index is built")
     ap.add_argument("--streams", type=int, default=4)
     ap.add_argument("--clips", type=int, default=4, help="dg clips each stream plays, one after another")
-    ap.add_argument("--repeat", type=int, default=3, help="saturation rounds per configuration, interleaved (median)")
+    ap.add_argument("--repeat", type=int, default=5, help="saturation rounds per configuration, interleaved (median)")
     ap.add_argument("--load", type=float, default=0.5, help="paced load, fraction of the slowest saturation rate")
     ap.add_argument("--paced-s", type=float, default=6.0, help="seconds of paced sending per configuration")
     ap.add_argument("--batch", type=int, default=64, help="ShardedExecutor batch_max (messages per worker call)")
@@ -310,20 +319,22 @@ def main() -> int:
         medians = {n: float(np.median([x["msgs_per_s"] for x in v])) for n, v in rounds.items()}
         rate = args.load * min(medians.values())
         n_paced = max(50, min(len(msgs), int(rate * args.paced_s)))
-        print(f"\n{'':11s} {'saturation msg/s':>24s} | CPU us/msg front, workers | cores got front, workers "
-              f"| batch | bounded by", flush=True)  # fmt: skip
+        print("\nsaturation msg/s median (range) | CPU us per message: front door, workers (of it in handle) | "
+              "cores got: front door, workers | messages per worker call | bounded by", flush=True)  # fmt: skip
         for name in executors:
             n_workers = makers[name][0]
             med_round = sorted(rounds[name], key=lambda x: x["msgs_per_s"])[len(rounds[name]) // 2]
             sat = [x["msgs_per_s"] for x in rounds[name]]
             front_us = float(np.median([x["front_cpu_us"] for x in rounds[name]]))
             worker_us = float(np.median([x["worker_cpu_us"] for x in rounds[name]]))
-            print(f"{name:11s} {medians[name]:7.0f} ({min(sat):5.0f}-{max(sat):5.0f}) median | "
-                  f"{front_us:6.1f} {worker_us:7.1f} | {med_round['front_cores']:.2f} {med_round['worker_cores']:.2f} "
-                  f"| {med_round['mean_batch']:5.1f} | {verdict(n_workers, med_round)}", flush=True)  # fmt: skip
+            handle_us = float(np.median([x["worker_handle_cpu_us"] for x in rounds[name]]))
+            cores = f"{med_round['front_cores']:.2f}, {med_round['worker_cores']:.2f}"
+            cpu = f"{front_us:5.1f}, {worker_us:6.1f} ({handle_us:6.1f})"
+            print(f"{name:10s} {medians[name]:5.0f} ({min(sat):.0f}-{max(sat):.0f}) | {cpu} | {cores} | "
+                  f"{med_round['mean_batch']:5.1f} | {verdict(n_workers, med_round)}", flush=True)  # fmt: skip
             results["configs"][name] = {"workers": n_workers, "setup_s": setup[name], "rounds": rounds[name],
                                         "saturation_median": medians[name], "front_cpu_us_per_msg": front_us,
-                                        "worker_cpu_us_per_msg": worker_us,
+                                        "worker_cpu_us_per_msg": worker_us, "worker_handle_cpu_us_per_msg": handle_us,
                                         "verdict": verdict(n_workers, med_round)}  # fmt: skip
         print(f"\npaced at {rate:.0f} msg/s ({args.load:g} x the slowest saturation), {n_paced} messages each:",
               flush=True)  # fmt: skip
