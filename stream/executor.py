@@ -15,7 +15,10 @@ hands every wire message to an ``Executor``:
 Order. Messages of one worker go out in batches (at most ``batch_max``, at most
 ``max_inflight`` batches in flight per worker), and each worker's results are
 emitted in submission order, so a stream's reports keep their order; reports
-of different workers interleave.
+of different workers interleave. Batches adapt to the load: an idle worker
+gets what is queued at once; while a call is in flight, the messages arriving
+meanwhile wait for it to return (or for a full batch), so a call carries
+everything that arrived during the previous one.
 
 Bounded queues. Each worker has a queue of at most ``queue_max`` messages not
 yet sent to it. When it is full, ``policy`` decides:
@@ -431,6 +434,7 @@ class _Slot:
     alive: bool = True
     messages: int = 0  # handed to this worker
     calls: int = 0  # batches (calls) handed to it: messages / calls is its mean batch
+    last_call_s: float = 0.0  # time.perf_counter() of the latest call
     done: int = 0  # whose reports came back
     deaths: int = 0
     warned_s: float = 0.0
@@ -447,10 +451,12 @@ class ShardedExecutor:
     batch_max : messages per call to a worker
     max_inflight : calls in flight per worker
     policy : "block" or "drop-oldest" when a worker's queue is full
+    linger_s : at most one call per worker this often unless a full batch waits
+        (fewer, larger calls under a moderate load; adds at most this to latency)
     """
 
     def __init__(self, backend: Any, index: Any, queue_max: int = 10_000, batch_max: int = 64, max_inflight: int = 2,
-                 policy: str = "block", name: str = "sharded"):  # fmt: skip
+                 policy: str = "block", name: str = "sharded", linger_s: float = 0.0):  # fmt: skip
         if policy not in POLICIES:
             raise ValueError(f"policy must be one of {', '.join(POLICIES)}, not {policy!r}")
         if queue_max < 1 or batch_max < 1 or max_inflight < 1:
@@ -461,6 +467,7 @@ class ShardedExecutor:
         self.queue_max, self.batch_max, self.max_inflight = int(queue_max), int(batch_max), int(max_inflight)
         self.policy = policy
         self.name = name
+        self.linger_s = float(linger_s)
         self.slots = [_Slot() for _ in range(backend.n_workers)]
         self.owner: dict[str, int] = {}  # live stream -> worker slot
         self.lost: set[str] = set()  # streams of a dead worker, waiting for their next hello
@@ -657,12 +664,19 @@ class ShardedExecutor:
     def _send(self, slot: int) -> None:
         s = self.slots[slot]
         while s.alive and s.queue and len(s.inflight) < self.max_inflight:
+            if len(s.queue) < self.batch_max and (s.inflight or time.perf_counter() - s.last_call_s < self.linger_s):
+                # adaptive batching: an idle worker gets what is queued at once (unless it had a call less than
+                # linger_s ago); a busy one gets a second call only for a full batch, else what queued meanwhile
+                # goes as one call when the first returns. A Ray call costs the front door ~0.3-1 ms of CPU
+                # (its own threads included): one call per message would make it the bottleneck
+                break
             n = min(self.batch_max, len(s.queue))
             items = [s.queue.popleft() for _ in range(n)]
             handle = self.backend.call(slot, [it[0] for it in items])
             s.inflight.append(_Batch(handle, [it[1] for it in items], time.perf_counter(), {it[2] for it in items}))
             s.messages += n
             s.calls += 1
+            s.last_call_s = time.perf_counter()
 
     def _collect_all(self) -> None:
         heads = {s.inflight[0].handle: i for i, s in enumerate(self.slots) if s.inflight}

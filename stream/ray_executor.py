@@ -27,6 +27,8 @@ from __future__ import annotations
 
 import logging
 import time
+from concurrent.futures import FIRST_COMPLETED, Future
+from concurrent.futures import wait as futures_wait
 from typing import Any
 
 from ..index.cluster import ray_init
@@ -138,24 +140,27 @@ class RayBackend:
         self.index_ref = self.ray.put(index_state(index))
         return self.index_ref
 
-    def call(self, slot: int, items: list[bytes | None]) -> Any:
-        return self.actors[slot].handle.remote(items)
+    # A call's handle is a concurrent.futures.Future that Ray completes from its own thread
+    # (ObjectRef.future()): asking whether a call finished is then a flag check, not a ray.wait
+    # (a round trip to Ray's core worker: ~40 us of CPU and ~0.1 ms each, which a poll loop pays
+    # hundreds of times per second while work is in flight).
+    def call(self, slot: int, items: list[bytes | None]) -> Future:
+        return self.actors[slot].handle.remote(items).future()
 
-    def ready(self, handles: list[Any], timeout: float | None = 0) -> set:
+    def ready(self, handles: list[Future], timeout: float | None = 0) -> set:
         if timeout != 0:  # block for the first one, then take every one finished by now
-            self.ray.wait(handles, num_returns=1, timeout=timeout)
-        done, _ = self.ray.wait(handles, num_returns=len(handles), timeout=0)
-        return set(done)
+            futures_wait(handles, timeout, return_when=FIRST_COMPLETED)
+        return {h for h in handles if h.done()}
 
-    def wait(self, handle: Any, timeout: float | None) -> bool:
-        done, _ = self.ray.wait([handle], num_returns=1, timeout=timeout)
+    def wait(self, handle: Future, timeout: float | None) -> bool:
+        done, _ = futures_wait([handle], timeout)
         return bool(done)
 
-    def result(self, handle: Any) -> list[dict]:
+    def result(self, handle: Future) -> list[dict]:
         from ray.exceptions import RayActorError
 
         try:
-            return self.ray.get(handle)
+            return handle.result()
         except RayActorError as exc:
             raise WorkerLost(f"Ray actor died: {type(exc).__name__}") from None
 
@@ -191,6 +196,8 @@ def ray_executor(index: Any, n_workers: int = 2, address: str | None = None, dae
                  **executor_kwargs: Any) -> ShardedExecutor:  # fmt: skip
     """A ShardedExecutor over ``n_workers`` Ray actors (see RayBackend);
     ``executor_kwargs`` are ShardedExecutor's (queue_max, batch_max,
-    max_inflight, policy)."""
+    max_inflight, policy, linger_s: 5 ms by default, well under the features'
+    100 ms look-ahead, so that a moderate load makes fewer, larger Ray calls)."""
+    executor_kwargs.setdefault("linger_s", 0.005)
     backend = RayBackend(index, n_workers, address, daemon_kwargs, worker_cpus, feed=feed)
     return ShardedExecutor(backend, index, name=f"ray x{n_workers}", **executor_kwargs)
