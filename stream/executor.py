@@ -376,7 +376,13 @@ class ThreadBackend:
         return {h for h in handles if h.done()}
 
     def result(self, handle: Future) -> list[dict]:
-        return handle.result()
+        try:
+            return handle.result()
+        except WorkerLost:
+            raise
+        except Exception as exc:  # a failed call (a bug): its streams' state is unknown, treat it as lost
+            log.error("a call to a worker failed: %s: %s", type(exc).__name__, exc)
+            raise WorkerLost(f"a call failed: {type(exc).__name__}") from None
 
     def wait(self, handle: Future, timeout: float | None) -> bool:
         done, _ = futures_wait([handle], timeout)

@@ -163,12 +163,19 @@ class RayBackend:
             return handle.result()
         except RayActorError as exc:
             raise WorkerLost(f"Ray actor died: {type(exc).__name__}") from None
+        except Exception as exc:  # noqa: BLE001  a failed call: its streams' state is unknown, treat it as lost
+            log.error("a call to a Ray worker failed: %s", exc)
+            raise WorkerLost(f"a call failed: {type(exc).__name__}") from None
 
     def kill(self, slot: int) -> None:
         """Kill a worker (tests, operations): its streams are lost, the others go on."""
         self.ray.kill(self.actors[slot], no_restart=True)
 
     def respawn(self, slot: int) -> bool:
+        try:  # a failed call leaves its actor alive: it must not keep its streams' memory
+            self.ray.kill(self.actors[slot], no_restart=True)
+        except Exception:  # noqa: BLE001  already gone
+            pass
         try:
             self.actors[slot] = self._spawn()
         except Exception:  # noqa: BLE001  a cluster that cannot place an actor: the slot stays dead

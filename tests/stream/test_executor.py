@@ -329,3 +329,30 @@ def test_physics_and_the_view_come_from_the_workers(clip):
             assert any(r["type"] == "physics" for r in view[s])
     finally:
         ex.close()
+
+
+def test_a_failing_call_costs_its_workers_streams_not_the_front_door(clip):
+    msgs = _interleaved(clip, hello_every_s=None)
+    ex, backend = _sharded(2, batch_max=5)
+    try:
+        half = len(msgs) // 2
+        out = [r for m in msgs[:half] for r in ex.submit(m) + ex.poll()]
+        victim = ex.owner_of("s0")
+
+        def bug(messages):
+            raise RuntimeError("a bug in the worker")
+
+        backend._workers[victim].daemon.handle_batch = bug
+        for m in msgs[half:]:
+            out.extend(ex.submit(m) + ex.poll())
+        out.extend(ex.drain(None))
+        got = _by_stream(out)
+        ref = _daemon()
+        expected = _by_stream([r for m in msgs for r in ref.handle_bytes(m)])
+        for s in STREAMS:
+            if choose_worker(s, [0, 1]) == victim:
+                assert [r.get("code") for r in got[s] if r["type"] == "error"] == ["worker_lost"], s
+            else:
+                assert got[s] == expected[s], s
+    finally:
+        ex.close()
