@@ -30,6 +30,12 @@ Measured per configuration:
 * memory per worker: resident (RSS, shared object-store pages included) and
   private MB of each worker process, with its streams open.
 
+Then the whole front door once, in-process and with 2 Ray workers: ``serve``
+on a thread (ZeroMQ PULL in, PUB out) fed by ``--senders`` processes pushing
+the pre-encoded messages (each sender owns a share of the streams, so a
+stream's order holds), throughput from the start to every stream's
+``stream_end``; CPU of the front door's process per message.
+
 And Ray's own cost per message: the same messages through workers that do
 nothing (a no-op actor), i.e. what the front door and Ray spend per message
 (routing peek, batching, serialization, the actor call), plus the round trip of
@@ -49,6 +55,7 @@ import os
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 # As the torquematch command does (stream/cli.py) and as Ray does for its workers: one BLAS
 # thread, else the in-process figures pay for BLAS thread contention the served daemon does not.
@@ -227,6 +234,70 @@ class NoopWorker:
         return {"pid": os.getpid(), "cpu_s": time.process_time(), **memory_info()}
 
 
+def _send_all(address: str, msgs: list[bytes], start: Any) -> None:
+    """A sender process: PUSH pre-encoded messages as fast as ZeroMQ takes them."""
+    import zmq
+
+    ctx = zmq.Context()
+    sock = ctx.socket(zmq.PUSH)
+    sock.setsockopt(zmq.LINGER, 30_000)  # deliver everything, but never hang the benchmark
+    sock.connect(address)
+    if start.wait(120):
+        for m in msgs:
+            sock.send(m)
+    sock.close()
+    ctx.term()
+
+
+def through_sockets(daemon: Daemon, executor: Any, msgs: list[bytes], n_senders: int, timeout_s: float = 120.0) -> dict:
+    """The whole front door: ``serve`` (Server.run on a thread, ZeroMQ PULL in,
+    PUB out) fed by ``n_senders`` processes, each pushing the pre-encoded
+    messages of its share of the streams (a stream's messages from one sender:
+    their order is kept). Throughput = messages / (start -> every stream's
+    stream_end published); CPU of this process (the front door, and the daemon
+    when in-process) per message."""
+    import multiprocessing as mp
+
+    import zmq
+
+    from torquematch.stream.harness import BackgroundDaemon
+
+    streams = sorted({_peek(m)[0] for m in msgs})
+    share = [[m for m in msgs if streams.index(_peek(m)[0]) % n_senders == i] for i in range(n_senders)]
+    bg = BackgroundDaemon(daemon, executor=executor).start()
+    ctx = zmq.Context()
+    sub = ctx.socket(zmq.SUB)
+    sub.setsockopt(zmq.SUBSCRIBE, b"stream_end")
+    sub.connect(bg.endpoints["pub"])
+    time.sleep(0.5)  # PUB drops what is published before the subscription arrives
+    spawn = mp.get_context("spawn")  # never fork a process that runs Ray
+    start = spawn.Event()
+    procs = [spawn.Process(target=_send_all, args=(bg.endpoints["zmq_in"], part, start)) for part in share]
+    for pr in procs:
+        pr.start()
+    time.sleep(1.0)  # the senders import and connect before the clock starts
+    c0 = time.process_time()
+    t0 = time.perf_counter()
+    start.set()
+    ended: set = set()
+    deadline = t0 + timeout_s
+    while len(ended) < len(streams) and time.perf_counter() < deadline:
+        if sub.poll(100):
+            _, payload = sub.recv_multipart()
+            ended.add(P.decode_raw(payload).get("stream"))
+    dt = time.perf_counter() - t0
+    cpu = time.process_time() - c0
+    for pr in procs:
+        pr.join(10)
+        if pr.is_alive():
+            pr.terminate()
+    sub.close(0)
+    ctx.term()
+    bg.stop()
+    return {"msgs_per_s": len(msgs) / dt, "seconds": dt, "complete": len(ended) == len(streams),
+            "front_cpu_us": cpu / len(msgs) * 1e6, "senders": n_senders}  # fmt: skip
+
+
 def verdict(n_workers: int, r: dict) -> str:
     """Which resource bounded a saturation round: a full core (the front door's
     or the workers'), the machine (our processes waited for a core: CPU
@@ -259,6 +330,7 @@ def main() -> int:
     ap.add_argument("--load", type=float, default=0.5, help="paced load, fraction of the slowest saturation rate")
     ap.add_argument("--paced-s", type=float, default=6.0, help="seconds of paced sending per configuration")
     ap.add_argument("--batch", type=int, default=64, help="ShardedExecutor batch_max (messages per worker call)")
+    ap.add_argument("--senders", type=int, default=2, help="sender processes of the through-sockets run (0: skip it)")
     ap.add_argument("--json", default=None, metavar="OUT")
     args = ap.parse_args()
     print("machine:", machine(), flush=True)
@@ -311,6 +383,9 @@ def main() -> int:
         setup[name] = time.perf_counter() - t
     rounds: dict = {name: [] for name in makers}
     try:
+        for ex in executors.values():  # warm-up, not timed: first-call costs (kd-tree queries, caches, imports)
+            saturation(ex, msgs[: len(msgs) // 3])
+            ex.close_all()
         for r in range(args.repeat):  # interleaved: the machine's load drifts, each round sees the same drift
             for name, ex in executors.items():
                 rounds[name].append(saturation(ex, msgs))
@@ -377,6 +452,23 @@ def main() -> int:
         flush=True,
     )
     results["cpu_ceiling_msgs_per_s"] = {"ray x1": ceiling_1, "ray x2": ceiling_2}
+
+    # the whole front door: ZeroMQ in, Server.run, PUB out, fed by sender processes
+    if args.senders > 0:
+        print(f"\nthrough sockets (serve on a thread, {args.senders} sender processes, pre-encoded messages):",
+              flush=True)  # fmt: skip
+        results["sockets"] = {}
+        for name, n_workers in (("in-process", 0), ("ray x2", 2)):
+            ex = ray_executor(index, n_workers, batch_max=args.batch) if n_workers else None
+            try:
+                res = through_sockets(_prepared(Daemon(index)), ex, msgs, args.senders)
+            finally:
+                if ex is not None:
+                    ex.close()
+            results["sockets"][name] = res
+            print(f"{name:11s} {res['msgs_per_s']:6.0f} msg/s{'' if res['complete'] else ' (INCOMPLETE: timed out)'}; "
+                  f"this process (front door{' and daemon' if not n_workers else ''}) "
+                  f"{res['front_cpu_us']:.0f} us CPU per message", flush=True)  # fmt: skip
 
     # Ray's own cost per message: no-op workers, same messages, same batching
     over = {}
