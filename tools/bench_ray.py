@@ -249,13 +249,14 @@ def _send_all(address: str, msgs: list[bytes], start: Any) -> None:
     ctx.term()
 
 
-def through_sockets(daemon: Daemon, executor: Any, msgs: list[bytes], n_senders: int, timeout_s: float = 120.0) -> dict:
+def through_sockets(daemon: Daemon, executor: Any, msgs: list[bytes], n_senders: int, rounds: int = 2,
+                    timeout_s: float = 120.0) -> dict:  # fmt: skip
     """The whole front door: ``serve`` (Server.run on a thread, ZeroMQ PULL in,
     PUB out) fed by ``n_senders`` processes, each pushing the pre-encoded
     messages of its share of the streams (a stream's messages from one sender:
-    their order is kept). Throughput = messages / (start -> every stream's
-    stream_end published); CPU of this process (the front door, and the daemon
-    when in-process) per message."""
+    their order is kept). Per round: throughput = messages / (start -> every
+    stream's stream_end published); CPU of this process (the front door, and
+    the daemon when in-process) per message."""
     import multiprocessing as mp
 
     import zmq
@@ -271,31 +272,38 @@ def through_sockets(daemon: Daemon, executor: Any, msgs: list[bytes], n_senders:
     sub.connect(bg.endpoints["pub"])
     time.sleep(0.5)  # PUB drops what is published before the subscription arrives
     spawn = mp.get_context("spawn")  # never fork a process that runs Ray
-    start = spawn.Event()
-    procs = [spawn.Process(target=_send_all, args=(bg.endpoints["zmq_in"], part, start)) for part in share]
-    for pr in procs:
-        pr.start()
-    time.sleep(1.0)  # the senders import and connect before the clock starts
-    c0 = time.process_time()
-    t0 = time.perf_counter()
-    start.set()
-    ended: set = set()
-    deadline = t0 + timeout_s
-    while len(ended) < len(streams) and time.perf_counter() < deadline:
-        if sub.poll(100):
-            _, payload = sub.recv_multipart()
-            ended.add(P.decode_raw(payload).get("stream"))
-    dt = time.perf_counter() - t0
-    cpu = time.process_time() - c0
-    for pr in procs:
-        pr.join(10)
-        if pr.is_alive():
-            pr.terminate()
-    sub.close(0)
-    ctx.term()
-    bg.stop()
-    return {"msgs_per_s": len(msgs) / dt, "seconds": dt, "complete": len(ended) == len(streams),
-            "front_cpu_us": cpu / len(msgs) * 1e6, "senders": n_senders}  # fmt: skip
+    out: list[dict] = []
+    try:
+        for _ in range(rounds):
+            start = spawn.Event()
+            procs = [spawn.Process(target=_send_all, args=(bg.endpoints["zmq_in"], part, start)) for part in share]
+            for pr in procs:
+                pr.start()
+            time.sleep(1.5)  # the senders import and connect before the clock starts
+            c0 = time.process_time()
+            t0 = time.perf_counter()
+            start.set()
+            ended: set = set()
+            deadline = t0 + timeout_s
+            while len(ended) < len(streams) and time.perf_counter() < deadline:
+                if sub.poll(100):
+                    _, payload = sub.recv_multipart()
+                    ended.add(P.decode_raw(payload).get("stream"))
+            dt = time.perf_counter() - t0
+            cpu = time.process_time() - c0
+            for pr in procs:
+                pr.join(10)
+                if pr.is_alive():
+                    pr.terminate()
+            out.append({"msgs_per_s": len(msgs) / dt, "seconds": dt, "complete": len(ended) == len(streams),
+                        "front_cpu_us": cpu / len(msgs) * 1e6})  # fmt: skip
+    finally:
+        sub.close(0)
+        ctx.term()
+        bg.stop()
+    return {"rounds": out, "senders": n_senders, "msgs_per_s_median": float(np.median([r["msgs_per_s"] for r in out])),
+            "front_cpu_us_median": float(np.median([r["front_cpu_us"] for r in out])),
+            "complete": all(r["complete"] for r in out)}  # fmt: skip
 
 
 def verdict(n_workers: int, r: dict) -> str:
@@ -466,9 +474,11 @@ def main() -> int:
                 if ex is not None:
                     ex.close()
             results["sockets"][name] = res
-            print(f"{name:11s} {res['msgs_per_s']:6.0f} msg/s{'' if res['complete'] else ' (INCOMPLETE: timed out)'}; "
-                  f"this process (front door{' and daemon' if not n_workers else ''}) "
-                  f"{res['front_cpu_us']:.0f} us CPU per message", flush=True)  # fmt: skip
+            rates = ", ".join(f"{r['msgs_per_s']:.0f}" for r in res["rounds"])
+            warn = "" if res["complete"] else " (INCOMPLETE: timed out)"
+            who = "front door" if n_workers else "front door and daemon"
+            print(f"{name:11s} {res['msgs_per_s_median']:6.0f} msg/s median ({rates}){warn}; this process ({who}) "
+                  f"{res['front_cpu_us_median']:.0f} us CPU per message", flush=True)  # fmt: skip
 
     # Ray's own cost per message: no-op workers, same messages, same batching
     over = {}
