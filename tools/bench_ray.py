@@ -2,7 +2,7 @@
 """Streams sharded on Ray, side by side in one run: the in-process executor,
 Ray with 1 worker and with 2 workers, on the same index and the same messages.
 
-    .venv/bin/python tools/bench_ray.py                 # ~2-3 min on a quiet 2-core machine
+    .venv/bin/python tools/bench_ray.py --json /tmp/bench_ray.json   # 65-75 s on this 2-core machine
     .venv/bin/python tools/bench_ray.py --repeat 5 --json /tmp/bench_ray.json
 
 Index: ``--index`` or the demo's sample index (data/sample, actors bd + bk,
@@ -23,7 +23,7 @@ Measured per configuration:
 * where the time went, per configuration: CPU µs per message of the front
   door (this process) and of the workers (their process CPU time), the cores
   each actually got (rate x CPU per message), the mean batch per worker call,
-  and a verdict: front door bound, workers bound, or starved by the machine;
+  and a verdict: front door bound, workers bound, starved, or pipeline;
 * latency at a paced load: ``--load`` times the slowest configuration's
   saturation rate, the same for all, for ``--paced-s`` seconds; latency =
   reports back - scheduled send time, p50/p99;
@@ -324,7 +324,7 @@ def verdict(n_workers: int, r: dict) -> str:
     why = f"CPU pressure {pressure:.0%}" if pressure is not None else "CPU pressure unknown"
     if pressure is not None and pressure < 0.2:
         return f"pipeline: {got:.2f} cores used of {could}, {why} (workers wait for batches)"
-    return f"starved by the machine: {got:.2f} cores used of {could}, {why}"
+    return f"starved: {got:.2f} cores used of {could}, {why} (other load, or ours outnumbering the cores)"
 
 
 def main() -> int:
