@@ -3,7 +3,7 @@
 Ray with 1 worker and with 2 workers, on the same index and the same messages.
 
     .venv/bin/python tools/bench_ray.py --json /tmp/bench_ray.json   # 65-75 s on this 2-core machine
-    .venv/bin/python tools/bench_ray.py --repeat 5 --json /tmp/bench_ray.json
+    .venv/bin/python tools/bench_ray.py --repeat 3 --senders 0                # quicker: 3 rounds, no socket run
 
 Index: ``--index`` or the demo's sample index (data/sample, actors bd + bk,
 T30+P30, built into --work when missing). Messages: actor dg's clips (shared
