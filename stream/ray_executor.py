@@ -27,6 +27,8 @@ from __future__ import annotations
 
 import logging
 import time
+from concurrent.futures import FIRST_COMPLETED, Future
+from concurrent.futures import wait as futures_wait
 from typing import Any
 
 from ..index.cluster import ray_init
@@ -59,9 +61,12 @@ def index_from_state(state: dict) -> Any:
 
 
 class RayShardWorker(ShardWorker):
-    """A Ray actor: a Daemon over the shared index (state from the object store)."""
+    """A Ray actor: a Daemon over the shared index (state from the object store).
 
-    def __init__(self, state: dict, daemon_kwargs: dict):
+    feed : LiveFeed options (ShardWorker): physics, status and the view's reports made here
+    """
+
+    def __init__(self, state: dict, daemon_kwargs: dict, feed: dict | None = None):
         index = index_from_state(state)
         daemon = Daemon(index, **daemon_kwargs)
         t = time.perf_counter()
@@ -69,7 +74,14 @@ class RayShardWorker(ShardWorker):
         # structure over the shared scaled array, built here once per worker, before the first frame
         daemon.prepare()
         self.setup_s = time.perf_counter() - t
-        super().__init__(daemon)
+        super().__init__(daemon, feed)
+
+    def shared_index(self, payload: Any) -> Any:
+        """A swap item's index: a reference to its state in the object store
+        (RayBackend.share_index), mapped without a copy as at start."""
+        import ray
+
+        return index_from_state(ray.get(payload))
 
     def info(self) -> dict:
         # the arrays are read-only views of the object store when shared (not copies)
@@ -92,11 +104,13 @@ class RayBackend:
         debug_features, max_gap_s)
     worker_cpus : Ray CPUs reserved per actor (0.5 lets 2 actors share a core)
     worker_cls : the actor class (default RayShardWorker; benchmarks pass a no-op
-        one with the same ``(state, daemon_kwargs)`` constructor)
+        one with the same ``(state, daemon_kwargs, feed)`` constructor)
+    feed : LiveFeed options for every worker (ShardWorker; None: none)
     """
 
     def __init__(self, index: Any, n_workers: int, address: str | None = None, daemon_kwargs: dict | None = None,
-                 worker_cpus: float = 1.0, start_timeout_s: float = 120.0, worker_cls: type | None = None):  # fmt: skip
+                 worker_cpus: float = 1.0, start_timeout_s: float = 120.0, worker_cls: type | None = None,
+                 feed: dict | None = None):  # fmt: skip
         import os
 
         if n_workers < 1:
@@ -104,6 +118,7 @@ class RayBackend:
         self.ray = ray = ray_init(address, num_cpus=max(os.cpu_count() or 1, int(n_workers * worker_cpus + 0.999)))
         self.n_workers = int(n_workers)
         self.daemon_kwargs = dict(daemon_kwargs or {})
+        self.feed = dict(feed) if feed else None
         t = time.perf_counter()
         self.index_ref = ray.put(index_state(index))  # once: every actor on a node maps the same copy
         self.put_s = time.perf_counter() - t
@@ -117,34 +132,50 @@ class RayBackend:
             raise ClusterError(f"Ray workers did not start within {start_timeout_s:.0f} s: {exc}") from None
 
     def _spawn(self) -> Any:
-        return self._cls.remote(self.index_ref, self.daemon_kwargs)
+        return self._cls.remote(self.index_ref, self.daemon_kwargs, self.feed)
 
-    def call(self, slot: int, items: list[bytes | None]) -> Any:
-        return self.actors[slot].handle.remote(items)
+    def share_index(self, index: Any) -> Any:
+        """Put ``index`` in the object store once (as at start); respawned actors
+        start on it; the reference is the swap item's payload."""
+        self.index_ref = self.ray.put(index_state(index))
+        return self.index_ref
 
-    def ready(self, handles: list[Any], timeout: float | None = 0) -> set:
+    # A call's handle is a concurrent.futures.Future that Ray completes from its own thread
+    # (ObjectRef.future()): asking whether a call finished is then a flag check, not a ray.wait
+    # (a round trip to Ray's core worker: ~40 us of CPU and ~0.1 ms each, which a poll loop pays
+    # hundreds of times per second while work is in flight).
+    def call(self, slot: int, items: list[bytes | None]) -> Future:
+        return self.actors[slot].handle.remote(items).future()
+
+    def ready(self, handles: list[Future], timeout: float | None = 0) -> set:
         if timeout != 0:  # block for the first one, then take every one finished by now
-            self.ray.wait(handles, num_returns=1, timeout=timeout)
-        done, _ = self.ray.wait(handles, num_returns=len(handles), timeout=0)
-        return set(done)
+            futures_wait(handles, timeout, return_when=FIRST_COMPLETED)
+        return {h for h in handles if h.done()}
 
-    def wait(self, handle: Any, timeout: float | None) -> bool:
-        done, _ = self.ray.wait([handle], num_returns=1, timeout=timeout)
+    def wait(self, handle: Future, timeout: float | None) -> bool:
+        done, _ = futures_wait([handle], timeout)
         return bool(done)
 
-    def result(self, handle: Any) -> list[dict]:
+    def result(self, handle: Future) -> list[dict]:
         from ray.exceptions import RayActorError
 
         try:
-            return self.ray.get(handle)
+            return handle.result()
         except RayActorError as exc:
             raise WorkerLost(f"Ray actor died: {type(exc).__name__}") from None
+        except Exception as exc:  # noqa: BLE001  a failed call: its streams' state is unknown, treat it as lost
+            log.error("a call to a Ray worker failed: %s", exc)
+            raise WorkerLost(f"a call failed: {type(exc).__name__}") from None
 
     def kill(self, slot: int) -> None:
         """Kill a worker (tests, operations): its streams are lost, the others go on."""
         self.ray.kill(self.actors[slot], no_restart=True)
 
     def respawn(self, slot: int) -> bool:
+        try:  # a failed call leaves its actor alive: it must not keep its streams' memory
+            self.ray.kill(self.actors[slot], no_restart=True)
+        except Exception:  # noqa: BLE001  already gone
+            pass
         try:
             self.actors[slot] = self._spawn()
         except Exception:  # noqa: BLE001  a cluster that cannot place an actor: the slot stays dead
@@ -168,9 +199,12 @@ class RayBackend:
 
 
 def ray_executor(index: Any, n_workers: int = 2, address: str | None = None, daemon_kwargs: dict | None = None,
-                 worker_cpus: float = 1.0, **executor_kwargs: Any) -> ShardedExecutor:  # fmt: skip
+                 worker_cpus: float = 1.0, feed: dict | None = None,
+                 **executor_kwargs: Any) -> ShardedExecutor:  # fmt: skip
     """A ShardedExecutor over ``n_workers`` Ray actors (see RayBackend);
     ``executor_kwargs`` are ShardedExecutor's (queue_max, batch_max,
-    max_inflight, policy)."""
-    backend = RayBackend(index, n_workers, address, daemon_kwargs, worker_cpus)
+    max_inflight, policy, linger_s: 5 ms by default, well under the features'
+    100 ms look-ahead, so that a moderate load makes fewer, larger Ray calls)."""
+    executor_kwargs.setdefault("linger_s", 0.005)
+    backend = RayBackend(index, n_workers, address, daemon_kwargs, worker_cpus, feed=feed)
     return ShardedExecutor(backend, index, name=f"ray x{n_workers}", **executor_kwargs)
