@@ -15,7 +15,10 @@ hands every wire message to an ``Executor``:
 Order. Messages of one worker go out in batches (at most ``batch_max``, at most
 ``max_inflight`` batches in flight per worker), and each worker's results are
 emitted in submission order, so a stream's reports keep their order; reports
-of different workers interleave.
+of different workers interleave. Batches adapt to the load: an idle worker
+gets what is queued at once; while a call is in flight, the messages arriving
+meanwhile wait for it to return (or for a full batch), so a call carries
+everything that arrived during the previous one.
 
 Bounded queues. Each worker has a queue of at most ``queue_max`` messages not
 yet sent to it. When it is full, ``policy`` decides:
@@ -31,6 +34,26 @@ yet sent to it. When it is full, ``policy`` decides:
 Either way a stalled worker is visible: ``stats()`` gives each worker's
 backlog (queued + in flight) and the age of its oldest batch, and a warning is
 logged when a backlog passes half the bound.
+
+Work on a worker. Each call hands a worker a batch of messages; the worker
+runs every run of consecutive wire messages through ``Daemon.handle_batch``
+(one feature computation and one kNN search across its streams per call, as
+the in-process daemon does per poll), so Ray's per-call cost is paid once per
+batch, not per message.
+
+Teaching and reloads. The front door runs the slow part (``teach.IndexKeeper``:
+re-read the file, add a recording, prepare the matcher) once; the new index is
+then broadcast (``swap_index``): a control item queued behind every worker's
+messages, so each worker swaps between two messages, as the in-process daemon
+does. Recordings are made on the worker that owns the stream and come back to
+the front door as requests (``take_requests``); a ``reload`` message is taken
+by the front door itself.
+
+Side reports. Worker calls may return two envelopes besides reports, taken out
+here before anything is emitted: ``{"type": REQUEST_ENVELOPE, "request": ...}``
+(a worker's queued slow request) and ``{"type": VIEW_ENVELOPE, "reports": ...}``
+(what a worker's ``physics_feed.LiveFeed`` gave its view sink: handed to
+``view_sink`` in the front door, which serves the live view).
 
 Faults. A worker that dies (``WorkerLost`` from its backend) costs only its own
 streams: each gets an ``error`` report (code ``worker_lost``), its queued
@@ -62,6 +85,9 @@ log = logging.getLogger("torquematch.daemon")
 POLICIES = ("block", "drop-oldest")
 OVERLOAD_REPORT_EVERY = 100  # one overload error report per this many dropped frames of a stream
 LATENCY_SAMPLES = 200_000  # latency samples kept (a ring) for stats()
+# envelopes a worker's reply may carry besides reports (taken out by ShardedExecutor, never emitted)
+REQUEST_ENVELOPE = "_request"
+VIEW_ENVELOPE = "_view"
 
 
 class Executor(Protocol):
@@ -108,6 +134,12 @@ class InProcessExecutor:
         if handle is None:
             return [r for data in batch for r in self.daemon.handle_bytes(data)]
         return handle(batch)
+
+    def take_requests(self) -> list[dict]:
+        return []  # the Server takes the daemon's own
+
+    def swap_index(self, index: Any, info: dict | None = None, model: Any = None) -> list[dict]:
+        return self.daemon.swap_index(index, info, model)
 
     def poll(self) -> list[dict]:
         return []
@@ -157,12 +189,26 @@ def choose_worker(stream: str, alive: list[int]) -> int:
     return max(alive, key=lambda w: stable_hash(f"{stream}|{w}"))
 
 
+def _is_reload(data: bytes) -> bool:
+    """A well-formed reload message (a malformed one goes to a worker, whose Daemon reports it)."""
+    try:
+        return P.parse_envelope(P.decode_raw(data))[0] == "reload"
+    except P.ProtocolError:
+        return False
+
+
+def _skip_ext(code: int, data: bytes) -> None:
+    return None  # routing reads the envelope only: no numpy array is made of a frame's payload
+
+
 def _peek(data: bytes) -> tuple[str | None, str | None]:
     """(stream id, message type) of an encoded message, (None, None) when
     unreadable (the worker's Daemon then reports the error)."""
+    import msgpack
+
     try:
-        obj = P.decode_raw(data)
-    except P.ProtocolError:
+        obj = msgpack.unpackb(data, raw=False, ext_hook=_skip_ext, strict_map_key=False)
+    except Exception:  # noqa: BLE001  msgpack raises several types on garbage; the worker reports it
         return None, None
     if not isinstance(obj, dict):
         return None, None
@@ -178,24 +224,84 @@ class WorkerLost(Exception):
 
 
 class ShardWorker:
-    """Runs on a worker (a thread, or a Ray actor): one Daemon; batches of wire
-    messages in, their reports out, in order. ``None`` in a batch means
-    "end every open stream" (shutdown)."""
+    """Runs on a worker (a thread, or a Ray actor): one Daemon; batches of items
+    in, their reports out, in order. An item is a wire message (bytes), ``None``
+    ("end every open stream": shutdown) or a ``swap_item`` (serve a new index
+    from here on). Consecutive wire messages go through ``Daemon.handle_batch``
+    together (batched features and kNN across the worker's streams).
 
-    def __init__(self, daemon: Daemon):
+    feed : ``physics_feed.LiveFeed`` options ({"physics", "status_every_s",
+        "view", "physics_half_width"}): the daemon is wrapped in a LiveFeed
+        (physics and status reports made here, where the windows are); with
+        ``view`` what it gives its sink comes back as one VIEW_ENVELOPE per call.
+    """
+
+    def __init__(self, daemon: Daemon, feed: dict | None = None):
+        self._view: list[dict] = []
+        if feed:
+            from .physics_feed import LiveFeed
+
+            sink = self._view.extend if feed.get("view") else None
+            daemon = LiveFeed(daemon, physics=bool(feed.get("physics")), status_every_s=float(feed.get(
+                "status_every_s", 0.0)), sink=sink, physics_half_width=feed.get("physics_half_width"))  # fmt: skip
         self.daemon = daemon
+        self.handle_cpu_s = 0.0  # CPU time spent inside handle (this thread): the rest of cpu_s is the runtime's
 
-    def handle(self, items: list[bytes | None]) -> list[dict]:
+    def handle(self, items: list[Any]) -> list[dict]:
+        t0 = time.thread_time()
+        try:
+            return self._handle(items)
+        finally:
+            self.handle_cpu_s += time.thread_time() - t0
+
+    def _handle(self, items: list[Any]) -> list[dict]:
         out: list[dict] = []
-        for data in items:
-            out.extend(self.daemon.close_all() if data is None else self.daemon.handle_bytes(data))
+        run: list[bytes] = []  # consecutive wire messages: one handle_batch
+        for item in items:
+            if isinstance(item, (bytes, bytearray, memoryview)):
+                run.append(bytes(item))
+                continue
+            if run:
+                out.extend(self.daemon.handle_batch(run))
+                run = []
+            out.extend(self.daemon.close_all() if item is None else self._swap(item))
+        if run:
+            out.extend(self.daemon.handle_batch(run))
+        # slow requests (a recording to add) are the front door's to run: sent back with the reports
+        out.extend({"type": REQUEST_ENVELOPE, "request": r} for r in self.daemon.take_requests())
+        if self._view:
+            out.append({"type": VIEW_ENVELOPE, "reports": self._view[:]})
+            self._view.clear()
+        return out
+
+    def shared_index(self, payload: Any) -> Any:
+        """The index a swap item carries (here: the index itself; Ray: a reference to its shared state)."""
+        return payload
+
+    def _swap(self, item: tuple) -> list[dict]:
+        _, payload, info, slot = item
+        try:
+            out = self.daemon.swap_index(self.shared_index(payload), info)
+        except Exception as exc:  # a worker that cannot swap keeps serving the index it has
+            log.exception("worker %s could not swap the index", slot)
+            why = f"worker {slot} still serves the previous index: {type(exc).__name__}: {exc}"
+            return [{"v": P.VERSION, "type": "error", "stream": None, "code": "reload_failed", "message": why}]
+        for r in out:
+            if r.get("type") == "index":
+                r["worker"] = slot  # one index report per worker
         return out
 
     def info(self) -> dict:
-        """pid, open streams, memory (``memory_info``) and CPU time used so far
-        (``cpu_s``, all threads of the process) of this worker."""
+        """pid, open streams, memory (``memory_info``) and CPU time used so far:
+        ``cpu_s`` all threads of the process, ``handle_cpu_s`` inside ``handle``
+        (the daemon's work; the difference is the worker runtime's, e.g. Ray's)."""
         return {"pid": os.getpid(), "open_streams": len(self.daemon.streams), "cpu_s": time.process_time(),
-                **memory_info()}  # fmt: skip
+                "handle_cpu_s": self.handle_cpu_s, **memory_info()}  # fmt: skip
+
+
+def swap_item(payload: Any, info: dict | None, slot: int) -> tuple:
+    """The control item that makes a ShardWorker serve a new index (``payload``: ``Backend.share_index``'s)."""
+    return ("swap", payload, dict(info or {}), slot)
 
 
 def memory_info() -> dict:
@@ -218,7 +324,9 @@ class Backend(Protocol):
     ``timeout`` s for one, None: forever); ``result(handle)`` its
     reports or raises WorkerLost; ``wait(handle, timeout)`` blocks until it
     finished (False on timeout); ``respawn(slot)`` replaces a dead worker
-    (False when it cannot)."""
+    (False when it cannot); ``share_index(index)`` makes ``index`` what the
+    workers (and respawned ones) serve and returns the payload of the swap
+    item that tells a worker so."""
 
     n_workers: int
 
@@ -227,6 +335,7 @@ class Backend(Protocol):
     def result(self, handle: Any) -> list[dict]: ...
     def wait(self, handle: Any, timeout: float | None) -> bool: ...
     def respawn(self, slot: int) -> bool: ...
+    def share_index(self, index: Any) -> Any: ...
     def info(self, slot: int) -> dict: ...
     def shutdown(self) -> None: ...
 
@@ -238,11 +347,13 @@ class ThreadBackend:
     pending and later calls raise WorkerLost until ``respawn``);
     ``pause(slot)`` / ``resume(slot)`` a stalled one."""
 
-    def __init__(self, daemon_factory: Callable[[], Daemon], n_workers: int):
+    def __init__(self, daemon_factory: Callable[[], Daemon], n_workers: int, feed: dict | None = None):
         self.daemon_factory = daemon_factory
         self.n_workers = int(n_workers)
+        self.feed = feed
+        self.index: Any = None  # set by share_index: what a respawned worker serves
         self._pools = [ThreadPoolExecutor(1, thread_name_prefix=f"shard{i}") for i in range(self.n_workers)]
-        self._workers = [ShardWorker(daemon_factory()) for _ in range(self.n_workers)]
+        self._workers = [self._new_worker() for _ in range(self.n_workers)]
         self._dead = [False] * self.n_workers
         self._gates = [threading.Event() for _ in range(self.n_workers)]
         for g in self._gates:
@@ -265,7 +376,13 @@ class ThreadBackend:
         return {h for h in handles if h.done()}
 
     def result(self, handle: Future) -> list[dict]:
-        return handle.result()
+        try:
+            return handle.result()
+        except WorkerLost:
+            raise
+        except Exception as exc:  # a failed call (a bug): its streams' state is unknown, treat it as lost
+            log.error("a call to a worker failed: %s: %s", type(exc).__name__, exc)
+            raise WorkerLost(f"a call failed: {type(exc).__name__}") from None
 
     def wait(self, handle: Future, timeout: float | None) -> bool:
         done, _ = futures_wait([handle], timeout)
@@ -280,10 +397,20 @@ class ThreadBackend:
     def resume(self, slot: int) -> None:
         self._gates[slot].set()
 
+    def _new_worker(self) -> ShardWorker:
+        daemon = self.daemon_factory()
+        if self.index is not None:
+            daemon.swap_index(self.index)
+        return ShardWorker(daemon, self.feed)
+
     def respawn(self, slot: int) -> bool:
-        self._workers[slot] = ShardWorker(self.daemon_factory())
+        self._workers[slot] = self._new_worker()
         self._dead[slot] = False
         return True
+
+    def share_index(self, index: Any) -> Any:
+        self.index = index
+        return index
 
     def info(self, slot: int) -> dict:
         return {"open_streams": len(self._workers[slot].daemon.streams)}
@@ -312,6 +439,8 @@ class _Slot:
     inflight: deque = field(default_factory=deque)  # _Batch, oldest first
     alive: bool = True
     messages: int = 0  # handed to this worker
+    calls: int = 0  # batches (calls) handed to it: messages / calls is its mean batch
+    last_call_s: float = 0.0  # time.perf_counter() of the latest call
     done: int = 0  # whose reports came back
     deaths: int = 0
     warned_s: float = 0.0
@@ -328,10 +457,12 @@ class ShardedExecutor:
     batch_max : messages per call to a worker
     max_inflight : calls in flight per worker
     policy : "block" or "drop-oldest" when a worker's queue is full
+    linger_s : at most one call per worker this often unless a full batch waits
+        (fewer, larger calls under a moderate load; adds at most this to latency)
     """
 
     def __init__(self, backend: Any, index: Any, queue_max: int = 10_000, batch_max: int = 64, max_inflight: int = 2,
-                 policy: str = "block", name: str = "sharded"):  # fmt: skip
+                 policy: str = "block", name: str = "sharded", linger_s: float = 0.0):  # fmt: skip
         if policy not in POLICIES:
             raise ValueError(f"policy must be one of {', '.join(POLICIES)}, not {policy!r}")
         if queue_max < 1 or batch_max < 1 or max_inflight < 1:
@@ -342,6 +473,7 @@ class ShardedExecutor:
         self.queue_max, self.batch_max, self.max_inflight = int(queue_max), int(batch_max), int(max_inflight)
         self.policy = policy
         self.name = name
+        self.linger_s = float(linger_s)
         self.slots = [_Slot() for _ in range(backend.n_workers)]
         self.owner: dict[str, int] = {}  # live stream -> worker slot
         self.lost: set[str] = set()  # streams of a dead worker, waiting for their next hello
@@ -350,6 +482,10 @@ class ShardedExecutor:
         self.errors: Counter = Counter()  # error reports made here, per stream
         self.latencies: deque = deque(maxlen=LATENCY_SAMPLES)  # submit -> reports back, s
         self._ready: list[dict] = []  # reports collected while blocking in submit
+        self.requests: list[dict] = []  # slow requests (reload, add a recording) for the Server to run
+        #: the live view's in-process sink (the front door serves the view): gets every report and
+        #: what the workers' LiveFeeds gave their sinks (physics of every few frames, status)
+        self.view_sink: Callable[[list[dict]], None] | None = None
 
     # ------------------------------------------------------------------ routing
     def alive(self) -> list[int]:
@@ -378,6 +514,9 @@ class ShardedExecutor:
     def submit(self, data: bytes | None, _slot: int | None = None) -> list[dict]:
         if _slot is None:
             sid, mtype = _peek(data)
+            if mtype == "reload" and _is_reload(data):  # addressed to the daemon: the front door runs it
+                self.requests.append({"action": "reload"})
+                return self._take_ready()
             slot = self._route(sid, mtype)
             if slot is None:
                 return self._take_ready()
@@ -393,19 +532,27 @@ class ShardedExecutor:
             self.dropped_lost += 1
             return self._take_ready()
         s.queue.append((data, time.perf_counter(), sid, mtype == "frame"))
-        if len(s.queue) >= self.batch_max:  # a full batch: make room in flight if a call finished, then send
-            while s.inflight and len(s.inflight) >= self.max_inflight and self.backend.ready([s.inflight[0].handle]):
-                self._finish_head(slot)
-            self._send(slot)
-        self._warn_backlog(slot)
+        n = len(s.queue)
+        if n >= self.batch_max:  # a full batch waits
+            if len(s.inflight) < self.max_inflight:
+                self._send(slot)
+            elif n % self.batch_max == 0:
+                # calls in flight are full: see whether the oldest finished, once per batch of messages (not
+                # per message: asking Ray costs ~0.1-0.3 ms of CPU, more than routing a message)
+                self._collect(slot, block=False)
+                self._send(slot)
+        if n + self.max_inflight * self.batch_max > self.queue_max // 2:  # the backlog may be past half the bound
+            self._warn_backlog(slot)
         return self._take_ready()
 
     def submit_batch(self, batch: list[bytes]) -> list[dict]:
-        """Each message routed to its worker in turn (workers batch their own calls)."""
+        """Each message routed to its worker in turn, then one look at every
+        worker's calls (collect what finished, send what is queued), as poll does."""
         out: list[dict] = []
         for data in batch:
             out.extend(self.submit(data))
-        return out
+        self._pump()
+        return out + self._take_ready()
 
     def _drop_oldest(self, slot: int) -> bool:
         q = self.slots[slot].queue
@@ -424,13 +571,38 @@ class ShardedExecutor:
                 return True
         return False  # only hello/end queued: keep them (bounded by the streams' own count)
 
+    def take_requests(self) -> list[dict]:
+        """The slow requests (reload, add a recording) the workers and the
+        front door queued, oldest first; clears them (Server.service_requests runs them)."""
+        out, self.requests = self.requests, []
+        return out
+
+    def swap_index(self, index: Any, info: dict | None = None, model: Any = None) -> list[dict]:
+        """Serve ``index`` on every worker from now on: the index is shared once
+        (``backend.share_index``: Ray puts it in the object store) and a swap
+        item is queued behind each live worker's messages, so every stream swaps
+        between two of its messages. The workers' reports (their streams' pending
+        final matches, one ``index`` report per worker) come back through
+        ``poll``. ``model`` (prepared here) is not shipped: each worker prepares
+        its own, as at start."""
+        payload = self.backend.share_index(index)
+        self.index, self.feature_config = index, index.config
+        for i in self.alive():
+            self.submit(swap_item(payload, info, i), _slot=i)
+        return self._take_ready()
+
     def poll(self) -> list[dict]:
+        self._pump()
+        return self._take_ready()
+
+    def _pump(self) -> None:
+        """Send what is queued, collect every finished call (one look at all
+        workers), send again into the room that made."""
         for i in range(len(self.slots)):
             self._send(i)
         self._collect_all()
         for i in range(len(self.slots)):
             self._send(i)
-        return self._take_ready()
 
     def busy(self) -> bool:
         return any(s.queue or s.inflight for s in self.slots)
@@ -466,7 +638,8 @@ class ShardedExecutor:
         for i, s in enumerate(self.slots):
             workers.append({
                 "slot": i, "alive": s.alive, "backlog": s.backlog(), "queued": len(s.queue),
-                "inflight_batches": len(s.inflight), "messages": s.messages, "done": s.done, "deaths": s.deaths,
+                "inflight_batches": len(s.inflight), "messages": s.messages, "calls": s.calls, "done": s.done,
+                "deaths": s.deaths,
                 "oldest_batch_age_s": (now - s.inflight[0].sent_s) if s.inflight else 0.0,
                 "streams": sum(1 for v in self.owner.values() if v == i),
             })  # fmt: skip
@@ -497,11 +670,19 @@ class ShardedExecutor:
     def _send(self, slot: int) -> None:
         s = self.slots[slot]
         while s.alive and s.queue and len(s.inflight) < self.max_inflight:
+            if len(s.queue) < self.batch_max and (s.inflight or time.perf_counter() - s.last_call_s < self.linger_s):
+                # adaptive batching: an idle worker gets what is queued at once (unless it had a call less than
+                # linger_s ago); a busy one gets a second call only for a full batch, else what queued meanwhile
+                # goes as one call when the first returns. A Ray call costs the front door ~0.3-1 ms of CPU
+                # (its own threads included): one call per message would make it the bottleneck
+                break
             n = min(self.batch_max, len(s.queue))
             items = [s.queue.popleft() for _ in range(n)]
             handle = self.backend.call(slot, [it[0] for it in items])
             s.inflight.append(_Batch(handle, [it[1] for it in items], time.perf_counter(), {it[2] for it in items}))
             s.messages += n
+            s.calls += 1
+            s.last_call_s = time.perf_counter()
 
     def _collect_all(self) -> None:
         heads = {s.inflight[0].handle: i for i, s in enumerate(self.slots) if s.inflight}
@@ -538,7 +719,17 @@ class ShardedExecutor:
         now = time.perf_counter()
         self.latencies.extend(now - t for t in batch.submitted)
         s.done += len(batch.submitted)
-        self._ready.extend(reports)
+        plain = []
+        for r in reports:
+            kind = r.get("type")
+            if kind == REQUEST_ENVELOPE:
+                self.requests.append(r["request"])
+            elif kind == VIEW_ENVELOPE:
+                if self.view_sink is not None:
+                    self.view_sink(r["reports"])
+            else:
+                plain.append(r)
+        self._ready.extend(plain)
 
     def _worker_died(self, slot: int, reason: str) -> None:
         s = self.slots[slot]
@@ -567,8 +758,11 @@ class ShardedExecutor:
     def _error(self, sid: str | None, code: str, message: str) -> dict:
         self.errors[sid] += 1
         log.warning("stream %r: %s: %s", sid, code, message)
-        return {"v": P.VERSION, "type": "error", "stream": sid, "code": code, "message": message,
-                "errors": int(self.errors[sid])}  # fmt: skip
+        rep = {"v": P.VERSION, "type": "error", "stream": sid, "code": code, "message": message,
+               "errors": int(self.errors[sid])}  # fmt: skip
+        if self.view_sink is not None:  # made here, not by a worker: the view hears of it too
+            self.view_sink([rep])
+        return rep
 
     def _warn_backlog(self, slot: int) -> None:
         s = self.slots[slot]

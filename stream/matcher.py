@@ -10,11 +10,13 @@ Per frame (features at the index's rate, raw, as
 2. kNN in the index (``MatcherModel.search``, ``TorqueIndex.knn`` by
    default): the patterns owning the returned poses of the ``knn_motions``
    nearest distinct motions become or stay *candidates*;
-3. a candidate entering now (at most ``max_new`` per frame) is caught up on
-   the recent history (``catchup_factor`` times its length) before it joins
-   the live SPRING bank, so that a match may start before the first kNN hit
-   (the hit usually lands mid-action); the live bank holds at most
-   ``max_candidates`` patterns (the worst-scoring non-pending ones make room);
+3. new candidates (at most ``max_new``, gathered over up to
+   ``catchup_every`` frames) are caught up together on the recent history
+   (``catchup_factor`` times the cells of the pattern before its kNN hit, at
+   most ``catchup_frames``) before they join the live SPRING bank, so that a
+   match may start before the first kNN hit (the hit usually lands
+   mid-action); the live bank holds at most ``max_candidates`` patterns (the
+   worst-scoring non-pending ones make room);
 4. one SPRING tick over all live candidates (``index.spring.SpringBank``);
 5. SPRING reports go to the recognizer, which turns overlapping reports of
    different patterns into one final ``match`` event per action;
@@ -50,7 +52,7 @@ import time
 from array import array
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field, fields, replace
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -101,9 +103,12 @@ class MatcherConfig(ModelSettings):
     #: frames a candidate stays live without a kNN hit
     candidate_lifetime: int = 30
     #: cap on live candidate patterns (0: no cap); when full, stale then
-    #: worst-scoring non-pending candidates make room
-    max_candidates: int = 256
-    #: at most this many new candidates (each caught up on history) per frame
+    #: worst-scoring non-pending candidates make room. With max_new,
+    #: catchup_frames and catchup_every it bounds the SPRING work per frame
+    #: by settings, not by the index size (docs/streaming.md "At scale")
+    max_candidates: int = 96
+    #: at most this many new candidates per catch-up (the nearest first;
+    #: caught up on history together)
     max_new: int = 16
     #: run SPRING over every pattern of the index, no kNN gating
     all_patterns: bool = False
@@ -116,7 +121,8 @@ class MatcherConfig(ModelSettings):
     search_eps: float = 0.5
     #: catch-up history for new candidates, s (None: 2.5 x the longest pattern)
     history_s: float | None = None
-    #: a new candidate replays this many times its pattern length of history
+    #: a new candidate replays this many times the cells of its pattern up
+    #: to its kNN hit (or its whole length, ``catchup_from``) of history
     catchup_factor: float = 2.0
     #: threshold on the normalized distance; None: calibrated (index.matching)
     threshold: float | None = None
@@ -143,6 +149,24 @@ class MatcherConfig(ModelSettings):
     report_every: int = 5
     #: shortest warping path a ``best`` entry may rest on, frames
     best_min_path: int = 8
+    #: how much history a new candidate replays: "hit": ``catchup_factor``
+    #: times the cells of its pattern up to the pose the kNN hit (the stream
+    #: is about there in the pattern now, so the action started about that
+    #: long ago, or up to catchup_factor times longer ago when performed
+    #: slower); "length": catchup_factor times the whole pattern
+    catchup_from: str = "hit"
+    #: at most this many history frames per catch-up (0: the whole history);
+    #: with ``catchup_every`` it bounds the catch-up work per frame whatever
+    #: the index size
+    catchup_frames: int = 90
+    #: new candidates wait and are caught up together at most once every
+    #: this many frames (the replay includes the frames they waited, so their
+    #: SPRING state is the same; their reports come up to that much later)
+    catchup_every: int = 4
+    #: at most this many pattern cells (frames) caught up per replay, the
+    #: nearest new candidates first (at least one; 0: no cap): the replay
+    #: costs its frames times these cells
+    catchup_cells: int = 0
     #: open set: a final match needs its distance at most ``class_margin`` times
     #: that of its best rival of another class (when one came within the
     #: threshold): two classes about as close are "unknown", not a guess; None: off
@@ -179,6 +203,11 @@ class MatcherConfig(ModelSettings):
             ),
             (0 < self.overlap_fraction <= 1, "overlap_fraction must be in (0, 1]"),
             (self.top_n >= 0 and self.report_every >= 1, "need top_n >= 0, report_every >= 1"),
+            (self.catchup_from in ("hit", "length"), "catchup_from must be 'hit' or 'length'"),
+            (
+                self.catchup_frames >= 0 and self.catchup_every >= 1 and self.catchup_cells >= 0,
+                "need catchup_frames >= 0, catchup_every >= 1, catchup_cells >= 0",
+            ),
             (self.class_margin is None or 0 < self.class_margin <= 1, "class_margin must be in (0, 1]"),
         ]
         for ok, msg in checks:
@@ -366,6 +395,14 @@ class _Report:
     support: int = field(compare=False, default=1)
 
 
+class _Pending(NamedTuple):
+    """A pending SPRING candidate as the recognizer sees it: normalized
+    distance so far and start tick (what could still beat a report)."""
+
+    norm: float
+    t0: int
+
+
 def _rivals(a0: int, a1: int, b0: int, b1: int, frac: float) -> bool:
     inter = min(a1, b1) - max(a0, b0) + 1
     return inter > 0 and inter >= frac * min(a1 - a0 + 1, b1 - b0 + 1)
@@ -424,7 +461,11 @@ class Recognizer:
         self.pool.append(r)
 
     def poll(
-        self, tick: int, pending: list[_Report], final: bool = False, threat: Callable[[_Report], bool] | None = None
+        self,
+        tick: int,
+        pending: list[_Report] | list[_Pending],
+        final: bool = False,
+        threat: Callable[[_Report], bool] | None = None,
     ) -> list[_Report]:
         """Final reports of this tick. ``pending``: SPRING candidates not yet
         reported; ``threat(r) -> bool``: could a live path still beat r."""
@@ -529,13 +570,20 @@ class StreamMatcher:
         )
         self.n_catchup = 0  # patterns added with catch-up so far (diagnostics)
         self.n_catchup_frames = 0  # history frames replayed into them (diagnostics)
+        self.n_catchup_steps = 0  # catch-up bank steps (one per history frame per catch-up run)
+        self.n_catchup_cells = 0  # SPRING cells updated in catch-up (steps x cells of the new patterns)
+        self._waiting: dict[int, tuple[int, int]] = {}  # new candidates not yet caught up: tick and cell of the hit
+        pats = self.patterns
+        self._first_pose = np.asarray(self.index.motion_start)[pats.motion] + pats.offset  # each pattern's first pose
         if cfg.all_patterns:
             for p in range(n_pat):
                 self._add_live(p)
 
     # -- candidates -----------------------------------------------------------
     def _add_live(self, p: int, bank: SpringBank | None = None) -> None:
-        (bank or self.bank).add_pattern(
+        # not `bank or self.bank`: an empty SpringBank is falsy (len 0), which sent every new
+        # candidate straight into the live bank and replayed the history into an empty one
+        (self.bank if bank is None else bank).add_pattern(
             p,
             self.model.pattern_data(p),
             eps=self.threshold * float(self._norm[p]),
@@ -556,19 +604,38 @@ class StreamMatcher:
             _, first = np.unique(motion, return_index=True)
             keep = motion[np.sort(first)][:cap]
             idx = idx[np.isin(motion, keep)]
-        hits = self.patterns.pose_patterns[idx].ravel()
-        hits = hits[hits >= 0]
+        table = self.patterns.pose_patterns[idx]
+        hits = table.ravel()
+        pose = np.repeat(idx, table.shape[1])
+        ok = hits >= 0
+        hits, pose = hits[ok], pose[ok]
         _, first = np.unique(hits, return_index=True)
-        return hits[np.sort(first)]
+        first = np.sort(first)
+        hits = hits[first]
+        return hits, pose[first] - self._first_pose[hits]
 
-    def _admit(self, hits: np.ndarray) -> list[Match]:
+    def _admit(self, hits: np.ndarray, cells: np.ndarray) -> list[Match]:
         """Make hit patterns live, catching new ones up on the history. At
-        most ``max_new`` new ones per frame and ``max_candidates`` live."""
+        most ``max_new`` new ones per catch-up (the nearest first) and
+        ``max_candidates`` live; new ones wait up to ``catchup_every`` frames
+        to be caught up together. ``cells``: where in each hit pattern the
+        kNN hit it."""
+        cfg = self.config
         self._last_hit[hits] = self._tick
-        new = [int(p) for p in hits if p not in self.bank][: self.config.max_new]
-        if not new:
+        for p, i in zip(hits.tolist(), cells.tolist()):
+            if p not in self.bank and p not in self._waiting and len(self._waiting) < cfg.max_new:
+                self._waiting[p] = (self._tick, i)
+        if not self._waiting or (
+            len(self._waiting) < cfg.max_new
+            and self._tick - min(t for t, _ in self._waiting.values()) + 1 < cfg.catchup_every
+        ):
             return []
-        cap = self.config.max_candidates
+        waiting, self._waiting = self._waiting, {}
+        new = list(waiting)
+        if cfg.catchup_cells:  # nearest first while the cells fit (the rest wait for their next hit)
+            used = np.cumsum(self.patterns.length[new])
+            new = new[: max(1, int(np.searchsorted(used, cfg.catchup_cells, side="right")))]
+        cap = cfg.max_candidates
         if cap and len(self.bank) + len(new) > cap:
             self._make_room(len(self.bank) + len(new) - cap)
             new = new[: max(0, cap - len(self.bank))]
@@ -577,15 +644,22 @@ class StreamMatcher:
         tmp = SpringBank(self.index.n_dims, capacity=len(new))
         for p in new:
             self._add_live(p, tmp)
+        if cfg.catchup_from == "hit":  # cells into the pattern when hit, plus the frames it waited since
+            need = max(cfg.catchup_factor * (i + 1) + (self._tick - t) for t, i in (waiting[p] for p in new))
+        else:
+            need = cfg.catchup_factor * int(self.patterns.length[new].max())
+        n = min(self._n_hist, int(np.ceil(need)))
+        if cfg.catchup_frames:
+            n = min(n, cfg.catchup_frames)
         reports: list[Match] = []
-        longest_new = int(self.patterns.length[new].max())
-        n = min(self._n_hist, int(np.ceil(self.config.catchup_factor * longest_new)))
         if n:
             order = (np.arange(n) + (self._tick - n)) % self._hist_len  # ring positions, oldest first
             reports = tmp.run(self._hist[order], ts=range(self._tick - n, self._tick))
         self.bank.adopt(tmp)
         self.n_catchup += len(new)
         self.n_catchup_frames += n * len(new)
+        self.n_catchup_steps += n
+        self.n_catchup_cells += n * tmp.n_cells
         return reports
 
     def _make_room(self, n: int) -> None:
@@ -623,13 +697,12 @@ class StreamMatcher:
         frac = self.config.threat_progress
         if frac is None or not len(self.bank) or not self.recognizer.pool:
             return None
-        d, s, _, m = self.bank.state()
+        d, s, _, slot, pos = self.bank.cell_state()  # flat over the live cells: no padding
         keys = np.asarray(self.bank.keys, dtype=np.int64)
-        cells = np.arange(1, d.shape[1] + 1)
-        with np.errstate(invalid="ignore"):
-            so_far = d / (cells * (self._norm[keys] / self.patterns.length[keys])[:, None])
-        ok = (cells >= frac * m[:, None]) & np.isfinite(d)
-        score, start = so_far[ok], s[ok]
+        cells = pos + 1
+        ok = (cells >= frac * self.bank.lengths()[slot]) & np.isfinite(d)
+        per_cell = (self._norm[keys] / self.patterns.length[keys])[slot[ok]]
+        score, start = d[ok] / (cells[ok] * per_cell), s[ok]
 
         def threat(r: _Report) -> bool:
             return bool(np.any((start <= r.t1) & (score < r.norm)))
@@ -660,11 +733,14 @@ class StreamMatcher:
         i = int(self.patterns.motion[p])
         return _Report(mt.distance / self._norm[p], mt.t_start, mt.t_end, p, mt.distance, self.model.labels[i], i)
 
-    def _pending(self) -> list[_Report]:
-        out = []
-        for p in np.asarray(self.bank.keys, dtype=np.int64)[self.bank.pending_mask()]:
-            out.append(self._to_report(self.bank.pending(int(p))))
-        return out
+    def _pending(self) -> list[_Pending]:
+        """Pending SPRING candidates as reports; none needed while the
+        recognizer holds nothing (they only hold reports back)."""
+        if not self.recognizer.pool:
+            return []
+        keys, dmin, ts = self.bank.pending_arrays()
+        norm = dmin / self._norm[np.asarray(keys, dtype=np.int64)]
+        return [_Pending(a, b) for a, b in zip(norm.tolist(), ts.tolist())]
 
     def _event(self, r: _Report) -> dict:
         i = int(self.patterns.motion[r.pattern])
@@ -781,7 +857,7 @@ class StreamMatcher:
         self._frames.append(int(frame_index))
         reports: list[Match] = []
         if not self.config.all_patterns:
-            reports += self._admit(self._hits(x, neighbours))
+            reports += self._admit(*self._hits(x, neighbours))
         reports += self.bank.step(x, self._tick)
         self._hist[self._tick % self._hist_len] = x
         self._n_hist = min(self._n_hist + 1, self._hist_len)
