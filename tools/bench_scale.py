@@ -44,7 +44,13 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-import numpy as np
+# As the CLI (serve) does, before numpy loads: one BLAS thread. A BLAS pool on 2 shared cores
+# doubled the CPU time of the in-process throughput (catch-up replays are small matrix products);
+# OPENBLAS_NUM_THREADS=2 in the environment measures that way again.
+for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
+
+import numpy as np  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "tools"))
