@@ -53,6 +53,18 @@ def _check_feature_set(name: str) -> None:
 # -- build -------------------------------------------------------------------
 
 
+def _add_ray_option(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--ray",
+        nargs="?",
+        const="local",
+        default=None,
+        metavar="ADDRESS",
+        help="per-file physics as Ray tasks on this cluster (no value: join or start a local one; "
+        "needs the [cluster] extra) instead of --jobs processes",
+    )
+
+
 def _add_build(p: argparse.ArgumentParser) -> None:
     p.add_argument("inputs", nargs="+", metavar="INPUT", help="motion files or folders (searched recursively)")
     p.add_argument("--out", required=True, metavar="DB", help="index file to write (.tqm)")
@@ -64,15 +76,7 @@ def _add_build(p: argparse.ArgumentParser) -> None:
         "--scaling", choices=SCALINGS, default=DEFAULT_SCALING, help=f"feature scaling (default {DEFAULT_SCALING})"
     )
     p.add_argument("--jobs", type=int, default=2, help="worker processes (default 2)")
-    p.add_argument(
-        "--ray",
-        nargs="?",
-        const="local",
-        default=None,
-        metavar="ADDRESS",
-        help="per-file physics as Ray tasks on this cluster (no value: join or start a local one; "
-        "needs the [cluster] extra) instead of --jobs processes",
-    )
+    _add_ray_option(p)
 
 
 def _run_build(args: argparse.Namespace) -> int:
@@ -264,15 +268,7 @@ def _add_eval(p: argparse.ArgumentParser) -> None:
     p.add_argument("--rate", type=float, default=None, metavar="HZ")
     p.add_argument("--mass-kg", type=float, default=None)
     p.add_argument("--jobs", type=int, default=2)
-    p.add_argument(
-        "--ray",
-        nargs="?",
-        const="local",
-        default=None,
-        metavar="ADDRESS",
-        help="per-file physics as Ray tasks on this cluster (no value: join or start a local one; "
-        "needs the [cluster] extra) instead of --jobs processes",
-    )
+    _add_ray_option(p)
     p.add_argument("--cache", default=None, metavar="DIR", help="keep/reuse per-feature-set index files here")
     p.add_argument("--plot", default=None, metavar="OUT.png", help="confusion matrices of mean class distance")
     p.add_argument("--json", default=None, metavar="OUT", help="write all numbers as JSON")
