@@ -121,11 +121,13 @@ def _stream_bytes(clips: list, n_streams: int, seconds: float) -> list[list[byte
     for i in range(n_streams):
         order = clips[i % len(clips) :] + clips[: i % len(clips)]
         ms = []
-        for m in stream_messages(order, f"s{i}"):
+        # no periodic hello (it would look like the next take's): a hello after
+        # the first one means another skeleton, so one take per stream ends there
+        for m in stream_messages(order, f"s{i}", hello_every_s=None):
             if m["type"] == "end" or (m["type"] == "frame" and m["t"] >= seconds):
                 break
             if m["type"] == "hello" and ms:
-                break  # another skeleton: keep one take per stream
+                break
             ms.append(m)
         out.append([P.encode(m) for m in ms])
     return out
