@@ -436,15 +436,16 @@ class Daemon:
         threshold) or "unknown" (nothing in the index is close). ``StreamMatcher.best()``
         sets these itself (with each candidate's ``confidence`` and the
         ``class_margin`` rule); this fills them in for other matchers."""
+        from .matcher import open_set_state  # lazily, as everywhere here: the matcher pulls in scipy
+
         thr = getattr(matcher, "threshold", None)
         for r in reports:
             if r.get("type") != "best" or not thr or "state" in r:  # StreamMatcher.best() sets them itself
                 continue
             for c in r.get("candidates", []):
                 c["relative_distance"] = float(c["distance"]) / float(thr)
-            cands = r.get("candidates", [])
             r["threshold"] = float(thr)
-            r["state"] = "known" if cands and cands[0]["relative_distance"] <= 1.0 else "unknown"
+            r["state"] = open_set_state(r.get("candidates", []), float(thr))
         return list(reports)
 
     def _finish(self, st: StreamState, final: bool = True) -> list[dict]:

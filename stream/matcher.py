@@ -85,6 +85,7 @@ __all__ = [
     "calibrate",
     "prepare",
     "time_warp",
+    "open_set_state",
 ]
 
 log = logging.getLogger("torquematch.matcher")
@@ -807,17 +808,7 @@ class StreamMatcher:
                 "state": self._open_state(cands)}  # fmt: skip
 
     def _open_state(self, cands: list[dict]) -> str:
-        """ "known" when the best candidate is within the threshold and, with
-        ``class_margin``, clearly ahead of the best candidate of another class
-        (the rule final matches follow); else "unknown": nothing in the index
-        is close enough to call."""
-        if not cands or cands[0]["distance"] > self.threshold:
-            return "unknown"
-        margin = self.model.margin
-        if margin is None:
-            return "known"
-        other = min((c["distance"] for c in cands if c["label"] != cands[0]["label"]), default=math.inf)
-        return "known" if other > self.threshold or cands[0]["distance"] <= margin * other else "unknown"
+        return open_set_state(cands, self.threshold, self.model.margin)
 
     # -- the stream -------------------------------------------------------------
     def push(
@@ -898,6 +889,20 @@ class StreamMatcher:
         if self.calibration is not None:
             d["calibration"] = self.calibration.summary()
         return d
+
+
+def open_set_state(cands: list[dict], threshold: float, margin: float | None = None) -> str:
+    """The open-set state of a ``best`` report's candidates (best first, each
+    with ``distance`` and ``label``): "known" when the best one is within the
+    threshold and, with a ``class_margin``, clearly ahead of the best candidate
+    of another class (the rule final matches follow); else "unknown": nothing
+    in the index is close enough to call."""
+    if not cands or cands[0]["distance"] > threshold:
+        return "unknown"
+    if margin is None:
+        return "known"
+    other = min((c["distance"] for c in cands if c["label"] != cands[0]["label"]), default=math.inf)
+    return "known" if other > threshold or cands[0]["distance"] <= margin * other else "unknown"
 
 
 def knn_many(matchers: list[StreamMatcher], features: list[np.ndarray]) -> list[np.ndarray | None]:
