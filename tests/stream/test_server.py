@@ -60,6 +60,17 @@ def _reports(sub: zmq.Socket, wait_ms: int) -> list[dict]:
     return out
 
 
+def _probe_until_subscribed(server, push, sub, timeout_s: float = 20.0) -> None:
+    """PUB drops reports until the subscription is through: send undecodable
+    probes (one error report each) and serve them until one comes back."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        push.send(b"\xc1probe")
+        _serve(server, 1)
+        if sub.poll(50):
+            return
+
+
 def test_dispatch_serves_bounded_bursts_and_shutdown_ends_open_streams(sample_dir):
     clip = load_motion(sample_dir / "hdm05" / "HDM_dg_squat1Reps_033_120.amc")
     daemon = Daemon(FakeIndex(), matcher_factory=FakeMatcher)
@@ -71,13 +82,7 @@ def test_dispatch_serves_bounded_bursts_and_shutdown_ends_open_streams(sample_di
         sub.connect(ready["pub"])
         push = _push(ready["zmq_in"])
         try:
-            # PUB drops reports until the subscription is through: probe until one comes back
-            deadline = time.monotonic() + 20.0
-            while time.monotonic() < deadline:
-                push.send(b"\xc1probe")  # undecodable: one error report each
-                _serve(server, 1)
-                if sub.poll(50):
-                    break
+            _probe_until_subscribed(server, push, sub)
             probes = daemon.error_counts(None)["bad_msgpack"]
             for _ in range(5):
                 push.send(b"\xc1probe")
@@ -110,12 +115,7 @@ def test_shutdown_reports_what_it_did_not_process(sample_dir):
         sub.connect(ready["pub"])
         push = _push(ready["zmq_in"])
         try:
-            deadline = time.monotonic() + 20.0
-            while time.monotonic() < deadline:  # PUB drops reports until the subscription is through
-                push.send(b"\xc1probe")
-                _serve(server, 1)
-                if sub.poll(50):
-                    break
+            _probe_until_subscribed(server, push, sub)
             _reports(sub, 200)
             for m in [P.hello_message("s", clip.skeleton, clip.length_unit_m)] * 50:
                 push.send(P.encode(m))
