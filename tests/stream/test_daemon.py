@@ -318,6 +318,18 @@ def _reports_of(reports, stream):
     ]
 
 
+def _in_batches(d: Daemon, messages: list, sizes=(1, 7, 64, 3, 256, 2)) -> list[dict]:
+    """Every report of ``messages`` handed to ``d.handle_batch`` in batches of
+    varying sizes (what one poll may read)."""
+    reports, i, k = [], 0, 0
+    with np.errstate(all="ignore"):  # should an absurd pose get through, its physics overflows
+        while i < len(messages):
+            n = sizes[k % len(sizes)]
+            reports += d.handle_batch(messages[i : i + n])
+            i, k = i + n, k + 1
+    return reports
+
+
 def test_batched_streams_stay_independent(clips, sample_dir):
     """Stream a's reports (features, matcher input, times) are exactly the same
     whether it is served alone one message at a time or in batches shared with
@@ -337,14 +349,7 @@ def test_batched_streams_stay_independent(clips, sample_dir):
     for i in range(max(len(a), len(b), len(c))):
         mixed += [s[i] for s in (a, b, c) if i < len(s)]
     d = Daemon(FakeIndex(), matcher_factory=_EchoMatcher, debug_features=True, clock=lambda: 0.0)
-    reports, i = [], 0
-    sizes = [1, 7, 64, 3, 256, 2]
-    with np.errstate(all="ignore"):  # should an absurd pose get through, its physics overflows
-        while i < len(mixed):
-            n = sizes[len(reports) % len(sizes)]
-            reports.append(d.handle_batch(mixed[i : i + n]))
-            i += n
-    flat = [r for rs in reports for r in rs]
+    flat = _in_batches(d, mixed)
     assert _reports_of(flat, "a") == _reports_of(ref, "a")
     # b really was hostile: its errors, a restart and a second stream_start, its end
     codes = d.error_counts("b")
@@ -386,13 +391,7 @@ def test_batched_knn_and_matchers_give_each_stream_its_own_reports(sample_index,
         return knn(x, k)
 
     search.knn = counting
-    reports, i, sizes = [], 0, [1, 7, 64, 3, 256, 2]
-    with np.errstate(all="ignore"):
-        while i < len(mixed):
-            n = sizes[len(reports) % len(sizes)]
-            reports.append(d.handle_batch(mixed[i : i + n]))
-            i += n
-    flat = [r for rs in reports for r in rs]
+    flat = _in_batches(d, mixed)
     assert _reports_of(flat, "a") == _reports_of(ref, "a")
     assert any(r["type"] == "best" for r in flat if r.get("stream") == "c")
     assert max(rows) > 8 and sum(rows) > 2 * len(rows)  # the batches' frames were searched together
