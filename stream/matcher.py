@@ -172,6 +172,13 @@ class MatcherConfig(ModelSettings):
     #: that of its best rival of another class (when one came within the
     #: threshold): two classes about as close are "unknown", not a guess; None: off
     class_margin: float | None = None
+    #: open set, a second cue checked on a final match before it is emitted:
+    #: the share of its stream segment's frames that have at least one of
+    #: their ``knn_k`` nearest index poses in the matched class must be at
+    #: least this (the per-frame kNN the candidates come from anyway; an action
+    #: of a class absent from the index rarely has its frames' neighbours in
+    #: one class all along); None: off
+    min_agreement: float | None = None
 
     def __post_init__(self) -> None:
         checks = [
@@ -210,6 +217,7 @@ class MatcherConfig(ModelSettings):
                 "need catchup_frames >= 0, catchup_every >= 1, catchup_cells >= 0",
             ),
             (self.class_margin is None or 0 < self.class_margin <= 1, "class_margin must be in (0, 1]"),
+            (self.min_agreement is None or 0 <= self.min_agreement <= 1, "min_agreement must be in [0, 1]"),
         ]
         for ok, msg in checks:
             if not ok:
@@ -259,6 +267,8 @@ class MatcherModel:
     #: sorted best wrong-class distances of the calibration queries (what an action
     #: of a class absent from the index scores): the ``confidence`` scale; None: no calibration
     wrong_sorted: np.ndarray | None = None
+    #: (motions,) int32 class id of each motion (equal labels, equal ids; the kNN agreement cue)
+    label_ids: np.ndarray | None = None
 
     def confidence(self, distance: np.ndarray | float) -> np.ndarray | float | None:
         """Share of the index's own calibration queries of *other* classes
@@ -338,7 +348,13 @@ def prepare(index: TorqueIndex, config: MatcherConfig | None = None, search: Pos
         source=source,
         margin=cfg.class_margin,
         wrong_sorted=_wrong_sorted(calibration),
+        label_ids=_label_ids([m.get("label") for m in index.motions]),
     )
+
+
+def _label_ids(labels: list) -> np.ndarray:
+    ids: dict[str, int] = {}
+    return np.array([ids.setdefault(str(lb), len(ids)) for lb in labels], dtype=np.int32)
 
 
 def _wrong_sorted(calibration: Calibration | None) -> np.ndarray | None:
@@ -394,6 +410,8 @@ class _Report:
     runner_up: float = field(compare=False, default=math.inf)
     runner_up_label: Any = field(compare=False, default=None)
     support: int = field(compare=False, default=1)
+    #: set when final with ``min_agreement``: the segment's kNN agreement with its label (None: not checked)
+    agreement: float | None = field(compare=False, default=None)
 
 
 class _Pending(NamedTuple):
@@ -450,9 +468,13 @@ class Recognizer:
         vote_k: int = 1,
         pad: float = 1.0,
         margin: float | None = None,
+        min_agreement: float | None = None,
+        agreement: Callable[[_Report], float | None] | None = None,
     ):
         self.hold, self.max_hold, self.frac = hold, max_hold, overlap_fraction
         self.vote_k, self.pad, self.margin = vote_k, pad, margin
+        #: open set: a final match needs ``agreement(r) >= min_agreement`` (None: not checked)
+        self.min_agreement, self.agreement = min_agreement, agreement
         self.pool: list[_Report] = []
         self.emitted: list[tuple[int, int]] = []
 
@@ -492,6 +514,11 @@ class Recognizer:
             spans += [(r.t0, r.t1), (w.t0, w.t1)]
             if self.margin is not None and w.norm > self.margin * w.runner_up:
                 continue  # open set: another class is about as close, too close to call (its rivals stay suppressed)
+            if self.min_agreement is not None and self.agreement is not None:
+                a = self.agreement(w)
+                w = replace(w, agreement=a)
+                if a is not None and a < self.min_agreement:
+                    continue  # open set: the segment's frames do not look like its class (its rivals stay suppressed)
             out.append(w)
         self.pool = waiting
         self.emitted.extend(spans)
@@ -566,8 +593,19 @@ class StreamMatcher:
         self._frames = array("q")
         self._tick = -1
         self._ended = False
+        # the class of each index pose and, per history frame, those of its kNN (the agreement cue)
+        self._label_ids = model.label_ids if model.label_ids is not None else _label_ids(model.labels)
+        self._pose_class = self._label_ids[self.index.pose_motion] if cfg.min_agreement is not None else None
+        self._hist_nb = np.full((self._hist_len, cfg.knn_k), -1, dtype=np.int32)
         self.recognizer = Recognizer(
-            cfg.hold_frames, cfg.max_hold_frames, cfg.overlap_fraction, cfg.vote_k, self.threshold, model.margin
+            cfg.hold_frames,
+            cfg.max_hold_frames,
+            cfg.overlap_fraction,
+            cfg.vote_k,
+            self.threshold,
+            model.margin,
+            cfg.min_agreement,
+            self._agreement,
         )
         self.n_catchup = 0  # patterns added with catch-up so far (diagnostics)
         self.n_catchup_frames = 0  # history frames replayed into them (diagnostics)
@@ -729,6 +767,18 @@ class StreamMatcher:
         spread = float(np.linalg.norm(seg - seg.mean(axis=0), axis=1).mean())
         return spread >= self.config.min_activity * float(self.patterns.spread[int(mt.key)])
 
+    def _agreement(self, r: _Report) -> float | None:
+        """Share of the frames of r's stream segment (the part still in the
+        history) with at least one of their kNN poses in r's class; None when
+        the segment left the history (cannot check)."""
+        if self._pose_class is None:
+            return None
+        lo = max(r.t0, self._tick - self._n_hist + 1)
+        if lo > r.t1:
+            return None
+        nb = self._hist_nb[np.arange(lo, r.t1 + 1) % self._hist_len]
+        return float(np.mean(np.any(nb == self._label_ids[r.motion], axis=1)))
+
     def _to_report(self, mt: Match) -> _Report:
         p = int(mt.key)
         i = int(self.patterns.motion[p])
@@ -760,6 +810,8 @@ class StreamMatcher:
             "runner_up_label": r.runner_up_label,
             "runner_up_distance": float(r.runner_up) if math.isfinite(r.runner_up) else None,
             "support": int(r.support),
+            # open set, with min_agreement: the share of the segment's frames with a kNN pose of its class
+            "agreement": r.agreement,
         }
 
     def best(self) -> dict:
@@ -847,10 +899,16 @@ class StreamMatcher:
         self._times.append(t_s)
         self._frames.append(int(frame_index))
         reports: list[Match] = []
+        if self._pose_class is not None and neighbours is None:  # the agreement cue reads them: search once
+            _, neighbours = self.model.search.knn(x[None, :], self.config.knn_k)
         if not self.config.all_patterns:
             reports += self._admit(*self._hits(x, neighbours))
         reports += self.bank.step(x, self._tick)
         self._hist[self._tick % self._hist_len] = x
+        if self._pose_class is not None:
+            nb = np.ravel(neighbours)[: self.config.knn_k]
+            self._hist_nb[self._tick % self._hist_len] = -1
+            self._hist_nb[self._tick % self._hist_len, : nb.size] = self._pose_class[nb]
         self._n_hist = min(self._n_hist + 1, self._hist_len)
         for mt in reports:
             if self._active(mt):

@@ -101,7 +101,8 @@ def _split(job: tuple[str, str]) -> list[dict]:
     index.matching = compute_matching(index, MatcherConfig(**base).model_settings())  # once per split, as build does
     frames, truth, gaps = build_stream(st_clips, fcfg.rate_hz, gap_s, seed)
     if _STATE.get("dump"):
-        return [_dump_split(actor, left_out, index, base, frames, truth, gaps, fcfg.rate_hz, max(thresholds))]
+        top = "cal" if "cal" in thresholds else max(thresholds)
+        return [_dump_split(actor, left_out, index, base, frames, truth, gaps, fcfg.rate_hz, top)]
     out = []
     runs = {}
     if post_hoc:
@@ -131,9 +132,15 @@ def _dump_split(actor, left_out, index, base, frames, truth, gaps, rate_hz, top)
     class, support, and the pattern's wrong-class p-value (share of the
     pattern's scale-run distances to other classes at or below the match's);
     plus the index's own calibration (per query, best distance per class)."""
-    mcfg = MatcherConfig(**{**base, "threshold": float(top)})
+    mcfg = MatcherConfig(**{**base, "threshold": None if top == "cal" else float(top)})
     model = prepare(index, mcfg)
+    top = model.threshold
     res = run_stream(index, mcfg, frames, rate_hz)
+    # the per-frame kNN the matcher searches anyway (knn_k poses): labels of each frame's neighbours
+    classes = sorted({str(lb) for lb in model.labels})
+    motion_class = np.array([classes.index(str(lb)) for lb in model.labels])
+    _, nb = model.search.knn(index.scale_features(frames).astype(np.float64), mcfg.knn_k)  # the matcher's search
+    nb_class = motion_class[index.pose_motion[nb.reshape(len(frames), -1)]]  # (frames, k)
     pats, rec = model.patterns, index.matching.record
     wrong = rec.scale_scores / model.scale[:, None]
     name_idx = {str(m.get("name")): i for i, m in enumerate(index.motions)}
@@ -144,8 +151,10 @@ def _dump_split(actor, left_out, index, base, frames, truth, gaps, rate_hz, top)
         p = int(np.flatnonzero((pats.motion == i) & (pats.offset == off))[0])
         w = wrong[p][np.isfinite(wrong[p])]
         pv = float((np.sum(w <= e["distance"]) + 1) / (w.size + 1))
-        events.append({k: e[k] for k in ("label", "distance", "start_s", "end_s", "time_s", "runner_up_distance",
-                                          "runner_up_label", "support")} | {"p_wrong": pv})  # fmt: skip
+        seg = nb_class[e["start_frame"] : e["end_frame"] + 1] == classes.index(str(e["label"]))
+        knn = dict(knn_any=float(seg.any(axis=1).mean()), knn_mean=float(seg.mean()), knn_top1=float(seg[:, 0].mean()))
+        keys = ("label", "distance", "start_s", "end_s", "time_s", "runner_up_distance", "runner_up_label", "support")
+        events.append({k: e[k] for k in keys} | {"p_wrong": pv, "agreement": e.get("agreement")} | knn)
     d, own, names = class_distances(index, pats, rec, model.scale)
     cal_thr = model.calibration.threshold if model.calibration is not None else None
     return dict(actor=actor, left_out=left_out, top=float(top), calibrated_threshold=cal_thr, truth=truth,

@@ -377,6 +377,35 @@ def test_final_reports_carry_their_runner_up_and_the_class_margin_rejects_close_
     assert run(0.8, close) == [] and run(0.8, close[2:]) != []
 
 
+def test_min_agreement_drops_final_matches_whose_frames_do_not_look_like_their_class():
+    from torquematch.stream.matcher import Recognizer, _Report
+
+    def run(min_agreement, agreement):
+        rec = Recognizer(hold=0, max_hold=0, overlap_fraction=0.5, min_agreement=min_agreement, agreement=agreement)
+        rec.add(_Report(0.5, 10, 40, 0, 15.0, "x", 1))
+        rec.add(_Report(0.6, 12, 42, 1, 16.0, "y", 2))  # a rival: suppressed by the winner either way
+        return rec.poll(100, [])
+
+    (r,) = run(0.5, lambda r: 0.7)
+    assert (r.label, r.agreement) == ("x", 0.7)
+    assert run(0.8, lambda r: 0.7) == []  # rejected, and its rival stays suppressed
+    assert run(0.8, lambda r: None)  # cannot check (segment left the history): kept
+    (r,) = run(None, lambda r: 0.1)
+    assert r.agreement is None  # off: not even computed
+
+
+def test_min_agreement_keeps_clean_copies_and_carries_the_agreement(synth):
+    index, protos, rng = synth
+    frames, truth = _stream(protos, np.random.default_rng(11), n_clips=6)
+    base = StreamMatcher(index, MatcherConfig())
+    m = StreamMatcher(index, MatcherConfig(min_agreement=0.5))
+    ev0 = sum(_run(base, frames)[::2], [])
+    ev = sum(_run(m, frames)[::2], [])
+    assert all(e["agreement"] is None for e in ev0)
+    assert ev and all(e["agreement"] >= 0.5 for e in ev)
+    _check_recognized(ev, truth)  # warped copies of indexed motions: their frames' neighbours agree
+
+
 def test_unlabelled_index_falls_back_to_the_still_level():
     index, protos, rng = _synthetic(seed=5, n_labels=3, per_label=2)
     for mo in index.motions:
