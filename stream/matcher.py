@@ -771,13 +771,17 @@ class StreamMatcher:
         """Share of the frames of r's stream segment (the part still in the
         history) with at least one of their kNN poses in r's class; None when
         the segment left the history (cannot check)."""
+        return self._agreement_of(r.t0, r.t1, r.motion)
+
+    def _agreement_of(self, t0: int, t1: int, motion: int) -> float | None:
+        """The same over stream ticks t0..t1 and the class of ``motion``."""
         if self._pose_class is None:
             return None
-        lo = max(r.t0, self._tick - self._n_hist + 1)
-        if lo > r.t1:
+        lo = max(t0, self._tick - self._n_hist + 1)
+        if lo > t1:
             return None
-        nb = self._hist_nb[np.arange(lo, r.t1 + 1) % self._hist_len]
-        return float(np.mean(np.any(nb == self._label_ids[r.motion], axis=1)))
+        nb = self._hist_nb[np.arange(lo, t1 + 1) % self._hist_len]
+        return float(np.mean(np.any(nb == self._label_ids[motion], axis=1)))
 
     def _to_report(self, mt: Match) -> _Report:
         p = int(mt.key)
@@ -832,8 +836,9 @@ class StreamMatcher:
                 per_cell = np.where(valid, d / np.maximum(ln, 1), np.inf)
             pos = np.argmin(per_cell, axis=1)
             score = per_cell[np.arange(len(keys)), pos] / self._scale[keys]
+            t_from = start[np.arange(len(keys)), pos]  # first stream tick of each best path
             ok = np.isfinite(score)
-            keys, pos, score = keys[ok], pos[ok], score[ok]
+            keys, pos, score, t_from = keys[ok], pos[ok], score[ok], t_from[ok]
             motion = self.patterns.motion[keys]
             order = np.lexsort((score, motion))  # per motion, best first
             first = np.ones(order.size, dtype=bool)
@@ -844,6 +849,7 @@ class StreamMatcher:
                 i = int(motion[k])
                 frame = int(self.patterns.offset[keys[k]] + pos[k])
                 conf = self.model.confidence(float(score[k]))
+                agree = self._agreement_of(int(t_from[k]), self._tick, i)
                 cands.append(
                     {
                         "motion": self.model.names[i],
@@ -853,6 +859,8 @@ class StreamMatcher:
                         "distance": float(score[k]),
                         "relative_distance": float(score[k]) / self.threshold,
                         "confidence": None if conf is None else float(conf),
+                        # with min_agreement: the kNN agreement of the path's stream frames with its class
+                        **({} if agree is None else {"agreement": agree}),
                     }
                 )
         t = float(self._times[self._tick]) if self._tick >= 0 else 0.0
@@ -860,7 +868,7 @@ class StreamMatcher:
                 "state": self._open_state(cands)}  # fmt: skip
 
     def _open_state(self, cands: list[dict]) -> str:
-        return open_set_state(cands, self.threshold, self.model.margin)
+        return open_set_state(cands, self.threshold, self.model.margin, self.config.min_agreement)
 
     # -- the stream -------------------------------------------------------------
     def push(
@@ -949,13 +957,19 @@ class StreamMatcher:
         return d
 
 
-def open_set_state(cands: list[dict], threshold: float, margin: float | None = None) -> str:
+def open_set_state(
+    cands: list[dict], threshold: float, margin: float | None = None, min_agreement: float | None = None
+) -> str:
     """The open-set state of a ``best`` report's candidates (best first, each
     with ``distance`` and ``label``): "known" when the best one is within the
-    threshold and, with a ``class_margin``, clearly ahead of the best candidate
-    of another class (the rule final matches follow); else "unknown": nothing
+    threshold, with a ``class_margin`` clearly ahead of the best candidate of
+    another class, and with ``min_agreement`` its ``agreement`` (when given)
+    at least that (the rules final matches follow); else "unknown": nothing
     in the index is close enough to call."""
     if not cands or cands[0]["distance"] > threshold:
+        return "unknown"
+    a = cands[0].get("agreement")
+    if min_agreement is not None and a is not None and a < min_agreement:
         return "unknown"
     if margin is None:
         return "known"

@@ -61,7 +61,7 @@ MODES = {
 #: per-class thresholds (``per_class_thresholds``) at these prices of an accepted unknown
 PER_CLASS = {f"per-class mu {mu:g}": mu for mu in (0.5, 1.0, 2.0, 4.0)}
 MARGINS = [None, 0.95, 0.9, 0.85, 0.8]
-AGREE = [("knn_any", a) for a in (0.0, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7)] + [
+AGREE = [("knn_any", a) for a in (0.0, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9)] + [
     ("knn_mean", a) for a in (0.1, 0.15, 0.2, 0.25, 0.3)
 ]
 

@@ -406,6 +406,23 @@ def test_min_agreement_keeps_clean_copies_and_carries_the_agreement(synth):
     _check_recognized(ev, truth)  # warped copies of indexed motions: their frames' neighbours agree
 
 
+def test_best_candidates_carry_their_agreement_and_a_disagreeing_best_is_unknown(synth):
+    from torquematch.stream.matcher import open_set_state
+
+    index, protos, _ = synth
+    m = StreamMatcher(index, MatcherConfig(report_every=1, top_n=3, min_agreement=0.5))
+    seen = []
+    for i, x in enumerate(protos[1]):
+        for r in m.push(i, i / RATE, x):
+            if r["type"] == "best" and r["candidates"]:
+                assert all(0.0 <= c["agreement"] <= 1.0 for c in r["candidates"])
+                seen.append(r)
+    assert seen and seen[-1]["candidates"][0]["label"] == "L1" and seen[-1]["candidates"][0]["agreement"] > 0.5
+    close = [{"distance": 0.5, "label": "x", "agreement": 0.3}]
+    assert open_set_state(close, 1.0) == "known" and open_set_state(close, 1.0, min_agreement=0.5) == "unknown"
+    assert open_set_state([{"distance": 0.5, "label": "x"}], 1.0, min_agreement=0.5) == "known"  # not checked
+
+
 def test_unlabelled_index_falls_back_to_the_still_level():
     index, protos, rng = _synthetic(seed=5, n_labels=3, per_label=2)
     for mo in index.motions:
