@@ -173,11 +173,11 @@ class MatcherConfig(ModelSettings):
     #: threshold): two classes about as close are "unknown", not a guess; None: off
     class_margin: float | None = None
     #: open set, a second cue checked on a final match before it is emitted:
-    #: the share of its stream segment's frames that have at least one of
-    #: their ``knn_k`` nearest index poses in the matched class must be at
-    #: least this (the per-frame kNN the candidates come from anyway; an action
-    #: of a class absent from the index rarely has its frames' neighbours in
-    #: one class all along); None: off
+    #: its kNN agreement, the share of the ``knn_k`` nearest index poses of
+    #: its stream segment's frames that belong to the matched class (the
+    #: per-frame kNN the candidates come from anyway), must be at least this.
+    #: The frames of an action absent from the index rarely keep their
+    #: neighbours in the one class SPRING matched; None: off
     min_agreement: float | None = None
 
     def __post_init__(self) -> None:
@@ -768,9 +768,9 @@ class StreamMatcher:
         return spread >= self.config.min_activity * float(self.patterns.spread[int(mt.key)])
 
     def _agreement(self, r: _Report) -> float | None:
-        """Share of the frames of r's stream segment (the part still in the
-        history) with at least one of their kNN poses in r's class; None when
-        the segment left the history (cannot check)."""
+        """Share of the kNN poses of r's stream segment's frames (the part
+        still in the history; ``knn_k`` per frame) that belong to r's class;
+        None when the segment left the history (cannot check)."""
         return self._agreement_of(r.t0, r.t1, r.motion)
 
     def _agreement_of(self, t0: int, t1: int, motion: int) -> float | None:
@@ -781,7 +781,7 @@ class StreamMatcher:
         if lo > t1:
             return None
         nb = self._hist_nb[np.arange(lo, t1 + 1) % self._hist_len]
-        return float(np.mean(np.any(nb == self._label_ids[motion], axis=1)))
+        return float(np.sum(nb == self._label_ids[motion]) / max(int(np.sum(nb >= 0)), 1))
 
     def _to_report(self, mt: Match) -> _Report:
         p = int(mt.key)
@@ -814,7 +814,7 @@ class StreamMatcher:
             "runner_up_label": r.runner_up_label,
             "runner_up_distance": float(r.runner_up) if math.isfinite(r.runner_up) else None,
             "support": int(r.support),
-            # open set, with min_agreement: the share of the segment's frames with a kNN pose of its class
+            # open set, with min_agreement: the share of the segment's frames' kNN poses in its class
             "agreement": r.agreement,
         }
 

@@ -54,19 +54,25 @@ MODES = {
     "equal": dict(threshold_mode="equal"),
 }
 GOAL = (0.95, 0.90)
+#: kNN-agreement levels (``MatcherConfig.min_agreement``) of the extra curves (dumps with ``knn_mean`` only)
+AGREEMENTS = [0.3, 0.4]
 
 
-def keep(e: dict, t: float, r: float | None) -> bool:
-    """The matcher's rule: within the threshold, and clearly ahead of a rival of another class."""
+def keep(e: dict, t: float, r: float | None, a: float | None = None) -> bool:
+    """The matcher's rule: within the threshold, clearly ahead of a rival of
+    another class (``class_margin`` r), and with a kNN agreement (the
+    ``knn_mean`` the dump carries, ``min_agreement`` a) of at least a."""
     if e["distance"] > t:
+        return False
+    if a is not None and e.get("knn_mean", 1.0) < a:
         return False
     ru = e["runner_up_distance"]
     return r is None or ru is None or e["distance"] <= r * ru
 
 
-def split_counts(s: dict, t: float, r: float | None) -> tuple[int, int, int, int]:
+def split_counts(s: dict, t: float, r: float | None, a: float | None = None) -> tuple[int, int, int, int]:
     """(known clips, recognized, unknown clips, rejected) of one split."""
-    events = [e for e in s["events"] if keep(e, t, r)]
+    events = [e for e in s["events"] if keep(e, t, r, a)]
     sc = score(events, [tuple(x) for x in s["truth"]], [tuple(g) for g in s["gaps"]], RATE_HZ)
     known = [c for c in sc["per_clip"] if c["label"] != s["left_out"]]
     unknown = [c for c in sc["per_clip"] if c["label"] == s["left_out"]]
@@ -149,7 +155,9 @@ def main(argv: list[str] | None = None) -> int:
     modes = {(m, r): {a: [split_counts(s, thr[(s["actor"], s["left_out"])][m], r) for s in splits
                           if s["actor"] == a] for a in actors} for m, r in product(MODES, MARGINS)}  # fmt: skip
     pool = lambda table, key, who: rates([c for a in who for c in table[key][a]])  # noqa: E731
-    out: dict = {"feature_set": dump["feature_set"], "machine": dump["machine"], "splits": len(splits)}
+    tops = [s["top"] for s in splits]
+    top = f"{min(tops):.2f}" if max(tops) - min(tops) < 0.005 else f"{min(tops):.2f}..{max(tops):.2f}"
+    out: dict = {"feature_set": dump["feature_set"], "machine": dump["machine"], "splits": len(splits), "top": top}
     out["curve"] = [dict(threshold=t, margin=r, **pool(fixed, (t, r), actors)) for t, r in fixed]
     out["modes"] = []
     for m, r in modes:
@@ -169,6 +177,11 @@ def main(argv: list[str] | None = None) -> int:
             counts += table[key][a]
         out["cv"][name] = dict(chosen=chosen, **rates(counts))
 
+    out["agreement_curve"] = []
+    if all("knn_mean" in e for s in splits for e in s["events"]):
+        for a, t, r in product(AGREEMENTS, THRESHOLDS, (None, 0.85)):
+            row = rates([split_counts(s, t, r, a) for s in splits])
+            out["agreement_curve"].append(dict(threshold=t, margin=r, agreement=a, **row))
     out["confidence"] = confidence_check(splits)
     for row in out["modes"]:
         if row["margin"] in (None, 0.85):
@@ -211,6 +224,13 @@ def plot(out: dict, path: Path) -> None:
         tag = "distance only" if r is None else f"class margin {r}"
         ax.plot(x, [100 * p["known"] for p in c], "o" + ls, color="C0", ms=3, label=f"known recognized, {tag}")
         ax.plot(x, [100 * p["unknown"] for p in c], "s" + ls, color="C1", ms=3, label=f"unknown rejected, {tag}")
+    for a, ls in zip(AGREEMENTS, ("-.", (0, (1, 1)))):
+        c = [p for p in out.get("agreement_curve", []) if p["margin"] is None and p["agreement"] == a]
+        if c:
+            x = [p["threshold"] for p in c]
+            tag = f"min_agreement {a}"
+            ax.plot(x, [100 * p["known"] for p in c], ls=ls, color="C2", label=f"known recognized, {tag}")
+            ax.plot(x, [100 * p["unknown"] for p in c], ls=ls, color="C3", label=f"unknown rejected, {tag}")
     ax.axhline(95, color="C0", ls=":", lw=0.8)
     ax.axhline(90, color="C1", ls=":", lw=0.8)
     ax.set_xlabel("threshold t on the normalized distance (fixed)")
@@ -227,14 +247,22 @@ def plot(out: dict, path: Path) -> None:
             ax.plot(100 * row["unknown"], 100 * row["known"], "k^" if row["margin"] is None else "kv", ms=5)
             ax.annotate(row["mode"].split(" (")[0] + ("" if row["margin"] is None else " +m"),
                         (100 * row["unknown"], 100 * row["known"]), fontsize=6)  # fmt: skip
+    for a, mk in zip(AGREEMENTS, ("d-.", "x:")):
+        c = [p for p in out.get("agreement_curve", []) if p["margin"] is None and p["agreement"] == a]
+        if c:
+            ux, ky = [100 * p["unknown"] for p in c], [100 * p["known"] for p in c]
+            ax.plot(ux, ky, mk, ms=3, color="C2" if a == AGREEMENTS[0] else "C3", label=f"fixed t, min_agreement {a}")
     ax.axvline(90, color="k", ls=":", lw=0.8)
     ax.axhline(95, color="k", ls=":", lw=0.8)
+    ax.set_ylim(60, 100)  # the trade-off region (the curve runs down to 0 at t = 0.5)
     ax.set_xlabel("% unknown rejected")
     ax.set_ylabel("% known recognized")
     ax.legend(fontsize=7)
     ax.grid(alpha=0.3)
     fig.suptitle(
-        f"open set, {out['feature_set']}, leave one actor and one class out ({out['splits']} splits)", fontsize=9
+        f"open set, {out['feature_set']}, leave one actor and one class out ({out['splits']} splits; "
+        f"one run per split at threshold {out.get('top', '?')}, smaller thresholds cut its final matches)",
+        fontsize=8,
     )
     fig.tight_layout()
     fig.savefig(path, dpi=120)

@@ -61,9 +61,11 @@ MODES = {
 #: per-class thresholds (``per_class_thresholds``) at these prices of an accepted unknown
 PER_CLASS = {f"per-class mu {mu:g}": mu for mu in (0.5, 1.0, 2.0, 4.0)}
 MARGINS = [None, 0.95, 0.9, 0.85, 0.8]
-AGREE = [("knn_any", a) for a in (0.0, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9)] + [
-    ("knn_mean", a) for a in (0.1, 0.15, 0.2, 0.25, 0.3)
-]
+AGREE = (
+    [("knn_any", a) for a in (0.0, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9)]
+    + [("knn_mean", a) for a in (0.1, 0.2, 0.3, 0.4, 0.5, 0.6)]
+    + [("knn_top1", a) for a in (0.2, 0.3, 0.4, 0.5, 0.6)]
+)
 
 
 class Split:
@@ -151,6 +153,10 @@ def rates(c: list[tuple[int, int, int, int]]) -> dict:
     return dict(known=ko / max(k, 1), unknown=ur / max(u, 1), known_clips=k, unknown_clips=u)
 
 
+#: base settings whose kNN-agreement level is cross-validated alone, and the known-recognized cost allowed
+BASES = [("reject 0.2", None), ("reject 0.5", None), ("reject 0.9", None), ("reject 0.9", 0.85), ("youden", 0.85)]
+COST = 0.01
+
 OBJECTIVES = {
     "unknown>=90": lambda r: (r["unknown"] >= 0.90, r["known"] if r["unknown"] >= 0.90 else r["unknown"]),
     "deficit": lambda r: min(r["known"] - 0.95, r["unknown"] - 0.90),
@@ -208,6 +214,30 @@ def main(argv: list[str] | None = None) -> int:
                     f"cross-validated ({name}; {space}): known {100 * res['known']:.1f} % of {res['known_clips']}, "
                     f"unknown rejected {100 * res['unknown']:.1f} % of {res['unknown_clips']}; chosen {chosen}"
                 )
+    # the matcher's cue (MatcherConfig.min_agreement = the knn_mean statistic) on a fixed base setting: its level
+    # chosen on the other actors, the most unknown rejected at a known-recognized cost of at most COST there
+    out["cv_level"] = {}
+    for base in BASES:
+        if len(actors) < 2 or base[0] not in MODES and base[0] not in PER_CLASS:
+            continue
+        levels = [r for r in rules if (r[0], r[1]) == base and r[2][0] in ("knn_mean",)]
+        plain = (base[0], base[1], ("knn_any", 0.0))
+        counts, chosen = [], {}
+        for a in actors:
+            train = [b for b in actors if b != a]
+            floor = pool(plain, train)["known"] - COST
+            ok = [r for r in levels if pool(r, train)["known"] >= floor]
+            best = max(ok, key=lambda r, tr=train: pool(r, tr)["unknown"]) if ok else plain
+            chosen[a] = best[2][1] if best in levels else 0.0
+            counts += table[best][a]
+        res, ref = rates(counts), pool(plain, actors)
+        key = f"{base[0]}, margin {base[1]}"
+        out["cv_level"][key] = dict(chosen=chosen, without=ref, **res)
+        print(
+            f"cross-validated min_agreement on {key}: known {100 * res['known']:.1f} %, unknown rejected "
+            f"{100 * res['unknown']:.1f} % (without: {100 * ref['known']:.1f} / {100 * ref['unknown']:.1f}); "
+            f"level chosen per held-out actor {chosen}"
+        )
     best = max(rules, key=lambda r: OBJECTIVES["unknown>=90"](pool(r, actors)))
     row = pool(best, actors)
     print(f"best in hindsight (unknown>=90, optimistic): {best}: known {100 * row['known']:.1f} %, "
