@@ -90,9 +90,10 @@ def _good_bytes(clip, stream="good") -> list[bytes]:
 
 
 def test_bad_stream_is_counted_while_the_good_one_is_served(clips):
-    alone = _daemon()
+    # no clock-driven health reports: on a loaded machine one run took over 10 s and got one more
+    alone = _daemon(health_s=None)
     ref = [r for b in _good_bytes(clips[0]) for r in alone.handle_bytes(b)]
-    d = _daemon()
+    d = _daemon(health_s=None)
     reports = [r for b in _interleave(_good_bytes(clips[0]), _bad_stream_messages(clips[0])) for r in d.handle_bytes(b)]
     good = [r for r in reports if r.get("stream") == "good"]
     # the good stream's reports are exactly what it gets alone

@@ -397,7 +397,7 @@ def test_min_agreement_drops_final_matches_whose_frames_do_not_look_like_their_c
 def test_min_agreement_keeps_clean_copies_and_carries_the_agreement(synth):
     index, protos, rng = synth
     frames, truth = _stream(protos, np.random.default_rng(11), n_clips=6)
-    base = StreamMatcher(index, MatcherConfig())
+    base = StreamMatcher(index, MatcherConfig(min_agreement=None))
     m = StreamMatcher(index, MatcherConfig(min_agreement=0.5))
     ev0 = sum(_run(base, frames)[::2], [])
     ev = sum(_run(m, frames)[::2], [])
