@@ -107,9 +107,9 @@ def mirror_partners(skeleton: Skeleton) -> np.ndarray:
     every joint name. Raises MotionFormatError when no rule fits or the
     pairing does not respect the hierarchy.
     """
-    from .landmarks import map_landmarks
+    from .landmarks import map_landmarks, with_derived_toes
 
-    lmap = map_landmarks(skeleton)
+    lmap = map_landmarks(with_derived_toes(skeleton))  # a rig without toes pairs by the same rule
     names = skeleton.names
     pairs = [
         (names[lmap.driver_joint[f"l_{p}"]], names[lmap.driver_joint[f"r_{p}"]])

@@ -39,7 +39,7 @@ from . import dynamics as dyn
 from .body import JOINTS, SEGMENTS, BodyModel, body_model_from_landmarks
 from .errors import FeatureError
 from .kinematics import Z_UP_TO_Y_UP_MATRIX, forward_kinematics_matrices, heading_axes, resample
-from .landmarks import LANDMARKS, LandmarkMap, map_landmarks
+from .landmarks import LANDMARKS, LandmarkMap, map_landmarks, motion_with_derived_toes
 from .motion import Motion, Skeleton
 
 # --------------------------------------------------------------------------
@@ -481,6 +481,8 @@ def batch_physics(
     """Physics of every frame of ``motion`` after resampling to ``config.rate_hz``."""
     config = config or FeatureConfig()
     m = _prepare_motion(motion, config.rate_hz)
+    if landmark_map is None:  # feet without toes get derived toe tips, as a live stream's do
+        m = motion_with_derived_toes(m)
     _check_length(m.n_frames, config, motion.source_path or motion.name)
     front = _Frontend(m.skeleton, config, m.up_axis, landmark_map)
     lm, rot = front.raw(m.local_rotations, m.local_positions_m)

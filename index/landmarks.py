@@ -41,7 +41,7 @@ sources give comparable bodies):
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -49,7 +49,7 @@ import numpy as np
 from .errors import LandmarkError
 from .io import read_json_or_text
 from .kinematics import rest_positions
-from .motion import Skeleton
+from .motion import Motion, Skeleton
 
 LANDMARKS: tuple[str, ...] = (
     "pelvis",
@@ -814,6 +814,32 @@ def with_derived_toes(skeleton: Skeleton, user_map: dict | str | Path | None = N
         offsets_m=np.concatenate(offsets),
         is_end_site=np.array(ends),
         channels=tuple(chans),
+    )
+
+
+def derived_joint_frames(skeleton: Skeleton, full: Skeleton) -> tuple[np.ndarray, np.ndarray]:
+    """The per-frame state of the joints ``with_derived_toes`` appended to
+    ``skeleton`` to make ``full``: identity rotations (n, 4) (x, y, z, w) and
+    their rest offsets (n, 3), m (the derived toe tips only follow their foot)."""
+    n = full.n_joints - skeleton.n_joints
+    return np.tile([0.0, 0.0, 0.0, 1.0], (n, 1)), full.offsets_m[skeleton.n_joints :].copy()
+
+
+def motion_with_derived_toes(motion: Motion) -> Motion:
+    """``motion`` with derived toe end sites (``with_derived_toes``) and its
+    frames completed for them; ``motion`` itself when nothing is derived. The
+    same completion a live stream gets, so files without toes index as they stream."""
+    full = with_derived_toes(motion.skeleton)
+    if full is motion.skeleton:
+        return motion
+    rot, pos = derived_joint_frames(motion.skeleton, full)
+    f = motion.n_frames
+    return replace(
+        motion,
+        skeleton=full,
+        local_rotations=np.concatenate([motion.local_rotations, np.broadcast_to(rot, (f, *rot.shape))], axis=1),
+        local_positions_m=np.concatenate([motion.local_positions_m, np.broadcast_to(pos, (f, *pos.shape))], axis=1),
+        metadata=dict(motion.metadata),
     )
 
 

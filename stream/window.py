@@ -138,7 +138,7 @@ class StreamWindow:
         landmark_map: Any = None,
         features_factory: Callable[..., Any] | None = None,
     ):
-        from ..index.landmarks import map_landmarks, with_derived_toes
+        from ..index.landmarks import derived_joint_frames, map_landmarks, with_derived_toes
 
         self.config = config
         self.resampler = Resampler(config.rate_hz)
@@ -147,9 +147,7 @@ class StreamWindow:
         lmap = map_landmarks(full, landmark_map)
         self.landmarks = lmap
         # derived toe end sites: identity rotation, rest offset (they only follow their foot)
-        n_extra = full.n_joints - skeleton.n_joints
-        self._pad_rot = np.tile([0.0, 0.0, 0.0, 1.0], (n_extra, 1)) if n_extra else None
-        self._pad_pos = full.offsets_m[skeleton.n_joints :] if n_extra else None
+        self._pad_rot, self._pad_pos = derived_joint_frames(skeleton, full) if full is not skeleton else (None, None)
         factory = features_factory or _feature_class()
         self.features = factory(full, config, up_axis=up_axis, landmark_map=lmap)
         self._batchable = hasattr(self.features, "stage")

@@ -115,3 +115,20 @@ def test_build_stores_the_matcher_data(built):
     # settings that only read the record differently reuse it too; others compute anew
     assert prepare(ix, MatcherConfig(threshold_mode="youden")).source == "file"
     assert prepare(ix, MatcherConfig(scale_queries=3)).source == "computed"
+
+
+def test_a_bvh_without_toes_indexes_like_it_streams(sample_dir, tmp_path):
+    """A rig whose feet end at the ankle (many VMC/Unity exports) gets the
+    derived toe tips a live stream gets, instead of being skipped."""
+    from tests.index.test_features import _without_joints
+    from torquematch.index.bvh import write_bvh
+    from torquematch.index.features import FeatureConfig, batch_features
+    from torquematch.index.io import load_motion
+
+    m = _without_joints(load_motion(sample_dir / "cmu" / "02_01.bvh"), {"lFoot_end", "rFoot_end"})
+    write_bvh(m, tmp_path / "no_toes.bvh")
+    cfg = FeatureConfig(feature_set="T30")
+    index, report = build_index([tmp_path / "no_toes.bvh"], tmp_path / "db.tqm", cfg, jobs=1, progress=io.StringIO())
+    assert len(index.motions) == 1 and not report.skipped
+    ref = batch_features(load_motion(tmp_path / "no_toes.bvh"), cfg)
+    assert np.allclose(index.features, ref.astype(np.float32), rtol=1e-5, atol=1e-5)

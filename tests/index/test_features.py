@@ -10,6 +10,7 @@ stands and faces and to the up axis.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import numpy as np
@@ -31,6 +32,7 @@ from torquematch.index.features import (
 )
 from torquematch.index.io import load_motion
 from torquematch.index.kinematics import quat_apply, quat_multiply, resample
+from torquematch.index.motion import Skeleton
 
 BW_N = 73.0 * 9.81
 ALL_SET = "T5+T10+T15+T30+P15+P30+J15+J30+C3"
@@ -487,3 +489,54 @@ def test_last_physics_of_a_shared_computation_is_the_streams_own(sample_dir):
                 for name in ("joint_torques_nm", "contact_forces_n", "com_m", "floor_m", "residual"):
                     assert np.allclose(getattr(ps, name), getattr(pa, name), rtol=0, atol=1e-9), name
                 assert np.allclose(ps.kin.landmarks_m, pa.kin.landmarks_m, rtol=0, atol=1e-12)
+
+
+def _without_joints(m, drop: set[str]):
+    """Motion ``m`` without the joints ``drop`` and their descendants (a
+    sender or exporter that writes no toes)."""
+    sk = m.skeleton
+    gone: set[int] = set()
+    for j, n in enumerate(sk.names):
+        if n in drop or (j > 0 and sk.parents[j] in gone):
+            gone.add(j)
+    keep = [j for j in range(sk.n_joints) if j not in gone]
+    new = {j: i for i, j in enumerate(keep)}
+    bare = Skeleton(
+        names=tuple(sk.names[j] for j in keep),
+        parents=np.array([new[sk.parents[j]] if j else -1 for j in keep]),
+        offsets_m=sk.offsets_m[keep],
+        is_end_site=sk.is_end_site[keep],
+        channels=tuple(sk.channels[j] for j in keep),
+    )
+    return dataclasses.replace(
+        m, skeleton=bare, local_rotations=m.local_rotations[:, keep], local_positions_m=m.local_positions_m[:, keep]
+    )
+
+
+@pytest.mark.parametrize(
+    "name, toes",
+    [
+        ("hdm05/HDM_bd_jogLeftCircle4StepsRstart_001_120.amc", {"ltoes", "rtoes"}),
+        ("cmu/02_01.bvh", {"lFoot_end", "rFoot_end"}),  # this rig's toe tip is the foot's end site
+    ],
+)
+def test_files_without_toes_get_the_live_streams_derived_toes(sample_dir, name, toes):
+    from torquematch.index.landmarks import motion_with_derived_toes
+
+    m = load_motion(sample_dir / name)
+    bare = _without_joints(m, toes)
+    with pytest.raises(TorquematchError, match="l_toe"):
+        F.map_landmarks(bare.skeleton)
+    cfg = FeatureConfig()
+    ph = batch_physics(bare, cfg)  # raised before: a toe-less file could not be indexed
+    # physics still holds: walking carries body weight on average
+    assert ph.ground_reaction_n[:, 1].mean() / BW_N == pytest.approx(1.0, abs=0.10)
+    got = batch_features(bare, cfg)
+    # the streaming driver on the completed frames (what stream.window feeds it) gives the same features
+    full = motion_with_derived_toes(F._prepare_motion(bare, cfg.rate_hz))
+    assert full.skeleton.n_joints == bare.skeleton.n_joints + 2
+    _assert_same(_stream(full, cfg), got, 1e-9)
+    # and close to the features with the recorded toes: the derived tips are proportions, not these feet
+    ref = batch_features(m, cfg)
+    corr = [np.corrcoef(got[:, d], ref[:, d])[0, 1] for d in range(ref.shape[1]) if ref[:, d].std() > 1e-6]
+    assert np.median(corr) > 0.9, np.round(corr, 3)
