@@ -597,7 +597,7 @@ class StreamMatcher:
         # the class of each index pose and, per history frame, those of its kNN (the agreement cue)
         self._label_ids = model.label_ids if model.label_ids is not None else _label_ids(model.labels)
         self._pose_class = self._label_ids[self.index.pose_motion] if cfg.min_agreement is not None else None
-        self._hist_nb = np.full((self._hist_len, cfg.knn_k), -1, dtype=np.int32)
+        self._hist_nb = np.full((self._hist_len if self._pose_class is not None else 1, cfg.knn_k), -1, dtype=np.int32)
         self.recognizer = Recognizer(
             cfg.hold_frames,
             cfg.max_hold_frames,
@@ -916,6 +916,7 @@ class StreamMatcher:
         self._hist[self._tick % self._hist_len] = x
         if self._pose_class is not None:
             nb = np.ravel(neighbours)[: self.config.knn_k]
+            nb = nb[(nb >= 0) & (nb < self._pose_class.size)]  # an approximate search may pad with -1
             self._hist_nb[self._tick % self._hist_len] = -1
             self._hist_nb[self._tick % self._hist_len, : nb.size] = self._pose_class[nb]
         self._n_hist = min(self._n_hist + 1, self._hist_len)
