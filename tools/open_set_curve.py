@@ -55,7 +55,7 @@ MODES = {
 }
 GOAL = (0.95, 0.90)
 #: kNN-agreement levels (``MatcherConfig.min_agreement``) of the extra curves (dumps with ``knn_mean`` only)
-AGREEMENTS = [0.3, 0.4]
+AGREEMENTS = [0.2, 0.3]
 
 
 def keep(e: dict, t: float, r: float | None, a: float | None = None) -> bool:
