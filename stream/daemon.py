@@ -195,6 +195,9 @@ class Daemon:
         self.dropping: OrderedDict[str, _Dropping] = OrderedDict()
         # streams with frames staged on their window, waiting for the batch's advance_windows
         self._staged: dict[str, StreamState] = {}
+        #: more counters for the health report's ``executor`` field (a sharded executor's
+        #: ``health_fields``: per-worker backlog, drops, restarts); set by the Server, None: none
+        self.health_extra: Callable[[], dict | None] | None = None
 
     def prepare(self) -> None:
         """Prepare what every stream's matcher shares (patterns, threshold, the
@@ -281,9 +284,10 @@ class Daemon:
 
     def health(self, max_listed: int = 16) -> dict:
         """The ``health`` report: open streams, totals, and the streams most
-        behind real time (``behind_s``, at most ``max_listed``)."""
+        behind real time (``behind_s``, at most ``max_listed``); with a sharded
+        executor also its counters (``executor``, from ``health_extra``)."""
         worst = sorted(self.streams.values(), key=lambda st: -st.behind_s)[:max_listed]
-        return {
+        out = {
             "v": P.VERSION, "type": "health", "stream": None, "open_streams": len(self.streams),
             "messages": self.messages, "closed_streams": self.closed_streams,
             "errors": int(sum(self.error_totals.values())), "errors_not_reported": self.limiter.total_suppressed,
@@ -291,6 +295,10 @@ class Daemon:
                          "max_behind_s": round(st.max_behind_s, 3)} for st in worst],
             "behind_real_time": sum(1 for st in self.streams.values() if st.behind_s > self.warn_behind_s),
         }  # fmt: skip
+        extra = self.health_extra() if self.health_extra is not None else None
+        if extra is not None:
+            out["executor"] = extra
+        return out
 
     def _safe_finish(self, st: StreamState, reason: str | None = None) -> list[dict]:
         try:

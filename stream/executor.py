@@ -156,6 +156,9 @@ class InProcessExecutor:
     def open_streams(self) -> int:
         return len(self.daemon.streams)
 
+    def health_fields(self) -> dict | None:
+        return None  # the daemon's own health report says it all
+
     def stats(self) -> dict:
         return {"executor": "in-process", "workers": 1, "messages": self.daemon.messages,
                 "open_streams": len(self.daemon.streams)}  # fmt: skip
@@ -431,6 +434,7 @@ class _Batch:
     submitted: list[float]  # time.perf_counter() at submit, one per message
     sent_s: float
     streams: set  # stream ids with a message in this batch
+    frames: int = 0  # frame messages among them
 
 
 @dataclass
@@ -442,11 +446,17 @@ class _Slot:
     calls: int = 0  # batches (calls) handed to it: messages / calls is its mean batch
     last_call_s: float = 0.0  # time.perf_counter() of the latest call
     done: int = 0  # whose reports came back
+    frames_done: int = 0  # frame messages among them
+    dropped: int = 0  # frames dropped from its queue by drop-oldest
     deaths: int = 0
+    restarts: int = 0  # fresh workers put in the slot after a death
     warned_s: float = 0.0
 
     def backlog(self) -> int:
         return len(self.queue) + sum(len(b.submitted) for b in self.inflight)
+
+    def backlog_frames(self) -> int:
+        return sum(1 for it in self.queue if it[3]) + sum(b.frames for b in self.inflight)
 
 
 class ShardedExecutor:
@@ -560,6 +570,7 @@ class ShardedExecutor:
             if is_frame:
                 del q[i]
                 self.dropped[sid] += 1
+                self.slots[slot].dropped += 1
                 if self.dropped[sid] % OVERLOAD_REPORT_EVERY == 1:
                     self._ready.append(
                         self._error(
@@ -629,18 +640,20 @@ class ShardedExecutor:
         return len(self.owner)
 
     def stats(self) -> dict:
-        """Counters: per worker its backlog (messages queued + in flight), the
-        age of its oldest batch in flight (s), messages handled, deaths; frames
-        dropped (drop-oldest) and discarded (lost streams); latency quantiles
-        (submit -> reports back, ms)."""
+        """Counters: per worker its backlog (messages queued + in flight, and
+        the frames among them), the age of its oldest batch in flight (s),
+        messages and frames handed to it and handled (reports back), frames
+        dropped from its queue (drop-oldest), deaths and restarts; totals of
+        frames dropped and messages discarded (lost streams); latency
+        quantiles (submit -> reports back, ms)."""
         now = time.perf_counter()
         workers = []
         for i, s in enumerate(self.slots):
             workers.append({
-                "slot": i, "alive": s.alive, "backlog": s.backlog(), "queued": len(s.queue),
-                "inflight_batches": len(s.inflight), "messages": s.messages, "calls": s.calls, "done": s.done,
-                "deaths": s.deaths,
-                "oldest_batch_age_s": (now - s.inflight[0].sent_s) if s.inflight else 0.0,
+                "slot": i, "alive": s.alive, "backlog": s.backlog(), "backlog_frames": s.backlog_frames(),
+                "queued": len(s.queue), "inflight_batches": len(s.inflight), "messages": s.messages, "calls": s.calls,
+                "done": s.done, "frames_done": s.frames_done, "dropped": s.dropped, "deaths": s.deaths,
+                "restarts": s.restarts, "oldest_batch_age_s": (now - s.inflight[0].sent_s) if s.inflight else 0.0,
                 "streams": sum(1 for v in self.owner.values() if v == i),
             })  # fmt: skip
         out = {"executor": self.name, "workers": len(self.slots), "policy": self.policy, "queue_max": self.queue_max,
@@ -653,6 +666,38 @@ class ShardedExecutor:
             lat = np.asarray(self.latencies) * 1e3
             out["latency_ms"] = {"p50": float(np.percentile(lat, 50)), "p99": float(np.percentile(lat, 99)),
                                  "max": float(lat.max()), "n": int(lat.size)}  # fmt: skip
+        return out
+
+    def health_fields(self) -> dict:
+        """The ``executor`` field of the front door's periodic ``health``
+        report (docs/streaming.md, report types), also logged: per worker
+        ``backlog`` / ``backlog_frames`` (queued + in flight: a stalled worker
+        shows here, not as silent loss), ``oldest_batch_age_s``, ``messages``
+        / ``frames`` handled (reports back), ``dropped`` (its frames dropped
+        by drop-oldest), ``restarts``, ``alive``, ``streams``; and totals."""
+        st = self.stats()
+        workers = [{"worker": w["slot"], "alive": w["alive"], "streams": w["streams"], "backlog": w["backlog"],
+                    "backlog_frames": w["backlog_frames"], "oldest_batch_age_s": round(w["oldest_batch_age_s"], 3),
+                    "messages": w["done"], "frames": w["frames_done"], "dropped": w["dropped"],
+                    "restarts": w["restarts"]} for w in st["per_worker"]]  # fmt: skip
+        out = {"name": self.name, "policy": self.policy, "queue_max": self.queue_max, "backlog": st["backlog"],
+               "dropped": st["dropped"], "dropped_lost": st["dropped_lost"], "lost_streams": st["lost_streams"],
+               "workers": workers}  # fmt: skip
+        if "latency_ms" in st:
+            out["latency_p99_ms"] = round(st["latency_ms"]["p99"], 2)
+        log.info(
+            "executor %s: backlog %d, dropped %d, discarded %d | %s",
+            self.name,
+            out["backlog"],
+            out["dropped"],
+            out["dropped_lost"],
+            "; ".join(
+                f"worker {w['worker']}{'' if w['alive'] else ' DEAD'}: backlog {w['backlog']} "
+                f"({w['backlog_frames']} frames, oldest {w['oldest_batch_age_s']:.1f} s), handled {w['messages']} "
+                f"messages ({w['frames']} frames), dropped {w['dropped']}, restarts {w['restarts']}"
+                for w in workers
+            ),
+        )
         return out
 
     def worker_info(self) -> list[dict]:
@@ -679,7 +724,9 @@ class ShardedExecutor:
             n = min(self.batch_max, len(s.queue))
             items = [s.queue.popleft() for _ in range(n)]
             handle = self.backend.call(slot, [it[0] for it in items])
-            s.inflight.append(_Batch(handle, [it[1] for it in items], time.perf_counter(), {it[2] for it in items}))
+            frames = sum(1 for it in items if it[3])
+            s.inflight.append(_Batch(handle, [it[1] for it in items], time.perf_counter(), {it[2] for it in items},
+                                     frames))  # fmt: skip
             s.messages += n
             s.calls += 1
             s.last_call_s = time.perf_counter()
@@ -719,6 +766,7 @@ class ShardedExecutor:
         now = time.perf_counter()
         self.latencies.extend(now - t for t in batch.submitted)
         s.done += len(batch.submitted)
+        s.frames_done += batch.frames
         plain = []
         for r in reports:
             kind = r.get("type")
@@ -752,6 +800,7 @@ class ShardedExecutor:
                 )
             )
         s.alive = bool(self.backend.respawn(slot))
+        s.restarts += int(s.alive)
         if not self.alive():
             log.error("no live worker left")
 

@@ -40,6 +40,15 @@ log = logging.getLogger("torquematch.daemon")
 
 # Attributes of the index object that are rebuilt per process rather than shipped.
 _PER_PROCESS = ("_tree",)
+# Ray passes a call's argument inline (in the call's own message) when it is under 100 KiB
+# (max_direct_call_object_size); a larger one goes through the object store, a put here and a get
+# in the worker per call (measured: ~6 us per message more, wall, in batches of 256 frame messages
+# of 1.3 kB). A batch is therefore sent as several arguments of at most this many bytes each.
+INLINE_BYTES = 64 * 1024
+# Messages per call to a worker: one poll's worth (server.SocketSettings.batch). With 64, a worker's
+# handle_batch cost ~15-20 % more CPU per message than the in-process daemon's 256-message batches
+# (docs/scaling.md, "Why one Ray worker was slower than in-process").
+RAY_BATCH_MAX = 256
 
 
 def index_state(index: Any) -> dict:
@@ -58,6 +67,25 @@ def index_from_state(state: dict) -> Any:
     for k in _PER_PROCESS:
         setattr(index, k, None)
     return index
+
+
+def inline_chunks(items: list[Any], limit: int = INLINE_BYTES) -> list[list[Any]]:
+    """``items`` (wire messages, control items) cut, in order, into lists of
+    at most ``limit`` bytes of messages each (one message larger than that
+    makes its own list): each list is one call argument Ray sends inline."""
+    out: list[list[Any]] = []
+    cur: list[Any] = []
+    size = 0
+    for it in items:
+        n = len(it) if isinstance(it, (bytes, bytearray, memoryview)) else 64
+        if cur and size + n > limit:
+            out.append(cur)
+            cur, size = [], 0
+        cur.append(it)
+        size += n
+    if cur:
+        out.append(cur)
+    return out
 
 
 class RayShardWorker(ShardWorker):
@@ -90,6 +118,10 @@ class RayShardWorker(ShardWorker):
             "setup_s": self.setup_s,
             "index_shared": not self.daemon.index.features.flags.writeable,
         }
+
+    def handle_chunks(self, *chunks: list[Any]) -> list[dict]:
+        """One call's batch, sent as several inline arguments (inline_chunks)."""
+        return self.handle([it for chunk in chunks for it in chunk])
 
     def ping(self) -> bool:
         return True
@@ -145,7 +177,7 @@ class RayBackend:
     # (a round trip to Ray's core worker: ~40 us of CPU and ~0.1 ms each, which a poll loop pays
     # hundreds of times per second while work is in flight).
     def call(self, slot: int, items: list[bytes | None]) -> Future:
-        return self.actors[slot].handle.remote(items).future()
+        return self.actors[slot].handle_chunks.remote(*inline_chunks(items)).future()
 
     def ready(self, handles: list[Future], timeout: float | None = 0) -> set:
         if timeout != 0:  # block for the first one, then take every one finished by now
@@ -204,7 +236,11 @@ def ray_executor(index: Any, n_workers: int = 2, address: str | None = None, dae
     """A ShardedExecutor over ``n_workers`` Ray actors (see RayBackend);
     ``executor_kwargs`` are ShardedExecutor's (queue_max, batch_max,
     max_inflight, policy, linger_s: 5 ms by default, well under the features'
-    100 ms look-ahead, so that a moderate load makes fewer, larger Ray calls)."""
+    100 ms look-ahead, so that a moderate load makes fewer, larger Ray calls;
+    batch_max: 256 by default, what one poll of the front door reads
+    (SocketSettings.batch): a worker's ``handle_batch`` then gets the batches
+    the in-process daemon gets, whose cost per message falls with the batch)."""
     executor_kwargs.setdefault("linger_s", 0.005)
+    executor_kwargs.setdefault("batch_max", RAY_BATCH_MAX)
     backend = RayBackend(index, n_workers, address, daemon_kwargs, worker_cpus, feed=feed)
     return ShardedExecutor(backend, index, name=f"ray x{n_workers}", **executor_kwargs)

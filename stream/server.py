@@ -92,6 +92,9 @@ class Server:
         self.daemon = daemon
         # executor seam (stream/executor.py): where per-stream work runs; default in-process on this thread
         self.executor = executor if executor is not None else as_executor(daemon)
+        if getattr(self.executor, "daemon", None) is not daemon and hasattr(daemon, "health_extra"):
+            # sharded: the health reports this daemon makes carry the workers' counters (backlog, drops, restarts)
+            daemon.health_extra = getattr(self.executor, "health_fields", None)
         # reload / add-a-recording: off the poll loop, one at a time (teach.py)
         self.keeper = keeper or IndexKeeper(daemon.index_info.get("path"), daemon.index, daemon.matcher_config,
                                             prepare=factory_prepare(daemon.matcher_factory))  # fmt: skip

@@ -72,6 +72,7 @@ from torquematch.index.io import load_motion  # noqa: E402
 from torquematch.stream import protocol as P  # noqa: E402
 from torquematch.stream.daemon import Daemon, load_daemon_index  # noqa: E402
 from torquematch.stream.executor import InProcessExecutor, ShardedExecutor, _peek, memory_info  # noqa: E402
+from torquematch.stream.ray_executor import RAY_BATCH_MAX  # noqa: E402
 from torquematch.stream.replay import stream_messages  # noqa: E402
 
 
@@ -227,6 +228,9 @@ class NoopWorker:
     def handle(self, items: list) -> list:
         return []
 
+    def handle_chunks(self, *chunks: list) -> list:
+        return []
+
     def ping(self) -> bool:
         return True
 
@@ -337,7 +341,15 @@ def main() -> int:
     ap.add_argument("--repeat", type=int, default=5, help="saturation rounds per configuration, interleaved (median)")
     ap.add_argument("--load", type=float, default=0.5, help="paced load, fraction of the slowest saturation rate")
     ap.add_argument("--paced-s", type=float, default=6.0, help="seconds of paced sending per configuration")
-    ap.add_argument("--batch", type=int, default=64, help="ShardedExecutor batch_max (messages per worker call)")
+    ap.add_argument(
+        "--batch", type=int, default=RAY_BATCH_MAX, help="ShardedExecutor batch_max (messages per worker call)"
+    )
+    ap.add_argument(
+        "--before-batch",
+        type=int,
+        default=64,
+        help="also run Ray x1 with this batch_max (the setting before 256; 0: skip)",
+    )
     ap.add_argument("--senders", type=int, default=2, help="sender processes of the through-sockets run (0: skip it)")
     ap.add_argument("--json", default=None, metavar="OUT")
     args = ap.parse_args()
@@ -384,6 +396,8 @@ def main() -> int:
         "ray x1": (1, lambda: ray_executor(index, 1, batch_max=args.batch)),
         "ray x2": (2, lambda: ray_executor(index, 2, batch_max=args.batch)),
     }
+    if args.before_batch:
+        makers[f"ray x1 b{args.before_batch}"] = (1, lambda: ray_executor(index, 1, batch_max=args.before_batch))
     executors, setup = {}, {}
     for name, (_, make) in makers.items():
         t = time.perf_counter()
@@ -499,6 +513,18 @@ def main() -> int:
     in_us = c["in-process"]["worker_cpu_us_per_msg"]
     results["overhead"] = {"us_per_msg_by_batch": over, "round_trip_ms": rtt_ms, "peek_us": peek_us,
                            "ray_x1_cpu_minus_in_process_us": x1_us - in_us}  # fmt: skip
+    before = f"ray x1 b{args.before_batch}"
+    if before in c:  # the same figures with the batch_max used before (the per-worker slowdown's cause)
+        b_us = c[before]["front_cpu_us_per_msg"] + c[before]["worker_cpu_us_per_msg"]
+        results["overhead"]["ray_x1_before_cpu_minus_in_process_us"] = b_us - in_us
+        print(
+            f"before (batch_max {args.before_batch}): ray x1 {c[before]['saturation_median']:.0f} msg/s = "
+            f"{c[before]['saturation_median'] / c['in-process']['saturation_median']:.2f}x in-process; CPU per "
+            f"message (front + worker) {b_us:.0f} us: {b_us - in_us:+.0f} us vs in-process (worker inside handle "
+            f"{c[before]['worker_handle_cpu_us_per_msg']:.0f} us, batch_max {args.batch}: "
+            f"{c['ray x1']['worker_handle_cpu_us_per_msg']:.0f} us, in-process {in_us:.0f} us)",
+            flush=True,
+        )
     print(
         f"Ray's own cost per message: {over[args.batch]:.1f} us wall through no-op workers in batches of "
         f"{args.batch} ({over[1]:.0f} us unbatched; routing peek {peek_us:.1f} us of it); one call round trip "

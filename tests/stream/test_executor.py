@@ -119,6 +119,9 @@ def test_killed_worker_costs_only_its_streams_which_restart_from_hello(clip):
             else:
                 assert got[s] == expected[s], f"stream {s} on a live worker changed"
         assert ex.stats()["per_worker"][victim]["deaths"] == 1 and ex.stats()["dropped_lost"] > 0
+        health = ex.health_fields()
+        assert [w["restarts"] for w in health["workers"]] == [int(w == victim) for w in range(2)]
+        assert health["lost_streams"] == len(doomed) and health["dropped_lost"] == ex.stats()["dropped_lost"]
         # the next hello opens a lost stream afresh (on the respawned or the other worker)
         again = [P.encode(m) for m in stream_messages([clip], "s0")]
         got2 = _by_stream(_run(ex, again))["s0"]
@@ -159,7 +162,44 @@ def test_stalled_worker_shows_as_backlog_and_drop_oldest_counts(clip):
             assert got[s][-1]["type"] == "stream_end" and got[s][-1]["frames_in"] < expected[s][-1]["frames_in"]
         for s in others:
             assert ex.dropped[s] == 0 and got[s] == expected[s]
+        per = ex.health_fields()["workers"]
+        assert per[stalled]["dropped"] == sum(ex.dropped[s] for s in mine) and per[1 - stalled]["dropped"] == 0
     finally:
+        ex.close()
+
+
+def test_a_stalled_worker_shows_as_backlog_in_the_health_report(clip):
+    # the stall is deterministic: the worker's thread waits on an event (ThreadBackend.pause) until resumed
+    ex, backend = _sharded(2, batch_max=4, max_inflight=1, queue_max=10_000)
+    stalled = choose_worker("s0", [0, 1])
+    mine = _interleaved(clip, [s for s in STREAMS if choose_worker(s, [0, 1]) == stalled])
+    others = _interleaved(clip, [s for s in STREAMS if choose_worker(s, [0, 1]) != stalled])
+    frames = {id(m): P.decode_raw(m)["type"] == "frame" for m in mine + others}
+    front = _daemon()  # the front door's daemon: its health report carries the executor's counters
+    front.health_extra = ex.health_fields
+    try:
+        backend.pause(stalled)
+        for m in mine + others:
+            ex.submit(m)
+            ex.poll()
+        deadline = time.monotonic() + 30  # only a guard: the loop ends when the live worker has caught up
+        while ex.stats()["per_worker"][1 - stalled]["backlog"] and time.monotonic() < deadline:
+            ex.poll()
+            time.sleep(0.001)
+        health = front.health()
+        h = health["executor"]
+        w, o = h["workers"][stalled], h["workers"][1 - stalled]
+        assert w["backlog"] == len(mine) and w["backlog_frames"] == sum(frames[id(m)] for m in mine)
+        assert w["messages"] == 0 and w["dropped"] == 0 and w["alive"], "stalled, not lost: nothing dropped"
+        assert o["backlog"] == 0 and o["messages"] == len(others) and o["frames"] == sum(frames[id(m)] for m in others)
+        assert h["backlog"] == len(mine) and h["dropped"] == 0
+        P.encode(health)  # the report goes on the wire as msgpack
+        backend.resume(stalled)
+        ex.drain(None)
+        w = front.health()["executor"]["workers"][stalled]
+        assert w["backlog"] == 0 and w["messages"] == len(mine) and w["restarts"] == 0
+    finally:
+        backend.resume(stalled)
         ex.close()
 
 
@@ -185,7 +225,8 @@ def test_server_with_a_sharded_executor_over_zeromq(clip):
 
     ex, _ = _sharded(2)
     try:
-        with DaemonThread(_daemon(), executor=ex) as d:
+        front = _daemon()
+        with DaemonThread(front, executor=ex) as d:
             col = Collector(d.endpoints["pub"])
             try:
                 col.subscribe_handshake(d.endpoints["zmq_in"])
@@ -200,6 +241,7 @@ def test_server_with_a_sharded_executor_over_zeromq(clip):
                 col.close()
         ends = [r for r in reps if r["type"] == "stream_end"]
         assert sorted(r["stream"] for r in ends) == ["a", "b"]
+        assert front.health_extra == ex.health_fields, "the Server puts the workers' counters in health reports"
         assert all(r["frames_in"] == clip.n_frames for r in ends)
     finally:
         ex.close()
@@ -356,3 +398,16 @@ def test_a_failing_call_costs_its_workers_streams_not_the_front_door(clip):
                 assert got[s] == expected[s], s
     finally:
         ex.close()
+
+
+def test_a_ray_call_is_cut_into_inline_arguments_in_order():
+    from torquematch.stream.ray_executor import inline_chunks
+
+    items = [bytes(1300)] * 300 + [None, ("swap", None, {}, 0), bytes(200_000), bytes(10)]
+    chunks = inline_chunks(items, limit=64 * 1024)
+    assert [it for c in chunks for it in c] == items, "nothing lost, nothing reordered"
+    for c in chunks:
+        size = sum(len(it) for it in c if isinstance(it, bytes))
+        assert size <= 64 * 1024 or len(c) == 1, "an argument over Ray's inline size goes through the object store"
+    assert len(chunks) == 300 * 1300 // (64 * 1024) + 1 + 2  # the full lists, the rest, the big one, the last
+    assert inline_chunks([]) == []
