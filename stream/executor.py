@@ -83,6 +83,7 @@ from .daemon import Daemon
 log = logging.getLogger("torquematch.daemon")
 
 POLICIES = ("block", "drop-oldest")
+_QUEUED, _ANSWERED, _DROPPED = 0, 1, 2  # states of a message in a stream's history (resume)
 OVERLOAD_REPORT_EVERY = 100  # one overload error report per this many dropped frames of a stream
 LATENCY_SAMPLES = 200_000  # latency samples kept (a ring) for stats()
 # envelopes a worker's reply may carry besides reports (taken out by ShardedExecutor, never emitted)
@@ -248,6 +249,7 @@ class ShardWorker:
             daemon = LiveFeed(daemon, physics=bool(feed.get("physics")), status_every_s=float(feed.get(
                 "status_every_s", 0.0)), sink=sink, physics_half_width=feed.get("physics_half_width"))  # fmt: skip
         self.daemon = daemon
+        self._muted: set[str] = set()  # streams being replayed (resume): their reports are dropped
         self.handle_cpu_s = 0.0  # CPU time spent inside handle (this thread): the rest of cpu_s is the runtime's
 
     def handle(self, items: list[Any]) -> list[dict]:
@@ -265,17 +267,27 @@ class ShardWorker:
                 run.append(bytes(item))
                 continue
             if run:
-                out.extend(self.daemon.handle_batch(run))
+                out.extend(self._unmuted(self.daemon.handle_batch(run)))
                 run = []
-            out.extend(self.daemon.close_all() if item is None else self._swap(item))
+            if item is None:
+                out.extend(self._unmuted(self.daemon.close_all()))
+            elif item[0] in ("mute", "unmute"):  # a resumed stream's replay: its reports were published once
+                (self._muted.add if item[0] == "mute" else self._muted.discard)(item[1])
+            else:
+                out.extend(self._swap(item))
         if run:
-            out.extend(self.daemon.handle_batch(run))
+            out.extend(self._unmuted(self.daemon.handle_batch(run)))
         # slow requests (a recording to add) are the front door's to run: sent back with the reports
         out.extend({"type": REQUEST_ENVELOPE, "request": r} for r in self.daemon.take_requests())
         if self._view:
             out.append({"type": VIEW_ENVELOPE, "reports": self._view[:]})
             self._view.clear()
         return out
+
+    def _unmuted(self, reports: list[dict]) -> list[dict]:
+        if not self._muted:
+            return reports
+        return [r for r in reports if r.get("stream") not in self._muted]
 
     def shared_index(self, payload: Any) -> Any:
         """The index a swap item carries (here: the index itself; Ray: a reference to its shared state)."""
@@ -435,11 +447,13 @@ class _Batch:
     sent_s: float
     streams: set  # stream ids with a message in this batch
     frames: int = 0  # frame messages among them
+    entries: list = field(default_factory=list)  # their streams' history entries (resume), marked answered on return
+    sids: list = field(default_factory=list)  # each message's stream id (None: unreadable or a control item)
 
 
 @dataclass
 class _Slot:
-    queue: deque = field(default_factory=deque)  # (data, submitted_s, stream, is_frame)
+    queue: deque = field(default_factory=deque)  # (data, submitted_s, stream, is_frame, history entry or None)
     inflight: deque = field(default_factory=deque)  # _Batch, oldest first
     alive: bool = True
     messages: int = 0  # handed to this worker
@@ -469,10 +483,14 @@ class ShardedExecutor:
     policy : "block" or "drop-oldest" when a worker's queue is full
     linger_s : at most one call per worker this often unless a full batch waits
         (fewer, larger calls under a moderate load; adds at most this to latency)
+    resume_max : keep each stream's messages since the hello that opened it, up
+        to this many (0: off); a stream of a dead worker whose whole history is
+        kept is resumed on a live worker by replaying it (module docstring, "Resume")
     """
 
     def __init__(self, backend: Any, index: Any, queue_max: int = 10_000, batch_max: int = 64, max_inflight: int = 2,
-                 policy: str = "block", name: str = "sharded", linger_s: float = 0.0):  # fmt: skip
+                 policy: str = "block", name: str = "sharded", linger_s: float = 0.0,
+                 resume_max: int = 0):  # fmt: skip
         if policy not in POLICIES:
             raise ValueError(f"policy must be one of {', '.join(POLICIES)}, not {policy!r}")
         if queue_max < 1 or batch_max < 1 or max_inflight < 1:
@@ -484,6 +502,13 @@ class ShardedExecutor:
         self.policy = policy
         self.name = name
         self.linger_s = float(linger_s)
+        self.resume_max = int(resume_max)
+        #: resume: each open stream's messages since its opening hello, as [data, state] entries
+        #: (state: _QUEUED, _ANSWERED, _DROPPED); a stream past resume_max messages is dropped from it
+        self.history: dict[str, list[list]] = {}
+        #: the history of a stream whose end is sent but not answered yet (a death before the answer resumes it too)
+        self.ending: dict[str, list[list]] = {}
+        self.resumed = 0  # streams of dead workers resumed by replay
         self.slots = [_Slot() for _ in range(backend.n_workers)]
         self.owner: dict[str, int] = {}  # live stream -> worker slot
         self.lost: set[str] = set()  # streams of a dead worker, waiting for their next hello
@@ -516,6 +541,8 @@ class ShardedExecutor:
         slot = self.owner.get(sid)
         if slot is None:
             slot = self.owner[sid] = choose_worker(sid, self.alive())
+            if self.resume_max and mtype == "hello":  # the stream's state starts here: so does its history
+                self.history[sid] = []
         if mtype == "end":  # the next hello may go elsewhere; this end stays queued in order
             del self.owner[sid]
         return slot
@@ -538,10 +565,22 @@ class ShardedExecutor:
                 break
             self._collect(slot, block=True)  # block: wait for this worker's oldest batch
             self._send(slot)
+        if sid is not None and self.owner.get(sid, slot) != slot:  # the worker died while we waited; resumed
+            slot = self.owner[sid]
+            s = self.slots[slot]
         if not s.alive or (sid is not None and sid in self.lost):  # the worker died while we waited
             self.dropped_lost += 1
             return self._take_ready()
-        s.queue.append((data, time.perf_counter(), sid, mtype == "frame"))
+        entry = None
+        hist = self.history.get(sid) if sid is not None else None
+        if hist is not None:
+            entry = [data, _QUEUED, mtype == "frame", hist if mtype == "end" else None]
+            hist.append(entry)
+            if mtype == "end":  # kept until the end is answered
+                self.ending[sid] = self.history.pop(sid)
+            elif len(hist) > self.resume_max:  # too long to replay: not resumable
+                del self.history[sid]
+        s.queue.append((data, time.perf_counter(), sid, mtype == "frame", entry))
         n = len(s.queue)
         if n >= self.batch_max:  # a full batch waits
             if len(s.inflight) < self.max_inflight:
@@ -566,9 +605,11 @@ class ShardedExecutor:
 
     def _drop_oldest(self, slot: int) -> bool:
         q = self.slots[slot].queue
-        for i, (_, _, sid, is_frame) in enumerate(q):
+        for i, (_, _, sid, is_frame, entry) in enumerate(q):
             if is_frame:
                 del q[i]
+                if entry is not None:  # never reached the worker: a replay must not send it either
+                    entry[1] = _DROPPED
                 self.dropped[sid] += 1
                 self.slots[slot].dropped += 1
                 if self.dropped[sid] % OVERLOAD_REPORT_EVERY == 1:
@@ -659,7 +700,7 @@ class ShardedExecutor:
         out = {"executor": self.name, "workers": len(self.slots), "policy": self.policy, "queue_max": self.queue_max,
                "per_worker": workers, "backlog": sum(w["backlog"] for w in workers),
                "dropped": int(sum(self.dropped.values())), "dropped_lost": self.dropped_lost,
-               "open_streams": len(self.owner), "lost_streams": len(self.lost)}  # fmt: skip
+               "open_streams": len(self.owner), "lost_streams": len(self.lost), "resumed": self.resumed}  # fmt: skip
         if self.latencies:
             import numpy as np
 
@@ -682,6 +723,7 @@ class ShardedExecutor:
                     "restarts": w["restarts"]} for w in st["per_worker"]]  # fmt: skip
         out = {"name": self.name, "policy": self.policy, "queue_max": self.queue_max, "backlog": st["backlog"],
                "dropped": st["dropped"], "dropped_lost": st["dropped_lost"], "lost_streams": st["lost_streams"],
+               "resumed": st["resumed"],
                "workers": workers}  # fmt: skip
         if "latency_ms" in st:
             out["latency_p99_ms"] = round(st["latency_ms"]["p99"], 2)
@@ -726,7 +768,8 @@ class ShardedExecutor:
             handle = self.backend.call(slot, [it[0] for it in items])
             frames = sum(1 for it in items if it[3])
             s.inflight.append(_Batch(handle, [it[1] for it in items], time.perf_counter(), {it[2] for it in items},
-                                     frames))  # fmt: skip
+                                     frames, [it[4] for it in items if it[4] is not None],
+                                     [it[2] for it in items]))  # fmt: skip
             s.messages += n
             s.calls += 1
             s.last_call_s = time.perf_counter()
@@ -767,6 +810,11 @@ class ShardedExecutor:
         self.latencies.extend(now - t for t in batch.submitted)
         s.done += len(batch.submitted)
         s.frames_done += batch.frames
+        for entry in batch.entries:
+            entry[1] = _ANSWERED
+            if entry[3] is not None:  # an end answered: that history is done
+                for sid in [k for k, v in self.ending.items() if v is entry[3]]:
+                    del self.ending[sid]
         plain = []
         for r in reports:
             kind = r.get("type")
@@ -782,15 +830,31 @@ class ShardedExecutor:
     def _worker_died(self, slot: int, reason: str) -> None:
         s = self.slots[slot]
         s.deaths += 1
-        self.dropped_lost += s.backlog()
         # its streams: those it owns, and those whose end it had not answered yet (no longer owned)
         touched = {it[2] for it in s.queue}.union(*(b.streams for b in s.inflight))
         streams = sorted({sid for sid, w in self.owner.items() if w == slot} | (touched - set(self.owner) - {None}))
+        # resumable: a kept history (a session ending, the live one, or both) and no live session elsewhere
+        resumable = {sid for sid in streams if (sid in self.history or sid in self.ending)
+                     and self.owner.get(sid, slot) == slot}  # fmt: skip
+        sids = [it[2] for it in s.queue] + [sid for b in s.inflight for sid in b.sids]
+        self.dropped_lost += sum(1 for sid in sids if sid not in resumable)  # the resumed ones are replayed
         s.queue.clear()
         s.inflight.clear()
-        log.error("worker %d died (%s): %d stream(s) lost: %s", slot, reason, len(streams), ", ".join(streams))
+        s.alive = bool(self.backend.respawn(slot))
+        s.restarts += int(s.alive)
+        if not self.alive():
+            log.error("no live worker left")
+            resumable = set()
+        lost = [sid for sid in streams if sid not in resumable]
+        log.error("worker %d died (%s): %d stream(s) lost%s%s", slot, reason, len(lost), ": " * bool(lost),
+                  ", ".join(lost))  # fmt: skip
         for sid in streams:
             self.owner.pop(sid, None)
+            if sid in resumable:
+                self._resume(sid, slot, reason)
+                continue
+            self.history.pop(sid, None)
+            self.ending.pop(sid, None)
             self.lost.add(sid)
             self._ready.append(
                 self._error(
@@ -799,10 +863,40 @@ class ShardedExecutor:
                     f"worker {slot} died ({reason}); the stream's state is lost: send hello to start it again",
                 )
             )
-        s.alive = bool(self.backend.respawn(slot))
-        s.restarts += int(s.alive)
-        if not self.alive():
-            log.error("no live worker left")
+
+    def _resume(self, sid: str, dead: int, reason: str) -> None:
+        """Replay ``sid``'s history (every message since its opening hello; a
+        session whose end was not answered yet first) on a live worker: the
+        messages whose reports were already emitted between a ``mute`` and an
+        ``unmute`` item (the worker drops the stream's reports in between: they
+        were published once), then the ones not answered. The worker's Daemon
+        then holds the state the dead one had, so the stream's further reports
+        are the uninterrupted run's."""
+        sessions = [h for h in (self.ending.get(sid), self.history.get(sid)) if h is not None]
+        slot = choose_worker(sid, self.alive())
+        if sid in self.history:  # still open: it lives there now
+            self.owner[sid] = slot
+        q = self.slots[slot].queue
+        now = time.perf_counter()
+        n_replayed = n_answered = 0
+        # past queue_max by at most resume_max messages of this stream: held already, in its history
+        for hist in sessions:
+            kept = [e for e in hist if e[1] != _DROPPED]
+            answered = [e for e in kept if e[1] == _ANSWERED]
+            q.append((("mute", sid), now, sid, False, None))
+            q.extend((e[0], now, sid, False, None) for e in answered)
+            q.append((("unmute", sid), now, sid, False, None))
+            q.extend((e[0], now, sid, e[2], e) for e in kept if e[1] == _QUEUED)  # not answered: reported as usual
+            n_replayed += len(kept)
+            n_answered += len(answered)
+        self.resumed += 1
+        log.warning("stream %r: worker %d died; resumed on worker %d by replaying its %d message(s) since hello (%d "
+                    "already answered, not reported again)", sid, dead, slot, n_replayed, n_answered)  # fmt: skip
+        why = (f"worker {dead} died ({reason}); the stream was resumed on worker {slot} by replaying its "
+               f"{n_replayed} message(s) since hello: nothing to resend")  # fmt: skip
+        rep = self._error(sid, "worker_lost", why)
+        rep["resumed"] = True
+        self._ready.append(rep)
 
     def _error(self, sid: str | None, code: str, message: str) -> dict:
         self.errors[sid] += 1

@@ -130,6 +130,67 @@ def test_killed_worker_costs_only_its_streams_which_restart_from_hello(clip):
         ex.close()
 
 
+def _without_resume_notice(reports: list[dict]) -> list[dict]:
+    return [r for r in reports if r.get("code") != "worker_lost"]
+
+
+@pytest.mark.parametrize("noticed", ["while open", "after the ends"])
+def test_a_dead_workers_streams_resume_by_replay_with_the_uninterrupted_reports(clip, noticed):
+    # "while open": every call answered, then the kill: the next call fails while the streams are open.
+    # "after the ends": the kill with calls queued; the death may be noticed only once every end was sent
+    msgs = _interleaved(clip)  # periodic hellos too: part of each stream's history
+    ref = _daemon()
+    expected = _by_stream([r for m in msgs for r in ref.handle_bytes(m)])
+    ex, backend = _sharded(2, batch_max=5, resume_max=100_000)
+    out: list[dict] = []
+    try:
+        for m in msgs[: len(msgs) // 2]:
+            out.extend(ex.submit(m) + ex.poll())
+        if noticed == "while open":
+            out.extend(ex.drain(None))
+        victim = ex.owner_of("s0")
+        doomed = {s for s in STREAMS if ex.owner_of(s) == victim}
+        backend.kill(victim)  # its calls in flight and queued are lost with it
+        for m in msgs[len(msgs) // 2 :]:
+            out.extend(ex.submit(m) + ex.poll())
+        out.extend(ex.drain(None))
+        got = _by_stream(out)
+        for s in STREAMS:
+            if s in doomed:
+                notice = [r for r in got[s] if r.get("code") == "worker_lost"]
+                assert len(notice) == 1 and notice[0]["resumed"] is True
+                if noticed == "while open":  # resumed mid-stream: its end came from the worker it resumed on
+                    assert got[s].index(notice[0]) < [r["type"] for r in got[s]].index("stream_end")
+                assert _without_resume_notice(got[s]) == expected[s], f"resumed stream {s} differs"
+            else:
+                assert got[s] == expected[s], f"stream {s} on a live worker changed"
+        h = ex.health_fields()
+        assert h["resumed"] == len(doomed) and h["lost_streams"] == 0 and h["dropped_lost"] == 0
+        assert h["workers"][victim]["restarts"] == 1
+        assert not ex.history, "ended streams keep no history"
+    finally:
+        ex.close()
+
+
+def test_a_stream_longer_than_the_resume_history_is_lost_not_resumed(clip):
+    msgs = _interleaved(clip, hello_every_s=None)
+    ex, backend = _sharded(2, batch_max=5, resume_max=20)  # far less than half a clip per stream
+    out: list[dict] = []
+    try:
+        for m in msgs[: len(msgs) // 2]:
+            out.extend(ex.submit(m) + ex.poll())
+        victim = ex.owner_of("s0")
+        backend.kill(victim)
+        for m in msgs[len(msgs) // 2 :]:
+            out.extend(ex.submit(m) + ex.poll())
+        out.extend(ex.drain(None))
+        lost = [r for r in _by_stream(out)["s0"] if r.get("code") == "worker_lost"]
+        assert len(lost) == 1 and "resumed" not in lost[0] and "send hello" in lost[0]["message"]
+        assert ex.health_fields()["resumed"] == 0
+    finally:
+        ex.close()
+
+
 def test_stalled_worker_shows_as_backlog_and_drop_oldest_counts(clip):
     ex, backend = _sharded(2, batch_max=4, max_inflight=1, queue_max=50, policy="drop-oldest")
     stalled = choose_worker("s0", [0, 1])
