@@ -156,6 +156,14 @@ def _serve_args(p: argparse.ArgumentParser) -> None:
         help="messages queued per worker before --overload applies (default 10000; with --ray)",
     )
     p.add_argument(
+        "--resume-history",
+        type=int,
+        default=0,
+        metavar="N",
+        help="keep up to N messages of each stream since its hello in the front door: a stream of a dead worker whose "
+        "whole history fits resumes by replay (default 0: off, it restarts from its next hello; with --ray)",
+    )
+    p.add_argument(
         "--overload",
         choices=("block", "drop-oldest"),
         default="block",
@@ -264,7 +272,8 @@ def _run_serve(args: argparse.Namespace) -> int:
                                                    "max_gap_s": args.max_gap, "landmark_map": daemon.landmark_map,
                                                    "record_dir": args.record_dir, "max_streams": args.max_streams,
                                                    "idle_s": args.idle or None, "health_s": None},
-                                    queue_max=args.queue_max, policy=args.overload)  # fmt: skip
+                                    queue_max=args.queue_max, policy=args.overload,
+                                    resume_max=args.resume_history)  # fmt: skip
         except BaseException:
             if view_server is not None:
                 view_server.stop()

@@ -495,6 +495,8 @@ class ShardedExecutor:
             raise ValueError(f"policy must be one of {', '.join(POLICIES)}, not {policy!r}")
         if queue_max < 1 or batch_max < 1 or max_inflight < 1:
             raise ValueError("queue_max, batch_max and max_inflight must be >= 1")
+        if resume_max < 0:
+            raise ValueError("resume_max (--resume-history) must be >= 0")
         self.backend = backend
         self.index = index
         self.feature_config = index.config

@@ -142,6 +142,34 @@ def test_a_killed_ray_worker_costs_only_its_own_streams(cluster, setup):
         ex.close()
 
 
+def test_a_killed_ray_workers_streams_resume_with_the_uninterrupted_matches(cluster, setup):
+    """resume_max: the front door keeps each stream's messages since hello and
+    replays them on the respawned actor; the resumed streams' reports (but the
+    one worker_lost notice) and final matches equal the in-process run's."""
+    from torquematch.stream.executor import choose_worker
+    from torquematch.stream.ray_executor import ray_executor
+
+    index, msgs, expected = setup
+    ex = ray_executor(index, 2, batch_max=16, resume_max=100_000)
+    try:
+        got, victim = _run(ex, msgs, kill_at=len(msgs) // 2)
+        doomed = {s for s in STREAMS if choose_worker(s, [0, 1]) == victim}
+        assert doomed and doomed != set(STREAMS)
+        for s in STREAMS:
+            if s in doomed:
+                notice = [r for r in got[s] if r["type"] == "error"]
+                assert [(r["code"], r.get("resumed")) for r in notice] == [("worker_lost", True)]
+                rest = [r for r in got[s] if r["type"] != "error"]
+                assert _matches(rest) == _matches(expected[s]), f"stream {s}: final matches after the resume"
+                assert rest == expected[s], f"resumed stream {s}: reports differ or are out of order"
+            else:
+                assert got[s] == expected[s], f"stream {s} of the live worker changed"
+        h = ex.health_fields()
+        assert h["resumed"] == len(doomed) and h["workers"][victim]["restarts"] == 1 and h["lost_streams"] == 0
+    finally:
+        ex.close()
+
+
 def test_a_reloaded_index_reaches_both_ray_workers_through_the_object_store(cluster, setup):
     """ShardedExecutor.swap_index on Ray: the new index is put in the object
     store once, each worker maps it (read-only) and swaps between two messages;
