@@ -33,7 +33,10 @@ yet sent to it. When it is full, ``policy`` decides:
 
 Either way a stalled worker is visible: ``stats()`` gives each worker's
 backlog (queued + in flight) and the age of its oldest batch, and a warning is
-logged when a backlog passes half the bound.
+logged when a backlog passes half the bound. ``health_fields()`` (the
+``executor`` field of the front door's periodic ``health`` report, and a log
+line each time) gives per worker its backlog in messages and frames, messages
+and frames handled, frames dropped and restarts.
 
 Work on a worker. Each call hands a worker a batch of messages; the worker
 runs every run of consecutive wire messages through ``Daemon.handle_batch``
@@ -61,6 +64,26 @@ messages are discarded, further frames of it are dropped silently (counted)
 until its next ``hello``, which opens it afresh on a live worker (the slot is
 respawned with a new worker when the backend can). Other workers' streams
 lose nothing.
+
+Resume (``resume_max`` > 0, ``serve --resume-history N``). A stream's
+reports depend on its whole history since the hello that opened it (filter
+window, resampling phase, SPRING's running matrices, counters), so a sound
+resume must replay all of it; a suffix of the last N frames would not give
+the same state. The front door therefore keeps each stream's messages since
+its opening hello, up to ``resume_max`` of them (memory: one wire message
+each, ~1.3 kB per 120 Hz frame of a 38-joint skeleton, ~160 kB per stream
+per second); a stream past that stops being kept and is lost as above. When
+a worker dies, each of its streams with a kept history is replayed on a live
+worker: first the messages whose reports were already emitted, between a
+``mute`` and an ``unmute`` item (the worker drops that stream's reports in
+between), then the ones it never answered. The Daemon's per-stream reports
+do not depend on how messages are batched (Daemon.handle_batch), so the
+resumed stream's reports are the uninterrupted run's; it gets one
+``worker_lost`` error with ``"resumed": true`` (nothing to resend). Not
+replayed the same: wall-clock fields (``behind_s``), the view's physics of
+the replayed part, and rate-limited error reports (their limiter is per
+worker, by wall clock). The history of a stream whose ``end`` was sent is
+kept until the end is answered.
 """
 
 from __future__ import annotations
@@ -250,6 +273,7 @@ class ShardWorker:
                 "status_every_s", 0.0)), sink=sink, physics_half_width=feed.get("physics_half_width"))  # fmt: skip
         self.daemon = daemon
         self._muted: set[str] = set()  # streams being replayed (resume): their reports are dropped
+        self._requests: list[dict] = []  # slow requests taken early (while some stream was muted)
         self.handle_cpu_s = 0.0  # CPU time spent inside handle (this thread): the rest of cpu_s is the runtime's
 
     def handle(self, items: list[Any]) -> list[dict]:
@@ -278,7 +302,8 @@ class ShardWorker:
         if run:
             out.extend(self._unmuted(self.daemon.handle_batch(run)))
         # slow requests (a recording to add) are the front door's to run: sent back with the reports
-        out.extend({"type": REQUEST_ENVELOPE, "request": r} for r in self.daemon.take_requests())
+        requests, self._requests = self._requests + self.daemon.take_requests(), []
+        out.extend({"type": REQUEST_ENVELOPE, "request": r} for r in requests)
         if self._view:
             out.append({"type": VIEW_ENVELOPE, "reports": self._view[:]})
             self._view.clear()
@@ -287,6 +312,8 @@ class ShardWorker:
     def _unmuted(self, reports: list[dict]) -> list[dict]:
         if not self._muted:
             return reports
+        # a replayed record_stop saves its BVH again; the request to add it was sent once already: not again
+        self._requests.extend(r for r in self.daemon.take_requests() if r.get("stream") not in self._muted)
         return [r for r in reports if r.get("stream") not in self._muted]
 
     def shared_index(self, payload: Any) -> Any:

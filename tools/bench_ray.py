@@ -2,8 +2,13 @@
 """Streams sharded on Ray, side by side in one run: the in-process executor,
 Ray with 1 worker and with 2 workers, on the same index and the same messages.
 
-    .venv/bin/python tools/bench_ray.py --json /tmp/bench_ray.json   # 65-75 s on this 2-core machine
+    .venv/bin/python tools/bench_ray.py --json /tmp/bench_ray.json   # 90-100 s on this 2-core machine
     .venv/bin/python tools/bench_ray.py --repeat 3 --senders 0                # quicker: 3 rounds, no socket run
+    .venv/bin/python tools/bench_ray.py --index BIG.tqm --repeat 2 --senders 0  # a large index (300k poses)
+
+Configurations: in-process, Ray x1 and Ray x2 at ``--batch`` (default 256,
+ray_executor.RAY_BATCH_MAX), and "before" in the same run: Ray x1 at
+``--before-batch`` (default 64, the previous batch_max; 0 skips it).
 
 Index: ``--index`` or the demo's sample index (data/sample, actors bd + bk,
 T30+P30, built into --work when missing). Messages: actor dg's clips (shared
