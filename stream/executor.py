@@ -756,6 +756,9 @@ class ShardedExecutor:
                "workers": workers}  # fmt: skip
         if "latency_ms" in st:
             out["latency_p99_ms"] = round(st["latency_ms"]["p99"], 2)
+        if self.resume_max:  # what resume holds: messages kept (and their bytes) over every stream
+            kept = [e for h in (*self.history.values(), *self.ending.values()) for e in h]
+            out["history_messages"], out["history_mb"] = len(kept), round(sum(len(e[0]) for e in kept) / 2**20, 2)
         log.info(
             "executor %s: backlog %d, dropped %d, discarded %d | %s",
             self.name,

@@ -167,7 +167,8 @@ def test_a_dead_workers_streams_resume_by_replay_with_the_uninterrupted_reports(
         h = ex.health_fields()
         assert h["resumed"] == len(doomed) and h["lost_streams"] == 0 and h["dropped_lost"] == 0
         assert h["workers"][victim]["restarts"] == 1
-        assert not ex.history, "ended streams keep no history"
+        assert not ex.history and not ex.ending, "ended streams keep no history"
+        assert h["history_messages"] == 0
     finally:
         ex.close()
 
@@ -472,3 +473,23 @@ def test_a_ray_call_is_cut_into_inline_arguments_in_order():
         assert size <= 64 * 1024 or len(c) == 1, "an argument over Ray's inline size goes through the object store"
     assert len(chunks) == 300 * 1300 // (64 * 1024) + 1 + 2  # the full lists, the rest, the big one, the last
     assert inline_chunks([]) == []
+
+
+def test_a_muted_replay_reports_nothing_and_asks_for_no_second_addition(clip, tmp_path):
+    """A resume replays a stream's answered messages between mute and unmute:
+    the worker drops that stream's reports and its slow requests (a recording
+    saved again is not added to the index twice); other streams are untouched."""
+    from torquematch.stream.executor import REQUEST_ENVELOPE, ShardWorker
+
+    def worker() -> ShardWorker:
+        return ShardWorker(Daemon(FakeIndex(), matcher_factory=FakeMatcher, clock=lambda: 0.0, record_dir=tmp_path))
+
+    take = [P.encode(m) for m in stream_messages([clip], "s", hello_every_s=None)]
+    take = take[:1] + [P.encode(P.record_start_message("s", "squat"))] + take[1:-1]
+    take += [P.encode(P.record_stop_message("s"))]
+    other = [P.encode(m) for m in stream_messages([clip], "t", hello_every_s=None)][:20]
+    plain = worker().handle(take + other)
+    assert [r["request"]["action"] for r in plain if r["type"] == REQUEST_ENVELOPE] == ["add"]
+    assert {r.get("stream") for r in plain} >= {"s", "t"}
+    muted = worker().handle([("mute", "s")] + take + [("unmute", "s")] + other)
+    assert muted == [r for r in plain if r.get("stream") == "t"], "only the other stream's reports, unchanged"
