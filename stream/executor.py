@@ -83,7 +83,8 @@ resumed stream's reports are the uninterrupted run's; it gets one
 replayed the same: wall-clock fields (``behind_s``), the view's physics of
 the replayed part, and rate-limited error reports (their limiter is per
 worker, by wall clock). The history of a stream whose ``end`` was sent is
-kept until the end is answered.
+kept until the end is answered; a stream its worker ended for idleness (by
+the worker's clock) loses its history.
 """
 
 from __future__ import annotations
@@ -857,7 +858,17 @@ class ShardedExecutor:
                     self.view_sink(r["reports"])
             else:
                 plain.append(r)
+                if kind == "stream_end" and r.get("reason") == "idle" and self.history:
+                    self._ended_by_worker(slot, r.get("stream"))
         self._ready.extend(plain)
+
+    def _ended_by_worker(self, slot: int, sid: Any) -> None:
+        """A worker ended ``sid`` on its own (idle: by its wall clock, which a
+        replay would not repeat): its history cannot resume it any more, and
+        its next hello opens it afresh, with a new history."""
+        self.history.pop(sid, None)
+        if self.owner.get(sid) == slot:
+            del self.owner[sid]
 
     def _worker_died(self, slot: int, reason: str) -> None:
         s = self.slots[slot]

@@ -493,3 +493,25 @@ def test_a_muted_replay_reports_nothing_and_asks_for_no_second_addition(clip, tm
     assert {r.get("stream") for r in plain} >= {"s", "t"}
     muted = worker().handle([("mute", "s")] + take + [("unmute", "s")] + other)
     assert muted == [r for r in plain if r.get("stream") == "t"], "only the other stream's reports, unchanged"
+
+
+def test_a_stream_its_worker_ended_for_idleness_is_not_resumed(clip):
+    """Idle expiry follows the worker's clock, which a replay would not repeat:
+    a stream ended so loses its history and is not resumed (its next hello
+    would open it afresh anyway)."""
+    now = [0.0]
+    backend = ThreadBackend(lambda: Daemon(FakeIndex(), matcher_factory=FakeMatcher, clock=lambda: now[0], idle_s=5), 1)
+    ex = ShardedExecutor(backend, FakeIndex(), resume_max=100_000)
+    try:
+        quiet = [P.encode(m) for m in stream_messages([clip], "quiet", hello_every_s=None)][:10]
+        busy = [P.encode(m) for m in stream_messages([clip], "busy", hello_every_s=None)]
+        out = _run(ex, quiet + busy[:10])
+        assert set(ex.history) == {"quiet", "busy"}
+        for t, part in ((3.0, busy[10:15]), (6.0, busy[15:20])):  # "quiet" sends nothing for 6 s: idle at 5
+            now[0] = t
+            out += _run(ex, part)
+        ends = [r for r in out if r["type"] == "stream_end"]
+        assert [(r["stream"], r.get("reason")) for r in ends] == [("quiet", "idle")]
+        assert set(ex.history) == {"busy"} and ex.owner_of("quiet") is None
+    finally:
+        ex.close()
