@@ -92,10 +92,14 @@ class RayShardWorker(ShardWorker):
     """A Ray actor: a Daemon over the shared index (state from the object store).
 
     feed : LiveFeed options (ShardWorker): physics, status and the view's reports made here
+    private_index : copy the index's top-level arrays out of the object store
+        into this process's own memory (costs their size per worker; measured:
+        no gain on the sample index, see docs/scaling.md); default: mapped
     """
 
-    def __init__(self, state: dict, daemon_kwargs: dict, feed: dict | None = None):
-        index = index_from_state(state)
+    def __init__(self, state: dict, daemon_kwargs: dict, feed: dict | None = None, private_index: bool = False):
+        self.private_index = bool(private_index)
+        index = self._own(index_from_state(state))
         daemon = Daemon(index, **daemon_kwargs)
         t = time.perf_counter()
         # the matcher model (patterns, threshold: stored in the index, shipped with it) and the kNN
@@ -109,7 +113,18 @@ class RayShardWorker(ShardWorker):
         (RayBackend.share_index), mapped without a copy as at start."""
         import ray
 
-        return index_from_state(ray.get(payload))
+        return self._own(index_from_state(ray.get(payload)))
+
+    def _own(self, index: Any) -> Any:
+        """``index`` itself (mapped from the object store), or with private_index
+        its numpy attributes copied into this process's memory."""
+        if self.private_index:
+            import numpy as np
+
+            for k, v in list(vars(index).items()):
+                if isinstance(v, np.ndarray):
+                    setattr(index, k, np.array(v))
+        return index
 
     def info(self) -> dict:
         # the arrays are read-only views of the object store when shared (not copies)
@@ -138,11 +153,13 @@ class RayBackend:
     worker_cls : the actor class (default RayShardWorker; benchmarks pass a no-op
         one with the same ``(state, daemon_kwargs, feed)`` constructor)
     feed : LiveFeed options for every worker (ShardWorker; None: none)
+    private_index : every worker copies the index arrays into its own memory
+        (RayShardWorker; one copy per worker instead of one per node)
     """
 
     def __init__(self, index: Any, n_workers: int, address: str | None = None, daemon_kwargs: dict | None = None,
                  worker_cpus: float = 1.0, start_timeout_s: float = 120.0, worker_cls: type | None = None,
-                 feed: dict | None = None):  # fmt: skip
+                 feed: dict | None = None, private_index: bool = False):  # fmt: skip
         import os
 
         if n_workers < 1:
@@ -151,6 +168,7 @@ class RayBackend:
         self.n_workers = int(n_workers)
         self.daemon_kwargs = dict(daemon_kwargs or {})
         self.feed = dict(feed) if feed else None
+        self.private_index = bool(private_index)
         t = time.perf_counter()
         self.index_ref = ray.put(index_state(index))  # once: every actor on a node maps the same copy
         self.put_s = time.perf_counter() - t
@@ -164,6 +182,8 @@ class RayBackend:
             raise ClusterError(f"Ray workers did not start within {start_timeout_s:.0f} s: {exc}") from None
 
     def _spawn(self) -> Any:
+        if self.private_index:
+            return self._cls.remote(self.index_ref, self.daemon_kwargs, self.feed, private_index=True)
         return self._cls.remote(self.index_ref, self.daemon_kwargs, self.feed)
 
     def share_index(self, index: Any) -> Any:
@@ -231,7 +251,7 @@ class RayBackend:
 
 
 def ray_executor(index: Any, n_workers: int = 2, address: str | None = None, daemon_kwargs: dict | None = None,
-                 worker_cpus: float = 1.0, feed: dict | None = None,
+                 worker_cpus: float = 1.0, feed: dict | None = None, private_index: bool = False,
                  **executor_kwargs: Any) -> ShardedExecutor:  # fmt: skip
     """A ShardedExecutor over ``n_workers`` Ray actors (see RayBackend);
     ``executor_kwargs`` are ShardedExecutor's (queue_max, batch_max,
@@ -242,5 +262,5 @@ def ray_executor(index: Any, n_workers: int = 2, address: str | None = None, dae
     the in-process daemon gets, whose cost per message falls with the batch)."""
     executor_kwargs.setdefault("linger_s", 0.005)
     executor_kwargs.setdefault("batch_max", RAY_BATCH_MAX)
-    backend = RayBackend(index, n_workers, address, daemon_kwargs, worker_cpus, feed=feed)
+    backend = RayBackend(index, n_workers, address, daemon_kwargs, worker_cpus, feed=feed, private_index=private_index)
     return ShardedExecutor(backend, index, name=f"ray x{n_workers}", **executor_kwargs)

@@ -355,6 +355,12 @@ def main() -> int:
         default=64,
         help="also run Ray x1 with this batch_max (the setting before 256; 0: skip)",
     )
+    ap.add_argument(
+        "--private",
+        type=int,
+        default=1,
+        help="also run Ray x1 with the index copied into the worker (private_index; 0: skip)",
+    )
     ap.add_argument("--senders", type=int, default=2, help="sender processes of the through-sockets run (0: skip it)")
     ap.add_argument("--json", default=None, metavar="OUT")
     args = ap.parse_args()
@@ -388,8 +394,8 @@ def main() -> int:
     import ray
 
     t = time.perf_counter()
-    # 4 logical CPUs: the 1- and 2-worker actors (1 CPU each) exist side by side, idle when not measured
-    ray.init(num_cpus=4, include_dashboard=False, log_to_driver=False)
+    # 6 logical CPUs: every configuration's actors (1 CPU each) exist side by side, idle when not measured
+    ray.init(num_cpus=6, include_dashboard=False, log_to_driver=False)
     init_s = time.perf_counter() - t
     results: dict = {"machine": machine(), "load_before": load_line(), "index": str(index_path),
                      "n_poses": index.n_poses, "messages": len(msgs), "frames": n_frames, "streams": args.streams,
@@ -403,6 +409,8 @@ def main() -> int:
     }
     if args.before_batch:
         makers[f"ray x1 b{args.before_batch}"] = (1, lambda: ray_executor(index, 1, batch_max=args.before_batch))
+    if args.private:  # the index copied into the worker's memory instead of mapped from the object store
+        makers["ray x1 private"] = (1, lambda: ray_executor(index, 1, batch_max=args.batch, private_index=True))
     executors, setup = {}, {}
     for name, (_, make) in makers.items():
         t = time.perf_counter()
@@ -479,6 +487,11 @@ def main() -> int:
         flush=True,
     )
     results["cpu_ceiling_msgs_per_s"] = {"ray x1": ceiling_1, "ray x2": ceiling_2}
+    if "ray x1 private" in c:  # the read-only mapping's cost, if any: the same worker with its own copy
+        pv = c["ray x1 private"]
+        print(f"index copied into the worker (private_index): inside handle {pv['worker_handle_cpu_us_per_msg']:.0f} "
+              f"us per message against {c['ray x1']['worker_handle_cpu_us_per_msg']:.0f} us mapped; its private "
+              "memory: see the paced table", flush=True)  # fmt: skip
 
     # the whole front door: ZeroMQ in, Server.run, PUB out, fed by sender processes
     if args.senders > 0:

@@ -50,7 +50,7 @@ def setup(request, sample_dir):
     }
     longest = max(len(v) for v in per_stream.values())
     msgs = [v[k] for k in range(longest) for v in per_stream.values() if k < len(v)]  # round-robin
-    daemon = Daemon(index)
+    daemon = Daemon(index, health_s=None)  # health reports follow the wall clock: a slow machine would get some
     daemon.prepare()
     expected: dict = {s: [] for s in STREAMS}
     for m in msgs:
@@ -166,6 +166,19 @@ def test_a_killed_ray_workers_streams_resume_with_the_uninterrupted_matches(clus
                 assert got[s] == expected[s], f"stream {s} of the live worker changed"
         h = ex.health_fields()
         assert h["resumed"] == len(doomed) and h["workers"][victim]["restarts"] == 1 and h["lost_streams"] == 0
+    finally:
+        ex.close()
+
+
+def test_private_index_copies_the_arrays_into_the_worker(cluster, setup):
+    from torquematch.stream.ray_executor import ray_executor
+
+    index, msgs, expected = setup
+    ex = ray_executor(index, 1, private_index=True)
+    try:
+        assert [w["index_shared"] for w in ex.worker_info()] == [False], "writeable: the worker's own copy"
+        got, _ = _run(ex, msgs[: len(msgs) // 4])
+        assert not [r for s in STREAMS for r in got[s] if r["type"] == "error"]
     finally:
         ex.close()
 
