@@ -84,7 +84,9 @@ replayed the same: wall-clock fields (``behind_s``), the view's physics of
 the replayed part, and rate-limited error reports (their limiter is per
 worker, by wall clock). The history of a stream whose ``end`` was sent is
 kept until the end is answered; a stream its worker ended for idleness (by
-the worker's clock) loses its history.
+the worker's clock) loses its history, and so does every open stream when
+a new index is swapped in (a replay would run its earlier messages on the
+new index).
 """
 
 from __future__ import annotations
@@ -669,6 +671,10 @@ class ShardedExecutor:
         its own, as at start."""
         payload = self.backend.share_index(index)
         self.index, self.feature_config = index, index.config
+        # a replay would run the streams' earlier messages on the new index: not what they got; from here
+        # on the open streams are not resumable (until their next opening hello)
+        self.history.clear()
+        self.ending.clear()
         for i in self.alive():
             self.submit(swap_item(payload, info, i), _slot=i)
         return self._take_ready()
@@ -705,6 +711,8 @@ class ShardedExecutor:
             self.submit(None, _slot=i)
         out = self.drain(deadline)
         self.owner.clear()
+        self.history.clear()
+        self.ending.clear()
         return out
 
     def open_streams(self) -> int:

@@ -513,5 +513,8 @@ def test_a_stream_its_worker_ended_for_idleness_is_not_resumed(clip):
         ends = [r for r in out if r["type"] == "stream_end"]
         assert [(r["stream"], r.get("reason")) for r in ends] == [("quiet", "idle")]
         assert set(ex.history) == {"busy"} and ex.owner_of("quiet") is None
+        ex.swap_index(FakeIndex())  # the open streams' earlier messages were matched on another index
+        assert not ex.history, "a replay would run them on the new index: not resumable"
+        ex.drain(None)
     finally:
         ex.close()
