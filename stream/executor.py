@@ -110,6 +110,39 @@ log = logging.getLogger("torquematch.daemon")
 
 POLICIES = ("block", "drop-oldest")
 _QUEUED, _ANSWERED, _DROPPED = 0, 1, 2  # states of a message in a stream's history (resume)
+
+
+class _History:
+    """One stream's messages since its opening hello (resume), flat: the wire
+    bytes, and per message a frame flag and its state (_QUEUED, _ANSWERED,
+    _DROPPED). Flat on purpose: bytes and bytearrays are not tracked by the
+    garbage collector, so a long history adds nothing for it to scan (one
+    list per message would: millions of containers)."""
+
+    __slots__ = ("msgs", "frame", "state", "nbytes", "end_at")
+
+    def __init__(self) -> None:
+        self.msgs: list[bytes] = []
+        self.frame = bytearray()
+        self.state = bytearray()
+        self.nbytes = 0
+        self.end_at = -1  # index of the stream's end message, once sent
+
+    def add(self, data: bytes, is_frame: bool, is_end: bool) -> tuple:
+        """Keep ``data``; returns its (history, index) reference."""
+        i = len(self.msgs)
+        self.msgs.append(data)
+        self.frame.append(is_frame)
+        self.state.append(_QUEUED)
+        self.nbytes += len(data)
+        if is_end:
+            self.end_at = i
+        return (self, i)
+
+    def __len__(self) -> int:
+        return len(self.msgs)
+
+
 OVERLOAD_REPORT_EVERY = 100  # one overload error report per this many dropped frames of a stream
 LATENCY_SAMPLES = 200_000  # latency samples kept (a ring) for stats()
 # envelopes a worker's reply may carry besides reports (taken out by ShardedExecutor, never emitted)
@@ -477,7 +510,7 @@ class _Batch:
     sent_s: float
     streams: set  # stream ids with a message in this batch
     frames: int = 0  # frame messages among them
-    entries: list = field(default_factory=list)  # their streams' history entries (resume), marked answered on return
+    entries: list = field(default_factory=list)  # (history, index) of its messages kept for resume: answered on return
     sids: list = field(default_factory=list)  # each message's stream id (None: unreadable or a control item)
 
 
@@ -535,11 +568,11 @@ class ShardedExecutor:
         self.name = name
         self.linger_s = float(linger_s)
         self.resume_max = int(resume_max)
-        #: resume: each open stream's messages since its opening hello, as [data, state] entries
-        #: (state: _QUEUED, _ANSWERED, _DROPPED); a stream past resume_max messages is dropped from it
-        self.history: dict[str, list[list]] = {}
+        #: resume: each open stream's messages since its opening hello; a stream past resume_max
+        #: messages is dropped from it
+        self.history: dict[str, _History] = {}
         #: the history of a stream whose end is sent but not answered yet (a death before the answer resumes it too)
-        self.ending: dict[str, list[list]] = {}
+        self.ending: dict[str, _History] = {}
         self.resumed = 0  # streams of dead workers resumed by replay
         self.slots = [_Slot() for _ in range(backend.n_workers)]
         self.owner: dict[str, int] = {}  # live stream -> worker slot
@@ -574,7 +607,7 @@ class ShardedExecutor:
         if slot is None:
             slot = self.owner[sid] = choose_worker(sid, self.alive())
             if self.resume_max and mtype == "hello":  # the stream's state starts here: so does its history
-                self.history[sid] = []
+                self.history[sid] = _History()
         if mtype == "end":  # the next hello may go elsewhere; this end stays queued in order
             del self.owner[sid]
         return slot
@@ -606,8 +639,7 @@ class ShardedExecutor:
         entry = None
         hist = self.history.get(sid) if sid is not None else None
         if hist is not None:
-            entry = [data, _QUEUED, mtype == "frame", hist if mtype == "end" else None]
-            hist.append(entry)
+            entry = hist.add(data, mtype == "frame", mtype == "end")
             if mtype == "end":  # kept until the end is answered
                 self.ending[sid] = self.history.pop(sid)
             elif len(hist) > self.resume_max:  # too long to replay: not resumable
@@ -641,7 +673,7 @@ class ShardedExecutor:
             if is_frame:
                 del q[i]
                 if entry is not None:  # never reached the worker: a replay must not send it either
-                    entry[1] = _DROPPED
+                    entry[0].state[entry[1]] = _DROPPED
                 self.dropped[sid] += 1
                 self.slots[slot].dropped += 1
                 if self.dropped[sid] % OVERLOAD_REPORT_EVERY == 1:
@@ -766,8 +798,9 @@ class ShardedExecutor:
         if "latency_ms" in st:
             out["latency_p99_ms"] = round(st["latency_ms"]["p99"], 2)
         if self.resume_max:  # what resume holds: messages kept (and their bytes) over every stream
-            kept = [e for h in (*self.history.values(), *self.ending.values()) for e in h]
-            out["history_messages"], out["history_mb"] = len(kept), round(sum(len(e[0]) for e in kept) / 2**20, 2)
+            kept = (*self.history.values(), *self.ending.values())
+            out["history_messages"] = sum(len(h) for h in kept)
+            out["history_mb"] = round(sum(h.nbytes for h in kept) / 2**20, 2)
         log.info(
             "executor %s: backlog %d, dropped %d, discarded %d | %s",
             self.name,
@@ -851,10 +884,10 @@ class ShardedExecutor:
         self.latencies.extend(now - t for t in batch.submitted)
         s.done += len(batch.submitted)
         s.frames_done += batch.frames
-        for entry in batch.entries:
-            entry[1] = _ANSWERED
-            if entry[3] is not None:  # an end answered: that history is done
-                for sid in [k for k, v in self.ending.items() if v is entry[3]]:
+        for hist, i in batch.entries:
+            hist.state[i] = _ANSWERED
+            if i == hist.end_at:  # an end answered: that history is done
+                for sid in [k for k, v in self.ending.items() if v is hist]:
                     del self.ending[sid]
         plain = []
         for r in reports:
@@ -932,13 +965,14 @@ class ShardedExecutor:
         n_replayed = n_answered = 0
         # past queue_max by at most resume_max messages of this stream: held already, in its history
         for hist in sessions:
-            kept = [e for e in hist if e[1] != _DROPPED]
-            answered = [e for e in kept if e[1] == _ANSWERED]
+            answered = [i for i, st in enumerate(hist.state) if st == _ANSWERED]
+            waiting = [i for i, st in enumerate(hist.state) if st == _QUEUED]
             q.append((("mute", sid), now, sid, False, None))
-            q.extend((e[0], now, sid, False, None) for e in answered)
+            q.extend((hist.msgs[i], now, sid, False, None) for i in answered)
             q.append((("unmute", sid), now, sid, False, None))
-            q.extend((e[0], now, sid, e[2], e) for e in kept if e[1] == _QUEUED)  # not answered: reported as usual
-            n_replayed += len(kept)
+            # not answered: reported as usual
+            q.extend((hist.msgs[i], now, sid, bool(hist.frame[i]), (hist, i)) for i in waiting)
+            n_replayed += len(answered) + len(waiting)
             n_answered += len(answered)
         self.resumed += 1
         log.warning("stream %r: worker %d died; resumed on worker %d by replaying its %d message(s) since hello (%d "
