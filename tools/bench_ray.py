@@ -440,7 +440,7 @@ def main() -> int:
             handle_us = float(np.median([x["worker_handle_cpu_us"] for x in rounds[name]]))
             cores = f"{med_round['front_cores']:.2f}, {med_round['worker_cores']:.2f}"
             cpu = f"{front_us:5.1f}, {worker_us:6.1f} ({handle_us:6.1f})"
-            print(f"{name:10s} {medians[name]:5.0f} ({min(sat):.0f}-{max(sat):.0f}) | {cpu} | {cores} | "
+            print(f"{name:14s} {medians[name]:5.0f} ({min(sat):.0f}-{max(sat):.0f}) | {cpu} | {cores} | "
                   f"{med_round['mean_batch']:5.1f} | {verdict(n_workers, med_round)}", flush=True)  # fmt: skip
             results["configs"][name] = {"workers": n_workers, "setup_s": setup[name], "rounds": rounds[name],
                                         "saturation_median": medians[name], "front_cpu_us_per_msg": front_us,
@@ -462,7 +462,7 @@ def main() -> int:
             ex.close_all()  # the paced prefix leaves its streams open
             results["configs"][name]["paced"] = pac
             w = pac["memory"] or []
-            print(f"{name:11s} setup {setup[name]:4.1f} s | latency p50 {pac['p50_ms']:6.2f} ms p99 "
+            print(f"{name:14s} setup {setup[name]:4.1f} s | latency p50 {pac['p50_ms']:6.2f} ms p99 "
                   f"{pac['p99_ms']:7.2f} ms (front-door lag p99 {pac['front_door_lag_p99_ms']:.2f} ms) | "
                   + ("per worker" if isinstance(ex, ShardedExecutor) else "whole process")
                   + " RSS " + ", ".join(f"{x.get('rss_mb', 0):.0f}" for x in w) + " MB, private "
@@ -509,7 +509,7 @@ def main() -> int:
             rates = ", ".join(f"{r['msgs_per_s']:.0f}" for r in res["rounds"])
             warn = "" if res["complete"] else " (INCOMPLETE: timed out)"
             who = "front door" if n_workers else "front door and daemon"
-            print(f"{name:11s} {res['msgs_per_s_median']:6.0f} msg/s median ({rates}){warn}; this process ({who}) "
+            print(f"{name:14s} {res['msgs_per_s_median']:6.0f} msg/s median ({rates}){warn}; this process ({who}) "
                   f"{res['front_cpu_us_median']:.0f} us CPU per message", flush=True)  # fmt: skip
 
     # Ray's own cost per message: no-op workers, same messages, same batching
