@@ -238,6 +238,10 @@ def _run_serve(args: argparse.Namespace) -> int:
     setup_logging(logging.WARNING if args.quiet else logging.INFO)
     if args.ray is None and args.workers is not None:
         raise UsageError("--workers needs --ray (without it the streams run in this process)")
+    if args.resume_history and args.ray is None:
+        raise UsageError("--resume-history needs --ray (in one process a stream's state never moves)")
+    if args.resume_history < 0:
+        raise UsageError(f"--resume-history must be >= 0, got {args.resume_history}")
     if args.record_dir is not None and Path(args.record_dir).exists() and not Path(args.record_dir).is_dir():
         raise UsageError(f"--record-dir {args.record_dir} is not a folder")
     mcfg = matcher_config_from_args(args.matcher_config, args.threshold)

@@ -45,3 +45,6 @@ def test_workers_without_ray_is_a_one_line_usage_error(capsys, tmp_path):
     assert main(["serve", "--index", str(tmp_path / "x.tqm"), "--workers", "2"]) == 1
     err = capsys.readouterr().err.strip()
     assert err == "torquematch serve: error: --workers needs --ray (without it the streams run in this process)"
+    assert main(["serve", "--index", str(tmp_path / "x.tqm"), "--resume-history", "100"]) == 1
+    err = capsys.readouterr().err.strip()
+    assert err == "torquematch serve: error: --resume-history needs --ray (in one process a stream's state never moves)"
