@@ -17,10 +17,15 @@ Actors are placed with the SPREAD strategy (over the cluster's machines) and
 are not restarted by Ray: a dead actor's streams are lost by design (their
 windows and matcher state lived there), ShardedExecutor reports them and
 ``respawn`` puts a fresh actor in the slot, whose streams start from their
-next hello.
+next hello (or are replayed on it: ShardedExecutor's ``resume_max``).
 
 Serialization: messages travel as the wire bytes, reports as dicts, both by
 Ray's own serializer between our own processes; nothing is read from files.
+A call carries up to ``RAY_BATCH_MAX`` messages, cut into arguments of at
+most ``INLINE_BYTES`` so that Ray sends them inside the call
+(``inline_chunks``), not through the object store. ``private_index`` copies
+the arrays into each worker instead (one copy per worker; measured no
+faster, docs/scaling.md).
 """
 
 from __future__ import annotations
