@@ -14,7 +14,7 @@ $(VENV)/.installed: pyproject.toml
 $(VENV)/.installed-test: pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	@echo "installing torquematch with its test extras into $(VENV) (log: $(VENV)/install.log) ..."
-	@$(PY) -m pip install --upgrade pip -e ".[test,reference,plot,cluster]" > $(VENV)/install.log 2>&1 || (cat $(VENV)/install.log; exit 1)
+	@$(PY) -m pip install --upgrade pip -e ".[test,reference,plot,cluster,fast]" > $(VENV)/install.log 2>&1 || (cat $(VENV)/install.log; exit 1)
 	touch $(VENV)/.installed $@
 
 install: $(VENV)/.installed

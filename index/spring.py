@@ -59,6 +59,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from . import spring_kernel
 from .errors import SpringError
 
 __all__ = ["Match", "SpringBank", "SpringError"]
@@ -96,6 +97,8 @@ class SpringBank:
     dim : feature dimension D
     capacity : initial number of pattern slots (grows by doubling)
     exact_cost : compute |y - x| directly instead of the BLAS expansion
+    cells : initial number of cell slots (default 32 per pattern slot; the
+        total length of the patterns to come saves regrowing)
 
     Storage. Every pattern's cells lie back to back in one flat array of
     cells (no padding to the longest pattern: a bank of 8 s and 1 s patterns
@@ -105,7 +108,7 @@ class SpringBank:
     cells are compacted.
     """
 
-    def __init__(self, dim: int, capacity: int = 16, exact_cost: bool = False):
+    def __init__(self, dim: int, capacity: int = 16, exact_cost: bool = False, cells: int | None = None):
         if dim < 1:
             raise SpringError(f"feature dimension must be >= 1, got {dim}")
         self.dim = int(dim)
@@ -119,7 +122,7 @@ class SpringBank:
         self._ar = np.arange(0)
         cap = max(int(capacity), 1)
         self._alloc_slots(cap)
-        self._alloc_cells(cap * 32)
+        self._alloc_cells(max(int(cells), 1) if cells else cap * 32)
 
     # ------------------------------------------------------------------ storage
     _CELL = {  # per cell: dtype, fill of a free cell
@@ -409,8 +412,27 @@ class SpringBank:
             return []
         return self._advance(self._costs(x), t)
 
+    def _kernel_args(self) -> tuple:
+        """The bank's state as the compiled kernel takes it (full arrays, changed in place)."""
+        return (self._n, len(self._keys), self._first, self._dead, self._cpen, self._d, self._s, self._len,
+                self._start, self._m, self._eps, self._dmin, self._ts, self._te, self._lmin)  # fmt: skip
+
+    def _kernel_matches(self, out: np.ndarray) -> list[Match]:
+        """The compiled kernel's reports (6, R) as Matches."""
+        if not out.shape[1]:
+            return []
+        keys, m = self._keys, self._m
+        return [Match(keys[int(r)], d, int(a), int(b), int(m[int(r)]), int(ln)) for r, d, a, b, ln, _ in out.T.tolist()]
+
     def _advance(self, c: np.ndarray, t: int) -> list[Match]:
         """One tick over the flat cells with local costs ``c`` (N,)."""
+        k = spring_kernel.get()
+        if k is not None:
+            return self._kernel_matches(k.advance(c, t, *self._kernel_args()))
+        return self._advance_numpy(c, t)
+
+    def _advance_numpy(self, c: np.ndarray, t: int) -> list[Match]:
+        """``_advance`` in numpy: the reference the compiled kernel follows op for op."""
         n = self._n
         p = len(self._keys)
         starts = self._start[:p]  # each pattern's first cell
@@ -521,9 +543,15 @@ class SpringBank:
                 cs = np.sqrt(np.maximum(c2, 0.0, out=c2), out=c2)
                 if self._n_dead:
                     cs[:, self._dead[:n]] = 0.0
+            k = spring_kernel.get()
+            if k is not None:  # the whole chunk in one compiled call
+                tc = np.asarray(ts[a : a + chunk], dtype=np.int64)
+                out.extend(self._kernel_matches(k.run(np.ascontiguousarray(cs), tc, *self._kernel_args())))
+                self._t_last = int(tc[-1])
+                continue
             for c, t in zip(cs, ts[a : a + chunk]):
                 self._t_last = t
-                out.extend(self._advance(c, t))
+                out.extend(self._advance_numpy(c, t))
         return out
 
     def best_ends(self, xs: np.ndarray, group: int = 64) -> np.ndarray:

@@ -642,7 +642,7 @@ class StreamMatcher:
             new = new[: max(0, cap - len(self.bank))]
             if not new:
                 return []
-        tmp = SpringBank(self.index.n_dims, capacity=len(new))
+        tmp = SpringBank(self.index.n_dims, capacity=len(new), cells=int(self.patterns.length[new].sum()))
         for p in new:
             self._add_live(p, tmp)
         if cfg.catchup_from == "hit":  # cells into the pattern when hit, plus the frames it waited since

@@ -1,0 +1,123 @@
+"""The SPRING tick compiled with numba (extra ``fast``): imported only by
+``index.spring_kernel``, never when numba is absent.
+
+``advance`` is ``SpringBank._advance`` (numpy, the reference) written as one
+pass over the flat cells, with the same floating-point operations in the same
+order: the cumulative sum, the running minimum of ``a_j - S_{j-1}`` and
+``d = (S + run) - pen`` are sequential in numpy as well (``np.cumsum`` and
+``np.minimum.accumulate`` are plain left-to-right loops), and numba compiles
+without fast-math, so every d, s and L is bit for bit the numpy one (tested).
+``run`` is the catch-up replay: ``advance`` over many frames in one call, so a
+small bank stepped 90 times pays one Python call instead of ~25 numpy calls
+per tick.
+
+Arguments are the bank's full arrays (not slices: a slice is a Python call)
+with the cells in use ``n`` and the patterns ``p``. Reports come back as
+parallel arrays (slot, distance, start, end, path length, tick), in tick
+order and slot order within a tick, as ``_advance`` returns them.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+__all__ = ["advance", "run"]
+
+
+@njit(cache=True, nogil=True)
+def _tick(c, t, n, p, first, dead, pen, d, s, ln, start, m, eps, dmin, ts, te, lmin, a_s, a_l, out, k):
+    # a_i = min(d(t-1, i) + pen, d(t-1, i-1)) (vertical wins ties), a = 0 at a pattern's first cell
+    # (star, start t); then the min-plus scan over the flat cells as SpringBank._advance does it.
+    inf = np.inf
+    prev_d = 0.0  # d(t-1, i-1), s, L: the old values of the cell before, overwritten by now
+    prev_s = 0
+    prev_l = 0
+    s_prev = 0.0  # S_i, the cumulative sum of c + pen over the flat cells (dead ones too, as numpy)
+    run = np.inf
+    j = 0
+    for i in range(n):
+        ci = c[i] + pen[i]
+        s_im1 = s_prev  # S_{i-1}
+        s_cum = ci if i == 0 else s_im1 + ci
+        s_prev = s_cum
+        di, si, li = d[i], s[i], ln[i]
+        if dead[i]:
+            # A dead cell adds its cost (0) and stale penalty to S, as in numpy, and is inf; its own s, L and
+            # any lowering of the running minimum it causes cannot reach a live cell: the next live cell is a
+            # pattern's first, where a = 0 and -S_{i-1} is the minimum (S never decreases).
+            d[i] = inf
+            prev_d, prev_s, prev_l = di, si, li
+            continue
+        a = di + pen[i]
+        sa, la = si, li
+        if i > 0 and a > prev_d:
+            a, sa, la = prev_d, prev_s, prev_l
+        start_cell = first[i]
+        if start_cell:
+            a, sa, la = 0.0, t, 0
+        a_s[i] = sa
+        a_l[i] = la
+        prev_d, prev_s, prev_l = di, si, li
+        if i == 0:
+            run = a
+            j = 0
+        else:
+            v = a - s_im1
+            if v < run:
+                run = v
+                j = i
+            elif start_cell:
+                j = i
+        d[i] = (s_cum + run) - pen[i]
+        s[i] = a_s[j]
+        ln[i] = a_l[j] - j + i + 1
+
+    for r in range(p):
+        a0, mr = start[r], m[r]
+        if np.isfinite(dmin[r]) and dmin[r] <= eps[r]:  # the report rule: nothing live can beat it
+            beat = False
+            for i in range(a0, a0 + mr):
+                if d[i] < dmin[r] and s[i] <= te[r]:
+                    beat = True
+                    break
+            if not beat:
+                out[0, k], out[1, k], out[2, k], out[3, k], out[4, k], out[5, k] = r, dmin[r], ts[r], te[r], lmin[r], t
+                k += 1
+                for i in range(a0, a0 + mr):
+                    if s[i] <= te[r]:
+                        d[i] = inf
+                dmin[r] = inf
+        last = a0 + mr - 1  # the candidate rule
+        de = d[last]
+        if de <= eps[r] and de < dmin[r]:
+            dmin[r] = de
+            ts[r] = s[last]
+            te[r] = t
+            lmin[r] = ln[last]
+    return k
+
+
+@njit(cache=True, nogil=True)
+def advance(c, t, n, p, first, dead, pen, d, s, ln, start, m, eps, dmin, ts, te, lmin):
+    """One tick with local costs ``c`` (>= n,); returns the reports, (6, R) float64:
+    slot, d_min, t_start, t_end, path length, tick."""
+    a_s = np.empty(n, dtype=np.int64)
+    a_l = np.empty(n, dtype=np.int64)
+    out = np.empty((6, p), dtype=np.float64)
+    k = _tick(c, t, n, p, first, dead, pen, d, s, ln, start, m, eps, dmin, ts, te, lmin, a_s, a_l, out, 0)
+    return out[:, :k]
+
+
+@njit(cache=True, nogil=True)
+def run(cs, ticks, n, p, first, dead, pen, d, s, ln, start, m, eps, dmin, ts, te, lmin):
+    """``advance`` over the frames' local costs ``cs`` (T, >= n) at ``ticks`` (T,)."""
+    a_s = np.empty(n, dtype=np.int64)
+    a_l = np.empty(n, dtype=np.int64)
+    out = np.empty((6, p * cs.shape[0]), dtype=np.float64)
+    k = 0
+    for f in range(cs.shape[0]):
+        k = _tick(
+            cs[f], ticks[f], n, p, first, dead, pen, d, s, ln, start, m, eps, dmin, ts, te, lmin, a_s, a_l, out, k
+        )
+    return out[:, :k]

@@ -1,0 +1,132 @@
+"""Which SPRING kernel ``SpringBank`` runs: numpy (the reference, always
+there) or the numba-compiled one (``pip install torquematch[fast]``).
+
+The compiled kernel (``index._spring_jit``) gives the same d, s and L bit for
+bit, so the two can be switched at any tick: reports are identical. It pays
+where numpy's per-call overhead dominates, i.e. the catch-up replays (a bank
+of a few patterns stepped over ~90 history frames) and the live tick.
+
+Mode: the environment variable ``TORQUEMATCH_KERNEL`` (read once), or
+``set_mode``:
+
+* ``auto`` (default): numba when importable. Importing numba and loading the
+  compiled code (~1 s of CPU; the first time ever, compiling it: several
+  seconds, then cached on disk) happens in a background thread started by the
+  first SPRING tick, not at import: a daemon is "ready" as fast as without
+  numba, and its banks run numpy until the kernel is there.
+* ``numba``: load it on first use, in the caller's thread (benchmarks,
+  tests); an error when numba is missing.
+* ``numpy``: never use numba.
+
+The compiled code is cached by numba (``cache=True``): next to the package's
+sources when writable, else in the user's cache dir, or ``NUMBA_CACHE_DIR``.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import threading
+import time
+from types import ModuleType
+
+from .errors import SpringError
+
+__all__ = ["MODES", "get", "load", "mode", "set_mode", "status"]
+
+log = logging.getLogger("torquematch.spring")
+
+MODES = ("auto", "numba", "numpy")
+
+_lock = threading.Lock()
+_mode: str | None = None  # None: not read from the environment yet
+_kernel: ModuleType | None = None  # the compiled kernel once loaded
+_thread: threading.Thread | None = None
+_error: str | None = None  # why numba could not be loaded
+_load_s: float | None = None  # import + load/compile time, s
+
+
+def mode() -> str:
+    """The current mode (``TORQUEMATCH_KERNEL`` unless ``set_mode`` changed it)."""
+    global _mode
+    if _mode is None:
+        m = os.environ.get("TORQUEMATCH_KERNEL", "auto").strip().lower() or "auto"
+        if m not in MODES:
+            raise SpringError(f"TORQUEMATCH_KERNEL={m!r}: expected one of {', '.join(MODES)}")
+        _mode = m
+    return _mode
+
+
+def set_mode(m: str) -> str:
+    """Switch the kernel for every bank from the next tick on; returns the previous mode."""
+    if m not in MODES:
+        raise SpringError(f"kernel mode {m!r}: expected one of {', '.join(MODES)}")
+    global _mode
+    old = mode()
+    _mode = m
+    return old
+
+
+def _load() -> None:
+    """Import numba's kernel and make it compile (or load from cache) every signature the bank uses."""
+    global _kernel, _error, _load_s
+    t0 = time.perf_counter()
+    try:
+        import numpy as np
+
+        from . import _spring_jit as k
+
+        # one call each with the bank's dtypes: compiles (first time) or loads the cached machine code
+        f = np.zeros(1)
+        i = np.zeros(1, dtype=np.int64)
+        b = np.ones(1, dtype=np.bool_)
+        args = (1, 1, b, ~b, f, np.full(1, np.inf), i.copy(), i.copy(), i, i + 1, f, np.full(1, np.inf), i, i, i)
+        k.advance(f, 0, *args)
+        k.run(f[None, :], i, *args)
+    except Exception as e:  # ImportError without the extra; anything numba raises: numpy stays
+        _error = f"{type(e).__name__}: {e}"
+        log.info("SPRING kernel: numpy (%s)", _error)
+        return
+    _load_s = time.perf_counter() - t0
+    _kernel = k
+    log.info("SPRING kernel: numba, loaded in %.2f s", _load_s)
+
+
+def load() -> ModuleType | None:
+    """Load the compiled kernel now (waits for a background load); None when numba is unavailable."""
+    global _thread
+    with _lock:
+        t = _thread
+        if t is None and _kernel is None and _error is None:
+            _load()
+    if t is not None:
+        t.join()
+    return _kernel
+
+
+def get() -> ModuleType | None:
+    """The compiled kernel to use for this tick, or None: use numpy. Cheap (called every tick)."""
+    if _kernel is not None and _mode != "numpy" and _mode is not None:
+        return _kernel
+    m = mode()
+    if m == "numpy" or _error is not None:
+        if m == "numba" and _error is not None:
+            raise SpringError(f"TORQUEMATCH_KERNEL=numba but the compiled kernel is unavailable ({_error})")
+        return None
+    if _kernel is not None:
+        return _kernel
+    if m == "numba":
+        if load() is None:
+            raise SpringError(f"TORQUEMATCH_KERNEL=numba but the compiled kernel is unavailable ({_error})")
+        return _kernel
+    global _thread
+    with _lock:  # auto: load in the background, numpy meanwhile
+        if _thread is None and _kernel is None and _error is None:
+            _thread = threading.Thread(target=_load, name="spring-kernel-load", daemon=True)
+            _thread.start()
+    return None
+
+
+def status() -> dict:
+    """Mode, whether the compiled kernel is in use, its load time (s) or why it is not there."""
+    return {"mode": mode(), "compiled": _kernel is not None, "load_s": _load_s, "error": _error}

@@ -1,0 +1,117 @@
+"""The compiled SPRING kernel (extra ``fast``, numba) against the numpy reference:
+the same reports and the same d, s, L state, bit for bit, on random banks that
+grow, lose patterns, adopt caught-up banks and carry step penalties."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from torquematch.index import spring_kernel
+from torquematch.index.errors import SpringError
+from torquematch.index.spring import SpringBank
+
+
+@pytest.fixture
+def kernel_mode():
+    """Restores the kernel mode after a test switched it."""
+    old = spring_kernel.mode()
+    yield spring_kernel.set_mode
+    spring_kernel.set_mode(old)
+
+
+@pytest.fixture(scope="module")
+def compiled():
+    pytest.importorskip("numba", reason="numba not installed (pip install torquematch[fast])")
+    k = spring_kernel.load()
+    if k is None:
+        pytest.skip(f"the compiled kernel did not load: {spring_kernel.status()['error']}")
+    return k
+
+
+def _scenario(seed: int, dim: int = 3, ticks: int = 300) -> tuple[list, list]:
+    """A bank driven through adds, removals (dead cells, compaction), catch-up
+    replays adopted at the same tick and plain steps; returns everything it
+    reported and its live cell state every 25 ticks."""
+    rng = np.random.default_rng(seed)
+    bank = SpringBank(dim, capacity=2)
+    out, states, key = [], [], 0
+    for t in range(ticks):
+        if len(bank) == 0 or rng.random() < 0.12:
+            m = int(rng.integers(1, 25))
+            pen = float(rng.choice([0.0, 0.0, 0.4]))
+            bank.add_pattern(key, rng.normal(size=(m, dim)), eps=float(rng.uniform(-1, 1.5 * m)), penalty=pen)
+            key += 1
+        if len(bank) > 3 and rng.random() < 0.08:
+            out.append(bank.remove_pattern(bank.keys[int(rng.integers(len(bank)))], flush=bool(rng.random() < 0.5)))
+        if t > 30 and rng.random() < 0.1:
+            tmp = SpringBank(dim, capacity=1, cells=8)
+            for _ in range(int(rng.integers(1, 5))):
+                tmp.add_pattern(key, rng.normal(size=(int(rng.integers(1, 25)), dim)), eps=float(rng.uniform(0, 30)))
+                key += 1
+            xs = rng.normal(size=(int(rng.integers(1, 30)), dim)) * 0.8
+            out.append(tmp.run(xs, ts=range(t - len(xs), t)))
+            bank.adopt(tmp)
+        x = rng.normal(size=dim) * 0.8
+        out.append(bank.step(x, t))
+        if t % 25 == 0:
+            states.append(bank.cell_state() + bank.end_state())
+    out.append(bank.flush())
+    return out, states
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_compiled_kernel_equals_numpy_bit_for_bit(compiled, kernel_mode, seed):
+    kernel_mode("numpy")
+    ref_out, ref_states = _scenario(seed)
+    kernel_mode("numba")
+    out, states = _scenario(seed)
+    assert sum(len(r) for r in ref_out if isinstance(r, list)) > 0  # the scenario does report
+    assert out == ref_out
+    for a, b in zip(ref_states, states):
+        for x, y in zip(a, b):
+            assert x.dtype == y.dtype and np.array_equal(x, y)
+
+
+def test_kernels_can_be_switched_between_ticks(compiled, kernel_mode):
+    kernel_mode("numpy")
+    ref_out, ref_states = _scenario(7)
+    # alternate the kernel every tick: the state each leaves is the other's input
+    modes = iter(["numba", "numpy"] * 1000)
+    step = SpringBank.step
+
+    def alternating(self, x, t):
+        kernel_mode(next(modes))
+        return step(self, x, t)
+
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(SpringBank, "step", alternating)
+        out, states = _scenario(7)
+    assert out == ref_out
+    for a, b in zip(ref_states, states):
+        assert all(np.array_equal(x, y) for x, y in zip(a, b))
+
+
+def test_numpy_mode_never_uses_the_compiled_kernel(kernel_mode):
+    kernel_mode("numpy")
+    assert spring_kernel.get() is None
+    assert spring_kernel.status()["mode"] == "numpy"
+
+
+def test_unknown_mode_is_a_clear_error(kernel_mode, monkeypatch):
+    with pytest.raises(SpringError, match="kernel mode 'gpu'"):
+        kernel_mode("gpu")
+    monkeypatch.setattr(spring_kernel, "_mode", None)
+    monkeypatch.setenv("TORQUEMATCH_KERNEL", "fortran")
+    with pytest.raises(SpringError, match="TORQUEMATCH_KERNEL='fortran'"):
+        spring_kernel.mode()
+
+
+def test_numba_mode_without_numba_is_a_clear_error(kernel_mode, monkeypatch):
+    monkeypatch.setattr(spring_kernel, "_kernel", None)
+    monkeypatch.setattr(spring_kernel, "_error", "ModuleNotFoundError: No module named 'numba'")
+    kernel_mode("numba")
+    with pytest.raises(SpringError, match="unavailable"):
+        spring_kernel.get()
+    kernel_mode("auto")
+    assert spring_kernel.get() is None  # auto falls back to numpy

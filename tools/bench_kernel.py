@@ -1,0 +1,158 @@
+"""SPRING kernel (numpy vs numba) at scale: CPU per feature frame, and the reports' identity.
+
+Not a test: a tool that prints measurements, noisy on a shared machine (the
+machine line and the load average are printed; CPU time of this process is the
+steadier figure). The throughput run of ``bench_scale.py`` (held-out clips,
+120 Hz input, the daemon's ``handle_batch``) on its cached indexes, once per
+kernel mode; every report of every run (match and best, floats rounded to 12
+significant digits) is hashed, and the hashes of the modes must agree.
+``--dump DIR`` writes the reports per run as JSON, to compare with another
+checkout's (``--compare DIR``): run it from an older tree's venv the same way.
+
+Usage: bench_kernel.py --cache DIR [--sizes 10000,300000] [--streams 1,8,32,64]
+                       [--modes numpy,numba] [--frames 4000] [--dump DIR] [--compare DIR]
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO / "tools"))
+
+import bench_scale  # noqa: E402
+from machine import machine  # noqa: E402
+
+from torquematch.index.store import load_index  # noqa: E402
+from torquematch.stream.matcher import MatcherConfig  # noqa: E402
+
+try:
+    from torquematch.index import spring_kernel
+except ImportError:  # an older tree: numpy only
+    spring_kernel = None
+
+
+def _round(o):
+    if isinstance(o, float):
+        return float(f"{o:.12g}")
+    if isinstance(o, dict):
+        return {k: _round(v) for k, v in o.items() if k not in ("latency_ms", "received_s")}
+    if isinstance(o, list | tuple):
+        return [_round(v) for v in o]
+    return o
+
+
+def run_once(path: Path, clips: list, n_streams: int, frames_per_stream: int) -> tuple[dict, list]:
+    """bench_scale._throughput, keeping the reports."""
+    from torquematch.stream import codec
+    from torquematch.stream.daemon import Daemon
+    from torquematch.stream.replay import stream_messages
+    from torquematch.stream.server import SocketSettings
+
+    d = Daemon(load_index(path), matcher_config=MatcherConfig())
+    d.prepare()
+    per = []
+    for i in range(n_streams):
+        msgs = []
+        clip = clips[i % len(clips)]
+        for m in stream_messages([clip] * (frames_per_stream // clip.n_frames + 1), f"s{i}"):
+            if m["type"] == "frame" and len(msgs) > frames_per_stream:
+                break
+            msgs.append(codec.encode(m))
+        per.append(msgs)
+    for s in per:
+        d.handle_bytes(s[0])
+    seq = [b for group in zip(*[s[1:] for s in per]) for b in group]
+    feats0 = sum(st.features_out for st in d.streams.values())
+    batch = SocketSettings().batch
+    out: list = []
+    t, cpu = time.perf_counter(), time.process_time()
+    for i in range(0, len(seq), batch):
+        out.extend(d.handle_batch(seq[i : i + batch]))
+    wall, cpu = time.perf_counter() - t, time.process_time() - cpu
+    feats = sum(st.features_out for st in d.streams.values()) - feats0
+    reports = [_round(r) for r in out if r.get("type") in ("match", "best")]
+    return {
+        "feature_fps": feats / wall,
+        "cpu_ms_per_feature": 1e3 * cpu / max(feats, 1),
+        "feature_per_cpu_s": feats / max(cpu, 1e-9),
+        "n_match": sum(r["type"] == "match" for r in reports),
+        "n_best": sum(r["type"] == "best" for r in reports),
+    }, reports
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("inputs", nargs="*", default=[str(REPO.parent / "shared" / "data")])
+    ap.add_argument("--cache", required=True, help="bench_scale.py's cache (its indexes must be there)")
+    ap.add_argument("--sizes", default="10000,300000")
+    ap.add_argument("--streams", default="1,8,32,64")
+    ap.add_argument("--modes", default="numpy,numba", help="kernel modes (ignored on a tree without them)")
+    ap.add_argument("--frames", type=int, default=4000, help="input frames per run (all streams)")
+    ap.add_argument("--warps", type=int, default=16)
+    ap.add_argument("--dump", help="write each run's reports here as JSON")
+    ap.add_argument("--compare", help="a --dump of another run: check the reports equal")
+    ap.add_argument("--label", default="", help="name of this tree in the table")
+    args = ap.parse_args(argv)
+    sargs = argparse.Namespace(
+        inputs=args.inputs, sizes=[int(s) for s in args.sizes.split(",")], warps=args.warps, cache=args.cache, jobs=1
+    )
+    ctx = bench_scale.Ctx(sargs)
+    print(f"machine: {machine()}; load average {os.getloadavg()[0]:.1f} (shared machine: noisy)", flush=True)
+    paths = {}
+    for size in sargs.sizes:
+        found = sorted(Path(args.cache).glob(f"index-*-{size}.tqm"))
+        if not found:
+            ap.error(f"no index of {size} poses under {args.cache}: run bench_scale.py --only sizes first")
+        paths[size] = found[-1]
+    clips = bench_scale._held_out_clips(ctx)[:8]
+    modes = args.modes.split(",") if spring_kernel is not None else ["before"]
+    if spring_kernel is not None and "numba" in modes:
+        t = time.perf_counter()
+        ok = spring_kernel.load() is not None
+        print(f"numba kernel: {'loaded' if ok else 'unavailable'} in {time.perf_counter() - t:.2f} s", flush=True)
+    print(f"{'tree':<8} {'kernel':<7} {'poses':>7} {'streams':>7} {'feat fr/s':>9} {'CPU ms/feat':>11} "
+          f"{'fr/CPU s':>8} {'match':>5} {'best':>5} {'load':>4}  reports")  # fmt: skip
+    bad = 0
+    for size in sargs.sizes:
+        for n in [int(s) for s in args.streams.split(",")]:
+            hashes = {}
+            for mode in modes:
+                if spring_kernel is not None:
+                    spring_kernel.set_mode(mode)
+                r, reports = run_once(paths[size], clips, n, max(240, args.frames // n))
+                blob = json.dumps(reports, sort_keys=True).encode()
+                hashes[mode] = h = hashlib.sha256(blob).hexdigest()[:12]
+                same = ""
+                if args.dump:
+                    Path(args.dump).mkdir(parents=True, exist_ok=True)
+                    (Path(args.dump) / f"{size}-{n}.json").write_bytes(blob)
+                if args.compare:
+                    other = Path(args.compare) / f"{size}-{n}.json"
+                    if other.exists():
+                        eq = json.loads(other.read_bytes()) == reports
+                        same = " = --compare" if eq else " != --compare"
+                        bad += not eq
+                print(
+                    f"{args.label:<8} {mode:<7} {size:>7} {n:>7} {r['feature_fps']:>9.0f} "
+                    f"{r['cpu_ms_per_feature']:>11.2f} {r['feature_per_cpu_s']:>8.0f} {r['n_match']:>5} "
+                    f"{r['n_best']:>5} {os.getloadavg()[0]:>4.1f}  {h}{same}",
+                    flush=True,
+                )
+            if len(set(hashes.values())) > 1:
+                print(f"  REPORTS DIFFER between kernels: {hashes}", flush=True)
+                bad += 1
+    return 1 if bad else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
