@@ -19,6 +19,8 @@ order and slot order within a tick, as ``_advance`` returns them.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from numba import njit
 
@@ -26,7 +28,7 @@ __all__ = ["advance", "run"]
 
 
 @njit(cache=True, nogil=True)
-def _tick(c, t, n, p, first, dead, pen, d, s, ln, start, m, eps, dmin, ts, te, lmin, a_s, a_l, out, k):
+def _tick(c, xx, yy, t, n, p, first, dead, pen, d, s, ln, start, m, eps, dmin, ts, te, lmin, a_s, a_l, out, k):
     # a_i = min(d(t-1, i) + pen, d(t-1, i-1)) (vertical wins ties), a = 0 at a pattern's first cell
     # (star, start t); then the min-plus scan over the flat cells as SpringBank._advance does it.
     inf = np.inf
@@ -36,8 +38,15 @@ def _tick(c, t, n, p, first, dead, pen, d, s, ln, start, m, eps, dmin, ts, te, l
     s_prev = 0.0  # S_i, the cumulative sum of c + pen over the flat cells (dead ones too, as numpy)
     run = np.inf
     j = 0
+    dot = xx >= 0.0  # c holds y.x: the local cost as SpringBank._costs computes it, else c is the cost
     for i in range(n):
-        ci = c[i] + pen[i]
+        if dead[i]:
+            ci = 0.0
+        elif dot:
+            ci = math.sqrt(max((yy[i] - 2.0 * c[i]) + xx, 0.0))
+        else:
+            ci = c[i]
+        ci += pen[i]
         s_im1 = s_prev  # S_{i-1}
         s_cum = ci if i == 0 else s_im1 + ci
         s_prev = s_cum
@@ -99,25 +108,28 @@ def _tick(c, t, n, p, first, dead, pen, d, s, ln, start, m, eps, dmin, ts, te, l
 
 
 @njit(cache=True, nogil=True)
-def advance(c, t, n, p, first, dead, pen, d, s, ln, start, m, eps, dmin, ts, te, lmin):
-    """One tick with local costs ``c`` (>= n,); returns the reports, (6, R) float64:
-    slot, d_min, t_start, t_end, path length, tick."""
+def advance(c, xx, yy, t, n, p, first, dead, pen, d, s, ln, start, m, eps, dmin, ts, te, lmin):
+    """One tick; returns the reports, (6, R) float64: slot, d_min, t_start, t_end, path length, tick.
+    Local costs: with ``xx = |x|^2 >= 0``, ``c`` (>= n,) holds ``y_i . x`` and the cost is
+    ``sqrt(max(|y_i|^2 - 2 y_i.x + |x|^2, 0))`` (``yy``: |y_i|^2), the same operations as
+    ``SpringBank._costs``; with ``xx < 0``, ``c`` is the cost itself. Dead cells cost 0."""
     a_s = np.empty(n, dtype=np.int64)
     a_l = np.empty(n, dtype=np.int64)
     out = np.empty((6, p), dtype=np.float64)
-    k = _tick(c, t, n, p, first, dead, pen, d, s, ln, start, m, eps, dmin, ts, te, lmin, a_s, a_l, out, 0)
+    k = _tick(c, xx, yy, t, n, p, first, dead, pen, d, s, ln, start, m, eps, dmin, ts, te, lmin, a_s, a_l, out, 0)
     return out[:, :k]
 
 
 @njit(cache=True, nogil=True)
-def run(cs, ticks, n, p, first, dead, pen, d, s, ln, start, m, eps, dmin, ts, te, lmin):
-    """``advance`` over the frames' local costs ``cs`` (T, >= n) at ``ticks`` (T,)."""
+def run(cs, xx, yy, ticks, n, p, first, dead, pen, d, s, ln, start, m, eps, dmin, ts, te, lmin):
+    """``advance`` over frames at ``ticks`` (T,): ``cs`` (T, >= n) and ``xx`` (T,) as its ``c`` and ``xx``."""
     a_s = np.empty(n, dtype=np.int64)
     a_l = np.empty(n, dtype=np.int64)
     out = np.empty((6, p * cs.shape[0]), dtype=np.float64)
     k = 0
     for f in range(cs.shape[0]):
         k = _tick(
-            cs[f], ticks[f], n, p, first, dead, pen, d, s, ln, start, m, eps, dmin, ts, te, lmin, a_s, a_l, out, k
-        )
+            cs[f], xx[f], yy, ticks[f], n, p, first, dead, pen, d, s, ln, start, m, eps, dmin, ts, te, lmin,
+            a_s, a_l, out, k,
+        )  # fmt: skip
     return out[:, :k]

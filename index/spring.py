@@ -357,9 +357,31 @@ class SpringBank:
             raise SpringError(f"cannot adopt a bank of dimension {other.dim} into {self.dim}")
         if other._t_last is not None and other._t_last != self._t_last:
             raise SpringError(f"cannot adopt a bank at tick {other._t_last} into one at tick {self._t_last}")
-        for r, key in enumerate(other._keys):
+        for key in other._keys:
             if key in self._slot:
                 raise SpringError(f"pattern {key!r} is already in the bank")
+        p, q, n = len(self._keys), len(other._keys), other._n
+        if not other._n_dead and p + q <= len(self._m) and self._n + n <= len(self._d):
+            # The common case (a catch-up bank): no growth or compaction on the way, and other's cells in
+            # slot order (nothing removed), so one block copy lays the cells out as pattern by pattern would.
+            a, b = self._n, self._n + n
+            for name in ("_y", "_yy", "_d", "_s", "_len", "_cpen", "_first"):
+                getattr(self, name)[a:b] = getattr(other, name)[:n]
+            self._dead[a:b] = False
+            self._cslot[a:b] = other._cslot[:n] + p
+            for name in self._SLOT:
+                getattr(self, name)[p : p + q] = getattr(other, name)[:q]
+            self._start[p : p + q] += a
+            self._keys.extend(other._keys)
+            self._slot.update((key, p + r) for r, key in enumerate(other._keys))
+            self._n = b
+            self._grid_cache = None
+            return
+        self._adopt_each(other)
+
+    def _adopt_each(self, other: SpringBank) -> None:
+        """``adopt`` pattern by pattern (each may grow or compact this bank)."""
+        for r, key in enumerate(other._keys):
             a, m = int(other._start[r]), int(other._m[r])
             cells = slice(a, a + m)
             n = self._append(key, other._y[cells], other._yy[cells], float(other._eps[r]), float(other._pen[r]))
@@ -410,7 +432,15 @@ class SpringBank:
         self._t_last = t
         if not self._keys:
             return []
-        return self._advance(self._costs(x), t)
+        k = spring_kernel.get()
+        if k is not None:
+            n = self._n
+            if self.exact_cost:
+                c, xx = self._costs(x), -1.0
+            else:  # the kernel finishes SpringBank._costs' arithmetic itself (same operations)
+                c, xx = np.einsum("nd,d->n", self._y[:n], x), float(x @ x)
+            return self._kernel_matches(k.advance(c, xx, self._yy, t, *self._kernel_args()))
+        return self._advance_numpy(self._costs(x), t)
 
     def _kernel_args(self) -> tuple:
         """The bank's state as the compiled kernel takes it (full arrays, changed in place)."""
@@ -424,15 +454,9 @@ class SpringBank:
         keys, m = self._keys, self._m
         return [Match(keys[int(r)], d, int(a), int(b), int(m[int(r)]), int(ln)) for r, d, a, b, ln, _ in out.T.tolist()]
 
-    def _advance(self, c: np.ndarray, t: int) -> list[Match]:
-        """One tick over the flat cells with local costs ``c`` (N,)."""
-        k = spring_kernel.get()
-        if k is not None:
-            return self._kernel_matches(k.advance(c, t, *self._kernel_args()))
-        return self._advance_numpy(c, t)
-
     def _advance_numpy(self, c: np.ndarray, t: int) -> list[Match]:
-        """``_advance`` in numpy: the reference the compiled kernel follows op for op."""
+        """One tick over the flat cells with local costs ``c`` (N,), in numpy: the
+        reference the compiled kernel (``index._spring_jit``) follows op for op."""
         n = self._n
         p = len(self._keys)
         starts = self._start[:p]  # each pattern's first cell
@@ -536,6 +560,16 @@ class SpringBank:
         chunk = max(1, (1 << 21) // max(n, 1))
         for a in range(0, len(xs), chunk):
             xc = xs[a : a + chunk]
+            k = spring_kernel.get()
+            if k is not None:  # the whole chunk in one compiled call, which finishes the costs itself
+                tc = np.asarray(ts[a : a + chunk], dtype=np.int64)
+                if self.exact_cost:
+                    dots, xx = np.array([self._costs(x) for x in xc]), np.full(len(xc), -1.0)
+                else:
+                    dots, xx = xc @ self._y[:n].T, np.einsum("td,td->t", xc, xc)
+                out.extend(self._kernel_matches(k.run(dots, xx, self._yy, tc, *self._kernel_args())))
+                self._t_last = int(tc[-1])
+                continue
             if self.exact_cost:
                 cs = [self._costs(x) for x in xc]
             else:
@@ -543,12 +577,6 @@ class SpringBank:
                 cs = np.sqrt(np.maximum(c2, 0.0, out=c2), out=c2)
                 if self._n_dead:
                     cs[:, self._dead[:n]] = 0.0
-            k = spring_kernel.get()
-            if k is not None:  # the whole chunk in one compiled call
-                tc = np.asarray(ts[a : a + chunk], dtype=np.int64)
-                out.extend(self._kernel_matches(k.run(np.ascontiguousarray(cs), tc, *self._kernel_args())))
-                self._t_last = int(tc[-1])
-                continue
             for c, t in zip(cs, ts[a : a + chunk]):
                 self._t_last = t
                 out.extend(self._advance_numpy(c, t))

@@ -81,8 +81,8 @@ def _load() -> None:
         i = np.zeros(1, dtype=np.int64)
         b = np.ones(1, dtype=np.bool_)
         args = (1, 1, b, ~b, f, np.full(1, np.inf), i.copy(), i.copy(), i, i + 1, f, np.full(1, np.inf), i, i, i)
-        k.advance(f, 0, *args)
-        k.run(f[None, :], i, *args)
+        k.advance(f, 1.0, f, 0, *args)
+        k.run(f[None, :], f, f, i, *args)
     except Exception as e:  # ImportError without the extra; anything numba raises: numpy stays
         _error = f"{type(e).__name__}: {e}"
         log.info("SPRING kernel: numpy (%s)", _error)

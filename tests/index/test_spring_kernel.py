@@ -115,3 +115,37 @@ def test_numba_mode_without_numba_is_a_clear_error(kernel_mode, monkeypatch):
         spring_kernel.get()
     kernel_mode("auto")
     assert spring_kernel.get() is None  # auto falls back to numpy
+
+
+@pytest.mark.parametrize("room", [True, False])
+def test_adopt_as_one_block_equals_pattern_by_pattern(room):
+    """The block copy of ``adopt`` (a catch-up bank, room to spare) leaves the
+    same cells, slots and SPRING state as adopting pattern by pattern."""
+    rng = np.random.default_rng(3)
+
+    def live():
+        bank = SpringBank(4, capacity=64 if room else 2, cells=4096 if room else 8)
+        for k in range(6):
+            bank.add_pattern(k, rng.normal(size=(int(rng.integers(2, 30)), 4)), eps=20.0)
+        bank.remove_pattern(2)  # dead cells and a swapped slot
+        return bank
+
+    state = rng.bit_generator.state
+    banks = []
+    for each in (False, True):
+        rng.bit_generator.state = state
+        bank = live()
+        xs = rng.normal(size=(40, 4))
+        bank.run(xs[:30], ts=range(30))
+        tmp = SpringBank(4, capacity=2)
+        for k in range(10, 14):
+            tmp.add_pattern(k, rng.normal(size=(int(rng.integers(2, 30)), 4)), eps=15.0, penalty=0.2 * (k % 2))
+        tmp.run(xs[:30], ts=range(30))
+        (bank._adopt_each if each else bank.adopt)(tmp)
+        banks.append((bank, bank.run(xs[30:], ts=range(30, 40))))
+    (a, ra), (b, rb) = banks
+    assert ra == rb and a.keys == b.keys and a._n == b._n
+    for name in ("_y", *SpringBank._CELL):
+        assert np.array_equal(getattr(a, name)[: a._n], getattr(b, name)[: b._n]), name
+    for name in SpringBank._SLOT:
+        assert np.array_equal(getattr(a, name)[: len(a)], getattr(b, name)[: len(b)]), name
