@@ -118,13 +118,20 @@ class SpringBank:
         self._t_last: int | None = None
         self._n = 0  # cells in use (live and dead)
         self._n_dead = 0
+        # The layout as if dead cells were only ever dropped by _compact (the slot-order compaction
+        # when a pattern does not fit): cells in use, dead ones, capacity. _compact runs exactly when it
+        # would have without _squeeze, so the live cells keep the order they always had (the float
+        # rounding of the scan's running sums depends on that order, not on dead cells in between).
+        self._vn = self._vdead = 0
         self._grid_cache: tuple[np.ndarray, np.ndarray] | None = None
         self._ar = np.arange(0)
         cap = max(int(capacity), 1)
         self._alloc_slots(cap)
         self._alloc_cells(max(int(cells), 1) if cells else cap * 32)
+        self._vcap = len(self._d)
 
     # ------------------------------------------------------------------ storage
+    _SQUEEZE_MIN = 64  # dead cells before a tick squeezes them out (and at least a third of the cells)
     _CELL = {  # per cell: dtype, fill of a free cell
         "_yy": (np.float64, 0.0),
         "_d": (np.float64, np.inf),
@@ -180,6 +187,29 @@ class SpringBank:
         self._start[:p] = np.cumsum(m) - m
         self._cslot[: len(cells)] = np.repeat(np.arange(p), m)
         self._n, self._n_dead = len(cells), 0
+        self._vn, self._vdead = len(cells), 0
+        self._grid_cache = None
+
+    def _squeeze(self) -> None:
+        """Drop the dead cells, the live ones keeping their order: a tick then
+        costs the live cells only. Only when every dead cell's penalty is 0:
+        a dead cell adds exactly 0 to the scan's running sum and cannot lower
+        its minimum at the next pattern's first cell (see ``_advance_numpy``),
+        so every d, s, L comes out bit for bit as with the dead cells there."""
+        n = self._n
+        dead = self._dead[:n]
+        if self._cpen[:n][dead].any():
+            return
+        live = ~dead
+        keep = np.flatnonzero(live)
+        for name in ("_y", *self._CELL):
+            arr = getattr(self, name)
+            kept = arr[keep]
+            arr[:n] = self._CELL[name][1] if name != "_y" else 0.0
+            arr[: len(keep)] = kept
+        p = len(self._keys)
+        self._start[:p] = (np.cumsum(live) - 1)[self._start[:p]]
+        self._n, self._n_dead = len(keep), 0
         self._grid_cache = None
 
     def _cells(self, slots: np.ndarray) -> np.ndarray:
@@ -271,12 +301,15 @@ class SpringBank:
         n = len(self._keys)
         if n == len(self._m):
             self._alloc_slots(2 * n)
-        if self._n + m > len(self._d):
-            if self._n_dead > max(256, self._n - self._n_dead):
+        if self._vn + m > self._vcap:
+            if self._vdead > max(256, self._vn - self._vdead):
                 self._compact()
-            if self._n + m > len(self._d):
-                self._alloc_cells(max(2 * len(self._d), self._n + m))
+            if self._vn + m > self._vcap:
+                self._vcap = max(2 * self._vcap, self._vn + m)
+        if self._n + m > len(self._d):
+            self._alloc_cells(max(2 * len(self._d), self._n + m))
         a, b = self._n, self._n + m
+        self._vn += m
         self._y[a:b] = y
         self._yy[a:b] = yy
         self._d[a:b] = np.inf
@@ -332,6 +365,7 @@ class SpringBank:
         self._d[a : a + m] = np.inf
         self._cslot[a : a + m] = -1
         self._n_dead += m
+        self._vdead += m
         last = len(self._keys) - 1
         if r != last:  # swap-remove keeps the slots contiguous
             for name in self._SLOT:
@@ -345,7 +379,7 @@ class SpringBank:
         self._keys.pop()
         del self._slot[key]
         if not self._keys:
-            self._n = self._n_dead = 0
+            self._n = self._n_dead = self._vn = self._vdead = 0
         self._grid_cache = None
         return out
 
@@ -361,10 +395,15 @@ class SpringBank:
             if key in self._slot:
                 raise SpringError(f"pattern {key!r} is already in the bank")
         p, q, n = len(self._keys), len(other._keys), other._n
-        if not other._n_dead and p + q <= len(self._m) and self._n + n <= len(self._d):
-            # The common case (a catch-up bank): no growth or compaction on the way, and other's cells in
-            # slot order (nothing removed), so one block copy lays the cells out as pattern by pattern would.
+        if not other._n_dead and self._vn + n <= self._vcap:
+            # The common case (a catch-up bank): no compaction on the way, and other's cells in slot
+            # order (nothing removed), so one block copy lays the cells out as pattern by pattern would.
+            if p + q > len(self._m):
+                self._alloc_slots(max(2 * len(self._m), p + q))
+            if self._n + n > len(self._d):
+                self._alloc_cells(max(2 * len(self._d), self._n + n))
             a, b = self._n, self._n + n
+            self._vn += n
             for name in ("_y", "_yy", "_d", "_s", "_len", "_cpen", "_first"):
                 getattr(self, name)[a:b] = getattr(other, name)[:n]
             self._dead[a:b] = False
@@ -432,6 +471,8 @@ class SpringBank:
         self._t_last = t
         if not self._keys:
             return []
+        if self._n_dead >= self._SQUEEZE_MIN and 3 * self._n_dead > self._n:
+            self._squeeze()  # a third of the cells are dead: drop them (no bit changes)
         k = spring_kernel.get()
         if k is not None:
             n = self._n

@@ -29,7 +29,9 @@ def compiled():
     return k
 
 
-def _scenario(seed: int, dim: int = 3, ticks: int = 300) -> tuple[list, list]:
+def _scenario(
+    seed: int, dim: int = 3, ticks: int = 300, penalties=(0.0, 0.0, 0.4), p_remove: float = 0.08
+) -> tuple[list, list]:
     """A bank driven through adds, removals (dead cells, compaction), catch-up
     replays adopted at the same tick and plain steps; returns everything it
     reported and its live cell state every 25 ticks."""
@@ -39,10 +41,10 @@ def _scenario(seed: int, dim: int = 3, ticks: int = 300) -> tuple[list, list]:
     for t in range(ticks):
         if len(bank) == 0 or rng.random() < 0.12:
             m = int(rng.integers(1, 25))
-            pen = float(rng.choice([0.0, 0.0, 0.4]))
+            pen = float(rng.choice(penalties))
             bank.add_pattern(key, rng.normal(size=(m, dim)), eps=float(rng.uniform(-1, 1.5 * m)), penalty=pen)
             key += 1
-        if len(bank) > 3 and rng.random() < 0.08:
+        if len(bank) > 3 and rng.random() < p_remove:
             out.append(bank.remove_pattern(bank.keys[int(rng.integers(len(bank)))], flush=bool(rng.random() < 0.5)))
         if t > 30 and rng.random() < 0.1:
             tmp = SpringBank(dim, capacity=1, cells=8)
@@ -149,3 +151,28 @@ def test_adopt_as_one_block_equals_pattern_by_pattern(room):
         assert np.array_equal(getattr(a, name)[: a._n], getattr(b, name)[: b._n]), name
     for name in SpringBank._SLOT:
         assert np.array_equal(getattr(a, name)[: len(a)], getattr(b, name)[: len(b)]), name
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_squeezing_dead_cells_changes_no_bit(kernel_mode, seed):
+    """Dropping dead cells between ticks (``_squeeze``, live cells keep their
+    order) gives every report and d, s, L exactly as leaving them in place
+    (the layout the bank had before squeezing existed)."""
+    kernel_mode("numpy")
+    squeeze = SpringBank._squeeze
+    calls = []
+
+    def counted(self):
+        calls.append(self._n_dead)
+        squeeze(self)
+
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(SpringBank, "_SQUEEZE_MIN", 4)
+        mp.setattr(SpringBank, "_squeeze", lambda self: None)
+        ref_out, ref_states = _scenario(seed, ticks=400, penalties=(0.0,), p_remove=0.25)
+        mp.setattr(SpringBank, "_squeeze", counted)
+        out, states = _scenario(seed, ticks=400, penalties=(0.0,), p_remove=0.25)
+    assert calls  # it did squeeze
+    assert out == ref_out
+    for a, b in zip(ref_states, states):
+        assert all(x.dtype == y.dtype and np.array_equal(x, y) for x, y in zip(a, b))
