@@ -24,7 +24,7 @@ import math
 import numpy as np
 from numba import njit
 
-__all__ = ["advance", "run"]
+__all__ = ["advance", "best_positions", "run"]
 
 
 @njit(cache=True, nogil=True)
@@ -133,3 +133,33 @@ def run(cs, xx, yy, ticks, n, p, first, dead, pen, d, s, ln, start, m, eps, dmin
             a_s, a_l, out, k,
         )  # fmt: skip
     return out[:, :k]
+
+
+@njit(cache=True, nogil=True)
+def best_positions(p, start, m, d, s, ln, min_path, warp, tick):
+    """``SpringBank.best_positions`` over the flat cells: per pattern the first
+    cell minimizing d / max(L, 1) among cells with L >= ``min_path`` (and, with
+    ``warp`` > 0, within the warp limit); (i, score, start tick), inf when none."""
+    pos = np.zeros(p, dtype=np.int64)
+    score = np.full(p, np.inf)
+    st = np.zeros(p, dtype=np.int64)
+    for r in range(p):
+        a0 = start[r]
+        best = np.inf
+        bi = 0
+        for i in range(m[r]):
+            c = a0 + i
+            if ln[c] < min_path:
+                continue
+            if warp > 0.0:
+                nf = tick - s[c] + 1
+                if not (nf * warp >= i + 1 and (i + 1) * warp >= nf):
+                    continue
+            v = d[c] / max(ln[c], 1)
+            if v < best:
+                best = v
+                bi = i
+        pos[r] = bi
+        score[r] = best
+        st[r] = s[a0 + bi]
+    return pos, score, st

@@ -736,21 +736,37 @@ class SpringBank:
         """(P,) bool: pattern holds a candidate not yet reported."""
         return np.isfinite(self._dmin[: len(self._keys)])
 
-    def best_positions(self, min_path_length: int = 1) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def best_positions(
+        self, min_path_length: int = 1, max_warp: float | None = None, tick: int | None = None
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Where in each pattern the stream is now.
 
         Returns ``(i, score, start)``, each (P,): the cell i (0-based) of the
         last column minimizing d(t, i) / L(t, i) among paths at least
         ``min_path_length`` cells long, that score (mean local cost along the
-        path; inf when no such path) and the path's start tick."""
+        path; inf when no such path) and the path's start tick. With
+        ``max_warp``, only paths whose stream piece (``tick - start + 1``
+        frames) is at most ``max_warp`` times longer or shorter than the
+        ``i + 1`` pattern cells count (``tick``: the current tick)."""
         p = len(self._keys)
         if not p:
             z = np.zeros(0, dtype=np.int64)
             return z, np.zeros(0), z
+        if max_warp is not None and tick is None:
+            raise SpringError("best_positions: max_warp needs the current tick")
+        k = spring_kernel.get()
+        if k is not None:
+            w = -1.0 if max_warp is None else float(max_warp)
+            return k.best_positions(p, self._start, self._m, self._d, self._s, self._len, min_path_length, w, tick or 0)
         idx, pad = self._grid()
-        d, ln = self._d[idx], self._len[idx]
+        d, ln, st = self._d[idx], self._len[idx], self._s[idx]
+        valid = (ln >= min_path_length) & ~pad
+        if max_warp is not None:
+            n = tick - st + 1  # stream frames under each path
+            cells = np.arange(1, idx.shape[1] + 1)
+            valid &= (n * max_warp >= cells) & (cells * max_warp >= n)
         with np.errstate(invalid="ignore", divide="ignore"):
-            score = np.where((ln >= min_path_length) & ~pad, d / np.maximum(ln, 1), np.inf)
+            score = np.where(valid, d / np.maximum(ln, 1), np.inf)
         i = np.argmin(score, axis=1)
         ar = np.arange(p)
-        return i, score[ar, i], self._s[idx[ar, i]]
+        return i, score[ar, i], st[ar, i]

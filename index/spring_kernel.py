@@ -83,6 +83,7 @@ def _load() -> None:
         args = (1, 1, b, ~b, f, np.full(1, np.inf), i.copy(), i.copy(), i, i + 1, f, np.full(1, np.inf), i, i, i)
         k.advance(f, 1.0, f, 0, *args)
         k.run(f[None, :], f, f, i, *args)
+        k.best_positions(1, i, i + 1, f, i, i, 1, 1.0, 0)
     except Exception as e:  # ImportError without the extra; anything numba raises: numpy stays
         _error = f"{type(e).__name__}: {e}"
         log.info("SPRING kernel: numpy (%s)", _error)

@@ -770,16 +770,9 @@ class StreamMatcher:
         cands: list[dict] = []
         if len(self.bank) and cfg.top_n:
             keys = np.asarray(self.bank.keys, dtype=np.int64)
-            d, start, ln, _ = self.bank.state()
-            cells = np.arange(1, d.shape[1] + 1)
-            n = self._tick - start + 1  # stream frames under each path
-            valid = (ln >= cfg.best_min_path) & np.isfinite(d)
-            if cfg.max_warp is not None:  # the warp limit of matches, here too
-                valid &= (n * cfg.max_warp >= cells) & (cells * cfg.max_warp >= n)
-            with np.errstate(invalid="ignore", divide="ignore"):
-                per_cell = np.where(valid, d / np.maximum(ln, 1), np.inf)
-            pos = np.argmin(per_cell, axis=1)
-            score = per_cell[np.arange(len(keys)), pos] / self._scale[keys]
+            # the cell of the best mean local cost per pattern, within the warp limit of matches too
+            pos, per_cell, _ = self.bank.best_positions(cfg.best_min_path, cfg.max_warp, self._tick)
+            score = per_cell / self._scale[keys]
             ok = np.isfinite(score)
             keys, pos, score = keys[ok], pos[ok], score[ok]
             motion = self.patterns.motion[keys]

@@ -57,7 +57,9 @@ def _scenario(
         x = rng.normal(size=dim) * 0.8
         out.append(bank.step(x, t))
         if t % 25 == 0:
-            states.append(bank.cell_state() + bank.end_state())
+            states.append(
+                bank.cell_state() + bank.end_state() + bank.best_positions(3) + bank.best_positions(2, 1.5, t)
+            )
     out.append(bank.flush())
     return out, states
 
@@ -176,3 +178,30 @@ def test_squeezing_dead_cells_changes_no_bit(kernel_mode, seed):
     assert out == ref_out
     for a, b in zip(ref_states, states):
         assert all(x.dtype == y.dtype and np.array_equal(x, y) for x, y in zip(a, b))
+
+
+@pytest.mark.parametrize("mode", ["numpy", "numba"])
+def test_best_positions_with_warp_limit_equals_the_padded_formula(kernel_mode, mode):
+    """``best_positions(min_path, max_warp, tick)`` as the matcher's ``best``
+    computed it from the padded ``state()``."""
+    if mode == "numba":
+        pytest.importorskip("numba", reason="numba not installed (pip install torquematch[fast])")
+    kernel_mode(mode)
+    rng = np.random.default_rng(5)
+    bank = SpringBank(3)
+    for k in range(12):
+        bank.add_pattern(k, rng.normal(size=(int(rng.integers(1, 40)), 3)), eps=-1.0)
+    xs = rng.normal(size=(60, 3))
+    bank.run(xs, ts=range(60))
+    d, start, ln, _ = bank.state()
+    cells = np.arange(1, d.shape[1] + 1)
+    n = 59 - start + 1
+    valid = (ln >= 8) & np.isfinite(d) & (n * 2.0 >= cells) & (cells * 2.0 >= n)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        per_cell = np.where(valid, d / np.maximum(ln, 1), np.inf)
+    pos = np.argmin(per_cell, axis=1)
+    i, score, st = bank.best_positions(8, 2.0, 59)
+    assert np.array_equal(i, pos) and np.array_equal(score, per_cell[np.arange(len(pos)), pos])
+    assert np.isfinite(score).sum() >= 6 and np.isinf(score).any()  # both kinds occur
+    with pytest.raises(SpringError, match="tick"):
+        bank.best_positions(8, 2.0)
