@@ -11,6 +11,12 @@ checkout's (``--compare DIR``): run it from an older tree's venv the same way.
 
 Usage: bench_kernel.py --cache DIR [--sizes 10000,300000] [--streams 1,8,32,64]
                        [--modes numpy,numba] [--frames 4000] [--dump DIR] [--compare DIR]
+                       [--latency S] [--serve]
+
+``--latency S``: p50/p99 frame in -> feature report out through ZeroMQ at 8
+real-time streams (``bench_stream.bench_latency``, a ``serve`` process) per
+mode (numba: ``TORQUEMATCH_KERNEL=auto``, the default, which loads the kernel
+in the background). ``--serve``: spawn -> ready line of ``serve`` as set.
 """
 
 from __future__ import annotations
@@ -102,6 +108,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--dump", help="write each run's reports here as JSON")
     ap.add_argument("--compare", help="a --dump of another run: check the reports equal")
     ap.add_argument("--label", default="", help="name of this tree in the table")
+    ap.add_argument("--latency", type=float, default=0.0, help="also latency through ZeroMQ, 8 streams, this many s")
+    ap.add_argument("--serve", action="store_true", help="also `serve` spawn -> ready (TORQUEMATCH_KERNEL as set)")
     args = ap.parse_args(argv)
     sargs = argparse.Namespace(
         inputs=args.inputs, sizes=[int(s) for s in args.sizes.split(",")], warps=args.warps, cache=args.cache, jobs=1
@@ -122,9 +130,29 @@ def main(argv: list[str] | None = None) -> int:
         print(f"numba kernel: {'loaded' if ok else 'unavailable'} in {time.perf_counter() - t:.2f} s", flush=True)
     print(f"{'tree':<8} {'kernel':<7} {'poses':>7} {'streams':>7} {'feat fr/s':>9} {'CPU ms/feat':>11} "
           f"{'fr/CPU s':>8} {'match':>5} {'best':>5} {'load':>4}  reports")  # fmt: skip
+    if args.serve:
+        ctx.paths = paths
+        bench_scale.measure_serve(ctx)
+    if args.latency:
+        from bench_stream import bench_latency
+
+        for size in sargs.sizes:
+            for mode in modes:
+                if spring_kernel is not None:
+                    os.environ["TORQUEMATCH_KERNEL"] = "auto" if mode == "numba" else mode
+                r = bench_latency(paths[size], clips, 8, args.latency)
+                print(
+                    f"{args.label:<8} {mode:<7} {size:>7} latency, 8 real-time streams: p50 {r['p50_ms']:.1f} ms, "
+                    f"p99 {r['p99_ms']:.1f} ms, max {r['max_ms']:.1f} ms ({r['received']} of {r['expected']} "
+                    f"feature frames); load {os.getloadavg()[0]:.1f}",
+                    flush=True,
+                )
+        os.environ.pop("TORQUEMATCH_KERNEL", None)
+    if not args.streams:
+        return 0
     bad = 0
     for size in sargs.sizes:
-        for n in [int(s) for s in args.streams.split(",")]:
+        for n in [int(s) for s in args.streams.split(",") if s]:
             hashes = {}
             for mode in modes:
                 if spring_kernel is not None:

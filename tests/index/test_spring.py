@@ -1,4 +1,6 @@
-"""SPRING bank against a plain-Python transcription of the ICDE 2007 pseudo code."""
+"""SPRING bank against a plain-Python transcription of the ICDE 2007 pseudo code,
+with each kernel: numpy (the reference) and the compiled one (extra ``fast``,
+skipped with a reason without numba)."""
 
 from __future__ import annotations
 
@@ -7,8 +9,21 @@ import math
 import numpy as np
 import pytest
 
+from torquematch.index import spring_kernel
 from torquematch.index.errors import TorquematchError
 from torquematch.index.spring import Match, SpringBank, SpringError
+
+
+@pytest.fixture(autouse=True, params=["numpy", "numba"])
+def kernel(request):
+    """Every test of this module once per SPRING kernel."""
+    if request.param == "numba":
+        pytest.importorskip("numba", reason="numba not installed (pip install torquematch[fast])")
+        if spring_kernel.load() is None:
+            pytest.skip(f"the compiled kernel did not load: {spring_kernel.status()['error']}")
+    old = spring_kernel.set_mode(request.param)
+    yield request.param
+    spring_kernel.set_mode(old)
 
 
 class ReferenceSpring:

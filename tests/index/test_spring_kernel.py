@@ -205,3 +205,23 @@ def test_best_positions_with_warp_limit_equals_the_padded_formula(kernel_mode, m
     assert np.isfinite(score).sum() >= 6 and np.isinf(score).any()  # both kinds occur
     with pytest.raises(SpringError, match="tick"):
         bank.best_positions(8, 2.0)
+
+
+def test_numba_is_not_imported_before_the_first_tick():
+    """`serve` is ready before any SPRING tick: importing the daemon and
+    filling a bank must not import numba (its import and compile would delay
+    the ready line); the first tick starts loading it in the background."""
+    import subprocess
+    import sys
+
+    code = (
+        "import sys, numpy as np\n"
+        "import torquematch.stream.daemon, torquematch.stream.cli\n"
+        "from torquematch.index.spring import SpringBank\n"
+        "b = SpringBank(2); b.add_pattern('a', np.zeros((3, 2)), eps=1.0)\n"
+        "print('numba' in sys.modules)\n"
+    )
+    env = {k: v for k, v in __import__("os").environ.items() if k != "TORQUEMATCH_KERNEL"}
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, env=env)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == "False"
