@@ -59,6 +59,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from . import spring_kernel
 from .errors import SpringError
 
 __all__ = ["Match", "SpringBank", "SpringError"]
@@ -96,6 +97,8 @@ class SpringBank:
     dim : feature dimension D
     capacity : initial number of pattern slots (grows by doubling)
     exact_cost : compute |y - x| directly instead of the BLAS expansion
+    cells : initial number of cell slots (default 32 per pattern slot; the
+        total length of the patterns to come saves regrowing)
 
     Storage. Every pattern's cells lie back to back in one flat array of
     cells (no padding to the longest pattern: a bank of 8 s and 1 s patterns
@@ -105,7 +108,7 @@ class SpringBank:
     cells are compacted.
     """
 
-    def __init__(self, dim: int, capacity: int = 16, exact_cost: bool = False):
+    def __init__(self, dim: int, capacity: int = 16, exact_cost: bool = False, cells: int | None = None):
         if dim < 1:
             raise SpringError(f"feature dimension must be >= 1, got {dim}")
         self.dim = int(dim)
@@ -115,13 +118,20 @@ class SpringBank:
         self._t_last: int | None = None
         self._n = 0  # cells in use (live and dead)
         self._n_dead = 0
+        # The layout as if dead cells were only ever dropped by _compact (the slot-order compaction
+        # when a pattern does not fit): cells in use, dead ones, capacity. _compact runs exactly when it
+        # would have without _squeeze, so the live cells keep the order they always had (the float
+        # rounding of the scan's running sums depends on that order, not on dead cells in between).
+        self._vn = self._vdead = 0
         self._grid_cache: tuple[np.ndarray, np.ndarray] | None = None
         self._ar = np.arange(0)
         cap = max(int(capacity), 1)
         self._alloc_slots(cap)
-        self._alloc_cells(cap * 32)
+        self._alloc_cells(max(int(cells), 1) if cells else cap * 32)
+        self._vcap = len(self._d)
 
     # ------------------------------------------------------------------ storage
+    _SQUEEZE_MIN = 64  # dead cells before a tick squeezes them out (and at least a third of the cells)
     _CELL = {  # per cell: dtype, fill of a free cell
         "_yy": (np.float64, 0.0),
         "_d": (np.float64, np.inf),
@@ -177,6 +187,29 @@ class SpringBank:
         self._start[:p] = np.cumsum(m) - m
         self._cslot[: len(cells)] = np.repeat(np.arange(p), m)
         self._n, self._n_dead = len(cells), 0
+        self._vn, self._vdead = len(cells), 0
+        self._grid_cache = None
+
+    def _squeeze(self) -> None:
+        """Drop the dead cells, the live ones keeping their order: a tick then
+        costs the live cells only. Only when every dead cell's penalty is 0:
+        a dead cell adds exactly 0 to the scan's running sum and cannot lower
+        its minimum at the next pattern's first cell (see ``_advance_numpy``),
+        so every d, s, L comes out bit for bit as with the dead cells there."""
+        n = self._n
+        dead = self._dead[:n]
+        if self._cpen[:n][dead].any():
+            return
+        live = ~dead
+        keep = np.flatnonzero(live)
+        for name in ("_y", *self._CELL):
+            arr = getattr(self, name)
+            kept = arr[keep]
+            arr[:n] = self._CELL[name][1] if name != "_y" else 0.0
+            arr[: len(keep)] = kept
+        p = len(self._keys)
+        self._start[:p] = (np.cumsum(live) - 1)[self._start[:p]]
+        self._n, self._n_dead = len(keep), 0
         self._grid_cache = None
 
     def _cells(self, slots: np.ndarray) -> np.ndarray:
@@ -268,12 +301,15 @@ class SpringBank:
         n = len(self._keys)
         if n == len(self._m):
             self._alloc_slots(2 * n)
-        if self._n + m > len(self._d):
-            if self._n_dead > max(256, self._n - self._n_dead):
+        if self._vn + m > self._vcap:
+            if self._vdead > max(256, self._vn - self._vdead):
                 self._compact()
-            if self._n + m > len(self._d):
-                self._alloc_cells(max(2 * len(self._d), self._n + m))
+            if self._vn + m > self._vcap:
+                self._vcap = max(2 * self._vcap, self._vn + m)
+        if self._n + m > len(self._d):
+            self._alloc_cells(max(2 * len(self._d), self._n + m))
         a, b = self._n, self._n + m
+        self._vn += m
         self._y[a:b] = y
         self._yy[a:b] = yy
         self._d[a:b] = np.inf
@@ -329,6 +365,7 @@ class SpringBank:
         self._d[a : a + m] = np.inf
         self._cslot[a : a + m] = -1
         self._n_dead += m
+        self._vdead += m
         last = len(self._keys) - 1
         if r != last:  # swap-remove keeps the slots contiguous
             for name in self._SLOT:
@@ -342,7 +379,7 @@ class SpringBank:
         self._keys.pop()
         del self._slot[key]
         if not self._keys:
-            self._n = self._n_dead = 0
+            self._n = self._n_dead = self._vn = self._vdead = 0
         self._grid_cache = None
         return out
 
@@ -354,9 +391,36 @@ class SpringBank:
             raise SpringError(f"cannot adopt a bank of dimension {other.dim} into {self.dim}")
         if other._t_last is not None and other._t_last != self._t_last:
             raise SpringError(f"cannot adopt a bank at tick {other._t_last} into one at tick {self._t_last}")
-        for r, key in enumerate(other._keys):
+        for key in other._keys:
             if key in self._slot:
                 raise SpringError(f"pattern {key!r} is already in the bank")
+        p, q, n = len(self._keys), len(other._keys), other._n
+        if not other._n_dead and self._vn + n <= self._vcap:
+            # The common case (a catch-up bank): no compaction on the way, and other's cells in slot
+            # order (nothing removed), so one block copy lays the cells out as pattern by pattern would.
+            if p + q > len(self._m):
+                self._alloc_slots(max(2 * len(self._m), p + q))
+            if self._n + n > len(self._d):
+                self._alloc_cells(max(2 * len(self._d), self._n + n))
+            a, b = self._n, self._n + n
+            self._vn += n
+            for name in ("_y", "_yy", "_d", "_s", "_len", "_cpen", "_first"):
+                getattr(self, name)[a:b] = getattr(other, name)[:n]
+            self._dead[a:b] = False
+            self._cslot[a:b] = other._cslot[:n] + p
+            for name in self._SLOT:
+                getattr(self, name)[p : p + q] = getattr(other, name)[:q]
+            self._start[p : p + q] += a
+            self._keys.extend(other._keys)
+            self._slot.update((key, p + r) for r, key in enumerate(other._keys))
+            self._n = b
+            self._grid_cache = None
+            return
+        self._adopt_each(other)
+
+    def _adopt_each(self, other: SpringBank) -> None:
+        """``adopt`` pattern by pattern (each may grow or compact this bank)."""
+        for r, key in enumerate(other._keys):
             a, m = int(other._start[r]), int(other._m[r])
             cells = slice(a, a + m)
             n = self._append(key, other._y[cells], other._yy[cells], float(other._eps[r]), float(other._pen[r]))
@@ -407,10 +471,33 @@ class SpringBank:
         self._t_last = t
         if not self._keys:
             return []
-        return self._advance(self._costs(x), t)
+        if self._n_dead >= self._SQUEEZE_MIN and 3 * self._n_dead > self._n:
+            self._squeeze()  # a third of the cells are dead: drop them (no bit changes)
+        k = spring_kernel.get()
+        if k is not None:
+            n = self._n
+            if self.exact_cost:
+                c, xx = self._costs(x), -1.0
+            else:  # the kernel finishes SpringBank._costs' arithmetic itself (same operations)
+                c, xx = np.einsum("nd,d->n", self._y[:n], x), float(x @ x)
+            return self._kernel_matches(k.advance(c, xx, self._yy, t, *self._kernel_args()))
+        return self._advance_numpy(self._costs(x), t)
 
-    def _advance(self, c: np.ndarray, t: int) -> list[Match]:
-        """One tick over the flat cells with local costs ``c`` (N,)."""
+    def _kernel_args(self) -> tuple:
+        """The bank's state as the compiled kernel takes it (full arrays, changed in place)."""
+        return (self._n, len(self._keys), self._first, self._dead, self._cpen, self._d, self._s, self._len,
+                self._start, self._m, self._eps, self._dmin, self._ts, self._te, self._lmin)  # fmt: skip
+
+    def _kernel_matches(self, out: np.ndarray) -> list[Match]:
+        """The compiled kernel's reports (6, R) as Matches."""
+        if not out.shape[1]:
+            return []
+        keys, m = self._keys, self._m
+        return [Match(keys[int(r)], d, int(a), int(b), int(m[int(r)]), int(ln)) for r, d, a, b, ln, _ in out.T.tolist()]
+
+    def _advance_numpy(self, c: np.ndarray, t: int) -> list[Match]:
+        """One tick over the flat cells with local costs ``c`` (N,), in numpy: the
+        reference the compiled kernel (``index._spring_jit``) follows op for op."""
         n = self._n
         p = len(self._keys)
         starts = self._start[:p]  # each pattern's first cell
@@ -514,6 +601,16 @@ class SpringBank:
         chunk = max(1, (1 << 21) // max(n, 1))
         for a in range(0, len(xs), chunk):
             xc = xs[a : a + chunk]
+            k = spring_kernel.get()
+            if k is not None:  # the whole chunk in one compiled call, which finishes the costs itself
+                tc = np.asarray(ts[a : a + chunk], dtype=np.int64)
+                if self.exact_cost:
+                    dots, xx = np.array([self._costs(x) for x in xc]), np.full(len(xc), -1.0)
+                else:
+                    dots, xx = xc @ self._y[:n].T, np.einsum("td,td->t", xc, xc)
+                out.extend(self._kernel_matches(k.run(dots, xx, self._yy, tc, *self._kernel_args())))
+                self._t_last = int(tc[-1])
+                continue
             if self.exact_cost:
                 cs = [self._costs(x) for x in xc]
             else:
@@ -523,7 +620,7 @@ class SpringBank:
                     cs[:, self._dead[:n]] = 0.0
             for c, t in zip(cs, ts[a : a + chunk]):
                 self._t_last = t
-                out.extend(self._advance(c, t))
+                out.extend(self._advance_numpy(c, t))
         return out
 
     def best_ends(self, xs: np.ndarray, group: int = 64) -> np.ndarray:
@@ -639,21 +736,37 @@ class SpringBank:
         """(P,) bool: pattern holds a candidate not yet reported."""
         return np.isfinite(self._dmin[: len(self._keys)])
 
-    def best_positions(self, min_path_length: int = 1) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def best_positions(
+        self, min_path_length: int = 1, max_warp: float | None = None, tick: int | None = None
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Where in each pattern the stream is now.
 
         Returns ``(i, score, start)``, each (P,): the cell i (0-based) of the
         last column minimizing d(t, i) / L(t, i) among paths at least
         ``min_path_length`` cells long, that score (mean local cost along the
-        path; inf when no such path) and the path's start tick."""
+        path; inf when no such path) and the path's start tick. With
+        ``max_warp``, only paths whose stream piece (``tick - start + 1``
+        frames) is at most ``max_warp`` times longer or shorter than the
+        ``i + 1`` pattern cells count (``tick``: the current tick)."""
         p = len(self._keys)
         if not p:
             z = np.zeros(0, dtype=np.int64)
             return z, np.zeros(0), z
+        if max_warp is not None and tick is None:
+            raise SpringError("best_positions: max_warp needs the current tick")
+        k = spring_kernel.get()
+        if k is not None:
+            w = -1.0 if max_warp is None else float(max_warp)
+            return k.best_positions(p, self._start, self._m, self._d, self._s, self._len, min_path_length, w, tick or 0)
         idx, pad = self._grid()
-        d, ln = self._d[idx], self._len[idx]
+        d, ln, st = self._d[idx], self._len[idx], self._s[idx]
+        valid = (ln >= min_path_length) & ~pad
+        if max_warp is not None:
+            n = tick - st + 1  # stream frames under each path
+            cells = np.arange(1, idx.shape[1] + 1)
+            valid &= (n * max_warp >= cells) & (cells * max_warp >= n)
         with np.errstate(invalid="ignore", divide="ignore"):
-            score = np.where((ln >= min_path_length) & ~pad, d / np.maximum(ln, 1), np.inf)
+            score = np.where(valid, d / np.maximum(ln, 1), np.inf)
         i = np.argmin(score, axis=1)
         ar = np.arange(p)
-        return i, score[ar, i], self._s[idx[ar, i]]
+        return i, score[ar, i], st[ar, i]
