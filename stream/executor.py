@@ -33,7 +33,10 @@ yet sent to it. When it is full, ``policy`` decides:
 
 Either way a stalled worker is visible: ``stats()`` gives each worker's
 backlog (queued + in flight) and the age of its oldest batch, and a warning is
-logged when a backlog passes half the bound.
+logged when a backlog passes half the bound. ``health_fields()`` (the
+``executor`` field of the front door's periodic ``health`` report, and a log
+line each time) gives per worker its backlog in messages and frames, messages
+and frames handled, frames dropped and restarts.
 
 Work on a worker. Each call hands a worker a batch of messages; the worker
 runs every run of consecutive wire messages through ``Daemon.handle_batch``
@@ -61,6 +64,29 @@ messages are discarded, further frames of it are dropped silently (counted)
 until its next ``hello``, which opens it afresh on a live worker (the slot is
 respawned with a new worker when the backend can). Other workers' streams
 lose nothing.
+
+Resume (``resume_max`` > 0, ``serve --resume-history N``). A stream's
+reports depend on its whole history since the hello that opened it (filter
+window, resampling phase, SPRING's running matrices, counters), so a sound
+resume must replay all of it; a suffix of the last N frames would not give
+the same state. The front door therefore keeps each stream's messages since
+its opening hello, up to ``resume_max`` of them (memory: one wire message
+each, ~1.3 kB per 120 Hz frame of a 38-joint skeleton, ~160 kB per stream
+per second); a stream past that stops being kept and is lost as above. When
+a worker dies, each of its streams with a kept history is replayed on a live
+worker: first the messages whose reports were already emitted, between a
+``mute`` and an ``unmute`` item (the worker drops that stream's reports in
+between), then the ones it never answered. The Daemon's per-stream reports
+do not depend on how messages are batched (Daemon.handle_batch), so the
+resumed stream's reports are the uninterrupted run's; it gets one
+``worker_lost`` error with ``"resumed": true`` (nothing to resend). Not
+replayed the same: wall-clock fields (``behind_s``), the view's physics of
+the replayed part, and rate-limited error reports (their limiter is per
+worker, by wall clock). The history of a stream whose ``end`` was sent is
+kept until the end is answered; a stream its worker ended for idleness (by
+the worker's clock) loses its history, and so does every open stream when
+a new index is swapped in (a replay would run its earlier messages on the
+new index).
 """
 
 from __future__ import annotations
@@ -83,6 +109,40 @@ from .daemon import Daemon
 log = logging.getLogger("torquematch.daemon")
 
 POLICIES = ("block", "drop-oldest")
+_QUEUED, _ANSWERED, _DROPPED = 0, 1, 2  # states of a message in a stream's history (resume)
+
+
+class _History:
+    """One stream's messages since its opening hello (resume), flat: the wire
+    bytes, and per message a frame flag and its state (_QUEUED, _ANSWERED,
+    _DROPPED). Flat on purpose: bytes and bytearrays are not tracked by the
+    garbage collector, so a long history adds nothing for it to scan (one
+    list per message would: millions of containers)."""
+
+    __slots__ = ("msgs", "frame", "state", "nbytes", "end_at")
+
+    def __init__(self) -> None:
+        self.msgs: list[bytes] = []
+        self.frame = bytearray()
+        self.state = bytearray()
+        self.nbytes = 0
+        self.end_at = -1  # index of the stream's end message, once sent
+
+    def add(self, data: bytes, is_frame: bool, is_end: bool) -> tuple:
+        """Keep ``data``; returns its (history, index) reference."""
+        i = len(self.msgs)
+        self.msgs.append(data)
+        self.frame.append(is_frame)
+        self.state.append(_QUEUED)
+        self.nbytes += len(data)
+        if is_end:
+            self.end_at = i
+        return (self, i)
+
+    def __len__(self) -> int:
+        return len(self.msgs)
+
+
 OVERLOAD_REPORT_EVERY = 100  # one overload error report per this many dropped frames of a stream
 LATENCY_SAMPLES = 200_000  # latency samples kept (a ring) for stats()
 # envelopes a worker's reply may carry besides reports (taken out by ShardedExecutor, never emitted)
@@ -155,6 +215,9 @@ class InProcessExecutor:
 
     def open_streams(self) -> int:
         return len(self.daemon.streams)
+
+    def health_fields(self) -> dict | None:
+        return None  # the daemon's own health report says it all
 
     def stats(self) -> dict:
         return {"executor": "in-process", "workers": 1, "messages": self.daemon.messages,
@@ -245,6 +308,8 @@ class ShardWorker:
             daemon = LiveFeed(daemon, physics=bool(feed.get("physics")), status_every_s=float(feed.get(
                 "status_every_s", 0.0)), sink=sink, physics_half_width=feed.get("physics_half_width"))  # fmt: skip
         self.daemon = daemon
+        self._muted: set[str] = set()  # streams being replayed (resume): their reports are dropped
+        self._requests: list[dict] = []  # slow requests taken early (while some stream was muted)
         self.handle_cpu_s = 0.0  # CPU time spent inside handle (this thread): the rest of cpu_s is the runtime's
 
     def handle(self, items: list[Any]) -> list[dict]:
@@ -262,17 +327,30 @@ class ShardWorker:
                 run.append(bytes(item))
                 continue
             if run:
-                out.extend(self.daemon.handle_batch(run))
+                out.extend(self._unmuted(self.daemon.handle_batch(run)))
                 run = []
-            out.extend(self.daemon.close_all() if item is None else self._swap(item))
+            if item is None:
+                out.extend(self._unmuted(self.daemon.close_all()))
+            elif item[0] in ("mute", "unmute"):  # a resumed stream's replay: its reports were published once
+                (self._muted.add if item[0] == "mute" else self._muted.discard)(item[1])
+            else:
+                out.extend(self._swap(item))
         if run:
-            out.extend(self.daemon.handle_batch(run))
+            out.extend(self._unmuted(self.daemon.handle_batch(run)))
         # slow requests (a recording to add) are the front door's to run: sent back with the reports
-        out.extend({"type": REQUEST_ENVELOPE, "request": r} for r in self.daemon.take_requests())
+        requests, self._requests = self._requests + self.daemon.take_requests(), []
+        out.extend({"type": REQUEST_ENVELOPE, "request": r} for r in requests)
         if self._view:
             out.append({"type": VIEW_ENVELOPE, "reports": self._view[:]})
             self._view.clear()
         return out
+
+    def _unmuted(self, reports: list[dict]) -> list[dict]:
+        if not self._muted:
+            return reports
+        # a replayed record_stop saves its BVH again; the request to add it was sent once already: not again
+        self._requests.extend(r for r in self.daemon.take_requests() if r.get("stream") not in self._muted)
+        return [r for r in reports if r.get("stream") not in self._muted]
 
     def shared_index(self, payload: Any) -> Any:
         """The index a swap item carries (here: the index itself; Ray: a reference to its shared state)."""
@@ -431,22 +509,31 @@ class _Batch:
     submitted: list[float]  # time.perf_counter() at submit, one per message
     sent_s: float
     streams: set  # stream ids with a message in this batch
+    frames: int = 0  # frame messages among them
+    entries: list = field(default_factory=list)  # (history, index) of its messages kept for resume: answered on return
+    sids: list = field(default_factory=list)  # each message's stream id (None: unreadable or a control item)
 
 
 @dataclass
 class _Slot:
-    queue: deque = field(default_factory=deque)  # (data, submitted_s, stream, is_frame)
+    queue: deque = field(default_factory=deque)  # (data, submitted_s, stream, is_frame, history entry or None)
     inflight: deque = field(default_factory=deque)  # _Batch, oldest first
     alive: bool = True
     messages: int = 0  # handed to this worker
     calls: int = 0  # batches (calls) handed to it: messages / calls is its mean batch
     last_call_s: float = 0.0  # time.perf_counter() of the latest call
     done: int = 0  # whose reports came back
+    frames_done: int = 0  # frame messages among them
+    dropped: int = 0  # frames dropped from its queue by drop-oldest
     deaths: int = 0
+    restarts: int = 0  # fresh workers put in the slot after a death
     warned_s: float = 0.0
 
     def backlog(self) -> int:
         return len(self.queue) + sum(len(b.submitted) for b in self.inflight)
+
+    def backlog_frames(self) -> int:
+        return sum(1 for it in self.queue if it[3]) + sum(b.frames for b in self.inflight)
 
 
 class ShardedExecutor:
@@ -459,14 +546,20 @@ class ShardedExecutor:
     policy : "block" or "drop-oldest" when a worker's queue is full
     linger_s : at most one call per worker this often unless a full batch waits
         (fewer, larger calls under a moderate load; adds at most this to latency)
+    resume_max : keep each stream's messages since the hello that opened it, up
+        to this many (0: off); a stream of a dead worker whose whole history is
+        kept is resumed on a live worker by replaying it (module docstring, "Resume")
     """
 
     def __init__(self, backend: Any, index: Any, queue_max: int = 10_000, batch_max: int = 64, max_inflight: int = 2,
-                 policy: str = "block", name: str = "sharded", linger_s: float = 0.0):  # fmt: skip
+                 policy: str = "block", name: str = "sharded", linger_s: float = 0.0,
+                 resume_max: int = 0):  # fmt: skip
         if policy not in POLICIES:
             raise ValueError(f"policy must be one of {', '.join(POLICIES)}, not {policy!r}")
         if queue_max < 1 or batch_max < 1 or max_inflight < 1:
             raise ValueError("queue_max, batch_max and max_inflight must be >= 1")
+        if resume_max < 0:
+            raise ValueError("resume_max (--resume-history) must be >= 0")
         self.backend = backend
         self.index = index
         self.feature_config = index.config
@@ -474,6 +567,13 @@ class ShardedExecutor:
         self.policy = policy
         self.name = name
         self.linger_s = float(linger_s)
+        self.resume_max = int(resume_max)
+        #: resume: each open stream's messages since its opening hello; a stream past resume_max
+        #: messages is dropped from it
+        self.history: dict[str, _History] = {}
+        #: the history of a stream whose end is sent but not answered yet (a death before the answer resumes it too)
+        self.ending: dict[str, _History] = {}
+        self.resumed = 0  # streams of dead workers resumed by replay
         self.slots = [_Slot() for _ in range(backend.n_workers)]
         self.owner: dict[str, int] = {}  # live stream -> worker slot
         self.lost: set[str] = set()  # streams of a dead worker, waiting for their next hello
@@ -506,6 +606,8 @@ class ShardedExecutor:
         slot = self.owner.get(sid)
         if slot is None:
             slot = self.owner[sid] = choose_worker(sid, self.alive())
+            if self.resume_max and mtype == "hello":  # the stream's state starts here: so does its history
+                self.history[sid] = _History()
         if mtype == "end":  # the next hello may go elsewhere; this end stays queued in order
             del self.owner[sid]
         return slot
@@ -528,10 +630,21 @@ class ShardedExecutor:
                 break
             self._collect(slot, block=True)  # block: wait for this worker's oldest batch
             self._send(slot)
+        if sid is not None and self.owner.get(sid, slot) != slot:  # the worker died while we waited; resumed
+            slot = self.owner[sid]
+            s = self.slots[slot]
         if not s.alive or (sid is not None and sid in self.lost):  # the worker died while we waited
             self.dropped_lost += 1
             return self._take_ready()
-        s.queue.append((data, time.perf_counter(), sid, mtype == "frame"))
+        entry = None
+        hist = self.history.get(sid) if sid is not None else None
+        if hist is not None:
+            entry = hist.add(data, mtype == "frame", mtype == "end")
+            if mtype == "end":  # kept until the end is answered
+                self.ending[sid] = self.history.pop(sid)
+            elif len(hist) > self.resume_max:  # too long to replay: not resumable
+                del self.history[sid]
+        s.queue.append((data, time.perf_counter(), sid, mtype == "frame", entry))
         n = len(s.queue)
         if n >= self.batch_max:  # a full batch waits
             if len(s.inflight) < self.max_inflight:
@@ -556,10 +669,13 @@ class ShardedExecutor:
 
     def _drop_oldest(self, slot: int) -> bool:
         q = self.slots[slot].queue
-        for i, (_, _, sid, is_frame) in enumerate(q):
+        for i, (_, _, sid, is_frame, entry) in enumerate(q):
             if is_frame:
                 del q[i]
+                if entry is not None:  # never reached the worker: a replay must not send it either
+                    entry[0].state[entry[1]] = _DROPPED
                 self.dropped[sid] += 1
+                self.slots[slot].dropped += 1
                 if self.dropped[sid] % OVERLOAD_REPORT_EVERY == 1:
                     self._ready.append(
                         self._error(
@@ -587,6 +703,10 @@ class ShardedExecutor:
         its own, as at start."""
         payload = self.backend.share_index(index)
         self.index, self.feature_config = index, index.config
+        # a replay would run the streams' earlier messages on the new index: not what they got; from here
+        # on the open streams are not resumable (until their next opening hello)
+        self.history.clear()
+        self.ending.clear()
         for i in self.alive():
             self.submit(swap_item(payload, info, i), _slot=i)
         return self._take_ready()
@@ -623,36 +743,77 @@ class ShardedExecutor:
             self.submit(None, _slot=i)
         out = self.drain(deadline)
         self.owner.clear()
+        self.history.clear()
+        self.ending.clear()
         return out
 
     def open_streams(self) -> int:
         return len(self.owner)
 
     def stats(self) -> dict:
-        """Counters: per worker its backlog (messages queued + in flight), the
-        age of its oldest batch in flight (s), messages handled, deaths; frames
-        dropped (drop-oldest) and discarded (lost streams); latency quantiles
-        (submit -> reports back, ms)."""
+        """Counters: per worker its backlog (messages queued + in flight, and
+        the frames among them), the age of its oldest batch in flight (s),
+        messages and frames handed to it and handled (reports back), frames
+        dropped from its queue (drop-oldest), deaths and restarts; totals of
+        frames dropped and messages discarded (lost streams); latency
+        quantiles (submit -> reports back, ms)."""
         now = time.perf_counter()
         workers = []
         for i, s in enumerate(self.slots):
             workers.append({
-                "slot": i, "alive": s.alive, "backlog": s.backlog(), "queued": len(s.queue),
-                "inflight_batches": len(s.inflight), "messages": s.messages, "calls": s.calls, "done": s.done,
-                "deaths": s.deaths,
-                "oldest_batch_age_s": (now - s.inflight[0].sent_s) if s.inflight else 0.0,
+                "slot": i, "alive": s.alive, "backlog": s.backlog(), "backlog_frames": s.backlog_frames(),
+                "queued": len(s.queue), "inflight_batches": len(s.inflight), "messages": s.messages, "calls": s.calls,
+                "done": s.done, "frames_done": s.frames_done, "dropped": s.dropped, "deaths": s.deaths,
+                "restarts": s.restarts, "oldest_batch_age_s": (now - s.inflight[0].sent_s) if s.inflight else 0.0,
                 "streams": sum(1 for v in self.owner.values() if v == i),
             })  # fmt: skip
         out = {"executor": self.name, "workers": len(self.slots), "policy": self.policy, "queue_max": self.queue_max,
                "per_worker": workers, "backlog": sum(w["backlog"] for w in workers),
                "dropped": int(sum(self.dropped.values())), "dropped_lost": self.dropped_lost,
-               "open_streams": len(self.owner), "lost_streams": len(self.lost)}  # fmt: skip
+               "open_streams": len(self.owner), "lost_streams": len(self.lost), "resumed": self.resumed}  # fmt: skip
         if self.latencies:
             import numpy as np
 
             lat = np.asarray(self.latencies) * 1e3
             out["latency_ms"] = {"p50": float(np.percentile(lat, 50)), "p99": float(np.percentile(lat, 99)),
                                  "max": float(lat.max()), "n": int(lat.size)}  # fmt: skip
+        return out
+
+    def health_fields(self) -> dict:
+        """The ``executor`` field of the front door's periodic ``health``
+        report (docs/streaming.md, report types), also logged: per worker
+        ``backlog`` / ``backlog_frames`` (queued + in flight: a stalled worker
+        shows here, not as silent loss), ``oldest_batch_age_s``, ``messages``
+        / ``frames`` handled (reports back), ``dropped`` (its frames dropped
+        by drop-oldest), ``restarts``, ``alive``, ``streams``; and totals."""
+        st = self.stats()
+        workers = [{"worker": w["slot"], "alive": w["alive"], "streams": w["streams"], "backlog": w["backlog"],
+                    "backlog_frames": w["backlog_frames"], "oldest_batch_age_s": round(w["oldest_batch_age_s"], 3),
+                    "messages": w["done"], "frames": w["frames_done"], "dropped": w["dropped"],
+                    "restarts": w["restarts"]} for w in st["per_worker"]]  # fmt: skip
+        out = {"name": self.name, "policy": self.policy, "queue_max": self.queue_max, "backlog": st["backlog"],
+               "dropped": st["dropped"], "dropped_lost": st["dropped_lost"], "lost_streams": st["lost_streams"],
+               "resumed": st["resumed"],
+               "workers": workers}  # fmt: skip
+        if "latency_ms" in st:
+            out["latency_p99_ms"] = round(st["latency_ms"]["p99"], 2)
+        if self.resume_max:  # what resume holds: messages kept (and their bytes) over every stream
+            kept = (*self.history.values(), *self.ending.values())
+            out["history_messages"] = sum(len(h) for h in kept)
+            out["history_mb"] = round(sum(h.nbytes for h in kept) / 2**20, 2)
+        log.info(
+            "executor %s: backlog %d, dropped %d, discarded %d | %s",
+            self.name,
+            out["backlog"],
+            out["dropped"],
+            out["dropped_lost"],
+            "; ".join(
+                f"worker {w['worker']}{'' if w['alive'] else ' DEAD'}: backlog {w['backlog']} "
+                f"({w['backlog_frames']} frames, oldest {w['oldest_batch_age_s']:.1f} s), handled {w['messages']} "
+                f"messages ({w['frames']} frames), dropped {w['dropped']}, restarts {w['restarts']}"
+                for w in workers
+            ),
+        )
         return out
 
     def worker_info(self) -> list[dict]:
@@ -679,7 +840,10 @@ class ShardedExecutor:
             n = min(self.batch_max, len(s.queue))
             items = [s.queue.popleft() for _ in range(n)]
             handle = self.backend.call(slot, [it[0] for it in items])
-            s.inflight.append(_Batch(handle, [it[1] for it in items], time.perf_counter(), {it[2] for it in items}))
+            frames = sum(1 for it in items if it[3])
+            s.inflight.append(_Batch(handle, [it[1] for it in items], time.perf_counter(), {it[2] for it in items},
+                                     frames, [it[4] for it in items if it[4] is not None],
+                                     [it[2] for it in items]))  # fmt: skip
             s.messages += n
             s.calls += 1
             s.last_call_s = time.perf_counter()
@@ -719,6 +883,12 @@ class ShardedExecutor:
         now = time.perf_counter()
         self.latencies.extend(now - t for t in batch.submitted)
         s.done += len(batch.submitted)
+        s.frames_done += batch.frames
+        for hist, i in batch.entries:
+            hist.state[i] = _ANSWERED
+            if i == hist.end_at:  # an end answered: that history is done
+                for sid in [k for k, v in self.ending.items() if v is hist]:
+                    del self.ending[sid]
         plain = []
         for r in reports:
             kind = r.get("type")
@@ -729,20 +899,46 @@ class ShardedExecutor:
                     self.view_sink(r["reports"])
             else:
                 plain.append(r)
+                if kind == "stream_end" and r.get("reason") == "idle" and self.history:
+                    self._ended_by_worker(slot, r.get("stream"))
         self._ready.extend(plain)
+
+    def _ended_by_worker(self, slot: int, sid: Any) -> None:
+        """A worker ended ``sid`` on its own (idle: by its wall clock, which a
+        replay would not repeat): its history cannot resume it any more, and
+        its next hello opens it afresh, with a new history."""
+        self.history.pop(sid, None)
+        if self.owner.get(sid) == slot:
+            del self.owner[sid]
 
     def _worker_died(self, slot: int, reason: str) -> None:
         s = self.slots[slot]
         s.deaths += 1
-        self.dropped_lost += s.backlog()
         # its streams: those it owns, and those whose end it had not answered yet (no longer owned)
         touched = {it[2] for it in s.queue}.union(*(b.streams for b in s.inflight))
         streams = sorted({sid for sid, w in self.owner.items() if w == slot} | (touched - set(self.owner) - {None}))
+        # resumable: a kept history (a session ending, the live one, or both) and no live session elsewhere
+        resumable = {sid for sid in streams if (sid in self.history or sid in self.ending)
+                     and self.owner.get(sid, slot) == slot}  # fmt: skip
+        sids = [it[2] for it in s.queue] + [sid for b in s.inflight for sid in b.sids]
+        self.dropped_lost += sum(1 for sid in sids if sid not in resumable)  # the resumed ones are replayed
         s.queue.clear()
         s.inflight.clear()
-        log.error("worker %d died (%s): %d stream(s) lost: %s", slot, reason, len(streams), ", ".join(streams))
+        s.alive = bool(self.backend.respawn(slot))
+        s.restarts += int(s.alive)
+        if not self.alive():
+            log.error("no live worker left")
+            resumable = set()
+        lost = [sid for sid in streams if sid not in resumable]
+        log.error("worker %d died (%s): %d stream(s) lost%s%s", slot, reason, len(lost), ": " * bool(lost),
+                  ", ".join(lost))  # fmt: skip
         for sid in streams:
             self.owner.pop(sid, None)
+            if sid in resumable:
+                self._resume(sid, slot, reason)
+                continue
+            self.history.pop(sid, None)
+            self.ending.pop(sid, None)
             self.lost.add(sid)
             self._ready.append(
                 self._error(
@@ -751,9 +947,41 @@ class ShardedExecutor:
                     f"worker {slot} died ({reason}); the stream's state is lost: send hello to start it again",
                 )
             )
-        s.alive = bool(self.backend.respawn(slot))
-        if not self.alive():
-            log.error("no live worker left")
+
+    def _resume(self, sid: str, dead: int, reason: str) -> None:
+        """Replay ``sid``'s history (every message since its opening hello; a
+        session whose end was not answered yet first) on a live worker: the
+        messages whose reports were already emitted between a ``mute`` and an
+        ``unmute`` item (the worker drops the stream's reports in between: they
+        were published once), then the ones not answered. The worker's Daemon
+        then holds the state the dead one had, so the stream's further reports
+        are the uninterrupted run's."""
+        sessions = [h for h in (self.ending.get(sid), self.history.get(sid)) if h is not None]
+        slot = choose_worker(sid, self.alive())
+        if sid in self.history:  # still open: it lives there now
+            self.owner[sid] = slot
+        q = self.slots[slot].queue
+        now = time.perf_counter()
+        n_replayed = n_answered = 0
+        # past queue_max by at most resume_max messages of this stream: held already, in its history
+        for hist in sessions:
+            answered = [i for i, st in enumerate(hist.state) if st == _ANSWERED]
+            waiting = [i for i, st in enumerate(hist.state) if st == _QUEUED]
+            q.append((("mute", sid), now, sid, False, None))
+            q.extend((hist.msgs[i], now, sid, False, None) for i in answered)
+            q.append((("unmute", sid), now, sid, False, None))
+            # not answered: reported as usual
+            q.extend((hist.msgs[i], now, sid, bool(hist.frame[i]), (hist, i)) for i in waiting)
+            n_replayed += len(answered) + len(waiting)
+            n_answered += len(answered)
+        self.resumed += 1
+        log.warning("stream %r: worker %d died; resumed on worker %d by replaying its %d message(s) since hello (%d "
+                    "already answered, not reported again)", sid, dead, slot, n_replayed, n_answered)  # fmt: skip
+        why = (f"worker {dead} died ({reason}); the stream was resumed on worker {slot} by replaying its "
+               f"{n_replayed} message(s) since hello: nothing to resend")  # fmt: skip
+        rep = self._error(sid, "worker_lost", why)
+        rep["resumed"] = True
+        self._ready.append(rep)
 
     def _error(self, sid: str | None, code: str, message: str) -> dict:
         self.errors[sid] += 1

@@ -681,7 +681,7 @@ class StreamMatcher:
             new = new[: max(0, cap - len(self.bank))]
             if not new:
                 return []
-        tmp = SpringBank(self.index.n_dims, capacity=len(new))
+        tmp = SpringBank(self.index.n_dims, capacity=len(new), cells=int(self.patterns.length[new].sum()))
         for p in new:
             self._add_live(p, tmp)
         if cfg.catchup_from == "hit":  # cells into the pattern when hit, plus the frames it waited since
@@ -827,17 +827,10 @@ class StreamMatcher:
         cands: list[dict] = []
         if len(self.bank) and cfg.top_n:
             keys = np.asarray(self.bank.keys, dtype=np.int64)
-            d, start, ln, _ = self.bank.state()
-            cells = np.arange(1, d.shape[1] + 1)
-            n = self._tick - start + 1  # stream frames under each path
-            valid = (ln >= cfg.best_min_path) & np.isfinite(d)
-            if cfg.max_warp is not None:  # the warp limit of matches, here too
-                valid &= (n * cfg.max_warp >= cells) & (cells * cfg.max_warp >= n)
-            with np.errstate(invalid="ignore", divide="ignore"):
-                per_cell = np.where(valid, d / np.maximum(ln, 1), np.inf)
-            pos = np.argmin(per_cell, axis=1)
-            score = per_cell[np.arange(len(keys)), pos] / self._scale[keys]
-            t_from = start[np.arange(len(keys)), pos]  # first stream tick of each best path
+            # the cell of the best mean local cost per pattern, within the warp limit of matches too,
+            # and the first stream tick of that path (the agreement cue)
+            pos, per_cell, t_from = self.bank.best_positions(cfg.best_min_path, cfg.max_warp, self._tick)
+            score = per_cell / self._scale[keys]
             ok = np.isfinite(score)
             keys, pos, score, t_from = keys[ok], pos[ok], score[ok], t_from[ok]
             motion = self.patterns.motion[keys]

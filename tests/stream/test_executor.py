@@ -119,10 +119,75 @@ def test_killed_worker_costs_only_its_streams_which_restart_from_hello(clip):
             else:
                 assert got[s] == expected[s], f"stream {s} on a live worker changed"
         assert ex.stats()["per_worker"][victim]["deaths"] == 1 and ex.stats()["dropped_lost"] > 0
+        health = ex.health_fields()
+        assert [w["restarts"] for w in health["workers"]] == [int(w == victim) for w in range(2)]
+        assert health["lost_streams"] == len(doomed) and health["dropped_lost"] == ex.stats()["dropped_lost"]
         # the next hello opens a lost stream afresh (on the respawned or the other worker)
         again = [P.encode(m) for m in stream_messages([clip], "s0")]
         got2 = _by_stream(_run(ex, again))["s0"]
         assert got2 == expected["s0"]
+    finally:
+        ex.close()
+
+
+def _without_resume_notice(reports: list[dict]) -> list[dict]:
+    return [r for r in reports if r.get("code") != "worker_lost"]
+
+
+@pytest.mark.parametrize("noticed", ["while open", "after the ends"])
+def test_a_dead_workers_streams_resume_by_replay_with_the_uninterrupted_reports(clip, noticed):
+    # "while open": every call answered, then the kill: the next call fails while the streams are open.
+    # "after the ends": the kill with calls queued; the death may be noticed only once every end was sent
+    msgs = _interleaved(clip)  # periodic hellos too: part of each stream's history
+    ref = _daemon()
+    expected = _by_stream([r for m in msgs for r in ref.handle_bytes(m)])
+    ex, backend = _sharded(2, batch_max=5, resume_max=100_000)
+    out: list[dict] = []
+    try:
+        for m in msgs[: len(msgs) // 2]:
+            out.extend(ex.submit(m) + ex.poll())
+        if noticed == "while open":
+            out.extend(ex.drain(None))
+        victim = ex.owner_of("s0")
+        doomed = {s for s in STREAMS if ex.owner_of(s) == victim}
+        backend.kill(victim)  # its calls in flight and queued are lost with it
+        for m in msgs[len(msgs) // 2 :]:
+            out.extend(ex.submit(m) + ex.poll())
+        out.extend(ex.drain(None))
+        got = _by_stream(out)
+        for s in STREAMS:
+            if s in doomed:
+                notice = [r for r in got[s] if r.get("code") == "worker_lost"]
+                assert len(notice) == 1 and notice[0]["resumed"] is True
+                if noticed == "while open":  # resumed mid-stream: its end came from the worker it resumed on
+                    assert got[s].index(notice[0]) < [r["type"] for r in got[s]].index("stream_end")
+                assert _without_resume_notice(got[s]) == expected[s], f"resumed stream {s} differs"
+            else:
+                assert got[s] == expected[s], f"stream {s} on a live worker changed"
+        h = ex.health_fields()
+        assert h["resumed"] == len(doomed) and h["lost_streams"] == 0 and h["dropped_lost"] == 0
+        assert h["workers"][victim]["restarts"] == 1
+        assert not ex.history and not ex.ending, "ended streams keep no history"
+        assert h["history_messages"] == 0
+    finally:
+        ex.close()
+
+
+def test_a_stream_longer_than_the_resume_history_is_lost_not_resumed(clip):
+    msgs = _interleaved(clip, hello_every_s=None)
+    ex, backend = _sharded(2, batch_max=5, resume_max=20)  # far less than half a clip per stream
+    out: list[dict] = []
+    try:
+        for m in msgs[: len(msgs) // 2]:
+            out.extend(ex.submit(m) + ex.poll())
+        victim = ex.owner_of("s0")
+        backend.kill(victim)
+        for m in msgs[len(msgs) // 2 :]:
+            out.extend(ex.submit(m) + ex.poll())
+        out.extend(ex.drain(None))
+        lost = [r for r in _by_stream(out)["s0"] if r.get("code") == "worker_lost"]
+        assert len(lost) == 1 and "resumed" not in lost[0] and "send hello" in lost[0]["message"]
+        assert ex.health_fields()["resumed"] == 0
     finally:
         ex.close()
 
@@ -159,7 +224,44 @@ def test_stalled_worker_shows_as_backlog_and_drop_oldest_counts(clip):
             assert got[s][-1]["type"] == "stream_end" and got[s][-1]["frames_in"] < expected[s][-1]["frames_in"]
         for s in others:
             assert ex.dropped[s] == 0 and got[s] == expected[s]
+        per = ex.health_fields()["workers"]
+        assert per[stalled]["dropped"] == sum(ex.dropped[s] for s in mine) and per[1 - stalled]["dropped"] == 0
     finally:
+        ex.close()
+
+
+def test_a_stalled_worker_shows_as_backlog_in_the_health_report(clip):
+    # the stall is deterministic: the worker's thread waits on an event (ThreadBackend.pause) until resumed
+    ex, backend = _sharded(2, batch_max=4, max_inflight=1, queue_max=10_000)
+    stalled = choose_worker("s0", [0, 1])
+    mine = _interleaved(clip, [s for s in STREAMS if choose_worker(s, [0, 1]) == stalled])
+    others = _interleaved(clip, [s for s in STREAMS if choose_worker(s, [0, 1]) != stalled])
+    frames = {id(m): P.decode_raw(m)["type"] == "frame" for m in mine + others}
+    front = _daemon()  # the front door's daemon: its health report carries the executor's counters
+    front.health_extra = ex.health_fields
+    try:
+        backend.pause(stalled)
+        for m in mine + others:
+            ex.submit(m)
+            ex.poll()
+        deadline = time.monotonic() + 30  # only a guard: the loop ends when the live worker has caught up
+        while ex.stats()["per_worker"][1 - stalled]["backlog"] and time.monotonic() < deadline:
+            ex.poll()
+            time.sleep(0.001)
+        health = front.health()
+        h = health["executor"]
+        w, o = h["workers"][stalled], h["workers"][1 - stalled]
+        assert w["backlog"] == len(mine) and w["backlog_frames"] == sum(frames[id(m)] for m in mine)
+        assert w["messages"] == 0 and w["dropped"] == 0 and w["alive"], "stalled, not lost: nothing dropped"
+        assert o["backlog"] == 0 and o["messages"] == len(others) and o["frames"] == sum(frames[id(m)] for m in others)
+        assert h["backlog"] == len(mine) and h["dropped"] == 0
+        P.encode(health)  # the report goes on the wire as msgpack
+        backend.resume(stalled)
+        ex.drain(None)
+        w = front.health()["executor"]["workers"][stalled]
+        assert w["backlog"] == 0 and w["messages"] == len(mine) and w["restarts"] == 0
+    finally:
+        backend.resume(stalled)
         ex.close()
 
 
@@ -185,7 +287,8 @@ def test_server_with_a_sharded_executor_over_zeromq(clip):
 
     ex, _ = _sharded(2)
     try:
-        with DaemonThread(_daemon(), executor=ex) as d:
+        front = _daemon()
+        with DaemonThread(front, executor=ex) as d:
             col = Collector(d.endpoints["pub"])
             try:
                 col.subscribe_handshake(d.endpoints["zmq_in"])
@@ -200,6 +303,7 @@ def test_server_with_a_sharded_executor_over_zeromq(clip):
                 col.close()
         ends = [r for r in reps if r["type"] == "stream_end"]
         assert sorted(r["stream"] for r in ends) == ["a", "b"]
+        assert front.health_extra == ex.health_fields, "the Server puts the workers' counters in health reports"
         assert all(r["frames_in"] == clip.n_frames for r in ends)
     finally:
         ex.close()
@@ -354,5 +458,63 @@ def test_a_failing_call_costs_its_workers_streams_not_the_front_door(clip):
                 assert [r.get("code") for r in got[s] if r["type"] == "error"] == ["worker_lost"], s
             else:
                 assert got[s] == expected[s], s
+    finally:
+        ex.close()
+
+
+def test_a_ray_call_is_cut_into_inline_arguments_in_order():
+    from torquematch.stream.ray_executor import inline_chunks
+
+    items = [bytes(1300)] * 300 + [None, ("swap", None, {}, 0), bytes(200_000), bytes(10)]
+    chunks = inline_chunks(items, limit=64 * 1024)
+    assert [it for c in chunks for it in c] == items, "nothing lost, nothing reordered"
+    for c in chunks:
+        size = sum(len(it) for it in c if isinstance(it, bytes))
+        assert size <= 64 * 1024 or len(c) == 1, "an argument over Ray's inline size goes through the object store"
+    assert len(chunks) == 300 * 1300 // (64 * 1024) + 1 + 2  # the full lists, the rest, the big one, the last
+    assert inline_chunks([]) == []
+
+
+def test_a_muted_replay_reports_nothing_and_asks_for_no_second_addition(clip, tmp_path):
+    """A resume replays a stream's answered messages between mute and unmute:
+    the worker drops that stream's reports and its slow requests (a recording
+    saved again is not added to the index twice); other streams are untouched."""
+    from torquematch.stream.executor import REQUEST_ENVELOPE, ShardWorker
+
+    def worker() -> ShardWorker:
+        return ShardWorker(Daemon(FakeIndex(), matcher_factory=FakeMatcher, clock=lambda: 0.0, record_dir=tmp_path))
+
+    take = [P.encode(m) for m in stream_messages([clip], "s", hello_every_s=None)]
+    take = take[:1] + [P.encode(P.record_start_message("s", "squat"))] + take[1:-1]
+    take += [P.encode(P.record_stop_message("s"))]
+    other = [P.encode(m) for m in stream_messages([clip], "t", hello_every_s=None)][:20]
+    plain = worker().handle(take + other)
+    assert [r["request"]["action"] for r in plain if r["type"] == REQUEST_ENVELOPE] == ["add"]
+    assert {r.get("stream") for r in plain} >= {"s", "t"}
+    muted = worker().handle([("mute", "s")] + take + [("unmute", "s")] + other)
+    assert muted == [r for r in plain if r.get("stream") == "t"], "only the other stream's reports, unchanged"
+
+
+def test_a_stream_its_worker_ended_for_idleness_is_not_resumed(clip):
+    """Idle expiry follows the worker's clock, which a replay would not repeat:
+    a stream ended so loses its history and is not resumed (its next hello
+    would open it afresh anyway)."""
+    now = [0.0]
+    backend = ThreadBackend(lambda: Daemon(FakeIndex(), matcher_factory=FakeMatcher, clock=lambda: now[0], idle_s=5), 1)
+    ex = ShardedExecutor(backend, FakeIndex(), resume_max=100_000)
+    try:
+        quiet = [P.encode(m) for m in stream_messages([clip], "quiet", hello_every_s=None)][:10]
+        busy = [P.encode(m) for m in stream_messages([clip], "busy", hello_every_s=None)]
+        out = _run(ex, quiet + busy[:10])
+        assert set(ex.history) == {"quiet", "busy"}
+        for t, part in ((3.0, busy[10:15]), (6.0, busy[15:20])):  # "quiet" sends nothing for 6 s: idle at 5
+            now[0] = t
+            out += _run(ex, part)
+        ends = [r for r in out if r["type"] == "stream_end"]
+        assert [(r["stream"], r.get("reason")) for r in ends] == [("quiet", "idle")]
+        assert set(ex.history) == {"busy"} and ex.owner_of("quiet") is None
+        ex.swap_index(FakeIndex())  # the open streams' earlier messages were matched on another index
+        assert not ex.history, "a replay would run them on the new index: not resumable"
+        ex.drain(None)
     finally:
         ex.close()

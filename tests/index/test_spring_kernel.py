@@ -1,0 +1,227 @@
+"""The compiled SPRING kernel (extra ``fast``, numba) against the numpy reference:
+the same reports and the same d, s, L state, bit for bit, on random banks that
+grow, lose patterns, adopt caught-up banks and carry step penalties."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from torquematch.index import spring_kernel
+from torquematch.index.errors import SpringError
+from torquematch.index.spring import SpringBank
+
+
+@pytest.fixture
+def kernel_mode():
+    """Restores the kernel mode after a test switched it."""
+    old = spring_kernel.mode()
+    yield spring_kernel.set_mode
+    spring_kernel.set_mode(old)
+
+
+@pytest.fixture(scope="module")
+def compiled():
+    pytest.importorskip("numba", reason="numba not installed (pip install torquematch[fast])")
+    k = spring_kernel.load()
+    if k is None:
+        pytest.skip(f"the compiled kernel did not load: {spring_kernel.status()['error']}")
+    return k
+
+
+def _scenario(
+    seed: int, dim: int = 3, ticks: int = 300, penalties=(0.0, 0.0, 0.4), p_remove: float = 0.08
+) -> tuple[list, list]:
+    """A bank driven through adds, removals (dead cells, compaction), catch-up
+    replays adopted at the same tick and plain steps; returns everything it
+    reported and its live cell state every 25 ticks."""
+    rng = np.random.default_rng(seed)
+    bank = SpringBank(dim, capacity=2)
+    out, states, key = [], [], 0
+    for t in range(ticks):
+        if len(bank) == 0 or rng.random() < 0.12:
+            m = int(rng.integers(1, 25))
+            pen = float(rng.choice(penalties))
+            bank.add_pattern(key, rng.normal(size=(m, dim)), eps=float(rng.uniform(-1, 1.5 * m)), penalty=pen)
+            key += 1
+        if len(bank) > 3 and rng.random() < p_remove:
+            out.append(bank.remove_pattern(bank.keys[int(rng.integers(len(bank)))], flush=bool(rng.random() < 0.5)))
+        if t > 30 and rng.random() < 0.1:
+            tmp = SpringBank(dim, capacity=1, cells=8)
+            for _ in range(int(rng.integers(1, 5))):
+                tmp.add_pattern(key, rng.normal(size=(int(rng.integers(1, 25)), dim)), eps=float(rng.uniform(0, 30)))
+                key += 1
+            xs = rng.normal(size=(int(rng.integers(1, 30)), dim)) * 0.8
+            out.append(tmp.run(xs, ts=range(t - len(xs), t)))
+            bank.adopt(tmp)
+        x = rng.normal(size=dim) * 0.8
+        out.append(bank.step(x, t))
+        if t % 25 == 0:
+            states.append(
+                bank.cell_state() + bank.end_state() + bank.best_positions(3) + bank.best_positions(2, 1.5, t)
+            )
+    out.append(bank.flush())
+    return out, states
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_compiled_kernel_equals_numpy_bit_for_bit(compiled, kernel_mode, seed):
+    kernel_mode("numpy")
+    ref_out, ref_states = _scenario(seed)
+    kernel_mode("numba")
+    out, states = _scenario(seed)
+    assert sum(len(r) for r in ref_out if isinstance(r, list)) > 0  # the scenario does report
+    assert out == ref_out
+    for a, b in zip(ref_states, states):
+        for x, y in zip(a, b):
+            assert x.dtype == y.dtype and np.array_equal(x, y)
+
+
+def test_kernels_can_be_switched_between_ticks(compiled, kernel_mode):
+    kernel_mode("numpy")
+    ref_out, ref_states = _scenario(7)
+    # alternate the kernel every tick: the state each leaves is the other's input
+    modes = iter(["numba", "numpy"] * 1000)
+    step = SpringBank.step
+
+    def alternating(self, x, t):
+        kernel_mode(next(modes))
+        return step(self, x, t)
+
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(SpringBank, "step", alternating)
+        out, states = _scenario(7)
+    assert out == ref_out
+    for a, b in zip(ref_states, states):
+        assert all(np.array_equal(x, y) for x, y in zip(a, b))
+
+
+def test_numpy_mode_never_uses_the_compiled_kernel(kernel_mode):
+    kernel_mode("numpy")
+    assert spring_kernel.get() is None
+    assert spring_kernel.status()["mode"] == "numpy"
+
+
+def test_unknown_mode_is_a_clear_error(kernel_mode, monkeypatch):
+    with pytest.raises(SpringError, match="kernel mode 'gpu'"):
+        kernel_mode("gpu")
+    monkeypatch.setattr(spring_kernel, "_mode", None)
+    monkeypatch.setenv("TORQUEMATCH_KERNEL", "fortran")
+    with pytest.raises(SpringError, match="TORQUEMATCH_KERNEL='fortran'"):
+        spring_kernel.mode()
+
+
+def test_numba_mode_without_numba_is_a_clear_error(kernel_mode, monkeypatch):
+    monkeypatch.setattr(spring_kernel, "_kernel", None)
+    monkeypatch.setattr(spring_kernel, "_error", "ModuleNotFoundError: No module named 'numba'")
+    kernel_mode("numba")
+    with pytest.raises(SpringError, match="unavailable"):
+        spring_kernel.get()
+    kernel_mode("auto")
+    assert spring_kernel.get() is None  # auto falls back to numpy
+
+
+@pytest.mark.parametrize("room", [True, False])
+def test_adopt_as_one_block_equals_pattern_by_pattern(room):
+    """The block copy of ``adopt`` (a catch-up bank, room to spare) leaves the
+    same cells, slots and SPRING state as adopting pattern by pattern."""
+    rng = np.random.default_rng(3)
+
+    def live():
+        bank = SpringBank(4, capacity=64 if room else 2, cells=4096 if room else 8)
+        for k in range(6):
+            bank.add_pattern(k, rng.normal(size=(int(rng.integers(2, 30)), 4)), eps=20.0)
+        bank.remove_pattern(2)  # dead cells and a swapped slot
+        return bank
+
+    state = rng.bit_generator.state
+    banks = []
+    for each in (False, True):
+        rng.bit_generator.state = state
+        bank = live()
+        xs = rng.normal(size=(40, 4))
+        bank.run(xs[:30], ts=range(30))
+        tmp = SpringBank(4, capacity=2)
+        for k in range(10, 14):
+            tmp.add_pattern(k, rng.normal(size=(int(rng.integers(2, 30)), 4)), eps=15.0, penalty=0.2 * (k % 2))
+        tmp.run(xs[:30], ts=range(30))
+        (bank._adopt_each if each else bank.adopt)(tmp)
+        banks.append((bank, bank.run(xs[30:], ts=range(30, 40))))
+    (a, ra), (b, rb) = banks
+    assert ra == rb and a.keys == b.keys and a._n == b._n
+    for name in ("_y", *SpringBank._CELL):
+        assert np.array_equal(getattr(a, name)[: a._n], getattr(b, name)[: b._n]), name
+    for name in SpringBank._SLOT:
+        assert np.array_equal(getattr(a, name)[: len(a)], getattr(b, name)[: len(b)]), name
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_squeezing_dead_cells_changes_no_bit(kernel_mode, seed):
+    """Dropping dead cells between ticks (``_squeeze``, live cells keep their
+    order) gives every report and d, s, L exactly as leaving them in place
+    (the layout the bank had before squeezing existed)."""
+    kernel_mode("numpy")
+    squeeze = SpringBank._squeeze
+    calls = []
+
+    def counted(self):
+        calls.append(self._n_dead)
+        squeeze(self)
+
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(SpringBank, "_SQUEEZE_MIN", 4)
+        mp.setattr(SpringBank, "_squeeze", lambda self: None)
+        ref_out, ref_states = _scenario(seed, ticks=400, penalties=(0.0,), p_remove=0.25)
+        mp.setattr(SpringBank, "_squeeze", counted)
+        out, states = _scenario(seed, ticks=400, penalties=(0.0,), p_remove=0.25)
+    assert calls  # it did squeeze
+    assert out == ref_out
+    for a, b in zip(ref_states, states):
+        assert all(x.dtype == y.dtype and np.array_equal(x, y) for x, y in zip(a, b))
+
+
+@pytest.mark.parametrize("mode", ["numpy", "numba"])
+def test_best_positions_with_warp_limit_equals_the_padded_formula(kernel_mode, mode):
+    """``best_positions(min_path, max_warp, tick)`` as the matcher's ``best``
+    computed it from the padded ``state()``."""
+    if mode == "numba":
+        pytest.importorskip("numba", reason="numba not installed (pip install torquematch[fast])")
+    kernel_mode(mode)
+    rng = np.random.default_rng(5)
+    bank = SpringBank(3)
+    for k in range(12):
+        bank.add_pattern(k, rng.normal(size=(int(rng.integers(1, 40)), 3)), eps=-1.0)
+    xs = rng.normal(size=(60, 3))
+    bank.run(xs, ts=range(60))
+    d, start, ln, _ = bank.state()
+    cells = np.arange(1, d.shape[1] + 1)
+    n = 59 - start + 1
+    valid = (ln >= 8) & np.isfinite(d) & (n * 2.0 >= cells) & (cells * 2.0 >= n)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        per_cell = np.where(valid, d / np.maximum(ln, 1), np.inf)
+    pos = np.argmin(per_cell, axis=1)
+    i, score, st = bank.best_positions(8, 2.0, 59)
+    assert np.array_equal(i, pos) and np.array_equal(score, per_cell[np.arange(len(pos)), pos])
+    assert np.isfinite(score).sum() >= 6 and np.isinf(score).any()  # both kinds occur
+    with pytest.raises(SpringError, match="tick"):
+        bank.best_positions(8, 2.0)
+
+
+def test_numba_is_not_imported_before_the_first_tick():
+    """`serve` is ready before any SPRING tick: importing the daemon and
+    filling a bank must not import numba (its import and compile would delay
+    the ready line); the first tick starts loading it in the background."""
+    import subprocess
+    import sys
+
+    code = (
+        "import sys, numpy as np\n"
+        "import torquematch.stream.daemon, torquematch.stream.cli\n"
+        "from torquematch.index.spring import SpringBank\n"
+        "b = SpringBank(2); b.add_pattern('a', np.zeros((3, 2)), eps=1.0)\n"
+        "print('numba' in sys.modules)\n"
+    )
+    env = {k: v for k, v in __import__("os").environ.items() if k != "TORQUEMATCH_KERNEL"}
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, env=env)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == "False"
