@@ -11,12 +11,14 @@ Per frame (features at the index's rate, raw, as
    default): the patterns owning the returned poses of the ``knn_motions``
    nearest distinct motions become or stay *candidates*;
 3. new candidates (at most ``max_new``, gathered over up to
-   ``catchup_every`` frames) are caught up together on the recent history
-   (``catchup_factor`` times the cells of the pattern before its kNN hit, at
-   most ``catchup_frames``) before they join the live SPRING bank, so that a
-   match may start before the first kNN hit (the hit usually lands
-   mid-action); the live bank holds at most ``max_candidates`` patterns (the
-   worst-scoring non-pending ones make room);
+   ``catchup_every`` frames) are caught up together on the recent history,
+   each on its own stretch: the frames it waited plus ``catchup_factor``
+   times the cells of its pattern before its kNN hit (0 by default: a match
+   starts at the first kNN hit), at most ``catchup_frames``; a caught-up
+   candidate reports only matches still under way at its first hit
+   (``catchup_reports``). Then they join the live SPRING bank, which holds
+   at most ``max_candidates`` patterns (the worst-scoring non-pending ones
+   make room);
 4. one SPRING tick over all live candidates (``index.spring.SpringBank``);
 5. SPRING reports go to the recognizer, which turns overlapping reports of
    different patterns into one final ``match`` event per action;
@@ -123,8 +125,12 @@ class MatcherConfig(ModelSettings):
     #: catch-up history for new candidates, s (None: 2.5 x the longest pattern)
     history_s: float | None = None
     #: a new candidate replays this many times the cells of its pattern up
-    #: to its kNN hit (or its whole length, ``catchup_from``) of history
-    catchup_factor: float = 2.0
+    #: to its kNN hit (or its whole length, ``catchup_from``) of history, plus
+    #: the frames it waited (``catchup_every``). 0: only those, so its matches
+    #: start at its first kNN hit. The default on the held-out-actor
+    #: measurements (docs/matching.md "Catch-up"): a replay before the hit lets
+    #: wrong classes match there about as often as it rescues right ones
+    catchup_factor: float = 0.0
     #: threshold on the normalized distance; None: calibrated (index.matching)
     threshold: float | None = None
     #: a match needs a stream segment moving at least this many times as
@@ -168,6 +174,10 @@ class MatcherConfig(ModelSettings):
     #: nearest new candidates first (at least one; 0: no cap): the replay
     #: costs its frames times these cells
     catchup_cells: int = 0
+    #: which matches a caught-up candidate may report: "ongoing": only those
+    #: still under way at its first kNN hit (ending at or after it); "all"
+    #: (also those over before the hit, found in the replayed history alone)
+    catchup_reports: str = "ongoing"
     #: open set: a final match needs its distance at most ``class_margin`` times
     #: that of its best rival of another class (when one came within the
     #: threshold): two classes about as close are "unknown", not a guess; None: off
@@ -205,6 +215,7 @@ class MatcherConfig(ModelSettings):
             (0 < self.overlap_fraction <= 1, "overlap_fraction must be in (0, 1]"),
             (self.top_n >= 0 and self.report_every >= 1, "need top_n >= 0, report_every >= 1"),
             (self.catchup_from in ("hit", "length"), "catchup_from must be 'hit' or 'length'"),
+            (self.catchup_reports in ("ongoing", "all"), "catchup_reports must be 'ongoing' or 'all'"),
             (
                 self.catchup_frames >= 0 and self.catchup_every >= 1 and self.catchup_cells >= 0,
                 "need catchup_frames >= 0, catchup_every >= 1, catchup_cells >= 0",
@@ -557,6 +568,7 @@ class StreamMatcher:
         n_pat = len(self.patterns)
         self.bank = SpringBank(self.index.n_dims, capacity=min(max(n_pat, 1), 256))
         self._last_hit = np.full(n_pat, -(10**12), dtype=np.int64)
+        self._since = np.full(n_pat, -(10**12), dtype=np.int64)  # tick of each live candidate's first kNN hit
         longest = int(self.patterns.length.max()) if n_pat else 1
         hist_s = cfg.history_s if cfg.history_s is not None else 2.5 * longest / self.rate_hz
         self._hist_len = max(1, int(round(hist_s * self.rate_hz)))
@@ -642,25 +654,33 @@ class StreamMatcher:
             new = new[: max(0, cap - len(self.bank))]
             if not new:
                 return []
-        tmp = SpringBank(self.index.n_dims, capacity=len(new))
-        for p in new:
-            self._add_live(p, tmp)
         if cfg.catchup_from == "hit":  # cells into the pattern when hit, plus the frames it waited since
-            need = max(cfg.catchup_factor * (i + 1) + (self._tick - t) for t, i in (waiting[p] for p in new))
+            need = [cfg.catchup_factor * (i + 1) + (self._tick - t) for t, i in (waiting[p] for p in new)]
         else:
-            need = cfg.catchup_factor * int(self.patterns.length[new].max())
-        n = min(self._n_hist, int(np.ceil(need)))
+            need = [cfg.catchup_factor * int(self.patterns.length[p]) for p in new]
+        own = np.minimum(self._n_hist, np.ceil(need).astype(np.int64))
         if cfg.catchup_frames:
-            n = min(n, cfg.catchup_frames)
+            own = np.minimum(own, cfg.catchup_frames)
+        n = int(own.max())
+        tmp = SpringBank(self.index.n_dims, capacity=len(new))
         reports: list[Match] = []
-        if n:
-            order = (np.arange(n) + (self._tick - n)) % self._hist_len  # ring positions, oldest first
-            reports = tmp.run(self._hist[order], ts=range(self._tick - n, self._tick))
+        # each new candidate joins the replay at its own start (patterns added to a bank match only from
+        # the next tick on), so one replayed from far back does not lend its history to the others
+        starts = self._tick - own
+        order = np.argsort(starts, kind="stable")
+        for j, k in enumerate(order):
+            p = new[int(k)]
+            self._add_live(p, tmp)
+            self._since[p] = waiting[p][0]
+            a, b = int(starts[k]), int(starts[order[j + 1]]) if j + 1 < len(order) else self._tick
+            if b > a:
+                ring = np.arange(a, b) % self._hist_len  # ring positions, oldest first
+                reports += tmp.run(self._hist[ring], ts=range(a, b))
         self.bank.adopt(tmp)
         self.n_catchup += len(new)
-        self.n_catchup_frames += n * len(new)
+        self.n_catchup_frames += int(own.sum())
         self.n_catchup_steps += n
-        self.n_catchup_cells += n * tmp.n_cells
+        self.n_catchup_cells += int((own * self.patterns.length[new]).sum())
         return reports
 
     def _make_room(self, n: int) -> None:
@@ -716,6 +736,8 @@ class StreamMatcher:
         ``min_activity`` times as much as the pattern (spread of its frames,
         the part still in the history): a still or barely moving stream
         cannot match an action."""
+        if self.config.catchup_reports == "ongoing" and mt.t_end < self._since[int(mt.key)]:
+            return False  # over before the kNN first hit this pattern: the replayed history alone found it
         w = self.config.max_warp
         n = mt.t_end - mt.t_start + 1
         if w is not None and not (mt.length / w <= n <= mt.length * w):

@@ -8,7 +8,15 @@ import pytest
 from tests.stream.helpers import sample_t30_index
 from torquematch.index.errors import TorquematchError
 from torquematch.index.store import TorqueIndex
-from torquematch.stream.matcher import MatcherConfig, MatcherError, StreamMatcher, build_patterns, calibrate, time_warp
+from torquematch.stream.matcher import (
+    MatcherConfig,
+    MatcherError,
+    StreamMatcher,
+    build_patterns,
+    calibrate,
+    prepare,
+    time_warp,
+)
 
 DIM = 10
 RATE = 30.0
@@ -426,13 +434,14 @@ def test_final_matches_are_disjoint_even_when_actions_share_frames():
 
 @pytest.mark.parametrize("every", [1, 4])
 def test_new_candidates_are_caught_up_on_the_history(synth, every):
-    """A candidate admitted at tick t carries SPRING paths that start before t
-    (its catch-up replayed the history). Until issue 9's second pass the
-    catch-up bank was empty (``bank or self.bank`` with a falsy empty bank),
-    so every new candidate started at the current tick."""
+    """With ``catchup_factor`` > 0 (the default 0 replays only the frames a
+    candidate waited) a candidate admitted at tick t carries SPRING paths that
+    start before t (its catch-up replayed the history). Until issue 9's second
+    pass the catch-up bank was empty (``bank or self.bank`` with a falsy empty
+    bank), so every new candidate started at the current tick."""
     index, protos, _ = synth
     frames, truth = _stream(protos, np.random.default_rng(21), n_clips=4, gap=30)
-    cfg = MatcherConfig(catchup_every=every, report_every=1)
+    cfg = MatcherConfig(catchup_every=every, catchup_factor=2.0, report_every=1)
     m = StreamMatcher(index, cfg)
     early = 0
     events = []
@@ -455,3 +464,75 @@ def test_catchup_settings_are_checked():
         MatcherConfig(catchup_from="start")
     with pytest.raises(MatcherError, match="catchup_every"):
         MatcherConfig(catchup_every=0)
+
+
+def test_each_new_candidate_replays_only_its_own_catch_up(sample_hdm05, sample_dir):
+    """New candidates caught up together each replay ``catchup_factor`` times
+    the cells before their own kNN hit (plus the frames they waited), not the
+    longest replay of their group: one hit late in its pattern must not lend
+    its history to one hit at its start. Each new candidate's SPRING state is
+    the one of its pattern run alone over its own replay (real HDM05 sample
+    features)."""
+    from torquematch.index.features import FeatureConfig, batch_features
+    from torquematch.index.io import load_motion
+    from torquematch.index.spring import SpringBank
+
+    index, _ = sample_hdm05
+    clips = sorted((sample_dir / "hdm05").glob("HDM_dg_*.amc"))
+    frames = np.concatenate([batch_features(load_motion(p), FeatureConfig(feature_set="T30")) for p in clips])
+    scaled = index.scale_features(frames).astype(np.float64)
+    cfg = MatcherConfig(catchup_every=4, catchup_factor=2.0)
+    m = StreamMatcher(index, cfg)
+    checked, lengths = 0, set()
+    for tick, x in enumerate(frames):
+        waiting, before = dict(m._waiting), set(m.bank.keys)
+        m.push(tick, tick / 30.0, x)
+        for p in set(m.bank.keys) - before:
+            if p not in waiting:  # hit on this tick: caught up at once, nothing to compare
+                continue
+            t_hit, cell = waiting[p]
+            n = min(int(np.ceil(cfg.catchup_factor * (cell + 1) + tick - t_hit)), cfg.catchup_frames, tick)
+            alone = SpringBank(index.n_dims)
+            m._add_live(p, alone)
+            alone.run(scaled[tick - n : tick + 1], ts=range(tick - n, tick + 1))
+            for got, want in zip(m.bank.column(p), alone.column(p)):
+                np.testing.assert_allclose(got, want, err_msg=f"pattern {p}: not its own {n}-frame replay")
+            checked += 1
+            lengths.add(n)
+    assert checked > 5 and len(lengths) > 1
+
+
+def test_a_caught_up_candidate_reports_no_match_that_was_over_before_its_hit(sample_hdm05):
+    """The catch-up lets a match start before the kNN first hit its pattern
+    (the hit usually lands mid-action); it must not report an action that was
+    over before that hit, found in the replayed history alone. Real features:
+    actor dg's squat then its held last pose; a scripted kNN hits the squat
+    patterns only 40 frames into the hold, at their last poses (the longest
+    replay), and before that a jog pose."""
+    index, stream = sample_hdm05
+    ((f, gap),) = [(f, g) for cls, f, g in stream if cls == "squat1Reps"]
+    frames = np.concatenate([f, np.repeat(gap[-1:], 80, axis=0)])
+    t_hit = len(f) + 40
+    base = StreamMatcher(index, MatcherConfig())
+    pats = base.patterns
+    first = np.asarray(index.motion_start)[pats.motion] + pats.offset
+    labels = np.array([base.model.labels[i] for i in pats.motion])
+    squat_last = (first + pats.length - 1)[labels == "squat1Reps"]
+    jog = int(first[np.flatnonzero(labels == "jogLeftCircle4StepsRstart")[0]])
+
+    class Scripted:
+        tick = -1
+
+        def knn(self, x, k):
+            self.tick += 1
+            nb = np.resize(squat_last, k) if self.tick >= t_hit else np.full(k, jog)
+            return np.zeros((1, k)), nb[None, :]
+
+    ends = {}
+    for mode in ("all", "ongoing"):
+        cfg = MatcherConfig(catchup_reports=mode, catchup_factor=2.0, catchup_frames=0)
+        model = prepare(index, cfg, search=Scripted())
+        events, _, tail = _run(StreamMatcher(model), frames)
+        ends[mode] = [e["end_frame"] for e in events + tail if e["label"] == "squat1Reps"]
+    assert any(e < t_hit for e in ends["all"])  # the replay alone finds the squat that ended before the hit
+    assert all(e >= t_hit for e in ends["ongoing"])
