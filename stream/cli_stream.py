@@ -156,6 +156,14 @@ def _serve_args(p: argparse.ArgumentParser) -> None:
         help="messages queued per worker before --overload applies (default 10000; with --ray)",
     )
     p.add_argument(
+        "--resume-history",
+        type=int,
+        default=0,
+        metavar="N",
+        help="keep up to N messages of each stream since its hello in the front door: a stream of a dead worker whose "
+        "whole history fits resumes by replay (default 0: off, it restarts from its next hello; with --ray)",
+    )
+    p.add_argument(
         "--overload",
         choices=("block", "drop-oldest"),
         default="block",
@@ -230,6 +238,10 @@ def _run_serve(args: argparse.Namespace) -> int:
     setup_logging(logging.WARNING if args.quiet else logging.INFO)
     if args.ray is None and args.workers is not None:
         raise UsageError("--workers needs --ray (without it the streams run in this process)")
+    if args.resume_history and args.ray is None:
+        raise UsageError("--resume-history needs --ray (in one process a stream's state never moves)")
+    if args.resume_history < 0:
+        raise UsageError(f"--resume-history must be >= 0, got {args.resume_history}")
     if args.record_dir is not None and Path(args.record_dir).exists() and not Path(args.record_dir).is_dir():
         raise UsageError(f"--record-dir {args.record_dir} is not a folder")
     mcfg = matcher_config_from_args(args.matcher_config, args.threshold)
@@ -264,7 +276,8 @@ def _run_serve(args: argparse.Namespace) -> int:
                                                    "max_gap_s": args.max_gap, "landmark_map": daemon.landmark_map,
                                                    "record_dir": args.record_dir, "max_streams": args.max_streams,
                                                    "idle_s": args.idle or None, "health_s": None},
-                                    queue_max=args.queue_max, policy=args.overload)  # fmt: skip
+                                    queue_max=args.queue_max, policy=args.overload,
+                                    resume_max=args.resume_history)  # fmt: skip
         except BaseException:
             if view_server is not None:
                 view_server.stop()

@@ -17,10 +17,15 @@ Actors are placed with the SPREAD strategy (over the cluster's machines) and
 are not restarted by Ray: a dead actor's streams are lost by design (their
 windows and matcher state lived there), ShardedExecutor reports them and
 ``respawn`` puts a fresh actor in the slot, whose streams start from their
-next hello.
+next hello (or are replayed on it: ShardedExecutor's ``resume_max``).
 
 Serialization: messages travel as the wire bytes, reports as dicts, both by
 Ray's own serializer between our own processes; nothing is read from files.
+A call carries up to ``RAY_BATCH_MAX`` messages, cut into arguments of at
+most ``INLINE_BYTES`` so that Ray sends them inside the call
+(``inline_chunks``), not through the object store. ``private_index`` copies
+the arrays into each worker instead (one copy per worker; measured no
+faster, docs/scaling.md).
 """
 
 from __future__ import annotations
@@ -40,6 +45,15 @@ log = logging.getLogger("torquematch.daemon")
 
 # Attributes of the index object that are rebuilt per process rather than shipped.
 _PER_PROCESS = ("_tree",)
+# Ray passes a call's argument inline (in the call's own message) when it is under 100 KiB
+# (max_direct_call_object_size); a larger one goes through the object store, a put here and a get
+# in the worker per call (measured: ~6 us per message more, wall, in batches of 256 frame messages
+# of 1.3 kB). A batch is therefore sent as several arguments of at most this many bytes each.
+INLINE_BYTES = 64 * 1024
+# Messages per call to a worker: one poll's worth (server.SocketSettings.batch). With 64, a worker's
+# handle_batch cost ~15-20 % more CPU per message than the in-process daemon's 256-message batches
+# (docs/scaling.md, "Why one Ray worker was slower than in-process").
+RAY_BATCH_MAX = 256
 
 
 def index_state(index: Any) -> dict:
@@ -60,14 +74,37 @@ def index_from_state(state: dict) -> Any:
     return index
 
 
+def inline_chunks(items: list[Any], limit: int = INLINE_BYTES) -> list[list[Any]]:
+    """``items`` (wire messages, control items) cut, in order, into lists of
+    at most ``limit`` bytes of messages each (one message larger than that
+    makes its own list): each list is one call argument Ray sends inline."""
+    out: list[list[Any]] = []
+    cur: list[Any] = []
+    size = 0
+    for it in items:
+        n = len(it) if isinstance(it, (bytes, bytearray, memoryview)) else 64
+        if cur and size + n > limit:
+            out.append(cur)
+            cur, size = [], 0
+        cur.append(it)
+        size += n
+    if cur:
+        out.append(cur)
+    return out
+
+
 class RayShardWorker(ShardWorker):
     """A Ray actor: a Daemon over the shared index (state from the object store).
 
     feed : LiveFeed options (ShardWorker): physics, status and the view's reports made here
+    private_index : copy the index's top-level arrays out of the object store
+        into this process's own memory (costs their size per worker; measured:
+        no gain on the sample index, see docs/scaling.md); default: mapped
     """
 
-    def __init__(self, state: dict, daemon_kwargs: dict, feed: dict | None = None):
-        index = index_from_state(state)
+    def __init__(self, state: dict, daemon_kwargs: dict, feed: dict | None = None, private_index: bool = False):
+        self.private_index = bool(private_index)
+        index = self._own(index_from_state(state))
         daemon = Daemon(index, **daemon_kwargs)
         t = time.perf_counter()
         # the matcher model (patterns, threshold: stored in the index, shipped with it) and the kNN
@@ -81,7 +118,18 @@ class RayShardWorker(ShardWorker):
         (RayBackend.share_index), mapped without a copy as at start."""
         import ray
 
-        return index_from_state(ray.get(payload))
+        return self._own(index_from_state(ray.get(payload)))
+
+    def _own(self, index: Any) -> Any:
+        """``index`` itself (mapped from the object store), or with private_index
+        its numpy attributes copied into this process's memory."""
+        if self.private_index:
+            import numpy as np
+
+            for k, v in list(vars(index).items()):
+                if isinstance(v, np.ndarray):
+                    setattr(index, k, np.array(v))
+        return index
 
     def info(self) -> dict:
         # the arrays are read-only views of the object store when shared (not copies)
@@ -90,6 +138,10 @@ class RayShardWorker(ShardWorker):
             "setup_s": self.setup_s,
             "index_shared": not self.daemon.index.features.flags.writeable,
         }
+
+    def handle_chunks(self, *chunks: list[Any]) -> list[dict]:
+        """One call's batch, sent as several inline arguments (inline_chunks)."""
+        return self.handle([it for chunk in chunks for it in chunk])
 
     def ping(self) -> bool:
         return True
@@ -106,11 +158,13 @@ class RayBackend:
     worker_cls : the actor class (default RayShardWorker; benchmarks pass a no-op
         one with the same ``(state, daemon_kwargs, feed)`` constructor)
     feed : LiveFeed options for every worker (ShardWorker; None: none)
+    private_index : every worker copies the index arrays into its own memory
+        (RayShardWorker; one copy per worker instead of one per node)
     """
 
     def __init__(self, index: Any, n_workers: int, address: str | None = None, daemon_kwargs: dict | None = None,
                  worker_cpus: float = 1.0, start_timeout_s: float = 120.0, worker_cls: type | None = None,
-                 feed: dict | None = None):  # fmt: skip
+                 feed: dict | None = None, private_index: bool = False):  # fmt: skip
         import os
 
         if n_workers < 1:
@@ -119,6 +173,7 @@ class RayBackend:
         self.n_workers = int(n_workers)
         self.daemon_kwargs = dict(daemon_kwargs or {})
         self.feed = dict(feed) if feed else None
+        self.private_index = bool(private_index)
         t = time.perf_counter()
         self.index_ref = ray.put(index_state(index))  # once: every actor on a node maps the same copy
         self.put_s = time.perf_counter() - t
@@ -132,6 +187,8 @@ class RayBackend:
             raise ClusterError(f"Ray workers did not start within {start_timeout_s:.0f} s: {exc}") from None
 
     def _spawn(self) -> Any:
+        if self.private_index:
+            return self._cls.remote(self.index_ref, self.daemon_kwargs, self.feed, private_index=True)
         return self._cls.remote(self.index_ref, self.daemon_kwargs, self.feed)
 
     def share_index(self, index: Any) -> Any:
@@ -145,7 +202,7 @@ class RayBackend:
     # (a round trip to Ray's core worker: ~40 us of CPU and ~0.1 ms each, which a poll loop pays
     # hundreds of times per second while work is in flight).
     def call(self, slot: int, items: list[bytes | None]) -> Future:
-        return self.actors[slot].handle.remote(items).future()
+        return self.actors[slot].handle_chunks.remote(*inline_chunks(items)).future()
 
     def ready(self, handles: list[Future], timeout: float | None = 0) -> set:
         if timeout != 0:  # block for the first one, then take every one finished by now
@@ -199,12 +256,16 @@ class RayBackend:
 
 
 def ray_executor(index: Any, n_workers: int = 2, address: str | None = None, daemon_kwargs: dict | None = None,
-                 worker_cpus: float = 1.0, feed: dict | None = None,
+                 worker_cpus: float = 1.0, feed: dict | None = None, private_index: bool = False,
                  **executor_kwargs: Any) -> ShardedExecutor:  # fmt: skip
     """A ShardedExecutor over ``n_workers`` Ray actors (see RayBackend);
     ``executor_kwargs`` are ShardedExecutor's (queue_max, batch_max,
     max_inflight, policy, linger_s: 5 ms by default, well under the features'
-    100 ms look-ahead, so that a moderate load makes fewer, larger Ray calls)."""
+    100 ms look-ahead, so that a moderate load makes fewer, larger Ray calls;
+    batch_max: 256 by default, what one poll of the front door reads
+    (SocketSettings.batch): a worker's ``handle_batch`` then gets the batches
+    the in-process daemon gets, whose cost per message falls with the batch)."""
     executor_kwargs.setdefault("linger_s", 0.005)
-    backend = RayBackend(index, n_workers, address, daemon_kwargs, worker_cpus, feed=feed)
+    executor_kwargs.setdefault("batch_max", RAY_BATCH_MAX)
+    backend = RayBackend(index, n_workers, address, daemon_kwargs, worker_cpus, feed=feed, private_index=private_index)
     return ShardedExecutor(backend, index, name=f"ray x{n_workers}", **executor_kwargs)

@@ -2,8 +2,13 @@
 """Streams sharded on Ray, side by side in one run: the in-process executor,
 Ray with 1 worker and with 2 workers, on the same index and the same messages.
 
-    .venv/bin/python tools/bench_ray.py --json /tmp/bench_ray.json   # 65-75 s on this 2-core machine
+    .venv/bin/python tools/bench_ray.py --json /tmp/bench_ray.json   # 90-100 s on this 2-core machine
     .venv/bin/python tools/bench_ray.py --repeat 3 --senders 0                # quicker: 3 rounds, no socket run
+    .venv/bin/python tools/bench_ray.py --index BIG.tqm --repeat 2 --senders 0  # a large index (300k poses)
+
+Configurations: in-process, Ray x1 and Ray x2 at ``--batch`` (default 256,
+ray_executor.RAY_BATCH_MAX), and "before" in the same run: Ray x1 at
+``--before-batch`` (default 64, the previous batch_max; 0 skips it).
 
 Index: ``--index`` or the demo's sample index (data/sample, actors bd + bk,
 T30+P30, built into --work when missing). Messages: actor dg's clips (shared
@@ -72,6 +77,7 @@ from torquematch.index.io import load_motion  # noqa: E402
 from torquematch.stream import protocol as P  # noqa: E402
 from torquematch.stream.daemon import Daemon, load_daemon_index  # noqa: E402
 from torquematch.stream.executor import InProcessExecutor, ShardedExecutor, _peek, memory_info  # noqa: E402
+from torquematch.stream.ray_executor import RAY_BATCH_MAX  # noqa: E402
 from torquematch.stream.replay import stream_messages  # noqa: E402
 
 
@@ -227,6 +233,9 @@ class NoopWorker:
     def handle(self, items: list) -> list:
         return []
 
+    def handle_chunks(self, *chunks: list) -> list:
+        return []
+
     def ping(self) -> bool:
         return True
 
@@ -337,7 +346,21 @@ def main() -> int:
     ap.add_argument("--repeat", type=int, default=5, help="saturation rounds per configuration, interleaved (median)")
     ap.add_argument("--load", type=float, default=0.5, help="paced load, fraction of the slowest saturation rate")
     ap.add_argument("--paced-s", type=float, default=6.0, help="seconds of paced sending per configuration")
-    ap.add_argument("--batch", type=int, default=64, help="ShardedExecutor batch_max (messages per worker call)")
+    ap.add_argument(
+        "--batch", type=int, default=RAY_BATCH_MAX, help="ShardedExecutor batch_max (messages per worker call)"
+    )
+    ap.add_argument(
+        "--before-batch",
+        type=int,
+        default=64,
+        help="also run Ray x1 with this batch_max (the setting before 256; 0: skip)",
+    )
+    ap.add_argument(
+        "--private",
+        type=int,
+        default=1,
+        help="also run Ray x1 with the index copied into the worker (private_index; 0: skip)",
+    )
     ap.add_argument("--senders", type=int, default=2, help="sender processes of the through-sockets run (0: skip it)")
     ap.add_argument("--json", default=None, metavar="OUT")
     args = ap.parse_args()
@@ -371,8 +394,8 @@ def main() -> int:
     import ray
 
     t = time.perf_counter()
-    # 4 logical CPUs: the 1- and 2-worker actors (1 CPU each) exist side by side, idle when not measured
-    ray.init(num_cpus=4, include_dashboard=False, log_to_driver=False)
+    # 6 logical CPUs: every configuration's actors (1 CPU each) exist side by side, idle when not measured
+    ray.init(num_cpus=6, include_dashboard=False, log_to_driver=False)
     init_s = time.perf_counter() - t
     results: dict = {"machine": machine(), "load_before": load_line(), "index": str(index_path),
                      "n_poses": index.n_poses, "messages": len(msgs), "frames": n_frames, "streams": args.streams,
@@ -384,6 +407,10 @@ def main() -> int:
         "ray x1": (1, lambda: ray_executor(index, 1, batch_max=args.batch)),
         "ray x2": (2, lambda: ray_executor(index, 2, batch_max=args.batch)),
     }
+    if args.before_batch:
+        makers[f"ray x1 b{args.before_batch}"] = (1, lambda: ray_executor(index, 1, batch_max=args.before_batch))
+    if args.private:  # the index copied into the worker's memory instead of mapped from the object store
+        makers["ray x1 private"] = (1, lambda: ray_executor(index, 1, batch_max=args.batch, private_index=True))
     executors, setup = {}, {}
     for name, (_, make) in makers.items():
         t = time.perf_counter()
@@ -413,7 +440,7 @@ def main() -> int:
             handle_us = float(np.median([x["worker_handle_cpu_us"] for x in rounds[name]]))
             cores = f"{med_round['front_cores']:.2f}, {med_round['worker_cores']:.2f}"
             cpu = f"{front_us:5.1f}, {worker_us:6.1f} ({handle_us:6.1f})"
-            print(f"{name:10s} {medians[name]:5.0f} ({min(sat):.0f}-{max(sat):.0f}) | {cpu} | {cores} | "
+            print(f"{name:14s} {medians[name]:5.0f} ({min(sat):.0f}-{max(sat):.0f}) | {cpu} | {cores} | "
                   f"{med_round['mean_batch']:5.1f} | {verdict(n_workers, med_round)}", flush=True)  # fmt: skip
             results["configs"][name] = {"workers": n_workers, "setup_s": setup[name], "rounds": rounds[name],
                                         "saturation_median": medians[name], "front_cpu_us_per_msg": front_us,
@@ -435,7 +462,7 @@ def main() -> int:
             ex.close_all()  # the paced prefix leaves its streams open
             results["configs"][name]["paced"] = pac
             w = pac["memory"] or []
-            print(f"{name:11s} setup {setup[name]:4.1f} s | latency p50 {pac['p50_ms']:6.2f} ms p99 "
+            print(f"{name:14s} setup {setup[name]:4.1f} s | latency p50 {pac['p50_ms']:6.2f} ms p99 "
                   f"{pac['p99_ms']:7.2f} ms (front-door lag p99 {pac['front_door_lag_p99_ms']:.2f} ms) | "
                   + ("per worker" if isinstance(ex, ShardedExecutor) else "whole process")
                   + " RSS " + ", ".join(f"{x.get('rss_mb', 0):.0f}" for x in w) + " MB, private "
@@ -460,6 +487,11 @@ def main() -> int:
         flush=True,
     )
     results["cpu_ceiling_msgs_per_s"] = {"ray x1": ceiling_1, "ray x2": ceiling_2}
+    if "ray x1 private" in c:  # the read-only mapping's cost, if any: the same worker with its own copy
+        pv = c["ray x1 private"]
+        print(f"index copied into the worker (private_index): inside handle {pv['worker_handle_cpu_us_per_msg']:.0f} "
+              f"us per message against {c['ray x1']['worker_handle_cpu_us_per_msg']:.0f} us mapped; its private "
+              "memory: see the paced table", flush=True)  # fmt: skip
 
     # the whole front door: ZeroMQ in, Server.run, PUB out, fed by sender processes
     if args.senders > 0:
@@ -477,7 +509,7 @@ def main() -> int:
             rates = ", ".join(f"{r['msgs_per_s']:.0f}" for r in res["rounds"])
             warn = "" if res["complete"] else " (INCOMPLETE: timed out)"
             who = "front door" if n_workers else "front door and daemon"
-            print(f"{name:11s} {res['msgs_per_s_median']:6.0f} msg/s median ({rates}){warn}; this process ({who}) "
+            print(f"{name:14s} {res['msgs_per_s_median']:6.0f} msg/s median ({rates}){warn}; this process ({who}) "
                   f"{res['front_cpu_us_median']:.0f} us CPU per message", flush=True)  # fmt: skip
 
     # Ray's own cost per message: no-op workers, same messages, same batching
@@ -499,6 +531,18 @@ def main() -> int:
     in_us = c["in-process"]["worker_cpu_us_per_msg"]
     results["overhead"] = {"us_per_msg_by_batch": over, "round_trip_ms": rtt_ms, "peek_us": peek_us,
                            "ray_x1_cpu_minus_in_process_us": x1_us - in_us}  # fmt: skip
+    before = f"ray x1 b{args.before_batch}"
+    if before in c:  # the same figures with the batch_max used before (the per-worker slowdown's cause)
+        b_us = c[before]["front_cpu_us_per_msg"] + c[before]["worker_cpu_us_per_msg"]
+        results["overhead"]["ray_x1_before_cpu_minus_in_process_us"] = b_us - in_us
+        print(
+            f"before (batch_max {args.before_batch}): ray x1 {c[before]['saturation_median']:.0f} msg/s = "
+            f"{c[before]['saturation_median'] / c['in-process']['saturation_median']:.2f}x in-process; CPU per "
+            f"message (front + worker) {b_us:.0f} us: {b_us - in_us:+.0f} us vs in-process (worker inside handle "
+            f"{c[before]['worker_handle_cpu_us_per_msg']:.0f} us, batch_max {args.batch}: "
+            f"{c['ray x1']['worker_handle_cpu_us_per_msg']:.0f} us, in-process {in_us:.0f} us)",
+            flush=True,
+        )
     print(
         f"Ray's own cost per message: {over[args.batch]:.1f} us wall through no-op workers in batches of "
         f"{args.batch} ({over[1]:.0f} us unbatched; routing peek {peek_us:.1f} us of it); one call round trip "

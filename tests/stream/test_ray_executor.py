@@ -50,7 +50,7 @@ def setup(request, sample_dir):
     }
     longest = max(len(v) for v in per_stream.values())
     msgs = [v[k] for k in range(longest) for v in per_stream.values() if k < len(v)]  # round-robin
-    daemon = Daemon(index)
+    daemon = Daemon(index, health_s=None)  # health reports follow the wall clock: a slow machine would get some
     daemon.prepare()
     expected: dict = {s: [] for s in STREAMS}
     for m in msgs:
@@ -138,6 +138,47 @@ def test_a_killed_ray_worker_costs_only_its_own_streams(cluster, setup):
         again = [m for m in msgs if P.decode_raw(m)["stream"] == s]
         got2, _ = _run(ex, again)
         assert got2[s] == expected[s]
+    finally:
+        ex.close()
+
+
+def test_a_killed_ray_workers_streams_resume_with_the_uninterrupted_matches(cluster, setup):
+    """resume_max: the front door keeps each stream's messages since hello and
+    replays them on the respawned actor; the resumed streams' reports (but the
+    one worker_lost notice) and final matches equal the in-process run's."""
+    from torquematch.stream.executor import choose_worker
+    from torquematch.stream.ray_executor import ray_executor
+
+    index, msgs, expected = setup
+    ex = ray_executor(index, 2, batch_max=16, resume_max=100_000)
+    try:
+        got, victim = _run(ex, msgs, kill_at=len(msgs) // 2)
+        doomed = {s for s in STREAMS if choose_worker(s, [0, 1]) == victim}
+        assert doomed and doomed != set(STREAMS)
+        for s in STREAMS:
+            if s in doomed:
+                notice = [r for r in got[s] if r["type"] == "error"]
+                assert [(r["code"], r.get("resumed")) for r in notice] == [("worker_lost", True)]
+                rest = [r for r in got[s] if r["type"] != "error"]
+                assert _matches(rest) == _matches(expected[s]), f"stream {s}: final matches after the resume"
+                assert rest == expected[s], f"resumed stream {s}: reports differ or are out of order"
+            else:
+                assert got[s] == expected[s], f"stream {s} of the live worker changed"
+        h = ex.health_fields()
+        assert h["resumed"] == len(doomed) and h["workers"][victim]["restarts"] == 1 and h["lost_streams"] == 0
+    finally:
+        ex.close()
+
+
+def test_private_index_copies_the_arrays_into_the_worker(cluster, setup):
+    from torquematch.stream.ray_executor import ray_executor
+
+    index, msgs, expected = setup
+    ex = ray_executor(index, 1, private_index=True)
+    try:
+        assert [w["index_shared"] for w in ex.worker_info()] == [False], "writeable: the worker's own copy"
+        got, _ = _run(ex, msgs[: len(msgs) // 4])
+        assert not [r for s in STREAMS for r in got[s] if r["type"] == "error"]
     finally:
         ex.close()
 
