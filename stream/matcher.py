@@ -187,9 +187,9 @@ class MatcherConfig(ModelSettings):
     #: its stream segment's frames that belong to the matched class (the
     #: per-frame kNN the candidates come from anyway), must be at least this.
     #: The frames of an action absent from the index rarely keep their
-    #: neighbours in the one class SPRING matched. None: off; 0.2 measured on
+    #: neighbours in the one class SPRING matched. None: off; 0.15 measured on
     #: HDM05 held-out actors (docs/matching.md section 7, "Open set")
-    min_agreement: float | None = 0.2
+    min_agreement: float | None = 0.15
 
     def __post_init__(self) -> None:
         checks = [

@@ -576,7 +576,8 @@ def test_a_caught_up_candidate_reports_no_match_that_was_over_before_its_hit(sam
 
     ends = {}
     for mode in ("all", "ongoing"):
-        cfg = MatcherConfig(catchup_reports=mode, catchup_factor=2.0, catchup_frames=0)
+        # the scripted kNN sees no squat before the hit: the agreement cue would drop the squat itself
+        cfg = MatcherConfig(catchup_reports=mode, catchup_factor=2.0, catchup_frames=0, min_agreement=None)
         model = prepare(index, cfg, search=Scripted())
         events, _, tail = _run(StreamMatcher(model), frames)
         ends[mode] = [e["end_frame"] for e in events + tail if e["label"] == "squat1Reps"]
