@@ -11,9 +11,10 @@ Mode: the environment variable ``TORQUEMATCH_KERNEL`` (read once), or
 
 * ``auto`` (default): numba when importable. Importing numba and loading the
   compiled code (~1 s of CPU; the first time ever, compiling it: several
-  seconds, then cached on disk) happens in a background thread started by the
-  first SPRING tick, not at import: a daemon is "ready" as fast as without
-  numba, and its banks run numpy until the kernel is there.
+  seconds, then cached on disk) happens in a background thread started by
+  ``preload`` (``serve`` calls it first thing) or else by the first SPRING
+  tick, not at import: a daemon is "ready" as fast as without numba, and its
+  banks run numpy until the kernel is there.
 * ``numba``: load it on first use, in the caller's thread (benchmarks,
   tests); an error when numba is missing.
 * ``numpy``: never use numba.
@@ -32,7 +33,7 @@ from types import ModuleType
 
 from .errors import SpringError
 
-__all__ = ["MODES", "get", "load", "mode", "set_mode", "status"]
+__all__ = ["MODES", "get", "load", "mode", "preload", "set_mode", "status"]
 
 log = logging.getLogger("torquematch.spring")
 
@@ -126,6 +127,20 @@ def get() -> ModuleType | None:
             _thread = threading.Thread(target=_load, name="spring-kernel-load", daemon=True)
             _thread.start()
     return None
+
+
+def preload() -> None:
+    """In ``auto`` mode, start loading the compiled kernel in the background
+    now (``serve`` calls it before loading the index, so the load overlaps
+    the start-up instead of stalling the first seconds of live streams: the
+    import holds the interpreter lock for most of its ~1 s). Returns at once."""
+    if mode() != "auto":
+        return
+    global _thread
+    with _lock:
+        if _thread is None and _kernel is None and _error is None:
+            _thread = threading.Thread(target=_load, name="spring-kernel-load", daemon=True)
+            _thread.start()
 
 
 def status() -> dict:

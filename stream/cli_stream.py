@@ -194,6 +194,9 @@ def _make_daemon(index_path: str, debug_features: bool = False, max_gap_s: float
 
     if not Path(index_path).is_file():
         raise FileNotFoundError(f"index file {index_path} not found (build one with `torquematch build`)")
+    from ..index import spring_kernel
+
+    spring_kernel.preload()  # the compiled kernel (extra fast) loads while the index does
     t = time.perf_counter()
     if landmarks is not None:
         from ..index.landmarks import read_landmark_map
