@@ -38,9 +38,6 @@ sys.path.insert(0, str(REPO / "tools"))
 import bench_scale  # noqa: E402
 from machine import machine  # noqa: E402
 
-from torquematch.index.store import load_index  # noqa: E402
-from torquematch.stream.matcher import MatcherConfig  # noqa: E402
-
 try:
     from torquematch.index import spring_kernel
 except ImportError:  # an older tree: numpy only
@@ -58,42 +55,12 @@ def _round(o):
 
 
 def run_once(path: Path, clips: list, n_streams: int, frames_per_stream: int) -> tuple[dict, list]:
-    """bench_scale._throughput, keeping the reports."""
-    from torquematch.stream import codec
-    from torquematch.stream.daemon import Daemon
-    from torquematch.stream.replay import stream_messages
-    from torquematch.stream.server import SocketSettings
-
-    d = Daemon(load_index(path), matcher_config=MatcherConfig())
-    d.prepare()
-    per = []
-    for i in range(n_streams):
-        msgs = []
-        clip = clips[i % len(clips)]
-        for m in stream_messages([clip] * (frames_per_stream // clip.n_frames + 1), f"s{i}"):
-            if m["type"] == "frame" and len(msgs) > frames_per_stream:
-                break
-            msgs.append(codec.encode(m))
-        per.append(msgs)
-    for s in per:
-        d.handle_bytes(s[0])
-    seq = [b for group in zip(*[s[1:] for s in per]) for b in group]
-    feats0 = sum(st.features_out for st in d.streams.values())
-    batch = SocketSettings().batch
-    out: list = []
-    t, cpu = time.perf_counter(), time.process_time()
-    for i in range(0, len(seq), batch):
-        out.extend(d.handle_batch(seq[i : i + batch]))
-    wall, cpu = time.perf_counter() - t, time.process_time() - cpu
-    feats = sum(st.features_out for st in d.streams.values()) - feats0
-    reports = [_round(r) for r in out if r.get("type") in ("match", "best")]
-    return {
-        "feature_fps": feats / wall,
-        "cpu_ms_per_feature": 1e3 * cpu / max(feats, 1),
-        "feature_per_cpu_s": feats / max(cpu, 1e-9),
-        "n_match": sum(r["type"] == "match" for r in reports),
-        "n_best": sum(r["type"] == "best" for r in reports),
-    }, reports
+    """bench_scale._throughput with the default matcher, keeping the match and best reports (rounded)."""
+    r = bench_scale._throughput(path, clips, n_streams, {}, frames_per_stream, keep_reports=True)
+    reports = [_round(x) for x in r.pop("reports") if x.get("type") in ("match", "best")]
+    r["n_match"] = sum(x["type"] == "match" for x in reports)
+    r["n_best"] = sum(x["type"] == "best" for x in reports)
+    return r, reports
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -385,10 +385,13 @@ def measure_serve(ctx: Ctx) -> None:
     ctx.results["serve"] = rows
 
 
-def _throughput(path: Path, clips: list, n_streams: int, matcher: dict, frames_per_stream: int) -> dict:
+def _throughput(
+    path: Path, clips: list, n_streams: int, matcher: dict, frames_per_stream: int, keep_reports: bool = False
+) -> dict:
     """Input and feature frames per second one core sustains (no sockets), the streams interleaved frame by
     frame, each cut to ``frames_per_stream`` input frames, handled as the server's poll loop does: batches
-    of ``SocketSettings.batch`` messages through ``Daemon.handle_batch``."""
+    of ``SocketSettings.batch`` messages through ``Daemon.handle_batch``. ``keep_reports``: also return
+    every report under "reports" (tools/bench_kernel.py compares them between kernels and checkouts)."""
     from torquematch.stream import codec
     from torquematch.stream.daemon import Daemon
     from torquematch.stream.replay import stream_messages
@@ -412,18 +415,25 @@ def _throughput(path: Path, clips: list, n_streams: int, matcher: dict, frames_p
     seq = [b for group in zip(*[s[1:] for s in per]) for b in group]
     feats0 = sum(st.features_out for st in d.streams.values())
     batch = SocketSettings().batch
+    out: list = []
     t, cpu = time.perf_counter(), time.process_time()
     for i in range(0, len(seq), batch):
-        d.handle_batch(seq[i : i + batch])
+        reps = d.handle_batch(seq[i : i + batch])
+        if keep_reports:
+            out.extend(reps)
     wall, cpu = time.perf_counter() - t, time.process_time() - cpu
     feats = sum(st.features_out for st in d.streams.values()) - feats0
-    return {
+    res = {
         "input_fps": len(seq) / wall,
         "feature_fps": feats / wall,
         "ms_per_feature": 1e3 * wall / max(feats, 1),
         # CPU time of this process: the steadier figure on a shared machine
         "feature_per_cpu_s": feats / max(cpu, 1e-9),
+        "cpu_ms_per_feature": 1e3 * cpu / max(feats, 1),
     }
+    if keep_reports:
+        res["reports"] = out
+    return res
 
 
 def measure_throughput(ctx: Ctx) -> None:
