@@ -177,18 +177,23 @@ class SpringBank:
         """Drop the dead cells: live patterns' cells move together, in slot order."""
         p = len(self._keys)
         cells = self._cells(np.arange(p))
-        for name in ("_y", *self._CELL):
-            arr = getattr(self, name)
-            kept = arr[cells].copy()
-            fill = self._CELL[name][1] if name != "_y" else 0.0
-            arr[: self._n] = fill
-            arr[: len(cells)] = kept
+        self._keep_cells(cells)
         m = self._m[:p]
         self._start[:p] = np.cumsum(m) - m
         self._cslot[: len(cells)] = np.repeat(np.arange(p), m)
         self._n, self._n_dead = len(cells), 0
         self._vn, self._vdead = len(cells), 0
         self._grid_cache = None
+
+    def _keep_cells(self, cells: np.ndarray) -> None:
+        """Move the cells at indices ``cells`` (in that order) to the front of
+        every per-cell array and reset the rest of the ``_n`` in use to free
+        cells; the caller fixes ``_start``, ``_n`` and the dead counts."""
+        for name in ("_y", *self._CELL):
+            arr = getattr(self, name)
+            kept = arr[cells]  # fancy indexing copies
+            arr[: self._n] = self._CELL[name][1] if name != "_y" else 0.0
+            arr[: len(cells)] = kept
 
     def _squeeze(self) -> None:
         """Drop the dead cells, the live ones keeping their order: a tick then
@@ -202,11 +207,7 @@ class SpringBank:
             return
         live = ~dead
         keep = np.flatnonzero(live)
-        for name in ("_y", *self._CELL):
-            arr = getattr(self, name)
-            kept = arr[keep]
-            arr[:n] = self._CELL[name][1] if name != "_y" else 0.0
-            arr[: len(keep)] = kept
+        self._keep_cells(keep)
         p = len(self._keys)
         self._start[:p] = (np.cumsum(live) - 1)[self._start[:p]]
         self._n, self._n_dead = len(keep), 0
