@@ -53,16 +53,19 @@ def _check_feature_set(name: str) -> None:
 # -- build -------------------------------------------------------------------
 
 
-def _add_ray_option(p: argparse.ArgumentParser) -> None:
+def add_ray_option(p: argparse.ArgumentParser, what: str) -> None:
+    """``--ray [ADDRESS]`` (None without it, "local" with no value): run ``what`` on a Ray cluster."""
     p.add_argument(
         "--ray",
         nargs="?",
         const="local",
         default=None,
         metavar="ADDRESS",
-        help="per-file physics as Ray tasks on this cluster (no value: join or start a local one; "
-        "needs the [cluster] extra) instead of --jobs processes",
+        help=f"{what} (no value: join or start a local cluster; needs the [cluster] extra)",
     )
+
+
+_RAY_PHYSICS = "per-file physics as Ray tasks on this cluster instead of --jobs processes"
 
 
 def _add_build(p: argparse.ArgumentParser) -> None:
@@ -76,7 +79,7 @@ def _add_build(p: argparse.ArgumentParser) -> None:
         "--scaling", choices=SCALINGS, default=DEFAULT_SCALING, help=f"feature scaling (default {DEFAULT_SCALING})"
     )
     p.add_argument("--jobs", type=int, default=2, help="worker processes (default 2)")
-    _add_ray_option(p)
+    add_ray_option(p, _RAY_PHYSICS)
 
 
 def _run_build(args: argparse.Namespace) -> int:
@@ -268,7 +271,7 @@ def _add_eval(p: argparse.ArgumentParser) -> None:
     p.add_argument("--rate", type=float, default=None, metavar="HZ")
     p.add_argument("--mass-kg", type=float, default=None)
     p.add_argument("--jobs", type=int, default=2)
-    _add_ray_option(p)
+    add_ray_option(p, _RAY_PHYSICS)
     p.add_argument("--cache", default=None, metavar="DIR", help="keep/reuse per-feature-set index files here")
     p.add_argument("--plot", default=None, metavar="OUT.png", help="confusion matrices of mean class distance")
     p.add_argument("--json", default=None, metavar="OUT", help="write all numbers as JSON")

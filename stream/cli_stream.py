@@ -8,6 +8,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+from ..index.cli_index import add_ray_option
 from ..index.errors import UsageError
 from .limits import DEFAULT_IDLE_S, DEFAULT_MAX_STREAMS
 from .transports import DEFAULT_PUB, DEFAULT_UDP_HOST, DEFAULT_VMC_PORT, DEFAULT_ZMQ_IN
@@ -139,14 +140,7 @@ def _serve_args(p: argparse.ArgumentParser) -> None:
         "default: the index's, 3 frames = 100 ms at 30 Hz)",
     )
     # streams sharded over Ray actors (docs/scaling.md); stream/executor.py has the queue policies
-    p.add_argument(
-        "--ray",
-        nargs="?",
-        const="local",
-        default=None,
-        metavar="ADDRESS",
-        help="run the streams on Ray workers (no value: join or start a local cluster; needs the [cluster] extra)",
-    )
+    add_ray_option(p, "run the streams on Ray workers")
     p.add_argument("--workers", type=int, default=None, metavar="N", help="Ray worker actors (default 2; with --ray)")
     p.add_argument(
         "--queue-max",
