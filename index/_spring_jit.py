@@ -28,9 +28,11 @@ __all__ = ["advance", "best_positions", "run"]
 
 
 @njit(cache=True, nogil=True)
-def _tick(c, xx, yy, t, n, p, first, dead, pen, d, s, ln, start, m, eps, dmin, ts, te, lmin, a_s, a_l, out, k):
+def _tick(c, xx, yy, t, c0, n, p0, p, first, dead, pen, d, s, ln, start, m, eps, dmin, ts, te, lmin, a_s, a_l, out, k):
     # a_i = min(d(t-1, i) + pen, d(t-1, i-1)) (vertical wins ties), a = 0 at a pattern's first cell
     # (star, start t); then the min-plus scan over the flat cells as SpringBank._advance does it.
+    # Only cells c0..n-1 and patterns p0..p-1 (a block of patterns being caught up), c[i - c0] the
+    # cost input of cell i: the scan starts at c0 as a bank holding only that block would.
     inf = np.inf
     prev_d = 0.0  # d(t-1, i-1), s, L: the old values of the cell before, overwritten by now
     prev_s = 0
@@ -39,16 +41,16 @@ def _tick(c, xx, yy, t, n, p, first, dead, pen, d, s, ln, start, m, eps, dmin, t
     run = np.inf
     j = 0
     dot = xx >= 0.0  # c holds y.x: the local cost as SpringBank._costs computes it, else c is the cost
-    for i in range(n):
+    for i in range(c0, n):
         if dead[i]:
             ci = 0.0
         elif dot:
-            ci = math.sqrt(max((yy[i] - 2.0 * c[i]) + xx, 0.0))
+            ci = math.sqrt(max((yy[i] - 2.0 * c[i - c0]) + xx, 0.0))
         else:
-            ci = c[i]
+            ci = c[i - c0]
         ci += pen[i]
         s_im1 = s_prev  # S_{i-1}
-        s_cum = ci if i == 0 else s_im1 + ci
+        s_cum = ci if i == c0 else s_im1 + ci
         s_prev = s_cum
         di, si, li = d[i], s[i], ln[i]
         if dead[i]:
@@ -60,7 +62,7 @@ def _tick(c, xx, yy, t, n, p, first, dead, pen, d, s, ln, start, m, eps, dmin, t
             continue
         a = di + pen[i]
         sa, la = si, li
-        if i > 0 and a > prev_d:
+        if i > c0 and a > prev_d:
             a, sa, la = prev_d, prev_s, prev_l
         start_cell = first[i]
         if start_cell:
@@ -68,9 +70,9 @@ def _tick(c, xx, yy, t, n, p, first, dead, pen, d, s, ln, start, m, eps, dmin, t
         a_s[i] = sa
         a_l[i] = la
         prev_d, prev_s, prev_l = di, si, li
-        if i == 0:
+        if i == c0:
             run = a
-            j = 0
+            j = c0
         else:
             v = a - s_im1
             if v < run:
@@ -82,7 +84,7 @@ def _tick(c, xx, yy, t, n, p, first, dead, pen, d, s, ln, start, m, eps, dmin, t
         s[i] = a_s[j]
         ln[i] = a_l[j] - j + i + 1
 
-    for r in range(p):
+    for r in range(p0, p):
         a0, mr = start[r], m[r]
         if np.isfinite(dmin[r]) and dmin[r] <= eps[r]:  # the report rule: nothing live can beat it
             beat = False
@@ -108,20 +110,23 @@ def _tick(c, xx, yy, t, n, p, first, dead, pen, d, s, ln, start, m, eps, dmin, t
 
 
 @njit(cache=True, nogil=True)
-def advance(c, xx, yy, t, n, p, first, dead, pen, d, s, ln, start, m, eps, dmin, ts, te, lmin):
+def advance(c, xx, yy, t, c0, n, p0, p, first, dead, pen, d, s, ln, start, m, eps, dmin, ts, te, lmin):
     """One tick; returns the reports, (6, R) float64: slot, d_min, t_start, t_end, path length, tick.
     Local costs: with ``xx = |x|^2 >= 0``, ``c`` (>= n,) holds ``y_i . x`` and the cost is
     ``sqrt(max(|y_i|^2 - 2 y_i.x + |x|^2, 0))`` (``yy``: |y_i|^2), the same operations as
-    ``SpringBank._costs``; with ``xx < 0``, ``c`` is the cost itself. Dead cells cost 0."""
+    ``SpringBank._costs``; with ``xx < 0``, ``c`` is the cost itself. Dead cells cost 0. Cells
+    ``c0..n-1`` and patterns ``p0..p-1`` only (``c[i - c0]`` is cell i's input; 0, 0: the whole bank)."""
     a_s = np.empty(n, dtype=np.int64)
     a_l = np.empty(n, dtype=np.int64)
     out = np.empty((6, p), dtype=np.float64)
-    k = _tick(c, xx, yy, t, n, p, first, dead, pen, d, s, ln, start, m, eps, dmin, ts, te, lmin, a_s, a_l, out, 0)
+    k = _tick(
+        c, xx, yy, t, c0, n, p0, p, first, dead, pen, d, s, ln, start, m, eps, dmin, ts, te, lmin, a_s, a_l, out, 0
+    )
     return out[:, :k]
 
 
 @njit(cache=True, nogil=True)
-def run(cs, xx, yy, ticks, n, p, first, dead, pen, d, s, ln, start, m, eps, dmin, ts, te, lmin):
+def run(cs, xx, yy, ticks, c0, n, p0, p, first, dead, pen, d, s, ln, start, m, eps, dmin, ts, te, lmin):
     """``advance`` over frames at ``ticks`` (T,): ``cs`` (T, >= n) and ``xx`` (T,) as its ``c`` and ``xx``."""
     a_s = np.empty(n, dtype=np.int64)
     a_l = np.empty(n, dtype=np.int64)
@@ -129,7 +134,7 @@ def run(cs, xx, yy, ticks, n, p, first, dead, pen, d, s, ln, start, m, eps, dmin
     k = 0
     for f in range(cs.shape[0]):
         k = _tick(
-            cs[f], xx[f], yy, ticks[f], n, p, first, dead, pen, d, s, ln, start, m, eps, dmin, ts, te, lmin,
+            cs[f], xx[f], yy, ticks[f], c0, n, p0, p, first, dead, pen, d, s, ln, start, m, eps, dmin, ts, te, lmin,
             a_s, a_l, out, k,
         )  # fmt: skip
     return out[:, :k]

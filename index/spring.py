@@ -89,6 +89,11 @@ class Match:
         return self.distance / self.length
 
 
+def _part(arrays: tuple | None, a: int, b: int | None) -> tuple | None:
+    """Each array of ``arrays`` cut to [a:b] (None stays None)."""
+    return None if arrays is None else tuple(x[a:b] for x in arrays)
+
+
 class SpringBank:
     """SPRING state for many patterns over one stream.
 
@@ -189,11 +194,11 @@ class SpringBank:
         """Move the cells at indices ``cells`` (in that order) to the front of
         every per-cell array and reset the rest of the ``_n`` in use to free
         cells; the caller fixes ``_start``, ``_n`` and the dead counts."""
+        k = len(cells)
         for name in ("_y", *self._CELL):
             arr = getattr(self, name)
-            kept = arr[cells]  # fancy indexing copies
-            arr[: self._n] = self._CELL[name][1] if name != "_y" else 0.0
-            arr[: len(cells)] = kept
+            arr[:k] = arr[cells]  # fancy indexing copies first
+            arr[k : self._n] = self._CELL[name][1] if name != "_y" else 0.0
 
     def _squeeze(self) -> None:
         """Drop the dead cells, the live ones keeping their order: a tick then
@@ -296,6 +301,127 @@ class SpringBank:
             raise SpringError(f"pattern {key!r}: penalty must be finite and >= 0, got {penalty}")
         self._append(key, y, np.einsum("ij,ij->i", y, y), eps, penalty)
 
+    def add_patterns(
+        self,
+        keys: list[Hashable],
+        ys: np.ndarray,
+        lengths: np.ndarray,
+        eps: np.ndarray,
+        penalty: np.ndarray | None = None,
+        yy: np.ndarray | None = None,
+    ) -> None:
+        """Add many patterns at once: ``keys`` (q,), their cells back to back in
+        ``ys`` (sum(lengths), D; float32 is stored widened, as ``add_pattern``
+        widens it), ``lengths`` (q,) m each, ``eps`` and ``penalty`` (q,) as
+        ``add_pattern`` takes them; ``yy`` (sum(lengths),): each cell's |y|^2
+        when the caller has it (else computed per row, as ``add_pattern`` does). The bank ends up exactly as
+        after ``add_pattern`` of each in turn (the same cell layout, hence the
+        same bits), without a Python call per pattern."""
+        keys = list(keys)
+        q = len(keys)
+        m = np.asarray(lengths, dtype=np.int64).reshape(-1)
+        y = np.asarray(ys)
+        if y.dtype not in (np.float32, np.float64):  # float32 (an index's scaled poses) is widened as it is stored
+            y = y.astype(np.float64)
+        if m.size != q:
+            raise SpringError(f"add_patterns: {q} keys but {m.size} lengths")
+        if not q:
+            return
+        if len(set(keys)) != q or any(k in self._slot for k in keys):
+            dup = next(k for i, k in enumerate(keys) if k in self._slot or k in keys[:i])
+            raise SpringError(f"pattern {dup!r} is already in the bank")
+        if (m < 1).any() or y.ndim != 2 or y.shape != (int(m.sum()), self.dim):
+            raise SpringError(f"add_patterns: expected cells of shape ({int(m.sum())}, {self.dim}), got {y.shape}")
+        if not np.isfinite(y).all():
+            raise SpringError("add_patterns: patterns contain NaN or inf")
+        eps = np.asarray(eps, dtype=np.float64).reshape(-1)
+        pen = np.zeros(q) if penalty is None else np.asarray(penalty, dtype=np.float64).reshape(-1)
+        if eps.size != q or pen.size != q:
+            raise SpringError(f"add_patterns: {q} keys need {q} eps and penalties")
+        if np.isnan(eps).any():
+            raise SpringError("add_patterns: an eps is NaN")
+        if not ((pen >= 0) & np.isfinite(pen)).all():
+            raise SpringError("add_patterns: penalties must be finite and >= 0")
+        self._append_block(keys, y, None if yy is None else np.asarray(yy, dtype=np.float64), m, eps, pen)
+
+    def _append_block(
+        self,
+        keys: list[Hashable],
+        y: np.ndarray,
+        yy: np.ndarray,
+        m: np.ndarray,
+        eps: np.ndarray,
+        pen: np.ndarray,
+        cells: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
+        slots: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None = None,
+    ) -> None:
+        """``_append`` of each pattern in turn, in (at most) two block copies (``yy`` None: computed):
+        ``_append`` compacts at most once in a row of appends (nothing dies in
+        between), and where it would is found on the counts alone. ``cells``:
+        the patterns' (d, s, L) per cell, ``slots``: their (d_min, t_s, t_e,
+        L_min) (adopting caught-up state); default a fresh column."""
+        vn, vcap, vdead = self._vn, self._vcap, self._vdead
+        cut = len(keys)  # patterns appended before the compaction (all: none)
+        for r, mr in enumerate(m.tolist()):
+            if vn + mr > vcap:
+                if vdead > max(256, vn - vdead):
+                    cut, vn, vdead = r, vn - vdead, 0
+                if vn + mr > vcap:
+                    vcap = max(2 * vcap, vn + mr)
+            vn += mr
+        c_cut = int(m[:cut].sum())
+        self._write_block(keys[:cut], y[:c_cut], None if yy is None else yy[:c_cut], m[:cut], eps[:cut], pen[:cut],
+                          _part(cells, 0, c_cut), _part(slots, 0, cut))  # fmt: skip
+        if cut < len(keys):
+            self._compact()
+            self._write_block(keys[cut:], y[c_cut:], None if yy is None else yy[c_cut:], m[cut:], eps[cut:],
+                              pen[cut:], _part(cells, c_cut, None), _part(slots, cut, None))  # fmt: skip
+        self._vcap = vcap
+
+    def _write_block(self, keys, y, yy, m, eps, pen, cells, slots) -> None:
+        """Lay out patterns after the cells in use (no compaction: ``_append_block`` decides)."""
+        q = len(keys)
+        if not q:
+            return
+        p, a = len(self._keys), self._n
+        total = int(m.sum())
+        b = a + total
+        if p + q > len(self._m):
+            self._alloc_slots(max(2 * len(self._m), p + q))
+        if b > len(self._d):
+            self._alloc_cells(max(2 * len(self._d), b))
+        start = a + np.cumsum(m) - m
+        self._y[a:b] = y
+        if yy is None:  # per row: the same sums as add_pattern's einsum over each pattern
+            np.einsum("ij,ij->i", self._y[a:b], self._y[a:b], out=self._yy[a:b])
+        else:
+            self._yy[a:b] = yy
+        if cells is None:
+            self._d[a:b] = np.inf
+            self._s[a:b] = 0
+            self._len[a:b] = 0
+        else:
+            self._d[a:b], self._s[a:b], self._len[a:b] = cells
+        self._cpen[a:b] = np.repeat(pen, m)
+        self._first[a:b] = False
+        self._first[start] = True
+        self._dead[a:b] = False
+        self._cslot[a:b] = np.repeat(np.arange(p, p + q), m)
+        self._n = b
+        self._vn += total
+        self._start[p : p + q] = start
+        self._m[p : p + q] = m
+        self._eps[p : p + q] = eps
+        self._pen[p : p + q] = pen
+        if slots is None:
+            self._dmin[p : p + q] = np.inf
+            self._ts[p : p + q] = self._te[p : p + q] = self._lmin[p : p + q] = 0
+        else:
+            self._dmin[p : p + q], self._ts[p : p + q], self._te[p : p + q], self._lmin[p : p + q] = slots
+        self._keys.extend(keys)
+        self._slot.update((key, p + r) for r, key in enumerate(keys))
+        self._grid_cache = None
+
     def _append(self, key: Hashable, y: np.ndarray, yy: np.ndarray, eps: float, penalty: float) -> int:
         """Add a checked pattern with its |y|^2 per cell; returns its slot."""
         m = y.shape[0]
@@ -384,6 +510,52 @@ class SpringBank:
         self._grid_cache = None
         return out
 
+    def remove_patterns(self, keys: Iterable[Hashable]) -> None:
+        """``remove_pattern`` of each of ``keys`` in turn (pending candidates
+        discarded), with the same resulting slot order, in a few array
+        operations instead of a Python call each."""
+        keys = list(keys)
+        if not keys:
+            return
+        rows = [self._index(k) for k in keys]
+        if len(set(rows)) != len(rows):
+            dup = next(k for i, k in enumerate(keys) if k in keys[:i])
+            raise SpringError(f"no pattern {dup!r} in the bank")  # as the second remove_pattern would say
+        cells = self._cells(np.asarray(rows, dtype=np.int64))
+        self._dead[cells] = True
+        self._first[cells] = True
+        self._d[cells] = np.inf
+        self._cslot[cells] = -1
+        self._n_dead += len(cells)
+        self._vdead += len(cells)
+        # the swap-removes on slot numbers alone: perm[r] = the old slot now at r
+        perm = list(range(len(self._keys)))
+        where = {r: r for r in perm}
+        for r0 in rows:
+            r, last = where.pop(r0), len(perm) - 1
+            moved = perm.pop()
+            if r != last:
+                perm[r] = moved
+                where[moved] = r
+        old_keys = self._keys
+        self._keys = [old_keys[r] for r in perm]
+        for k in keys:
+            del self._slot[k]
+        if not self._keys:
+            self._n = self._n_dead = self._vn = self._vdead = 0
+            self._grid_cache = None
+            return
+        pa = np.asarray(perm, dtype=np.int64)
+        changed = np.flatnonzero(pa != np.arange(len(perm)))
+        if changed.size:
+            for name in self._SLOT:
+                arr = getattr(self, name)
+                arr[changed] = arr[pa[changed]]
+            for r in changed.tolist():
+                self._slot[self._keys[r]] = r
+            self._cslot[self._cells(changed)] = np.repeat(changed, self._m[changed])
+        self._grid_cache = None
+
     def adopt(self, other: SpringBank) -> None:
         """Move every pattern of ``other`` (with its full SPRING state) into
         this bank. Both must have stepped the same last tick (or ``other``
@@ -417,6 +589,14 @@ class SpringBank:
             self._n = b
             self._grid_cache = None
             return
+        m = other._m[:q]
+        if not other._n_dead and np.array_equal(other._start[:q], np.cumsum(m) - m):
+            # other's cells in slot order: the pattern-by-pattern append (which may compact this bank
+            # once) as at most two block copies
+            self._append_block(list(other._keys), other._y[:n], other._yy[:n], m.copy(), other._eps[:q].copy(),
+                               other._pen[:q].copy(), (other._d[:n], other._s[:n], other._len[:n]),
+                               (other._dmin[:q], other._ts[:q], other._te[:q], other._lmin[:q]))  # fmt: skip
+            return
         self._adopt_each(other)
 
     def _adopt_each(self, other: SpringBank) -> None:
@@ -433,19 +613,20 @@ class SpringBank:
                 getattr(self, name)[n] = getattr(other, name)[r]
 
     # ------------------------------------------------------------------ stepping
-    def _costs(self, x: np.ndarray) -> np.ndarray:
-        """(N,) Euclidean distance of ``x`` (D,) to every cell in use (dead cells 0)."""
-        n = self._n
-        y = self._y[:n]
+    def _costs(self, x: np.ndarray, c0: int = 0, n: int | None = None) -> np.ndarray:
+        """(N,) Euclidean distance of ``x`` (D,) to every cell in use (dead cells 0); cells c0..n-1 only
+        when given (each row's arithmetic is its own: a block gets the same values)."""
+        n = self._n if n is None else n
+        y = self._y[c0:n]
         if self.exact_cost:
             c = np.sqrt(np.einsum("nd,nd->n", y - x, y - x))
         else:
             # einsum, not BLAS: a matrix-vector product this small gains nothing
             # from BLAS threads and suffers badly from them on a busy machine
-            c2 = self._yy[:n] - 2.0 * np.einsum("nd,d->n", y, x) + x @ x
+            c2 = self._yy[c0:n] - 2.0 * np.einsum("nd,d->n", y, x) + x @ x
             c = np.sqrt(np.maximum(c2, 0.0, out=c2), out=c2)
         if self._n_dead:
-            c[self._dead[:n]] = 0.0
+            c[self._dead[c0:n]] = 0.0
         return c
 
     def local_costs(self, x: np.ndarray) -> np.ndarray:
@@ -469,6 +650,10 @@ class SpringBank:
         (ticks strictly increasing, gaps allowed). Returns the reports of this
         tick, in slot order."""
         x, t = self._check_frame(x, t)
+        return self._step(x, t)
+
+    def _step(self, x: np.ndarray, t: int) -> list[Match]:
+        """``step`` of a checked frame (float64 (D,), finite, t after the last tick)."""
         self._t_last = t
         if not self._keys:
             return []
@@ -484,9 +669,12 @@ class SpringBank:
             return self._kernel_matches(k.advance(c, xx, self._yy, t, *self._kernel_args()))
         return self._advance_numpy(self._costs(x), t)
 
-    def _kernel_args(self) -> tuple:
-        """The bank's state as the compiled kernel takes it (full arrays, changed in place)."""
-        return (self._n, len(self._keys), self._first, self._dead, self._cpen, self._d, self._s, self._len,
+    def _kernel_args(self, c0: int = 0, n: int | None = None, p0: int = 0, p: int | None = None) -> tuple:
+        """The bank's state as the compiled kernel takes it (full arrays, changed in place): cells
+        c0..n-1 and patterns p0..p-1 (default all in use)."""
+        n = self._n if n is None else n
+        p = len(self._keys) if p is None else p
+        return (c0, n, p0, p, self._first, self._dead, self._cpen, self._d, self._s, self._len,
                 self._start, self._m, self._eps, self._dmin, self._ts, self._te, self._lmin)  # fmt: skip
 
     def _kernel_matches(self, out: np.ndarray) -> list[Match]:
@@ -496,13 +684,18 @@ class SpringBank:
         keys, m = self._keys, self._m
         return [Match(keys[int(r)], d, int(a), int(b), int(m[int(r)]), int(ln)) for r, d, a, b, ln, _ in out.T.tolist()]
 
-    def _advance_numpy(self, c: np.ndarray, t: int) -> list[Match]:
+    def _advance_numpy(
+        self, c: np.ndarray, t: int, c0: int = 0, n: int | None = None, p0: int = 0, p: int | None = None
+    ) -> list[Match]:
         """One tick over the flat cells with local costs ``c`` (N,), in numpy: the
-        reference the compiled kernel (``index._spring_jit``) follows op for op."""
-        n = self._n
-        p = len(self._keys)
-        starts = self._start[:p]  # each pattern's first cell
-        dp, sp, lp, pen = self._d[:n], self._s[:n], self._len[:n], self._cpen[:n]
+        reference the compiled kernel (``index._spring_jit``) follows op for op.
+        Only cells c0..n-1 (``c`` theirs) and patterns p0..p-1 when given: a block
+        of patterns stepped as a bank holding only them would step them."""
+        n = self._n if n is None else n
+        p = len(self._keys) if p is None else p
+        starts = self._start[p0:p] - c0  # each pattern's first cell, in the block
+        dp, sp, lp, pen = self._d[c0:n], self._s[c0:n], self._len[c0:n], self._cpen[c0:n]
+        n -= c0
 
         # a_i = min(d(t-1, i) + pen, d(t-1, i-1)), vertical wins ties; a_1 = star (0, start t).
         a = dp + pen
@@ -541,32 +734,33 @@ class SpringBank:
         ln += ar
         ln += 1
         if self._n_dead:
-            d[self._dead[:n]] = np.inf
+            d[self._dead[c0 : c0 + n]] = np.inf
 
         reports: list[Match] = []
-        dmin, eps = self._dmin[:p], self._eps[:p]
+        dmin, eps = self._dmin[p0:p], self._eps[p0:p]
+        m_all, te_all = self._m[p0:p], self._te[p0:p]
         pend = np.flatnonzero(np.isfinite(dmin) & (dmin <= eps))  # holds a candidate
         if pend.size:
-            cells = self._cells(pend)
-            owner = np.repeat(np.arange(pend.size), self._m[pend])
-            beat = (d[cells] < dmin[pend][owner]) & (s[cells] <= self._te[pend][owner])
+            cells = self._cells(pend + p0) - c0
+            owner = np.repeat(np.arange(pend.size), m_all[pend])
+            beat = (d[cells] < dmin[pend][owner]) & (s[cells] <= te_all[pend][owner])
             done = np.bincount(owner[beat], minlength=pend.size) == 0
             for k in np.flatnonzero(done):
                 r = int(pend[k])
-                reports.append(self._pending_at(r))
-                a0, m = int(self._start[r]), int(self._m[r])
+                reports.append(self._pending_at(p0 + r))
+                a0, m = int(starts[r]), int(m_all[r])
                 seg = slice(a0, a0 + m)
-                d[seg][s[seg] <= self._te[r]] = np.inf
+                d[seg][s[seg] <= te_all[r]] = np.inf
                 dmin[r] = np.inf
 
-        last = starts + self._m[:p] - 1
+        last = starts + m_all - 1
         d_end = d[last]
         cand = np.flatnonzero((d_end <= eps) & (d_end < dmin))
         if cand.size:
             dmin[cand] = d_end[cand]
-            self._ts[cand] = s[last[cand]]
-            self._te[cand] = t
-            self._lmin[cand] = ln[last[cand]]
+            self._ts[p0 + cand] = s[last[cand]]
+            self._te[p0 + cand] = t
+            self._lmin[p0 + cand] = ln[last[cand]]
         return reports
 
     def _arange(self, n: int) -> np.ndarray:
@@ -622,6 +816,79 @@ class SpringBank:
             for c, t in zip(cs, ts[a : a + chunk]):
                 self._t_last = t
                 out.extend(self._advance_numpy(c, t))
+        return out
+
+    def add_caught_up(
+        self,
+        keys: list[Hashable],
+        ys: np.ndarray,
+        lengths: np.ndarray,
+        eps: np.ndarray,
+        penalty: np.ndarray | None,
+        xs: np.ndarray,
+        ts: np.ndarray,
+        joins: np.ndarray,
+        yy: np.ndarray | None = None,
+    ) -> list[Match]:
+        """Add patterns (as ``add_patterns``) caught up on past frames ``xs``
+        (T, D) at ticks ``ts`` (T,), increasing, none after the bank's last
+        tick: pattern j takes part from frame ``joins[j]`` on (``joins``
+        ascending; T: it joins after them), the bank's other patterns not at
+        all. Returns the reports of the replay, in order. The same as filling
+        a fresh bank (``add_pattern`` each at its join, ``run`` in between)
+        and ``adopt``-ing it, bit for bit (the scan over the new cells starts
+        at their first, as in a bank of their own), without building it."""
+        keys = list(keys)
+        xs = np.asarray(xs, dtype=np.float64)
+        ts = np.asarray(ts, dtype=np.int64).reshape(-1)
+        joins = np.asarray(joins, dtype=np.int64).reshape(-1)
+        q = len(keys)
+        if joins.size != q or (q and ((np.diff(joins) < 0).any() or joins[0] < 0 or joins[-1] > len(xs))):
+            raise SpringError(f"add_caught_up: need {q} ascending joins within the {len(xs)} frames")
+        if len(xs) and (xs.ndim != 2 or xs.shape[1] != self.dim or len(ts) != len(xs)):
+            raise SpringError(f"add_caught_up: expected frames ({len(ts)}, {self.dim}), got {xs.shape}")
+        if len(xs) and not np.isfinite(xs).all():
+            raise SpringError("add_caught_up: frames contain NaN or inf")
+        if len(ts) and ((np.diff(ts) <= 0).any() or (self._t_last is not None and ts[-1] > self._t_last)):
+            raise SpringError(f"add_caught_up: ticks must increase and end by the bank's last tick {self._t_last}")
+        p0 = len(self._keys)
+        self.add_patterns(keys, ys, lengths, eps, penalty, yy)
+        if not q:
+            return []
+        c0 = int(self._start[p0])  # after any compaction: the new cells are the last ones, in order
+        ends = c0 + np.cumsum(np.asarray(lengths, dtype=np.int64))
+        out: list[Match] = []
+        jl = joins.tolist()
+        for g in range(q):
+            a, b = jl[g], jl[g + 1] if g + 1 < q else len(xs)
+            if b > a:  # patterns 0..g are in: replay the frames until the next one joins
+                out += self._replay(xs[a:b], ts[a:b], c0, int(ends[g]), p0, p0 + g + 1)
+        return out
+
+    def _replay(self, xs: np.ndarray, ts: np.ndarray, c0: int, n: int, p0: int, p: int) -> list[Match]:
+        """``run`` over checked frames for cells c0..n-1 and patterns p0..p-1 only (``_t_last`` untouched)."""
+        out: list[Match] = []
+        chunk = max(1, (1 << 21) // max(n - c0, 1))
+        for a in range(0, len(xs), chunk):
+            xc = xs[a : a + chunk]
+            tc = ts[a : a + chunk]
+            k = spring_kernel.get()
+            if k is not None:
+                if self.exact_cost:
+                    dots, xx = np.array([self._costs(x, c0, n) for x in xc]), np.full(len(xc), -1.0)
+                else:
+                    dots, xx = xc @ self._y[c0:n].T, np.einsum("td,td->t", xc, xc)
+                out.extend(self._kernel_matches(k.run(dots, xx, self._yy, tc, *self._kernel_args(c0, n, p0, p))))
+                continue
+            if self.exact_cost:
+                cs = [self._costs(x, c0, n) for x in xc]
+            else:
+                c2 = self._yy[c0:n] - 2.0 * (xc @ self._y[c0:n].T) + np.einsum("td,td->t", xc, xc)[:, None]
+                cs = np.sqrt(np.maximum(c2, 0.0, out=c2), out=c2)
+                if self._n_dead:
+                    cs[:, self._dead[c0:n]] = 0.0
+            for c, t in zip(cs, tc.tolist()):
+                out.extend(self._advance_numpy(c, t, c0, n, p0, p))
         return out
 
     def best_ends(self, xs: np.ndarray, group: int = 64) -> np.ndarray:
@@ -720,6 +987,17 @@ class SpringBank:
         slot = self._cslot[:n][live]
         pos = np.flatnonzero(live) - self._start[slot]
         return self._d[:n][live], self._s[:n][live], self._len[:n][live], slot, pos
+
+    def path_cells(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """The live cells holding a path (finite d) at the last tick, flat in
+        cell order: d, s, the cell's slot and its position i (0-based) in the
+        pattern, each (K,): ``cell_state`` without the cells at inf."""
+        n = self._n
+        idx = np.flatnonzero(np.isfinite(self._d[:n]))
+        slot = self._cslot[idx]
+        if (slot < 0).any():  # dead cells are inf; never let one through
+            idx, slot = idx[slot >= 0], slot[slot >= 0]
+        return self._d[idx], self._s[idx], slot, idx - self._start[slot]
 
     def end_state(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(d(t, m), s(t, m), L(t, m)) per pattern, each (P,), slot order."""

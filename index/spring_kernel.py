@@ -81,7 +81,7 @@ def _load() -> None:
         f = np.zeros(1)
         i = np.zeros(1, dtype=np.int64)
         b = np.ones(1, dtype=np.bool_)
-        args = (1, 1, b, ~b, f, np.full(1, np.inf), i.copy(), i.copy(), i, i + 1, f, np.full(1, np.inf), i, i, i)
+        args = (0, 1, 0, 1, b, ~b, f, np.full(1, np.inf), i.copy(), i.copy(), i, i + 1, f, np.full(1, np.inf), i, i, i)
         k.advance(f, 1.0, f, 0, *args)
         k.run(f[None, :], f, f, i, *args)
         k.best_positions(1, i, i + 1, f, i, i, 1, 1.0, 0)

@@ -642,6 +642,13 @@ class StreamMatcher:
             penalty=self.config.step_penalty * float(self.patterns.spread[p]),
         )
 
+    def _pattern_cells(self, keys: np.ndarray) -> np.ndarray:
+        """The scaled features (float32) of patterns ``keys`` back to back (sum of lengths, D), the
+        rows ``pattern_data`` gives one by one (the bank widens them to float64 as it stores them)."""
+        m = self.patterns.length[keys]
+        rows = np.repeat(self._first_pose[keys] - (np.cumsum(m) - m), m) + np.arange(int(m.sum()))
+        return self.index.scaled[rows]
+
     def _hits(self, x: np.ndarray, neighbours: np.ndarray | None = None) -> np.ndarray:
         """Patterns hit by the kNN of scaled frame ``x`` (or its given
         ``neighbours``, pose indices nearest first): those covering the
@@ -652,19 +659,23 @@ class StreamMatcher:
         idx = np.ravel(neighbours)  # nearest first
         cap = self.config.knn_motions
         if cap:
-            motion = self.index.pose_motion[idx]
-            _, first = np.unique(motion, return_index=True)
-            keep = motion[np.sort(first)][:cap]
-            idx = idx[np.isin(motion, keep)]
+            # the first `cap` distinct motions in neighbour order (a dict on ~16 ints: cheaper than np.unique)
+            motion = self.index.pose_motion[idx].tolist()
+            rank: dict[int, int] = {}
+            for mo in motion:
+                if mo not in rank:
+                    rank[mo] = len(rank)
+            if len(rank) > cap:
+                idx = idx[[rank[mo] < cap for mo in motion]]
         table = self.patterns.pose_patterns[idx]
-        hits = table.ravel()
-        pose = np.repeat(idx, table.shape[1])
-        ok = hits >= 0
-        hits, pose = hits[ok], pose[ok]
-        _, first = np.unique(hits, return_index=True)
-        first = np.sort(first)
-        hits = hits[first]
-        return hits, pose[first] - self._first_pose[hits]
+        k = table.shape[1]
+        first: dict[int, int] = {}  # pattern -> its first position in the (pose, column) order
+        for i, h in enumerate(table.ravel().tolist()):
+            if h >= 0 and h not in first:
+                first[h] = i
+        hits = np.fromiter(first, dtype=np.int64, count=len(first))
+        pose = idx[np.fromiter(first.values(), dtype=np.int64, count=len(first)) // k]
+        return hits, pose - self._first_pose[hits]
 
     def _admit(self, hits: np.ndarray, cells: np.ndarray) -> list[Match]:
         """Make hit patterns live, catching new ones up on the history. At
@@ -701,21 +712,22 @@ class StreamMatcher:
         if cfg.catchup_frames:
             own = np.minimum(own, cfg.catchup_frames)
         n = int(own.max())
-        tmp = SpringBank(self.index.n_dims, capacity=len(new), cells=int(self.patterns.length[new].sum()))
-        reports: list[Match] = []
         # each new candidate joins the replay at its own start (patterns added to a bank match only from
         # the next tick on), so one replayed from far back does not lend its history to the others
         starts = self._tick - own
         order = np.argsort(starts, kind="stable")
-        for j, k in enumerate(order):
-            p = new[int(k)]
-            self._add_live(p, tmp)
-            self._since[p] = waiting[p][0]
-            a, b = int(starts[k]), int(starts[order[j + 1]]) if j + 1 < len(order) else self._tick
-            if b > a:
-                ring = np.arange(a, b) % self._hist_len  # ring positions, oldest first
-                reports += tmp.run(self._hist[ring], ts=range(a, b))
-        self.bank.adopt(tmp)
+        keys = np.asarray(new, dtype=np.int64)[order]
+        st = starts[order]
+        lengths = self.patterns.length[keys]
+        ys = self._pattern_cells(keys)
+        eps = self.threshold * self._norm[keys]
+        pen = self.config.step_penalty * self.patterns.spread[keys]
+        a = int(st[0])  # the replayed history: ticks a .. tick - 1, ring positions oldest first
+        ticks = np.arange(a, self._tick)
+        reports = self.bank.add_caught_up(
+            keys.tolist(), ys, lengths, eps, pen, self._hist[ticks % self._hist_len], ticks, st - a
+        )
+        self._since[keys] = [waiting[p][0] for p in keys.tolist()]
         self.n_catchup += len(new)
         self.n_catchup_frames += int(own.sum())
         self.n_catchup_steps += n
@@ -731,9 +743,7 @@ class StreamMatcher:
         stale = self._tick - self._last_hit[keys] > self.config.candidate_lifetime
         free = ~self.bank.pending_mask() & (self._last_hit[keys] < self._tick)
         order = np.lexsort((-score, ~stale))  # stale first, then worst score first
-        drop = [int(keys[i]) for i in order if free[i]][:n]
-        for p in drop:
-            self.bank.remove_pattern(p)
+        self.bank.remove_patterns(keys[order[free[order]]][:n].tolist())
 
     def _evict(self) -> None:
         """Drop candidates not hit within the lifetime whose SPRING state is
@@ -746,28 +756,43 @@ class StreamMatcher:
             return
         _, score, _ = self.bank.best_positions(self.config.best_min_path)
         keep = self.bank.pending_mask() | (score / self._scale[keys] <= self.threshold)
-        for p in keys[stale & ~keep]:
-            self.bank.remove_pattern(int(p))
+        self.bank.remove_patterns(keys[stale & ~keep].tolist())
 
     # -- reports ---------------------------------------------------------------
     def _threat_fn(self) -> Callable[[_Report], bool] | None:
-        """r -> bool: some live partial path, at least ``threat_progress`` of
-        its pattern in and started before r ends, scores better than r so far
-        (normalized like a match, over the cells it has covered)."""
-        frac = self.config.threat_progress
-        if frac is None or not len(self.bank) or not self.recognizer.pool:
+        """r -> bool: could something still beat r: a pending SPRING candidate
+        (``_pending``) with a smaller normalized distance, started by r's end;
+        or some live partial path, at least ``threat_progress`` of its pattern
+        in and started before r ends, scoring better than r so far (normalized
+        like a match, over the cells it has covered). Both as arrays, computed
+        on the first question (none asked, none computed)."""
+        if not len(self.bank) or not self.recognizer.pool:
             return None
-        d, s, _, slot, pos = self.bank.cell_state()  # flat over the live cells: no padding
-        keys = np.asarray(self.bank.keys, dtype=np.int64)
-        cells = pos + 1
-        ok = (cells >= frac * self.bank.lengths()[slot]) & np.isfinite(d)
-        per_cell = (self._norm[keys] / self.patterns.length[keys])[slot[ok]]
-        score, start = d[ok] / (cells[ok] * per_cell), s[ok]
+        cache: list[tuple[np.ndarray, np.ndarray]] = []
 
         def threat(r: _Report) -> bool:
-            return bool(np.any((start <= r.t1) & (score < r.norm)))
+            if not cache:
+                cache.append(self._threat_arrays())
+            score, start = cache[0]
+            return bool(np.any((score < r.norm) & (start <= r.t1)))
 
         return threat
+
+    def _threat_arrays(self) -> tuple[np.ndarray, np.ndarray]:
+        """(score, start) of what could beat a report: pending candidates' normalized d_min and start
+        tick, then (with ``threat_progress``) the live paths' score so far and start tick."""
+        keys, dmin, ts = self.bank.pending_arrays()
+        score, start = [dmin / self._norm[np.asarray(keys, dtype=np.int64)]], [ts]
+        frac = self.config.threat_progress
+        if frac is not None:
+            d, s, slot, pos = self.bank.path_cells()  # flat over the live cells holding a path
+            keys = np.asarray(self.bank.keys, dtype=np.int64)
+            cells = pos + 1
+            ok = cells >= frac * self.bank.lengths()[slot]
+            per_cell = (self._norm[keys] / self.patterns.length[keys])[slot[ok]]
+            score.append(d[ok] / (cells[ok] * per_cell))
+            start.append(s[ok])
+        return np.concatenate(score), np.concatenate(start)
 
     def _active(self, mt: Match) -> bool:
         """Report filters. The stream segment is at most ``max_warp`` times
@@ -902,7 +927,7 @@ class StreamMatcher:
                 f"stream {self.stream}, frame {frame_index}: expected "
                 f"{self.index.n_dims} features, got shape {x_raw.shape}"
             )
-        if not np.all(np.isfinite(x_raw)):
+        if not np.isfinite(x_raw).all():
             raise MatcherError(f"stream {self.stream}, frame {frame_index}: features contain NaN or inf")
         t_s = float(t_s)
         if not math.isfinite(t_s) or (self._times and t_s < self._times[-1]):
@@ -912,7 +937,7 @@ class StreamMatcher:
             )
         with np.errstate(over="ignore", invalid="ignore"):
             x = self.index.scale_features(x_raw).astype(np.float64)
-        if not np.all(np.isfinite(x)):  # finite but huge: overflows the scaled float32
+        if not np.isfinite(x).all():  # finite but huge: overflows the scaled float32
             raise MatcherError(
                 f"stream {self.stream}, frame {frame_index}: features out of range "
                 f"(max |x| {float(np.abs(x_raw).max()):.3g})"
@@ -927,7 +952,7 @@ class StreamMatcher:
             _, neighbours = self.model.search.knn(x[None, :], self.config.knn_k)
         if not self.config.all_patterns:
             reports += self._admit(*self._hits(x, neighbours))
-        reports += self.bank.step(x, self._tick)
+        reports += self.bank._step(x, self._tick)  # x (D,) float64 finite, the tick new: checked above
         self._hist[self._tick % self._hist_len] = x
         if self._pose_class is not None:
             nb = np.ravel(neighbours)[: self.config.knn_k]
@@ -938,7 +963,8 @@ class StreamMatcher:
         for mt in reports:
             if self._active(mt):
                 self.recognizer.add(self._to_report(mt))
-        out = [self._event(r) for r in self.recognizer.poll(self._tick, self._pending(), threat=self._threat_fn())]
+        # pending candidates and live paths both reach the recognizer through threat (one array test per report)
+        out = [self._event(r) for r in self.recognizer.poll(self._tick, [], threat=self._threat_fn())]
         if self._tick % self.config.report_every == 0:
             self._evict()
             out.append(self.best())
