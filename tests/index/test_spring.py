@@ -392,3 +392,96 @@ def test_flat_cells_survive_many_removals_and_compaction():
     for k, dm, t0 in zip(keys, dmin, ts):
         mt = bank.pending(k)
         assert (mt.distance, mt.t_start) == (dm, t0)
+
+
+def _bank_state(bank: SpringBank) -> dict:
+    """Everything a later tick reads: the cells in use, the slots, the layout counts."""
+    n, p = bank._n, len(bank._keys)
+    out = {name: getattr(bank, name)[:n].copy() for name in ("_y", *SpringBank._CELL)}
+    out.update({name: getattr(bank, name)[:p].copy() for name in SpringBank._SLOT})
+    out.update(
+        keys=list(bank._keys), slot=dict(bank._slot), counts=(n, bank._n_dead, bank._vn, bank._vdead, bank._vcap)
+    )
+    return out
+
+
+@pytest.mark.parametrize("penalty", [0.0, 0.05])
+def test_bulk_add_remove_and_catch_up_equal_the_one_by_one_calls(penalty):
+    """add_patterns, remove_patterns and add_caught_up leave the bank exactly
+    (every array, bit for bit, and the layout counts that decide compaction)
+    as add_pattern, remove_pattern and a caught-up scratch bank adopted do,
+    and report the same matches, through regrowth and compaction."""
+    rng = np.random.default_rng(21)
+    dim = 5
+    stream = np.cumsum(rng.normal(scale=0.3, size=(160, dim)), axis=0)
+    one, bulk = SpringBank(dim, capacity=2, cells=40), SpringBank(dim, capacity=2, cells=40)
+    key, compactions = 0, 0
+    for t, x in enumerate(stream):
+        if t >= 3 and rng.random() < 0.5:  # a catch-up of 1-4 patterns joining 0-3 frames back
+            q = int(rng.integers(1, 5))
+            m = rng.integers(1, 30, size=q)
+            ys = [stream[int(rng.integers(0, t))] + rng.normal(scale=0.2, size=(int(k), dim)) for k in m]
+            eps = 0.4 * m
+            pen = np.full(q, penalty)
+            joins = np.sort(rng.integers(0, 4, size=q))  # frames back from t: 3 = t-3 .. t-1 replayed
+            starts = t - 3 + joins
+            keys = list(range(key, key + q))
+            key += q
+            tmp = SpringBank(dim, capacity=q, cells=int(m.sum()))
+            want = []
+            for j in range(q):
+                tmp.add_pattern(keys[j], ys[j], eps=eps[j], penalty=penalty)
+                a, b = int(starts[j]), int(starts[j + 1]) if j + 1 < q else t
+                if b > a:
+                    want += tmp.run(stream[a:b], ts=range(a, b))
+            vd = one._vdead
+            one.adopt(tmp)
+            compactions += one._vdead < vd
+            got = bulk.add_caught_up(keys, np.concatenate(ys), m, eps, pen, stream[t - 3 : t], range(t - 3, t), joins)
+            assert got == want
+        elif rng.random() < 0.3:
+            q = int(rng.integers(1, 4))
+            m = rng.integers(1, 25, size=q)
+            ys = [rng.normal(size=(int(k), dim)) for k in m]
+            for j in range(q):
+                one.add_pattern(key + j, ys[j], eps=0.5 * m[j], penalty=penalty)
+            bulk.add_patterns(range(key, key + q), np.concatenate(ys), m, 0.5 * m, np.full(q, penalty))
+            key += q
+        if len(one) > 4 and rng.random() < 0.5:
+            gone = [one.keys[int(i)] for i in rng.choice(len(one), size=int(rng.integers(1, 4)), replace=False)]
+            for k in gone:
+                one.remove_pattern(k)
+            bulk.remove_patterns(gone)
+        assert one.step(x, t) == bulk.step(x, t)
+        a, b = _bank_state(one), _bank_state(bulk)
+        assert a.keys() == b.keys()
+        for name in a:
+            if isinstance(a[name], np.ndarray):
+                np.testing.assert_array_equal(a[name], b[name], err_msg=f"{name} at tick {t}")
+            else:
+                assert a[name] == b[name], f"{name} at tick {t}"
+    assert key > 100 and compactions >= 1
+    d, s, slot, pos = bulk.path_cells()
+    dd, ss, _, slot2, pos2 = bulk.cell_state()
+    fin = np.isfinite(dd)
+    for got, want in zip((d, s, slot, pos), (dd[fin], ss[fin], slot2[fin], pos2[fin])):
+        np.testing.assert_array_equal(got, want)
+
+
+def test_bulk_calls_refuse_bad_input():
+    bank = SpringBank(2)
+    bank.add_pattern("a", np.zeros((3, 2)), eps=1.0)
+    with pytest.raises(SpringError, match="already in the bank"):
+        bank.add_patterns(["b", "a"], np.zeros((4, 2)), [2, 2], [1.0, 1.0])
+    with pytest.raises(SpringError, match="expected cells of shape"):
+        bank.add_patterns(["b"], np.zeros((4, 2)), [3], [1.0])
+    with pytest.raises(SpringError, match="NaN or inf"):
+        bank.add_patterns(["b"], np.full((2, 2), np.nan), [2], [1.0])
+    with pytest.raises(SpringError, match="no pattern 'z'"):
+        bank.remove_patterns(["z"])
+    bank.step(np.zeros(2), 5)
+    with pytest.raises(SpringError, match="end by the bank's last tick"):
+        bank.add_caught_up(["b"], np.zeros((2, 2)), [2], [1.0], None, np.zeros((2, 2)), [5, 6], [0])
+    with pytest.raises(SpringError, match="ascending joins"):
+        bank.add_caught_up(["b", "c"], np.zeros((4, 2)), [2, 2], [1.0, 1.0], None, np.zeros((2, 2)), [4, 5], [1, 0])
+    assert bank.keys == ["a"]
