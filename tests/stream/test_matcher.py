@@ -583,3 +583,38 @@ def test_a_caught_up_candidate_reports_no_match_that_was_over_before_its_hit(sam
         ends[mode] = [e["end_frame"] for e in events + tail if e["label"] == "squat1Reps"]
     assert any(e < t_hit for e in ends["all"])  # the replay alone finds the squat that ended before the hit
     assert all(e >= t_hit for e in ends["ongoing"])
+
+
+def _hits_reference(m: StreamMatcher, idx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``StreamMatcher._hits`` as it was written with np.unique and np.isin."""
+    cap = m.config.knn_motions
+    if cap:
+        motion = m.index.pose_motion[idx]
+        _, first = np.unique(motion, return_index=True)
+        idx = idx[np.isin(motion, motion[np.sort(first)][:cap])]
+    table = m.patterns.pose_patterns[idx]
+    hits, pose = table.ravel(), np.repeat(idx, table.shape[1])
+    hits, pose = hits[hits >= 0], pose[hits >= 0]
+    _, first = np.unique(hits, return_index=True)
+    first = np.sort(first)
+    return hits[first], pose[first] - m._first_pose[hits[first]]
+
+
+@pytest.mark.parametrize("cap", [0, 1, 3, 8])
+def test_hits_equal_the_unique_based_reference(synth, cap):
+    """The dict-based first-occurrence logic of ``_hits`` picks the same
+    patterns, in the same order, with the same cells as np.unique did."""
+    index = synth[0]
+    m = StreamMatcher(index, MatcherConfig(knn_motions=cap))
+    rng = np.random.default_rng(cap)
+    n = index.scaled.shape[0]
+    seen = 0
+    for k in (1, 4, 16, 40):
+        for _ in range(50):
+            idx = rng.integers(0, n, size=k)
+            got, want = m._hits(None, idx), _hits_reference(m, idx)
+            assert got[0].dtype == want[0].dtype and got[1].dtype == want[1].dtype
+            np.testing.assert_array_equal(got[0], want[0])
+            np.testing.assert_array_equal(got[1], want[1])
+            seen += got[0].size
+    assert seen > 0
