@@ -761,7 +761,7 @@ class StreamMatcher:
     # -- reports ---------------------------------------------------------------
     def _threat_fn(self) -> Callable[[_Report], bool] | None:
         """r -> bool: could something still beat r: a pending SPRING candidate
-        (``_pending``) with a smaller normalized distance, started by r's end;
+        (not yet reported) with a smaller normalized distance, started by r's end;
         or some live partial path, at least ``threat_progress`` of its pattern
         in and started before r ends, scoring better than r so far (normalized
         like a match, over the cells it has covered). Both as arrays, computed
@@ -835,15 +835,6 @@ class StreamMatcher:
         p = int(mt.key)
         i = int(self.patterns.motion[p])
         return _Report(mt.distance / self._norm[p], mt.t_start, mt.t_end, p, mt.distance, self.model.labels[i], i)
-
-    def _pending(self) -> list[_Pending]:
-        """Pending SPRING candidates as reports; none needed while the
-        recognizer holds nothing (they only hold reports back)."""
-        if not self.recognizer.pool:
-            return []
-        keys, dmin, ts = self.bank.pending_arrays()
-        norm = dmin / self._norm[np.asarray(keys, dtype=np.int64)]
-        return [_Pending(a, b) for a, b in zip(norm.tolist(), ts.tolist())]
 
     def _event(self, r: _Report) -> dict:
         i = int(self.patterns.motion[r.pattern])
