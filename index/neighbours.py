@@ -89,20 +89,38 @@ def _tree_query(tree: Any, q: np.ndarray, k: int, eps: float = 0.0) -> tuple[np.
 
 
 class KDTreeSearcher(_KnnAlias):
-    """scipy cKDTree over all D dimensions; ``eps`` = 0 is exact."""
+    """scipy cKDTree over all D dimensions; ``eps`` = 0 is exact.
 
-    def __init__(self, features: np.ndarray, eps: float = 0.0, leafsize: int = 16):
+    ``rotate``: build the tree over the data turned onto its principal axes
+    (all D of them, so every distance is kept, to rounding): the first splits
+    then cut the directions of most variance. ``tree_space(q)`` maps queries
+    into the tree's coordinates."""
+
+    def __init__(self, features: np.ndarray, eps: float = 0.0, leafsize: int = 16, rotate: bool = False):
         from scipy.spatial import cKDTree
 
         self.data = np.asarray(features)
         self.eps = float(eps)
-        self.name = "exact" if self.eps == 0 else f"eps={self.eps:g}"
-        self.tree = cKDTree(self.data, leafsize=leafsize, balanced_tree=False, copy_data=False)
+        self.rotate = bool(rotate)
+        self.name = ("exact" if self.eps == 0 else f"eps={self.eps:g}") + (" rotated" if self.rotate else "")
+        self.mean = self.axes = None
+        pts = self.data
+        if self.rotate:
+            x = self.data.astype(np.float64)
+            self.mean = x.mean(axis=0)
+            w, v = np.linalg.eigh(np.cov(x - self.mean, rowvar=False).reshape(x.shape[1], x.shape[1]))
+            self.axes = np.ascontiguousarray(v[:, np.argsort(w)[::-1]])  # (D, D), most variance first
+            pts = np.ascontiguousarray((x - self.mean) @ self.axes)
+        self.tree = cKDTree(pts, leafsize=leafsize, balanced_tree=False, copy_data=False)
         # cKDTree keeps a float64 copy of the data plus its index array and nodes.
         self.nbytes = int(self.data.size * 8 + len(self.data) * 8 * 2)
 
+    def tree_space(self, q: np.ndarray) -> np.ndarray:
+        """Queries (n, D) float64 in the tree's coordinates (turned when ``rotate``)."""
+        return q if self.axes is None else (q - self.mean) @ self.axes
+
     def query(self, x: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
-        q = _as_queries(x, self.data.shape[1])
+        q = self.tree_space(_as_queries(x, self.data.shape[1]))
         return _tree_query(self.tree, q, int(max(1, min(k, len(self.data)))), self.eps)
 
 
@@ -228,6 +246,126 @@ class HNSWSearcher(_KnnAlias):
         k = int(max(1, min(k, len(self.data))))
         d2, idx = self.index.search(q, k)
         return np.sqrt(np.maximum(d2, 0.0)).astype(np.float64), idx.astype(np.int64)
+
+
+def next_poses(motion_start: np.ndarray) -> np.ndarray:
+    """(N,) int64: the pose that follows each pose in its motion, the last
+    pose of a motion mapping to itself. motion_start (M+1,) as in TorqueIndex."""
+    starts = np.asarray(motion_start, dtype=np.int64)
+    n = int(starts[-1]) if len(starts) else 0
+    nxt = np.arange(1, n + 1, dtype=np.int64)
+    ends = starts[1:] - 1
+    ends = ends[(ends >= 0) & (np.diff(starts) > 0)]
+    nxt[ends] = ends
+    return nxt
+
+
+def merge_candidates(
+    q: np.ndarray, points: np.ndarray, dist: np.ndarray, idx: np.ndarray, cand: np.ndarray, k: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """The k best of a search result and extra candidates, by exact distance.
+
+    q (n, D) queries in the space of ``points`` (N, D); dist, idx (n, k') a
+    search result (idx N or -1 where missing); cand (n, m) pose indices (-1:
+    none). Returns (dist, idx) (n, k), nearest first, each pose once; missing
+    entries are inf / -1. Never worse than the result alone: every true
+    neighbour present in either input is kept."""
+    n_pts = len(points)
+    c = np.asarray(cand, dtype=np.int64)
+    ok = (c >= 0) & (c < n_pts)
+    diff = points[np.where(ok, c, 0)] - q[:, None, :]
+    dc = np.where(ok, np.sqrt(np.einsum("nmd,nmd->nm", diff, diff)), np.inf)
+    all_i = np.concatenate([np.asarray(idx, dtype=np.int64), np.where(ok, c, -1)], axis=1)
+    all_d = np.concatenate([np.asarray(dist, dtype=np.float64), dc], axis=1)
+    all_d[(all_i < 0) | (all_i >= n_pts)] = np.inf
+    # Each pose once: sort by pose, void the repeats, then order by (distance, pose).
+    by_pose = np.argsort(all_i, axis=1, kind="stable")
+    si = np.take_along_axis(all_i, by_pose, axis=1)
+    sd = np.take_along_axis(all_d, by_pose, axis=1)
+    sd[:, 1:][si[:, 1:] == si[:, :-1]] = np.inf
+    order = np.lexsort((si, sd), axis=1)[:, :k]
+    out_d = np.take_along_axis(sd, order, axis=1)
+    out_i = np.take_along_axis(si, order, axis=1)
+    out_i[~np.isfinite(out_d)] = -1
+    return out_d, out_i
+
+
+class WarmStart(_KnnAlias):
+    """Temporal warm start around any searcher: a stream's frame t has its k
+    nearest poses close to the successors (in their motions) of frame t-1's.
+
+    ``query_warm(x, k, prev)`` takes each query row's previous neighbours
+    ``prev`` (n, m) (-1: none), makes the candidates prev, next(prev), ...
+    (``steps`` successors), and computes their exact distances. For a kd-tree
+    base (``bound``) the k-th best distinct candidate r is an upper bound on
+    the k-th neighbour, so the tree is asked with ``distance_upper_bound``
+    just above r (it prunes every cell beyond r from the start); the result is
+    then the k best of what the tree returns and the candidates. With eps = 0
+    that is exactly the plain query's k nearest (the tests check it on real
+    streams); with eps > 0 the (1 + eps) guarantee of the k-th distance
+    holds and the candidates can only add true neighbours. Other bases are
+    queried as usual and merged with the candidates. ``query(x, k)`` is the
+    base's plain query (a stream's first frame)."""
+
+    def __init__(self, base: Any, motion_start: np.ndarray, steps: int = 2, bound: bool = True):
+        self.base = base
+        self.next_pose = next_poses(motion_start)
+        self.steps = int(max(0, steps))
+        # Candidate distances in the kd-tree's own coordinates (its float64 copy), else the base's data.
+        self.kdtree = isinstance(base, KDTreeSearcher)
+        self.bound = bool(bound) and self.kdtree
+        self.points = np.asarray(base.tree.data) if self.kdtree else np.asarray(base.data)
+        if len(self.next_pose) != len(self.points):
+            raise ValueError(f"motion_start covers {len(self.next_pose)} poses, the searcher {len(self.points)}")
+        self.name = f"{base.name} warm" + ("" if self.bound else " (merge)")
+        self.nbytes = int(base.nbytes + self.next_pose.nbytes)
+
+    def query(self, x: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+        return self.base.query(x, k)
+
+    def candidates(self, prev: np.ndarray) -> np.ndarray:
+        """(n, m * (steps + 1)): prev (n, m) and its successors, -1 kept."""
+        p = np.atleast_2d(np.asarray(prev, dtype=np.int64))
+        p = np.where((p >= 0) & (p < len(self.next_pose)), p, -1)
+        out, cur = [p], p
+        for _ in range(self.steps):
+            cur = np.where(cur >= 0, self.next_pose[np.maximum(cur, 0)], -1)
+            out.append(cur)
+        return np.concatenate(out, axis=1)
+
+    def query_warm(self, x: np.ndarray, k: int, prev: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+        """(dist, idx) (n, k) of queries x (n, D) given each row's previous
+        neighbours prev (n, m) (-1 where none; None: plain query)."""
+        if prev is None:
+            return self.query(x, k)
+        x = _as_queries(x, self.points.shape[1])
+        q = self.base.tree_space(x) if self.kdtree else x
+        k = int(max(1, min(k, len(self.points))))
+        cand = self.candidates(prev)
+        if len(cand) != len(q):
+            raise ValueError(f"prev has {len(cand)} rows, the queries {len(q)}")
+        if not self.bound:
+            dist, idx = self.base.query(x, k)
+            return merge_candidates(q, self.points, dist, idx, cand, k)
+        # The k-th best distinct candidate: an upper bound on the k-th neighbour.
+        cd, ci = merge_candidates(q, self.points, np.empty((len(q), 0)), np.empty((len(q), 0), np.int64), cand, k)
+        r = cd[:, -1]
+        dist = np.empty((len(q), k))
+        idx = np.empty((len(q), k), dtype=np.int64)
+        tree, eps, ks = self.base.tree, self.base.eps, [i + 1 for i in range(k)]
+        for j in range(len(q)):
+            # Just above r: the tree keeps strictly closer points and its sums may round differently.
+            ub = r[j] * (1 + 1e-9) + 1e-12 if np.isfinite(r[j]) else np.inf
+            d, i = tree.query(q[j], k=ks, eps=eps, distance_upper_bound=ub)
+            dist[j], idx[j] = d, i
+        full = np.isfinite(dist[:, -1])
+        if eps == 0 and full.all():  # exact: the tree found the k nearest itself
+            return dist, idx
+        return merge_candidates(q, self.points, dist, idx, np.concatenate([ci, cand], axis=1), k)
+
+    def knn_warm(self, x: np.ndarray, k: int, prev: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+        """``query_warm`` under the matcher's name for it."""
+        return self.query_warm(x, k, prev)
 
 
 METHODS: dict[str, Callable[..., Any]] = {

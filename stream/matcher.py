@@ -122,6 +122,11 @@ class MatcherConfig(ModelSettings):
     #: docs/retrieval.md: eps 0.5 recall@16 0.99, 3-4x faster than exact)
     search: str = "eps"
     search_eps: float = 0.5
+    #: warm-start each stream's kNN from its previous frame's neighbours and
+    #: their successors (index.neighbours.WarmStart: same neighbours as the
+    #: plain search with eps 0, more true ones with eps > 0). Off: on the
+    #: real streams it did not make the search cheaper (docs/retrieval.md 5b)
+    search_warm: bool = False
     #: catch-up history for new candidates, s (None: 2.5 x the longest pattern)
     history_s: float | None = None
     #: a new candidate replays this many times the cells of its pattern up
@@ -339,6 +344,8 @@ def prepare(index: TorqueIndex, config: MatcherConfig | None = None, search: Pos
     if search is None and not cfg.all_patterns:
         params = {"eps": cfg.search_eps} if cfg.search == "eps" else {}
         search = neighbours.build(index.scaled, cfg.search, **params)  # built now, not on the first frame
+        if cfg.search_warm:
+            search = neighbours.WarmStart(search, index.motion_start)
     rate = index.rate_hz
     return MatcherModel(
         index=index,
@@ -610,6 +617,9 @@ class StreamMatcher:
         self._label_ids = model.label_ids if model.label_ids is not None else _label_ids(model.labels)
         self._pose_class = self._label_ids[self.index.pose_motion] if cfg.min_agreement is not None else None
         self._hist_nb = np.full((self._hist_len if self._pose_class is not None else 1, cfg.knn_k), -1, dtype=np.int32)
+        # the last frame's kNN, for a search that warm-starts from it (``knn_warm``); None: none yet
+        self._warm = cfg.search_warm and hasattr(model.search, "knn_warm")
+        self.prev_neighbours: np.ndarray | None = None
         self.recognizer = Recognizer(
             cfg.hold_frames,
             cfg.max_hold_frames,
@@ -923,8 +933,12 @@ class StreamMatcher:
         self._times.append(t_s)
         self._frames.append(int(frame_index))
         reports: list[Match] = []
+        if neighbours is None and self._warm:
+            _, neighbours = self.model.search.knn_warm(x[None, :], self.config.knn_k, self._prev_rows([self]))
         if self._pose_class is not None and neighbours is None:  # the agreement cue reads them: search once
             _, neighbours = self.model.search.knn(x[None, :], self.config.knn_k)
+        if self._warm:
+            self.prev_neighbours = np.ravel(neighbours)[: self.config.knn_k]
         if not self.config.all_patterns:
             reports += self._admit(*self._hits(x, neighbours))
         reports += self.bank.step(x, self._tick)
@@ -942,6 +956,17 @@ class StreamMatcher:
         if self._tick % self.config.report_every == 0:
             self._evict()
             out.append(self.best())
+        return out
+
+    @staticmethod
+    def _prev_rows(matchers: list[StreamMatcher]) -> np.ndarray | None:
+        """(n, knn_k) the matchers' last kNN, -1 rows where none; None when none has one."""
+        if all(m.prev_neighbours is None for m in matchers):
+            return None
+        out = np.full((len(matchers), matchers[0].config.knn_k), -1, dtype=np.int64)
+        for r, m in enumerate(matchers):
+            if m.prev_neighbours is not None:
+                out[r, : m.prev_neighbours.size] = m.prev_neighbours[: out.shape[1]]
         return out
 
     def end(self) -> list[dict]:
@@ -1015,7 +1040,11 @@ def knn_many(matchers: list[StreamMatcher], features: list[np.ndarray]) -> list[
         ok = np.isfinite(x).all(axis=1)  # finite but huge overflows the float32: push refuses it
         if not ok.any():
             continue
-        _, idx = m0.model.search.knn(x[ok].astype(np.float64), m0.config.knn_k)
+        if m0._warm:  # each stream's last kNN warm-starts its row
+            prev = StreamMatcher._prev_rows([matchers[i] for i in np.asarray(rows)[ok]])
+            _, idx = m0.model.search.knn_warm(x[ok].astype(np.float64), m0.config.knn_k, prev)
+        else:
+            _, idx = m0.model.search.knn(x[ok].astype(np.float64), m0.config.knn_k)
         for i, nb in zip(np.asarray(rows)[ok], np.asarray(idx).reshape(int(ok.sum()), -1)):
             out[int(i)] = nb
     return out

@@ -141,3 +141,137 @@ def test_auto_resolves_by_what_is_installed(monkeypatch):
     assert neighbours.resolve_method("exact") == ("exact", {})
     monkeypatch.setattr(neighbours, "have_faiss", lambda: True)
     assert neighbours.resolve_method("auto")[0] == "hnsw"
+
+
+# -- warm start from the previous frame (WarmStart) ---------------------------
+
+
+def test_next_poses_stay_inside_their_motion():
+    nxt = neighbours.next_poses(np.array([0, 3, 3, 5]))  # motions of 3, 0 and 2 poses
+    assert nxt.tolist() == [1, 2, 2, 4, 4]
+
+
+def test_merge_candidates_keeps_every_true_neighbour_once():
+    x, q = _data(n=500)
+    bd, bi = _brute(x, q, 8)
+    # half the true neighbours from a "search", the rest (and repeats, and gaps) as candidates
+    got_d, got_i = bd[:, :4].copy(), bi[:, :4].copy()
+    cand = np.concatenate([bi[:, 2:], bi[:, :2], np.full((len(q), 3), -1)], axis=1)
+    d, i = neighbours.merge_candidates(q, x, got_d, got_i, cand, 8)
+    assert np.array_equal(i, bi) and np.allclose(d, bd, atol=1e-5)
+    # too few distinct poses: the rest is missing (-1, inf), never a repeat
+    d, i = neighbours.merge_candidates(q, x, got_d[:, :1], got_i[:, :1], got_i[:, :1], 3)
+    assert np.all(i[:, 1:] == -1) and np.all(np.isinf(d[:, 1:])) and np.array_equal(i[:, 0], bi[:, 0])
+
+
+def _walks(x: np.ndarray, starts: np.ndarray, n_streams: int = 6, frames: int = 60, seed: int = 1) -> np.ndarray:
+    """(n_streams, frames, D) queries that walk along the data's motions with noise,
+    like a stream moving through poses close to the index's."""
+    rng = np.random.default_rng(seed)
+    out = []
+    for _ in range(n_streams):
+        m = rng.integers(0, len(starts) - 1)
+        a, b = starts[m], starts[m + 1]
+        t = np.clip(a + np.arange(frames) % (b - a), a, b - 1)
+        out.append(x[t] + 0.2 * rng.normal(size=(frames, x.shape[1])))
+    return np.stack(out)
+
+
+@pytest.mark.parametrize("rotate", [False, True])
+def test_warm_start_exact_equals_plain_query(rotate):
+    x, _ = _data(n=4000)
+    starts = np.arange(0, 4001, 100)  # 40 motions of 100 poses
+    walks = _walks(x, starts)
+    base = neighbours.build(x, "exact", rotate=rotate)
+    warm = neighbours.WarmStart(base, starts)
+    prev = None
+    for t in range(walks.shape[1]):
+        d0, i0 = base.query(walks[:, t], 16)
+        d1, i1 = warm.query_warm(walks[:, t], 16, prev)
+        np.testing.assert_allclose(d1, d0, rtol=1e-12, atol=1e-12)
+        assert all(set(a) == set(b) for a, b in zip(i0, i1))
+        prev = i1
+    _, bi = _brute(x, walks[:, -1], 16)
+    assert neighbours.recall_at_k(prev, bi) == 1.0
+    assert warm.name == base.name + " warm"
+
+
+def test_warm_start_with_eps_keeps_the_guarantee_and_adds_neighbours():
+    x, _ = _data(n=4000)
+    starts = np.arange(0, 4001, 100)
+    walks = _walks(x, starts, seed=2)
+    eps = 2.0
+    base = neighbours.build(x, "eps", eps=eps)
+    gains = []
+    for bound in (True, False):
+        warm = neighbours.WarmStart(base, starts, bound=bound)
+        prev = None
+        for t in range(walks.shape[1]):
+            q = walks[:, t]
+            bd, bi = _brute(x, q, 16)
+            d1, i1 = warm.query_warm(q, 16, prev)
+            # each returned distance true, the k-th within (1 + eps) of the true k-th, no pose twice
+            np.testing.assert_allclose(d1, np.linalg.norm(x[i1].astype(np.float64) - q[:, None], axis=2), rtol=1e-6)
+            assert np.all(d1[:, -1] <= (1 + eps) * bd[:, -1] + 1e-6)
+            assert all(len(set(r)) == 16 for r in i1)
+            if not bound:  # the merge alone: never fewer true neighbours than the plain eps query
+                _, i0 = base.query(q, 16)
+                gains.append(neighbours.recall_at_k(i1, bi) - neighbours.recall_at_k(i0, bi))
+                assert gains[-1] >= 0
+            prev = i1
+    assert sum(gains) > 0  # and on a walk the successors do add some
+
+
+def test_warm_start_refuses_a_mismatched_index():
+    x, q = _data(n=100)
+    with pytest.raises(ValueError, match="motion_start covers"):
+        neighbours.WarmStart(neighbours.build(x, "exact"), np.array([0, 50]))
+    warm = neighbours.WarmStart(neighbours.build(x, "exact"), np.array([0, 100]))
+    with pytest.raises(ValueError, match="prev has"):
+        warm.query_warm(q[:3], 4, np.zeros((2, 4), dtype=np.int64))
+    d, i = warm.query_warm(q[:3], 4, None)  # no previous frame: the plain query
+    assert i.shape == (3, 4)
+
+
+def _real_streams(hdm05_dir, index_glob: list[str], stream_glob: str, every: int = 1, stream_every: int = 1):
+    """(index, streams): a T30 index of the clips matching index_glob (every
+    ``every``-th), and the scaled features of the clips matching stream_glob
+    (another actor), each a stream of consecutive feature frames."""
+    from torquematch.index.features import FeatureConfig, batch_features
+    from torquematch.index.io import load_motion
+    from torquematch.index.store import TorqueIndex
+
+    cfg = FeatureConfig(feature_set="T30")
+    files = sorted(p for g in index_glob for p in hdm05_dir.glob(g))[::every]
+    feats = [batch_features(load_motion(p), cfg) for p in files]
+    motions = [dict(name=p.stem, n_frames=len(f)) for p, f in zip(files, feats)]
+    index = TorqueIndex.from_features(feats, motions, cfg)
+    held = sorted(hdm05_dir.glob(stream_glob))[::stream_every]
+    streams = [index.scale_features(batch_features(load_motion(p), cfg)) for p in held]
+    return index, streams
+
+
+def _check_warm_equals_plain(index, streams) -> int:
+    base = neighbours.build(index.scaled, "exact")
+    warm = neighbours.WarmStart(base, index.motion_start)
+    n = 0
+    for s in streams:
+        prev = None
+        for x in s:
+            d0, i0 = base.query(x, 16)
+            d1, i1 = warm.query_warm(x, 16, prev)
+            np.testing.assert_allclose(d1, d0, rtol=1e-12, atol=1e-12)
+            assert set(i1[0]) == set(i0[0])
+            prev, n = i1, n + 1
+    return n
+
+
+def test_warm_start_equals_plain_on_real_sample_streams(sample_dir):
+    index, streams = _real_streams(sample_dir / "hdm05", ["HDM_bd_*.amc", "HDM_bk_*.amc"], "HDM_dg_*.amc")
+    assert _check_warm_equals_plain(index, streams) > 300
+
+
+def test_warm_start_equals_plain_on_real_shared_streams(shared_data):
+    hdm = shared_data / "hdm05"
+    index, streams = _real_streams(hdm, ["HDM_bd_*.amc", "HDM_bk_*.amc"], "HDM_dg_*.amc", stream_every=6)
+    assert index.n_poses > 6000 and _check_warm_equals_plain(index, streams) > 300

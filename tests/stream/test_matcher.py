@@ -336,6 +336,34 @@ def test_real_sample_clips_of_another_actor_are_recognized(sample_hdm05):
         assert not [e for e in events if e["start_frame"] >= gap0 and e["end_frame"] <= gap1]
 
 
+def test_warm_started_search_gives_the_same_reports(sample_hdm05):
+    """search_warm with the exact kd-tree finds the plain search's neighbours
+    (index.neighbours.WarmStart), so every report is the same, searched by
+    push itself or for two streams together by knn_many."""
+    from torquematch.stream.matcher import knn_many
+
+    index, stream = sample_hdm05
+    frames = np.concatenate([f for _, f, gap in stream for f in (f, gap)])
+    runs = {}
+    for warm in (False, True):
+        model = prepare(index, MatcherConfig(search="exact", search_warm=warm))
+        assert hasattr(model.search, "knn_warm") == warm
+        alone = StreamMatcher(model, stream="s")
+        pair = [StreamMatcher(model, stream="s"), StreamMatcher(model, stream="t")]
+        out_alone, out_pair = [], []
+        for i, x in enumerate(frames):
+            out_alone += alone.push(i, i / 30.0, x)
+            xs = [x, frames[-1 - i]]  # the second stream plays the frames backwards
+            for m, y, nb in zip(pair, xs, knn_many(pair, xs)):
+                got = m.push(i, i / 30.0, y, neighbours=nb)
+                if m is pair[0]:
+                    out_pair += got
+        runs[warm] = (out_alone + alone.end(), out_pair + pair[0].end())
+        assert runs[warm][0] == runs[warm][1]
+        assert (alone.prev_neighbours is not None) == warm
+    assert runs[True] == runs[False] and any(r["type"] == "match" for r in runs[True][0])
+
+
 def test_recognizer_suppresses_rivals_and_votes():
     from torquematch.stream.matcher import Recognizer, _Report
 
