@@ -26,6 +26,16 @@ Methods (``METHODS``):
 * ``hnsw``: faiss-cpu HNSW graph (optional extra ``torquematch[ann]``),
   imported only when asked for; ``MissingDependency`` says how to install it.
 
+``exact`` and ``eps`` take ``leafsize`` and ``rotate`` (the tree over the
+data turned onto its principal axes, distances unchanged).
+
+``WarmStart(searcher, motion_start)`` adds ``query_warm(x, k, prev)`` for
+live streams: frame t's search starts from frame t-1's neighbours and their
+successors in their motions (an upper bound for the kd-tree, extra
+candidates for any searcher); with eps = 0 it returns the plain query's
+neighbours. The matcher keeps each stream's last neighbours
+(``MatcherConfig.search_warm``).
+
 The kNN only gates which patterns SPRING looks at (SPRING re-scores exactly),
 so an approximate search is allowed if it keeps the neighbours that matter;
 docs/retrieval.md "Candidate search at scale" has the measurements

@@ -18,6 +18,11 @@ machine line and the load average are printed with them).
    Queries are poses of held-out clips (actor dg's originals, not in the
    index, with their copies excluded too), so they are real poses that are not
    exact hits.
+3b. ``knnstream``: the kNN as live streams ask it: the held-out clips as --streams
+   streams of consecutive feature frames, one frame per stream per call, for
+   the variants of STREAM_VARIANTS (warm start from the previous frame,
+   leafsize, eps, a kd-tree over the principal axes) beside exact and the
+   default; ms per query, recall@16 and motion recall against exact.
 4. ``serve``: `torquematch serve` from spawn to its ready line, and its RSS.
 5. ``throughput``: feature frames/s one core sustains in-process with 1/8/32/64
    streams (held-out clips, 120 Hz input), peers at 8 streams: exact cKDTree
@@ -28,7 +33,7 @@ machine line and the load average are printed with them).
    in-process), the peers at the largest size.
 
 Usage: bench_scale.py [INPUT...] [--sizes 10000,50000,300000] [--warps 10]
-                      [--only pool,sizes,knn] [--cache DIR] [--json OUT]
+                      [--only pool,sizes,knn,knnstream] [--streams 8] [--cache DIR] [--json OUT]
 """
 
 from __future__ import annotations
@@ -330,6 +335,111 @@ def measure_knn(ctx: Ctx) -> None:
     ctx.results["knn"] = rows
 
 
+#: (label, build params, warm start): the kNN variants of ``knnstream``; the first is the
+#: exact reference, the second today's default (MatcherConfig search "eps", 0.5).
+STREAM_VARIANTS: list[tuple[str, dict, str | None]] = [
+    ("exact cKDTree", {"method": "exact"}, None),
+    ("cKDTree eps 0.5 (default)", {"method": "eps", "eps": 0.5}, None),
+    ("exact, warm bound", {"method": "exact"}, "bound"),
+    ("eps 0.5, warm bound", {"method": "eps", "eps": 0.5}, "bound"),
+    ("eps 0.5 + successors", {"method": "eps", "eps": 0.5}, "merge"),
+    ("eps 0.75", {"method": "eps", "eps": 0.75}, None),
+    ("eps 1", {"method": "eps", "eps": 1.0}, None),
+    ("eps 1 + successors", {"method": "eps", "eps": 1.0}, "merge"),
+    ("leafsize 32, eps 0.5", {"method": "eps", "eps": 0.5, "leafsize": 32}, None),
+    ("leafsize 64, eps 0.5", {"method": "eps", "eps": 0.5, "leafsize": 64}, None),
+    ("rotated, eps 0.5", {"method": "eps", "eps": 0.5, "rotate": True}, None),
+    ("rotated, eps 0.6", {"method": "eps", "eps": 0.6, "rotate": True}, None),
+    ("rotated, eps 0.75", {"method": "eps", "eps": 0.75, "rotate": True}, None),
+    ("rotated, eps 0.75 + successors", {"method": "eps", "eps": 0.75, "rotate": True}, "merge"),
+    ("rotated, leafsize 32, eps 0.75", {"method": "eps", "eps": 0.75, "rotate": True, "leafsize": 32}, None),
+    ("rotated, eps 1", {"method": "eps", "eps": 1.0, "rotate": True}, None),
+    ("rotated, eps 1 + successors", {"method": "eps", "eps": 1.0, "rotate": True}, "merge"),
+    ("rotated, eps 1.25 + successors", {"method": "eps", "eps": 1.25, "rotate": True}, "merge"),
+]
+
+
+def _stream_queries(ctx: Ctx, idx: TorqueIndex, n_streams: int) -> np.ndarray:
+    """(n_streams, T, D) scaled feature frames: the held-out actor's original clips dealt
+    round-robin to n_streams streams, each stream its clips one after another (as a live
+    stream plays them), cut to the shortest stream's length T."""
+    assert ctx.pool is not None
+    held = [i for i, m in enumerate(ctx.pool.motions) if m.get("actor") == HELD_OUT_ACTOR and m.get("augment") is None]
+    clips = [ctx.pool.motion_features(i, scaled=False) for i in held]
+    cat = [np.concatenate(clips[j::n_streams]) for j in range(n_streams)]
+    t = min(len(c) for c in cat)
+    return np.stack([idx.scale_features(c[:t]).astype(np.float64) for c in cat])
+
+
+def _run_streams(s: Any, warm: str | None, q: np.ndarray, per_call: int) -> tuple[float, np.ndarray]:
+    """(CPU seconds, found (S, T, K)): every frame of the streams q (S, T, D) in time order,
+    ``per_call`` streams' frames per search call (the daemon's batch), the warm variants
+    carrying each stream's last neighbours."""
+    n_s, n_t, _ = q.shape
+    found = np.empty((n_s, n_t, K), dtype=np.int64)
+    t0 = time.process_time()  # CPU time of this process: on a shared machine steadier than wall time
+    for a in range(0, n_s, per_call):
+        rows = slice(a, min(a + per_call, n_s))
+        prev = None
+        for t in range(n_t):
+            _, nb = s.query(q[rows, t], K) if warm is None or prev is None else s.query_warm(q[rows, t], K, prev)
+            found[rows, t] = nb
+            prev = nb
+    return time.process_time() - t0, found
+
+
+def measure_knn_streams(ctx: Ctx) -> None:
+    """kNN of live streams: the held-out clips as --streams streams of consecutive feature
+    frames, one frame per stream per call (and one stream per call), each variant's CPU ms
+    per query (best pass) and its recall@16 / motion recall against exact; "same" is the share of frames
+    whose neighbour set equals the exact one."""
+    rows = []
+    n_s = ctx.args.streams
+    for size, idx in sorted(ctx.indexes.items()):
+        q = _stream_queries(ctx, idx, n_s)
+        n_q = q.shape[0] * q.shape[1]
+        say(
+            f"\nkNN of {n_s} live streams at {idx.n_poses} poses: {q.shape[1]} consecutive held-out frames each, "
+            f"k = {K} (load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores)"
+        )
+        say(f"{'variant':<34} {'build s':>8} {'1 str ms/q':>10} {f'{n_s} str ms/q':>10} {'x exact':>8} {'recall':>7} "
+            f"{'motions':>7} {'same':>6}")  # fmt: skip
+        exact, t_exact = None, None
+        for name, params, warm in STREAM_VARIANTS:
+            t0 = time.perf_counter()
+            p = dict(params)
+            s = neighbours.build(idx.scaled, p.pop("method"), **p)
+            if warm is not None:
+                s = neighbours.WarmStart(s, idx.motion_start, bound=warm == "bound")
+            t_build = time.perf_counter() - t0
+            times = {}
+            for per_call in (1, n_s):  # best of passes within the budget: the rest measures the load
+                best, t_start = np.inf, time.perf_counter()
+                while True:
+                    secs, found = _run_streams(s, warm, q, per_call)
+                    best = min(best, secs)
+                    if time.perf_counter() - t_start > ctx.args.budget:
+                        break
+                times[per_call] = best / n_q * 1e3
+            flat = found.reshape(-1, K)
+            if exact is None:
+                exact, t_exact = flat, times
+            recall = neighbours.recall_at_k(flat, exact)
+            mrecall = _motion_recall(idx.pose_motion, flat, exact)
+            same = float(np.mean([set(a) == set(b) for a, b in zip(flat, exact)]))
+            speed = t_exact[n_s] / times[n_s]
+            rows.append({
+                "size": size, "n_poses": idx.n_poses, "variant": name, "streams": n_s, "frames": int(q.shape[1]),
+                "build_s": round(t_build, 3), "ms_per_query_1": round(times[1], 4),
+                f"ms_per_query_{n_s}": round(times[n_s], 4), "speedup_vs_exact": round(speed, 2),
+                "recall16": round(recall, 4), "motion_recall16": round(mrecall, 4), "same_as_exact": round(same, 4),
+            })  # fmt: skip
+            say(f"{name:<34} {t_build:8.3f} {times[1]:10.4f} {times[n_s]:10.4f} {speed:7.1f}x {recall:7.4f} "
+                f"{mrecall:7.4f} {same:6.3f}")  # fmt: skip
+            del s
+    ctx.results["knnstream"] = rows
+
+
 def _held_out_clips(ctx: Ctx) -> list:
     """Actor dg's original clips (never in an index), as motions, in file order."""
     from torquematch.index.io import load_motion
@@ -513,6 +623,7 @@ MEASUREMENTS: dict[str, Callable[[Ctx], None]] = {
     "pool": measure_pool,
     "sizes": measure_sizes,
     "knn": measure_knn,
+    "knnstream": measure_knn_streams,
     "serve": measure_serve,
     "throughput": measure_throughput,
     "latency": measure_latency,
@@ -521,6 +632,7 @@ MEASUREMENTS: dict[str, Callable[[Ctx], None]] = {
 NEEDS = {
     "sizes": ["pool"],
     "knn": ["pool", "sizes"],
+    "knnstream": ["pool", "sizes"],
     "serve": ["pool", "sizes"],
     "throughput": ["pool", "sizes"],
     "latency": ["pool", "sizes"],
@@ -538,6 +650,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--jobs", type=int, default=2)
     ap.add_argument("--queries", type=int, default=2048, help="held-out query poses for the kNN figures")
     ap.add_argument("--budget", type=float, default=3.0, help="seconds per kNN timing (at least 3 calls)")
+    ap.add_argument("--streams", type=int, default=8, help="live streams of held-out clips for knnstream")
     ap.add_argument("--frames", type=int, default=4000, help="input frames per throughput run (all streams)")
     ap.add_argument("--latency-s", type=float, default=10.0, help="seconds of capture per latency stream")
     ap.add_argument("--json", help="write every figure to this file")
