@@ -59,6 +59,10 @@ DEFAULT_METHOD = "auto"
 #: Settings of "auto": HNSW graph links and search width, kd-tree eps.
 AUTO_HNSW = {"m": 16, "ef_search": 128}
 AUTO_EPS = 0.5
+#: kd-tree leaf size (points per leaf) of ``exact`` and ``eps``. 32, not scipy's 16: with
+#: eps 0.5 on live streams of held-out clips it was as fast or faster at every size measured
+#: (1M poses: 1.31 vs 1.48 CPU ms per query) at a higher recall@16 (docs/retrieval.md 5b.1).
+KD_LEAFSIZE = 32
 #: Default PCA settings: dimensions kept and candidates per wanted neighbour.
 PCA_COMPONENTS = 10
 PCA_CANDIDATES = 4
@@ -106,7 +110,7 @@ class KDTreeSearcher(_KnnAlias):
     then cut the directions of most variance. ``tree_space(q)`` maps queries
     into the tree's coordinates."""
 
-    def __init__(self, features: np.ndarray, eps: float = 0.0, leafsize: int = 16, rotate: bool = False):
+    def __init__(self, features: np.ndarray, eps: float = 0.0, leafsize: int = KD_LEAFSIZE, rotate: bool = False):
         from scipy.spatial import cKDTree
 
         self.data = np.asarray(features)
@@ -426,6 +430,7 @@ def benchmark_methods() -> list[tuple[str, Callable[[np.ndarray], Any]]]:
     compares; exact cKDTree first (it is the recall reference)."""
     out: list[tuple[str, Callable[[np.ndarray], Any]]] = [("exact cKDTree", lambda f: build(f, "exact"))]
     out.append(("exact cKDTree leafsize 64", lambda f: build(f, "exact", leafsize=64)))
+    out.append(("cKDTree eps 0.5 leafsize 16", lambda f: build(f, "eps", eps=0.5, leafsize=16)))
     for eps in (0.5, 0.75, 1.0, 2.0):
         out.append((f"cKDTree eps {eps:g}", lambda f, eps=eps: build(f, "eps", eps=eps)))
     for c, m in ((8, 4), (12, 8)):

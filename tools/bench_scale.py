@@ -336,26 +336,28 @@ def measure_knn(ctx: Ctx) -> None:
 
 
 #: (label, build params, warm start): the kNN variants of ``knnstream``; the first is the
-#: exact reference, the second today's default (MatcherConfig search "eps", 0.5).
+#: exact reference. Leaf size 16 (scipy's) unless named; the default is eps 0.5 at
+#: neighbours.KD_LEAFSIZE (32), chosen on these rows.
+_L16 = {"leafsize": 16}
 STREAM_VARIANTS: list[tuple[str, dict, str | None]] = [
-    ("exact cKDTree", {"method": "exact"}, None),
-    ("cKDTree eps 0.5 (default)", {"method": "eps", "eps": 0.5}, None),
-    ("exact, warm bound", {"method": "exact"}, "bound"),
-    ("eps 0.5, warm bound", {"method": "eps", "eps": 0.5}, "bound"),
-    ("eps 0.5 + successors", {"method": "eps", "eps": 0.5}, "merge"),
-    ("eps 0.75", {"method": "eps", "eps": 0.75}, None),
-    ("eps 1", {"method": "eps", "eps": 1.0}, None),
-    ("eps 1 + successors", {"method": "eps", "eps": 1.0}, "merge"),
-    ("leafsize 32, eps 0.5", {"method": "eps", "eps": 0.5, "leafsize": 32}, None),
+    ("exact cKDTree", {"method": "exact", **_L16}, None),
+    ("eps 0.5 (the default until 2026-12-16)", {"method": "eps", "eps": 0.5, **_L16}, None),
+    ("exact, warm bound", {"method": "exact", **_L16}, "bound"),
+    ("eps 0.5, warm bound", {"method": "eps", "eps": 0.5, **_L16}, "bound"),
+    ("eps 0.5 + successors", {"method": "eps", "eps": 0.5, **_L16}, "merge"),
+    ("eps 0.75", {"method": "eps", "eps": 0.75, **_L16}, None),
+    ("eps 1", {"method": "eps", "eps": 1.0, **_L16}, None),
+    ("eps 1 + successors", {"method": "eps", "eps": 1.0, **_L16}, "merge"),
+    ("leafsize 32, eps 0.5 (the default)", {"method": "eps", "eps": 0.5, "leafsize": 32}, None),
     ("leafsize 64, eps 0.5", {"method": "eps", "eps": 0.5, "leafsize": 64}, None),
-    ("rotated, eps 0.5", {"method": "eps", "eps": 0.5, "rotate": True}, None),
-    ("rotated, eps 0.6", {"method": "eps", "eps": 0.6, "rotate": True}, None),
-    ("rotated, eps 0.75", {"method": "eps", "eps": 0.75, "rotate": True}, None),
-    ("rotated, eps 0.75 + successors", {"method": "eps", "eps": 0.75, "rotate": True}, "merge"),
+    ("rotated, eps 0.5", {"method": "eps", "eps": 0.5, "rotate": True, **_L16}, None),
+    ("rotated, eps 0.6", {"method": "eps", "eps": 0.6, "rotate": True, **_L16}, None),
+    ("rotated, eps 0.75", {"method": "eps", "eps": 0.75, "rotate": True, **_L16}, None),
+    ("rotated, eps 0.75 + successors", {"method": "eps", "eps": 0.75, "rotate": True, **_L16}, "merge"),
     ("rotated, leafsize 32, eps 0.75", {"method": "eps", "eps": 0.75, "rotate": True, "leafsize": 32}, None),
-    ("rotated, eps 1", {"method": "eps", "eps": 1.0, "rotate": True}, None),
-    ("rotated, eps 1 + successors", {"method": "eps", "eps": 1.0, "rotate": True}, "merge"),
-    ("rotated, eps 1.25 + successors", {"method": "eps", "eps": 1.25, "rotate": True}, "merge"),
+    ("rotated, eps 1", {"method": "eps", "eps": 1.0, "rotate": True, **_L16}, None),
+    ("rotated, eps 1 + successors", {"method": "eps", "eps": 1.0, "rotate": True, **_L16}, "merge"),
+    ("rotated, eps 1.25 + successors", {"method": "eps", "eps": 1.25, "rotate": True, **_L16}, "merge"),
 ]
 
 
