@@ -125,7 +125,7 @@ class MatcherConfig(ModelSettings):
     #: warm-start each stream's kNN from its previous frame's neighbours and
     #: their successors (index.neighbours.WarmStart: same neighbours as the
     #: plain search with eps 0, more true ones with eps > 0). Off: on the
-    #: real streams it did not make the search cheaper (docs/retrieval.md 5b)
+    #: real streams it did not make the search cheaper (docs/retrieval.md 5b.1)
     search_warm: bool = False
     #: catch-up history for new candidates, s (None: 2.5 x the longest pattern)
     history_s: float | None = None
