@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import gc
 import sys
 import time
 from pathlib import Path
@@ -66,6 +67,12 @@ def _serve_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--osc-out", default=None, metavar="HOST:PORT", help="also send reports as OSC")
     p.add_argument("--jsonl", action="store_true", help="also print reports as JSON lines on stdout")
     p.add_argument("--debug-features", action="store_true", help="also publish every feature frame (features reports)")
+    p.add_argument(
+        "--debug-timing",
+        action="store_true",
+        help="features reports (--debug-features) carry when their frame was read, matched and published "
+        "(t_read, t_done, t_out: time.monotonic() s), for latency benchmarks",
+    )
     p.add_argument(
         "--max-gap",
         type=float,
@@ -180,7 +187,7 @@ def matcher_config_from_args(config_file: str | None, threshold: float | None) -
 
 def _make_daemon(index_path: str, debug_features: bool = False, max_gap_s: float = 1.0,
                  landmarks: str | None = None, record_dir: str | None = None,
-                 matcher_config: Any = None, **limits: Any) -> Any:  # fmt: skip
+                 matcher_config: Any = None, debug_timing: bool = False, **limits: Any) -> Any:  # fmt: skip
     import logging
 
     from .daemon import Daemon, load_daemon_index
@@ -201,6 +208,7 @@ def _make_daemon(index_path: str, debug_features: bool = False, max_gap_s: float
         index,
         matcher_config,
         debug_features=debug_features,
+        debug_timing=debug_timing,
         max_gap_s=max_gap_s,
         landmark_map=landmarks,
         record_dir=record_dir,
@@ -209,6 +217,12 @@ def _make_daemon(index_path: str, debug_features: bool = False, max_gap_s: float
     )
     # the matcher's patterns and threshold calibration, once per index: before "ready"
     daemon.prepare()
+    # The index and the model live as long as the daemon: out of the collector's sight from now on.
+    # Else every full collection walks their ~10^5 objects (0.1 s at 300k poses, measured), in the path of
+    # the frame being served. Freezing only hides them from the cycle collector: reference counting still
+    # frees them (an index replaced by a reload goes as soon as nothing refers to it).
+    gc.collect()
+    gc.freeze()
     logging.getLogger("torquematch.daemon").info(
         "index %s: %d poses, %d motions, loaded in %.2f s",
         index_path,
@@ -243,7 +257,7 @@ def _run_serve(args: argparse.Namespace) -> int:
         raise UsageError(f"--record-dir {args.record_dir} is not a folder")
     mcfg = matcher_config_from_args(args.matcher_config, args.threshold)
     daemon = _make_daemon(args.index, args.debug_features, args.max_gap, args.landmarks, args.record_dir, mcfg,
-                          max_streams=args.max_streams, idle_s=args.idle or None,
+                          debug_timing=args.debug_timing, max_streams=args.max_streams, idle_s=args.idle or None,
                           health_s=args.health or None)  # fmt: skip
     # --- live view: served by this process (the front door); its reports come from the daemon here,
     # or with --ray from the workers (ShardedExecutor.view_sink)

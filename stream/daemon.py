@@ -42,10 +42,13 @@ from ..index.errors import TorquematchError
 from . import limits as L
 from . import protocol as P
 from .ownership import check_owner, session_of
+from .timing import Timings
 from .window import MAX_ABS_TIME_S, PLAUSIBLE_HEIGHT_M, StreamWindow, advance_windows, standing_height_m
 
 log = logging.getLogger("torquematch.daemon")
 
+#: debug_timing: a poll batch slower than this (wall, s) is logged with its phases
+SLOW_BATCH_S = 0.02
 MAX_RECORD_S = 600.0  # capture time; a longer take is saved and recording stops (memory is bounded)
 
 
@@ -104,6 +107,8 @@ class StreamState:
     segments: int = 1
     errors: Counter = field(default_factory=Counter)
     recording: Recording | None = None
+    #: debug_timing: capture time -> time.monotonic() when read, of the frames staged in this batch
+    read_at: dict = field(default_factory=dict)
 
 
 def _fingerprint(obj: dict) -> bytes | None:
@@ -146,6 +151,12 @@ class Daemon:
     clock : monotonic seconds (tests pass a fake one)
     health_s : a ``health`` report this often (clock seconds); None: never
     warn_behind_s : a stream more than this behind real time is warned about
+    debug_timing : ``features`` reports (with ``debug_features``) also carry
+        ``t_read`` (when the daemon read the input frame that completed the
+        feature frame) and ``t_done`` (when the stream's matcher had handled
+        it), ``time.monotonic()`` s, the clock of every process on the host;
+        the server adds ``t_out`` (when it published the report). Latency
+        benchmarks split the frame's way through the daemon with them.
     """
 
     def __init__(
@@ -164,6 +175,7 @@ class Daemon:
         clock: Callable[[], float] = time.monotonic,
         health_s: float | None = 10.0,
         warn_behind_s: float = 2.0,
+        debug_timing: bool = False,
     ):
         self.index = index
         self.landmark_map = landmark_map
@@ -172,6 +184,14 @@ class Daemon:
         self.matcher_factory = matcher_factory or _default_matcher_factory()
         self.features_factory = features_factory
         self.debug_features = debug_features
+        self.debug_timing = bool(debug_timing)
+        #: where the poll batches' time goes (the health report's ``timing``; stream/timing.py)
+        self.timings = Timings()
+        self.gc_timer: Any = None  # a timing.GcTimer (the Server installs one): GC pauses in the health report
+        self._batch_frames = 0  # input frames staged by the batch being handled
+        self._batch_features = 0  # feature frames it computed
+        self._batch_best = 0  # best reports it made
+        self._trace: dict | None = None  # debug_timing: the batch's phases, logged when it is slow
         self.max_gap_s = float(max_gap_s)
         self.max_streams = int(max_streams)
         self.idle_s = idle_s
@@ -202,7 +222,14 @@ class Daemon:
     def prepare(self) -> None:
         """Prepare what every stream's matcher shares (patterns, threshold, the
         kNN structure) now, before the daemon says it is ready, instead of at
-        the first hello. A factory without ``prepare`` has nothing to warm."""
+        the first hello. A factory without ``prepare`` has nothing to warm.
+        Also the feature filter's coefficients: computing them imports
+        scipy.signal, ~1 s of CPU that fell on the first stream's hello and
+        held up every stream's first frames."""
+        from ..index.dynamics import savgol_bank
+
+        cfg = self.feature_config
+        savgol_bank(cfg.filter_half_width, cfg.filter_polyorder, cfg.rate_hz)  # cached: each window's is this
         warm = getattr(self.matcher_factory, "prepare", None)
         if warm is not None:
             warm(self.index, self.matcher_config)
@@ -294,7 +321,13 @@ class Daemon:
             "streams": [{"stream": st.hello.stream, "frames_in": st.frames_in, "behind_s": round(st.behind_s, 3),
                          "max_behind_s": round(st.max_behind_s, 3)} for st in worst],
             "behind_real_time": sum(1 for st in self.streams.values() if st.behind_s > self.warn_behind_s),
+            "timing": self.timings.summary(),
         }  # fmt: skip
+        if self.gc_timer is not None:
+            out["timing"]["gc"] = self.gc_timer.summary()
+        from ..index import spring_kernel  # already imported by the matcher: no cost
+
+        out["timing"]["kernel"] = spring_kernel.status()  # numpy until the compiled SPRING kernel has loaded
         extra = self.health_extra() if self.health_extra is not None else None
         if extra is not None:
             out["executor"] = extra
@@ -339,10 +372,13 @@ class Daemon:
         st: StreamState,
         items: list[tuple[int, float, np.ndarray]],
         neighbours: list[np.ndarray | None] | None = None,
+        emit: Callable[[list[dict]], None] | None = None,
     ) -> list[dict]:
         """Feature frames into the stream's matcher (with their kNN when
         ``neighbours`` has them, ``matcher.knn_many``); the reports. A frame
-        whose features are not finite is refused with an error report."""
+        whose features are not finite is refused with an error report.
+        ``emit``: each frame's reports are handed to it as soon as the matcher
+        made them (and not returned)."""
         out: list[dict] = []
         sid = st.hello.stream
         for j, (frame_index, t_s, feats) in enumerate(items):
@@ -357,17 +393,28 @@ class Daemon:
                 )
                 continue
             st.features_out += 1
-            if self.debug_features:
-                out.append({"v": P.VERSION, "type": "features", "stream": sid, "frame_index": frame_index,
-                            "time_s": t_s, "features": feats})  # fmt: skip
+            self._batch_features += 1
             done_at = st.window.completed_at(frame_index)
+            fr_rep = None
+            if self.debug_features:
+                fr_rep = {"v": P.VERSION, "type": "features", "stream": sid, "frame_index": frame_index,
+                          "time_s": t_s, "features": feats}  # fmt: skip
+                if self.debug_timing:
+                    fr_rep["t_read"] = st.read_at.get(done_at)
+                out.append(fr_rep)
             nb = neighbours[j] if neighbours is not None else None
             reports = (
                 st.matcher.push(frame_index, t_s, feats)
                 if nb is None
                 else st.matcher.push(frame_index, t_s, feats, neighbours=nb)
             )
+            if fr_rep is not None and self.debug_timing:
+                fr_rep["t_done"] = time.monotonic()
+            self._batch_best += sum(1 for r in reports if r.get("type") == "best")
             out.extend(self._tag(self._open_set(reports, st.matcher), st, done_at))
+            if emit is not None and out:
+                emit(out)
+                out = []
         return out
 
     def _neighbours(
@@ -401,21 +448,43 @@ class Daemon:
             out[i][j] = nb
         return out
 
-    def _settle(self, states: list[StreamState]) -> list[dict]:
+    def _settle(self, states: list[StreamState], emit: Callable[[list[dict]], None] | None = None) -> list[dict]:
         """Compute the feature frames staged on these streams' windows in one
         ``advance_windows`` call and feed each stream's matcher its own; a
-        stream whose frames fail gets an error report, the others go on."""
+        stream whose frames fail gets an error report, the others go on.
+
+        The kNN of the frames is searched in chunks of streams of growing size
+        (1, 1, 2, 4, ...: a few calls, not one per stream), each chunk just
+        before its streams' matchers run, so that the first streams of a big
+        batch are not held up by the search of all the others; every row is
+        searched on its own (``knn_many``), so the chunks change no result.
+        ``emit``: each frame's reports are handed to it as soon as they are
+        made, in the order they would be returned (which is then empty)."""
         for st in states:
             if self._staged.get(st.hello.stream) is st:
                 del self._staged[st.hello.stream]
         if not states:
             return []
         failed: dict[int, Exception] = {}
+        tm = self.timings
+        t0 = time.perf_counter()
         items = advance_windows([st.window for st in states], on_error=failed.__setitem__)
-        neighbours = self._neighbours(states, items)
+        t1 = time.perf_counter()
+        tm.phase_s["features"].add(t1 - t0)
+        trace = self._trace
+        if trace is not None:
+            cells0 = sum(getattr(st.matcher, "n_catchup_cells", 0) for st in states)
+        slowest, knn_s = (0.0, ""), 0.0
         out: list[dict] = []
+        neighbours: list = []
         for i, st in enumerate(states):
+            if i == len(neighbours):  # the next chunk's kNN: as many streams as are done (1, 1, 2, 4, ...)
+                tk = time.perf_counter()
+                n = max(1, i)
+                neighbours += self._neighbours(states[i : i + n], items[i : i + n])
+                knn_s += time.perf_counter() - tk
             sid = st.hello.stream
+            t3 = time.perf_counter()
             if i in failed:
                 exc = failed[i]
                 if isinstance(exc, TorquematchError):
@@ -427,12 +496,30 @@ class Daemon:
                         log.error("stream %r: internal error in the features: %s: %s", L.clip(sid),
                                   type(exc).__name__, L.clip(str(exc)))  # fmt: skip
                     out.extend(self._error(None, sid, "internal", f"{type(exc).__name__}: {L.clip(str(exc))}"))
+                if emit is not None and out:
+                    emit(out)
+                    out = []
             try:
-                out.extend(self._feed(st, items[i], neighbours[i]))
+                out.extend(self._feed(st, items[i], neighbours[i], emit))
             except Exception as exc:  # a bug must cost one stream its frames, not the batch
                 if self.limiter.allow((L.clip(sid), "internal-traceback")):
                     log.error("stream %r: internal error\n%s", L.clip(sid), traceback.format_exc())
                 out.extend(self._error(None, sid, "internal", f"{type(exc).__name__}: {L.clip(str(exc))}"))
+                if emit is not None:
+                    emit(out)
+                    out = []
+            st.read_at.clear()
+            dt = time.perf_counter() - t3
+            tm.stream_match_s.add(dt)
+            slowest = max(slowest, (dt, sid))
+        t2 = time.perf_counter()
+        tm.phase_s["knn"].add(knn_s)
+        tm.phase_s["match"].add(t2 - t1 - knn_s)
+        if trace is not None:
+            cells = sum(getattr(st.matcher, "n_catchup_cells", 0) for st in states) - cells0
+            trace.update(features_ms=(t1 - t0) * 1e3, knn_ms=knn_s * 1e3, streams=len(states),
+                         match_ms=(t2 - t1 - knn_s) * 1e3, slowest_stream_ms=slowest[0] * 1e3,
+                         slowest_stream=slowest[1], catchup_cells=cells)  # fmt: skip
         return out
 
     @staticmethod
@@ -479,7 +566,7 @@ class Daemon:
         """One encoded wire message -> reports."""
         return self.handle_batch([data])
 
-    def handle_batch(self, messages: list[bytes]) -> list[dict]:
+    def handle_batch(self, messages: list[bytes], emit: Callable[[list[dict]], None] | None = None) -> list[dict]:
         """Several encoded wire messages (those ready in one poll) -> reports,
         the feature frames of all of them computed together.
 
@@ -493,7 +580,16 @@ class Daemon:
         restart, a new hello or an idle expiry computes that stream's staged
         frames first), and no stream's messages change another's; in the
         returned list the protocol replies (errors, stream_start, stream_end)
-        of the batch come before the match reports of frames still staged at that point."""
+        of the batch come before the match reports of frames still staged at that point.
+
+        ``emit``: the reports are handed to it in that same order, as soon as
+        they are made (the protocol replies after the decoding, then each
+        feature frame's once its stream's matcher handled it), so a stream's
+        reports leave before the rest of a big batch is computed; the returned
+        list is then empty."""
+        t0, c0 = time.perf_counter(), time.thread_time()
+        self._trace = {} if self.debug_timing else None
+        self._batch_frames = self._batch_features = self._batch_best = 0
         out: list[dict] = []
         for data in messages:
             try:
@@ -503,7 +599,27 @@ class Daemon:
                 out.extend(self._error(exc, None))
                 continue
             out.extend(self._dispatch(obj))
-        out.extend(self._settle(list(self._staged.values())))
+        tm = self.timings
+        tm.phase_s["decode"].add(time.perf_counter() - t0)
+        if emit is not None and out:
+            emit(out)
+            out = []
+        out.extend(self._settle(list(self._staged.values()), emit))
+        wall, cpu = time.perf_counter() - t0, time.thread_time() - c0
+        n_best = self._batch_best
+        tm.batch_s.add(wall)
+        tm.batch_cpu_s.add(cpu)
+        tm.batches += 1
+        tm.batch_messages.add(len(messages))
+        tm.batch_frames.add(self._batch_frames)
+        tm.batch_features.add(self._batch_features)
+        tm.batch_best.add(n_best)
+        if self._trace is not None and wall > SLOW_BATCH_S:  # --debug-timing: what a slow poll did
+            log.warning("slow batch: %s", {"at": round(time.monotonic(), 4), "wall_ms": round(wall * 1e3, 2),
+                        "cpu_ms": round(cpu * 1e3, 2), "messages": len(messages), "frames": self._batch_frames,
+                        "features": self._batch_features, "best": n_best,
+                        **{k: round(v, 2) if isinstance(v, float) else v for k, v in self._trace.items()}})  # fmt: skip
+        self._trace = None
         return out
 
     def handle_message(self, obj: Any) -> list[dict]:
@@ -674,6 +790,10 @@ class Daemon:
         st.behind_s = max(0.0, (now - st.first_wall_s) - (fr.t_s - st.first_t))
         st.max_behind_s = max(st.max_behind_s, st.behind_s)
         st.frames_in += 1
+        self._batch_frames += 1
+        self.timings.read_behind_s.add(st.behind_s)
+        if self.debug_timing:
+            st.read_at[fr.t_s] = time.monotonic()
         rec = st.recording
         if rec is not None:
             rec.times_s.append(fr.t_s)

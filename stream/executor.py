@@ -92,6 +92,7 @@ new index).
 from __future__ import annotations
 
 import hashlib
+import inspect
 import logging
 import os
 import threading
@@ -183,16 +184,23 @@ class InProcessExecutor:
         self.daemon = daemon
         self.index = daemon.index
         self.feature_config = daemon.feature_config
+        handle = getattr(daemon, "handle_batch", None)
+        # a Daemon hands out reports as they are made; a stand-in (physics_feed.LiveFeed) returns them
+        self._streams_reports = handle is not None and "emit" in inspect.signature(handle).parameters
 
     def submit(self, data: bytes) -> list[dict]:
         return self.daemon.handle_bytes(data)
 
-    def submit_batch(self, batch: list[bytes]) -> list[dict]:
+    def submit_batch(self, batch: list[bytes], emit: Callable[[list[dict]], None] | None = None) -> list[dict]:
         """What one poll read, in one call (Daemon.handle_batch: one feature
-        computation and one kNN search for every stream)."""
+        computation and one kNN search for every stream). ``emit``: reports
+        are handed to it as soon as they are made where the daemon can
+        (``Daemon.handle_batch(..., emit)``); the rest are returned."""
         handle = getattr(self.daemon, "handle_batch", None)
         if handle is None:
             return [r for data in batch for r in self.daemon.handle_bytes(data)]
+        if emit is not None and self._streams_reports:
+            return handle(batch, emit)
         return handle(batch)
 
     def take_requests(self) -> list[dict]:

@@ -32,8 +32,9 @@ from ..index.errors import TorquematchError
 from . import protocol as P
 from . import transports as T
 from .daemon import Daemon
-from .executor import as_executor
+from .executor import InProcessExecutor, as_executor
 from .teach import IndexKeeper, factory_prepare
+from .timing import GcTimer
 
 log = logging.getLogger("torquematch.daemon")
 
@@ -122,6 +123,7 @@ class Server:
         self.pull = self.pubs = self.local = None
         self.curve = curve  # security.Curve: encrypt and authenticate the ZeroMQ input and PUB sockets
         self._curve_server: Any = None
+        self.gc_timer: GcTimer | None = None  # the collector's pauses, in the health reports (from bind())
 
     # ------------------------------------------------------------------ setup
     def bind(self) -> dict:
@@ -166,6 +168,8 @@ class Server:
             self.endpoints["osc_out"] = f"udp://{host}:{port}"
         if self.jsonl:
             self._json_out = T.JsonLinesOut(self.out)
+        if self.gc_timer is None and hasattr(self.daemon, "gc_timer"):
+            self.gc_timer = self.daemon.gc_timer = GcTimer().install()
         return self.ready_report()
 
     def _bind(self, kind: int, address: str, secure: bool = False) -> tuple[Any, str]:
@@ -222,6 +226,8 @@ class Server:
         """Send reports to every output; one unsendable report must not stop the daemon."""
         for rep in reports:
             try:
+                if "t_done" in rep and rep.get("type") == "features":  # --debug-timing: when it left
+                    rep["t_out"] = time.monotonic()
                 T.publish(self.pubs, rep)
                 for s in self._sinks:
                     s.send(rep)
@@ -248,9 +254,15 @@ class Server:
                     more = False
                     break
             if batch:
-                self.emit(self.executor.submit_batch(batch))
+                # reports leave as soon as made (a stream's, before the rest of a big batch is computed)
+                self.emit(self._submit(batch))
             n += len(batch)
         return n
+
+    def _submit(self, batch: list[bytes]) -> list[dict]:
+        if isinstance(self.executor, InProcessExecutor):
+            return self.executor.submit_batch(batch, emit=self.emit)
+        return self.executor.submit_batch(batch)
 
     # ------------------------------------------------------------------ reload and recordings
     def request_reload(self) -> None:
@@ -400,6 +412,8 @@ class Server:
         """Stop the receivers and close every socket and the context."""
         self._stop_receivers()
         self._stop_worker(0.0)
+        if self.gc_timer is not None:
+            self.gc_timer.uninstall()
         for s in self._thread_socks:
             s.close(0)
         for s in self._socks:

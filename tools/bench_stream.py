@@ -168,16 +168,17 @@ def bench_throughput(db: Path, clips: list, n_streams: int, seconds: float, batc
             "batched": handle_batch is not None}  # fmt: skip
 
 
-def _start_serve(db: Path, extra: list[str]):
+def _start_serve(db: Path, extra: list[str], python: str | None = None):
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
     serve = subprocess.Popen(
-        [sys.executable, "-m", "torquematch.stream.cli", "serve", "--index", str(db), "--zmq-in", "tcp://127.0.0.1:0",
+        [python or sys.executable, "-m", "torquematch.stream.cli", "serve", "--index", str(db), "--zmq-in", "tcp://127.0.0.1:0",
          "--pub", "tcp://127.0.0.1:0", "--no-vmc", "--jsonl", "--quiet", *extra],
         cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
     )  # fmt: skip
     ready = json.loads(serve.stdout.readline())
     threading.Thread(target=lambda: [None for _ in serve.stdout], daemon=True).start()  # drain jsonl
-    threading.Thread(target=lambda: [None for _ in serve.stderr], daemon=True).start()
+    serve.log = []  # its stderr lines (--quiet: warnings, e.g. --debug-timing's slow batches)
+    threading.Thread(target=lambda: [serve.log.append(line) for line in serve.stderr], daemon=True).start()
     return serve, ready
 
 
@@ -235,14 +236,64 @@ def bench_saturation_zmq(db: Path, clips: list, n_streams: int, seconds: float) 
 # --------------------------------------------------------------------------- latency over sockets
 
 
-def bench_latency(db: Path, clips: list, n_streams: int, seconds: float) -> dict:
+def bench_latency(
+    db: Path,
+    clips: list,
+    n_streams: int,
+    seconds: float,
+    extra: list[str] | None = None,
+    python: str | None = None,
+    timing: bool = True,
+    phase: str = "sync",
+    settle: bool = True,
+) -> dict:
+    """p50/p99/max frame in -> ``features`` report out through ZeroMQ, ``n_streams``
+    clients at real time (120 Hz each) against a ``serve`` process. The daemon
+    runs with ``--debug-timing``, so every feature frame's latency splits into
+    (all ``time.monotonic()``, one clock for both processes):
+
+    * ``wait``: sent -> the daemon read its input frame (queued in the socket
+      while the daemon worked on earlier polls),
+    * ``daemon``: read -> this stream's matcher done (the batch's features,
+      its kNN, the matchers of the streams before it in the batch, its own),
+    * ``held``: matcher done -> published (the rest of the batch's work, when
+      reports are published at the end of the batch),
+    * ``deliver``: published -> received here (PUB/SUB and this process's
+      receiver thread being scheduled).
+
+    The sender's slip (actual minus scheduled send time, the client's own
+    lateness on a busy machine) is measured apart: latency counts from the
+    actual send. Also returned: ``breakdown`` (those parts at p50 and p99 and
+    their means over the frames at or above the p99 latency), ``by_second``
+    (p99 per second of the run) and the daemon's last ``health`` report's
+    ``timing`` (its poll-batch histograms and GC pauses). ``extra``: more
+    ``serve`` options; ``python``: the interpreter that runs ``serve`` (another
+    checkout's venv, for a before/after run with this same client);
+    ``timing=False``: without ``--debug-timing`` (a tree that lacks it: no parts).
+
+    ``phase``: "sync" (default), every stream's frame f sent at the same
+    instant, as from one capture system's clock: every stream's feature frame
+    falls on the same input frame, so the daemon gets all of them at once (the
+    worst case); "spread": stream i runs ``i mod 4`` input frames (of 8.3 ms)
+    behind stream 0, as independent senders fall, so the feature frames are
+    spread over the 4 input frames of a feature period.
+
+    ``settle``: before the first frame, wait until every stream's
+    ``stream_start`` came back and the daemon's health report says the
+    compiled SPRING kernel is in (at most 15 s; how long it took is returned
+    as ``settle_s``), so that the figures are the steady state's; False (the
+    old way): frames 0.5 s after the hellos, the start-up in the figures."""
     import zmq
 
-    serve, ready = _start_serve(db, ["--debug-features"])
+    opts = ["--debug-features", *(["--debug-timing"] if timing else []), "--health", "1", *(extra or [])]
+    serve, ready = _start_serve(db, opts, python)
+    clock = time.monotonic  # the daemon's t_read/t_done/t_out are time.monotonic() too
     try:
         ctx = zmq.Context.instance()
         sub = ctx.socket(zmq.SUB)
         sub.setsockopt(zmq.SUBSCRIBE, b"features")
+        sub.setsockopt(zmq.SUBSCRIBE, b"health")
+        sub.setsockopt(zmq.SUBSCRIBE, b"stream_start")
         sub.setsockopt(zmq.RCVHWM, 1000000)
         sub.connect(ready["pub"])
         time.sleep(0.5)
@@ -253,52 +304,104 @@ def bench_latency(db: Path, clips: list, n_streams: int, seconds: float) -> dict
         # one long stream per client: the dg clips one after another, cut to `seconds`
         msgs = {f"s{i}": [P.decode_raw(b) for b in s] for i, s in enumerate(_stream_bytes(clips, n_streams, seconds))}
         sent: dict[tuple[str, int], float] = {}  # (stream, input index) -> wall time
-        recv: list[tuple[str, int, float]] = []
+        slip: list[float] = []  # actual - scheduled send time, s
+        recv: list[tuple[str, int, float, tuple]] = []
+        health: list[dict] = []
+        started: set[str] = set()
         stop = threading.Event()
 
         def receive() -> None:
             while not stop.is_set():
                 if sub.poll(50):
-                    _t, payload = sub.recv_multipart()
-                    now = time.perf_counter()
+                    topic, payload = sub.recv_multipart()
+                    now = clock()
                     r = P.decode_raw(payload)
-                    recv.append((r["stream"], int(r["frame_index"]), now))
+                    if topic == b"health":
+                        r["received_s"] = now
+                        health.append(r)
+                        continue
+                    if topic == b"stream_start":
+                        started.add(r["stream"])
+                        continue
+                    stamps = (r.get("t_read"), r.get("t_done"), r.get("t_out"))
+                    recv.append((r["stream"], int(r["frame_index"]), now, stamps))
 
         th = threading.Thread(target=receive, daemon=True)
         th.start()
         push = ctx.socket(zmq.PUSH)
         push.connect(ready["zmq_in"])
+        t_hello = clock()
         for ms in msgs.values():
             push.send(P.encode(ms[0]))
         time.sleep(0.5)
+        if settle:
+
+            def kernel_in() -> bool:  # no timing field (an older tree): nothing to wait for
+                t = (health[-1].get("timing") if health else None) or {"kernel": {"compiled": True}}
+                return bool(t.get("kernel", {}).get("compiled", True))
+
+            while clock() - t_hello < 15 and (len(started) < len(msgs) or not kernel_in()):
+                time.sleep(0.05)
+        settle_s = clock() - t_hello
         encoded = {sid: [P.encode(m) for m in ms[1:]] for sid, ms in msgs.items()}
         n = min(len(v) for v in encoded.values())
-        start = time.perf_counter() + 0.1
-        for f in range(n):
-            wait = start + f / 120.0 - time.perf_counter()
+        start = clock() + 0.1
+        step = int(round(120.0 / rate))
+        offset = {sid: (i % step if phase == "spread" else 0) for i, sid in enumerate(encoded)}
+        schedule = sorted((f + offset[sid], i, sid, f) for i, sid in enumerate(encoded) for f in range(n))
+        for slot, _i, sid, f in schedule:
+            due = start + slot / 120.0
+            wait = due - clock()
             if wait > 0:
                 time.sleep(wait)
-            for sid in encoded:
-                sent[(sid, f)] = time.perf_counter()  # stamped before the send: a GIL switch must not shorten it
-                push.send(encoded[sid][f])
-        deadline = time.perf_counter() + 30
+            sent[(sid, f)] = now = clock()  # stamped before the send: a GIL switch must not shorten it
+            slip.append(now - due)
+            push.send(encoded[sid][f])
+        deadline = clock() + 30
         expect = n_streams * (int(n / 120.0 * rate) - lag - 1)
-        while len(recv) < expect and time.perf_counter() < deadline:
+        while len(recv) < expect and clock() < deadline:
             time.sleep(0.05)
+        time.sleep(1.2)  # one more health report, after the last frame
         stop.set()
         th.join(2)
         push.close(0)
         sub.close(0)
     finally:
         _stop_serve(serve)
-    step = int(round(120.0 / rate))
-    lat = []
-    for sid, k, now in recv:
+    lat, parts, when = [], [], []
+    for sid, k, now, (t_read, t_done, t_out) in recv:
         # the input frame whose arrival completed feature frame k (the first
         # full window, 2 lag + 1 frames, also completes frames 0 .. lag)
         f = max(k + lag, 2 * lag) * step
         if (sid, f) in sent:
-            lat.append(now - sent[(sid, f)])
+            t_sent = sent[(sid, f)]
+            lat.append(now - t_sent)
+            when.append(t_sent - start)
+            if None not in (t_read, t_done, t_out):
+                parts.append((t_read - t_sent, t_done - t_read, t_out - t_done, now - t_out))
+            else:
+                parts.append((np.nan,) * 4)
+    lat_a, parts_a, when_a = np.asarray(lat), np.asarray(parts).reshape(-1, 4), np.asarray(when)
+    names = ("wait", "daemon", "held", "deliver")
+    breakdown: dict = {}
+    if lat_a.size:
+        tail = lat_a >= np.percentile(lat_a, 99)
+        for j, name in enumerate(names):
+            col = parts_a[:, j]
+            ok = np.isfinite(col)
+            breakdown[name] = {
+                "p50_ms": pct(col[ok], 50) * 1e3,
+                "p99_ms": pct(col[ok], 99) * 1e3,
+                "tail_mean_ms": float(np.nanmean(col[tail])) * 1e3 if (tail & ok).any() else float("nan"),
+            }
+        breakdown["tail_frames"] = int(tail.sum())
+        breakdown["tail_mean_ms"] = float(lat_a[tail].mean()) * 1e3
+    by_second = [round(pct(lat_a[(when_a >= s) & (when_a < s + 1)], 99) * 1e3, 1) for s in range(int(np.ceil(seconds)))]
+    timing = next((h.get("timing") for h in reversed(health) if h.get("timing")), None)
+    if timing is not None:  # when the compiled SPRING kernel came in: the first health report that has it
+        first = next((h.get("received_s") for h in health if (h.get("timing") or {}).get("kernel", {}).get("compiled")),
+                     None)  # fmt: skip
+        timing["kernel_in_at_s"] = None if first is None else round(first - start, 2)
     return {
         "n": len(lat),
         "p50_ms": pct(lat, 50) * 1e3,
@@ -306,7 +409,51 @@ def bench_latency(db: Path, clips: list, n_streams: int, seconds: float) -> dict
         "max_ms": max(lat) * 1e3 if lat else float("nan"),
         "received": len(recv),
         "expected": expect,
+        "settle_s": settle_s,
+        "streams_started": len(started),
+        "slip_p50_ms": pct(slip, 50) * 1e3,
+        "slip_p99_ms": pct(slip, 99) * 1e3,
+        "slip_max_ms": max(slip) * 1e3 if slip else float("nan"),
+        "breakdown": breakdown,
+        "by_second": by_second,
+        "timing": timing,
+        "slow_batches": [line.split("slow batch: ", 1)[1].strip() for line in serve.log if "slow batch: " in line],
     }
+
+
+def latency_lines(r: dict) -> list[str]:
+    """bench_latency's breakdown as printable lines."""
+    b = r.get("breakdown") or {}
+    out = [
+        f"    frames from {r['settle_s']:.2f} s after the hellos ({r['streams_started']} stream_start back); "
+        f"sender slip p50/p99/max {r['slip_p50_ms']:.2f}/{r['slip_p99_ms']:.2f}/{r['slip_max_ms']:.1f} ms"
+    ]
+    if b:
+        out.append(
+            f"    parts (p50 / p99 / mean over the {b['tail_frames']} frames >= p99, whose latency averages "
+            f"{b['tail_mean_ms']:.1f} ms): "
+            + ", ".join(
+                f"{k} {b[k]['p50_ms']:.1f}/{b[k]['p99_ms']:.1f}/{b[k]['tail_mean_ms']:.1f}"
+                for k in ("wait", "daemon", "held", "deliver")
+            )
+        )
+    out.append(f"    p99 per second of the run, ms: {r['by_second']}")
+    t = r.get("timing")
+    if t:
+        keys = ("batch_ms", "batch_cpu_ms", "decode_ms", "features_ms", "knn_ms", "match_ms", "stream_match_ms",
+                "batch_messages", "batch_frames", "batch_features", "batch_best", "read_behind_ms")  # fmt: skip
+        shown = [k for k in keys if t.get(k, {}).get("n")]
+        out.append(f"    daemon: {t.get('batches')} batches; " + "; ".join(
+            f"{k} p50/p99/max {t[k].get('p50')}/{t[k].get('p99')}/{t[k].get('max')}" for k in shown
+        ))  # fmt: skip
+        k = t.get("kernel") or {}
+        out.append(f"    SPRING kernel {'compiled' if k.get('compiled') else 'numpy'} (loaded in {k.get('load_s')} s; "
+                   f"first seen compiled {t.get('kernel_in_at_s')} s after the first frame was sent)")  # fmt: skip
+        gc = t.get("gc") or {}
+        out.append("    gc pauses: " + "; ".join(
+            f"{g} n {h.get('n')} p99 {h.get('p99')} max {h.get('max')} ms" for g, h in gc.items() if h.get("n")
+        ))  # fmt: skip
+    return out
 
 
 def _index_sets(spec: str) -> list[tuple[str, ...]]:
@@ -389,6 +536,7 @@ def main() -> int:
                 f" ({r['received']}/{r['expected']} feature frames)",
                 flush=True,
             )
+            print("\n".join(latency_lines(r)), flush=True)
     from torquematch.index.features import FeatureConfig
 
     cfg = FeatureConfig()

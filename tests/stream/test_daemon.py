@@ -396,3 +396,48 @@ def test_batched_knn_and_matchers_give_each_stream_its_own_reports(sample_index,
     assert _reports_of(flat, "a") == _reports_of(ref, "a")
     assert any(r["type"] == "best" for r in flat if r.get("stream") == "c")
     assert max(rows) > 8 and sum(rows) > 2 * len(rows)  # the batches' frames were searched together
+
+
+def test_emitted_reports_are_the_returned_ones_in_order_and_leave_frame_by_frame(sample_index, clips, sample_dir):
+    """handle_batch(..., emit): the same reports, in the same order, as the returned
+    list without it (real matcher, the kNN searched in chunks of streams; a hostile
+    stream in the mix), handed out in several pieces per batch (a stream's reports
+    leave before the rest of the batch is computed), and nothing returned."""
+    cmu = load_motion(sample_dir / "cmu" / "13_11.bvh")
+    streams = [[P.encode(m) for m in stream_messages([clips[i % 2]], f"s{i}")] for i in range(4)]
+    streams.append(_hostile_stream(clips[::-1], cmu))
+    mixed = []
+    for i in range(max(map(len, streams))):
+        mixed += [s[i] for s in streams if i < len(s)]
+    ref_d = Daemon(sample_index, clock=lambda: 0.0)
+    ref = _in_batches(ref_d, mixed)
+    d = Daemon(sample_index, clock=lambda: 0.0)
+    pieces: list[list[dict]] = []
+    returned, calls, i, k = [], 0, 0, 0
+    sizes = (1, 7, 64, 3, 256, 2)
+    with np.errstate(all="ignore"):
+        while i < len(mixed):
+            n = sizes[k % len(sizes)]
+            returned += d.handle_batch(mixed[i : i + n], emit=lambda reps: pieces.append(list(reps)))
+            i, k, calls = i + n, k + 1, calls + 1
+    flat = [r for p in pieces for r in p]
+    assert returned == []
+    assert [r["type"] for r in flat] == [r["type"] for r in ref]
+    for sid in [f"s{i}" for i in range(4)] + ["b"]:
+        assert _reports_of(flat, sid) == _reports_of(ref, sid)
+    assert sum(r["type"] == "best" for r in flat) >= 20 and any(r["type"] == "error" for r in flat)
+    assert len(pieces) > 2 * calls  # frame by frame, not one piece per batch
+
+
+def test_prepare_computes_the_feature_filter_before_the_first_hello():
+    """Daemon.prepare() makes the Savitzky-Golay bank every stream's window uses (its
+    first computation imports scipy.signal: not on the first hello's path)."""
+    from torquematch.index import dynamics
+
+    dynamics._savgol_bank.cache_clear()
+    d = _daemon()
+    cfg = d.feature_config
+    d.prepare()
+    assert dynamics._savgol_bank.cache_info().currsize == 1
+    dynamics.savgol_bank(cfg.filter_half_width, cfg.filter_polyorder, cfg.rate_hz)
+    assert dynamics._savgol_bank.cache_info().hits >= 1  # the same key a window asks for

@@ -129,3 +129,45 @@ def test_shutdown_reports_what_it_did_not_process(sample_dir):
         finally:
             push.close(0)
             sub.close(0)
+
+
+def test_debug_timing_stamps_survive_the_socket_in_order_and_health_has_gc_pauses(sample_dir):
+    """A features report leaves the server with t_read <= t_done <= t_out (one clock:
+    time.monotonic(), here the same process), the reports of a batch are published
+    frame by frame in their order, and the health report carries the GC timer
+    the server installed (removed again on close)."""
+    import gc
+
+    from torquematch.stream.replay import stream_messages
+
+    clip = load_motion(sample_dir / "hdm05" / "HDM_dg_squat1Reps_033_120.amc")
+    daemon = Daemon(FakeIndex(), matcher_factory=FakeMatcher, debug_features=True, debug_timing=True)
+    with Server(daemon, LOOPBACK, LOOPBACK) as server:
+        ready = server.bind()
+        timer = server.gc_timer
+        assert timer is not None and timer._callback in gc.callbacks and daemon.gc_timer is timer
+        sub = zmq.Context.instance().socket(zmq.SUB)
+        sub.setsockopt(zmq.SUBSCRIBE, b"")
+        sub.connect(ready["pub"])
+        push = _push(ready["zmq_in"])
+        try:
+            _probe_until_subscribed(server, push, sub)
+            _reports(sub, 200)
+            msgs = [m for m in stream_messages([clip], "s") if m["type"] != "end"][:200]
+            for m in msgs:
+                push.send(P.encode(m))
+            _serve(server, len(msgs))
+            frames = [r for r in _reports(sub, 2000) if r["type"] == "features"]
+            assert len(frames) > 20
+            assert [r["frame_index"] for r in frames] == sorted(r["frame_index"] for r in frames)
+            stamped = [r for r in frames if r["t_read"] is not None]
+            assert len(stamped) >= len(frames) - 3
+            assert all(r["t_read"] <= r["t_done"] <= r["t_out"] for r in stamped)
+            gc.collect()
+            health = daemon.health()
+            assert health["timing"]["gc"]["gen2_ms"]["n"] >= 1
+            assert health["timing"]["batches"] >= 1 and "kernel" in health["timing"]
+        finally:
+            push.close(0)
+            sub.close(0)
+    assert timer._callback not in gc.callbacks
