@@ -452,12 +452,6 @@ class Daemon:
         """Compute the feature frames staged on these streams' windows in one
         ``advance_windows`` call and feed each stream's matcher its own; a
         stream whose frames fail gets an error report, the others go on.
-
-        The kNN of the frames is searched in chunks of streams of growing size
-        (1, 1, 2, 4, ...: a few calls, not one per stream), each chunk just
-        before its streams' matchers run, so that the first streams of a big
-        batch are not held up by the search of all the others; every row is
-        searched on its own (``knn_many``), so the chunks change no result.
         ``emit``: each frame's reports are handed to it as soon as they are
         made, in the order they would be returned (which is then empty)."""
         for st in states:
@@ -467,24 +461,23 @@ class Daemon:
             return []
         failed: dict[int, Exception] = {}
         tm = self.timings
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.thread_time()
         items = advance_windows([st.window for st in states], on_error=failed.__setitem__)
-        t1 = time.perf_counter()
+        t1, c1 = time.perf_counter(), time.thread_time()
         tm.phase_s["features"].add(t1 - t0)
         trace = self._trace
         if trace is not None:
             cells0 = sum(getattr(st.matcher, "n_catchup_cells", 0) for st in states)
-        slowest, knn_s = (0.0, ""), 0.0
+        # one kNN search for the whole batch (searching in chunks, each just before its streams' matchers,
+        # got the first streams out sooner but cost 6 % more CPU per frame at 10k poses, 32 streams)
+        neighbours = self._neighbours(states, items)
+        t2, c2 = time.perf_counter(), time.thread_time()
+        knn_s, knn_cpu = t2 - t1, c2 - c1
+        slowest = (0.0, "")
         out: list[dict] = []
-        neighbours: list = []
         for i, st in enumerate(states):
-            if i == len(neighbours):  # the next chunk's kNN: as many streams as are done (1, 1, 2, 4, ...)
-                tk = time.perf_counter()
-                n = max(1, i)
-                neighbours += self._neighbours(states[i : i + n], items[i : i + n])
-                knn_s += time.perf_counter() - tk
             sid = st.hello.stream
-            t3 = time.perf_counter()
+            t_st = time.perf_counter()
             if i in failed:
                 exc = failed[i]
                 if isinstance(exc, TorquematchError):
@@ -509,17 +502,18 @@ class Daemon:
                     emit(out)
                     out = []
             st.read_at.clear()
-            dt = time.perf_counter() - t3
+            dt = time.perf_counter() - t_st
             tm.stream_match_s.add(dt)
             slowest = max(slowest, (dt, sid))
-        t2 = time.perf_counter()
+        t3, c3 = time.perf_counter(), time.thread_time()
         tm.phase_s["knn"].add(knn_s)
-        tm.phase_s["match"].add(t2 - t1 - knn_s)
-        if trace is not None:
+        tm.phase_s["match"].add(t3 - t2)
+        if trace is not None:  # CPU beside wall: on a shared machine wall also counts the others' turns
             cells = sum(getattr(st.matcher, "n_catchup_cells", 0) for st in states) - cells0
             trace.update(features_ms=(t1 - t0) * 1e3, knn_ms=knn_s * 1e3, streams=len(states),
-                         match_ms=(t2 - t1 - knn_s) * 1e3, slowest_stream_ms=slowest[0] * 1e3,
-                         slowest_stream=slowest[1], catchup_cells=cells)  # fmt: skip
+                         match_ms=(t3 - t2) * 1e3, slowest_stream_ms=slowest[0] * 1e3,
+                         slowest_stream=slowest[1], catchup_cells=cells, features_cpu_ms=(c1 - c0) * 1e3,
+                         knn_cpu_ms=knn_cpu * 1e3, match_cpu_ms=(c3 - c2) * 1e3)  # fmt: skip
         return out
 
     @staticmethod

@@ -400,7 +400,7 @@ def test_batched_knn_and_matchers_give_each_stream_its_own_reports(sample_index,
 
 def test_emitted_reports_are_the_returned_ones_in_order_and_leave_frame_by_frame(sample_index, clips, sample_dir):
     """handle_batch(..., emit): the same reports, in the same order, as the returned
-    list without it (real matcher, the kNN searched in chunks of streams; a hostile
+    list without it (the real matcher and its batched kNN; a hostile
     stream in the mix), handed out in several pieces per batch (a stream's reports
     leave before the rest of the batch is computed), and nothing returned."""
     cmu = load_motion(sample_dir / "cmu" / "13_11.bvh")
