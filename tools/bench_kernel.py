@@ -101,7 +101,7 @@ def main(argv: list[str] | None = None) -> int:
         ctx.paths = paths
         bench_scale.measure_serve(ctx)
     if args.latency:
-        from bench_stream import bench_latency
+        from bench_stream import bench_latency, latency_lines
 
         for size in sargs.sizes:
             for mode in modes:
@@ -114,6 +114,7 @@ def main(argv: list[str] | None = None) -> int:
                     f"feature frames); load {os.getloadavg()[0]:.1f}",
                     flush=True,
                 )
+                print("\n".join(latency_lines(r)), flush=True)
         os.environ.pop("TORQUEMATCH_KERNEL", None)
     if not args.streams:
         return 0

@@ -459,7 +459,7 @@ def measure_throughput(ctx: Ctx) -> None:
 
 
 def measure_latency(ctx: Ctx) -> None:
-    from bench_stream import bench_latency
+    from bench_stream import bench_latency, latency_lines
 
     clips = _held_out_clips(ctx)[:8]
     rows = []
@@ -471,6 +471,8 @@ def measure_latency(ctx: Ctx) -> None:
             f"  {size:>8} poses: p50 {r['p50_ms']:.1f} ms, p99 {r['p99_ms']:.1f} ms, max {r['max_ms']:.1f} ms "
             f"({r['received']} of {r['expected']} feature frames)"
         )
+        for line in latency_lines(r):
+            say(line)
     ctx.results["latency"] = rows
 
 

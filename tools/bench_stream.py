@@ -22,7 +22,14 @@ latency of feature frame k is its arrival at the subscriber minus the send
 time of the input frame that completed it (capture time t0 + max(k + lag, 2 lag) / rate,
 the feature filter's inherent lag of ``lag`` frames is not counted: it is
 capture time, reported separately). Clients send at real time (120 Hz per
-stream) so queueing shows only when the daemon cannot keep up.
+stream) so queueing shows only when the daemon cannot keep up. With
+``--debug-timing`` on the daemon, each frame's latency is split into its
+wait in the socket, the daemon's work, the time its report was held and the
+delivery to the subscriber; the sender's own slip, the p99 per second of the
+run and the daemon's histograms (health ``timing``: poll batches, phases, GC
+pauses) are printed beside (``bench_latency``). Frames start once every
+stream has opened and the compiled SPRING kernel is in: start-up is not in
+the figures (``settle=False`` puts it back).
 """
 
 from __future__ import annotations
