@@ -11,7 +11,7 @@ checkout's (``--compare DIR``): run it from an older tree's venv the same way.
 
 Usage: bench_kernel.py --cache DIR [--sizes 10000,300000] [--streams 1,8,32,64]
                        [--modes numpy,numba] [--frames 4000] [--dump DIR] [--compare DIR]
-                       [--latency S] [--serve]
+                       [--latency S] [--serve] [--emit]
 
 ``--latency S``: p50/p99 frame in -> feature report out through ZeroMQ at 8
 real-time streams (``bench_stream.bench_latency``, a ``serve`` process) per
@@ -54,9 +54,11 @@ def _round(o):
     return o
 
 
-def run_once(path: Path, clips: list, n_streams: int, frames_per_stream: int) -> tuple[dict, list]:
-    """bench_scale._throughput with the default matcher, keeping the match and best reports (rounded)."""
-    r = bench_scale._throughput(path, clips, n_streams, {}, frames_per_stream, keep_reports=True)
+def run_once(path: Path, clips: list, n_streams: int, frames_per_stream: int, emit: bool = False) -> tuple[dict, list]:
+    """bench_scale._throughput with the default matcher, keeping the match and best reports (rounded);
+    ``emit``: as the server gets them, frame by frame (``handle_batch(..., emit)``)."""
+    kw = {"emit": True} if emit else {}  # an older tree's _throughput has no emit
+    r = bench_scale._throughput(path, clips, n_streams, {}, frames_per_stream, keep_reports=True, **kw)
     reports = [_round(x) for x in r.pop("reports") if x.get("type") in ("match", "best")]
     r["n_match"] = sum(x["type"] == "match" for x in reports)
     r["n_best"] = sum(x["type"] == "best" for x in reports)
@@ -75,6 +77,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--dump", help="write each run's reports here as JSON")
     ap.add_argument("--compare", help="a --dump of another run: check the reports equal")
     ap.add_argument("--label", default="", help="name of this tree in the table")
+    ap.add_argument("--emit", action="store_true", help="reports handed out frame by frame, as the server gets them")
     ap.add_argument("--latency", type=float, default=0.0, help="also latency through ZeroMQ, 8 streams, this many s")
     ap.add_argument("--serve", action="store_true", help="also `serve` spawn -> ready (TORQUEMATCH_KERNEL as set)")
     args = ap.parse_args(argv)
@@ -125,7 +128,7 @@ def main(argv: list[str] | None = None) -> int:
             for mode in modes:
                 if spring_kernel is not None:
                     spring_kernel.set_mode(mode)
-                r, reports = run_once(paths[size], clips, n, max(240, args.frames // n))
+                r, reports = run_once(paths[size], clips, n, max(240, args.frames // n), args.emit)
                 blob = json.dumps(reports, sort_keys=True).encode()
                 hashes[mode] = h = hashlib.sha256(blob).hexdigest()[:12]
                 same = ""

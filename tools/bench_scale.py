@@ -386,12 +386,19 @@ def measure_serve(ctx: Ctx) -> None:
 
 
 def _throughput(
-    path: Path, clips: list, n_streams: int, matcher: dict, frames_per_stream: int, keep_reports: bool = False
+    path: Path,
+    clips: list,
+    n_streams: int,
+    matcher: dict,
+    frames_per_stream: int,
+    keep_reports: bool = False,
+    emit: bool = False,
 ) -> dict:
     """Input and feature frames per second one core sustains (no sockets), the streams interleaved frame by
     frame, each cut to ``frames_per_stream`` input frames, handled as the server's poll loop does: batches
     of ``SocketSettings.batch`` messages through ``Daemon.handle_batch``. ``keep_reports``: also return
-    every report under "reports" (tools/bench_kernel.py compares them between kernels and checkouts)."""
+    every report under "reports" (tools/bench_kernel.py compares them between kernels and checkouts).
+    ``emit``: the reports handed out frame by frame (``handle_batch(..., emit)``, what the server does)."""
     from torquematch.stream import codec
     from torquematch.stream.daemon import Daemon
     from torquematch.stream.replay import stream_messages
@@ -417,8 +424,9 @@ def _throughput(
     batch = SocketSettings().batch
     out: list = []
     t, cpu = time.perf_counter(), time.process_time()
+    sink = (out.extend if keep_reports else lambda reps: None) if emit else None
     for i in range(0, len(seq), batch):
-        reps = d.handle_batch(seq[i : i + batch])
+        reps = d.handle_batch(seq[i : i + batch], sink) if emit else d.handle_batch(seq[i : i + batch])
         if keep_reports:
             out.extend(reps)
     wall, cpu = time.perf_counter() - t, time.process_time() - cpu
