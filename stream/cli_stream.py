@@ -68,6 +68,11 @@ def _serve_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--jsonl", action="store_true", help="also print reports as JSON lines on stdout")
     p.add_argument("--debug-features", action="store_true", help="also publish every feature frame (features reports)")
     p.add_argument(
+        "--early-reports",
+        action="store_true",
+        help="publish each frame's reports once its matcher is done (default: at the end of the poll batch)",
+    )
+    p.add_argument(
         "--debug-timing",
         action="store_true",
         help="features reports (--debug-features) carry when their frame was read, matched and published "
@@ -316,11 +321,12 @@ def _run_serve(args: argparse.Namespace) -> int:
 
 
 def _serve_sockets(daemon: Any, args: argparse.Namespace, executor: Any = None) -> int:
-    from .server import serve
+    from .server import SocketSettings, serve
 
     return serve(
         daemon,
         executor=executor,
+        settings=SocketSettings(early_reports=args.early_reports),
         zmq_in=args.zmq_in,
         pub=args.pub,
         osc_in_port=args.osc_in,

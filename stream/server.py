@@ -54,6 +54,9 @@ class SocketSettings:
     poll_ms: int = 100  # poll timeout: how soon a stop request is seen
     burst: int = 1000  # messages read from one socket before polling the others again
     batch: int = 256  # messages handled as one Daemon.handle_batch (their feature frames computed together)
+    # publish each frame's reports once made instead of at the end of its poll batch: lower p50, but on this
+    # loaded 2-core machine a worse p99 (every send wakes ZeroMQ's I/O thread mid-batch; docs/streaming.md)
+    early_reports: bool = False
 
 
 class Server:
@@ -254,13 +257,13 @@ class Server:
                     more = False
                     break
             if batch:
-                # reports leave as soon as made (a stream's, before the rest of a big batch is computed)
                 self.emit(self._submit(batch))
             n += len(batch)
         return n
 
     def _submit(self, batch: list[bytes]) -> list[dict]:
-        if isinstance(self.executor, InProcessExecutor):
+        # early_reports: a stream's reports leave as soon as made, before the rest of a big batch is computed
+        if self.settings.early_reports and isinstance(self.executor, InProcessExecutor):
             return self.executor.submit_batch(batch, emit=self.emit)
         return self.executor.submit_batch(batch)
 

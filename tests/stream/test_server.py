@@ -8,6 +8,7 @@ import io
 import json
 import time
 
+import pytest
 import zmq
 
 from tests.stream.helpers import FakeIndex, FakeMatcher
@@ -131,18 +132,22 @@ def test_shutdown_reports_what_it_did_not_process(sample_dir):
             sub.close(0)
 
 
-def test_debug_timing_stamps_survive_the_socket_in_order_and_health_has_gc_pauses(sample_dir):
+@pytest.mark.parametrize("early", [False, True])
+def test_debug_timing_stamps_survive_the_socket_in_order_and_health_has_gc_pauses(sample_dir, early):
     """A features report leaves the server with t_read <= t_done <= t_out (one clock:
-    time.monotonic(), here the same process), the reports of a batch are published
-    frame by frame in their order, and the health report carries the GC timer
-    the server installed (removed again on close)."""
+    time.monotonic(), here the same process), the reports are published in their
+    order (with ``early_reports`` frame by frame, as they are made), and the health
+    report carries the GC timer the server installed (removed again on close)."""
     import gc
 
     from torquematch.stream.replay import stream_messages
 
     clip = load_motion(sample_dir / "hdm05" / "HDM_dg_squat1Reps_033_120.amc")
     daemon = Daemon(FakeIndex(), matcher_factory=FakeMatcher, debug_features=True, debug_timing=True)
-    with Server(daemon, LOOPBACK, LOOPBACK) as server:
+    sent: list[int] = []  # reports per emit call
+    with Server(daemon, LOOPBACK, LOOPBACK, settings=SocketSettings(early_reports=early)) as server:
+        emit = server.emit
+        server.emit = lambda reps: (sent.append(len(reps)), emit(reps))
         ready = server.bind()
         timer = server.gc_timer
         assert timer is not None and timer._callback in gc.callbacks and daemon.gc_timer is timer
@@ -167,6 +172,8 @@ def test_debug_timing_stamps_survive_the_socket_in_order_and_health_has_gc_pause
             health = daemon.health()
             assert health["timing"]["gc"]["gen2_ms"]["n"] >= 1
             assert health["timing"]["batches"] >= 1 and "kernel" in health["timing"]
+            batches = health["timing"]["batches"]
+            assert (sum(1 for n in sent if n) > batches) == early  # early: several pieces per batch
         finally:
             push.close(0)
             sub.close(0)
