@@ -108,6 +108,37 @@ def _add_add(p: argparse.ArgumentParser) -> None:
     p.add_argument("files", nargs="+", metavar="FILE", help="motion files or folders to add")
     p.add_argument("--label", default=None, metavar="L", help="label of every added motion (default: each file's own)")
     p.add_argument("--jobs", type=int, default=1, help="worker processes (default 1)")
+    _add_scaling_options(p)
+
+
+def _add_scaling_options(p: argparse.ArgumentParser) -> None:
+    from .edit import MAX_SCALE_DRIFT
+
+    p.add_argument(
+        "--max-scale-drift",
+        type=float,
+        default=MAX_SCALE_DRIFT,
+        metavar="R",
+        help="keep the stored scaling (and reuse the stored calibration) while the scaling of all poses differs "
+        f"from it by at most R per dimension, relative (default {MAX_SCALE_DRIFT}); above, recompute everything",
+    )
+    p.add_argument(
+        "--rescale", action="store_true", help="always recompute the scaling and the calibration, as build does"
+    )
+
+
+def _edit_summary(new: Any) -> str:
+    """The scaling decision and the calibration work of the last edit, one line."""
+    change = (new.metadata.get("build", {}).get("edits") or [{}])[-1]
+    out = f"scaling {change.get('scaling', '?')} (drift {change.get('scale_drift', 0):.3g})"
+    cal = change.get("calibration")
+    if cal:
+        out += (
+            f"; calibration: {cal['pairs_run']} SPRING pair runs, {cal['pairs_reused']} reused, {cal['seconds']:.1f} s"
+        )
+        if cal.get("full"):
+            out += f" (all recomputed: {cal['full']})"
+    return out
 
 
 def _run_add(args: argparse.Namespace) -> int:
@@ -115,14 +146,16 @@ def _run_add(args: argparse.Namespace) -> int:
     from .store import load_index, save_index
 
     index = load_index(args.db)
-    new, report = add_files(index, args.files, label=args.label, jobs=args.jobs, progress=sys.stderr)
+    drift = 0.0 if args.rescale else args.max_scale_drift
+    new, report = add_files(index, args.files, label=args.label, jobs=args.jobs, progress=sys.stderr,
+                            max_scale_drift=drift)  # fmt: skip
     with_matching(new, index)
     save_index(new, args.db, build_info=new.metadata.get("build"))
     for path, reason in report.skipped:
         print(f"skipped {path}: {reason}", file=sys.stderr)
     print(
         f"{args.db}: added {len(report.kept)} motion(s), now {new.n_motions} motions, {new.n_poses} poses "
-        f"({report.seconds:.1f} s)",
+        f"({report.seconds:.1f} s); {_edit_summary(new)}",
         file=sys.stderr,
     )
     return 0
@@ -131,6 +164,7 @@ def _run_add(args: argparse.Namespace) -> int:
 def _add_remove(p: argparse.ArgumentParser) -> None:
     p.add_argument("db", metavar="DB", help="index file (.tqm) to shrink in place")
     p.add_argument("motions", nargs="+", metavar="MOTION", help="motion name (as `inspect`/`query` show it) or number")
+    _add_scaling_options(p)
 
 
 def _run_remove(args: argparse.Namespace) -> int:
@@ -138,11 +172,12 @@ def _run_remove(args: argparse.Namespace) -> int:
     from .store import load_index, save_index
 
     index = load_index(args.db)
-    new = with_matching(remove_motions(index, args.motions), index)
+    drift = 0.0 if args.rescale else args.max_scale_drift
+    new = with_matching(remove_motions(index, args.motions, drift), index)
     save_index(new, args.db, build_info=new.metadata.get("build"))
     print(
         f"{args.db}: removed {index.n_motions - new.n_motions} motion(s), now {new.n_motions} motions, "
-        f"{new.n_poses} poses",
+        f"{new.n_poses} poses; {_edit_summary(new)}",
         file=sys.stderr,
     )
     return 0

@@ -35,8 +35,9 @@ the file stores.
 
 from __future__ import annotations
 
+import hashlib
 import time
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass, field, fields
 from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
@@ -59,6 +60,11 @@ __all__ = [
     "build_patterns",
     "time_warp",
     "pick_queries",
+    "pick_stable",
+    "PairScorer",
+    "RunStats",
+    "reusable_pairs",
+    "SAMPLING_VERSION",
     "score_scale_run",
     "score_threshold_run",
     "pattern_scales",
@@ -279,6 +285,7 @@ class CalibrationRecord:
     ptr : (Q+1,) int64; query q scored patterns ``pattern[ptr[q]:ptr[q+1]]``
     pattern : (nnz,) int64, score : (nnz,) float64, their best d/m
     seconds : cost of the two runs
+    stats : their work (pairs run and reused; not stored in the file)
     """
 
     scale_queries: np.ndarray
@@ -288,6 +295,7 @@ class CalibrationRecord:
     pattern: np.ndarray
     score: np.ndarray
     seconds: float = 0.0
+    stats: RunStats = field(default_factory=lambda: RunStats())
 
 
 def _labels_actors(index: TorqueIndex) -> tuple[np.ndarray, np.ndarray]:
@@ -296,9 +304,66 @@ def _labels_actors(index: TorqueIndex) -> tuple[np.ndarray, np.ndarray]:
     return labels, actors
 
 
+# -- stable sampling ------------------------------------------------------------
+# Every random choice of the calibration is a hash of names (motion, label,
+# actor) and the seed, never a draw from one shared generator: a motion's
+# warp, whether it is a query, which random patterns a query is scored
+# against, which actor group it is in, do not depend on what else the index
+# holds, so adding or removing a motion changes only the choices it takes
+# part in, and ``calibrate`` with the previous record's scores (``reuse``)
+# gives the record a from-scratch run gives (``index.edit``).
+
+#: version of the sampling rules above; a stored record of another version
+#: (1: one seeded generator, before incremental add) is recomputed, not reused
+SAMPLING_VERSION = 2
+_GOLDEN = np.uint64(0x9E3779B97F4A7C15)
+
+
+def stable_hash(text: str) -> int:
+    """64-bit hash of ``text`` (BLAKE2b), the same in every process."""
+    return int.from_bytes(hashlib.blake2b(text.encode("utf-8"), digest_size=8).digest(), "little")
+
+
+def mix64(a: np.ndarray | int, b: np.ndarray | int) -> np.ndarray:
+    """Hash (uint64, elementwise) of the pair (a, b): splitmix64's finalizer
+    of ``a ^ (b * golden)``, wrapping arithmetic."""
+    with np.errstate(over="ignore"):
+        z = np.asarray(a, dtype=np.uint64) ^ (np.asarray(b, dtype=np.uint64) * _GOLDEN)
+        z = (z ^ (z >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
+        z = (z ^ (z >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)
+        return z ^ (z >> np.uint64(31))
+
+
+def motion_keys(index: TorqueIndex, seed: int) -> np.ndarray:
+    """(M,) uint64 per motion, a hash of its name and ``seed``."""
+    return np.array([stable_hash(f"{seed}|{m.get('name')}") for m in index.motions], dtype=np.uint64).reshape(-1)
+
+
+def pick_stable(labels: np.ndarray, keys: np.ndarray, n: int, salt: int) -> np.ndarray:
+    """Up to ``n`` labelled motions, evenly over labels: round-robin through
+    the labels, each label's motions in the order of ``mix64(key, salt)``,
+    the labels in the order of their own hash. A motion added to the index
+    enters only where its hash ranks; which others are picked is unchanged
+    unless it displaces one (or its label is new)."""
+    labelled = np.flatnonzero(labels != "")
+    order_of = mix64(keys, salt)
+    per_label = {}
+    for lb in np.unique(labels[labelled]).tolist():
+        mem = labelled[labels[labelled] == lb]
+        per_label[lb] = list(mem[np.lexsort((mem, order_of[mem]))])[::-1]  # pop() takes the lowest hash first
+    lab_order = sorted(per_label, key=lambda lb: (int(mix64(stable_hash(lb), salt)), lb))
+    out: list[int] = []
+    while len(out) < min(n, labelled.size):
+        for lb in lab_order:
+            if per_label[lb] and len(out) < n:
+                out.append(int(per_label[lb].pop()))
+    return np.asarray(out, dtype=np.int64)
+
+
 def pick_queries(labels: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
     """Up to ``n`` labelled motions, evenly over labels: round-robin through
-    shuffled per-label lists."""
+    shuffled per-label lists (a seeded draw; the calibration uses
+    ``pick_stable``)."""
     labelled = np.flatnonzero(labels != "")
     per_label = {lb: list(rng.permutation(labelled[labels[labelled] == lb])) for lb in np.unique(labels[labelled])}
     out: list[int] = []
@@ -309,15 +374,31 @@ def pick_queries(labels: np.ndarray, n: int, rng: np.random.Generator) -> np.nda
     return np.asarray(out, dtype=np.int64)
 
 
-def _query_frames(index: TorqueIndex, q: int, settings: ModelSettings, rng: np.random.Generator) -> np.ndarray:
+def warp_factor(key: int, settings: ModelSettings) -> float:
+    """The time warp of a motion's calibration query, from its key: uniform
+    in ``calibration_warp``."""
+    lo, hi = settings.calibration_warp
+    u = float(mix64(key, stable_hash("warp"))) / 2.0**64
+    return float(lo + (hi - lo) * u)
+
+
+def _query_frames(index: TorqueIndex, q: int, settings: ModelSettings, factor: float) -> np.ndarray:
     max_q = int(round(2 * settings.max_pattern_s * index.rate_hz))
     xq = index.motion_features(q, scaled=True).astype(np.float64)[:max_q]
-    return time_warp(xq, float(rng.uniform(*settings.calibration_warp)))
+    return time_warp(xq, factor)
 
 
-def _best_over(bank: SpringBank, xq: np.ndarray) -> np.ndarray:
-    """(P,) best d(t, m) of every pattern of ``bank`` over the frames ``xq``."""
-    return bank.best_ends(xq)
+def actor_groups(labels: np.ndarray, actors: np.ndarray) -> np.ndarray:
+    """(M,) group per motion for the threshold run: 0/1 by a hash of its
+    actor's name (if that leaves a group empty, alternately in sorted name
+    order), -1 for an unknown actor or with fewer than two actors."""
+    names = sorted(set(actors[labels != ""].tolist()) - {""})
+    if len(names) < 2:
+        return np.full(len(actors), -1)
+    g = {a: stable_hash(f"group|{a}") & 1 for a in names}
+    if len(set(g.values())) < 2:
+        g = {a: i % 2 for i, a in enumerate(names)}
+    return np.array([g.get(a, -1) for a in actors.tolist()], dtype=np.int64)
 
 
 def _bank(index: TorqueIndex, pats: PatternSet, ids: np.ndarray, settings: ModelSettings) -> SpringBank:
@@ -332,31 +413,126 @@ def _bank(index: TorqueIndex, pats: PatternSet, ids: np.ndarray, settings: Model
     return bank
 
 
+@dataclass
+class RunStats:
+    """Work of a calibration: (query, pattern) SPRING runs done and reused
+    (from a previous record), and the DTW cells done (query frames x pattern
+    frames, summed). What ``index.edit`` reports for an add or a remove."""
+
+    pairs_run: int = 0
+    pairs_reused: int = 0
+    cells: int = 0
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+PairKey = tuple[str, str, int, int]  # (query motion name, pattern's motion name, offset, length)
+
+
+class PairScorer:
+    """Best whole-pattern d/m of warped queries against patterns: what both
+    calibration runs are made of. A pair's score depends only on the query
+    motion (its frames, its warp: a hash of its name) and the pattern (its
+    frames), so scores of a previous record of the same motions, scaling and
+    run settings (``reuse``, keyed by names) are taken as they are and only
+    the missing pairs are run. Motions whose name is not unique are never
+    reused."""
+
+    def __init__(
+        self,
+        index: TorqueIndex,
+        pats: PatternSet,
+        settings: ModelSettings,
+        reuse: dict[PairKey, float] | None = None,
+        chunk: int = 256,
+    ):
+        self.index, self.pats, self.settings, self.chunk = index, pats, settings, chunk
+        self.names = [str(m.get("name")) for m in index.motions]
+        counts: dict[str, int] = {}
+        for n in self.names:
+            counts[n] = counts.get(n, 0) + 1
+        self.unique = np.array([counts[n] == 1 for n in self.names], dtype=bool)
+        self.keys = motion_keys(index, settings.calibration_seed)
+        self.cache: dict[PairKey, float] = dict(reuse or {})
+        self.stats = RunStats()
+        self._frames: dict[int, np.ndarray] = {}
+
+    def pair_key(self, q: int, p: int) -> PairKey | None:
+        m = int(self.pats.motion[p])
+        if not (self.unique[q] and self.unique[m]):
+            return None
+        return (self.names[q], self.names[m], int(self.pats.offset[p]), int(self.pats.length[p]))
+
+    def frames(self, q: int) -> np.ndarray:
+        """The warped query frames of motion ``q`` (the last one kept: the
+        threshold run asks twice in a row)."""
+        if q not in self._frames:
+            self._frames = {
+                q: _query_frames(self.index, q, self.settings, warp_factor(int(self.keys[q]), self.settings))
+            }
+        return self._frames[q]
+
+    def scores(self, queries: np.ndarray, ids: np.ndarray) -> np.ndarray:
+        """(len(queries), len(ids)) best d/m; queries sharing the same
+        missing patterns share one bank (per ``chunk`` patterns)."""
+        out = np.full((len(queries), len(ids)), np.nan)
+        groups: dict[bytes, list[int]] = {}
+        for r, q in enumerate(queries.tolist()):
+            miss = []
+            for c, p in enumerate(ids.tolist()):
+                key = self.pair_key(q, p)
+                v = self.cache.get(key) if key is not None else None
+                if v is None:
+                    miss.append(c)
+                else:
+                    out[r, c] = v
+            self.stats.pairs_reused += len(ids) - len(miss)
+            if miss:
+                groups.setdefault(np.asarray(miss, dtype=np.int64).tobytes(), []).append(r)
+        for cols_b, rows in groups.items():
+            cols = np.frombuffer(cols_b, dtype=np.int64)
+            miss_ids = ids[cols]
+            for a in range(0, miss_ids.size, self.chunk):
+                sub, sub_cols = miss_ids[a : a + self.chunk], cols[a : a + self.chunk]
+                bank = _bank(self.index, self.pats, sub, self.settings)
+                m = self.pats.length[sub]
+                for r in rows:
+                    q = int(queries[r])
+                    xq = self.frames(q)
+                    vals = bank.best_ends(xq) / m
+                    out[r, sub_cols] = vals
+                    self.stats.pairs_run += sub.size
+                    self.stats.cells += int(len(xq) * m.sum())
+                    for p, v in zip(sub.tolist(), vals.tolist()):
+                        key = self.pair_key(q, p)
+                        if key is not None:
+                            self.cache[key] = v
+        return out
+
+
 def score_scale_run(
-    index: TorqueIndex, pats: PatternSet, settings: ModelSettings, rng: np.random.Generator, chunk: int = 256
+    index: TorqueIndex, pats: PatternSet, settings: ModelSettings, scorer: PairScorer | None = None
 ) -> tuple[np.ndarray, np.ndarray]:
     """Step 1: every pattern against ``scale_queries`` warped motions of other
-    classes. Returns (queries (P, K) int64, best d/m (P, K))."""
+    classes (``pick_stable`` per label). Returns (queries (P, K) int64, best
+    d/m (P, K))."""
+    scorer = scorer or PairScorer(index, pats, settings)
     labels, _ = _labels_actors(index)
     p_label = labels[pats.motion]
     k = settings.scale_queries
     q_ids = np.full((len(pats), k), -1, dtype=np.int64)
     scores = np.full((len(pats), k), np.nan)
-    labelled = np.flatnonzero(labels != "")
-    for lb in np.unique(p_label):
+    labelled = labels != ""
+    for lb in np.unique(p_label).tolist():
         members = np.flatnonzero(p_label == lb)
-        others = labelled[labels[labelled] != lb] if lb else labelled
-        if others.size == 0:
+        others = labelled & (labels != lb) if lb else labelled
+        if not others.any():
             continue
-        draw = pick_queries(np.where(np.isin(np.arange(len(labels)), others), labels, ""), k, rng)
-        frames = [_query_frames(index, int(q), settings, rng) for q in draw]
+        draw = pick_stable(np.where(others, labels, ""), scorer.keys, k, stable_hash(f"scale|{lb}"))
         members = members[np.argsort(pats.length[members], kind="stable")]  # similar lengths: little padding
-        for a in range(0, members.size, chunk):
-            ids = members[a : a + chunk]
-            bank = _bank(index, pats, ids, settings)
-            for j, (q, xq) in enumerate(zip(draw.tolist(), frames)):
-                q_ids[ids, j] = q
-                scores[ids, j] = _best_over(bank, xq) / pats.length[ids]
+        q_ids[members, : draw.size] = draw
+        scores[members, : draw.size] = scorer.scores(draw, members).T
     return q_ids, scores
 
 
@@ -380,29 +556,26 @@ def _gate(
 
 
 def score_threshold_run(
-    index: TorqueIndex, pats: PatternSet, settings: ModelSettings, rng: np.random.Generator
+    index: TorqueIndex, pats: PatternSet, settings: ModelSettings, scorer: PairScorer | None = None
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Step 2: ``calibration_queries`` warped motions, each against the
-    patterns of other actors that its kNN gating makes live plus
-    ``calibration_patterns`` random ones. Returns (queries (Q,), ptr (Q+1,),
-    pattern (nnz,), d/m (nnz,)).
+    """Step 2: ``calibration_queries`` warped motions (``pick_stable``), each
+    against the patterns of other actors that its kNN gating makes live plus
+    ``calibration_patterns`` others, those of lowest ``mix64(pattern key,
+    query key)``. Returns (queries (Q,), ptr (Q+1,), pattern (nnz,), d/m
+    (nnz,)).
 
-    Other actors: the actors are dealt into two groups and a query is
-    matched only to the other group (one kd-tree per group over the other
-    group's poses), so that its own motion and its own actor's similar takes
-    cannot fill its neighbours; with a single actor, to other motions (a
-    kd-tree over all poses, the query's own motion filtered out)."""
+    Other actors: the actors are dealt into two groups (``actor_groups``) and
+    a query is matched only to the other group (one kd-tree per group over
+    the other group's poses), so that its own motion and its own actor's
+    similar takes cannot fill its neighbours; with a single actor, to other
+    motions (a kd-tree over all poses, the query's own motion filtered out)."""
     from scipy.spatial import cKDTree
 
+    scorer = scorer or PairScorer(index, pats, settings)
     labels, actors = _labels_actors(index)
-    queries = pick_queries(labels, settings.calibration_queries, rng)
-    names = sorted(set(actors[labels != ""]) - {""})
-    # group per motion: 0/1 for the two actor groups, -1 for an unknown actor (allowed for both)
-    group = (
-        np.array([names.index(a) % 2 if a in names else -1 for a in actors])
-        if len(names) > 1
-        else np.full(len(actors), -1)
-    )
+    queries = pick_stable(labels, scorer.keys, settings.calibration_queries, stable_hash("threshold"))
+    group = actor_groups(labels, actors)
+    p_keys = mix64(scorer.keys[pats.motion], pats.offset.astype(np.uint64))
     trees: dict[int, tuple[cKDTree, np.ndarray]] = {}
     ptr, pat_ids, scores = [0], [], []
     for q in queries.tolist():
@@ -414,14 +587,17 @@ def score_threshold_run(
         if g not in trees:
             poses = np.flatnonzero(group[index.pose_motion] != g) if g >= 0 else np.arange(index.n_poses)
             trees[g] = (cKDTree(index.scaled[poses]), poses)
-        xq = _query_frames(index, q, settings, rng)
+        xq = scorer.frames(q)
         gated = _gate(pats, *trees[g], xq, allowed, settings) if trees[g][1].size else np.zeros(0, np.int64)
-        pool = np.setdiff1d(np.flatnonzero(allowed), gated)
-        extra = rng.choice(pool, min(settings.calibration_patterns, pool.size), replace=False)
+        pool = allowed.copy()
+        pool[gated] = False
+        pool = np.flatnonzero(pool)
+        rank = mix64(p_keys[pool], scorer.keys[q])
+        extra = pool[np.lexsort((pool, rank))[: settings.calibration_patterns]]
         ids = np.sort(np.concatenate([gated, extra]).astype(np.int64))
-        best = _best_over(_bank(index, pats, ids, settings), xq) if ids.size else np.zeros(0)
+        best = scorer.scores(np.array([q]), ids)[0] if ids.size else np.zeros(0)
         pat_ids.append(ids)
-        scores.append(best / pats.length[ids])
+        scores.append(best)
         ptr.append(ptr[-1] + ids.size)
 
     def cat(xs: list[np.ndarray], dt: type) -> np.ndarray:
@@ -430,17 +606,59 @@ def score_threshold_run(
     return queries, np.asarray(ptr, dtype=np.int64), cat(pat_ids, np.int64), cat(scores, np.float64)
 
 
-def calibrate(index: TorqueIndex, pats: PatternSet, settings: ModelSettings) -> CalibrationRecord:
-    """Both runs (seeded by ``calibration_seed``)."""
+def calibrate(
+    index: TorqueIndex, pats: PatternSet, settings: ModelSettings, reuse: dict[PairKey, float] | None = None
+) -> CalibrationRecord:
+    """Both runs; pairs found in ``reuse`` (``reusable_pairs``) are not run
+    again. The record's ``stats`` counts the work."""
     t0 = time.perf_counter()
-    rng = np.random.default_rng(settings.calibration_seed)
+    scorer = PairScorer(index, pats, settings, reuse)
     sq, ss = (
-        score_scale_run(index, pats, settings, rng)
+        score_scale_run(index, pats, settings, scorer)
         if settings.normalize == "wrong"
         else (np.full((len(pats), 0), -1, dtype=np.int64), np.full((len(pats), 0), np.nan))
     )
-    queries, ptr, pattern, score = score_threshold_run(index, pats, settings, rng)
-    return CalibrationRecord(sq, ss, queries, ptr, pattern, score, time.perf_counter() - t0)
+    queries, ptr, pattern, score = score_threshold_run(index, pats, settings, scorer)
+    return CalibrationRecord(sq, ss, queries, ptr, pattern, score, time.perf_counter() - t0, scorer.stats)
+
+
+def reusable_pairs(old: TorqueIndex, new: TorqueIndex, settings: ModelSettings) -> tuple[dict[PairKey, float], str]:
+    """The pair scores of ``old``'s stored record that ``calibrate`` may take
+    for ``new``, and why none when it is empty: the record must exist, use
+    the current ``SAMPLING_VERSION`` and the same run settings, and both
+    indexes the same scaling (offset and scale, bit for bit: the scaled
+    features, hence every SPRING distance, are then the same)."""
+    md = old.matching
+    if md is None or md.record is None:
+        return {}, "the index had no calibration record"
+    if md.sampling != SAMPLING_VERSION:
+        return {}, f"its calibration record uses sampling version {md.sampling} (now {SAMPLING_VERSION})"
+    if md.settings.run_key() != settings.run_key():
+        return {}, "its calibration record was made with other run settings"
+    if not (np.array_equal(old.offset, new.offset) and np.array_equal(old.scale, new.scale)):
+        return {}, "the scaling changed"
+    rec, pats = md.record, md.patterns
+    names = [str(m.get("name")) for m in old.motions]
+    counts: dict[str, int] = {}
+    for n in names:
+        counts[n] = counts.get(n, 0) + 1
+    pk = [
+        (names[m], int(o), int(n)) for m, o, n in zip(pats.motion.tolist(), pats.offset.tolist(), pats.length.tolist())
+    ]
+    pu = [counts[names[m]] == 1 for m in pats.motion.tolist()]
+    out: dict[PairKey, float] = {}
+
+    def put(q: int, p: int, v: float) -> None:
+        if q >= 0 and np.isfinite(v) and pu[p] and counts[names[q]] == 1:
+            out[(names[q], *pk[p])] = float(v)
+
+    for p, (qs, vs) in enumerate(zip(rec.scale_queries.tolist(), rec.scale_scores.tolist())):
+        for q, v in zip(qs, vs):
+            put(q, p, v)
+    qi = np.repeat(rec.queries, np.diff(rec.ptr))
+    for q, p, v in zip(qi.tolist(), rec.pattern.tolist(), rec.score.tolist()):
+        put(q, p, v)
+    return out, ""
 
 
 # ---------------------------------------------------------------------------
@@ -594,11 +812,13 @@ class Calibration:
 class MatchingData:
     """What ``build`` stores for the matcher: the settings of the runs, the
     patterns (without the pose table, rebuilt on load) and the calibration
-    record (None when the index has fewer than two labelled classes)."""
+    record (None when the index has fewer than two labelled classes);
+    ``sampling``: the ``SAMPLING_VERSION`` the record was made with."""
 
     settings: ModelSettings
     patterns: PatternSet
     record: CalibrationRecord | None
+    sampling: int = SAMPLING_VERSION
 
     def calibration(self, index: TorqueIndex, s: ModelSettings) -> Calibration:
         """Scales and threshold for settings ``s`` (same run fields)."""
@@ -632,10 +852,14 @@ class MatchingData:
         )
 
 
-def compute_matching(index: TorqueIndex, settings: ModelSettings | None = None) -> MatchingData:
-    """Patterns and calibration record of ``index`` (what ``build`` stores)."""
+def compute_matching(
+    index: TorqueIndex, settings: ModelSettings | None = None, reuse: dict[PairKey, float] | None = None
+) -> MatchingData:
+    """Patterns and calibration record of ``index`` (what ``build`` stores);
+    ``reuse``: pair scores of a previous record (``reusable_pairs``), not run
+    again: the result is the same, only cheaper."""
     s = settings or ModelSettings()
     pats = build_patterns(index, *pattern_frames(s, index.rate_hz), s.window_overlap)
     labels, _ = _labels_actors(index)
-    rec = calibrate(index, pats, s) if len(set(labels) - {""}) >= 2 else None
+    rec = calibrate(index, pats, s, reuse) if len(set(labels) - {""}) >= 2 else None
     return MatchingData(s, pats, rec)

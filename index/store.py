@@ -472,6 +472,7 @@ def save_index(index: TorqueIndex, path: str | os.PathLike, build_info: dict | N
             "settings": md.settings.run_key(),
             "calibrated": rec is not None,
             "seconds": round(rec.seconds, 3) if rec is not None else 0.0,
+            "sampling": md.sampling,
         }
     meta = {
         "format": FORMAT_NAME,
@@ -624,6 +625,8 @@ def _load_matching(path: Path, index: TorqueIndex, arrays: dict, info: Any) -> M
         return None
     try:
         settings = ModelSettings.from_dict(dict(info.get("settings") or {}))
+        # records written before the hash-based sampling (no "sampling"): version 1, never reused by `add`
+        sampling = int(info.get("sampling") or 1)
         motion, offset, length = (np.asarray(arrays[a], dtype=np.int64) for a in _PATTERN_ARRAYS[:3])
         spread = np.asarray(arrays["pat_spread"], dtype=np.float64)
         n = (
@@ -658,4 +661,4 @@ def _load_matching(path: Path, index: TorqueIndex, arrays: dict, info: Any) -> M
                 raise ValueError("calibration record does not fit the patterns")
     except (ValueError, TypeError, AttributeError) as exc:
         raise IndexFileError(path, f"inconsistent matcher data: {exc}") from None
-    return MatchingData(settings, pats, rec)
+    return MatchingData(settings, pats, rec, sampling=sampling)

@@ -39,7 +39,9 @@ def test_add_then_remove_equals_rebuild(clips, tmp_path):
     assert part.n_motions == 3  # the input index is not changed
     removed = remove_motions(full, [full.motions[3]["name"]])
     _same(removed, part)
-    assert added.metadata["build"]["edits"] == [{"added": [full.motions[3]["name"]]}]
+    edit = added.metadata["build"]["edits"]
+    assert len(edit) == 1 and edit[0]["added"] == [full.motions[3]["name"]]
+    assert edit[0]["scaling"] == "recomputed" and edit[0]["scale_drift"] > 0.01  # 4 clips: far over the drift limit
     # the matcher's stored data: the same seeded runs as build's
     with_matching(added, part)
     a, b = added.matching.record, full.matching.record
@@ -74,3 +76,108 @@ def test_cli_add_and_remove(clips, tmp_path, capsys):
     assert load_index(db).n_motions == 2
     assert main(["remove", str(db), "nope"]) == 1
     assert "no motion named 'nope'" in capsys.readouterr().err
+
+
+# -- incremental calibration on real data ---------------------------------------------
+
+_CLASSES = ("hopBothLegs1hops", "rotateArmsBothBackward1Reps", "squat1Reps", "kickLFront1Reps")
+
+
+@pytest.fixture(scope="module")
+def hdm05_feats(shared_data):
+    """Features of 3 clips per class and actor (bd, bk) plus 4 of actor dg, with their records."""
+    from torquematch.index.build import compute_features, list_inputs
+
+    files = []
+    for actor, n in (("bd", 3), ("bk", 3), ("dg", 1)):
+        for c in _CLASSES:
+            files += sorted((shared_data / "hdm05").glob(f"HDM_{actor}_{c}_*.amc"))[:n]
+    feats, recs, report = compute_features([], FeatureConfig(), None, 2, None, files=list_inputs(files))
+    assert not report.skipped
+    return feats, recs
+
+
+def _index(feats, recs, like=None):
+    """An index of these motions; with ``like``, its scaling instead of their own."""
+    from torquematch.index.store import TorqueIndex
+
+    ix = TorqueIndex.from_features(feats, recs, FeatureConfig())
+    if like is None:
+        return ix
+    return TorqueIndex(ix.features, ix.pose_motion, ix.pose_frame, ix.motion_start, like.offset, like.scale,
+                       ix.motions, ix.config, None, ix.scaling)  # fmt: skip
+
+
+def _same_record(a, b) -> None:
+    for f in ("scale_queries", "queries", "ptr", "pattern"):
+        np.testing.assert_array_equal(getattr(a, f), getattr(b, f), err_msg=f)
+    np.testing.assert_allclose(a.scale_scores, b.scale_scores, rtol=0, atol=1e-9, equal_nan=True)
+    np.testing.assert_allclose(a.score, b.score, rtol=0, atol=1e-9)
+
+
+def test_incremental_add_and_remove_equal_a_calibration_from_scratch(hdm05_feats):
+    from torquematch.index.matching import compute_matching
+
+    feats, recs = hdm05_feats
+    n0 = 24  # bd and bk; the last 4 (dg) are added
+    base = _index(feats[:n0], recs[:n0])
+    base.matching = compute_matching(base)
+    full_work = base.matching.record.stats
+    for k in (1, 4):
+        new = with_matching(add_features(base, feats[n0 : n0 + k], recs[n0 : n0 + k], np.inf), base)
+        edit = new.metadata["build"]["edits"][-1]
+        assert edit["scaling"] == "kept" and "full" not in edit["calibration"]
+        # the same index (same motions, the kept scaling) calibrated from scratch: the same record
+        scratch = _index(feats[: n0 + k], recs[: n0 + k], like=base)
+        scratch.matching = compute_matching(scratch)
+        _same_record(new.matching.record, scratch.matching.record)
+        inc, ful = new.matching.record.stats, scratch.matching.record.stats
+        # the same pairs were asked for; far fewer SPRING runs done
+        assert inc.pairs_run + inc.pairs_reused == ful.pairs_run + ful.pairs_reused
+        assert inc.pairs_run < 0.35 * ful.pairs_run, (k, inc, ful)
+        if k == 1:
+            one = inc.pairs_run
+    assert one < inc.pairs_run  # adding 4 clips did more work than adding 1
+    assert full_work.pairs_run > 3 * one
+    # remove the 4 added again: the base index's own record, nothing run
+    back = with_matching(remove_motions(new, [r["name"] for r in recs[n0 : n0 + 4]], np.inf), new)
+    _same_record(back.matching.record, base.matching.record)
+    assert back.matching.record.stats.pairs_run == 0
+    # remove one of the originals: the from-scratch record of the rest
+    gone = with_matching(remove_motions(base, [recs[3]["name"]], np.inf), base)
+    rest = _index(feats[:3] + feats[4:n0], recs[:3] + recs[4:n0], like=base)
+    rest.matching = compute_matching(rest)
+    _same_record(gone.matching.record, rest.matching.record)
+    assert gone.matching.record.stats.pairs_run < 0.35 * rest.matching.record.stats.pairs_run
+
+
+def test_kept_scaling_stays_within_its_documented_bound(hdm05_feats):
+    """A from-scratch build rescales; every pair score the kept scaling gives is
+    within [min r, max r] of the rebuild's, r = s_full / s_kept (index.edit)."""
+    from torquematch.index.edit import scale_drift
+    from torquematch.index.matching import compute_matching
+
+    feats, recs = hdm05_feats
+    base = _index(feats[:24], recs[:24])
+    base.matching = compute_matching(base)
+    new = with_matching(add_features(base, feats[24:], recs[24:], np.inf), base)
+    full = _index(feats, recs)
+    full.matching = compute_matching(full)
+    r = full.scale / new.scale
+    assert scale_drift(new.scale, full.scale) == pytest.approx(np.max(np.abs(r - 1)))
+    a, b = new.matching.record, full.matching.record
+    qa = np.repeat(a.queries, np.diff(a.ptr))
+    qb = np.repeat(b.queries, np.diff(b.ptr))
+    pairs_b = {(q, p): v for q, p, v in zip(qb.tolist(), b.pattern.tolist(), b.score.tolist())}
+    common = [
+        (v, pairs_b[(q, p)]) for q, p, v in zip(qa.tolist(), a.pattern.tolist(), a.score.tolist()) if (q, p) in pairs_b
+    ]
+    ratio = np.array([x / y for x, y in common])
+    assert len(common) > 100
+    tol = 1e-5  # float32 scaled features
+    assert ratio.min() >= r.min() - tol and ratio.max() <= r.max() + tol, (ratio.min(), ratio.max(), r.min(), r.max())
+    ratio_s = (a.scale_scores / b.scale_scores)[np.isfinite(a.scale_scores) & (a.scale_queries == b.scale_queries)]
+    assert ratio_s.size and ratio_s.min() >= r.min() - tol and ratio_s.max() <= r.max() + tol
+    # over the default drift limit the edit recomputes the scaling: the rebuild exactly
+    redo = add_features(base, feats[24:], recs[24:])
+    assert redo.metadata["build"]["edits"][-1]["scaling"] == ("recomputed" if np.max(np.abs(r - 1)) > 0.01 else "kept")
