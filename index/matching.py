@@ -70,6 +70,9 @@ __all__ = [
     "pattern_scales",
     "query_distances",
     "class_distances",
+    "ConfidenceCurve",
+    "calibration_candidates",
+    "fit_confidence",
     "threshold_from",
     "calibrate",
     "compute_matching",
@@ -768,6 +771,96 @@ def threshold_from(correct: np.ndarray, wrong: np.ndarray, s: ModelSettings) -> 
     return thr
 
 
+#: calibration candidates per query the confidence is fitted on: its nearest
+#: motions, as many as a ``best`` report lists by default (MatcherConfig.top_n)
+CONFIDENCE_TOP_N = 5
+#: fewest right-class and wrong-class candidates a confidence fit needs
+CONFIDENCE_MIN_EACH = 5
+
+
+@dataclass
+class ConfidenceCurve:
+    """P(a candidate's class is right | its normalized distance), fitted on
+    the calibration: a monotone (non-increasing) step fit, each step flat
+    over the distances it pooled, linear between steps, flat beyond them.
+
+    distance : (K,) non-decreasing knots (normalized distance)
+    prob : (K,) non-increasing probabilities at the knots
+    n_right, n_wrong : calibration candidates of the query's class / of another class
+    """
+
+    distance: np.ndarray
+    prob: np.ndarray
+    n_right: int
+    n_wrong: int
+
+    def __call__(self, d: np.ndarray | float) -> np.ndarray | float:
+        out = np.interp(d, self.distance, self.prob)
+        return float(out) if np.ndim(out) == 0 else out
+
+
+def calibration_candidates(
+    index: TorqueIndex, pats: PatternSet, rec: CalibrationRecord, scale: np.ndarray, top_n: int = CONFIDENCE_TOP_N
+) -> tuple[np.ndarray, np.ndarray]:
+    """What ``best`` would offer for each threshold-run query: its ``top_n``
+    nearest scored motions (a motion's best pattern), as (distance (n,)
+    normalized, right (n,) bool: the motion's label is the query's)."""
+    labels, _ = _labels_actors(index)
+    qi = np.repeat(np.arange(len(rec.queries)), np.diff(rec.ptr))
+    norm = rec.score / scale[rec.pattern]
+    mot = pats.motion[rec.pattern]
+    keep = np.isfinite(norm)
+    qi, norm, mot = qi[keep], norm[keep], mot[keep]
+    order = np.lexsort((norm, mot, qi))  # per query and motion, best first
+    qi, norm, mot = qi[order], norm[order], mot[order]
+    first = np.ones(qi.size, dtype=bool)
+    first[1:] = (qi[1:] != qi[:-1]) | (mot[1:] != mot[:-1])
+    qi, norm, mot = qi[first], norm[first], mot[first]
+    order = np.lexsort((norm, qi))  # per query, nearest motion first
+    qi, norm, mot = qi[order], norm[order], mot[order]
+    start = np.searchsorted(qi, qi, side="left")
+    top = (np.arange(qi.size) - start) < top_n
+    right = labels[mot[top]] == labels[rec.queries[qi[top]]]
+    return norm[top], right
+
+
+def fit_confidence(distance: np.ndarray, right: np.ndarray) -> ConfidenceCurve | None:
+    """Isotonic (pool-adjacent-violators) fit of ``right`` (0/1) on
+    ``distance``, non-increasing; None with fewer than
+    ``CONFIDENCE_MIN_EACH`` right or wrong candidates (one example per
+    class: nothing says how close a right match comes)."""
+    d = np.asarray(distance, dtype=np.float64)
+    y = np.asarray(right, dtype=np.float64)
+    n_right = int(y.sum())
+    if n_right < CONFIDENCE_MIN_EACH or y.size - n_right < CONFIDENCE_MIN_EACH:
+        return None
+    # equal distances pooled first, so that no two steps share a distance
+    xs, inv = np.unique(d, return_inverse=True)
+    sy = np.bincount(inv, weights=y).tolist()
+    cnt = np.bincount(inv).tolist()
+    lo, hi = xs.tolist(), xs.tolist()
+    # pool adjacent violators: merge while a step's mean exceeds its predecessor's
+    by, bc, bl, bh = [], [], [], []
+    for i in range(len(xs)):
+        by.append(sy[i])
+        bc.append(cnt[i])
+        bl.append(lo[i])
+        bh.append(hi[i])
+        while len(by) > 1 and by[-1] / bc[-1] > by[-2] / bc[-2]:
+            y1, c1, h1 = by.pop(), bc.pop(), bh.pop()
+            bl.pop()
+            by[-1] += y1
+            bc[-1] += c1
+            bh[-1] = h1
+    p = np.asarray(by) / np.asarray(bc, dtype=np.float64)
+    # each step flat over its own distances (calibrated on the data), linear between steps
+    knots_d = np.ravel(np.column_stack([bl, bh]))
+    knots_p = np.repeat(p, 2)
+    keep = np.ones(knots_d.size, dtype=bool)
+    keep[1:] = knots_d[1:] != knots_d[:-1]  # a step of one distance: one knot
+    return ConfidenceCurve(knots_d[keep], knots_p[keep], n_right, int(y.size - n_right))
+
+
 @dataclass
 class Calibration:
     """How the threshold was chosen.
@@ -779,6 +872,8 @@ class Calibration:
     mode : threshold mode (or "still ..." when nothing could be calibrated)
     seconds : cost of the SPRING runs (when they ran)
     n_patterns : most patterns one query was scored against
+    confidence : P(right class | distance) fitted on the calibration
+        (``fit_confidence``; None when it cannot be)
     """
 
     threshold: float
@@ -789,6 +884,7 @@ class Calibration:
     seconds: float
     n_queries: int
     n_patterns: int
+    confidence: ConfidenceCurve | None = None
 
     def summary(self) -> dict:
         if self.n_queries == 0:
@@ -805,6 +901,13 @@ class Calibration:
             "known_detected": float(np.mean(self.correct <= self.threshold)),
             "unknown_rejected": float(np.mean(self.wrong > self.threshold)),
             "correct_beats_wrong": float(np.mean(self.correct < self.wrong)),
+            "confidence_fit": None
+            if self.confidence is None
+            else {
+                "steps": len(self.confidence.prob),
+                "right": self.confidence.n_right,
+                "wrong": self.confidence.n_wrong,
+            },
         }
 
 
@@ -849,6 +952,7 @@ class MatchingData:
             rec.seconds,
             len(rec.queries),
             n_pat,
+            fit_confidence(*calibration_candidates(index, pats, rec, scale)),
         )
 
 

@@ -62,6 +62,7 @@ from ..index import neighbours
 from ..index.errors import MatcherError
 from ..index.matching import (
     Calibration,
+    ConfidenceCurve,
     MatchingData,
     ModelSettings,
     PatternSet,
@@ -276,22 +277,21 @@ class MatcherModel:
     source: str = "file"
     #: the recognizer's class margin (``MatcherConfig.class_margin``; None: off)
     margin: float | None = None
-    #: sorted best wrong-class distances of the calibration queries (what an action
-    #: of a class absent from the index scores): the ``confidence`` scale; None: no calibration
-    wrong_sorted: np.ndarray | None = None
+    #: P(right class | normalized distance) fitted on the calibration
+    #: (``index.matching.fit_confidence``): the ``confidence`` of candidates; None: not calibrated
+    confidence_curve: ConfidenceCurve | None = None
     #: (motions,) int32 class id of each motion (equal labels, equal ids; the kNN agreement cue)
     label_ids: np.ndarray | None = None
 
     def confidence(self, distance: np.ndarray | float) -> np.ndarray | float | None:
-        """Share of the index's own calibration queries of *other* classes
-        (leave-one-actor-out, what an unknown action would score) whose best
-        match was farther than ``distance``: near 1, nothing unknown comes
-        this close; near 0, unknown actions usually do. The same meaning on
-        every calibrated index; None without a calibration."""
-        w = self.wrong_sorted
-        if w is None or not w.size:
-            return None
-        return 1.0 - np.searchsorted(w, distance, side="left") / w.size
+        """The probability that a candidate at normalized ``distance`` has the
+        right class, fitted on the index's own calibration queries (other
+        actors' motions, their nearest candidates right or wrong; monotone in
+        the distance): the same meaning on every calibrated index (0.8: four
+        in five such candidates are right). None without a calibration, or
+        with too few right-class matches in it (one example per class)."""
+        c = self.confidence_curve
+        return None if c is None else c(distance)
 
     def pattern_data(self, p: int) -> np.ndarray:
         """Scaled features (m, D) of pattern p."""
@@ -359,7 +359,7 @@ def prepare(index: TorqueIndex, config: MatcherConfig | None = None, search: Pos
         prepare_s=time.perf_counter() - t0,
         source=source,
         margin=cfg.class_margin,
-        wrong_sorted=_wrong_sorted(calibration),
+        confidence_curve=None if calibration is None else calibration.confidence,
         label_ids=_label_ids([m.get("label") for m in index.motions]),
     )
 
@@ -367,13 +367,6 @@ def prepare(index: TorqueIndex, config: MatcherConfig | None = None, search: Pos
 def _label_ids(labels: list) -> np.ndarray:
     ids: dict[str, int] = {}
     return np.array([ids.setdefault(str(lb), len(ids)) for lb in labels], dtype=np.int32)
-
-
-def _wrong_sorted(calibration: Calibration | None) -> np.ndarray | None:
-    if calibration is None or not calibration.wrong.size:
-        return None
-    w = np.asarray(calibration.wrong, dtype=np.float64)
-    return np.sort(w[np.isfinite(w)])
 
 
 def calibrate(index: TorqueIndex, config: MatcherConfig | None = None) -> Calibration:

@@ -177,11 +177,13 @@ def test_best_reports_carry_a_calibrated_confidence_and_an_open_set_state(synth)
 
     index, protos, _ = synth
     model = prepare(index, MatcherConfig(report_every=1, top_n=3))
-    w = model.wrong_sorted
-    assert w is not None and w.size and np.all(np.diff(w) >= 0)
-    # the share of the calibration's wrong-class queries farther away: 1 below all, 0 above all, monotone
-    assert model.confidence(0.0) == 1.0 and model.confidence(w[-1] + 1.0) == 0.0
-    assert np.all(np.diff(model.confidence(np.linspace(0, w[-1] + 1, 50))) <= 0)
+    curve = model.confidence_curve
+    assert curve is not None and curve.n_right >= 5 and curve.n_wrong >= 5
+    # P(right class | distance): a probability, non-increasing with the distance
+    grid = np.linspace(0, 2 * curve.distance[-1] + 1, 50)
+    conf = model.confidence(grid)
+    assert np.all((conf >= 0) & (conf <= 1)) and np.all(np.diff(conf) <= 1e-12)
+    assert model.confidence(0.0) > model.confidence(grid[-1])
     still = np.full((40, DIM), 30.0)  # far from every motion
     frames = np.concatenate([still, protos[2], still])
     m = StreamMatcher(model)
