@@ -49,7 +49,7 @@ from .store import TorqueIndex
 
 #: largest relative change of any dimension's scale for which an edit keeps
 #: the stored scaling (and so reuses the stored calibration scores)
-MAX_SCALE_DRIFT = 0.01
+MAX_SCALE_DRIFT = 0.02
 
 
 def scale_drift(kept: np.ndarray, full: np.ndarray) -> float:

@@ -38,7 +38,8 @@ from __future__ import annotations
 import hashlib
 import time
 from dataclasses import asdict, dataclass, field, fields
-from typing import TYPE_CHECKING, Protocol
+from types import SimpleNamespace
+from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
 
@@ -70,9 +71,11 @@ __all__ = [
     "pattern_scales",
     "query_distances",
     "class_distances",
-    "ConfidenceCurve",
-    "calibration_candidates",
+    "ConfidenceModel",
+    "CONFIDENCE_LIVE",
+    "best_candidates",
     "fit_confidence",
+    "confidence_for",
     "threshold_from",
     "calibrate",
     "compute_matching",
@@ -771,94 +774,166 @@ def threshold_from(correct: np.ndarray, wrong: np.ndarray, s: ModelSettings) -> 
     return thr
 
 
-#: calibration candidates per query the confidence is fitted on: its nearest
-#: motions, as many as a ``best`` report lists by default (MatcherConfig.top_n)
-CONFIDENCE_TOP_N = 5
+# -- confidence ------------------------------------------------------------------
+#: the live settings the stored confidence fit assumes (``stream.matcher.MatcherConfig``'s
+#: defaults; ``prepare`` refits when its own differ)
+CONFIDENCE_LIVE = {"report_every": 5, "top_n": 5, "best_min_path": 8, "max_warp": 6.0}
 #: fewest right-class and wrong-class candidates a confidence fit needs
 CONFIDENCE_MIN_EACH = 5
 
 
 @dataclass
-class ConfidenceCurve:
-    """P(a candidate's class is right | its normalized distance), fitted on
-    the calibration: a monotone (non-increasing) step fit, each step flat
-    over the distances it pooled, linear between steps, flat beyond them.
+class ConfidenceModel:
+    """P(a ``best`` candidate's class is right | its normalized distance d
+    and the stream frames n under its path): ``1 / (1 + exp(-(c0 + c1 log d
+    + c2 log n)))``, a logistic fit on the candidates ``best`` offered while
+    the threshold run's queries (other actors' motions) streamed in
+    (``best_candidates``). The path length is in it because a ``best``
+    distance is a mean over a partial path: a few frames of anything find
+    some close piece of a wrong motion, so d alone says little (on the 10k
+    benchmark index right candidates were *farther* than wrong ones, AUC
+    0.72 the wrong way; d and n together 0.80, docs/matching.md).
 
-    distance : (K,) non-decreasing knots (normalized distance)
-    prob : (K,) non-increasing probabilities at the knots
-    n_right, n_wrong : calibration candidates of the query's class / of another class
+    coef : (3,) c0, c1, c2
+    n_right, n_wrong : candidates of the query's class / of another, fitted on
+    fit : the threshold and live settings of the fit (``CONFIDENCE_LIVE`` keys)
     """
 
-    distance: np.ndarray
-    prob: np.ndarray
+    coef: np.ndarray
     n_right: int
     n_wrong: int
+    fit: dict
 
-    def __call__(self, d: np.ndarray | float) -> np.ndarray | float:
-        out = np.interp(d, self.distance, self.prob)
+    def __call__(self, d: np.ndarray | float, n: np.ndarray | float) -> np.ndarray | float:
+        c = self.coef
+        z = c[0] + c[1] * np.log(np.maximum(d, 1e-9)) + c[2] * np.log(np.maximum(n, 1.0))
+        out = 0.5 * (1.0 + np.tanh(0.5 * z))  # the logistic function without overflow
         return float(out) if np.ndim(out) == 0 else out
 
+    def to_dict(self) -> dict:
+        return {"coef": [float(x) for x in self.coef], "n_right": self.n_right, "n_wrong": self.n_wrong,
+                "fit": dict(self.fit)}  # fmt: skip
 
-def calibration_candidates(
-    index: TorqueIndex, pats: PatternSet, rec: CalibrationRecord, scale: np.ndarray, top_n: int = CONFIDENCE_TOP_N
-) -> tuple[np.ndarray, np.ndarray]:
-    """What ``best`` would offer for each threshold-run query: its ``top_n``
-    nearest scored motions (a motion's best pattern), as (distance (n,)
-    normalized, right (n,) bool: the motion's label is the query's)."""
+    @classmethod
+    def from_dict(cls, d: dict) -> ConfidenceModel:
+        coef = np.asarray(d["coef"], dtype=np.float64)
+        if coef.shape != (3,) or not np.all(np.isfinite(coef)):
+            raise ValueError("confidence coefficients must be 3 finite numbers")
+        return cls(coef, int(d["n_right"]), int(d["n_wrong"]), dict(d.get("fit") or {}))
+
+
+def best_candidates(
+    index: TorqueIndex,
+    pats: PatternSet,
+    rec: CalibrationRecord,
+    scale: np.ndarray,
+    threshold: float,
+    settings: ModelSettings,
+    report_every: int = 5,
+    top_n: int = 5,
+    best_min_path: int = 8,
+    max_warp: float | None = 6.0,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The candidates ``best`` reports would offer while the threshold run's
+    queries stream in: each query (its warped frames) streamed through a
+    SpringBank of the patterns it was scored against (live eps and step
+    penalty, so the report rule resets cells as live), and every
+    ``report_every`` frames its ``top_n`` motions by the mean normalized
+    cost of their best current path (``SpringBank.best_positions``, as
+    ``StreamMatcher.best``). Returns (distance (n,) normalized, frames (n,)
+    stream frames under the path, right (n,) bool: the motion's label is the
+    query's). Cost: 80 queries x at most 96 patterns, whatever the index size."""
     labels, _ = _labels_actors(index)
-    qi = np.repeat(np.arange(len(rec.queries)), np.diff(rec.ptr))
-    norm = rec.score / scale[rec.pattern]
-    mot = pats.motion[rec.pattern]
-    keep = np.isfinite(norm)
-    qi, norm, mot = qi[keep], norm[keep], mot[keep]
-    order = np.lexsort((norm, mot, qi))  # per query and motion, best first
-    qi, norm, mot = qi[order], norm[order], mot[order]
-    first = np.ones(qi.size, dtype=bool)
-    first[1:] = (qi[1:] != qi[:-1]) | (mot[1:] != mot[:-1])
-    qi, norm, mot = qi[first], norm[first], mot[first]
-    order = np.lexsort((norm, qi))  # per query, nearest motion first
-    qi, norm, mot = qi[order], norm[order], mot[order]
-    start = np.searchsorted(qi, qi, side="left")
-    top = (np.arange(qi.size) - start) < top_n
-    right = labels[mot[top]] == labels[rec.queries[qi[top]]]
-    return norm[top], right
+    keys = motion_keys(index, settings.calibration_seed)
+    out_d, out_n, out_r = [], [], []
+    for qi, q in enumerate(rec.queries.tolist()):
+        ids = rec.pattern[rec.ptr[qi] : rec.ptr[qi + 1]]
+        if not ids.size:
+            continue
+        bank = SpringBank(index.n_dims, capacity=ids.size)
+        for p in ids.tolist():
+            bank.add_pattern(p, pats.data(index, p), eps=threshold * float(scale[p] * pats.length[p]),
+                             penalty=settings.step_penalty * float(pats.spread[p]))  # fmt: skip
+        slot_ids = np.asarray(bank.keys, dtype=np.int64)
+        mot = pats.motion[slot_ids]
+        right_m = labels[mot] == labels[q]
+        xq = _query_frames(index, q, settings, warp_factor(int(keys[q]), settings))
+        for t, x in enumerate(xq):
+            bank.step(x, t)
+            if t % report_every:
+                continue
+            _, per_cell, start = bank.best_positions(best_min_path, max_warp, t)
+            score = per_cell / scale[slot_ids]
+            ok = np.flatnonzero(np.isfinite(score))
+            if not ok.size:
+                continue
+            order = ok[np.lexsort((score[ok], mot[ok]))]  # per motion, best first
+            first = np.ones(order.size, dtype=bool)
+            first[1:] = mot[order][1:] != mot[order][:-1]
+            sel = order[first]
+            sel = sel[np.argsort(score[sel], kind="stable")][:top_n]
+            out_d.append(score[sel])
+            out_n.append(t - start[sel] + 1)
+            out_r.append(right_m[sel])
+    if not out_d:
+        return np.zeros(0), np.zeros(0), np.zeros(0, dtype=bool)
+    return np.concatenate(out_d), np.concatenate(out_n).astype(np.float64), np.concatenate(out_r)
 
 
-def fit_confidence(distance: np.ndarray, right: np.ndarray) -> ConfidenceCurve | None:
-    """Isotonic (pool-adjacent-violators) fit of ``right`` (0/1) on
-    ``distance``, non-increasing; None with fewer than
-    ``CONFIDENCE_MIN_EACH`` right or wrong candidates (one example per
-    class: nothing says how close a right match comes)."""
-    d = np.asarray(distance, dtype=np.float64)
+def fit_confidence(distance: np.ndarray, frames: np.ndarray, right: np.ndarray, fit: dict) -> ConfidenceModel | None:
+    """Logistic regression of ``right`` on (1, log distance, log frames)
+    (maximum likelihood, a tiny ridge so that separable data stays finite);
+    None with fewer than ``CONFIDENCE_MIN_EACH`` right or wrong candidates
+    (one example per class: nothing says how a right candidate looks)."""
+    from scipy.optimize import minimize
+
     y = np.asarray(right, dtype=np.float64)
     n_right = int(y.sum())
     if n_right < CONFIDENCE_MIN_EACH or y.size - n_right < CONFIDENCE_MIN_EACH:
         return None
-    # equal distances pooled first, so that no two steps share a distance
-    xs, inv = np.unique(d, return_inverse=True)
-    sy = np.bincount(inv, weights=y).tolist()
-    cnt = np.bincount(inv).tolist()
-    lo, hi = xs.tolist(), xs.tolist()
-    # pool adjacent violators: merge while a step's mean exceeds its predecessor's
-    by, bc, bl, bh = [], [], [], []
-    for i in range(len(xs)):
-        by.append(sy[i])
-        bc.append(cnt[i])
-        bl.append(lo[i])
-        bh.append(hi[i])
-        while len(by) > 1 and by[-1] / bc[-1] > by[-2] / bc[-2]:
-            y1, c1, h1 = by.pop(), bc.pop(), bh.pop()
-            bl.pop()
-            by[-1] += y1
-            bc[-1] += c1
-            bh[-1] = h1
-    p = np.asarray(by) / np.asarray(bc, dtype=np.float64)
-    # each step flat over its own distances (calibrated on the data), linear between steps
-    knots_d = np.ravel(np.column_stack([bl, bh]))
-    knots_p = np.repeat(p, 2)
-    keep = np.ones(knots_d.size, dtype=bool)
-    keep[1:] = knots_d[1:] != knots_d[:-1]  # a step of one distance: one knot
-    return ConfidenceCurve(knots_d[keep], knots_p[keep], n_right, int(y.size - n_right))
+    x = np.column_stack([np.ones(y.size), np.log(np.maximum(distance, 1e-9)), np.log(np.maximum(frames, 1.0))])
+    ridge = 1e-3
+
+    def loss(w: np.ndarray) -> tuple[float, np.ndarray]:
+        z = x @ w
+        p = 0.5 * (1.0 + np.tanh(0.5 * z))
+        return float(np.sum(np.logaddexp(0.0, z) - y * z) + ridge * w[1:] @ w[1:]), x.T @ (p - y) + 2 * ridge * np.r_[
+            0.0, w[1:]
+        ]
+
+    w = minimize(loss, np.zeros(3), jac=True, method="L-BFGS-B").x
+    return ConfidenceModel(w, n_right, int(y.size - n_right), dict(fit))
+
+
+def confidence_for(
+    index: TorqueIndex, md: MatchingData, scale: np.ndarray, threshold: float, settings: ModelSettings, live: Any
+) -> ConfidenceModel | None:
+    """The confidence model for a matcher at ``threshold`` with the live
+    settings ``live`` (an object with the ``CONFIDENCE_LIVE`` attributes, a
+    ``MatcherConfig``): the stored one when it was
+    fitted at the same threshold, scales and settings, else fitted now
+    (about a second or more; every calibrated index)."""
+    if md.record is None:
+        return None
+    kw = {k: getattr(live, k) for k in CONFIDENCE_LIVE}
+    key = {**kw, "threshold": float(threshold), "scale_sum": float(np.sum(scale))}
+    stored = md.confidence
+    if stored is not None and _same_fit(stored.fit, key):
+        return stored
+    d, n, r = best_candidates(index, md.patterns, md.record, scale, threshold, settings, **kw)
+    return fit_confidence(d, n, r, key)
+
+
+def _same_fit(a: dict, b: dict) -> bool:
+    if set(a) != set(b):
+        return False
+    for k, v in b.items():
+        if isinstance(v, float) and isinstance(a[k], (int, float)):
+            if not np.isclose(a[k], v, rtol=1e-9, atol=0):
+                return False
+        elif a[k] != v:
+            return False
+    return True
 
 
 @dataclass
@@ -872,8 +947,6 @@ class Calibration:
     mode : threshold mode (or "still ..." when nothing could be calibrated)
     seconds : cost of the SPRING runs (when they ran)
     n_patterns : most patterns one query was scored against
-    confidence : P(right class | distance) fitted on the calibration
-        (``fit_confidence``; None when it cannot be)
     """
 
     threshold: float
@@ -884,7 +957,6 @@ class Calibration:
     seconds: float
     n_queries: int
     n_patterns: int
-    confidence: ConfidenceCurve | None = None
 
     def summary(self) -> dict:
         if self.n_queries == 0:
@@ -901,13 +973,6 @@ class Calibration:
             "known_detected": float(np.mean(self.correct <= self.threshold)),
             "unknown_rejected": float(np.mean(self.wrong > self.threshold)),
             "correct_beats_wrong": float(np.mean(self.correct < self.wrong)),
-            "confidence_fit": None
-            if self.confidence is None
-            else {
-                "steps": len(self.confidence.prob),
-                "right": self.confidence.n_right,
-                "wrong": self.confidence.n_wrong,
-            },
         }
 
 
@@ -922,6 +987,8 @@ class MatchingData:
     patterns: PatternSet
     record: CalibrationRecord | None
     sampling: int = SAMPLING_VERSION
+    #: the ``best`` confidence fitted at the default threshold and live settings (``confidence_for``)
+    confidence: ConfidenceModel | None = None
 
     def calibration(self, index: TorqueIndex, s: ModelSettings) -> Calibration:
         """Scales and threshold for settings ``s`` (same run fields)."""
@@ -952,7 +1019,6 @@ class MatchingData:
             rec.seconds,
             len(rec.queries),
             n_pat,
-            fit_confidence(*calibration_candidates(index, pats, rec, scale)),
         )
 
 
@@ -966,4 +1032,11 @@ def compute_matching(
     pats = build_patterns(index, *pattern_frames(s, index.rate_hz), s.window_overlap)
     labels, _ = _labels_actors(index)
     rec = calibrate(index, pats, s, reuse) if len(set(labels) - {""}) >= 2 else None
-    return MatchingData(s, pats, rec)
+    md = MatchingData(s, pats, rec)
+    if rec is not None:  # the confidence at the defaults, what `prepare` reads unless its settings differ
+        try:
+            cal = md.calibration(index, s)
+        except MatcherError:  # no threshold can be calibrated (a single class): no confidence either
+            return md
+        md.confidence = confidence_for(index, md, cal.scale, cal.threshold, s, SimpleNamespace(**CONFIDENCE_LIVE))
+    return md

@@ -52,7 +52,7 @@ from typing import Any
 import numpy as np
 
 from .errors import IndexFileError
-from .matching import CalibrationRecord, MatchingData, ModelSettings, PatternSet, pose_pattern_table
+from .matching import CalibrationRecord, ConfidenceModel, MatchingData, ModelSettings, PatternSet, pose_pattern_table
 from .validate import check_archive, check_contents, parse_metadata
 
 FORMAT_NAME = "torquematch-index"
@@ -473,6 +473,7 @@ def save_index(index: TorqueIndex, path: str | os.PathLike, build_info: dict | N
             "calibrated": rec is not None,
             "seconds": round(rec.seconds, 3) if rec is not None else 0.0,
             "sampling": md.sampling,
+            "confidence": None if md.confidence is None else md.confidence.to_dict(),
         }
     meta = {
         "format": FORMAT_NAME,
@@ -659,6 +660,8 @@ def _load_matching(path: Path, index: TorqueIndex, arrays: dict, info: Any) -> M
                 or (rec.pattern.size and rec.pattern.max() >= len(motion))
             ):
                 raise ValueError("calibration record does not fit the patterns")
-    except (ValueError, TypeError, AttributeError) as exc:
+        conf = info.get("confidence")
+        confidence = ConfidenceModel.from_dict(conf) if isinstance(conf, dict) else None
+    except (ValueError, TypeError, AttributeError, KeyError) as exc:
         raise IndexFileError(path, f"inconsistent matcher data: {exc}") from None
-    return MatchingData(settings, pats, rec, sampling=sampling)
+    return MatchingData(settings, pats, rec, sampling=sampling, confidence=confidence)

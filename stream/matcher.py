@@ -62,13 +62,14 @@ from ..index import neighbours
 from ..index.errors import MatcherError
 from ..index.matching import (
     Calibration,
-    ConfidenceCurve,
+    ConfidenceModel,
     MatchingData,
     ModelSettings,
     PatternSet,
     PoseSearch,
     build_patterns,
     compute_matching,
+    confidence_for,
     pattern_frames,
     time_warp,
 )
@@ -277,21 +278,22 @@ class MatcherModel:
     source: str = "file"
     #: the recognizer's class margin (``MatcherConfig.class_margin``; None: off)
     margin: float | None = None
-    #: P(right class | normalized distance) fitted on the calibration
-    #: (``index.matching.fit_confidence``): the ``confidence`` of candidates; None: not calibrated
-    confidence_curve: ConfidenceCurve | None = None
+    #: P(right class | distance, path frames) fitted on the calibration
+    #: (``index.matching.confidence_for``): the ``confidence`` of candidates; None: not calibrated
+    confidence_model: ConfidenceModel | None = None
     #: (motions,) int32 class id of each motion (equal labels, equal ids; the kNN agreement cue)
     label_ids: np.ndarray | None = None
 
-    def confidence(self, distance: np.ndarray | float) -> np.ndarray | float | None:
-        """The probability that a candidate at normalized ``distance`` has the
-        right class, fitted on the index's own calibration queries (other
-        actors' motions, their nearest candidates right or wrong; monotone in
-        the distance): the same meaning on every calibrated index (0.8: four
-        in five such candidates are right). None without a calibration, or
-        with too few right-class matches in it (one example per class)."""
-        c = self.confidence_curve
-        return None if c is None else c(distance)
+    def confidence(self, distance: np.ndarray | float, frames: np.ndarray | float) -> np.ndarray | float | None:
+        """The probability that a ``best`` candidate at normalized
+        ``distance``, its path over ``frames`` stream frames, has the right
+        class: fitted on the index's own calibration queries (other actors'
+        motions streamed in, the candidates they got, right or wrong), so the
+        same meaning on every calibrated index (0.8: four in five such
+        candidates are right). None without a calibration, or with too few
+        right-class candidates in it (one example per class)."""
+        c = self.confidence_model
+        return None if c is None else c(distance, frames)
 
     def pattern_data(self, p: int) -> np.ndarray:
         """Scaled features (m, D) of pattern p."""
@@ -359,7 +361,9 @@ def prepare(index: TorqueIndex, config: MatcherConfig | None = None, search: Pos
         prepare_s=time.perf_counter() - t0,
         source=source,
         margin=cfg.class_margin,
-        confidence_curve=None if calibration is None else calibration.confidence,
+        confidence_model=None
+        if calibration is None
+        else confidence_for(index, md, scale, threshold, cfg.model_settings(), cfg),
         label_ids=_label_ids([m.get("label") for m in index.motions]),
     )
 
@@ -857,7 +861,7 @@ class StreamMatcher:
             for k in sel:
                 i = int(motion[k])
                 frame = int(self.patterns.offset[keys[k]] + pos[k])
-                conf = self.model.confidence(float(score[k]))
+                conf = self.model.confidence(float(score[k]), self._tick - int(t_from[k]) + 1)
                 agree = self._agreement_of(int(t_from[k]), self._tick, i)
                 cands.append(
                     {

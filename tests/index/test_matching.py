@@ -38,22 +38,29 @@ def test_one_example_per_class_and_a_single_class_serve(sample_dir, tmp_path):
     assert m1.calibration.mode.startswith("still") and m1.threshold == pytest.approx(1.1)
 
 
-def test_confidence_fit_is_a_monotone_calibrated_step_fit():
-    from torquematch.index.matching import fit_confidence, pick_stable
+def test_confidence_fit_is_a_calibrated_logistic_model():
+    from torquematch.index.matching import ConfidenceModel, fit_confidence, pick_stable
 
     rng = np.random.default_rng(0)
-    # right candidates near, wrong ones far, overlapping: P(right | d) falls from ~1 to ~0
-    d = np.concatenate([rng.uniform(0.0, 1.0, 400), rng.uniform(0.5, 1.5, 400)])
-    right = np.arange(800) < 400
-    c = fit_confidence(d, right)
-    assert c is not None and (c.n_right, c.n_wrong) == (400, 400)
-    assert np.all(np.diff(c.distance) > 0) and np.all(np.diff(c.prob) <= 0)  # one knot per distance
-    assert c(0.2) > 0.9 and c(1.3) < 0.1 and c(-1.0) == c.prob[0] and c(9.0) == c.prob[-1]
-    # in the overlap both are equally likely: about one half
-    assert abs(float(np.mean(c(np.linspace(0.6, 0.9, 20)))) - 0.5) < 0.15
-    # calibrated on its own data: the mean predicted probability equals the share right
-    assert float(np.mean(c(d))) == pytest.approx(0.5, abs=0.02)
-    assert fit_confidence(d[:404], right[:404]) is None  # 4 wrong candidates: too few to fit
+    # candidates drawn from a known logistic law: the fit finds it again and is calibrated per bin
+    n = 4000
+    dist, frames = rng.uniform(0.1, 1.5, n), rng.uniform(8, 80, n)
+    true = ConfidenceModel(np.array([-4.0, 1.0, 1.2]), 0, 0, {})
+    right = rng.random(n) < true(dist, frames)
+    c = fit_confidence(dist, frames, right, {"top_n": 5})
+    assert c is not None and (c.n_right, c.n_wrong) == (int(right.sum()), int((~right).sum()))
+    np.testing.assert_allclose(c.coef, true.coef, atol=0.35)
+    p = c(dist, frames)
+    assert np.all((p > 0) & (p < 1))
+    # the mean predicted probability is the share right (a property of the logistic maximum likelihood)
+    assert float(np.mean(p)) == pytest.approx(float(right.mean()), abs=2e-3)
+    for lo, hi in ((0.0, 0.2), (0.2, 0.4), (0.4, 0.6), (0.6, 1.0)):
+        sel = (p >= lo) & (p < hi)
+        assert sel.sum() > 100 and abs(float(right[sel].mean()) - float(p[sel].mean())) < 0.05
+    assert c(0.5, 50) > c(0.5, 8)  # longer paths are likelier right
+    # stored as JSON numbers
+    assert ConfidenceModel.from_dict(c.to_dict())(0.4, 20) == c(0.4, 20)
+    assert fit_confidence(dist[:10], frames[:10], np.arange(10) < 4, {}) is None  # too few of each
     # stable picks: adding a motion changes at most the picks it displaces
     labels = np.array(["a", "b", "c"] * 10)
     keys = np.arange(30, dtype=np.uint64) * np.uint64(7919)

@@ -177,13 +177,12 @@ def test_best_reports_carry_a_calibrated_confidence_and_an_open_set_state(synth)
 
     index, protos, _ = synth
     model = prepare(index, MatcherConfig(report_every=1, top_n=3))
-    curve = model.confidence_curve
-    assert curve is not None and curve.n_right >= 5 and curve.n_wrong >= 5
-    # P(right class | distance): a probability, non-increasing with the distance
-    grid = np.linspace(0, 2 * curve.distance[-1] + 1, 50)
-    conf = model.confidence(grid)
-    assert np.all((conf >= 0) & (conf <= 1)) and np.all(np.diff(conf) <= 1e-12)
-    assert model.confidence(0.0) > model.confidence(grid[-1])
+    cm = model.confidence_model
+    assert cm is not None and cm.n_right >= 5 and cm.n_wrong >= 5
+    # P(right class | distance, path frames): a probability, fitted with the matcher's own settings
+    grid = np.linspace(0.01, 3.0, 50)
+    conf = model.confidence(grid, 20)
+    assert np.all((conf >= 0) & (conf <= 1)) and cm.fit["top_n"] == 3
     still = np.full((40, DIM), 30.0)  # far from every motion
     frames = np.concatenate([still, protos[2], still])
     m = StreamMatcher(model)
