@@ -428,6 +428,8 @@ class RunStats:
     pairs_run: int = 0
     pairs_reused: int = 0
     cells: int = 0
+    #: the confidence fit after the runs (``confidence_for``), s
+    confidence_s: float = 0.0
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -1038,5 +1040,7 @@ def compute_matching(
             cal = md.calibration(index, s)
         except MatcherError:  # no threshold can be calibrated (a single class): no confidence either
             return md
+        t0 = time.perf_counter()
         md.confidence = confidence_for(index, md, cal.scale, cal.threshold, s, SimpleNamespace(**CONFIDENCE_LIVE))
+        rec.stats.confidence_s = round(time.perf_counter() - t0, 3)
     return md

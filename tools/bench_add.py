@@ -11,6 +11,9 @@ Copies ``--db`` into ``--work`` (the source is never written), then on the copy:
    calibration, save), with the SPRING pair runs done and reused;
 3. ``remove`` of the added clips, one at a time, in reverse.
 
+The calibration seconds of steps 2 and 3 include the confidence fit
+(``index.matching.confidence_for``), a fixed cost whatever the index size.
+
 Wall and CPU seconds, the load average at each step, and the machine line.
 The machine is shared: wall times are noisy, the pair counts are not.
 """
@@ -41,6 +44,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--db", required=True, help="index to copy (read only)")
     ap.add_argument("--work", required=True, help="folder for the copy")
     ap.add_argument("--json", default=None, help="write the figures here")
+    ap.add_argument("--no-full", action="store_true", help="skip step 1 (the copy's record is already current)")
     ap.add_argument("clips", nargs="+", help="motion files to add, one at a time")
     args = ap.parse_args(argv)
 
@@ -63,12 +67,13 @@ def main(argv: list[str] | None = None) -> int:
 
     index = load_index(db)
     settings = index.matching.settings if index.matching is not None else None
-    md, w, c = _timed(lambda: compute_matching(index, settings))
-    index.matching = md
-    st = md.record.stats
-    row("full calibration", w, c, index, {"pairs_run": st.pairs_run, "pairs_reused": st.pairs_reused,
-                                          "patterns": len(md.patterns), "cells": st.cells})  # fmt: skip
-    save_index(index, db, build_info=index.metadata.get("build"))
+    if not args.no_full:
+        md, w, c = _timed(lambda: compute_matching(index, settings))
+        index.matching = md
+        st = md.record.stats
+        row("full calibration", w, c, index, {"pairs_run": st.pairs_run, "pairs_reused": st.pairs_reused,
+                                              "patterns": len(md.patterns), "cells": st.cells})  # fmt: skip
+        save_index(index, db, build_info=index.metadata.get("build"))
     names = []
     for clip in args.clips:
         index = load_index(db)
