@@ -127,6 +127,12 @@ def _add_scaling_options(p: argparse.ArgumentParser) -> None:
     )
 
 
+def _drift(args: argparse.Namespace) -> float:
+    if not args.max_scale_drift >= 0:
+        raise _user_error(f"--max-scale-drift must be >= 0, got {args.max_scale_drift}")
+    return 0.0 if args.rescale else args.max_scale_drift
+
+
 def _edit_summary(new: Any) -> str:
     """The scaling decision and the calibration work of the last edit, one line."""
     change = (new.metadata.get("build", {}).get("edits") or [{}])[-1]
@@ -145,8 +151,8 @@ def _run_add(args: argparse.Namespace) -> int:
     from .edit import add_files, with_matching
     from .store import load_index, save_index
 
+    drift = _drift(args)
     index = load_index(args.db)
-    drift = 0.0 if args.rescale else args.max_scale_drift
     new, report = add_files(index, args.files, label=args.label, jobs=args.jobs, progress=sys.stderr,
                             max_scale_drift=drift)  # fmt: skip
     with_matching(new, index)
@@ -171,8 +177,8 @@ def _run_remove(args: argparse.Namespace) -> int:
     from .edit import remove_motions, with_matching
     from .store import load_index, save_index
 
+    drift = _drift(args)
     index = load_index(args.db)
-    drift = 0.0 if args.rescale else args.max_scale_drift
     new = with_matching(remove_motions(index, args.motions, drift), index)
     save_index(new, args.db, build_info=new.metadata.get("build"))
     print(

@@ -110,9 +110,10 @@ def mode_threshold(s: dict, mode: dict) -> float:
 
 
 def confidence_check(splits: list[dict], levels=(0.5, 0.8, 0.9, 0.95)) -> dict:
-    """Does ``MatcherModel.confidence`` mean the same on every index? It is the
-    share of the index's own wrong-class calibration queries farther than a
-    distance, so an unknown action (a class left out) should reach confidence
+    """Did the former ``MatcherModel.confidence`` (before the calibrated
+    probability of tools/confidence_reliability.py) mean the same on every
+    index? It was the share of the index's own wrong-class calibration
+    queries farther than a distance, so an unknown action (a class left out) should reach confidence
     >= c about 1 - c of the time on any index. Per level: the share of unknown
     clips whose deciding match (no match: confidence 0) reaches it, pooled and
     per held-out actor, and the share of known clips recognized with it."""

@@ -70,6 +70,10 @@ def test_cli_add_and_remove(clips, tmp_path, capsys):
     db = tmp_path / "db.tqm"
     assert main(["build", *clips[:2], "--out", str(db), "--jobs", "1"]) == 0
     assert main(["add", str(db), clips[2], "--label", "mine"]) == 0
+    err = capsys.readouterr().err
+    assert "scaling recomputed" in err and "SPRING pair runs" in err  # 2 clips + 1: far over the drift limit
+    assert main(["add", str(db), clips[3], "--max-scale-drift", "-1"]) == 1
+    assert "--max-scale-drift must be >= 0" in capsys.readouterr().err
     idx = load_index(db)
     assert idx.n_motions == 3 and idx.motions[2]["label"] == "mine"
     assert main(["remove", str(db), idx.motions[0]["name"]]) == 0
