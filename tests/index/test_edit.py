@@ -9,7 +9,7 @@ from torquematch.index.build import build_index
 from torquematch.index.edit import add_features, add_files, remove_motions, with_matching
 from torquematch.index.errors import UsageError
 from torquematch.index.features import FeatureConfig
-from torquematch.index.store import load_index
+from torquematch.index.store import load_index, save_index
 from torquematch.stream.cli import main
 
 
@@ -185,3 +185,36 @@ def test_kept_scaling_stays_within_its_documented_bound(hdm05_feats):
     # over the default drift limit the edit recomputes the scaling: the rebuild exactly
     redo = add_features(base, feats[24:], recs[24:])
     assert redo.metadata["build"]["edits"][-1]["scaling"] == ("recomputed" if np.max(np.abs(r - 1)) > 0.01 else "kept")
+
+
+def test_an_older_sampling_record_is_recalibrated_whole(clips, tmp_path):
+    db = tmp_path / "db.tqm"
+    idx, _ = build_index(clips, db, FeatureConfig(), jobs=1, progress=None)
+    if idx.matching.record is None:
+        pytest.skip("the sample clips give no calibration record")
+    stored = load_index(db)
+    assert stored.matching.sampling == 2
+    stored.matching.sampling = 1  # as written before the hash-based sampling
+    save_index(stored, db)
+    old = load_index(db)
+    assert old.matching.sampling == 1
+    new = with_matching(remove_motions(old, [old.motions[0]["name"]], np.inf), old)
+    cal = new.metadata["build"]["edits"][-1]["calibration"]
+    assert "sampling version 1" in cal["full"]
+
+
+def test_the_confidence_fit_is_stored_and_used_by_prepare(hdm05_feats, tmp_path):
+    from torquematch.index.matching import compute_matching
+    from torquematch.stream.matcher import MatcherConfig, prepare
+
+    feats, recs = hdm05_feats
+    ix = _index(feats, recs)
+    ix.matching = compute_matching(ix)
+    assert ix.matching.confidence is not None
+    save_index(ix, tmp_path / "c.tqm")
+    back = load_index(tmp_path / "c.tqm")
+    np.testing.assert_array_equal(back.matching.confidence.coef, ix.matching.confidence.coef)
+    # the defaults: the stored fit as it is; another threshold: fitted anew for it
+    assert prepare(back, MatcherConfig()).confidence_model is back.matching.confidence
+    other = prepare(back, MatcherConfig(reject_fraction=0.9)).confidence_model
+    assert other is not back.matching.confidence and other.fit["threshold"] != back.matching.confidence.fit["threshold"]
