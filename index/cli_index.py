@@ -141,6 +141,7 @@ def _edit_summary(new: Any) -> str:
     if cal:
         out += (
             f"; calibration: {cal['pairs_run']} SPRING pair runs, {cal['pairs_reused']} reused, {cal['seconds']:.1f} s"
+            f", confidence fit {cal.get('confidence_s', 0):.1f} s"
         )
         if cal.get("full"):
             out += f" (all recomputed: {cal['full']})"
