@@ -72,7 +72,7 @@ def with_matching(index: TorqueIndex, like: TorqueIndex | None = None) -> Torque
 
     settings = like.matching.settings if like is not None and like.matching is not None else ModelSettings()
     reuse, why = reusable_pairs(like, index, settings) if like is not None else ({}, "no previous index")
-    index.matching = compute_matching(index, settings, reuse)
+    index.matching = compute_matching(index, settings, reuse, like if reuse else None)
     rec = index.matching.record
     edits = (index.metadata or {}).get("build", {}).get("edits")
     if edits and rec is not None:

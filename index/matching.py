@@ -76,6 +76,7 @@ __all__ = [
     "best_candidates",
     "fit_confidence",
     "confidence_for",
+    "reusable_rows",
     "threshold_from",
     "calibrate",
     "compute_matching",
@@ -428,8 +429,9 @@ class RunStats:
     pairs_run: int = 0
     pairs_reused: int = 0
     cells: int = 0
-    #: the confidence fit after the runs (``confidence_for``), s
+    #: the confidence fit after the runs (``confidence_for``), s, and its queries whose rows were reused
     confidence_s: float = 0.0
+    confidence_queries_reused: int = 0
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -799,12 +801,17 @@ class ConfidenceModel:
     coef : (3,) c0, c1, c2
     n_right, n_wrong : candidates of the query's class / of another, fitted on
     fit : the threshold and live settings of the fit (``CONFIDENCE_LIVE`` keys)
+    rows : the candidates themselves (below)
     """
 
     coef: np.ndarray
     n_right: int
     n_wrong: int
     fit: dict
+    #: the candidates it was fitted on, per threshold-run query (``best_candidates``):
+    #: (query (n,) int64 row of ``record.queries``, distance, frames (n,) float64, right (n,) bool),
+    #: stored so that an edit refits on them, streaming again only the queries that changed
+    rows: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None = None
 
     def __call__(self, d: np.ndarray | float, n: np.ndarray | float) -> np.ndarray | float:
         c = self.coef
@@ -835,22 +842,32 @@ def best_candidates(
     top_n: int = 5,
     best_min_path: int = 8,
     max_warp: float | None = 6.0,
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    reuse: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] | None = None,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """The candidates ``best`` reports would offer while the threshold run's
     queries stream in: each query (its warped frames) streamed through a
     SpringBank of the patterns it was scored against (live eps and step
     penalty, so the report rule resets cells as live), and every
     ``report_every`` frames its ``top_n`` motions by the mean normalized
     cost of their best current path (``SpringBank.best_positions``, as
-    ``StreamMatcher.best``). Returns (distance (n,) normalized, frames (n,)
-    stream frames under the path, right (n,) bool: the motion's label is the
-    query's). Cost: 80 queries x at most 96 patterns, whatever the index size."""
+    ``StreamMatcher.best``). Returns (query (n,) row of ``rec.queries``,
+    distance (n,) normalized, frames (n,) stream frames under the path, right
+    (n,) bool: the motion's label is the query's). ``reuse``: {query row:
+    (distance, frames, right)} taken as they are (``reusable_rows``). Cost:
+    80 queries x at most 96 patterns, whatever the index size."""
     labels, _ = _labels_actors(index)
     keys = motion_keys(index, settings.calibration_seed)
-    out_d, out_n, out_r = [], [], []
+    out_q, out_d, out_n, out_r = [], [], [], []
     for qi, q in enumerate(rec.queries.tolist()):
         ids = rec.pattern[rec.ptr[qi] : rec.ptr[qi + 1]]
         if not ids.size:
+            continue
+        if reuse and qi in reuse:
+            d, n, r = reuse[qi]
+            out_q.append(np.full(len(d), qi, dtype=np.int64))
+            out_d.append(d)
+            out_n.append(n)
+            out_r.append(r)
             continue
         bank = SpringBank(index.n_dims, capacity=ids.size)
         for p in ids.tolist():
@@ -874,15 +891,67 @@ def best_candidates(
             first[1:] = mot[order][1:] != mot[order][:-1]
             sel = order[first]
             sel = sel[np.argsort(score[sel], kind="stable")][:top_n]
+            out_q.append(np.full(sel.size, qi, dtype=np.int64))
             out_d.append(score[sel])
-            out_n.append(t - start[sel] + 1)
+            out_n.append((t - start[sel] + 1).astype(np.float64))
             out_r.append(right_m[sel])
     if not out_d:
-        return np.zeros(0), np.zeros(0), np.zeros(0, dtype=bool)
-    return np.concatenate(out_d), np.concatenate(out_n).astype(np.float64), np.concatenate(out_r)
+        return np.zeros(0, dtype=np.int64), np.zeros(0), np.zeros(0), np.zeros(0, dtype=bool)
+    return np.concatenate(out_q), np.concatenate(out_d), np.concatenate(out_n), np.concatenate(out_r).astype(bool)
 
 
-def fit_confidence(distance: np.ndarray, frames: np.ndarray, right: np.ndarray, fit: dict) -> ConfidenceModel | None:
+def reusable_rows(
+    old: TorqueIndex, new: TorqueIndex, md: MatchingData, scale: np.ndarray, threshold: float, live: dict
+) -> dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """The candidate rows of ``old``'s stored confidence fit that
+    ``best_candidates`` may take for ``new`` (its matching data ``md``, at
+    ``scale`` and ``threshold``): a query's rows, when the same motion (by
+    name) is a query of both, scored against the same patterns (by motion
+    name, offset, length) of the same scales, bit for bit, at the same
+    threshold and live settings: its stream through the bank is then the
+    same. {new query row: (distance, frames, right)}."""
+    omd = old.matching
+    oc = omd.confidence if omd is not None else None
+    if oc is None or oc.rows is None or omd.record is None or md.record is None:
+        return {}
+    if oc.fit.get("threshold") != float(threshold) or any(oc.fit.get(k) != v for k, v in live.items()):
+        return {}
+    if not (np.array_equal(old.offset, new.offset) and np.array_equal(old.scale, new.scale)):
+        return {}
+    try:
+        old_scale = omd.calibration(old, omd.settings).scale
+    except MatcherError:
+        return {}
+    on = [str(m.get("name")) for m in old.motions]
+    nn = [str(m.get("name")) for m in new.motions]
+    if len(set(on)) != len(on) or len(set(nn)) != len(nn):
+        return {}
+    orec, opats, nrec, npats = omd.record, omd.patterns, md.record, md.patterns
+
+    def pattern_keys(names: list[str], pats: PatternSet, ids: np.ndarray) -> list[tuple]:
+        return [(names[pats.motion[p]], int(pats.offset[p]), int(pats.length[p])) for p in ids.tolist()]
+
+    old_row = {on[q]: i for i, q in enumerate(orec.queries.tolist())}
+    qrows, d, n, r = oc.rows
+    out = {}
+    for qi, q in enumerate(nrec.queries.tolist()):
+        oi = old_row.get(nn[q])
+        if oi is None:
+            continue
+        ids = nrec.pattern[nrec.ptr[qi] : nrec.ptr[qi + 1]]
+        oids = orec.pattern[orec.ptr[oi] : orec.ptr[oi + 1]]
+        if pattern_keys(nn, npats, ids) != pattern_keys(on, opats, oids):
+            continue
+        if not np.array_equal(scale[ids], old_scale[oids]):
+            continue
+        sel = qrows == oi
+        out[qi] = (d[sel], n[sel], r[sel])
+    return out
+
+
+def fit_confidence(
+    distance: np.ndarray, frames: np.ndarray, right: np.ndarray, fit: dict, query: np.ndarray | None = None
+) -> ConfidenceModel | None:
     """Logistic regression of ``right`` on (1, log distance, log frames)
     (maximum likelihood, a tiny ridge so that separable data stays finite);
     None with fewer than ``CONFIDENCE_MIN_EACH`` right or wrong candidates
@@ -904,17 +973,29 @@ def fit_confidence(distance: np.ndarray, frames: np.ndarray, right: np.ndarray, 
         ]
 
     w = minimize(loss, np.zeros(3), jac=True, method="L-BFGS-B").x
-    return ConfidenceModel(w, n_right, int(y.size - n_right), dict(fit))
+    rows = None
+    if query is not None:
+        rows = (np.asarray(query, dtype=np.int64), np.asarray(distance, dtype=np.float64),
+                np.asarray(frames, dtype=np.float64), np.asarray(right, dtype=bool))  # fmt: skip
+    return ConfidenceModel(w, n_right, int(y.size - n_right), dict(fit), rows)
 
 
 def confidence_for(
-    index: TorqueIndex, md: MatchingData, scale: np.ndarray, threshold: float, settings: ModelSettings, live: Any
+    index: TorqueIndex,
+    md: MatchingData,
+    scale: np.ndarray,
+    threshold: float,
+    settings: ModelSettings,
+    live: Any,
+    previous: TorqueIndex | None = None,
 ) -> ConfidenceModel | None:
     """The confidence model for a matcher at ``threshold`` with the live
     settings ``live`` (an object with the ``CONFIDENCE_LIVE`` attributes, a
     ``MatcherConfig``): the stored one when it was
     fitted at the same threshold, scales and settings, else fitted now
-    (about a second or more; every calibrated index)."""
+    (about a second or more; every calibrated index). ``previous``: the
+    index before an edit, whose stored candidate rows are reused where valid
+    (``reusable_rows``): the same fit, fewer queries streamed."""
     if md.record is None:
         return None
     kw = {k: getattr(live, k) for k in CONFIDENCE_LIVE}
@@ -922,8 +1003,11 @@ def confidence_for(
     stored = md.confidence
     if stored is not None and _same_fit(stored.fit, key):
         return stored
-    d, n, r = best_candidates(index, md.patterns, md.record, scale, threshold, settings, **kw)
-    return fit_confidence(d, n, r, key)
+    rows = reusable_rows(previous, index, md, scale, threshold, kw) if previous is not None else {}
+    q, d, n, r = best_candidates(index, md.patterns, md.record, scale, threshold, settings, **kw, reuse=rows)
+    if md.record.stats is not None:
+        md.record.stats.confidence_queries_reused = len(rows)
+    return fit_confidence(d, n, r, key, q)
 
 
 def _same_fit(a: dict, b: dict) -> bool:
@@ -1025,11 +1109,15 @@ class MatchingData:
 
 
 def compute_matching(
-    index: TorqueIndex, settings: ModelSettings | None = None, reuse: dict[PairKey, float] | None = None
+    index: TorqueIndex,
+    settings: ModelSettings | None = None,
+    reuse: dict[PairKey, float] | None = None,
+    previous: TorqueIndex | None = None,
 ) -> MatchingData:
     """Patterns and calibration record of ``index`` (what ``build`` stores);
     ``reuse``: pair scores of a previous record (``reusable_pairs``), not run
-    again: the result is the same, only cheaper."""
+    again; ``previous``: the index before an edit, whose confidence rows are
+    reused where valid. The result is the same, only cheaper."""
     s = settings or ModelSettings()
     pats = build_patterns(index, *pattern_frames(s, index.rate_hz), s.window_overlap)
     labels, _ = _labels_actors(index)
@@ -1041,6 +1129,7 @@ def compute_matching(
         except MatcherError:  # no threshold can be calibrated (a single class): no confidence either
             return md
         t0 = time.perf_counter()
-        md.confidence = confidence_for(index, md, cal.scale, cal.threshold, s, SimpleNamespace(**CONFIDENCE_LIVE))
+        live = SimpleNamespace(**CONFIDENCE_LIVE)
+        md.confidence = confidence_for(index, md, cal.scale, cal.threshold, s, live, previous)
         rec.stats.confidence_s = round(time.perf_counter() - t0, 3)
     return md

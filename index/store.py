@@ -64,6 +64,8 @@ DEFAULT_SCALING = "group"  # chosen on the HDM05 evaluation, see docs/retrieval.
 _ARRAYS = ("features", "pose_motion", "pose_frame", "motion_start", "scale_offset", "scale_scale")
 _PATTERN_ARRAYS = ("pat_motion", "pat_offset", "pat_length", "pat_spread")
 _RECORD_ARRAYS = ("cal_scale_queries", "cal_scale_scores", "cal_queries", "cal_ptr", "cal_pattern", "cal_score")
+# the candidates the confidence was fitted on (optional: an edit reuses them, ConfidenceModel.rows)
+_CONFIDENCE_ARRAYS = ("conf_query", "conf_distance", "conf_frames", "conf_right")
 _MOTION_KEYS = ("name", "label", "actor", "source", "n_frames", "rate_hz")
 # Smallest scale allowed, relative to the largest: a constant dimension
 # (e.g. a joint that never moves in the database) must not blow up to inf.
@@ -415,7 +417,7 @@ def _config_or_dict(d: dict) -> Any:
 
 def _checksum(arrays: dict[str, np.ndarray], meta_without_checksum: dict) -> str:
     h = hashlib.sha256()
-    for name in [a for a in _ARRAYS + _PATTERN_ARRAYS + _RECORD_ARRAYS if a in arrays]:
+    for name in [a for a in _ARRAYS + _PATTERN_ARRAYS + _RECORD_ARRAYS + _CONFIDENCE_ARRAYS if a in arrays]:
         a = np.ascontiguousarray(arrays[name])
         h.update(f"{name}|{a.dtype.str}|{a.shape}|".encode())
         h.update(a.tobytes())
@@ -468,6 +470,8 @@ def save_index(index: TorqueIndex, path: str | os.PathLike, build_info: dict | N
                 cal_pattern=rec.pattern,
                 cal_score=rec.score,
             )
+        if md.confidence is not None and md.confidence.rows is not None:
+            arrays.update(zip(_CONFIDENCE_ARRAYS, md.confidence.rows))
         matching = {
             "settings": md.settings.run_key(),
             "calibrated": rec is not None,
@@ -551,7 +555,7 @@ def load_index(path: str | os.PathLike, expect_config: Any = None) -> TorqueInde
             missing = [a for a in _ARRAYS if a not in names]
             if missing:
                 raise IndexFileError(path, f"not a complete torquematch index: missing array(s) {', '.join(missing)}")
-            for a in _ARRAYS + _PATTERN_ARRAYS + _RECORD_ARRAYS:
+            for a in _ARRAYS + _PATTERN_ARRAYS + _RECORD_ARRAYS + _CONFIDENCE_ARRAYS:
                 if a in names:
                     arrays[a] = npz[a]
     except IndexFileError:
@@ -662,6 +666,13 @@ def _load_matching(path: Path, index: TorqueIndex, arrays: dict, info: Any) -> M
                 raise ValueError("calibration record does not fit the patterns")
         conf = info.get("confidence")
         confidence = ConfidenceModel.from_dict(conf) if isinstance(conf, dict) else None
+        if confidence is not None and rec is not None and all(a in arrays for a in _CONFIDENCE_ARRAYS):
+            q, d, n, r = (np.asarray(arrays[a]) for a in _CONFIDENCE_ARRAYS)
+            if not (q.ndim == 1 and q.shape == d.shape == n.shape == r.shape) or (
+                q.size and not 0 <= q.min() <= q.max() < len(rec.queries)
+            ):
+                raise ValueError("confidence rows do not fit the calibration record")
+            confidence.rows = (q.astype(np.int64), d.astype(np.float64), n.astype(np.float64), r.astype(bool))
     except (ValueError, TypeError, AttributeError, KeyError) as exc:
         raise IndexFileError(path, f"inconsistent matcher data: {exc}") from None
     return MatchingData(settings, pats, rec, sampling=sampling, confidence=confidence)

@@ -135,6 +135,12 @@ def test_incremental_add_and_remove_equal_a_calibration_from_scratch(hdm05_feats
         scratch = _index(feats[: n0 + k], recs[: n0 + k], like=base)
         scratch.matching = compute_matching(scratch)
         _same_record(new.matching.record, scratch.matching.record)
+        # the confidence fit too (its stored candidate rows reused where still valid)
+        ca, cb = new.matching.confidence, scratch.matching.confidence
+        assert ca is not None and cb is not None
+        np.testing.assert_allclose(ca.coef, cb.coef, rtol=0, atol=1e-9)
+        for ra, rb in zip(ca.rows, cb.rows):
+            np.testing.assert_allclose(ra, rb, rtol=0, atol=1e-12)
         inc, ful = new.matching.record.stats, scratch.matching.record.stats
         # the same pairs were asked for; far fewer SPRING runs done
         assert inc.pairs_run + inc.pairs_reused == ful.pairs_run + ful.pairs_reused
