@@ -31,8 +31,9 @@ against their queries, the added motions as queries, the pairs whose kNN
 gating or random pick changed. Not reused (a full calibration, as
 ``build``): a recomputed scaling, other run settings, a record of an older
 sampling version. The confidence of ``best`` candidates
-(``index.matching.confidence_for``) is fitted anew after every edit, a fixed
-cost (80 query streams) whatever was added. Added motions go last, in the order given; a rebuild from
+(``index.matching.confidence_for``) is fitted anew after every edit, on the
+stored candidate rows of the queries whose stream did not change and new
+streams of the others (all 80 when the threshold moved: a fixed cost). Added motions go last, in the order given; a rebuild from
 a sorted file list may order motions differently, which changes nothing but
 motion numbers.
 """
