@@ -33,9 +33,9 @@ gating or random pick changed. Not reused (a full calibration, as
 sampling version. The confidence of ``best`` candidates
 (``index.matching.confidence_for``) is fitted anew after every edit, on the
 stored candidate rows of the queries whose stream did not change and new
-streams of the others (all 80 when the threshold moved: a fixed cost). Added motions go last, in the order given; a rebuild from
-a sorted file list may order motions differently, which changes nothing but
-motion numbers.
+streams of the others (all 80 when the threshold moved: a fixed cost).
+Added motions go last, in the order given; a rebuild from a sorted file list
+may order motions differently, which changes nothing but motion numbers.
 """
 
 from __future__ import annotations
