@@ -77,6 +77,7 @@ __all__ = [
     "fit_confidence",
     "confidence_for",
     "reusable_rows",
+    "reusable_gate",
     "threshold_from",
     "calibrate",
     "compute_matching",
@@ -293,6 +294,7 @@ class CalibrationRecord:
     pattern : (nnz,) int64, score : (nnz,) float64, their best d/m
     seconds : cost of the two runs
     stats : their work (pairs run and reused; not stored in the file)
+    gate : the kNN neighbours of the threshold run's queries (below)
     """
 
     scale_queries: np.ndarray
@@ -303,6 +305,11 @@ class CalibrationRecord:
     score: np.ndarray
     seconds: float = 0.0
     stats: RunStats = field(default_factory=lambda: RunStats())
+    #: the threshold run's kNN gating, per query its strided frames' ``knn_k``
+    #: neighbours: (ptr (Q+1,) rows per query, pose (R, knn_k) int64, -1
+    #: padded, distance (R, knn_k) float64, inf padded); an edit merges the
+    #: added poses into them instead of querying every frame again (None: not kept)
+    gate: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
 
 
 def _labels_actors(index: TorqueIndex) -> tuple[np.ndarray, np.ndarray]:
@@ -432,6 +439,9 @@ class RunStats:
     #: the confidence fit after the runs (``confidence_for``), s, and its queries whose rows were reused
     confidence_s: float = 0.0
     confidence_queries_reused: int = 0
+    #: the threshold run's kNN gating: query frames searched in the full kd-tree / merged from stored rows
+    knn_rows_full: int = 0
+    knn_rows_merged: int = 0
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -546,39 +556,62 @@ def score_scale_run(
     return q_ids, scores
 
 
-def _gate(
-    pats: PatternSet,
-    tree: cKDTree,
-    tree_poses: np.ndarray,
-    xq: np.ndarray,
-    allowed: np.ndarray,
-    settings: ModelSettings,
-) -> np.ndarray:
-    """Patterns the kNN gating of the warped query ``xq`` would make live,
-    among ``allowed`` (P,) bool, most hit first, at most ``gate_patterns``.
-    ``tree`` holds only poses a query may be matched to (``tree_poses``)."""
-    _, idx = tree.query(xq[:: max(1, settings.gate_stride)], k=min(settings.knn_k, len(tree_poses)))
-    hit = pats.pose_patterns[tree_poses[np.ravel(idx)]]
+def _gate_hits(pats: PatternSet, poses: np.ndarray, allowed: np.ndarray, settings: ModelSettings) -> np.ndarray:
+    """Patterns the kNN gating would make live from the neighbour poses
+    ``poses`` (any shape, -1 ignored), among ``allowed`` (P,) bool, most hit
+    first, at most ``gate_patterns``."""
+    idx = np.ravel(poses)
+    hit = pats.pose_patterns[idx[idx >= 0]]
     hit = hit[hit >= 0]
     hit = hit[allowed[hit]]
     ids, counts = np.unique(hit, return_counts=True)
     return ids[np.argsort(-counts, kind="stable")][: settings.gate_patterns]
 
 
+def _knn_rows(
+    tree: cKDTree, tree_poses: np.ndarray, xs: np.ndarray, k: int, width: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """(pose ids, distances), each (len(xs), width): the ``k`` nearest of
+    ``tree`` (over ``tree_poses``), nearest first, padded with -1 / inf."""
+    ids = np.full((len(xs), width), -1, dtype=np.int64)
+    dist = np.full((len(xs), width), np.inf)
+    if k > 0 and len(xs):
+        d, i = tree.query(xs, k=k)
+        ids[:, :k] = tree_poses[np.asarray(i).reshape(len(xs), k)]
+        dist[:, :k] = np.asarray(d).reshape(len(xs), k)
+    return ids, dist
+
+
+#: what an edit hands ``score_threshold_run`` to reuse the kNN gating: per
+#: query motion name its old rows (pose ids in the new numbering, -1 where
+#: removed; distances), and which poses of the new index were added
+GateReuse = tuple[dict[str, tuple[np.ndarray, np.ndarray]], np.ndarray]
+
+
 def score_threshold_run(
-    index: TorqueIndex, pats: PatternSet, settings: ModelSettings, scorer: PairScorer | None = None
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    index: TorqueIndex,
+    pats: PatternSet,
+    settings: ModelSettings,
+    scorer: PairScorer | None = None,
+    gate_reuse: GateReuse | None = None,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, tuple[np.ndarray, np.ndarray, np.ndarray]]:
     """Step 2: ``calibration_queries`` warped motions (``pick_stable``), each
     against the patterns of other actors that its kNN gating makes live plus
     ``calibration_patterns`` others, those of lowest ``mix64(pattern key,
     query key)``. Returns (queries (Q,), ptr (Q+1,), pattern (nnz,), d/m
-    (nnz,)).
+    (nnz,), gate: the neighbours, ``CalibrationRecord.gate``).
 
     Other actors: the actors are dealt into two groups (``actor_groups``) and
     a query is matched only to the other group (one kd-tree per group over
     the other group's poses), so that its own motion and its own actor's
     similar takes cannot fill its neighbours; with a single actor, to other
-    motions (a kd-tree over all poses, the query's own motion filtered out)."""
+    motions (a kd-tree over all poses, the query's own motion filtered out).
+
+    ``gate_reuse`` (an edit, ``reusable_gate``): a query's stored neighbour
+    rows are merged with its nearest added poses (a small kd-tree over them)
+    instead of querying every frame again; rows that lost a removed pose are
+    queried again. The same neighbours as a fresh query, up to ties of equal
+    distances at the k-th place."""
     from scipy.spatial import cKDTree
 
     scorer = scorer or PairScorer(index, pats, settings)
@@ -586,41 +619,122 @@ def score_threshold_run(
     queries = pick_stable(labels, scorer.keys, settings.calibration_queries, stable_hash("threshold"))
     group = actor_groups(labels, actors)
     p_keys = mix64(scorer.keys[pats.motion], pats.offset.astype(np.uint64))
-    trees: dict[int, tuple[cKDTree, np.ndarray]] = {}
+    pose_group = group[index.pose_motion]
+    width = settings.knn_k
+    old_rows, added = gate_reuse if gate_reuse is not None else ({}, np.zeros(index.n_poses, dtype=bool))
+    trees: dict[tuple[int, bool], tuple[cKDTree, np.ndarray]] = {}
+
+    def tree(g: int, only_added: bool) -> tuple[cKDTree, np.ndarray]:
+        if (g, only_added) not in trees:
+            ok = pose_group != g if g >= 0 else np.ones(index.n_poses, dtype=bool)
+            poses = np.flatnonzero(ok & added if only_added else ok)
+            trees[(g, only_added)] = (cKDTree(index.scaled[poses]), poses)
+        return trees[(g, only_added)]
+
+    names = scorer.names
     ptr, pat_ids, scores = [0], [], []
+    g_ptr, g_pose, g_dist = [0], [], []
     for q in queries.tolist():
         g = int(group[q])
-        if g >= 0:
-            allowed = group[pats.motion] != g
-        else:
-            allowed = pats.motion != q
-        if g not in trees:
-            poses = np.flatnonzero(group[index.pose_motion] != g) if g >= 0 else np.arange(index.n_poses)
-            trees[g] = (cKDTree(index.scaled[poses]), poses)
+        allowed = group[pats.motion] != g if g >= 0 else pats.motion != q
+        n_ok = int(np.sum(pose_group != g)) if g >= 0 else index.n_poses
+        k = min(settings.knn_k, n_ok)
         xq = scorer.frames(q)
-        gated = _gate(pats, *trees[g], xq, allowed, settings) if trees[g][1].size else np.zeros(0, np.int64)
+        xs = xq[:: max(1, settings.gate_stride)]
+        old = old_rows.get(names[q]) if scorer.unique[q] else None
+        if old is not None and old[0].shape == (len(xs), width) and len(xs) and int(np.isfinite(old[1][0]).sum()) == k:
+            ids, dist = old[0].copy(), old[1].copy()
+            lost = np.any((ids < 0) & np.isfinite(dist), axis=1)  # a neighbour was removed: ask the full tree again
+            if lost.any():
+                ids[lost], dist[lost] = _knn_rows(*tree(g, False), xs[lost], k, width)
+            keep = ~lost
+            scorer.stats.knn_rows_full += int(lost.sum())
+            scorer.stats.knn_rows_merged += int(keep.sum())
+            n_add = int(np.sum(added & (pose_group != g))) if g >= 0 else int(added.sum())
+            k2 = min(k, n_add)
+            if k2 and keep.any():
+                ai, ad = _knn_rows(*tree(g, True), xs[keep], k2, k2)
+                ci = np.concatenate([ids[keep][:, :k], ai], axis=1)
+                cd = np.concatenate([dist[keep][:, :k], ad], axis=1)
+                order = np.argsort(cd, axis=1, kind="stable")[:, :k]  # stored neighbours first on equal distances
+                rows = np.arange(ci.shape[0])[:, None]
+                ids[keep, :k], dist[keep, :k] = ci[rows, order], cd[rows, order]
+        else:
+            ids, dist = _knn_rows(*tree(g, False), xs, k, width) if k else _knn_rows(None, None, xs, 0, width)
+            scorer.stats.knn_rows_full += len(xs)
+        gated = _gate_hits(pats, ids, allowed, settings)
+        g_pose.append(ids)
+        g_dist.append(dist)
+        g_ptr.append(g_ptr[-1] + len(ids))
         pool = allowed.copy()
         pool[gated] = False
         pool = np.flatnonzero(pool)
         rank = mix64(p_keys[pool], scorer.keys[q])
         extra = pool[np.lexsort((pool, rank))[: settings.calibration_patterns]]
-        ids = np.sort(np.concatenate([gated, extra]).astype(np.int64))
-        best = scorer.scores(np.array([q]), ids)[0] if ids.size else np.zeros(0)
-        pat_ids.append(ids)
+        ids_p = np.sort(np.concatenate([gated, extra]).astype(np.int64))
+        best = scorer.scores(np.array([q]), ids_p)[0] if ids_p.size else np.zeros(0)
+        pat_ids.append(ids_p)
         scores.append(best)
-        ptr.append(ptr[-1] + ids.size)
+        ptr.append(ptr[-1] + ids_p.size)
 
     def cat(xs: list[np.ndarray], dt: type) -> np.ndarray:
         return np.concatenate(xs).astype(dt) if xs else np.zeros(0, dtype=dt)
 
-    return queries, np.asarray(ptr, dtype=np.int64), cat(pat_ids, np.int64), cat(scores, np.float64)
+    gate = (
+        np.asarray(g_ptr, dtype=np.int64),
+        np.concatenate(g_pose) if g_pose else np.zeros((0, width), dtype=np.int64),
+        np.concatenate(g_dist) if g_dist else np.zeros((0, width)),
+    )
+    return queries, np.asarray(ptr, dtype=np.int64), cat(pat_ids, np.int64), cat(scores, np.float64), gate
+
+
+def reusable_gate(old: TorqueIndex, new: TorqueIndex, settings: ModelSettings) -> GateReuse | None:
+    """What ``score_threshold_run`` may reuse of ``old``'s stored kNN gating
+    for ``new`` (``GateReuse``), or None: the record must keep it, the
+    scaling and run settings be the same (``reusable_pairs`` checks those
+    too) and every motion kept keep its actor group."""
+    md = old.matching
+    rec = md.record if md is not None else None
+    if rec is None or rec.gate is None or md.settings.run_key() != settings.run_key():
+        return None
+    if not (np.array_equal(old.offset, new.offset) and np.array_equal(old.scale, new.scale)):
+        return None
+    on = [str(m.get("name")) for m in old.motions]
+    nn = [str(m.get("name")) for m in new.motions]
+    if len(set(on)) != len(on) or len(set(nn)) != len(nn):
+        return None
+    og = actor_groups(*_labels_actors(old))
+    ng = actor_groups(*_labels_actors(new))
+    where = {n: i for i, n in enumerate(nn)}
+    pose_map = np.full(old.n_poses, -1, dtype=np.int64)
+    for i, n in enumerate(on):
+        j = where.get(n)
+        if j is None:
+            continue
+        if og[i] != ng[j]:
+            return None  # the actor groups changed: every query's allowed poses did
+        a, b = int(old.motion_start[i]), int(old.motion_start[i + 1])
+        pose_map[a:b] = np.arange(int(new.motion_start[j]), int(new.motion_start[j]) + (b - a))
+    added = np.ones(new.n_poses, dtype=bool)
+    added[pose_map[pose_map >= 0]] = False
+    gptr, gpose, gdist = rec.gate
+    rows = {}
+    for qi, q in enumerate(rec.queries.tolist()):
+        ids = gpose[gptr[qi] : gptr[qi + 1]]
+        rows[on[q]] = (np.where(ids >= 0, pose_map[np.maximum(ids, 0)], -1), gdist[gptr[qi] : gptr[qi + 1]])
+    return rows, added
 
 
 def calibrate(
-    index: TorqueIndex, pats: PatternSet, settings: ModelSettings, reuse: dict[PairKey, float] | None = None
+    index: TorqueIndex,
+    pats: PatternSet,
+    settings: ModelSettings,
+    reuse: dict[PairKey, float] | None = None,
+    gate_reuse: GateReuse | None = None,
 ) -> CalibrationRecord:
     """Both runs; pairs found in ``reuse`` (``reusable_pairs``) are not run
-    again. The record's ``stats`` counts the work."""
+    again, the kNN gating merges ``gate_reuse`` (``reusable_gate``). The
+    record's ``stats`` counts the work."""
     t0 = time.perf_counter()
     scorer = PairScorer(index, pats, settings, reuse)
     sq, ss = (
@@ -628,8 +742,9 @@ def calibrate(
         if settings.normalize == "wrong"
         else (np.full((len(pats), 0), -1, dtype=np.int64), np.full((len(pats), 0), np.nan))
     )
-    queries, ptr, pattern, score = score_threshold_run(index, pats, settings, scorer)
-    return CalibrationRecord(sq, ss, queries, ptr, pattern, score, time.perf_counter() - t0, scorer.stats)
+    queries, ptr, pattern, score, gate = score_threshold_run(index, pats, settings, scorer, gate_reuse)
+    rec = CalibrationRecord(sq, ss, queries, ptr, pattern, score, time.perf_counter() - t0, scorer.stats, gate)
+    return rec
 
 
 def reusable_pairs(old: TorqueIndex, new: TorqueIndex, settings: ModelSettings) -> tuple[dict[PairKey, float], str]:
@@ -1121,7 +1236,8 @@ def compute_matching(
     s = settings or ModelSettings()
     pats = build_patterns(index, *pattern_frames(s, index.rate_hz), s.window_overlap)
     labels, _ = _labels_actors(index)
-    rec = calibrate(index, pats, s, reuse) if len(set(labels) - {""}) >= 2 else None
+    gate = reusable_gate(previous, index, s) if previous is not None else None
+    rec = calibrate(index, pats, s, reuse, gate) if len(set(labels) - {""}) >= 2 else None
     md = MatchingData(s, pats, rec)
     if rec is not None:  # the confidence at the defaults, what `prepare` reads unless its settings differ
         try:

@@ -66,6 +66,8 @@ _PATTERN_ARRAYS = ("pat_motion", "pat_offset", "pat_length", "pat_spread")
 _RECORD_ARRAYS = ("cal_scale_queries", "cal_scale_scores", "cal_queries", "cal_ptr", "cal_pattern", "cal_score")
 # the candidates the confidence was fitted on (optional: an edit reuses them, ConfidenceModel.rows)
 _CONFIDENCE_ARRAYS = ("conf_query", "conf_distance", "conf_frames", "conf_right")
+# the threshold run's kNN neighbours (optional: an edit merges added poses into them, CalibrationRecord.gate)
+_GATE_ARRAYS = ("cal_gate_ptr", "cal_gate_pose", "cal_gate_dist")
 _MOTION_KEYS = ("name", "label", "actor", "source", "n_frames", "rate_hz")
 # Smallest scale allowed, relative to the largest: a constant dimension
 # (e.g. a joint that never moves in the database) must not blow up to inf.
@@ -417,7 +419,9 @@ def _config_or_dict(d: dict) -> Any:
 
 def _checksum(arrays: dict[str, np.ndarray], meta_without_checksum: dict) -> str:
     h = hashlib.sha256()
-    for name in [a for a in _ARRAYS + _PATTERN_ARRAYS + _RECORD_ARRAYS + _CONFIDENCE_ARRAYS if a in arrays]:
+    for name in [
+        a for a in _ARRAYS + _PATTERN_ARRAYS + _RECORD_ARRAYS + _CONFIDENCE_ARRAYS + _GATE_ARRAYS if a in arrays
+    ]:
         a = np.ascontiguousarray(arrays[name])
         h.update(f"{name}|{a.dtype.str}|{a.shape}|".encode())
         h.update(a.tobytes())
@@ -470,7 +474,9 @@ def save_index(index: TorqueIndex, path: str | os.PathLike, build_info: dict | N
                 cal_pattern=rec.pattern,
                 cal_score=rec.score,
             )
-        if md.confidence is not None and md.confidence.rows is not None:
+        if rec is not None and rec.gate is not None:
+            arrays.update(zip(_GATE_ARRAYS, rec.gate))
+        if rec is not None and md.confidence is not None and md.confidence.rows is not None:
             arrays.update(zip(_CONFIDENCE_ARRAYS, md.confidence.rows))
         matching = {
             "settings": md.settings.run_key(),
@@ -555,7 +561,7 @@ def load_index(path: str | os.PathLike, expect_config: Any = None) -> TorqueInde
             missing = [a for a in _ARRAYS if a not in names]
             if missing:
                 raise IndexFileError(path, f"not a complete torquematch index: missing array(s) {', '.join(missing)}")
-            for a in _ARRAYS + _PATTERN_ARRAYS + _RECORD_ARRAYS + _CONFIDENCE_ARRAYS:
+            for a in _ARRAYS + _PATTERN_ARRAYS + _RECORD_ARRAYS + _CONFIDENCE_ARRAYS + _GATE_ARRAYS:
                 if a in names:
                     arrays[a] = npz[a]
     except IndexFileError:
@@ -664,6 +670,17 @@ def _load_matching(path: Path, index: TorqueIndex, arrays: dict, info: Any) -> M
                 or (rec.pattern.size and rec.pattern.max() >= len(motion))
             ):
                 raise ValueError("calibration record does not fit the patterns")
+            if all(a in arrays for a in _GATE_ARRAYS):
+                gp, gi, gd = (np.asarray(arrays[a]) for a in _GATE_ARRAYS)
+                if (
+                    gp.shape != (len(rec.queries) + 1,)
+                    or gi.ndim != 2
+                    or gi.shape != gd.shape
+                    or (gp.size and (gp[0] != 0 or gp[-1] != len(gi) or np.any(np.diff(gp) < 0)))
+                    or (gi.size and (gi.max() >= index.n_poses or gi.min() < -1))
+                ):
+                    raise ValueError("kNN gating rows do not fit the calibration record")
+                rec.gate = (gp.astype(np.int64), gi.astype(np.int64), gd.astype(np.float64))
         conf = info.get("confidence")
         confidence = ConfidenceModel.from_dict(conf) if isinstance(conf, dict) else None
         if confidence is not None and rec is not None and all(a in arrays for a in _CONFIDENCE_ARRAYS):

@@ -50,6 +50,10 @@ def test_add_then_remove_equals_rebuild(clips, tmp_path):
         np.testing.assert_array_equal(a.queries, b.queries)
         np.testing.assert_array_equal(a.pattern, b.pattern)
         np.testing.assert_allclose(a.score, b.score, rtol=0, atol=1e-9)
+    if a.gate is not None and b.gate is not None:  # the kNN neighbours (merged or searched), as sets per frame
+        np.testing.assert_array_equal(a.gate[0], b.gate[0])
+        np.testing.assert_array_equal(np.sort(a.gate[1], axis=1), np.sort(b.gate[1], axis=1))
+        np.testing.assert_allclose(np.sort(a.gate[2], axis=1), np.sort(b.gate[2], axis=1), rtol=0, atol=1e-12)
         np.testing.assert_allclose(a.scale_scores, b.scale_scores, rtol=0, atol=1e-9, equal_nan=True)
     np.testing.assert_array_equal(added.matching.patterns.length, full.matching.patterns.length)
 
@@ -145,6 +149,8 @@ def test_incremental_add_and_remove_equal_a_calibration_from_scratch(hdm05_feats
         # the same pairs were asked for; far fewer SPRING runs done
         assert inc.pairs_run + inc.pairs_reused == ful.pairs_run + ful.pairs_reused
         assert inc.pairs_run < 0.35 * ful.pairs_run, (k, inc, ful)
+        # the kNN gating merged the added poses into the stored neighbours of most frames
+        assert inc.knn_rows_merged > inc.knn_rows_full and ful.knn_rows_merged == 0
         if k == 1:
             one = inc.pairs_run
     assert one < inc.pairs_run  # adding 4 clips did more work than adding 1
