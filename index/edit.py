@@ -26,7 +26,8 @@ record's pair scores (``index.matching.reusable_pairs``): every sampling
 choice of the calibration is a hash of names, so the new record is the one a
 from-scratch ``compute_matching`` of the new index gives (to float rounding,
 ``tests/index/test_edit.py`` checks 1e-9), and only the (query, pattern)
-SPRING runs that did not exist before are done: the added motions' patterns
+SPRING runs that did not exist before are done (and the kNN gating merges
+the added poses into the stored neighbours): the added motions' patterns
 against their queries, the added motions as queries, the pairs whose kNN
 gating or random pick changed. Not reused (a full calibration, as
 ``build``): a recomputed scaling, other run settings, a record of an older

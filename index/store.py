@@ -16,7 +16,13 @@ File layout: a numpy ``.npz`` written with ``np.savez`` (no pickle; read with
   ``pat_spread`` (P,) float64, the SPRING patterns; ``cal_scale_queries``
   (P, K) int64 and ``cal_scale_scores`` (P, K) float64, the scale run;
   ``cal_queries`` (Q,), ``cal_ptr`` (Q+1,), ``cal_pattern`` (nnz,) int64 and
-  ``cal_score`` (nnz,) float64, the threshold run (``index.matching``)
+  ``cal_score`` (nnz,) float64, the threshold run (``index.matching``);
+  optional, what ``add``/``remove`` reuse: ``cal_gate_ptr`` (Q+1,) int64,
+  ``cal_gate_pose`` (R, knn_k) int32 and ``cal_gate_dist`` (R, knn_k)
+  float64, the threshold run's kNN neighbours, and ``conf_query``,
+  ``conf_distance``, ``conf_frames``, ``conf_right`` (n,), the candidates the
+  ``best`` confidence was fitted on (its coefficients are in the metadata's
+  ``matching.confidence``, with ``matching.sampling``, the sampling version)
 * ``metadata``      uint8, UTF-8 JSON: format name ``"torquematch-index"``,
   ``format_version`` 2, the feature config (``FeatureConfig.to_dict()``), the
   scaling (method, offset, scale), per-motion metadata, build info and a
@@ -475,7 +481,8 @@ def save_index(index: TorqueIndex, path: str | os.PathLike, build_info: dict | N
                 cal_score=rec.score,
             )
         if rec is not None and rec.gate is not None:
-            arrays.update(zip(_GATE_ARRAYS, rec.gate))
+            gp, gi, gd = rec.gate
+            arrays.update(zip(_GATE_ARRAYS, (gp, gi.astype(np.int32), gd)))  # pose ids fit int32: a quarter less
         if rec is not None and md.confidence is not None and md.confidence.rows is not None:
             arrays.update(zip(_CONFIDENCE_ARRAYS, md.confidence.rows))
         matching = {
