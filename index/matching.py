@@ -28,6 +28,16 @@ Everything here depends only on the index and a few settings, so
 * **Scales and threshold** (``pattern_scales``, ``query_distances``,
   ``threshold_from``): cheap functions of the record, so settings such as
   ``threshold_mode`` or ``wrong_quantile`` change without a new SPRING run.
+* **Confidence** (``ConfidenceModel``, ``best_candidates``,
+  ``confidence_for``): P(a ``best`` candidate's class is right | its
+  distance and path length), a logistic fit on the candidates the
+  threshold run's queries get when streamed in.
+
+Every random choice is a hash of names (``pick_stable``, "stable sampling"
+below), so an edit of the index (``index.edit``) recomputes the record from
+the previous one's pair scores, kNN neighbours and confidence rows
+(``reusable_pairs``, ``reusable_gate``, ``reusable_rows``), running only what
+the edit changed, and gets what a from-scratch run gives.
 
 ``compute_matching(index, settings)`` runs all of it; ``MatchingData`` is what
 the file stores.
