@@ -28,6 +28,16 @@ Everything here depends only on the index and a few settings, so
 * **Scales and threshold** (``pattern_scales``, ``query_distances``,
   ``threshold_from``): cheap functions of the record, so settings such as
   ``threshold_mode`` or ``wrong_quantile`` change without a new SPRING run.
+* **Confidence** (``ConfidenceModel``, ``best_candidates``,
+  ``confidence_for``): P(a ``best`` candidate's class is right | its
+  distance and path length), a logistic fit on the candidates the
+  threshold run's queries get when streamed in.
+
+Every random choice is a hash of names (``pick_stable``, "stable sampling"
+below), so an edit of the index (``index.edit``) recomputes the record from
+the previous one's pair scores, kNN neighbours and confidence rows
+(``reusable_pairs``, ``reusable_gate``, ``reusable_rows``), running only what
+the edit changed, and gets what a from-scratch run gives.
 
 ``compute_matching(index, settings)`` runs all of it; ``MatchingData`` is what
 the file stores.
@@ -35,9 +45,11 @@ the file stores.
 
 from __future__ import annotations
 
+import hashlib
 import time
-from dataclasses import asdict, dataclass, fields
-from typing import TYPE_CHECKING, Protocol
+from dataclasses import asdict, dataclass, field, fields
+from types import SimpleNamespace
+from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
 
@@ -59,11 +71,23 @@ __all__ = [
     "build_patterns",
     "time_warp",
     "pick_queries",
+    "pick_stable",
+    "PairScorer",
+    "RunStats",
+    "reusable_pairs",
+    "SAMPLING_VERSION",
     "score_scale_run",
     "score_threshold_run",
     "pattern_scales",
     "query_distances",
     "class_distances",
+    "ConfidenceModel",
+    "CONFIDENCE_LIVE",
+    "best_candidates",
+    "fit_confidence",
+    "confidence_for",
+    "reusable_rows",
+    "reusable_gate",
     "threshold_from",
     "calibrate",
     "compute_matching",
@@ -279,6 +303,8 @@ class CalibrationRecord:
     ptr : (Q+1,) int64; query q scored patterns ``pattern[ptr[q]:ptr[q+1]]``
     pattern : (nnz,) int64, score : (nnz,) float64, their best d/m
     seconds : cost of the two runs
+    stats : their work (pairs run and reused; not stored in the file)
+    gate : the kNN neighbours of the threshold run's queries (below)
     """
 
     scale_queries: np.ndarray
@@ -288,6 +314,12 @@ class CalibrationRecord:
     pattern: np.ndarray
     score: np.ndarray
     seconds: float = 0.0
+    stats: RunStats = field(default_factory=lambda: RunStats())
+    #: the threshold run's kNN gating, per query its strided frames' ``knn_k``
+    #: neighbours: (ptr (Q+1,) rows per query, pose (R, knn_k) int64, -1
+    #: padded, distance (R, knn_k) float64, inf padded); an edit merges the
+    #: added poses into them instead of querying every frame again (None: not kept)
+    gate: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
 
 
 def _labels_actors(index: TorqueIndex) -> tuple[np.ndarray, np.ndarray]:
@@ -296,9 +328,66 @@ def _labels_actors(index: TorqueIndex) -> tuple[np.ndarray, np.ndarray]:
     return labels, actors
 
 
+# -- stable sampling ------------------------------------------------------------
+# Every random choice of the calibration is a hash of names (motion, label,
+# actor) and the seed, never a draw from one shared generator: a motion's
+# warp, whether it is a query, which random patterns a query is scored
+# against, which actor group it is in, do not depend on what else the index
+# holds, so adding or removing a motion changes only the choices it takes
+# part in, and ``calibrate`` with the previous record's scores (``reuse``)
+# gives the record a from-scratch run gives (``index.edit``).
+
+#: version of the sampling rules above; a stored record of another version
+#: (1: one seeded generator, before incremental add) is recomputed, not reused
+SAMPLING_VERSION = 2
+_GOLDEN = np.uint64(0x9E3779B97F4A7C15)
+
+
+def stable_hash(text: str) -> int:
+    """64-bit hash of ``text`` (BLAKE2b), the same in every process."""
+    return int.from_bytes(hashlib.blake2b(text.encode("utf-8"), digest_size=8).digest(), "little")
+
+
+def mix64(a: np.ndarray | int, b: np.ndarray | int) -> np.ndarray:
+    """Hash (uint64, elementwise) of the pair (a, b): splitmix64's finalizer
+    of ``a ^ (b * golden)``, wrapping arithmetic."""
+    with np.errstate(over="ignore"):
+        z = np.asarray(a, dtype=np.uint64) ^ (np.asarray(b, dtype=np.uint64) * _GOLDEN)
+        z = (z ^ (z >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
+        z = (z ^ (z >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)
+        return z ^ (z >> np.uint64(31))
+
+
+def motion_keys(index: TorqueIndex, seed: int) -> np.ndarray:
+    """(M,) uint64 per motion, a hash of its name and ``seed``."""
+    return np.array([stable_hash(f"{seed}|{m.get('name')}") for m in index.motions], dtype=np.uint64).reshape(-1)
+
+
+def pick_stable(labels: np.ndarray, keys: np.ndarray, n: int, salt: int) -> np.ndarray:
+    """Up to ``n`` labelled motions, evenly over labels: round-robin through
+    the labels, each label's motions in the order of ``mix64(key, salt)``,
+    the labels in the order of their own hash. A motion added to the index
+    enters only where its hash ranks; which others are picked is unchanged
+    unless it displaces one (or its label is new)."""
+    labelled = np.flatnonzero(labels != "")
+    order_of = mix64(keys, salt)
+    per_label = {}
+    for lb in np.unique(labels[labelled]).tolist():
+        mem = labelled[labels[labelled] == lb]
+        per_label[lb] = list(mem[np.lexsort((mem, order_of[mem]))])[::-1]  # pop() takes the lowest hash first
+    lab_order = sorted(per_label, key=lambda lb: (int(mix64(stable_hash(lb), salt)), lb))
+    out: list[int] = []
+    while len(out) < min(n, labelled.size):
+        for lb in lab_order:
+            if per_label[lb] and len(out) < n:
+                out.append(int(per_label[lb].pop()))
+    return np.asarray(out, dtype=np.int64)
+
+
 def pick_queries(labels: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
     """Up to ``n`` labelled motions, evenly over labels: round-robin through
-    shuffled per-label lists."""
+    shuffled per-label lists (a seeded draw; the calibration uses
+    ``pick_stable``)."""
     labelled = np.flatnonzero(labels != "")
     per_label = {lb: list(rng.permutation(labelled[labels[labelled] == lb])) for lb in np.unique(labels[labelled])}
     out: list[int] = []
@@ -309,15 +398,31 @@ def pick_queries(labels: np.ndarray, n: int, rng: np.random.Generator) -> np.nda
     return np.asarray(out, dtype=np.int64)
 
 
-def _query_frames(index: TorqueIndex, q: int, settings: ModelSettings, rng: np.random.Generator) -> np.ndarray:
+def warp_factor(key: int, settings: ModelSettings) -> float:
+    """The time warp of a motion's calibration query, from its key: uniform
+    in ``calibration_warp``."""
+    lo, hi = settings.calibration_warp
+    u = float(mix64(key, stable_hash("warp"))) / 2.0**64
+    return float(lo + (hi - lo) * u)
+
+
+def _query_frames(index: TorqueIndex, q: int, settings: ModelSettings, factor: float) -> np.ndarray:
     max_q = int(round(2 * settings.max_pattern_s * index.rate_hz))
     xq = index.motion_features(q, scaled=True).astype(np.float64)[:max_q]
-    return time_warp(xq, float(rng.uniform(*settings.calibration_warp)))
+    return time_warp(xq, factor)
 
 
-def _best_over(bank: SpringBank, xq: np.ndarray) -> np.ndarray:
-    """(P,) best d(t, m) of every pattern of ``bank`` over the frames ``xq``."""
-    return bank.best_ends(xq)
+def actor_groups(labels: np.ndarray, actors: np.ndarray) -> np.ndarray:
+    """(M,) group per motion for the threshold run: 0/1 by a hash of its
+    actor's name (if that leaves a group empty, alternately in sorted name
+    order), -1 for an unknown actor or with fewer than two actors."""
+    names = sorted(set(actors[labels != ""].tolist()) - {""})
+    if len(names) < 2:
+        return np.full(len(actors), -1)
+    g = {a: stable_hash(f"group|{a}") & 1 for a in names}
+    if len(set(g.values())) < 2:
+        g = {a: i % 2 for i, a in enumerate(names)}
+    return np.array([g.get(a, -1) for a in actors.tolist()], dtype=np.int64)
 
 
 def _bank(index: TorqueIndex, pats: PatternSet, ids: np.ndarray, settings: ModelSettings) -> SpringBank:
@@ -332,115 +437,363 @@ def _bank(index: TorqueIndex, pats: PatternSet, ids: np.ndarray, settings: Model
     return bank
 
 
+@dataclass
+class RunStats:
+    """Work of a calibration: (query, pattern) SPRING runs done and reused
+    (from a previous record), and the DTW cells done (query frames x pattern
+    frames, summed). What ``index.edit`` reports for an add or a remove."""
+
+    pairs_run: int = 0
+    pairs_reused: int = 0
+    cells: int = 0
+    #: the confidence fit after the runs (``confidence_for``), s, and its queries whose rows were reused
+    confidence_s: float = 0.0
+    confidence_queries_reused: int = 0
+    #: the threshold run's kNN gating: query frames searched in the full kd-tree / merged from stored rows
+    knn_rows_full: int = 0
+    knn_rows_merged: int = 0
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+PairKey = tuple[str, str, int, int]  # (query motion name, pattern's motion name, offset, length)
+
+
+class PairScorer:
+    """Best whole-pattern d/m of warped queries against patterns: what both
+    calibration runs are made of. A pair's score depends only on the query
+    motion (its frames, its warp: a hash of its name) and the pattern (its
+    frames), so scores of a previous record of the same motions, scaling and
+    run settings (``reuse``, keyed by names) are taken as they are and only
+    the missing pairs are run. Motions whose name is not unique are never
+    reused."""
+
+    def __init__(
+        self,
+        index: TorqueIndex,
+        pats: PatternSet,
+        settings: ModelSettings,
+        reuse: dict[PairKey, float] | None = None,
+        chunk: int = 256,
+    ):
+        self.index, self.pats, self.settings, self.chunk = index, pats, settings, chunk
+        self.names = [str(m.get("name")) for m in index.motions]
+        counts: dict[str, int] = {}
+        for n in self.names:
+            counts[n] = counts.get(n, 0) + 1
+        self.unique = np.array([counts[n] == 1 for n in self.names], dtype=bool)
+        self.keys = motion_keys(index, settings.calibration_seed)
+        self.cache: dict[PairKey, float] = dict(reuse or {})
+        self.stats = RunStats()
+        self._frames: dict[int, np.ndarray] = {}
+
+    def pair_key(self, q: int, p: int) -> PairKey | None:
+        m = int(self.pats.motion[p])
+        if not (self.unique[q] and self.unique[m]):
+            return None
+        return (self.names[q], self.names[m], int(self.pats.offset[p]), int(self.pats.length[p]))
+
+    def frames(self, q: int) -> np.ndarray:
+        """The warped query frames of motion ``q`` (the last one kept: the
+        threshold run asks twice in a row)."""
+        if q not in self._frames:
+            self._frames = {
+                q: _query_frames(self.index, q, self.settings, warp_factor(int(self.keys[q]), self.settings))
+            }
+        return self._frames[q]
+
+    def scores(self, queries: np.ndarray, ids: np.ndarray) -> np.ndarray:
+        """(len(queries), len(ids)) best d/m; queries sharing the same
+        missing patterns share one bank (per ``chunk`` patterns)."""
+        out = np.full((len(queries), len(ids)), np.nan)
+        groups: dict[bytes, list[int]] = {}
+        for r, q in enumerate(queries.tolist()):
+            miss = []
+            for c, p in enumerate(ids.tolist()):
+                key = self.pair_key(q, p)
+                v = self.cache.get(key) if key is not None else None
+                if v is None:
+                    miss.append(c)
+                else:
+                    out[r, c] = v
+            self.stats.pairs_reused += len(ids) - len(miss)
+            if miss:
+                groups.setdefault(np.asarray(miss, dtype=np.int64).tobytes(), []).append(r)
+        for cols_b, rows in groups.items():
+            cols = np.frombuffer(cols_b, dtype=np.int64)
+            miss_ids = ids[cols]
+            for a in range(0, miss_ids.size, self.chunk):
+                sub, sub_cols = miss_ids[a : a + self.chunk], cols[a : a + self.chunk]
+                bank = _bank(self.index, self.pats, sub, self.settings)
+                m = self.pats.length[sub]
+                for r in rows:
+                    q = int(queries[r])
+                    xq = self.frames(q)
+                    vals = bank.best_ends(xq) / m
+                    out[r, sub_cols] = vals
+                    self.stats.pairs_run += sub.size
+                    self.stats.cells += int(len(xq) * m.sum())
+                    for p, v in zip(sub.tolist(), vals.tolist()):
+                        key = self.pair_key(q, p)
+                        if key is not None:
+                            self.cache[key] = v
+        return out
+
+
 def score_scale_run(
-    index: TorqueIndex, pats: PatternSet, settings: ModelSettings, rng: np.random.Generator, chunk: int = 256
+    index: TorqueIndex, pats: PatternSet, settings: ModelSettings, scorer: PairScorer | None = None
 ) -> tuple[np.ndarray, np.ndarray]:
     """Step 1: every pattern against ``scale_queries`` warped motions of other
-    classes. Returns (queries (P, K) int64, best d/m (P, K))."""
+    classes (``pick_stable`` per label). Returns (queries (P, K) int64, best
+    d/m (P, K))."""
+    scorer = scorer or PairScorer(index, pats, settings)
     labels, _ = _labels_actors(index)
     p_label = labels[pats.motion]
     k = settings.scale_queries
     q_ids = np.full((len(pats), k), -1, dtype=np.int64)
     scores = np.full((len(pats), k), np.nan)
-    labelled = np.flatnonzero(labels != "")
-    for lb in np.unique(p_label):
+    labelled = labels != ""
+    for lb in np.unique(p_label).tolist():
         members = np.flatnonzero(p_label == lb)
-        others = labelled[labels[labelled] != lb] if lb else labelled
-        if others.size == 0:
+        others = labelled & (labels != lb) if lb else labelled
+        if not others.any():
             continue
-        draw = pick_queries(np.where(np.isin(np.arange(len(labels)), others), labels, ""), k, rng)
-        frames = [_query_frames(index, int(q), settings, rng) for q in draw]
+        draw = pick_stable(np.where(others, labels, ""), scorer.keys, k, stable_hash(f"scale|{lb}"))
         members = members[np.argsort(pats.length[members], kind="stable")]  # similar lengths: little padding
-        for a in range(0, members.size, chunk):
-            ids = members[a : a + chunk]
-            bank = _bank(index, pats, ids, settings)
-            for j, (q, xq) in enumerate(zip(draw.tolist(), frames)):
-                q_ids[ids, j] = q
-                scores[ids, j] = _best_over(bank, xq) / pats.length[ids]
+        q_ids[members, : draw.size] = draw
+        scores[members, : draw.size] = scorer.scores(draw, members).T
     return q_ids, scores
 
 
-def _gate(
-    pats: PatternSet,
-    tree: cKDTree,
-    tree_poses: np.ndarray,
-    xq: np.ndarray,
-    allowed: np.ndarray,
-    settings: ModelSettings,
-) -> np.ndarray:
-    """Patterns the kNN gating of the warped query ``xq`` would make live,
-    among ``allowed`` (P,) bool, most hit first, at most ``gate_patterns``.
-    ``tree`` holds only poses a query may be matched to (``tree_poses``)."""
-    _, idx = tree.query(xq[:: max(1, settings.gate_stride)], k=min(settings.knn_k, len(tree_poses)))
-    hit = pats.pose_patterns[tree_poses[np.ravel(idx)]]
+def _gate_hits(pats: PatternSet, poses: np.ndarray, allowed: np.ndarray, settings: ModelSettings) -> np.ndarray:
+    """Patterns the kNN gating would make live from the neighbour poses
+    ``poses`` (any shape, -1 ignored), among ``allowed`` (P,) bool, most hit
+    first, at most ``gate_patterns``."""
+    idx = np.ravel(poses)
+    hit = pats.pose_patterns[idx[idx >= 0]]
     hit = hit[hit >= 0]
     hit = hit[allowed[hit]]
     ids, counts = np.unique(hit, return_counts=True)
     return ids[np.argsort(-counts, kind="stable")][: settings.gate_patterns]
 
 
-def score_threshold_run(
-    index: TorqueIndex, pats: PatternSet, settings: ModelSettings, rng: np.random.Generator
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Step 2: ``calibration_queries`` warped motions, each against the
-    patterns of other actors that its kNN gating makes live plus
-    ``calibration_patterns`` random ones. Returns (queries (Q,), ptr (Q+1,),
-    pattern (nnz,), d/m (nnz,)).
+def _knn_rows(
+    tree: cKDTree, tree_poses: np.ndarray, xs: np.ndarray, k: int, width: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """(pose ids, distances), each (len(xs), width): the ``k`` nearest of
+    ``tree`` (over ``tree_poses``), nearest first, padded with -1 / inf."""
+    ids = np.full((len(xs), width), -1, dtype=np.int64)
+    dist = np.full((len(xs), width), np.inf)
+    if k > 0 and len(xs):
+        d, i = tree.query(xs, k=k)
+        ids[:, :k] = tree_poses[np.asarray(i).reshape(len(xs), k)]
+        dist[:, :k] = np.asarray(d).reshape(len(xs), k)
+    return ids, dist
 
-    Other actors: the actors are dealt into two groups and a query is
-    matched only to the other group (one kd-tree per group over the other
-    group's poses), so that its own motion and its own actor's similar takes
-    cannot fill its neighbours; with a single actor, to other motions (a
-    kd-tree over all poses, the query's own motion filtered out)."""
+
+#: what an edit hands ``score_threshold_run`` to reuse the kNN gating: per
+#: query motion name its old rows (pose ids in the new numbering, -1 where
+#: removed; distances), and which poses of the new index were added
+GateReuse = tuple[dict[str, tuple[np.ndarray, np.ndarray]], np.ndarray]
+
+
+def score_threshold_run(
+    index: TorqueIndex,
+    pats: PatternSet,
+    settings: ModelSettings,
+    scorer: PairScorer | None = None,
+    gate_reuse: GateReuse | None = None,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """Step 2: ``calibration_queries`` warped motions (``pick_stable``), each
+    against the patterns of other actors that its kNN gating makes live plus
+    ``calibration_patterns`` others, those of lowest ``mix64(pattern key,
+    query key)``. Returns (queries (Q,), ptr (Q+1,), pattern (nnz,), d/m
+    (nnz,), gate: the neighbours, ``CalibrationRecord.gate``).
+
+    Other actors: the actors are dealt into two groups (``actor_groups``) and
+    a query is matched only to the other group (one kd-tree per group over
+    the other group's poses), so that its own motion and its own actor's
+    similar takes cannot fill its neighbours; with a single actor, to other
+    motions (a kd-tree over all poses, the query's own motion filtered out).
+
+    ``gate_reuse`` (an edit, ``reusable_gate``): a query's stored neighbour
+    rows are merged with its nearest added poses (a small kd-tree over them)
+    instead of querying every frame again; rows that lost a removed pose are
+    queried again. The same neighbours as a fresh query, up to ties of equal
+    distances at the k-th place."""
     from scipy.spatial import cKDTree
 
+    scorer = scorer or PairScorer(index, pats, settings)
     labels, actors = _labels_actors(index)
-    queries = pick_queries(labels, settings.calibration_queries, rng)
-    names = sorted(set(actors[labels != ""]) - {""})
-    # group per motion: 0/1 for the two actor groups, -1 for an unknown actor (allowed for both)
-    group = (
-        np.array([names.index(a) % 2 if a in names else -1 for a in actors])
-        if len(names) > 1
-        else np.full(len(actors), -1)
-    )
-    trees: dict[int, tuple[cKDTree, np.ndarray]] = {}
+    queries = pick_stable(labels, scorer.keys, settings.calibration_queries, stable_hash("threshold"))
+    group = actor_groups(labels, actors)
+    p_keys = mix64(scorer.keys[pats.motion], pats.offset.astype(np.uint64))
+    pose_group = group[index.pose_motion]
+    width = settings.knn_k
+    old_rows, added = gate_reuse if gate_reuse is not None else ({}, np.zeros(index.n_poses, dtype=bool))
+    trees: dict[tuple[int, bool], tuple[cKDTree, np.ndarray]] = {}
+
+    def tree(g: int, only_added: bool) -> tuple[cKDTree, np.ndarray]:
+        if (g, only_added) not in trees:
+            ok = pose_group != g if g >= 0 else np.ones(index.n_poses, dtype=bool)
+            poses = np.flatnonzero(ok & added if only_added else ok)
+            trees[(g, only_added)] = (cKDTree(index.scaled[poses]), poses)
+        return trees[(g, only_added)]
+
+    names = scorer.names
     ptr, pat_ids, scores = [0], [], []
+    g_ptr, g_pose, g_dist = [0], [], []
     for q in queries.tolist():
         g = int(group[q])
-        if g >= 0:
-            allowed = group[pats.motion] != g
+        allowed = group[pats.motion] != g if g >= 0 else pats.motion != q
+        n_ok = int(np.sum(pose_group != g)) if g >= 0 else index.n_poses
+        k = min(settings.knn_k, n_ok)
+        xq = scorer.frames(q)
+        xs = xq[:: max(1, settings.gate_stride)]
+        old = old_rows.get(names[q]) if scorer.unique[q] else None
+        if old is not None and old[0].shape == (len(xs), width) and len(xs) and int(np.isfinite(old[1][0]).sum()) == k:
+            ids, dist = old[0].copy(), old[1].copy()
+            lost = np.any((ids < 0) & np.isfinite(dist), axis=1)  # a neighbour was removed: ask the full tree again
+            if lost.any():
+                ids[lost], dist[lost] = _knn_rows(*tree(g, False), xs[lost], k, width)
+            keep = ~lost
+            scorer.stats.knn_rows_full += int(lost.sum())
+            scorer.stats.knn_rows_merged += int(keep.sum())
+            n_add = int(np.sum(added & (pose_group != g))) if g >= 0 else int(added.sum())
+            k2 = min(k, n_add)
+            if k2 and keep.any():
+                ai, ad = _knn_rows(*tree(g, True), xs[keep], k2, k2)
+                ci = np.concatenate([ids[keep][:, :k], ai], axis=1)
+                cd = np.concatenate([dist[keep][:, :k], ad], axis=1)
+                order = np.argsort(cd, axis=1, kind="stable")[:, :k]  # stored neighbours first on equal distances
+                rows = np.arange(ci.shape[0])[:, None]
+                ids[keep, :k], dist[keep, :k] = ci[rows, order], cd[rows, order]
         else:
-            allowed = pats.motion != q
-        if g not in trees:
-            poses = np.flatnonzero(group[index.pose_motion] != g) if g >= 0 else np.arange(index.n_poses)
-            trees[g] = (cKDTree(index.scaled[poses]), poses)
-        xq = _query_frames(index, q, settings, rng)
-        gated = _gate(pats, *trees[g], xq, allowed, settings) if trees[g][1].size else np.zeros(0, np.int64)
-        pool = np.setdiff1d(np.flatnonzero(allowed), gated)
-        extra = rng.choice(pool, min(settings.calibration_patterns, pool.size), replace=False)
-        ids = np.sort(np.concatenate([gated, extra]).astype(np.int64))
-        best = _best_over(_bank(index, pats, ids, settings), xq) if ids.size else np.zeros(0)
-        pat_ids.append(ids)
-        scores.append(best / pats.length[ids])
-        ptr.append(ptr[-1] + ids.size)
+            ids, dist = _knn_rows(*tree(g, False), xs, k, width) if k else _knn_rows(None, None, xs, 0, width)
+            scorer.stats.knn_rows_full += len(xs)
+        gated = _gate_hits(pats, ids, allowed, settings)
+        g_pose.append(ids)
+        g_dist.append(dist)
+        g_ptr.append(g_ptr[-1] + len(ids))
+        pool = allowed.copy()
+        pool[gated] = False
+        pool = np.flatnonzero(pool)
+        rank = mix64(p_keys[pool], scorer.keys[q])
+        extra = pool[np.lexsort((pool, rank))[: settings.calibration_patterns]]
+        ids_p = np.sort(np.concatenate([gated, extra]).astype(np.int64))
+        best = scorer.scores(np.array([q]), ids_p)[0] if ids_p.size else np.zeros(0)
+        pat_ids.append(ids_p)
+        scores.append(best)
+        ptr.append(ptr[-1] + ids_p.size)
 
     def cat(xs: list[np.ndarray], dt: type) -> np.ndarray:
         return np.concatenate(xs).astype(dt) if xs else np.zeros(0, dtype=dt)
 
-    return queries, np.asarray(ptr, dtype=np.int64), cat(pat_ids, np.int64), cat(scores, np.float64)
+    gate = (
+        np.asarray(g_ptr, dtype=np.int64),
+        np.concatenate(g_pose) if g_pose else np.zeros((0, width), dtype=np.int64),
+        np.concatenate(g_dist) if g_dist else np.zeros((0, width)),
+    )
+    return queries, np.asarray(ptr, dtype=np.int64), cat(pat_ids, np.int64), cat(scores, np.float64), gate
 
 
-def calibrate(index: TorqueIndex, pats: PatternSet, settings: ModelSettings) -> CalibrationRecord:
-    """Both runs (seeded by ``calibration_seed``)."""
+def reusable_gate(old: TorqueIndex, new: TorqueIndex, settings: ModelSettings) -> GateReuse | None:
+    """What ``score_threshold_run`` may reuse of ``old``'s stored kNN gating
+    for ``new`` (``GateReuse``), or None: the record must keep it, the
+    scaling and run settings be the same (``reusable_pairs`` checks those
+    too) and every motion kept keep its actor group."""
+    md = old.matching
+    rec = md.record if md is not None else None
+    if rec is None or rec.gate is None or md.settings.run_key() != settings.run_key():
+        return None
+    if not (np.array_equal(old.offset, new.offset) and np.array_equal(old.scale, new.scale)):
+        return None
+    on = [str(m.get("name")) for m in old.motions]
+    nn = [str(m.get("name")) for m in new.motions]
+    if len(set(on)) != len(on) or len(set(nn)) != len(nn):
+        return None
+    og = actor_groups(*_labels_actors(old))
+    ng = actor_groups(*_labels_actors(new))
+    where = {n: i for i, n in enumerate(nn)}
+    pose_map = np.full(old.n_poses, -1, dtype=np.int64)
+    for i, n in enumerate(on):
+        j = where.get(n)
+        if j is None:
+            continue
+        if og[i] != ng[j]:
+            return None  # the actor groups changed: every query's allowed poses did
+        a, b = int(old.motion_start[i]), int(old.motion_start[i + 1])
+        pose_map[a:b] = np.arange(int(new.motion_start[j]), int(new.motion_start[j]) + (b - a))
+    added = np.ones(new.n_poses, dtype=bool)
+    added[pose_map[pose_map >= 0]] = False
+    gptr, gpose, gdist = rec.gate
+    rows = {}
+    for qi, q in enumerate(rec.queries.tolist()):
+        ids = gpose[gptr[qi] : gptr[qi + 1]]
+        rows[on[q]] = (np.where(ids >= 0, pose_map[np.maximum(ids, 0)], -1), gdist[gptr[qi] : gptr[qi + 1]])
+    return rows, added
+
+
+def calibrate(
+    index: TorqueIndex,
+    pats: PatternSet,
+    settings: ModelSettings,
+    reuse: dict[PairKey, float] | None = None,
+    gate_reuse: GateReuse | None = None,
+) -> CalibrationRecord:
+    """Both runs; pairs found in ``reuse`` (``reusable_pairs``) are not run
+    again, the kNN gating merges ``gate_reuse`` (``reusable_gate``). The
+    record's ``stats`` counts the work."""
     t0 = time.perf_counter()
-    rng = np.random.default_rng(settings.calibration_seed)
+    scorer = PairScorer(index, pats, settings, reuse)
     sq, ss = (
-        score_scale_run(index, pats, settings, rng)
+        score_scale_run(index, pats, settings, scorer)
         if settings.normalize == "wrong"
         else (np.full((len(pats), 0), -1, dtype=np.int64), np.full((len(pats), 0), np.nan))
     )
-    queries, ptr, pattern, score = score_threshold_run(index, pats, settings, rng)
-    return CalibrationRecord(sq, ss, queries, ptr, pattern, score, time.perf_counter() - t0)
+    queries, ptr, pattern, score, gate = score_threshold_run(index, pats, settings, scorer, gate_reuse)
+    rec = CalibrationRecord(sq, ss, queries, ptr, pattern, score, time.perf_counter() - t0, scorer.stats, gate)
+    return rec
+
+
+def reusable_pairs(old: TorqueIndex, new: TorqueIndex, settings: ModelSettings) -> tuple[dict[PairKey, float], str]:
+    """The pair scores of ``old``'s stored record that ``calibrate`` may take
+    for ``new``, and why none when it is empty: the record must exist, use
+    the current ``SAMPLING_VERSION`` and the same run settings, and both
+    indexes the same scaling (offset and scale, bit for bit: the scaled
+    features, hence every SPRING distance, are then the same)."""
+    md = old.matching
+    if md is None or md.record is None:
+        return {}, "the index had no calibration record"
+    if md.sampling != SAMPLING_VERSION:
+        return {}, f"its calibration record uses sampling version {md.sampling} (now {SAMPLING_VERSION})"
+    if md.settings.run_key() != settings.run_key():
+        return {}, "its calibration record was made with other run settings"
+    if not (np.array_equal(old.offset, new.offset) and np.array_equal(old.scale, new.scale)):
+        return {}, "the scaling changed"
+    rec, pats = md.record, md.patterns
+    names = [str(m.get("name")) for m in old.motions]
+    counts: dict[str, int] = {}
+    for n in names:
+        counts[n] = counts.get(n, 0) + 1
+    pk = [
+        (names[m], int(o), int(n)) for m, o, n in zip(pats.motion.tolist(), pats.offset.tolist(), pats.length.tolist())
+    ]
+    pu = [counts[names[m]] == 1 for m in pats.motion.tolist()]
+    out: dict[PairKey, float] = {}
+
+    def put(q: int, p: int, v: float) -> None:
+        if q >= 0 and np.isfinite(v) and pu[p] and counts[names[q]] == 1:
+            out[(names[q], *pk[p])] = float(v)
+
+    for p, (qs, vs) in enumerate(zip(rec.scale_queries.tolist(), rec.scale_scores.tolist())):
+        for q, v in zip(qs, vs):
+            put(q, p, v)
+    qi = np.repeat(rec.queries, np.diff(rec.ptr))
+    for q, p, v in zip(qi.tolist(), rec.pattern.tolist(), rec.score.tolist()):
+        put(q, p, v)
+    return out, ""
 
 
 # ---------------------------------------------------------------------------
@@ -550,6 +903,250 @@ def threshold_from(correct: np.ndarray, wrong: np.ndarray, s: ModelSettings) -> 
     return thr
 
 
+# -- confidence ------------------------------------------------------------------
+#: the live settings the stored confidence fit assumes (``stream.matcher.MatcherConfig``'s
+#: defaults; ``prepare`` refits when its own differ)
+CONFIDENCE_LIVE = {"report_every": 5, "top_n": 5, "best_min_path": 8, "max_warp": 6.0}
+#: fewest right-class and wrong-class candidates a confidence fit needs
+CONFIDENCE_MIN_EACH = 5
+
+
+@dataclass
+class ConfidenceModel:
+    """P(a ``best`` candidate's class is right | its normalized distance d
+    and the stream frames n under its path): ``1 / (1 + exp(-(c0 + c1 log d
+    + c2 log n)))``, a logistic fit on the candidates ``best`` offered while
+    the threshold run's queries (other actors' motions) streamed in
+    (``best_candidates``). The path length is in it because a ``best``
+    distance is a mean over a partial path: a few frames of anything find
+    some close piece of a wrong motion, so d alone says little (on the 10k
+    benchmark index right candidates were *farther* than wrong ones, AUC
+    0.72 the wrong way; d and n together 0.80, docs/matching.md).
+
+    coef : (3,) c0, c1, c2
+    n_right, n_wrong : candidates of the query's class / of another, fitted on
+    fit : the threshold and live settings of the fit (``CONFIDENCE_LIVE`` keys)
+    rows : the candidates themselves (below)
+    """
+
+    coef: np.ndarray
+    n_right: int
+    n_wrong: int
+    fit: dict
+    #: the candidates it was fitted on, per threshold-run query (``best_candidates``):
+    #: (query (n,) int64 row of ``record.queries``, distance, frames (n,) float64, right (n,) bool),
+    #: stored so that an edit refits on them, streaming again only the queries that changed
+    rows: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None = None
+
+    def __call__(self, d: np.ndarray | float, n: np.ndarray | float) -> np.ndarray | float:
+        c = self.coef
+        z = c[0] + c[1] * np.log(np.maximum(d, 1e-9)) + c[2] * np.log(np.maximum(n, 1.0))
+        out = 0.5 * (1.0 + np.tanh(0.5 * z))  # the logistic function without overflow
+        return float(out) if np.ndim(out) == 0 else out
+
+    def to_dict(self) -> dict:
+        return {"coef": [float(x) for x in self.coef], "n_right": self.n_right, "n_wrong": self.n_wrong,
+                "fit": dict(self.fit)}  # fmt: skip
+
+    @classmethod
+    def from_dict(cls, d: dict) -> ConfidenceModel:
+        coef = np.asarray(d["coef"], dtype=np.float64)
+        if coef.shape != (3,) or not np.all(np.isfinite(coef)):
+            raise ValueError("confidence coefficients must be 3 finite numbers")
+        return cls(coef, int(d["n_right"]), int(d["n_wrong"]), dict(d.get("fit") or {}))
+
+
+def best_candidates(
+    index: TorqueIndex,
+    pats: PatternSet,
+    rec: CalibrationRecord,
+    scale: np.ndarray,
+    threshold: float,
+    settings: ModelSettings,
+    report_every: int = 5,
+    top_n: int = 5,
+    best_min_path: int = 8,
+    max_warp: float | None = 6.0,
+    reuse: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] | None = None,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The candidates ``best`` reports would offer while the threshold run's
+    queries stream in: each query (its warped frames) streamed through a
+    SpringBank of the patterns it was scored against (live eps and step
+    penalty, so the report rule resets cells as live), and every
+    ``report_every`` frames its ``top_n`` motions by the mean normalized
+    cost of their best current path (``SpringBank.best_positions``, as
+    ``StreamMatcher.best``). Returns (query (n,) row of ``rec.queries``,
+    distance (n,) normalized, frames (n,) stream frames under the path, right
+    (n,) bool: the motion's label is the query's). ``reuse``: {query row:
+    (distance, frames, right)} taken as they are (``reusable_rows``). Cost:
+    80 queries x at most 96 patterns, whatever the index size."""
+    labels, _ = _labels_actors(index)
+    keys = motion_keys(index, settings.calibration_seed)
+    out_q, out_d, out_n, out_r = [], [], [], []
+    for qi, q in enumerate(rec.queries.tolist()):
+        ids = rec.pattern[rec.ptr[qi] : rec.ptr[qi + 1]]
+        if not ids.size:
+            continue
+        if reuse and qi in reuse:
+            d, n, r = reuse[qi]
+            out_q.append(np.full(len(d), qi, dtype=np.int64))
+            out_d.append(d)
+            out_n.append(n)
+            out_r.append(r)
+            continue
+        bank = SpringBank(index.n_dims, capacity=ids.size)
+        for p in ids.tolist():
+            bank.add_pattern(p, pats.data(index, p), eps=threshold * float(scale[p] * pats.length[p]),
+                             penalty=settings.step_penalty * float(pats.spread[p]))  # fmt: skip
+        slot_ids = np.asarray(bank.keys, dtype=np.int64)
+        mot = pats.motion[slot_ids]
+        right_m = labels[mot] == labels[q]
+        xq = _query_frames(index, q, settings, warp_factor(int(keys[q]), settings))
+        for t, x in enumerate(xq):
+            bank.step(x, t)
+            if t % report_every:
+                continue
+            _, per_cell, start = bank.best_positions(best_min_path, max_warp, t)
+            score = per_cell / scale[slot_ids]
+            ok = np.flatnonzero(np.isfinite(score))
+            if not ok.size:
+                continue
+            order = ok[np.lexsort((score[ok], mot[ok]))]  # per motion, best first
+            first = np.ones(order.size, dtype=bool)
+            first[1:] = mot[order][1:] != mot[order][:-1]
+            sel = order[first]
+            sel = sel[np.argsort(score[sel], kind="stable")][:top_n]
+            out_q.append(np.full(sel.size, qi, dtype=np.int64))
+            out_d.append(score[sel])
+            out_n.append((t - start[sel] + 1).astype(np.float64))
+            out_r.append(right_m[sel])
+    if not out_d:
+        return np.zeros(0, dtype=np.int64), np.zeros(0), np.zeros(0), np.zeros(0, dtype=bool)
+    return np.concatenate(out_q), np.concatenate(out_d), np.concatenate(out_n), np.concatenate(out_r).astype(bool)
+
+
+def reusable_rows(
+    old: TorqueIndex, new: TorqueIndex, md: MatchingData, scale: np.ndarray, threshold: float, live: dict
+) -> dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """The candidate rows of ``old``'s stored confidence fit that
+    ``best_candidates`` may take for ``new`` (its matching data ``md``, at
+    ``scale`` and ``threshold``): a query's rows, when the same motion (by
+    name) is a query of both, scored against the same patterns (by motion
+    name, offset, length) of the same scales, bit for bit, at the same
+    threshold and live settings: its stream through the bank is then the
+    same. {new query row: (distance, frames, right)}."""
+    omd = old.matching
+    oc = omd.confidence if omd is not None else None
+    if oc is None or oc.rows is None or omd.record is None or md.record is None:
+        return {}
+    if oc.fit.get("threshold") != float(threshold) or any(oc.fit.get(k) != v for k, v in live.items()):
+        return {}
+    if not (np.array_equal(old.offset, new.offset) and np.array_equal(old.scale, new.scale)):
+        return {}
+    try:
+        old_scale = omd.calibration(old, omd.settings).scale
+    except MatcherError:
+        return {}
+    on = [str(m.get("name")) for m in old.motions]
+    nn = [str(m.get("name")) for m in new.motions]
+    if len(set(on)) != len(on) or len(set(nn)) != len(nn):
+        return {}
+    orec, opats, nrec, npats = omd.record, omd.patterns, md.record, md.patterns
+
+    def pattern_keys(names: list[str], pats: PatternSet, ids: np.ndarray) -> list[tuple]:
+        return [(names[pats.motion[p]], int(pats.offset[p]), int(pats.length[p])) for p in ids.tolist()]
+
+    old_row = {on[q]: i for i, q in enumerate(orec.queries.tolist())}
+    qrows, d, n, r = oc.rows
+    out = {}
+    for qi, q in enumerate(nrec.queries.tolist()):
+        oi = old_row.get(nn[q])
+        if oi is None:
+            continue
+        ids = nrec.pattern[nrec.ptr[qi] : nrec.ptr[qi + 1]]
+        oids = orec.pattern[orec.ptr[oi] : orec.ptr[oi + 1]]
+        if pattern_keys(nn, npats, ids) != pattern_keys(on, opats, oids):
+            continue
+        if not np.array_equal(scale[ids], old_scale[oids]):
+            continue
+        sel = qrows == oi
+        out[qi] = (d[sel], n[sel], r[sel])
+    return out
+
+
+def fit_confidence(
+    distance: np.ndarray, frames: np.ndarray, right: np.ndarray, fit: dict, query: np.ndarray | None = None
+) -> ConfidenceModel | None:
+    """Logistic regression of ``right`` on (1, log distance, log frames)
+    (maximum likelihood, a tiny ridge so that separable data stays finite);
+    None with fewer than ``CONFIDENCE_MIN_EACH`` right or wrong candidates
+    (one example per class: nothing says how a right candidate looks)."""
+    from scipy.optimize import minimize
+
+    y = np.asarray(right, dtype=np.float64)
+    n_right = int(y.sum())
+    if n_right < CONFIDENCE_MIN_EACH or y.size - n_right < CONFIDENCE_MIN_EACH:
+        return None
+    x = np.column_stack([np.ones(y.size), np.log(np.maximum(distance, 1e-9)), np.log(np.maximum(frames, 1.0))])
+    ridge = 1e-3
+
+    def loss(w: np.ndarray) -> tuple[float, np.ndarray]:
+        z = x @ w
+        p = 0.5 * (1.0 + np.tanh(0.5 * z))
+        return float(np.sum(np.logaddexp(0.0, z) - y * z) + ridge * w[1:] @ w[1:]), x.T @ (p - y) + 2 * ridge * np.r_[
+            0.0, w[1:]
+        ]
+
+    w = minimize(loss, np.zeros(3), jac=True, method="L-BFGS-B").x
+    rows = None
+    if query is not None:
+        rows = (np.asarray(query, dtype=np.int64), np.asarray(distance, dtype=np.float64),
+                np.asarray(frames, dtype=np.float64), np.asarray(right, dtype=bool))  # fmt: skip
+    return ConfidenceModel(w, n_right, int(y.size - n_right), dict(fit), rows)
+
+
+def confidence_for(
+    index: TorqueIndex,
+    md: MatchingData,
+    scale: np.ndarray,
+    threshold: float,
+    settings: ModelSettings,
+    live: Any,
+    previous: TorqueIndex | None = None,
+) -> ConfidenceModel | None:
+    """The confidence model for a matcher at ``threshold`` with the live
+    settings ``live`` (an object with the ``CONFIDENCE_LIVE`` attributes, a
+    ``MatcherConfig``): the stored one when it was
+    fitted at the same threshold, scales and settings, else fitted now
+    (about a second or more; every calibrated index). ``previous``: the
+    index before an edit, whose stored candidate rows are reused where valid
+    (``reusable_rows``): the same fit, fewer queries streamed."""
+    if md.record is None:
+        return None
+    kw = {k: getattr(live, k) for k in CONFIDENCE_LIVE}
+    key = {**kw, "threshold": float(threshold), "scale_sum": float(np.sum(scale))}
+    stored = md.confidence
+    if stored is not None and _same_fit(stored.fit, key):
+        return stored
+    rows = reusable_rows(previous, index, md, scale, threshold, kw) if previous is not None else {}
+    q, d, n, r = best_candidates(index, md.patterns, md.record, scale, threshold, settings, **kw, reuse=rows)
+    if md.record.stats is not None:
+        md.record.stats.confidence_queries_reused = len(rows)
+    return fit_confidence(d, n, r, key, q)
+
+
+def _same_fit(a: dict, b: dict) -> bool:
+    if set(a) != set(b):
+        return False
+    for k, v in b.items():
+        if isinstance(v, float) and isinstance(a[k], (int, float)):
+            if not np.isclose(a[k], v, rtol=1e-9, atol=0):
+                return False
+        elif a[k] != v:
+            return False
+    return True
+
+
 @dataclass
 class Calibration:
     """How the threshold was chosen.
@@ -594,11 +1191,15 @@ class Calibration:
 class MatchingData:
     """What ``build`` stores for the matcher: the settings of the runs, the
     patterns (without the pose table, rebuilt on load) and the calibration
-    record (None when the index has fewer than two labelled classes)."""
+    record (None when the index has fewer than two labelled classes);
+    ``sampling``: the ``SAMPLING_VERSION`` the record was made with."""
 
     settings: ModelSettings
     patterns: PatternSet
     record: CalibrationRecord | None
+    sampling: int = SAMPLING_VERSION
+    #: the ``best`` confidence fitted at the default threshold and live settings (``confidence_for``)
+    confidence: ConfidenceModel | None = None
 
     def calibration(self, index: TorqueIndex, s: ModelSettings) -> Calibration:
         """Scales and threshold for settings ``s`` (same run fields)."""
@@ -632,10 +1233,29 @@ class MatchingData:
         )
 
 
-def compute_matching(index: TorqueIndex, settings: ModelSettings | None = None) -> MatchingData:
-    """Patterns and calibration record of ``index`` (what ``build`` stores)."""
+def compute_matching(
+    index: TorqueIndex,
+    settings: ModelSettings | None = None,
+    reuse: dict[PairKey, float] | None = None,
+    previous: TorqueIndex | None = None,
+) -> MatchingData:
+    """Patterns and calibration record of ``index`` (what ``build`` stores);
+    ``reuse``: pair scores of a previous record (``reusable_pairs``), not run
+    again; ``previous``: the index before an edit, whose confidence rows are
+    reused where valid. The result is the same, only cheaper."""
     s = settings or ModelSettings()
     pats = build_patterns(index, *pattern_frames(s, index.rate_hz), s.window_overlap)
     labels, _ = _labels_actors(index)
-    rec = calibrate(index, pats, s) if len(set(labels) - {""}) >= 2 else None
-    return MatchingData(s, pats, rec)
+    gate = reusable_gate(previous, index, s) if previous is not None else None
+    rec = calibrate(index, pats, s, reuse, gate) if len(set(labels) - {""}) >= 2 else None
+    md = MatchingData(s, pats, rec)
+    if rec is not None:  # the confidence at the defaults, what `prepare` reads unless its settings differ
+        try:
+            cal = md.calibration(index, s)
+        except MatcherError:  # no threshold can be calibrated (a single class): no confidence either
+            return md
+        t0 = time.perf_counter()
+        live = SimpleNamespace(**CONFIDENCE_LIVE)
+        md.confidence = confidence_for(index, md, cal.scale, cal.threshold, s, live, previous)
+        rec.stats.confidence_s = round(time.perf_counter() - t0, 3)
+    return md

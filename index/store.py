@@ -16,7 +16,13 @@ File layout: a numpy ``.npz`` written with ``np.savez`` (no pickle; read with
   ``pat_spread`` (P,) float64, the SPRING patterns; ``cal_scale_queries``
   (P, K) int64 and ``cal_scale_scores`` (P, K) float64, the scale run;
   ``cal_queries`` (Q,), ``cal_ptr`` (Q+1,), ``cal_pattern`` (nnz,) int64 and
-  ``cal_score`` (nnz,) float64, the threshold run (``index.matching``)
+  ``cal_score`` (nnz,) float64, the threshold run (``index.matching``);
+  optional, what ``add``/``remove`` reuse: ``cal_gate_ptr`` (Q+1,) int64,
+  ``cal_gate_pose`` (R, knn_k) int32 and ``cal_gate_dist`` (R, knn_k)
+  float64, the threshold run's kNN neighbours, and ``conf_query``,
+  ``conf_distance``, ``conf_frames``, ``conf_right`` (n,), the candidates the
+  ``best`` confidence was fitted on (its coefficients are in the metadata's
+  ``matching.confidence``, with ``matching.sampling``, the sampling version)
 * ``metadata``      uint8, UTF-8 JSON: format name ``"torquematch-index"``,
   ``format_version`` 2, the feature config (``FeatureConfig.to_dict()``), the
   scaling (method, offset, scale), per-motion metadata, build info and a
@@ -52,7 +58,7 @@ from typing import Any
 import numpy as np
 
 from .errors import IndexFileError
-from .matching import CalibrationRecord, MatchingData, ModelSettings, PatternSet, pose_pattern_table
+from .matching import CalibrationRecord, ConfidenceModel, MatchingData, ModelSettings, PatternSet, pose_pattern_table
 from .validate import check_archive, check_contents, parse_metadata
 
 FORMAT_NAME = "torquematch-index"
@@ -64,6 +70,10 @@ DEFAULT_SCALING = "group"  # chosen on the HDM05 evaluation, see docs/retrieval.
 _ARRAYS = ("features", "pose_motion", "pose_frame", "motion_start", "scale_offset", "scale_scale")
 _PATTERN_ARRAYS = ("pat_motion", "pat_offset", "pat_length", "pat_spread")
 _RECORD_ARRAYS = ("cal_scale_queries", "cal_scale_scores", "cal_queries", "cal_ptr", "cal_pattern", "cal_score")
+# the candidates the confidence was fitted on (optional: an edit reuses them, ConfidenceModel.rows)
+_CONFIDENCE_ARRAYS = ("conf_query", "conf_distance", "conf_frames", "conf_right")
+# the threshold run's kNN neighbours (optional: an edit merges added poses into them, CalibrationRecord.gate)
+_GATE_ARRAYS = ("cal_gate_ptr", "cal_gate_pose", "cal_gate_dist")
 _MOTION_KEYS = ("name", "label", "actor", "source", "n_frames", "rate_hz")
 # Smallest scale allowed, relative to the largest: a constant dimension
 # (e.g. a joint that never moves in the database) must not blow up to inf.
@@ -415,7 +425,9 @@ def _config_or_dict(d: dict) -> Any:
 
 def _checksum(arrays: dict[str, np.ndarray], meta_without_checksum: dict) -> str:
     h = hashlib.sha256()
-    for name in [a for a in _ARRAYS + _PATTERN_ARRAYS + _RECORD_ARRAYS if a in arrays]:
+    for name in [
+        a for a in _ARRAYS + _PATTERN_ARRAYS + _RECORD_ARRAYS + _CONFIDENCE_ARRAYS + _GATE_ARRAYS if a in arrays
+    ]:
         a = np.ascontiguousarray(arrays[name])
         h.update(f"{name}|{a.dtype.str}|{a.shape}|".encode())
         h.update(a.tobytes())
@@ -468,10 +480,17 @@ def save_index(index: TorqueIndex, path: str | os.PathLike, build_info: dict | N
                 cal_pattern=rec.pattern,
                 cal_score=rec.score,
             )
+        if rec is not None and rec.gate is not None:
+            gp, gi, gd = rec.gate
+            arrays.update(zip(_GATE_ARRAYS, (gp, gi.astype(np.int32), gd)))  # pose ids fit int32: a quarter less
+        if rec is not None and md.confidence is not None and md.confidence.rows is not None:
+            arrays.update(zip(_CONFIDENCE_ARRAYS, md.confidence.rows))
         matching = {
             "settings": md.settings.run_key(),
             "calibrated": rec is not None,
             "seconds": round(rec.seconds, 3) if rec is not None else 0.0,
+            "sampling": md.sampling,
+            "confidence": None if md.confidence is None else md.confidence.to_dict(),
         }
     meta = {
         "format": FORMAT_NAME,
@@ -549,7 +568,7 @@ def load_index(path: str | os.PathLike, expect_config: Any = None) -> TorqueInde
             missing = [a for a in _ARRAYS if a not in names]
             if missing:
                 raise IndexFileError(path, f"not a complete torquematch index: missing array(s) {', '.join(missing)}")
-            for a in _ARRAYS + _PATTERN_ARRAYS + _RECORD_ARRAYS:
+            for a in _ARRAYS + _PATTERN_ARRAYS + _RECORD_ARRAYS + _CONFIDENCE_ARRAYS + _GATE_ARRAYS:
                 if a in names:
                     arrays[a] = npz[a]
     except IndexFileError:
@@ -624,6 +643,8 @@ def _load_matching(path: Path, index: TorqueIndex, arrays: dict, info: Any) -> M
         return None
     try:
         settings = ModelSettings.from_dict(dict(info.get("settings") or {}))
+        # records written before the hash-based sampling (no "sampling"): version 1, never reused by `add`
+        sampling = int(info.get("sampling") or 1)
         motion, offset, length = (np.asarray(arrays[a], dtype=np.int64) for a in _PATTERN_ARRAYS[:3])
         spread = np.asarray(arrays["pat_spread"], dtype=np.float64)
         n = (
@@ -656,6 +677,26 @@ def _load_matching(path: Path, index: TorqueIndex, arrays: dict, info: Any) -> M
                 or (rec.pattern.size and rec.pattern.max() >= len(motion))
             ):
                 raise ValueError("calibration record does not fit the patterns")
-    except (ValueError, TypeError, AttributeError) as exc:
+            if all(a in arrays for a in _GATE_ARRAYS):
+                gp, gi, gd = (np.asarray(arrays[a]) for a in _GATE_ARRAYS)
+                if (
+                    gp.shape != (len(rec.queries) + 1,)
+                    or gi.ndim != 2
+                    or gi.shape != gd.shape
+                    or (gp.size and (gp[0] != 0 or gp[-1] != len(gi) or np.any(np.diff(gp) < 0)))
+                    or (gi.size and (gi.max() >= index.n_poses or gi.min() < -1))
+                ):
+                    raise ValueError("kNN gating rows do not fit the calibration record")
+                rec.gate = (gp.astype(np.int64), gi.astype(np.int64), gd.astype(np.float64))
+        conf = info.get("confidence")
+        confidence = ConfidenceModel.from_dict(conf) if isinstance(conf, dict) else None
+        if confidence is not None and rec is not None and all(a in arrays for a in _CONFIDENCE_ARRAYS):
+            q, d, n, r = (np.asarray(arrays[a]) for a in _CONFIDENCE_ARRAYS)
+            if not (q.ndim == 1 and q.shape == d.shape == n.shape == r.shape) or (
+                q.size and not 0 <= q.min() <= q.max() < len(rec.queries)
+            ):
+                raise ValueError("confidence rows do not fit the calibration record")
+            confidence.rows = (q.astype(np.int64), d.astype(np.float64), n.astype(np.float64), r.astype(bool))
+    except (ValueError, TypeError, AttributeError, KeyError) as exc:
         raise IndexFileError(path, f"inconsistent matcher data: {exc}") from None
-    return MatchingData(settings, pats, rec)
+    return MatchingData(settings, pats, rec, sampling=sampling, confidence=confidence)

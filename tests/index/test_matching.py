@@ -36,3 +36,34 @@ def test_one_example_per_class_and_a_single_class_serve(sample_dir, tmp_path):
                             FeatureConfig(), jobs=1, progress=None)  # fmt: skip
     m1 = prepare(single)
     assert m1.calibration.mode.startswith("still") and m1.threshold == pytest.approx(1.1)
+
+
+def test_confidence_fit_is_a_calibrated_logistic_model():
+    from torquematch.index.matching import ConfidenceModel, fit_confidence, pick_stable
+
+    rng = np.random.default_rng(0)
+    # candidates drawn from a known logistic law: the fit finds it again and is calibrated per bin
+    n = 4000
+    dist, frames = rng.uniform(0.1, 1.5, n), rng.uniform(8, 80, n)
+    true = ConfidenceModel(np.array([-4.0, 1.0, 1.2]), 0, 0, {})
+    right = rng.random(n) < true(dist, frames)
+    c = fit_confidence(dist, frames, right, {"top_n": 5})
+    assert c is not None and (c.n_right, c.n_wrong) == (int(right.sum()), int((~right).sum()))
+    np.testing.assert_allclose(c.coef, true.coef, atol=0.35)
+    p = c(dist, frames)
+    assert np.all((p > 0) & (p < 1))
+    # the mean predicted probability is the share right (a property of the logistic maximum likelihood)
+    assert float(np.mean(p)) == pytest.approx(float(right.mean()), abs=2e-3)
+    for lo, hi in ((0.0, 0.2), (0.2, 0.4), (0.4, 0.6), (0.6, 1.0)):
+        sel = (p >= lo) & (p < hi)
+        assert sel.sum() > 100 and abs(float(right[sel].mean()) - float(p[sel].mean())) < 0.05
+    assert c(0.5, 50) > c(0.5, 8)  # longer paths are likelier right
+    # stored as JSON numbers
+    assert ConfidenceModel.from_dict(c.to_dict())(0.4, 20) == c(0.4, 20)
+    assert fit_confidence(dist[:10], frames[:10], np.arange(10) < 4, {}) is None  # too few of each
+    # stable picks: adding a motion changes at most the picks it displaces
+    labels = np.array(["a", "b", "c"] * 10)
+    keys = np.arange(30, dtype=np.uint64) * np.uint64(7919)
+    p1 = pick_stable(labels, keys, 9, 42)
+    p2 = pick_stable(np.append(labels, "a"), np.append(keys, np.uint64(12345)), 9, 42)
+    assert len(p1) == len(p2) == 9 and len(set(p1.tolist()) - set(p2.tolist())) <= 1
