@@ -16,6 +16,7 @@ segments, ``K`` = 15 joints, ``P`` contact points.
 from __future__ import annotations
 
 import functools
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -54,8 +55,6 @@ def _savgol_bank(half_width: int, polyorder: int, rate_hz: float) -> np.ndarray:
     (d = 1, per s) and second (d = 2, per s^2) derivative at sample ``pos`` of the
     window. ``pos = h`` is the central (symmetric) fit, others are the edge fits.
     """
-    from scipy.signal import savgol_coeffs
-
     h = int(half_width)
     if h < 1 or polyorder < 2 or polyorder >= 2 * h + 1:
         raise ValueError(
@@ -66,9 +65,23 @@ def _savgol_bank(half_width: int, polyorder: int, rate_hz: float) -> np.ndarray:
     bank = np.empty((n, 3, n))
     for pos in range(n):
         for d in range(3):
-            bank[pos, d] = savgol_coeffs(n, polyorder, deriv=d, delta=dt, pos=pos, use="dot")
+            bank[pos, d] = savgol_taps(n, polyorder, d, dt, pos)
     bank.setflags(write=False)
     return bank
+
+
+def savgol_taps(window: int, polyorder: int, deriv: int, delta_s: float, pos: int) -> np.ndarray:
+    """Taps (window,) that, dotted with ``window`` samples delta_s apart, give
+    the ``deriv``-th derivative at sample ``pos`` of the least-squares
+    polynomial of order ``polyorder``: scipy.signal.savgol_coeffs(...,
+    use="dot"), equal bit for bit (tests/index/test_dynamics.py). Not imported
+    from scipy.signal because that import costs ~1.4 s of CPU (scipy 1.17
+    parses every docstring of the package), all of it before ``serve`` is ready."""
+    x = np.arange(-pos, window - pos, dtype=np.float64)
+    vander = x ** np.arange(polyorder + 1).reshape(-1, 1)  # (polyorder + 1, window)
+    unit = np.zeros(polyorder + 1)
+    unit[deriv] = math.factorial(deriv) / delta_s**deriv
+    return np.linalg.lstsq(vander, unit, rcond=None)[0]
 
 
 def window_derivatives(x: np.ndarray, bank: np.ndarray, frames: np.ndarray) -> np.ndarray:

@@ -223,9 +223,8 @@ class Daemon:
         """Prepare what every stream's matcher shares (patterns, threshold, the
         kNN structure) now, before the daemon says it is ready, instead of at
         the first hello. A factory without ``prepare`` has nothing to warm.
-        Also the feature filter's coefficients: computing them imports
-        scipy.signal, ~1 s of CPU that fell on the first stream's hello and
-        held up every stream's first frames."""
+        Also the feature filter's coefficients (a few ms, cached), which
+        otherwise fell on the first stream's hello."""
         from ..index.dynamics import savgol_bank
 
         cfg = self.feature_config

@@ -21,6 +21,32 @@ def hdm_body(sample_dir):
     return _Frontend(m.skeleton, FeatureConfig(), m.up_axis).body
 
 
+@pytest.mark.parametrize("rate_hz", [25.0, 30.0, 120.0])
+def test_savgol_taps_equal_scipy_bit_for_bit(rate_hz):
+    from scipy.signal import savgol_coeffs
+
+    for h in range(1, 7):
+        n = 2 * h + 1
+        for order in range(2, min(n, 5)):
+            for pos in range(n):
+                for d in range(3):
+                    want = savgol_coeffs(n, order, deriv=d, delta=1 / rate_hz, pos=pos, use="dot")
+                    assert np.array_equal(dyn.savgol_taps(n, order, d, 1 / rate_hz, pos), want), (n, order, pos, d)
+
+
+def test_the_filter_bank_does_not_import_scipy_signal():
+    """scipy.signal's import is ~1.4 s of CPU before ``serve`` is ready."""
+    import subprocess
+    import sys
+
+    code = (
+        "import sys; from torquematch.index import dynamics as d; d.savgol_bank(3, 2, 30.0); "
+        "print('scipy.signal' in sys.modules)"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.strip() == "False"
+
+
 def test_savgol_bank_is_exact_on_quadratics_everywhere():
     rate = 30.0
     bank = dyn.savgol_bank(3, 2, rate)
