@@ -664,6 +664,8 @@ class StreamMatcher:
         if neighbours is None:
             _, neighbours = self.model.search.knn(x[None, :], self.config.knn_k)
         idx = np.ravel(neighbours)  # nearest first
+        if idx.size and idx.min() < 0:  # an approximate search (faiss) pads a short row with -1: no pose
+            idx = idx[idx >= 0]
         cap = self.config.knn_motions
         if cap:
             # the first `cap` distinct motions in neighbour order (a dict on ~16 ints: cheaper than np.unique)

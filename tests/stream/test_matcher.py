@@ -629,6 +629,19 @@ def _hits_reference(m: StreamMatcher, idx: np.ndarray) -> tuple[np.ndarray, np.n
     return hits[first], pose[first] - m._first_pose[hits[first]]
 
 
+def test_hits_ignore_the_padding_of_a_short_neighbour_row(synth):
+    """-1 (a faiss row with fewer than k neighbours) is no pose: it must not
+    hit the patterns of the index's last pose, as numpy's index -1 would."""
+    index = synth[0]
+    m = StreamMatcher(index, MatcherConfig())
+    last = index.scaled.shape[0] - 1
+    padded = m._hits(None, np.array([0, 1, -1, -1]))
+    np.testing.assert_array_equal(padded[0], m._hits(None, np.array([0, 1]))[0])
+    np.testing.assert_array_equal(padded[1], m._hits(None, np.array([0, 1]))[1])
+    assert m._hits(None, np.array([-1, -1]))[0].size == 0
+    assert m._hits(None, np.array([last]))[0].size > 0  # the last pose itself does hit
+
+
 @pytest.mark.parametrize("cap", [0, 1, 3, 8])
 def test_hits_equal_the_unique_based_reference(synth, cap):
     """The dict-based first-occurrence logic of ``_hits`` picks the same
