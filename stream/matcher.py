@@ -54,7 +54,7 @@ import time
 from array import array
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field, fields, replace
-from typing import Any, NamedTuple
+from typing import Any
 
 import numpy as np
 
@@ -430,14 +430,6 @@ class _Report:
     agreement: float | None = field(compare=False, default=None)
 
 
-class _Pending(NamedTuple):
-    """A pending SPRING candidate as the recognizer sees it: normalized
-    distance so far and start tick (what could still beat a report)."""
-
-    norm: float
-    t0: int
-
-
 def _rivals(a0: int, a1: int, b0: int, b1: int, frac: float) -> bool:
     inter = min(a1, b1) - max(a0, b0) + 1
     return inter > 0 and inter >= frac * min(a1 - a0 + 1, b1 - b0 + 1)
@@ -502,12 +494,11 @@ class Recognizer:
     def poll(
         self,
         tick: int,
-        pending: list[_Report] | list[_Pending],
         final: bool = False,
         threat: Callable[[_Report], bool] | None = None,
     ) -> list[_Report]:
-        """Final reports of this tick. ``pending``: SPRING candidates not yet
-        reported; ``threat(r) -> bool``: could a live path still beat r."""
+        """Final reports of this tick. ``threat(r) -> bool``: could a pending
+        SPRING candidate or a live path still beat r."""
         out: list[_Report] = []
         spans: list[tuple[int, int]] = []  # winners' spans of this poll
         waiting: list[_Report] = []
@@ -517,9 +508,7 @@ class Recognizer:
             if not final:
                 age = tick - r.t1
                 blocked = any(_rivals(r.t0, r.t1, w.t0, w.t1, self.frac) for w in waiting)
-                danger = age < self.max_hold and (
-                    any(p.norm < r.norm and p.t0 <= r.t1 for p in pending) or (threat is not None and threat(r))
-                )
+                danger = age < self.max_hold and threat is not None and threat(r)
                 if age < self.hold or blocked or danger:
                     waiting.append(r)
                     continue
@@ -968,7 +957,7 @@ class StreamMatcher:
             if self._active(mt):
                 self.recognizer.add(self._to_report(mt))
         # pending candidates and live paths both reach the recognizer through threat (one array test per report)
-        out = [self._event(r) for r in self.recognizer.poll(self._tick, [], threat=self._threat_fn())]
+        out = [self._event(r) for r in self.recognizer.poll(self._tick, threat=self._threat_fn())]
         if self._tick % self.config.report_every == 0:
             self._evict()
             out.append(self.best())
@@ -993,7 +982,7 @@ class StreamMatcher:
         for mt in self.bank.flush():
             if self._active(mt):
                 self.recognizer.add(self._to_report(mt))
-        return [self._event(r) for r in self.recognizer.poll(self._tick, [], final=True)]
+        return [self._event(r) for r in self.recognizer.poll(self._tick, final=True)]
 
     @property
     def n_live(self) -> int:

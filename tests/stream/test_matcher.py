@@ -380,16 +380,20 @@ def test_recognizer_suppresses_rivals_and_votes():
         rec = Recognizer(hold=5, max_hold=20, overlap_fraction=0.5, vote_k=k, pad=1.0)
         for r in reports():
             rec.add(r)
-        assert rec.poll(41, []) == []  # the best ends at 40: still held
-        out = rec.poll(47, [])  # the 10..42 group is final; 60..80 is not yet
+        assert rec.poll(41) == []  # the best ends at 40: still held
+        out = rec.poll(47)  # the 10..42 group is final; 60..80 is not yet
         assert [r.label for r in out] == [want]
         rec.add(_Report(0.1, 20, 45, 5, 1.0, "z", 6))  # late rival of a final event: dropped
-        out = rec.poll(200, [])
+        out = rec.poll(200)
         assert [(r.t0, r.t1) for r in out] == [(60, 80)]
     rec = Recognizer(hold=5, max_hold=20, overlap_fraction=0.5)
     rec.add(_Report(0.5, 10, 40, 0, 15.0, "x", 1))
-    pending = [_Report(0.3, 30, 50, 1, 6.0, "y", 2)]  # could still beat it
-    assert rec.poll(50, pending) == [] and len(rec.poll(61, pending)) == 1  # max_hold reached
+    pending = _Report(0.3, 30, 50, 1, 6.0, "y", 2)  # a pending SPRING candidate that could still beat it
+
+    def threat(r):
+        return pending.norm < r.norm and pending.t0 <= r.t1
+
+    assert rec.poll(50, threat=threat) == [] and len(rec.poll(61, threat=threat)) == 1  # max_hold reached
 
 
 def test_final_reports_carry_their_runner_up_and_the_class_margin_rejects_close_calls():
@@ -399,7 +403,7 @@ def test_final_reports_carry_their_runner_up_and_the_class_margin_rejects_close_
         rec = Recognizer(hold=0, max_hold=0, overlap_fraction=0.5, pad=1.0, margin=margin)
         for r in reports:
             rec.add(r)
-        return rec.poll(100, [])
+        return rec.poll(100)
 
     close = [_Report(0.50, 10, 40, 0, 15.0, "x", 1), _Report(0.52, 11, 41, 1, 15.0, "x", 2),
              _Report(0.60, 12, 42, 2, 16.0, "y", 3)]  # fmt: skip
@@ -421,7 +425,7 @@ def test_min_agreement_drops_final_matches_whose_frames_do_not_look_like_their_c
         rec = Recognizer(hold=0, max_hold=0, overlap_fraction=0.5, min_agreement=min_agreement, agreement=agreement)
         rec.add(_Report(0.5, 10, 40, 0, 15.0, "x", 1))
         rec.add(_Report(0.6, 12, 42, 1, 16.0, "y", 2))  # a rival: suppressed by the winner either way
-        return rec.poll(100, [])
+        return rec.poll(100)
 
     (r,) = run(0.5, lambda r: 0.7)
     assert (r.label, r.agreement) == ("x", 0.7)
