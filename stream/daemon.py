@@ -111,6 +111,16 @@ class StreamState:
     read_at: dict = field(default_factory=dict)
 
 
+def _hand_over(out: list[dict], emit: Callable[[list[dict]], None] | None) -> list[dict]:
+    """``handle_batch(..., emit)``: the reports made so far go to ``emit`` now
+    (an empty list is left to collect the next ones); without ``emit`` they
+    stay in ``out``, to be returned."""
+    if emit is None or not out:
+        return out
+    emit(out)
+    return []
+
+
 def _fingerprint(obj: dict) -> bytes | None:
     """A hello's content as bytes, to recognize the same hello re-sent (its
     arrays make dict equality ambiguous)."""
@@ -411,9 +421,7 @@ class Daemon:
                 fr_rep["t_done"] = time.monotonic()
             self._batch_best += sum(1 for r in reports if r.get("type") == "best")
             out.extend(self._tag(self._open_set(reports, st.matcher), st, done_at))
-            if emit is not None and out:
-                emit(out)
-                out = []
+            out = _hand_over(out, emit)
         return out
 
     def _neighbours(
@@ -488,18 +496,14 @@ class Daemon:
                         log.error("stream %r: internal error in the features: %s: %s", L.clip(sid),
                                   type(exc).__name__, L.clip(str(exc)))  # fmt: skip
                     out.extend(self._error(None, sid, "internal", f"{type(exc).__name__}: {L.clip(str(exc))}"))
-                if emit is not None and out:
-                    emit(out)
-                    out = []
+                out = _hand_over(out, emit)
             try:
                 out.extend(self._feed(st, items[i], neighbours[i], emit))
             except Exception as exc:  # a bug must cost one stream its frames, not the batch
                 if self.limiter.allow((L.clip(sid), "internal-traceback")):
                     log.error("stream %r: internal error\n%s", L.clip(sid), traceback.format_exc())
                 out.extend(self._error(None, sid, "internal", f"{type(exc).__name__}: {L.clip(str(exc))}"))
-                if emit is not None:
-                    emit(out)
-                    out = []
+                out = _hand_over(out, emit)
             st.read_at.clear()
             dt = time.perf_counter() - t_st
             tm.stream_match_s.add(dt)
@@ -594,9 +598,7 @@ class Daemon:
             out.extend(self._dispatch(obj))
         tm = self.timings
         tm.phase_s["decode"].add(time.perf_counter() - t0)
-        if emit is not None and out:
-            emit(out)
-            out = []
+        out = _hand_over(out, emit)
         out.extend(self._settle(list(self._staged.values()), emit))
         wall, cpu = time.perf_counter() - t0, time.thread_time() - c0
         n_best = self._batch_best
