@@ -70,7 +70,6 @@ __all__ = [
     "PoseSearch",
     "build_patterns",
     "time_warp",
-    "pick_queries",
     "pick_stable",
     "PairScorer",
     "RunStats",
@@ -384,20 +383,6 @@ def pick_stable(labels: np.ndarray, keys: np.ndarray, n: int, salt: int) -> np.n
     return np.asarray(out, dtype=np.int64)
 
 
-def pick_queries(labels: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
-    """Up to ``n`` labelled motions, evenly over labels: round-robin through
-    shuffled per-label lists (a seeded draw; the calibration uses
-    ``pick_stable``)."""
-    labelled = np.flatnonzero(labels != "")
-    per_label = {lb: list(rng.permutation(labelled[labels[labelled] == lb])) for lb in np.unique(labels[labelled])}
-    out: list[int] = []
-    while len(out) < min(n, labelled.size):
-        for lb in sorted(per_label):
-            if per_label[lb] and len(out) < n:
-                out.append(int(per_label[lb].pop()))
-    return np.asarray(out, dtype=np.int64)
-
-
 def warp_factor(key: int, settings: ModelSettings) -> float:
     """The time warp of a motion's calibration query, from its key: uniform
     in ``calibration_warp``."""
@@ -523,13 +508,14 @@ class PairScorer:
         for cols_b, rows in groups.items():
             cols = np.frombuffer(cols_b, dtype=np.int64)
             miss_ids = ids[cols]
+            # each query warped once per group, not once per chunk (``frames`` keeps only the last one)
+            xqs = [self.frames(int(queries[r])) for r in rows]
             for a in range(0, miss_ids.size, self.chunk):
                 sub, sub_cols = miss_ids[a : a + self.chunk], cols[a : a + self.chunk]
                 bank = _bank(self.index, self.pats, sub, self.settings)
                 m = self.pats.length[sub]
-                for r in rows:
+                for r, xq in zip(rows, xqs):
                     q = int(queries[r])
-                    xq = self.frames(q)
                     vals = bank.best_ends(xq) / m
                     out[r, sub_cols] = vals
                     self.stats.pairs_run += sub.size
@@ -1130,8 +1116,7 @@ def confidence_for(
         return stored
     rows = reusable_rows(previous, index, md, scale, threshold, kw) if previous is not None else {}
     q, d, n, r = best_candidates(index, md.patterns, md.record, scale, threshold, settings, **kw, reuse=rows)
-    if md.record.stats is not None:
-        md.record.stats.confidence_queries_reused = len(rows)
+    md.record.stats.confidence_queries_reused = len(rows)
     return fit_confidence(d, n, r, key, q)
 
 
