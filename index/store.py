@@ -74,6 +74,8 @@ _RECORD_ARRAYS = ("cal_scale_queries", "cal_scale_scores", "cal_queries", "cal_p
 _CONFIDENCE_ARRAYS = ("conf_query", "conf_distance", "conf_frames", "conf_right")
 # the threshold run's kNN neighbours (optional: an edit merges added poses into them, CalibrationRecord.gate)
 _GATE_ARRAYS = ("cal_gate_ptr", "cal_gate_pose", "cal_gate_dist")
+#: every array a .tqm may hold, in the order the checksum reads them
+_ALL_ARRAYS = _ARRAYS + _PATTERN_ARRAYS + _RECORD_ARRAYS + _CONFIDENCE_ARRAYS + _GATE_ARRAYS
 _MOTION_KEYS = ("name", "label", "actor", "source", "n_frames", "rate_hz")
 # Smallest scale allowed, relative to the largest: a constant dimension
 # (e.g. a joint that never moves in the database) must not blow up to inf.
@@ -425,9 +427,7 @@ def _config_or_dict(d: dict) -> Any:
 
 def _checksum(arrays: dict[str, np.ndarray], meta_without_checksum: dict) -> str:
     h = hashlib.sha256()
-    for name in [
-        a for a in _ARRAYS + _PATTERN_ARRAYS + _RECORD_ARRAYS + _CONFIDENCE_ARRAYS + _GATE_ARRAYS if a in arrays
-    ]:
+    for name in [a for a in _ALL_ARRAYS if a in arrays]:
         a = np.ascontiguousarray(arrays[name])
         h.update(f"{name}|{a.dtype.str}|{a.shape}|".encode())
         h.update(a.tobytes())
@@ -568,7 +568,7 @@ def load_index(path: str | os.PathLike, expect_config: Any = None) -> TorqueInde
             missing = [a for a in _ARRAYS if a not in names]
             if missing:
                 raise IndexFileError(path, f"not a complete torquematch index: missing array(s) {', '.join(missing)}")
-            for a in _ARRAYS + _PATTERN_ARRAYS + _RECORD_ARRAYS + _CONFIDENCE_ARRAYS + _GATE_ARRAYS:
+            for a in _ALL_ARRAYS:
                 if a in names:
                     arrays[a] = npz[a]
     except IndexFileError:
