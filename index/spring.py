@@ -788,34 +788,9 @@ class SpringBank:
         if xs.shape[1] != self.dim or not np.isfinite(xs).all() or any(b <= a for a, b in zip(ts, ts[1:])):
             return [m for x, t in zip(xs, ts) for m in self.step(x, t)]  # step names the bad tick
         out: list[Match] = []
-        if not self._keys:
-            self._t_last = ts[-1]
-            return out
-        # the local costs of a chunk of frames as one matrix product (the cells do not change during a run)
-        n = self._n
-        chunk = max(1, (1 << 21) // max(n, 1))
-        for a in range(0, len(xs), chunk):
-            xc = xs[a : a + chunk]
-            k = spring_kernel.get()
-            if k is not None:  # the whole chunk in one compiled call, which finishes the costs itself
-                tc = np.asarray(ts[a : a + chunk], dtype=np.int64)
-                if self.exact_cost:
-                    dots, xx = np.array([self._costs(x) for x in xc]), np.full(len(xc), -1.0)
-                else:
-                    dots, xx = xc @ self._y[:n].T, np.einsum("td,td->t", xc, xc)
-                out.extend(self._kernel_matches(k.run(dots, xx, self._yy, tc, *self._kernel_args())))
-                self._t_last = int(tc[-1])
-                continue
-            if self.exact_cost:
-                cs = [self._costs(x) for x in xc]
-            else:
-                c2 = self._yy[:n] - 2.0 * (xc @ self._y[:n].T) + np.einsum("td,td->t", xc, xc)[:, None]
-                cs = np.sqrt(np.maximum(c2, 0.0, out=c2), out=c2)
-                if self._n_dead:
-                    cs[:, self._dead[:n]] = 0.0
-            for c, t in zip(cs, ts[a : a + chunk]):
-                self._t_last = t
-                out.extend(self._advance_numpy(c, t))
+        if self._keys:  # the local costs of a chunk of frames as one matrix product (the cells do not change)
+            out = self._replay(xs, np.asarray(ts, dtype=np.int64), 0, self._n, 0, len(self._keys))
+        self._t_last = ts[-1]
         return out
 
     def add_caught_up(
