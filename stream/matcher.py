@@ -237,6 +237,8 @@ class MatcherConfig(ModelSettings):
             ),
             (self.class_margin is None or 0 < self.class_margin <= 1, "class_margin must be in (0, 1]"),
             (self.min_agreement is None or 0 <= self.min_agreement <= 1, "min_agreement must be in [0, 1]"),
+            # the numpy and compiled best_positions would read max_warp <= 0 differently (no path / no limit)
+            (self.max_warp is None or self.max_warp > 0, "max_warp must be > 0 (None: any)"),
         ]
         for ok, msg in checks:
             if not ok:

@@ -664,3 +664,10 @@ def test_hits_equal_the_unique_based_reference(synth, cap):
             np.testing.assert_array_equal(got[1], want[1])
             seen += got[0].size
     assert seen > 0
+
+
+@pytest.mark.parametrize("warp", [0.0, -1.0])
+def test_a_non_positive_max_warp_is_refused(warp):
+    """The numpy and compiled best_positions would read it differently: refused up front."""
+    with pytest.raises(MatcherError, match="max_warp must be > 0"):
+        MatcherConfig(max_warp=warp)
