@@ -1,7 +1,7 @@
 """The SPRING tick compiled with numba (extra ``fast``): imported only by
 ``index.spring_kernel``, never when numba is absent.
 
-``advance`` is ``SpringBank._advance`` (numpy, the reference) written as one
+``advance`` is ``SpringBank._advance_numpy`` (numpy, the reference) written as one
 pass over the flat cells, with the same floating-point operations in the same
 order: the cumulative sum, the running minimum of ``a_j - S_{j-1}`` and
 ``d = (S + run) - pen`` are sequential in numpy as well (``np.cumsum`` and
@@ -14,7 +14,7 @@ per tick.
 Arguments are the bank's full arrays (not slices: a slice is a Python call)
 with the cells in use ``n`` and the patterns ``p``. Reports come back as
 parallel arrays (slot, distance, start, end, path length, tick), in tick
-order and slot order within a tick, as ``_advance`` returns them.
+order and slot order within a tick, as ``_advance_numpy`` returns them.
 """
 
 from __future__ import annotations
@@ -30,7 +30,7 @@ __all__ = ["advance", "best_positions", "run"]
 @njit(cache=True, nogil=True)
 def _tick(c, xx, yy, t, c0, n, p0, p, first, dead, pen, d, s, ln, start, m, eps, dmin, ts, te, lmin, a_s, a_l, out, k):
     # a_i = min(d(t-1, i) + pen, d(t-1, i-1)) (vertical wins ties), a = 0 at a pattern's first cell
-    # (star, start t); then the min-plus scan over the flat cells as SpringBank._advance does it.
+    # (star, start t); then the min-plus scan over the flat cells as SpringBank._advance_numpy does it.
     # Only cells c0..n-1 and patterns p0..p-1 (a block of patterns being caught up), c[i - c0] the
     # cost input of cell i: the scan starts at c0 as a bank holding only that block would.
     inf = np.inf
