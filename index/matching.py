@@ -71,6 +71,7 @@ __all__ = [
     "build_patterns",
     "time_warp",
     "pick_stable",
+    "top_per_motion",
     "PairScorer",
     "RunStats",
     "reusable_pairs",
@@ -408,6 +409,18 @@ def actor_groups(labels: np.ndarray, actors: np.ndarray) -> np.ndarray:
     if len(set(g.values())) < 2:
         g = {a: i % 2 for i, a in enumerate(names)}
     return np.array([g.get(a, -1) for a in actors.tolist()], dtype=np.int64)
+
+
+def top_per_motion(score: np.ndarray, motion: np.ndarray, top_n: int) -> np.ndarray:
+    """Positions of the ``top_n`` best (smallest) ``score`` (n,) with at most
+    one per ``motion`` (n,), best first, ties in position order: the
+    candidates a ``best`` report offers (``StreamMatcher.best``, and the
+    confidence fit's replay of it, ``best_candidates``)."""
+    order = np.lexsort((score, motion))  # per motion, best first
+    first = np.ones(order.size, dtype=bool)
+    first[1:] = motion[order][1:] != motion[order][:-1]
+    sel = order[first]
+    return sel[np.argsort(score[sel], kind="stable")][:top_n]
 
 
 def _bank(index: TorqueIndex, pats: PatternSet, ids: np.ndarray, settings: ModelSettings) -> SpringBank:
@@ -997,11 +1010,7 @@ def best_candidates(
             ok = np.flatnonzero(np.isfinite(score))
             if not ok.size:
                 continue
-            order = ok[np.lexsort((score[ok], mot[ok]))]  # per motion, best first
-            first = np.ones(order.size, dtype=bool)
-            first[1:] = mot[order][1:] != mot[order][:-1]
-            sel = order[first]
-            sel = sel[np.argsort(score[sel], kind="stable")][:top_n]
+            sel = ok[top_per_motion(score[ok], mot[ok], top_n)]  # what StreamMatcher.best offers
             out_q.append(np.full(sel.size, qi, dtype=np.int64))
             out_d.append(score[sel])
             out_n.append((t - start[sel] + 1).astype(np.float64))

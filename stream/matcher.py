@@ -72,6 +72,7 @@ from ..index.matching import (
     confidence_for,
     pattern_frames,
     time_warp,
+    top_per_motion,
 )
 from ..index.spring import Match, SpringBank
 from ..index.store import TorqueIndex
@@ -872,11 +873,7 @@ class StreamMatcher:
             ok = np.isfinite(score)
             keys, pos, score, t_from = keys[ok], pos[ok], score[ok], t_from[ok]
             motion = self.patterns.motion[keys]
-            order = np.lexsort((score, motion))  # per motion, best first
-            first = np.ones(order.size, dtype=bool)
-            first[1:] = motion[order][1:] != motion[order][:-1]
-            sel = order[first]
-            sel = sel[np.argsort(score[sel], kind="stable")][: cfg.top_n]
+            sel = top_per_motion(score, motion, cfg.top_n)
             for k in sel:
                 i = int(motion[k])
                 frame = int(self.patterns.offset[keys[k]] + pos[k])
