@@ -423,13 +423,17 @@ def top_per_motion(score: np.ndarray, motion: np.ndarray, top_n: int) -> np.ndar
     return sel[np.argsort(score[sel], kind="stable")][:top_n]
 
 
-def _bank(index: TorqueIndex, pats: PatternSet, ids: np.ndarray, settings: ModelSettings) -> SpringBank:
+def _bank(
+    index: TorqueIndex, pats: PatternSet, ids: np.ndarray, settings: ModelSettings, eps: np.ndarray | None = None
+) -> SpringBank:
+    """A bank of patterns ``ids``; ``eps`` (len(ids),) their match thresholds
+    (None: -1, never reports: plain subsequence DTW)."""
     bank = SpringBank(index.n_dims, capacity=max(len(ids), 1))
-    for p in ids.tolist():
+    for j, p in enumerate(ids.tolist()):
         bank.add_pattern(
             p,
             pats.data(index, p),
-            eps=-1.0,  # never reports: plain subsequence DTW
+            eps=-1.0 if eps is None else float(eps[j]),
             penalty=settings.step_penalty * float(pats.spread[p]),
         )
     return bank
@@ -993,10 +997,7 @@ def best_candidates(
             out_n.append(n)
             out_r.append(r)
             continue
-        bank = SpringBank(index.n_dims, capacity=ids.size)
-        for p in ids.tolist():
-            bank.add_pattern(p, pats.data(index, p), eps=threshold * float(scale[p] * pats.length[p]),
-                             penalty=settings.step_penalty * float(pats.spread[p]))  # fmt: skip
+        bank = _bank(index, pats, ids, settings, eps=threshold * (scale[ids] * pats.length[ids]))
         slot_ids = np.asarray(bank.keys, dtype=np.int64)
         mot = pats.motion[slot_ids]
         right_m = labels[mot] == labels[q]
