@@ -121,12 +121,16 @@ def get() -> ModuleType | None:
         if load() is None:
             raise SpringError(f"TORQUEMATCH_KERNEL=numba but the compiled kernel is unavailable ({_error})")
         return _kernel
+    _load_in_background()  # auto: numpy meanwhile
+    return None
+
+
+def _load_in_background() -> None:
     global _thread
-    with _lock:  # auto: load in the background, numpy meanwhile
+    with _lock:
         if _thread is None and _kernel is None and _error is None:
             _thread = threading.Thread(target=_load, name="spring-kernel-load", daemon=True)
             _thread.start()
-    return None
 
 
 def preload() -> None:
@@ -134,13 +138,8 @@ def preload() -> None:
     now (``serve`` calls it before loading the index, so the load overlaps
     the start-up instead of stalling the first seconds of live streams: the
     import holds the interpreter lock for most of its ~1 s). Returns at once."""
-    if mode() != "auto":
-        return
-    global _thread
-    with _lock:
-        if _thread is None and _kernel is None and _error is None:
-            _thread = threading.Thread(target=_load, name="spring-kernel-load", daemon=True)
-            _thread.start()
+    if mode() == "auto":
+        _load_in_background()
 
 
 def status() -> dict:
