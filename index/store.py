@@ -687,7 +687,7 @@ def _load_matching(path: Path, index: TorqueIndex, arrays: dict, info: Any) -> M
                     or (gi.size and (gi.max() >= index.n_poses or gi.min() < -1))
                 ):
                     raise ValueError("kNN gating rows do not fit the calibration record")
-                rec.gate = (gp.astype(np.int64), gi.astype(np.int64), gd.astype(np.float64))
+                rec.gate = (gp.astype(np.int64, copy=False), gi.astype(np.int64), gd.astype(np.float64, copy=False))
         conf = info.get("confidence")
         confidence = ConfidenceModel.from_dict(conf) if isinstance(conf, dict) else None
         if confidence is not None and rec is not None and all(a in arrays for a in _CONFIDENCE_ARRAYS):
@@ -696,7 +696,13 @@ def _load_matching(path: Path, index: TorqueIndex, arrays: dict, info: Any) -> M
                 q.size and not 0 <= q.min() <= q.max() < len(rec.queries)
             ):
                 raise ValueError("confidence rows do not fit the calibration record")
-            confidence.rows = (q.astype(np.int64), d.astype(np.float64), n.astype(np.float64), r.astype(bool))
+            # copy=False: stored in these dtypes already, and read at every load (daemon start-up) for an edit
+            confidence.rows = (
+                q.astype(np.int64, copy=False),
+                d.astype(np.float64, copy=False),
+                n.astype(np.float64, copy=False),
+                r.astype(bool, copy=False),
+            )
     except (ValueError, TypeError, AttributeError, KeyError) as exc:
         raise IndexFileError(path, f"inconsistent matcher data: {exc}") from None
     return MatchingData(settings, pats, rec, sampling=sampling, confidence=confidence)
