@@ -567,28 +567,7 @@ class SpringBank:
         for key in other._keys:
             if key in self._slot:
                 raise SpringError(f"pattern {key!r} is already in the bank")
-        p, q, n = len(self._keys), len(other._keys), other._n
-        if not other._n_dead and self._vn + n <= self._vcap:
-            # The common case (a catch-up bank): no compaction on the way, and other's cells in slot
-            # order (nothing removed), so one block copy lays the cells out as pattern by pattern would.
-            if p + q > len(self._m):
-                self._alloc_slots(max(2 * len(self._m), p + q))
-            if self._n + n > len(self._d):
-                self._alloc_cells(max(2 * len(self._d), self._n + n))
-            a, b = self._n, self._n + n
-            self._vn += n
-            for name in ("_y", "_yy", "_d", "_s", "_len", "_cpen", "_first"):
-                getattr(self, name)[a:b] = getattr(other, name)[:n]
-            self._dead[a:b] = False
-            self._cslot[a:b] = other._cslot[:n] + p
-            for name in self._SLOT:
-                getattr(self, name)[p : p + q] = getattr(other, name)[:q]
-            self._start[p : p + q] += a
-            self._keys.extend(other._keys)
-            self._slot.update((key, p + r) for r, key in enumerate(other._keys))
-            self._n = b
-            self._grid_cache = None
-            return
+        q, n = len(other._keys), other._n
         m = other._m[:q]
         if not other._n_dead and np.array_equal(other._start[:q], np.cumsum(m) - m):
             # other's cells in slot order: the pattern-by-pattern append (which may compact this bank

@@ -229,6 +229,43 @@ def test_adopt_equals_running_from_history():
         np.testing.assert_allclose(got, want)
 
 
+def test_adopt_of_a_squeezed_bank_lays_the_cells_out_as_one_by_one():
+    """A bank whose patterns were swap-removed and whose dead cells were then
+    squeezed out has no dead cells but its cells out of slot order: adopting
+    it must still give the layout (hence the rounding) of adopting pattern by
+    pattern (``_adopt_each``)."""
+    rng = np.random.default_rng(11)
+    dim = 4
+    stream = rng.normal(size=(30, dim))
+    pats = [rng.normal(size=(40, dim)) for _ in range(4)]
+    host_pat = rng.normal(size=(6, dim))
+
+    def squeezed() -> SpringBank:
+        b = SpringBank(dim)
+        for key, pat in enumerate(pats):
+            b.add_pattern(key, pat, eps=np.inf)
+        b.run(stream[:5])
+        b.remove_patterns([0, 1])  # swap-removes: slot 0 now holds pattern 3, whose cells come last
+        for t in range(5, 8):  # 80 of 160 cells dead: the next tick squeezes them out
+            b.step(stream[t], t)
+        return b
+
+    other = squeezed()
+    assert other._n_dead == 0 and other._start[0] > other._start[1]
+    host = [SpringBank(dim), SpringBank(dim)]
+    for b in host:
+        b.add_pattern("h", host_pat, eps=np.inf)
+        b.run(stream[:8])
+    host[0].adopt(other)
+    host[1]._adopt_each(squeezed())
+    for b in host:
+        b.run(stream[8:], ts=range(8, 30))
+    np.testing.assert_array_equal(host[0]._start[:3], host[1]._start[:3])
+    for key in (2, 3, "h"):
+        for got, want in zip(host[0].column(key), host[1].column(key)):
+            np.testing.assert_array_equal(got, want)
+
+
 def test_flush_and_pending():
     dim = 2
     pat = np.array([[0.0, 0.0], [1.0, 1.0], [2.0, 2.0]])
