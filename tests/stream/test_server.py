@@ -27,6 +27,14 @@ def _push(address: str) -> zmq.Socket:
     return sock
 
 
+def _sub(address: str) -> zmq.Socket:
+    """A SUB socket on every report the server publishes at ``address``."""
+    sock = zmq.Context.instance().socket(zmq.SUB)
+    sock.setsockopt(zmq.SUBSCRIBE, b"")
+    sock.connect(address)
+    return sock
+
+
 def test_settings_reach_the_sockets_and_the_ready_report_names_real_ports():
     settings = SocketSettings(in_rcvhwm=1234, pub_sndhwm=4321, max_message_bytes=9999)
     out = io.StringIO()
@@ -78,9 +86,7 @@ def test_dispatch_serves_bounded_bursts_and_shutdown_ends_open_streams(sample_di
     daemon.limiter.burst = 10_000  # every error reported (rate limiting: tests/stream/test_limits.py)
     with Server(daemon, LOOPBACK, LOOPBACK, settings=SocketSettings(burst=2)) as server:
         ready = server.bind()
-        sub = zmq.Context.instance().socket(zmq.SUB)
-        sub.setsockopt(zmq.SUBSCRIBE, b"")
-        sub.connect(ready["pub"])
+        sub = _sub(ready["pub"])
         push = _push(ready["zmq_in"])
         try:
             _probe_until_subscribed(server, push, sub)
@@ -111,9 +117,7 @@ def test_shutdown_reports_what_it_did_not_process(sample_dir):
     daemon = Daemon(FakeIndex(), matcher_factory=FakeMatcher)
     with Server(daemon, LOOPBACK, LOOPBACK) as server:
         ready = server.bind()
-        sub = zmq.Context.instance().socket(zmq.SUB)
-        sub.setsockopt(zmq.SUBSCRIBE, b"")
-        sub.connect(ready["pub"])
+        sub = _sub(ready["pub"])
         push = _push(ready["zmq_in"])
         try:
             _probe_until_subscribed(server, push, sub)
@@ -151,9 +155,7 @@ def test_debug_timing_stamps_survive_the_socket_in_order_and_health_has_gc_pause
         ready = server.bind()
         timer = server.gc_timer
         assert timer is not None and timer._callback in gc.callbacks and daemon.gc_timer is timer
-        sub = zmq.Context.instance().socket(zmq.SUB)
-        sub.setsockopt(zmq.SUBSCRIBE, b"")
-        sub.connect(ready["pub"])
+        sub = _sub(ready["pub"])
         push = _push(ready["zmq_in"])
         try:
             _probe_until_subscribed(server, push, sub)
