@@ -9,7 +9,8 @@ Per frame (features at the index's rate, raw, as
 1. scale the features (``index.scale_features``);
 2. kNN in the index (``MatcherModel.search``, ``TorqueIndex.knn`` by
    default): the patterns owning the returned poses of the ``knn_motions``
-   nearest distinct motions become or stay *candidates*;
+   nearest distinct motions become or stay *candidates* (at most
+   ``copies_per_group`` motions per original take and its augmented copies);
 3. new candidates (at most ``max_new``, gathered over up to
    ``catchup_every`` frames) are caught up together on the recent history,
    each on its own stretch: the frames it waited plus ``catchup_factor``
@@ -116,6 +117,14 @@ class MatcherConfig(ModelSettings):
     #: at most this many new candidates per catch-up (the nearest first;
     #: caught up on history together)
     max_new: int = 16
+    #: at most this many motions of one *copy group* are candidates at a
+    #: time (0: no cap): a group is an original motion and its time-warped
+    #: and mirrored copies of the same label (``index.augment`` marks them
+    #: ``copy_of``), so near-duplicate copies of one take do not crowd the
+    #: ``knn_motions`` and the bank out of other takes; a motion of a full
+    #: group is skipped in the kNN's motion ranking until one of its live
+    #: copies is dropped. An index without copies: every motion its own group
+    copies_per_group: int = 4
     #: run SPRING over every pattern of the index, no kNN gating
     all_patterns: bool = False
     #: the per-frame kNN (index/neighbours.py): "eps" (kd-tree, a k-th neighbour
@@ -180,7 +189,8 @@ class MatcherConfig(ModelSettings):
     catchup_every: int = 4
     #: at most this many pattern cells (frames) caught up per replay, the
     #: nearest new candidates first (at least one; 0: no cap): the replay
-    #: costs its frames times these cells
+    #: costs its frames times these cells. The rest stay waiting and are
+    #: caught up on the next frames (a big catch-up spread over several)
     catchup_cells: int = 0
     #: which matches a caught-up candidate may report: "ongoing": only those
     #: still under way at its first kNN hit (ending at or after it); "all"
@@ -206,6 +216,7 @@ class MatcherConfig(ModelSettings):
             (self.candidate_lifetime >= 0, "candidate_lifetime must be >= 0"),
             (self.max_candidates >= 0, "max_candidates must be >= 0"),
             (self.max_new >= 1, "max_new must be >= 1"),
+            (self.copies_per_group >= 0, "copies_per_group must be >= 0"),
             (self.window_s > 0 and self.max_pattern_s >= self.window_s, "need 0 < window_s <= max_pattern_s"),
             (0 <= self.window_overlap < 1, "window_overlap must be in [0, 1)"),
             (self.threshold is None or self.threshold > 0, "threshold must be > 0"),
@@ -291,6 +302,8 @@ class MatcherModel:
     confidence_model: ConfidenceModel | None = None
     #: (motions,) int32 class id of each motion (equal labels, equal ids; the kNN agreement cue)
     label_ids: np.ndarray | None = None
+    #: (motions,) int32 copy group of each motion (``copy_groups``; ``copies_per_group``)
+    copy_group: np.ndarray | None = None
 
     def confidence(self, distance: np.ndarray | float, frames: np.ndarray | float) -> np.ndarray | float | None:
         """The probability that a ``best`` candidate at normalized
@@ -375,12 +388,28 @@ def prepare(index: TorqueIndex, config: MatcherConfig | None = None, search: Pos
         if calibration is None
         else confidence_for(index, md, scale, threshold, cfg.model_settings(), cfg),
         label_ids=_label_ids([m.get("label") for m in index.motions]),
+        copy_group=copy_groups(index.motions),
     )
 
 
 def _label_ids(labels: list) -> np.ndarray:
     ids: dict[str, int] = {}
     return np.array([ids.setdefault(str(lb), len(ids)) for lb in labels], dtype=np.int32)
+
+
+def copy_groups(motions: list[dict]) -> np.ndarray:
+    """(motions,) int32: the copy group of each motion record, equal for an
+    original and its augmented copies of the same label (``index.augment``:
+    a copy's ``copy_of`` is its original's ``source``; a mirrored copy of a
+    sided action has the other side's label, another group). A motion with
+    neither field is its own group."""
+    ids: dict[tuple, int] = {}
+    out = np.empty(len(motions), dtype=np.int32)
+    for i, m in enumerate(motions):
+        origin = m.get("copy_of") or m.get("source")
+        key = ("motion", i) if origin is None else (str(origin), str(m.get("label")))
+        out[i] = ids.setdefault(key, len(ids))
+    return out
 
 
 def calibrate(index: TorqueIndex, config: MatcherConfig | None = None) -> Calibration:
@@ -624,6 +653,11 @@ class StreamMatcher:
         self.n_catchup_steps = 0  # catch-up bank steps (one per history frame per catch-up run)
         self.n_catchup_cells = 0  # SPRING cells updated in catch-up (steps x cells of the new patterns)
         self._waiting: dict[int, tuple[int, int]] = {}  # new candidates not yet caught up: tick and cell of the hit
+        # copies_per_group: live or waiting patterns per motion, and motions with any per copy group
+        group = model.copy_group if model.copy_group is not None else copy_groups(self.index.motions)
+        self._group = group.tolist()
+        self._motion_n = [0] * len(group)
+        self._group_n = [0] * (int(group.max()) + 1 if group.size else 0)
         pats = self.patterns
         self._first_pose = np.asarray(self.index.motion_start)[pats.motion] + pats.offset  # each pattern's first pose
         if cfg.all_patterns:
@@ -658,16 +692,27 @@ class StreamMatcher:
         idx = np.ravel(neighbours)  # nearest first
         if idx.size and idx.min() < 0:  # an approximate search (faiss) pads a short row with -1: no pose
             idx = idx[idx >= 0]
-        cap = self.config.knn_motions
-        if cap:
-            # the first `cap` distinct motions in neighbour order (a dict on ~16 ints: cheaper than np.unique)
+        cap, per = self.config.knn_motions, self.config.copies_per_group
+        if cap or per:
+            # the first `cap` distinct motions in neighbour order, skipping new motions of a copy group
+            # that has `per` candidate motions already (a dict on ~16 ints: cheaper than np.unique)
             motion = self.index.pose_motion[idx].tolist()
-            rank: dict[int, int] = {}
+            keep: dict[int, bool] = {}
+            kept = 0
+            taken: dict[int, int] = {}  # copy group -> new motions kept this frame
             for mo in motion:
-                if mo not in rank:
-                    rank[mo] = len(rank)
-            if len(rank) > cap:
-                idx = idx[[rank[mo] < cap for mo in motion]]
+                if mo in keep:
+                    continue
+                ok = not cap or kept < cap
+                if ok and per and not self._motion_n[mo]:
+                    g = self._group[mo]
+                    ok = self._group_n[g] + taken.get(g, 0) < per
+                    if ok:
+                        taken[g] = taken.get(g, 0) + 1
+                keep[mo] = ok
+                kept += ok
+            if kept < len(keep):
+                idx = idx[[keep[mo] for mo in motion]]
         table = self.patterns.pose_patterns[idx]
         k = table.shape[1]
         first: dict[int, int] = {}  # pattern -> its first position in the (pose, column) order
@@ -689,6 +734,7 @@ class StreamMatcher:
         for p, i in zip(hits.tolist(), cells.tolist()):
             if p not in self.bank and p not in self._waiting and len(self._waiting) < cfg.max_new:
                 self._waiting[p] = (self._tick, i)
+                self._count([p], 1)
         if not self._waiting or (
             len(self._waiting) < cfg.max_new
             and self._tick - min(t for t, _ in self._waiting.values()) + 1 < cfg.catchup_every
@@ -696,12 +742,15 @@ class StreamMatcher:
             return []
         waiting, self._waiting = self._waiting, {}
         new = list(waiting)
-        if cfg.catchup_cells:  # nearest first while the cells fit (the rest wait for their next hit)
+        if cfg.catchup_cells:  # nearest first while the cells fit; the rest stay waiting for the next frame
             used = np.cumsum(self.patterns.length[new])
-            new = new[: max(1, int(np.searchsorted(used, cfg.catchup_cells, side="right")))]
+            k = max(1, int(np.searchsorted(used, cfg.catchup_cells, side="right")))
+            self._waiting = {p: waiting[p] for p in new[k:]}  # their replay grows by the frames they wait
+            new = new[:k]
         cap = cfg.max_candidates
         if cap and len(self.bank) + len(new) > cap:
             self._make_room(len(self.bank) + len(new) - cap)
+            self._count(new[max(0, cap - len(self.bank)) :], -1)  # no room: dropped (they come back when hit)
             new = new[: max(0, cap - len(self.bank))]
             if not new:
                 return []
@@ -744,7 +793,7 @@ class StreamMatcher:
         stale = self._tick - self._last_hit[keys] > self.config.candidate_lifetime
         free = ~self.bank.pending_mask() & (self._last_hit[keys] < self._tick)
         order = np.lexsort((-score, ~stale))  # stale first, then worst score first
-        self.bank.remove_patterns(keys[order[free[order]]][:n].tolist())
+        self._remove(keys[order[free[order]]][:n].tolist())
 
     def _evict(self) -> None:
         """Drop candidates not hit within the lifetime whose SPRING state is
@@ -757,7 +806,23 @@ class StreamMatcher:
             return
         _, score, _ = self.bank.best_positions(self.config.best_min_path)
         keep = self.bank.pending_mask() | (score / self._scale[keys] <= self.threshold)
-        self.bank.remove_patterns(keys[stale & ~keep].tolist())
+        self._remove(keys[stale & ~keep].tolist())
+
+    def _remove(self, keys: list[int]) -> None:
+        """Drop live candidates ``keys`` from the bank (and from their copy groups' counts)."""
+        self.bank.remove_patterns(keys)
+        self._count(keys, -1)
+
+    def _count(self, keys: list[int], d: int) -> None:
+        """Count patterns ``keys`` in (d = 1) or out of (d = -1) the candidates of their motions and copy
+        groups (``copies_per_group``)."""
+        motion = self.patterns.motion
+        for p in keys:
+            mo = int(motion[p])
+            n = self._motion_n[mo]
+            self._motion_n[mo] = n + d
+            if (n == 0) != (n + d == 0):  # the motion became or stopped being a candidate
+                self._group_n[self._group[mo]] += d
 
     # -- reports ---------------------------------------------------------------
     def _threat_fn(self) -> Callable[[_Report], bool] | None:

@@ -671,3 +671,99 @@ def test_a_non_positive_max_warp_is_refused(warp):
     """The numpy and compiled best_positions would read it differently: refused up front."""
     with pytest.raises(MatcherError, match="max_warp must be > 0"):
         MatcherConfig(max_warp=warp)
+
+
+def test_copy_groups_join_an_original_and_its_same_label_copies():
+    from torquematch.stream.matcher import copy_groups
+
+    motions = [
+        {"source": "/a.amc", "label": "kickL"},
+        {"source": "/a.amc", "copy_of": "/a.amc", "label": "kickL", "augment": "warp0.90"},
+        {"source": "/a.amc", "copy_of": "/a.amc", "label": "kickR", "augment": "mirror"},  # a right kick now
+        {"source": "/b.amc", "label": "kickL"},
+        {"name": "no origin"},
+        {"name": "no origin either"},
+    ]
+    g = copy_groups(motions).tolist()
+    assert g[0] == g[1] and len({g[0], g[2], g[3], g[4], g[5]}) == 5
+    with pytest.raises(MatcherError, match="copies_per_group"):
+        MatcherConfig(copies_per_group=-1)
+
+
+@pytest.fixture(scope="module")
+def sample_with_copies(sample_dir):
+    """The sample's bd+bk T30 index with 4 time-warped copies of each clip (marked ``copy_of`` as
+    ``index.augment`` marks them, 5 motions per copy group), and actor dg's clips as one stream."""
+    from torquematch.index.features import FeatureConfig, batch_features
+    from torquematch.index.io import load_motion
+
+    base = sample_t30_index(sample_dir)
+    feats, motions = [], []
+    for i, m in enumerate(base.motions):
+        f = base.motion_features(i, scaled=False)
+        for w in (None, 0.85, 0.93, 1.08, 1.18):
+            feats.append(f if w is None else time_warp(f, w))
+            motions.append({**m, "copy_of": None if w is None else m["source"], "augment": w and f"warp{w}"})
+    index = TorqueIndex.from_features(feats, motions, base.config)
+    clips = sorted((sample_dir / "hdm05").glob("HDM_dg_*.amc"))
+    frames = np.concatenate([batch_features(load_motion(p), FeatureConfig(feature_set="T30")) for p in clips])
+    return index, frames
+
+
+def test_candidate_work_per_frame_stays_within_the_settings_on_a_real_stream(sample_with_copies):
+    """Real HDM05 features into an index of originals and their warped copies, tight settings: on every
+    frame the live patterns stay within ``max_candidates``, the candidate motions of one copy group within
+    ``copies_per_group``, and a catch-up replays at most ``catchup_cells`` pattern cells (at least one
+    pattern) over at most ``catchup_frames`` frames; candidates left over by the cell budget are caught
+    up on a later frame, not dropped."""
+    index, frames = sample_with_copies
+    cfg = MatcherConfig(max_candidates=24, copies_per_group=2, catchup_cells=120, catchup_frames=30, knn_motions=8)
+    m = StreamMatcher(index, cfg)
+    group = m.model.copy_group
+    longest = int(m.patterns.length.max())
+    carried = replays = 0
+    for t, x in enumerate(frames):
+        waiting_before = set(m._waiting)
+        cells0, steps0 = m.n_catchup_cells, m.n_catchup_steps
+        m.push(t, t / 30.0, x)
+        keys = np.asarray(m.bank.keys, dtype=np.int64)
+        assert len(keys) <= cfg.max_candidates
+        cand = np.concatenate([keys, np.fromiter(m._waiting, dtype=np.int64)])
+        motions = np.unique(m.patterns.motion[cand])
+        assert np.bincount(group[motions]).max(initial=0) <= cfg.copies_per_group, f"frame {t}"
+        steps = m.n_catchup_steps - steps0
+        assert steps <= cfg.catchup_frames
+        assert m.n_catchup_cells - cells0 <= steps * max(cfg.catchup_cells, longest)
+        replays += steps > 0
+        # left waiting by the budget, caught up now without having been hit on this frame
+        carried += len({p for p in waiting_before if p in set(keys.tolist()) and m._last_hit[p] < t})
+    assert replays > 10 and carried > 0
+    # the counts behind the bound are the bank's and the waiting list's
+    live = np.zeros(index.n_motions, dtype=int)
+    np.add.at(live, m.patterns.motion[cand], 1)
+    np.testing.assert_array_equal(live, m._motion_n)
+
+
+def test_making_room_evicts_the_worst_scoring_candidates_and_keeps_the_best(sample_with_copies):
+    """When the bank is full, the candidates dropped for new ones are the non-pending ones with the worst
+    current mean path cost: the best-scoring candidate stays."""
+    index, frames = sample_with_copies
+    cfg = MatcherConfig(max_candidates=0, copies_per_group=0, knn_motions=0, candidate_lifetime=10**6)  # none stale
+    m = StreamMatcher(index, cfg)
+    for t, x in enumerate(frames[:200]):
+        m.push(t, t / 30.0, x)
+    m._tick += 1  # nobody was hit on this tick: every non-pending candidate may make room
+    keys = np.asarray(m.bank.keys, dtype=np.int64)
+    _, score, _ = m.bank.best_positions(m.config.best_min_path)
+    score = score / m._scale[keys]
+    free = ~m.bank.pending_mask()
+    assert len(keys) > 10 and free.sum() > 5
+    best = int(keys[np.nanargmin(np.where(np.isfinite(score), score, np.inf))])
+    n = int(free.sum()) - 1
+    m._make_room(n)
+    left = set(m.bank.keys)
+    assert best in left
+    dropped = [int(k) for k in keys if int(k) not in left]
+    assert len(dropped) == n
+    kept_free = [s for k, s, f in zip(keys.tolist(), score, free) if f and k in left]
+    assert all(score[keys.tolist().index(k)] >= max(kept_free) for k in dropped if np.isfinite(max(kept_free)))
