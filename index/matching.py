@@ -803,6 +803,36 @@ def reusable_pairs(old: TorqueIndex, new: TorqueIndex, settings: ModelSettings) 
 # Reading the record: scales, per-query distances, threshold
 
 
+def row_nanquantile(x: np.ndarray, q: float) -> np.ndarray:
+    """(R,) float64, the ``q`` quantile of each row of ``x`` (R, K) ignoring NaN,
+    equal bit for bit to ``np.nanquantile(x, q, axis=1)`` (its default
+    "linear" method; NaN for a row of NaN) in one sort of the whole array:
+    numpy's nanquantile goes row by row in Python (2.7 s over the 15,500
+    patterns of a 1M-pose index at every start-up; this: well under 0.1 s)."""
+    x = np.asarray(x, dtype=np.float64)
+    if x.ndim != 2:
+        raise ValueError(f"row_nanquantile: x must be (R, K), got shape {x.shape}")
+    s = np.sort(x, axis=1)  # NaN sort last
+    n = x.shape[1] - np.isnan(x).sum(axis=1)
+    v = (n - 1) * np.float64(q)  # numpy's virtual index of the linear method
+    prev = np.floor(v)
+    gamma = (v - prev).astype(x.dtype)
+    last = np.maximum(n - 1, 0)
+    i0 = np.clip(prev.astype(np.int64), 0, last)
+    i1 = np.minimum(i0 + 1, last)
+    top = v >= n - 1  # numpy takes the last value there (both neighbours)
+    i0[top] = i1[top] = last[top]
+    rows = np.arange(len(x))
+    a, b = s[rows, i0], s[rows, i1]
+    with np.errstate(invalid="ignore"):  # inf - inf is NaN, as in numpy's
+        diff = b - a
+        out = a + diff * gamma
+        hi = gamma >= 0.5  # numpy's _lerp interpolates from the upper end there
+        out[hi] = b[hi] - diff[hi] * (1 - gamma[hi])
+    out[n == 0] = np.nan
+    return out
+
+
 def pattern_scales(
     pats: PatternSet, rec: CalibrationRecord | None, normalize: str, wrong_quantile: float
 ) -> np.ndarray:
@@ -819,7 +849,7 @@ def pattern_scales(
         ok_rows = np.isfinite(rec.scale_scores).any(axis=1)
         scale = np.full(len(pats), np.nan)
         if ok_rows.any():
-            scale[ok_rows] = np.nanquantile(rec.scale_scores[ok_rows], wrong_quantile, axis=1)
+            scale[ok_rows] = row_nanquantile(rec.scale_scores[ok_rows], wrong_quantile)
     ok = np.isfinite(scale) & (scale > 0)
     ratio = float(np.median(scale[ok] / spread[ok])) if ok.any() else 1.0
     return np.where(ok, scale, spread * ratio)

@@ -2,13 +2,15 @@
 
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
 import pytest
 
 from torquematch.index.build import build_index
 from torquematch.index.errors import MatcherError
 from torquematch.index.features import FeatureConfig
-from torquematch.index.matching import ModelSettings, threshold_from
+from torquematch.index.matching import ModelSettings, row_nanquantile, threshold_from
 from torquematch.stream.matcher import prepare
 
 
@@ -67,3 +69,29 @@ def test_confidence_fit_is_a_calibrated_logistic_model():
     p1 = pick_stable(labels, keys, 9, 42)
     p2 = pick_stable(np.append(labels, "a"), np.append(keys, np.uint64(12345)), 9, 42)
     assert len(p1) == len(p2) == 9 and len(set(p1.tolist()) - set(p2.tolist())) <= 1
+
+
+def test_row_nanquantile_equals_numpy_bit_for_bit(sample_dir, tmp_path):
+    """The per-pattern scales' quantile (one sort of the whole record instead
+    of numpy's row-by-row nanquantile) gives numpy's values exactly: random
+    rows with NaN, +-inf, one or no finite value, every q; and the scale run
+    of a real index."""
+    rng = np.random.default_rng(7)
+    for _ in range(300):
+        x = rng.normal(size=(int(rng.integers(1, 40)), int(rng.integers(1, 25)))) * 10.0 ** int(rng.integers(-3, 4))
+        x[rng.random(x.shape) < rng.random()] = np.nan
+        x[rng.random(x.shape) < 0.03] = np.inf
+        x[rng.random(x.shape) < 0.03] = -np.inf
+        for q in (0.0, 0.1, 0.5, float(rng.random()), 1.0):
+            with np.errstate(all="ignore"), warnings.catch_warnings():
+                warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN rows
+                want = np.nanquantile(x, q, axis=1)
+            assert np.array_equal(row_nanquantile(x, q), want, equal_nan=True)
+    clips = sorted(str(p) for p in (sample_dir / "hdm05").glob("HDM_b?_*.amc"))
+    idx, _ = build_index(clips, tmp_path / "s.tqm", FeatureConfig(), jobs=1, progress=None)
+    rec = idx.matching.record
+    rows = rec.scale_scores[np.isfinite(rec.scale_scores).any(axis=1)]
+    assert len(rows) > 0
+    assert np.array_equal(row_nanquantile(rows, 0.1), np.nanquantile(rows, 0.1, axis=1))
+    with pytest.raises(ValueError, match=r"\(R, K\)"):
+        row_nanquantile(np.zeros(3), 0.5)
