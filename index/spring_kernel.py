@@ -12,9 +12,9 @@ Mode: the environment variable ``TORQUEMATCH_KERNEL`` (read once), or
 * ``auto`` (default): numba when importable. Importing numba and loading the
   compiled code (~1 s of CPU; the first time ever, compiling it: several
   seconds, then cached on disk) happens in a background thread started by
-  ``preload`` (``serve`` calls it first thing) or else by the first SPRING
-  tick, not at import: a daemon is "ready" as fast as without numba, and its
-  banks run numpy until the kernel is there.
+  ``preload`` (``serve`` calls it once it is ready) or else by the first
+  SPRING tick, not at import: a daemon is "ready" as fast as without numba,
+  and its banks run numpy until the kernel is there.
 * ``numba``: load it on first use, in the caller's thread (benchmarks,
   tests); an error when numba is missing.
 * ``numpy``: never use numba.
@@ -135,9 +135,10 @@ def _load_in_background() -> None:
 
 def preload() -> None:
     """In ``auto`` mode, start loading the compiled kernel in the background
-    now (``serve`` calls it before loading the index, so the load overlaps
-    the start-up instead of stalling the first seconds of live streams: the
-    import holds the interpreter lock for most of its ~1 s). Returns at once."""
+    now; returns at once. ``serve`` calls it right after its ready line:
+    beside the start-up the import (it holds the interpreter lock for most
+    of its ~1 s) delayed "ready"; after it, a stream that opens at once runs
+    on numpy for that second (the same reports)."""
     if mode() == "auto":
         _load_in_background()
 

@@ -200,9 +200,6 @@ def _make_daemon(index_path: str, debug_features: bool = False, max_gap_s: float
 
     if not Path(index_path).is_file():
         raise FileNotFoundError(f"index file {index_path} not found (build one with `torquematch build`)")
-    from ..index import spring_kernel
-
-    spring_kernel.preload()  # the compiled kernel (extra fast) loads while the index does
     t = time.perf_counter()
     if landmarks is not None:
         from ..index.landmarks import read_landmark_map
@@ -321,10 +318,15 @@ def _run_serve(args: argparse.Namespace) -> int:
 
 
 def _serve_sockets(daemon: Any, args: argparse.Namespace, executor: Any = None) -> int:
+    from ..index import spring_kernel
     from .server import SocketSettings, serve
 
     return serve(
         daemon,
+        # The compiled kernel (extra fast) loads in the background once the sockets are up: its import holds
+        # the interpreter lock for most of ~1 s and, run beside the start-up, cost "ready" 0.5-0.8 s at
+        # 10k poses (measured). Until it is there the banks run numpy: the same reports, bit for bit.
+        on_ready=lambda _ready: spring_kernel.preload(),
         executor=executor,
         settings=SocketSettings(early_reports=args.early_reports),
         zmq_in=args.zmq_in,

@@ -455,45 +455,57 @@ def _peers(ctx: Ctx) -> list[tuple[str, dict]]:
     return [("default", {}), ("exact kd-tree", {"search": "exact"}), ("all_patterns", {"all_patterns": True})]
 
 
-def measure_serve(ctx: Ctx) -> None:
-    """`torquematch serve` from spawn to its ready line (index load + matcher prepare), and its RSS then."""
+def _spawn_serve(path: Path) -> tuple[float, float | None, str]:
+    """One `torquematch serve` from spawn to its ready line: (seconds, RSS MB then, the line)."""
     import subprocess
 
+    t0 = time.perf_counter()
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "torquematch.stream.cli", "serve", "--index", str(path)]
+        + ["--zmq-in", "tcp://127.0.0.1:0", "--pub", "tcp://127.0.0.1:0", "--no-vmc", "--quiet"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.DEVNULL,
+        text=True,
+    )
+    try:
+        line = proc.stdout.readline()
+        ready_s = time.perf_counter() - t0
+        with open(f"/proc/{proc.pid}/status") as f:
+            rss = next((int(x.split()[1]) / 1024 for x in f if x.startswith("VmRSS:")), None)
+    finally:
+        proc.terminate()
+        proc.wait(30)
+    return ready_s, rss, line
+
+
+def measure_serve(ctx: Ctx, runs: int = 3) -> None:
+    """`torquematch serve` from spawn to its ready line (index load + matcher prepare), and its RSS then.
+    ``runs`` spawns per index: the first one (its files maybe not in the page cache yet, as after a
+    reboot) and the median of all, which is what a restart on a running machine takes."""
     rows = []
-    say("\nserve: spawn -> ready line")
+    say(f"\nserve: spawn -> ready line ({runs} spawns per index: the first, the median and the range)")
     for size, path in sorted(ctx.paths.items()):
-        t0 = time.perf_counter()
-        proc = subprocess.Popen(
-            [
-                sys.executable,
-                "-m",
-                "torquematch.stream.cli",
-                "serve",
-                "--index",
-                str(path),
-                "--zmq-in",
-                "tcp://127.0.0.1:0",
-                "--pub",
-                "tcp://127.0.0.1:0",
-                "--no-vmc",
-                "--quiet",
-            ],
-            stdout=subprocess.PIPE,
-            stderr=subprocess.DEVNULL,
-            text=True,
+        spawns = [_spawn_serve(path) for _ in range(max(1, runs))]
+        times = [t for t, _, _ in spawns]
+        rss = spawns[-1][1]
+        ok = all(" ready" in line for _, _, line in spawns)  # "torquematch serve: ready zmq_in=..."
+        med = float(np.median(times))
+        rows.append(
+            {
+                "size": size,
+                "ready_s": round(med, 2),
+                "first_s": round(times[0], 2),
+                "min_s": round(min(times), 2),
+                "max_s": round(max(times), 2),
+                "rss_mb": rss and round(rss, 1),
+                "ok": ok,
+            }
         )
-        try:
-            line = proc.stdout.readline()
-            ready_s = time.perf_counter() - t0
-            rss = None
-            with open(f"/proc/{proc.pid}/status") as f:
-                rss = next((int(x.split()[1]) / 1024 for x in f if x.startswith("VmRSS:")), None)
-        finally:
-            proc.terminate()
-            proc.wait(30)
-        ok = line.strip().startswith("{")
-        rows.append({"size": size, "ready_s": round(ready_s, 2), "rss_mb": rss and round(rss, 1), "ok": ok})
-        say(f"  {size:>8} poses: ready after {ready_s:.2f} s, RSS {rss:.0f} MB" + ("" if ok else f" ({line!r})"))
+        bad = "" if ok else f" (not ready: {[line for _, _, line in spawns if ' ready' not in line][0]!r})"
+        say(
+            f"  {size:>8} poses: ready after {med:.2f} s (median; first {times[0]:.2f} s, "
+            f"range {min(times):.2f}-{max(times):.2f}), RSS {rss or 0:.0f} MB{bad}"
+        )
     ctx.results["serve"] = rows
 
 
