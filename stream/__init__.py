@@ -41,6 +41,7 @@ _EXPORTS: dict[str, str] = {
     "end_message": "protocol",
     "parse_hello": "protocol",
     "parse_frame": "protocol",
+    "parse_frames": "protocol",
     # errors of this side (defined in torquematch.index.errors)
     "ProtocolError": "..index.errors",
     "SpringError": "..index.errors",

@@ -588,14 +588,19 @@ class Daemon:
         self._trace = {} if self.debug_timing else None
         self._batch_frames = self._batch_features = self._batch_best = 0
         out: list[dict] = []
-        for data in messages:
+        objs: list[Any] = []
+        for data in messages:  # decoding changes no state: all first, so that frames are checked together
             try:
-                obj = P.decode_raw(data)
+                objs.append(P.decode_raw(data))
             except P.ProtocolError as exc:
+                objs.append(exc)
+        parsed = self._parse_frames(objs)
+        for i, obj in enumerate(objs):
+            if isinstance(obj, P.ProtocolError):
                 self.messages += 1
-                out.extend(self._error(exc, None))
+                out.extend(self._error(obj, None))
                 continue
-            out.extend(self._dispatch(obj))
+            out.extend(self._dispatch(obj, parsed.get(i)))
         tm = self.timings
         tm.phase_s["decode"].add(time.perf_counter() - t0)
         out = _hand_over(out, emit)
@@ -622,16 +627,46 @@ class Daemon:
         out = self._dispatch(obj)
         return out + self._settle(list(self._staged.values()))
 
-    def _dispatch(self, obj: Any) -> list[dict]:
+    def _parse_frames(self, objs: list[Any]) -> dict[int, tuple[P.Hello, P.Frame]]:
+        """The frames of a batch's decoded messages checked and converted
+        together, per open stream (``protocol.parse_frames``): position in
+        ``objs`` -> (the hello they were parsed against, Frame). What it
+        leaves out (other forms, bad frames, a lone frame) ``_frame`` parses
+        on its own, with the error it gives; a frame whose stream has another
+        hello by the time it is handled is parsed again too."""
+        groups: dict[str, list[int]] = {}
+        for i, obj in enumerate(objs):
+            if type(obj) is dict and obj.get("type") == "frame":
+                sid = obj.get("stream")
+                if type(sid) is str and sid in self.streams:
+                    groups.setdefault(sid, []).append(i)
+        out: dict[int, tuple[P.Hello, P.Frame]] = {}
+        for sid, idx in groups.items():
+            if len(idx) < 2:
+                continue
+            hello = self.streams[sid].hello
+            try:
+                frames = P.parse_frames([objs[i] for i in idx], hello, L.MAX_POSITION_M)
+            except Exception:  # a bug here costs nothing but speed: every frame is parsed alone
+                if self.limiter.allow((L.clip(sid), "parse-traceback")):
+                    log.exception("stream %r: parsing frames together failed; parsing them one by one", L.clip(sid))
+                continue
+            for i, fr in zip(idx, frames):
+                if fr is not None:
+                    out[i] = (hello, fr)
+        return out
+
+    def _dispatch(self, obj: Any, parsed: tuple[P.Hello, P.Frame] | None = None) -> list[dict]:
         """One decoded message -> its protocol replies (and any due
-        housekeeping's); its frames are staged, not yet computed."""
+        housekeeping's); its frames are staged, not yet computed.
+        ``parsed``: the frame already checked and converted (``_parse_frames``)."""
         self.messages += 1
         out = self.housekeeping() if self.clock() >= self._next_housekeeping else []
         sid = obj.get("stream") if isinstance(obj, dict) and isinstance(obj.get("stream"), str) else None
         try:
             mtype, sid = P.parse_envelope(obj)
             if mtype == "frame":
-                return out + self._frame(obj, sid)
+                return out + self._frame(obj, sid, parsed)
             if mtype == "hello":
                 return out + self._hello(obj, sid)
             if mtype == "end":
@@ -743,17 +778,20 @@ class Daemon:
         return [{"v": P.VERSION, "type": "warning", "stream": sid, "code": "suspect_units", "message": msg,
                  "height_m": float(height)}]  # fmt: skip
 
-    def _frame(self, obj: dict, sid: str) -> list[dict]:
+    def _frame(self, obj: dict, sid: str, parsed: tuple[P.Hello, P.Frame] | None = None) -> list[dict]:
         st = self.streams.get(sid)
         if st is None:
             return self._dropped(sid, "frame")
         check_owner(st.session, obj, sid, "frame")
-        fr = P.parse_frame(obj, st.hello)
+        if parsed is not None and parsed[0] is st.hello:  # parsed with the batch, its pose limits checked
+            fr, why = parsed[1], None
+        else:
+            fr = P.parse_frame(obj, st.hello)
+            why = L.implausible_pose(fr.local_positions_m)
         if abs(fr.t_s) > MAX_ABS_TIME_S:  # checked before any state changes: see window.MAX_ABS_TIME_S
             raise P.ProtocolError(
                 "bad_value", f"t {fr.t_s!r} s is beyond +-{MAX_ABS_TIME_S:g} s (a nanosecond clock?)", sid
             )
-        why = L.implausible_pose(fr.local_positions_m)
         if why is not None:
             raise P.ProtocolError("bad_value", why, sid)
         if st.last_seq is not None and fr.seq <= st.last_seq:

@@ -68,7 +68,7 @@ from .unity import unity_skeleton
 
 __all__ = [
     "VERSION", "MESSAGE_TYPES", "ERROR_CODES", "ProtocolError", "Hello", "Frame", "End",
-    "encode", "decode_raw", "parse_envelope", "parse_hello", "parse_frame",
+    "encode", "decode_raw", "parse_envelope", "parse_hello", "parse_frame", "parse_frames",
     "hello_message", "unity_hello_message", "frame_message", "end_message",
     "CONTROL_TYPES", "parse_record_start", "record_start_message", "record_stop_message", "reload_message",
 ]  # fmt: skip
@@ -358,6 +358,87 @@ def parse_frame(obj: dict, hello: Hello) -> Frame:
         pos = skel.offsets_m.copy()
     pos[0] = root * hello.length_unit_m
     return Frame(sid, seq, t, rot, pos)
+
+
+def _plain_array(value: Any, n: int) -> bool:
+    """True for what ``_float_array`` takes without a question: a flat float64
+    ndarray of ``n`` values (what extension 1 decodes to)."""
+    return type(value) is np.ndarray and value.ndim == 1 and value.dtype == np.float64 and value.size == n
+
+
+def parse_frames(objs: list[dict], hello: Hello, max_position_m: float | None = None) -> list[Frame | None]:
+    """``parse_frame`` of many decoded frame maps of one stream at once: the
+    frames in the plain form (every float array a float64 array, e.g.
+    extension 1; seq an int, t a finite float or int) checked and converted
+    with one array computation per form, bit for bit as ``parse_frame`` does
+    them one by one. None for a frame not in that form, one ``parse_frame``
+    would reject, or (``max_position_m``) one with a local position component
+    beyond it (``limits.implausible_pose``): parse it alone for its error.
+    The Frames' arrays are views of arrays shared by the batch."""
+    out: list[Frame | None] = [None] * len(objs)
+    skel = hello.skeleton
+    order = hello.bone_order
+    n_rot = len(order) if order is not None else skel.n_joints
+    n_ch = hello.layout.n_channels
+    # form -> (positions in objs, their arrays): channels; root + rotations; root + rotations + positions
+    groups: dict[str, tuple[list[int], list[tuple]]] = {"ch": ([], []), "q": ([], []), "qp": ([], [])}
+    for i, obj in enumerate(objs):
+        seq, t = obj.get("seq"), obj.get("t")
+        if type(seq) is not int or not ((type(t) is float and math.isfinite(t)) or (type(t) is int and abs(t) < 2**63)):
+            continue
+        has_ch = "channels" in obj
+        has_q = "rotations" in obj or "root_pos" in obj
+        if has_ch and not has_q:
+            ch = obj["channels"]
+            if _plain_array(ch, n_ch):
+                groups["ch"][0].append(i)
+                groups["ch"][1].append((ch,))
+        elif has_q and not has_ch:
+            root, q = obj.get("root_pos"), obj.get("rotations")
+            if not (_plain_array(root, 3) and _plain_array(q, n_rot * 4)):
+                continue
+            if "positions" not in obj:
+                groups["q"][0].append(i)
+                groups["q"][1].append((root, q))
+            elif _plain_array(obj["positions"], n_rot * 3):
+                groups["qp"][0].append(i)
+                groups["qp"][1].append((root, q, obj["positions"]))
+    for form, (idx, arrays) in groups.items():
+        if not idx:
+            continue
+        k = len(idx)
+        with np.errstate(divide="ignore", invalid="ignore", over="ignore"):  # rejected frames' arithmetic
+            if form == "ch":
+                ch = np.concatenate([a[0].reshape(-1) for a in arrays]).reshape(k, n_ch)
+                ok = np.isfinite(ch).all(axis=1)
+                rot, pos = hello.layout.to_local(np.where(ok[:, None], ch, 0.0))
+            else:
+                root = np.concatenate([a[0].reshape(-1) for a in arrays]).reshape(k, 3)
+                q = np.concatenate([a[1].reshape(-1) for a in arrays]).reshape(k * n_rot, 4)
+                norms = np.sqrt(np.einsum("ij,ij->i", q, q))  # parse_frame's arithmetic, row by row
+                ok = (
+                    np.isfinite(root).all(axis=1)
+                    & np.isfinite(q).reshape(k, -1).all(axis=1)
+                    & ~(np.abs(norms - 1.0) > 1e-3).reshape(k, n_rot).any(axis=1)
+                )
+                rot = (q / norms[:, None]).reshape(k, n_rot, 4)
+                if order is not None:
+                    rot = rot[:, order]
+                if form == "qp":
+                    lp = np.concatenate([a[2].reshape(-1) for a in arrays]).reshape(k, n_rot, 3)
+                    ok &= np.isfinite(lp).reshape(k, -1).all(axis=1)
+                    pos = lp * hello.length_unit_m
+                    if order is not None:
+                        pos = pos[:, order]
+                else:
+                    pos = np.repeat(skel.offsets_m[None], k, axis=0)
+                pos[:, 0] = root * hello.length_unit_m
+            if max_position_m is not None:
+                ok &= ~(np.abs(pos) > max_position_m).reshape(k, -1).any(axis=1)
+        for j in np.flatnonzero(ok).tolist():
+            obj = objs[idx[j]]
+            out[idx[j]] = Frame(hello.stream, obj["seq"], float(obj["t"]), rot[j], pos[j])
+    return out
 
 
 def hello_message(

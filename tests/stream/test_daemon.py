@@ -361,6 +361,41 @@ def test_batched_streams_stay_independent(clips, sample_dir):
     assert any(r["type"] == "features" for r in flat if r.get("stream") == "c")
 
 
+def test_frames_checked_together_give_the_reports_of_frames_checked_one_by_one(clips, sample_dir, monkeypatch):
+    """Frames of one poll are decoded and checked together (protocol.parse_frames): every
+    report, the hostile stream b's error reports (codes, messages, counts) included, is the
+    one of the same batches with every frame parsed on its own; stream a's are its reports
+    alone; and most frames really took the batch path."""
+    cmu = load_motion(sample_dir / "cmu" / "13_11.bvh")
+    a = [P.encode(m) for m in stream_messages(clips, "a")]
+    b = _hostile_stream(clips[::-1], cmu)
+    mixed = [m for pair in zip(a, b) for m in pair] + a[len(b) :] + b[len(a) :]
+    sizes = (64, 5, 256, 1, 2, 33)
+
+    def daemon():
+        return Daemon(FakeIndex(), matcher_factory=_EchoMatcher, debug_features=True, clock=lambda: 0.0)
+
+    alone = daemon()
+    ref_a = [r for m in a for r in alone.handle_bytes(m)]
+    with monkeypatch.context() as mp:
+        mp.setattr(Daemon, "_parse_frames", lambda self, objs: {})  # every frame parsed alone
+        ref = _in_batches(daemon(), mixed, sizes)
+    one_by_one = []
+    parse_frame = P.parse_frame
+
+    def counting(obj, hello):
+        one_by_one.append(obj.get("seq"))
+        return parse_frame(obj, hello)
+
+    monkeypatch.setattr(P, "parse_frame", counting)
+    flat = _in_batches(daemon(), mixed, sizes)
+    assert any(r["type"] == "error" for r in ref if r.get("stream") == "b")
+    for sid in ("a", "b"):
+        assert _reports_of(flat, sid) == _reports_of(ref, sid), sid
+    assert _reports_of(flat, "a") == _reports_of(ref_a, "a")
+    assert len(one_by_one) < 0.25 * len(mixed)  # lone frames, bad ones, those behind their hello in a batch
+
+
 @pytest.fixture(scope="module")
 def sample_index(sample_dir):
     """An in-memory T30 index of the shipped HDM05 sample's actors bd and bk."""

@@ -157,3 +157,115 @@ def test_every_error_code(cmu):
                                  "joints": ["Hips"], "offsets": [[0, 0, 0]]}) == "bad_skeleton"  # fmt: skip
     # the remaining codes are raised by the daemon's stream bookkeeping (test_daemon)
     assert {"unknown_stream", "out_of_order"} <= set(P.ERROR_CODES)
+
+
+def _same_frame(a: P.Frame, b: P.Frame) -> bool:
+    """Equal to the bit (rounding differences would change the reports' hashes)."""
+    return (
+        (a.stream, a.seq, a.t_s) == (b.stream, b.seq, b.t_s)
+        and a.local_rotations.shape == b.local_rotations.shape
+        and a.local_rotations.tobytes() == b.local_rotations.tobytes()
+        and a.local_positions_m.tobytes() == b.local_positions_m.tobytes()
+    )
+
+
+def _wire(msgs: list[dict]) -> list[dict]:
+    return [P.decode_raw(P.encode(m)) for m in msgs]
+
+
+def test_frames_parsed_together_equal_parse_frame_bit_for_bit(cmu):
+    """parse_frames (the daemon's batch path) gives parse_frame's Frames exactly, in all three forms."""
+    path, motion = cmu
+    h = _hello(motion)
+    rows = _bvh_channel_rows(path)
+    rng = np.random.default_rng(3)
+    local = motion.local_positions_m / motion.length_unit_m
+    fs = range(0, motion.n_frames, 7)
+    forms = {
+        "channels": [P.frame_message("s1", f, f / 120, channels=rows[f]) for f in fs],
+        # jittered norms (within the 1e-3 tolerance) are renormalized: the division must agree too
+        "rotations": [
+            P.frame_message(
+                "s1",
+                f,
+                f / 120,
+                root_pos=local[f, 0],
+                rotations=motion.local_rotations[f] * rng.uniform(0.9995, 1.0005, (motion.skeleton.n_joints, 1)),
+            )
+            for f in fs
+        ],  # fmt: skip
+        "positions": [
+            P.frame_message(
+                "s1", f, f / 120, root_pos=local[f, 0], rotations=motion.local_rotations[f], positions=local[f] * 1.01
+            )
+            for f in fs
+        ],  # fmt: skip
+    }
+    for form, msgs in forms.items():
+        objs = _wire(msgs)
+        together = P.parse_frames(objs, h, max_position_m=1e4)
+        assert all(fr is not None for fr in together), form
+        assert all(_same_frame(a, P.parse_frame(o, h)) for a, o in zip(together, objs)), form
+
+
+def test_frames_parsed_together_with_a_unity_bone_order():
+    bones = ["LeftFoot", "Hips", "Spine", "Head", "LeftUpperArm", "LeftLowerArm", "LeftHand", "RightUpperArm",
+             "RightLowerArm", "RightHand", "LeftUpperLeg", "LeftLowerLeg", "RightUpperLeg", "RightLowerLeg",
+             "RightFoot", "Neck"]  # fmt: skip
+    h = _decode(P.unity_hello_message("vmc", bones, np.arange(len(bones) * 3, dtype=float).reshape(-1, 3) / 10))
+    rng = np.random.default_rng(5)
+    msgs = []
+    for f in range(6):
+        q = rng.normal(size=(len(bones), 4))
+        q /= np.linalg.norm(q, axis=1, keepdims=True)
+        kw = {"positions": rng.normal(size=(len(bones), 3))} if f % 2 else {}
+        msgs.append(P.frame_message("vmc", f, f / 60, root_pos=rng.normal(size=3), rotations=q, **kw))
+    objs = _wire(msgs)
+    together = P.parse_frames(objs, h)
+    assert all(_same_frame(a, P.parse_frame(o, h)) for a, o in zip(together, objs))
+
+
+def test_frames_parse_frames_leaves_out_are_the_ones_parse_frame_rejects_or_another_form(cmu):
+    """Each frame parse_frames does not return (None) is one parse_frame rejects, one beyond the pose limit,
+    or one in a form it leaves to parse_frame (lists); a bad frame does not change its neighbours."""
+    _, motion = cmu
+    h = _hello(motion)
+    J = motion.skeleton.n_joints
+    root = motion.local_positions_m[5, 0] / motion.length_unit_m
+    q = motion.local_rotations[5]
+
+    def msg(**kw):
+        m = P.frame_message("s1", 1, 0.5, root_pos=root, rotations=q)
+        m.update(kw)
+        return {k: v for k, v in m.items() if v is not None}
+
+    unnormal = q.copy()
+    unnormal[3] *= 1.01
+    nan_q = q.copy()
+    nan_q[2, 1] = np.nan
+    cases = [
+        (msg(), "ok"),
+        (msg(rotations=unnormal), "bad_value"),
+        (msg(rotations=nan_q), "non_finite"),
+        (msg(root_pos=np.array([0.0, np.inf, 0.0])), "non_finite"),
+        (msg(rotations=q[:-1]), "wrong_size"),
+        (msg(positions=np.full((J, 3), np.nan)), "non_finite"),
+        (msg(seq=True), "bad_schema"),
+        (msg(t=float("nan")), "non_finite"),
+        (msg(channels=np.zeros(h.layout.n_channels)), "bad_schema"),  # both forms
+        (msg(root_pos=None), "bad_schema"),  # rotations without root_pos
+        (msg(root_pos=np.array([1e9, 0.0, 0.0])), "too_far"),  # parse_frame accepts, the daemon's pose limit not
+        (msg(rotations=q.tolist()), "ok"),  # lists: left to parse_frame
+        (msg(), "ok"),
+    ]
+    objs = _wire([m for m, _ in cases])
+    together = P.parse_frames(objs, h, max_position_m=1e4)
+    for (_, want), obj, fr in zip(cases, objs, together):
+        if want == "ok":
+            assert (fr is None) == isinstance(obj["rotations"], list)
+            if fr is not None:
+                assert _same_frame(fr, P.parse_frame(obj, h))
+        elif want == "too_far":
+            assert fr is None and P.parse_frame(obj, h) is not None
+        else:
+            assert fr is None and _code(P.parse_frame, obj, h) == want, want
