@@ -415,11 +415,19 @@ class _Frontend:
         self.axes = Z_UP_TO_Y_UP_MATRIX if up_axis == "z" else None
         # Frontends with the same key run their forward kinematics as one array computation.
         self.kinematic_key = (j, np.asarray(skeleton.parents, dtype=np.int64).tobytes(), up_axis)
+        self._same_key: tuple | None = None
 
-    def raw(self, local_rotations: np.ndarray, local_positions_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(F, J, 4), (F, J, 3) local poses -> raw landmarks (F, L, 3) and segment
-        rotations (F, S, 3, 3), world y up."""
-        return _raw_frames([self], np.zeros(len(local_rotations), dtype=np.int64), local_rotations, local_positions_m)
+    @property
+    def same_key(self) -> tuple | None:
+        """The landmark map's and body's arrays as bytes (None until the body
+        exists): frontends with equal keys (streams of one rig and one mass)
+        share one copy of them in a computation instead of one per frame."""
+        if self._same_key is None and self.body is not None:
+            lm, b = self.landmarks, self.body
+            arrays = [lm.joints, lm.weights, self.seg_driver]
+            arrays += [np.asarray(getattr(b, f.name)) for f in dataclasses.fields(BodyModel)]
+            self._same_key = tuple(np.ascontiguousarray(a).tobytes() for a in arrays)
+        return self._same_key
 
     def fit_body(self, landmarks_m: np.ndarray, drivers: np.ndarray) -> None:
         """Body model from the rest pose with segment frames fitted to the first
@@ -428,6 +436,30 @@ class _Frontend:
         self.body = body_model_from_landmarks(
             self.rest_landmarks_m, self.config.body_mass_kg, reference=(landmarks_m, drivers)
         )
+        self._same_key = None
+
+    def raw(self, local_rotations: np.ndarray, local_positions_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(F, J, 4), (F, J, 3) local poses -> raw landmarks (F, L, 3) and segment
+        rotations (F, S, 3, 3), world y up."""
+        return _raw_frames([self], np.zeros(len(local_rotations), dtype=np.int64), local_rotations, local_positions_m)
+
+
+def _distinct(fronts: list[_Frontend], rows: np.ndarray) -> tuple[list[_Frontend], np.ndarray]:
+    """``fronts`` without the repeats of a ``same_key`` (arrays equal to the
+    bit, so one copy gives the same values) and ``rows`` (indices into
+    ``fronts``, any shape) mapped onto them."""
+    if len(fronts) < 2:
+        return fronts, rows
+    slot: dict = {}
+    keep: list[_Frontend] = []
+    index = np.empty(len(fronts), dtype=np.int64)
+    for i, f in enumerate(fronts):
+        key = f.same_key if f.same_key is not None else id(f)
+        if key not in slot:
+            slot[key] = len(keep)
+            keep.append(f)
+        index[i] = slot[key]
+    return (keep, rows) if len(keep) == len(fronts) else (keep, index[rows])
 
 
 def _per_frame(values: list[np.ndarray], rows: np.ndarray) -> np.ndarray:
@@ -451,15 +483,17 @@ def _raw_frames(
     arrays are shared by every frame, several: stacked per frame."""
     f0 = fronts[0]
     pos, rot = forward_kinematics_matrices(f0.skeleton, local_rotations, local_positions_m)
-    joints = _per_frame([f.landmarks.joints for f in fronts], rows)  # (L, 2) or (m, L, 2)
-    weights = _per_frame([f.landmarks.weights for f in fronts], rows)
+    shared, srows = _distinct(fronts, rows)  # streams of one rig: its arrays once, not stacked per frame
+    joints = _per_frame([f.landmarks.joints for f in shared], srows)  # (L, 2) or (m, L, 2)
+    weights = _per_frame([f.landmarks.weights for f in shared], srows)
     lm = weights[..., 0, None] * _gather(pos, joints[..., 0]) + weights[..., 1, None] * _gather(pos, joints[..., 1])
-    drivers = _gather(rot, _per_frame([f.seg_driver for f in fronts], rows))
+    drivers = _gather(rot, _per_frame([f.seg_driver for f in shared], srows))
     for k, f in enumerate(fronts):
         if f.body is None:
             first = int(np.flatnonzero(rows == k)[0])
             f.fit_body(lm[first], drivers[first])
-    r_seg = drivers @ _per_frame([f.body.r_align for f in fronts], rows)  # (m, S, 3, 3)
+    shared, srows = _distinct(fronts, rows)  # the bodies fitted just now may differ
+    r_seg = drivers @ _per_frame([f.body.r_align for f in shared], srows)  # (m, S, 3, 3)
     if f0.axes is not None:
         lm = lm @ f0.axes.T
         r_seg = f0.axes[None, None] @ r_seg
@@ -681,11 +715,11 @@ def _compute(
     the requests (request order)."""
     out: dict[int, list[tuple[int, np.ndarray]]] = {}
     fronts = list({id(r.front): r.front for r in requests}.values())
+    slot = {id(f): i for i, f in enumerate(fronts)}
+    fronts, rows = _distinct(fronts, np.array([slot[id(r.front)] for r in requests]))
     if len(fronts) == 1:
         body = fronts[0].body
     else:
-        slot = {id(f): i for i, f in enumerate(fronts)}
-        rows = np.array([slot[id(r.front)] for r in requests])
         stacked = _body.stack_bodies([f.body for f in fronts])
         body = dataclasses.replace(
             stacked,
@@ -731,7 +765,7 @@ def advance_features(
     model). Equal to pushing each stream's frames on its own (to rounding).
 
     Returns, per stream in ``streams`` order, [(frame index, features (D,))].
-    All streams must share one FeatureConfig. If the shared computation fails,
+    All streams must share one FeatureConfig but for ``body_mass_kg``. If the shared computation fails,
     each stream is computed on its own, so one stream's failure costs only
     that stream: ``on_error(i, exc)`` is called for stream i and it gets [] (without
     ``on_error`` the exception is raised).
@@ -741,7 +775,8 @@ def advance_features(
         return results
     config = streams[0].config
     for s in streams:
-        if s.config is not config and s.config != config:
+        # the body mass may differ (a hello's performer): it is in each stream's own body model
+        if s.config is not config and dataclasses.replace(s.config, body_mass_kg=config.body_mass_kg) != config:
             raise FeatureError("advance_features: streams with different feature configurations")
     # Forward kinematics, one call per group of streams with the same joint tree.
     groups: dict[tuple, list[int]] = {}

@@ -540,3 +540,35 @@ def test_files_without_toes_get_the_live_streams_derived_toes(sample_dir, name, 
     ref = batch_features(m, cfg)
     corr = [np.corrcoef(got[:, d], ref[:, d])[0, 1] for d in range(ref.shape[1]) if ref[:, d].std() > 1e-6]
     assert np.median(corr) > 0.9, np.round(corr, 3)
+
+
+def test_streams_of_one_rig_share_its_arrays_bit_for_bit(sample_dir, monkeypatch):
+    """Streams of one skeleton (same_key) use one copy of the landmark map and body in a
+    shared computation; a stream of another rig keeps its own. The features equal those of
+    every stream's arrays stacked per frame, to the bit."""
+    cfg = FeatureConfig()
+    hdm = [resample(load_motion(p), 30.0) for p in sorted((sample_dir / "hdm05").glob("HDM_bd_*.amc"))[:3]]
+    cmu = resample(load_motion(sample_dir / "cmu" / "13_11.bvh"), 30.0)
+    clips = hdm + [cmu]
+
+    def run() -> list[np.ndarray]:
+        incs = [IncrementalFeatures(c.skeleton, cfg, up_axis=c.up_axis) for c in clips]
+        got: list[list] = [[] for _ in clips]
+        for f0 in range(0, min(c.n_frames for c in clips) - 4, 4):
+            for inc, c in zip(incs, clips):
+                for f in range(f0, f0 + 4):
+                    inc.stage(c.local_rotations[f], c.local_positions_m[f])
+            for i, items in enumerate(F.advance_features(incs)):
+                got[i] += items
+        keys = [inc._front.same_key for inc in incs]
+        assert keys[0] == keys[1] == keys[2] and keys[3] != keys[0]
+        return [np.stack([v for _, v in g]) for g in got]
+
+    calls = []
+    distinct = F._distinct
+    monkeypatch.setattr(F, "_distinct", lambda fronts, rows: calls.append(len(fronts)) or distinct(fronts, rows))
+    shared = run()
+    assert calls and max(calls) == 4
+    monkeypatch.setattr(F, "_distinct", lambda fronts, rows: (fronts, rows))  # every stream's own arrays
+    own = run()
+    assert all(a.tobytes() == b.tobytes() for a, b in zip(shared, own))

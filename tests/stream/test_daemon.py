@@ -396,6 +396,30 @@ def test_frames_checked_together_give_the_reports_of_frames_checked_one_by_one(c
     assert len(one_by_one) < 0.25 * len(mixed)  # lone frames, bad ones, those behind their hello in a batch
 
 
+def test_a_hello_with_its_own_body_mass_shares_a_batch_with_other_streams(clips):
+    """A stream announcing body_mass_kg and one that does not, in the same poll batches: each
+    gets the features (to rounding) and the reports it gets alone (the batch used to fail on
+    their two feature configurations)."""
+    a = [P.encode(m) for m in stream_messages([clips[0]], "a")]
+    b = [P.encode(m) for m in stream_messages([clips[0]], "b", body_mass_kg=55.0)]
+
+    def daemon():
+        return Daemon(FakeIndex(), matcher_factory=_EchoMatcher, debug_features=True, clock=lambda: 0.0)
+
+    refs = {}
+    for sid, msgs in (("a", a), ("b", b)):
+        alone = daemon()
+        refs[sid] = [r for r in _in_batches(alone, msgs, (1,)) if r["type"] == "features"]
+    flat = _in_batches(daemon(), [m for pair in zip(a, b) for m in pair], (64, 7, 256))
+    assert not [r for r in flat if r["type"] == "error"]
+    for sid in ("a", "b"):
+        got = np.stack([r["features"] for r in flat if r["type"] == "features" and r["stream"] == sid])
+        ref = np.stack([r["features"] for r in refs[sid]])
+        assert got.shape == ref.shape and np.allclose(got, ref, rtol=1e-12, atol=1e-12), sid
+    fa, fb = (np.stack([r["features"] for r in refs[s]]) for s in "ab")
+    assert not np.allclose(fa, fb)  # the mass reached b's dynamics
+
+
 @pytest.fixture(scope="module")
 def sample_index(sample_dir):
     """An in-memory T30 index of the shipped HDM05 sample's actors bd and bk."""
