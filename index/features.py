@@ -544,16 +544,19 @@ def batch_features(
 
 
 @dataclass
-class _Request:
-    """One feature frame to compute: the raw window around it and its floor history."""
+class _Block:
+    """Feature frames of one stream to compute: their raw windows and floor histories."""
 
     stream: int  # position in the list given to advance_features
     front: _Frontend
-    landmarks: np.ndarray  # (2h+1, L, 3) raw window
-    rotations: np.ndarray  # (2h+1, S, 3, 3)
-    position: int  # the frame's sample in the window
-    frame: int  # absolute frame index
-    signals: np.ndarray  # (floor window, 3) floor signals ending at the frame
+    landmarks: np.ndarray  # (r, 2h+1, L, 3) raw windows
+    rotations: np.ndarray  # (r, 2h+1, S, 3, 3)
+    positions: np.ndarray  # (r,) each frame's sample in its window
+    frames: np.ndarray  # (r,) absolute frame indices
+    signals: np.ndarray  # (r, floor window, 3) floor signals ending at each frame
+
+
+_HISTORY_SLACK = 64  # raw rows appended before a stream's history is moved back to the front of its arrays
 
 
 class IncrementalFeatures:
@@ -625,11 +628,14 @@ class IncrementalFeatures:
     def reset(self) -> None:
         """Forget the stream (a new take starts)."""
         self._staged = []
-        # The newest 2h+1 raw frames, oldest first, and the newest floor signals
-        # (filled with the first frame's at the start: trailing_low's padding).
+        # The recent raw frames and floor signals, oldest first: row r holds frame r + _base. The
+        # floor signals start with fw rows of the first frame's (trailing_low's padding), so _base
+        # starts at -fw (the raw arrays' rows there are never read); rows 0.._rows-1 are filled.
         self._lm: np.ndarray | None = None
         self._rot: np.ndarray | None = None
         self._sig: np.ndarray | None = None
+        self._base = -self._fw
+        self._rows = 0
         self._n_pushed = 0
         self._n_emitted = 0
 
@@ -668,55 +674,74 @@ class IncrementalFeatures:
         remaining = self._n_pushed - self._n_emitted
         if remaining <= 0:
             return out
-        requests = [self._request(0, pos) for pos in range(self._w - remaining, self._w)]
+        start = self._n_pushed - self._w
+        block = self._block(0, [start] * remaining, list(range(self._w - remaining, self._w)))
         self._n_emitted = self._n_pushed
-        done, phys = _compute(requests, self.config)
-        self._last = (np.array([r.frame for r in requests]), phys, None)
+        done, phys = _compute([block], self.config)
+        self._last = (block.frames, phys, None)
         return out + _finite(done[0], 0, None, [self])
 
     # -- internals of advance_features
-    def _append(
-        self, stream: int, landmarks: np.ndarray, rotations: np.ndarray, signals: np.ndarray, out: list[_Request]
-    ) -> None:
-        """Add one raw frame to the window; the requests it completes go to ``out``."""
-        if self._n_pushed == 0:
-            self._lm = np.zeros((self._w,) + landmarks.shape)
-            self._rot = np.zeros((self._w,) + rotations.shape)
-            self._sig = np.repeat(signals[None], self._fw + self._w, axis=0)
-        for buf, row in ((self._lm, landmarks), (self._rot, rotations), (self._sig, signals)):
-            buf[:-1] = buf[1:]
-            buf[-1] = row
-        self._n_pushed += 1
-        if self._n_pushed < self._w:
-            return
-        positions = range(self._h + 1) if self._n_emitted == 0 else (self._h,)
-        out.extend(self._request(stream, pos) for pos in positions)
-        self._n_emitted = self._n_pushed - self._h
+    def _append(self, stream: int, landmarks: np.ndarray, rotations: np.ndarray, signals: np.ndarray) -> _Block | None:
+        """Add k raw frames (landmarks (k, L, 3), rotations (k, S, 3, 3), floor
+        signals (k, 3)) to the history; the block of the frames they complete, or None."""
+        k = len(landmarks)
+        if self._lm is None:
+            cap = self._fw + self._w + _HISTORY_SLACK + k
+            self._lm = np.zeros((cap,) + landmarks.shape[1:])
+            self._rot = np.zeros((cap,) + rotations.shape[1:])
+            self._sig = np.zeros((cap, 3))
+            self._sig[: self._fw] = signals[0]
+            self._rows = self._fw
+        if self._rows + k > len(self._lm):  # keep the rows still needed (fw + w), at the front
+            keep = min(self._rows, self._fw + self._w)
+            cap = max(len(self._lm), keep + k + _HISTORY_SLACK)
+            for name in ("_lm", "_rot", "_sig"):
+                buf = getattr(self, name)
+                new = buf if cap == len(buf) else np.zeros((cap,) + buf.shape[1:])
+                new[:keep] = buf[self._rows - keep : self._rows]  # (a copy first when they overlap)
+                setattr(self, name, new)
+            self._base += self._rows - keep
+            self._rows = keep
+        r = self._rows
+        self._lm[r : r + k] = landmarks
+        self._rot[r : r + k] = rotations
+        self._sig[r : r + k] = signals
+        self._rows += k
+        starts, positions = [], []
+        for n in range(self._n_pushed + 1, self._n_pushed + k + 1):  # pushes that complete a window
+            if n < self._w:
+                continue
+            if self._n_emitted == 0:  # the first window: frames 0..h, edge fits
+                starts += [0] * (self._h + 1)
+                positions += list(range(self._h + 1))
+            else:
+                starts.append(n - self._w)
+                positions.append(self._h)
+            self._n_emitted = n - self._h
+        self._n_pushed += k
+        return self._block(stream, starts, positions) if starts else None
 
-    def _request(self, stream: int, position: int) -> _Request:
-        frame = self._n_pushed - self._w + position
-        end = len(self._sig) - (self._n_pushed - 1 - frame)  # one past the frame's signal
-        return _Request(
-            stream,
-            self._front,
-            self._lm.copy(),
-            self._rot.copy(),
-            position,
-            frame,
-            self._sig[end - self._fw : end].copy(),
-        )
+    def _block(self, stream: int, starts: list[int], positions: list[int]) -> _Block:
+        """The frames ``start + position`` of windows starting at raw frames ``starts``."""
+        st = np.asarray(starts, dtype=np.int64) - self._base  # history rows of the windows' first frames
+        pos = np.asarray(positions, dtype=np.int64)
+        rows = st[:, None] + np.arange(self._w)
+        sig_rows = (st + pos)[:, None] + np.arange(1 - self._fw, 1)  # fw signals ending at the frame
+        return _Block(stream, self._front, self._lm[rows], self._rot[rows], pos, st + pos + self._base,
+                      self._sig[sig_rows])  # fmt: skip
 
 
-def _compute(
-    requests: list[_Request], config: FeatureConfig
-) -> tuple[dict[int, list[tuple[int, np.ndarray]]], Physics]:
-    """Features of the requested frames as one array computation -> per stream
-    [(frame index, features (D,))] in request order, and the Physics of all
-    the requests (request order)."""
+def _compute(blocks: list[_Block], config: FeatureConfig) -> tuple[dict[int, list[tuple[int, np.ndarray]]], Physics]:
+    """Features of the blocks' frames as one array computation -> per stream
+    [(frame index, features (D,))] in block order, and the Physics of all
+    their frames (block order)."""
     out: dict[int, list[tuple[int, np.ndarray]]] = {}
-    fronts = list({id(r.front): r.front for r in requests}.values())
+    fronts = list({id(b.front): b.front for b in blocks}.values())
     slot = {id(f): i for i, f in enumerate(fronts)}
-    fronts, rows = _distinct(fronts, np.array([slot[id(r.front)] for r in requests]))
+    per_block = np.array([slot[id(b.front)] for b in blocks])
+    sizes = [len(b.frames) for b in blocks]
+    fronts, rows = _distinct(fronts, np.repeat(per_block, sizes))
     if len(fronts) == 1:
         body = fronts[0].body
     else:
@@ -730,15 +755,22 @@ def _compute(
             },
         )
     bank = fronts[0].bank
-    positions = np.array([r.position for r in requests])
-    frames = np.array([r.frame for r in requests])
-    lm_d = dyn.windows_derivatives(np.stack([r.landmarks for r in requests]), bank, positions)
-    rot_d = dyn.windows_derivatives(np.stack([r.rotations for r in requests]), bank, positions)
-    levels = dyn.floor_levels_of_windows(np.stack([r.signals for r in requests]))
+
+    def joined(name: str) -> np.ndarray:
+        return getattr(blocks[0], name) if len(blocks) == 1 else np.concatenate([getattr(b, name) for b in blocks])
+
+    positions, frames = joined("positions"), joined("frames")
+    lm_d = dyn.windows_derivatives(joined("landmarks"), bank, positions)
+    rot_d = dyn.windows_derivatives(joined("rotations"), bank, positions)
+    levels = dyn.floor_levels_of_windows(joined("signals"))
     phys = _physics_from_derivatives(body, config, lm_d, rot_d, levels, frames / config.rate_hz)
     feats = features_from_physics(phys, config.feature_set)
-    for i, r in enumerate(requests):
-        out.setdefault(r.stream, []).append((r.frame, feats[i]))
+    i = 0
+    for b in blocks:
+        mine = out.setdefault(b.stream, [])
+        for f in b.frames.tolist():
+            mine.append((f, feats[i]))
+            i += 1
     return out, phys
 
 
@@ -796,34 +828,30 @@ def advance_features(
                     raw.update(_raw_group([streams[i]], [i]))
                 except Exception as exc_i:
                     _fail(on_error, i, exc_i, streams)
-    requests: list[_Request] = []
+    blocks: list[_Block] = []
     for i, (lm, rot, sig) in raw.items():
-        for k in range(lm.shape[0]):
-            streams[i]._append(i, lm[k], rot[k], sig[k], requests)
-    if not requests:
+        block = streams[i]._append(i, lm, rot, sig)
+        if block is not None:
+            blocks.append(block)
+    if not blocks:
         return results
     try:
-        done, phys = _compute(requests, config)
-        rows: dict[int, list[int]] = {}
-        for j, r in enumerate(requests):
-            rows.setdefault(r.stream, []).append(j)
-        for i, js in rows.items():
-            streams[i]._last = (
-                np.array([requests[j].frame for j in js]),
-                phys,
-                np.array(js) if len(rows) > 1 else None,
-            )
+        done, phys = _compute(blocks, config)
+        start = 0
+        for b in blocks:
+            n = len(b.frames)
+            streams[b.stream]._last = (b.frames, phys, np.arange(start, start + n) if len(blocks) > 1 else None)
+            start += n
     except Exception:
         done = {}
-        for i in sorted({r.stream for r in requests}):
-            mine = [r for r in requests if r.stream == i]
+        for b in sorted(blocks, key=lambda b: b.stream):
             try:
-                done_i, phys_i = _compute(mine, config)
+                done_i, phys_i = _compute([b], config)
             except Exception as exc_i:
-                _fail(on_error, i, exc_i, streams)
+                _fail(on_error, b.stream, exc_i, streams)
                 continue
             done.update(done_i)
-            streams[i]._last = (np.array([r.frame for r in mine]), phys_i, None)
+            streams[b.stream]._last = (b.frames, phys_i, None)
     for i, items in done.items():
         results[i] = _finite(items, i, on_error, streams)
     return results

@@ -391,7 +391,7 @@ class Daemon:
         out: list[dict] = []
         sid = st.hello.stream
         for j, (frame_index, t_s, feats) in enumerate(items):
-            if not np.all(np.isfinite(feats)):  # finite but extreme poses overflow; the matcher must never see it
+            if not np.isfinite(feats).all():  # finite but extreme poses overflow; the matcher must never see it
                 out.extend(
                     self._error(
                         None,
@@ -438,7 +438,7 @@ class Daemon:
             for i, st in enumerate(states)
             if isinstance(st.matcher, StreamMatcher)
             for j in range(len(items[i]))
-            if np.all(np.isfinite(items[i][j][2]))
+            if np.isfinite(items[i][j][2]).all()
         ]
         out: list[list[np.ndarray | None] | None] = [None] * len(states)
         if len(rows) < 2:

@@ -572,3 +572,28 @@ def test_streams_of_one_rig_share_its_arrays_bit_for_bit(sample_dir, monkeypatch
     monkeypatch.setattr(F, "_distinct", lambda fronts, rows: (fronts, rows))  # every stream's own arrays
     own = run()
     assert all(a.tobytes() == b.tobytes() for a, b in zip(shared, own))
+
+
+def test_staging_in_chunks_of_any_size_equals_pushing_frame_by_frame(sample_dir):
+    """The stream's history (moved back to the front of its arrays as it fills, grown for a
+    chunk bigger than its slack) gives the same features, to the bit, whether frames come
+    one at a time or staged in chunks of 1 to 150 frames per advance_features."""
+    m = resample(load_motion(sample_dir / "cmu" / "02_04.bvh"), 30.0)
+    rot, pos = (np.concatenate([x, x[::-1], x]) for x in (m.local_rotations, m.local_positions_m))  # 3 takes
+    n_frames = len(rot)
+    cfg = FeatureConfig()
+    one = IncrementalFeatures(m.skeleton, cfg, up_axis=m.up_axis)
+    ref = [x for f in range(n_frames) for x in one.push(rot[f], pos[f])] + one.flush()
+    inc = IncrementalFeatures(m.skeleton, cfg, up_axis=m.up_axis)
+    got, f, sizes = [], 0, [1, 2, 150, 5, 1, 64, 3, 200]
+    for k in range(10_000):
+        if f >= n_frames:
+            break
+        n = min(sizes[k % len(sizes)], n_frames - f)
+        for g in range(f, f + n):
+            inc.stage(rot[g], pos[g])
+        got += F.advance_features([inc])[0]
+        f += n
+    got += inc.flush()
+    assert n_frames > 300 and [i for i, _ in got] == [i for i, _ in ref] == list(range(n_frames))
+    assert all(a.tobytes() == b.tobytes() for (_, a), (_, b) in zip(got, ref))
