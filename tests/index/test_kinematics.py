@@ -226,3 +226,23 @@ def test_world_to_heading_frame():
     assert np.allclose(ident, p)
     with pytest.raises(ValueError):
         world_to_heading_frame(pts, origin[:2], facing)
+
+
+def test_quaternion_helpers_equal_numpys_to_the_bit():
+    """quat_apply's cross product and quat_multiply's component split are np.cross's and
+    np.moveaxis's arithmetic (forward kinematics, and so every feature, keep their bits)."""
+    from torquematch.index import kinematics as K
+
+    rng = np.random.default_rng(11)
+    a, b = rng.normal(size=(50, 7, 3)), rng.normal(size=(7, 3))  # broadcasting, as np.cross does
+    assert K._cross(a, b).tobytes() == np.cross(a, b).tobytes()
+    q, r = rng.normal(size=(40, 4)), rng.normal(size=(40, 4))
+    ax, ay, az, aw = np.moveaxis(q, -1, 0)
+    bx, by, bz, bw = np.moveaxis(r, -1, 0)
+    ref = np.stack([aw * bx + ax * bw + ay * bz - az * by, aw * by - ax * bz + ay * bw + az * bx,
+                    aw * bz + ax * by - ay * bx + az * bw, aw * bw - ax * bx - ay * by - az * bz], axis=-1)  # fmt: skip
+    assert K.quat_multiply(q, r).tobytes() == ref.tobytes()
+    q /= np.linalg.norm(q, axis=-1, keepdims=True)
+    u, w, v = q[:, :3], q[:, 3:4], rng.normal(size=(40, 3))
+    t = 2.0 * np.cross(u, v)
+    assert K.quat_apply(q, v).tobytes() == (v + w * t + np.cross(u, t)).tobytes()
