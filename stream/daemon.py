@@ -109,6 +109,7 @@ class StreamState:
     recording: Recording | None = None
     #: debug_timing: capture time -> time.monotonic() when read, of the frames staged in this batch
     read_at: dict = field(default_factory=dict)
+    frame_key: tuple | None = None  # protocol.frame_layout_key of the hello, once a batch needed it
 
 
 def _hand_over(out: list[dict], emit: Callable[[list[dict]], None] | None) -> list[dict]:
@@ -629,29 +630,34 @@ class Daemon:
 
     def _parse_frames(self, objs: list[Any]) -> dict[int, tuple[P.Hello, P.Frame]]:
         """The frames of a batch's decoded messages checked and converted
-        together, per open stream (``protocol.parse_frames``): position in
+        together (``protocol.parse_frames``), those of open streams with one
+        frame layout (``protocol.frame_layout_key``) at once: position in
         ``objs`` -> (the hello they were parsed against, Frame). What it
         leaves out (other forms, bad frames, a lone frame) ``_frame`` parses
         on its own, with the error it gives; a frame whose stream has another
         hello by the time it is handled is parsed again too."""
-        groups: dict[str, list[int]] = {}
+        groups: dict[tuple, tuple[list[int], list[P.Hello]]] = {}  # streams of one frame layout together
         for i, obj in enumerate(objs):
             if type(obj) is dict and obj.get("type") == "frame":
                 sid = obj.get("stream")
-                if type(sid) is str and sid in self.streams:
-                    groups.setdefault(sid, []).append(i)
+                st = self.streams.get(sid) if type(sid) is str else None
+                if st is not None:
+                    if st.frame_key is None:
+                        st.frame_key = P.frame_layout_key(st.hello)
+                    idx, hellos = groups.setdefault(st.frame_key, ([], []))
+                    idx.append(i)
+                    hellos.append(st.hello)
         out: dict[int, tuple[P.Hello, P.Frame]] = {}
-        for sid, idx in groups.items():
+        for idx, hellos in groups.values():
             if len(idx) < 2:
                 continue
-            hello = self.streams[sid].hello
             try:
-                frames = P.parse_frames([objs[i] for i in idx], hello, L.MAX_POSITION_M)
+                frames = P.parse_frames([objs[i] for i in idx], hellos, L.MAX_POSITION_M)
             except Exception:  # a bug here costs nothing but speed: every frame is parsed alone
-                if self.limiter.allow((L.clip(sid), "parse-traceback")):
-                    log.exception("stream %r: parsing frames together failed; parsing them one by one", L.clip(sid))
+                if self.limiter.allow((None, "parse-traceback")):
+                    log.exception("parsing a batch's frames together failed; parsing them one by one")
                 continue
-            for i, fr in zip(idx, frames):
+            for i, hello, fr in zip(idx, hellos, frames):
                 if fr is not None:
                     out[i] = (hello, fr)
         return out

@@ -68,7 +68,7 @@ from .unity import unity_skeleton
 
 __all__ = [
     "VERSION", "MESSAGE_TYPES", "ERROR_CODES", "ProtocolError", "Hello", "Frame", "End",
-    "encode", "decode_raw", "parse_envelope", "parse_hello", "parse_frame", "parse_frames",
+    "encode", "decode_raw", "parse_envelope", "parse_hello", "parse_frame", "parse_frames", "frame_layout_key",
     "hello_message", "unity_hello_message", "frame_message", "end_message",
     "CONTROL_TYPES", "parse_record_start", "record_start_message", "record_stop_message", "reload_message",
 ]  # fmt: skip
@@ -366,16 +366,32 @@ def _plain_array(value: Any, n: int) -> bool:
     return type(value) is np.ndarray and value.ndim == 1 and value.dtype == np.float64 and value.size == n
 
 
-def parse_frames(objs: list[dict], hello: Hello, max_position_m: float | None = None) -> list[Frame | None]:
-    """``parse_frame`` of many decoded frame maps of one stream at once: the
-    frames in the plain form (every float array a float64 array, e.g.
-    extension 1; seq an int, t a finite float or int) checked and converted
-    with one array computation per form, bit for bit as ``parse_frame`` does
-    them one by one. None for a frame not in that form, one ``parse_frame``
-    would reject, or (``max_position_m``) one with a local position component
-    beyond it (``limits.implausible_pose``): parse it alone for its error.
-    The Frames' arrays are views of arrays shared by the batch."""
+def frame_layout_key(hello: Hello) -> tuple:
+    """What decoding a frame depends on in its hello (sizes, bone order, unit,
+    rest offsets, channels): streams with equal keys decode their frames
+    identically, so ``parse_frames`` may take their frames together."""
+    order = None if hello.bone_order is None else np.asarray(hello.bone_order).tobytes()
+    return (hello.skeleton.n_joints, order, hello.length_unit_m, np.asarray(hello.skeleton.offsets_m).tobytes(),
+            tuple(hello.layout.channels))  # fmt: skip
+
+
+def parse_frames(
+    objs: list[dict], hello: Hello | list[Hello], max_position_m: float | None = None
+) -> list[Frame | None]:
+    """``parse_frame`` of many decoded frame maps at once: the frames in the
+    plain form (every float array a float64 array, e.g. extension 1; seq an
+    int, t a finite float or int) checked and converted with one array
+    computation per form, bit for bit as ``parse_frame`` does them one by one.
+    ``hello``: the streams' hello, or one per frame (of streams with one
+    ``frame_layout_key``). None for a frame not in that form, one
+    ``parse_frame`` would reject, or (``max_position_m``) one with a local
+    position component beyond it (``limits.implausible_pose``): parse it alone
+    for its error. The Frames' arrays are views of arrays shared by the batch."""
     out: list[Frame | None] = [None] * len(objs)
+    hellos = hello if isinstance(hello, list) else [hello] * len(objs)
+    if not objs:
+        return out
+    hello = hellos[0]
     skel = hello.skeleton
     order = hello.bone_order
     n_rot = len(order) if order is not None else skel.n_joints
@@ -437,7 +453,7 @@ def parse_frames(objs: list[dict], hello: Hello, max_position_m: float | None = 
                 ok &= ~(np.abs(pos) > max_position_m).reshape(k, -1).any(axis=1)
         for j in np.flatnonzero(ok).tolist():
             obj = objs[idx[j]]
-            out[idx[j]] = Frame(hello.stream, obj["seq"], float(obj["t"]), rot[j], pos[j])
+            out[idx[j]] = Frame(hellos[idx[j]].stream, obj["seq"], float(obj["t"]), rot[j], pos[j])
     return out
 
 

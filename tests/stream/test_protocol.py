@@ -269,3 +269,21 @@ def test_frames_parse_frames_leaves_out_are_the_ones_parse_frame_rejects_or_anot
             assert fr is None and P.parse_frame(obj, h) is not None
         else:
             assert fr is None and _code(P.parse_frame, obj, h) == want, want
+
+
+def test_frames_of_streams_with_one_frame_layout_parse_together(cmu):
+    """Two streams announcing one skeleton share a frame_layout_key; their frames parsed in
+    one call keep their own stream ids and equal parse_frame's; another rig's key differs."""
+    _, motion = cmu
+    h1, h2 = _hello(motion, "s1"), _hello(motion, "s2")
+    assert P.frame_layout_key(h1) == P.frame_layout_key(h2)
+    other = P.parse_hello(P.decode_raw(P.encode(P.hello_message("s3", motion.skeleton, motion.length_unit_m * 2))))
+    assert P.frame_layout_key(other) != P.frame_layout_key(h1)
+    local = motion.local_positions_m / motion.length_unit_m
+    msgs = [P.frame_message(s, f, f / 30, root_pos=local[f, 0], rotations=motion.local_rotations[f])
+            for f in range(5) for s in ("s1", "s2")]  # fmt: skip
+    objs = _wire(msgs)
+    hellos = [h1 if o["stream"] == "s1" else h2 for o in objs]
+    together = P.parse_frames(objs, hellos)
+    assert [fr.stream for fr in together] == [o["stream"] for o in objs]
+    assert all(_same_frame(a, P.parse_frame(o, h)) for a, o, h in zip(together, objs, hellos))
