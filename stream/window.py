@@ -88,7 +88,10 @@ class Resampler:
                 )
             ks.append(t_out)
         self.t0 = t0
-        if ks:
+        if len(ks) == 1 and abs(ks[0] - t_s) <= SNAP_S:  # the usual output: this input itself (no numpy)
+            out.append((self.k, ks[0], rot, pos))
+            self.k += 1
+        elif ks:
             times = np.array(ks)
             # (an output near the previous input was already emitted by the previous push)
             snap_now = np.abs(times - t_s) <= SNAP_S
