@@ -1,15 +1,18 @@
 """The SPRING tick compiled with numba (extra ``fast``): imported only by
 ``index.spring_kernel``, never when numba is absent.
 
-``advance`` is ``SpringBank._advance_numpy`` (numpy, the reference) written as one
-pass over the flat cells, with the same floating-point operations in the same
-order: the cumulative sum, the running minimum of ``a_j - S_{j-1}`` and
+``step`` is ``SpringBank._costs`` then ``SpringBank._advance_numpy`` (numpy, the
+reference) in one call: the local costs in the same fixed order (per cell, the
+squared differences summed over the D columns left to right, as
+``np.add.reduce`` over axis 0 of the (D, N) cells does it), then one pass over the
+flat cells with the same floating-point operations in the same order: the cumulative sum, the running minimum of ``a_j - S_{j-1}`` and
 ``d = (S + run) - pen`` are sequential in numpy as well (``np.cumsum`` and
 ``np.minimum.accumulate`` are plain left-to-right loops), and numba compiles
 without fast-math, so every d, s and L is bit for bit the numpy one (tested).
-``run`` is the catch-up replay: ``advance`` over many frames in one call, so a
+``run`` is the catch-up replay: ``step`` over many frames in one call, so a
 small bank stepped 90 times pays one Python call instead of ~25 numpy calls
-per tick.
+per tick. ``advance`` / ``run_costs`` take the local costs computed by the caller
+(``exact_cost`` banks).
 
 Arguments are the bank's full arrays (not slices: a slice is a Python call)
 with the cells in use ``n`` and the patterns ``p``. Reports come back as
@@ -24,11 +27,11 @@ import math
 import numpy as np
 from numba import njit
 
-__all__ = ["advance", "best_positions", "run"]
+__all__ = ["advance", "best_positions", "costs", "run", "run_costs", "step"]
 
 
 @njit(cache=True, nogil=True)
-def _tick(c, xx, yy, t, c0, n, p0, p, first, dead, pen, d, s, ln, start, m, eps, dmin, ts, te, lmin, a_s, a_l, out, k):
+def _tick(c, t, c0, n, p0, p, first, dead, pen, d, s, ln, start, m, eps, dmin, ts, te, lmin, a_s, a_l, out, k):
     # a_i = min(d(t-1, i) + pen, d(t-1, i-1)) (vertical wins ties), a = 0 at a pattern's first cell
     # (star, start t); then the min-plus scan over the flat cells as SpringBank._advance_numpy does it.
     # Only cells c0..n-1 and patterns p0..p-1 (a block of patterns being caught up), c[i - c0] the
@@ -40,14 +43,8 @@ def _tick(c, xx, yy, t, c0, n, p0, p, first, dead, pen, d, s, ln, start, m, eps,
     s_prev = 0.0  # S_i, the cumulative sum of c + pen over the flat cells (dead ones too, as numpy)
     run = np.inf
     j = 0
-    dot = xx >= 0.0  # c holds y.x: the local cost as SpringBank._costs computes it, else c is the cost
     for i in range(c0, n):
-        if dead[i]:
-            ci = 0.0
-        elif dot:
-            ci = math.sqrt(max((yy[i] - 2.0 * c[i - c0]) + xx, 0.0))
-        else:
-            ci = c[i - c0]
+        ci = 0.0 if dead[i] else c[i - c0]
         ci += pen[i]
         s_im1 = s_prev  # S_{i-1}
         s_cum = ci if i == c0 else s_im1 + ci
@@ -110,32 +107,71 @@ def _tick(c, xx, yy, t, c0, n, p0, p, first, dead, pen, d, s, ln, start, m, eps,
 
 
 @njit(cache=True, nogil=True)
-def advance(c, xx, yy, t, c0, n, p0, p, first, dead, pen, d, s, ln, start, m, eps, dmin, ts, te, lmin):
-    """One tick; returns the reports, (6, R) float64: slot, d_min, t_start, t_end, path length, tick.
-    Local costs: with ``xx = |x|^2 >= 0``, ``c`` (>= n,) holds ``y_i . x`` and the cost is
-    ``sqrt(max(|y_i|^2 - 2 y_i.x + |x|^2, 0))`` (``yy``: |y_i|^2), the same operations as
-    ``SpringBank._costs``; with ``xx < 0``, ``c`` is the cost itself. Dead cells cost 0. Cells
-    ``c0..n-1`` and patterns ``p0..p-1`` only (``c[i - c0]`` is cell i's input; 0, 0: the whole bank)."""
+def costs(yt, x, c0, n, out):
+    """Local costs of cells c0..n-1 into ``out[: n - c0]``: ``sqrt(sum_k (y_ik - x_k)^2)``,
+    the squares summed over k = 0..D-1 in that order, in float64 (``yt`` (D, >= n) the cells,
+    float32 or float64; ``x`` (D,) float64). ``SpringBank._costs`` does the same operations."""
+    w = n - c0
+    xk = x[0]
+    for i in range(w):
+        e = yt[0, c0 + i] - xk
+        out[i] = e * e
+    for k in range(1, yt.shape[0]):  # a column at a time: the loop over cells vectorizes, the order per cell is fixed
+        xk = x[k]
+        for i in range(w):
+            e = yt[k, c0 + i] - xk
+            out[i] += e * e
+    for i in range(w):
+        out[i] = math.sqrt(out[i])
+
+
+@njit(cache=True, nogil=True)
+def step(x, yt, t, c0, n, p0, p, first, dead, pen, d, s, ln, start, m, eps, dmin, ts, te, lmin):
+    """One tick of frame ``x`` (D,): ``costs`` then the SPRING advance; returns the reports,
+    (6, R) float64: slot, d_min, t_start, t_end, path length, tick. Cells ``c0..n-1`` and
+    patterns ``p0..p-1`` only (0, 0: the whole bank); dead cells cost 0."""
+    c = np.empty(n - c0)
+    costs(yt, x, c0, n, c)
+    return advance(c, t, c0, n, p0, p, first, dead, pen, d, s, ln, start, m, eps, dmin, ts, te, lmin)
+
+
+@njit(cache=True, nogil=True)
+def advance(c, t, c0, n, p0, p, first, dead, pen, d, s, ln, start, m, eps, dmin, ts, te, lmin):
+    """One tick with the local costs ``c`` (>= n - c0,) given (``c[i - c0]`` cell i's); reports as ``step``."""
     a_s = np.empty(n, dtype=np.int64)
     a_l = np.empty(n, dtype=np.int64)
     out = np.empty((6, p), dtype=np.float64)
-    k = _tick(
-        c, xx, yy, t, c0, n, p0, p, first, dead, pen, d, s, ln, start, m, eps, dmin, ts, te, lmin, a_s, a_l, out, 0
-    )
+    k = _tick(c, t, c0, n, p0, p, first, dead, pen, d, s, ln, start, m, eps, dmin, ts, te, lmin, a_s, a_l, out, 0)
     return out[:, :k]
 
 
 @njit(cache=True, nogil=True)
-def run(cs, xx, yy, ticks, c0, n, p0, p, first, dead, pen, d, s, ln, start, m, eps, dmin, ts, te, lmin):
-    """``advance`` over frames at ``ticks`` (T,): ``cs`` (T, >= n) and ``xx`` (T,) as its ``c`` and ``xx``."""
+def run(xs, yt, ticks, c0, n, p0, p, first, dead, pen, d, s, ln, start, m, eps, dmin, ts, te, lmin):
+    """``step`` over frames ``xs`` (T, D) at ``ticks`` (T,); the reports in tick order."""
+    a_s = np.empty(n, dtype=np.int64)
+    a_l = np.empty(n, dtype=np.int64)
+    c = np.empty(n - c0)
+    out = np.empty((6, p * xs.shape[0]), dtype=np.float64)
+    k = 0
+    for f in range(xs.shape[0]):
+        costs(yt, xs[f], c0, n, c)
+        k = _tick(
+            c, ticks[f], c0, n, p0, p, first, dead, pen, d, s, ln, start, m, eps, dmin, ts, te, lmin, a_s, a_l, out, k
+        )
+    return out[:, :k]
+
+
+@njit(cache=True, nogil=True)
+def run_costs(cs, ticks, c0, n, p0, p, first, dead, pen, d, s, ln, start, m, eps, dmin, ts, te, lmin):
+    """``advance`` over frames at ``ticks`` (T,) with their local costs ``cs`` (T, >= n - c0)."""
     a_s = np.empty(n, dtype=np.int64)
     a_l = np.empty(n, dtype=np.int64)
     out = np.empty((6, p * cs.shape[0]), dtype=np.float64)
     k = 0
     for f in range(cs.shape[0]):
         k = _tick(
-            cs[f], xx[f], yy, ticks[f], c0, n, p0, p, first, dead, pen, d, s, ln, start, m, eps, dmin, ts, te, lmin,
-            a_s, a_l, out, k,
+            cs[f], ticks[f], c0, n, p0, p, first, dead, pen, d, s, ln, start, m, eps, dmin, ts, te, lmin, a_s, a_l,
+            out, k,
         )  # fmt: skip
     return out[:, :k]
 

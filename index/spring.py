@@ -30,9 +30,14 @@ length follow j. Padding cells carry zero cost and are reset to inf after the
 scan, so they never influence a real cell (the scan is causal in i).
 
 Local cost: Euclidean (not squared) distance between feature vectors, which
-the caller scales (``TorqueIndex.scale_features``). By default it is computed
-as ``sqrt(|y|^2 - 2 y.x + |x|^2)`` with one matrix-vector product;
-``exact_cost=True`` uses ``|y - x|`` directly (slower, for tests).
+the caller scales (``TorqueIndex.scale_features``), ``sqrt(sum_k (y_k - x_k)^2)``
+with the squares summed over the D columns in a fixed order (k = 0..D-1), so
+that the numpy code and the compiled kernel, which computes it inside its tick,
+give the same bits, and a replay (``run``) the same bits as stepping frame by
+frame. The cells are stored column-major, (D, cells), in ``cell_dtype``
+(float32 for an index's scaled poses: half the memory a tick streams through,
+the values exact); the arithmetic is float64. ``exact_cost=True`` computes
+``|y - x|`` with numpy's einsum instead (another summation order, for tests).
 
 Patterns can be added while the stream runs. A pattern added before tick t
 starts with ``d(t-1, i) = inf``: it can only match segments starting at t or
@@ -101,9 +106,12 @@ class SpringBank:
     ----------
     dim : feature dimension D
     capacity : initial number of pattern slots (grows by doubling)
-    exact_cost : compute |y - x| directly instead of the BLAS expansion
+    exact_cost : compute |y - x| with numpy's einsum (another summation order)
     cells : initial number of cell slots (default 32 per pattern slot; the
         total length of the patterns to come saves regrowing)
+    cell_dtype : float64 (default) or float32: how the pattern cells are
+        stored; a float32 bank refuses pattern values float32 cannot hold
+        exactly (an index's scaled poses are float32: nothing is rounded)
 
     Storage. Every pattern's cells lie back to back in one flat array of
     cells (no padding to the longest pattern: a bank of 8 s and 1 s patterns
@@ -113,9 +121,19 @@ class SpringBank:
     cells are compacted.
     """
 
-    def __init__(self, dim: int, capacity: int = 16, exact_cost: bool = False, cells: int | None = None):
+    def __init__(
+        self,
+        dim: int,
+        capacity: int = 16,
+        exact_cost: bool = False,
+        cells: int | None = None,
+        cell_dtype: type | np.dtype = np.float64,
+    ):
         if dim < 1:
             raise SpringError(f"feature dimension must be >= 1, got {dim}")
+        self.cell_dtype = np.dtype(cell_dtype)
+        if self.cell_dtype not in (np.float32, np.float64):
+            raise SpringError(f"cell_dtype must be float32 or float64, got {self.cell_dtype}")
         self.dim = int(dim)
         self.exact_cost = bool(exact_cost)
         self._keys: list[Hashable] = []
@@ -160,10 +178,10 @@ class SpringBank:
 
     def _alloc_cells(self, cap: int) -> None:
         n = self._n
-        y = np.zeros((cap, self.dim))
+        yt = np.zeros((self.dim, cap), dtype=self.cell_dtype)  # column-major: a tick reads a column at a time
         if n:
-            y[:n] = self._y[:n]
-        self._y = y
+            yt[:, :n] = self._yt[:, :n]
+        self._yt = yt
         for name, (dtype, fill) in self._CELL.items():
             arr = np.full(cap, fill, dtype=dtype)
             if n:
@@ -195,10 +213,12 @@ class SpringBank:
         every per-cell array and reset the rest of the ``_n`` in use to free
         cells; the caller fixes ``_start``, ``_n`` and the dead counts."""
         k = len(cells)
-        for name in ("_y", *self._CELL):
+        self._yt[:, :k] = self._yt[:, cells]  # fancy indexing copies first
+        self._yt[:, k : self._n] = 0.0
+        for name in self._CELL:
             arr = getattr(self, name)
-            arr[:k] = arr[cells]  # fancy indexing copies first
-            arr[k : self._n] = self._CELL[name][1] if name != "_y" else 0.0
+            arr[:k] = arr[cells]
+            arr[k : self._n] = self._CELL[name][1]
 
     def _squeeze(self) -> None:
         """Drop the dead cells, the live ones keeping their order: a tick then
@@ -245,6 +265,11 @@ class SpringBank:
         return out
 
     @property
+    def _y(self) -> np.ndarray:
+        """The cells as rows, (capacity, D): a transposed view of the column-major ``_yt``."""
+        return self._yt.T
+
+    @property
     def keys(self) -> list[Hashable]:
         """Pattern keys in slot order (the order of every per-pattern array)."""
         return list(self._keys)
@@ -277,7 +302,7 @@ class SpringBank:
         """The pattern (m, D) of ``key`` (a copy)."""
         r = self._index(key)
         a = int(self._start[r])
-        return self._y[a : a + int(self._m[r])].copy()
+        return self._yt[:, a : a + int(self._m[r])].T.astype(np.float64)
 
     def add_pattern(self, key: Hashable, pattern: np.ndarray, eps: float, penalty: float = 0.0) -> None:
         """Add pattern ``(m, D)`` under ``key`` with report threshold ``eps``
@@ -293,13 +318,14 @@ class SpringBank:
             raise SpringError(f"pattern {key!r}: expected shape (m >= 1, {self.dim}), got {y.shape}")
         if not np.all(np.isfinite(y)):
             raise SpringError(f"pattern {key!r}: contains NaN or inf")
+        self._check_fits(key, y)
         eps = float(eps)
         if math.isnan(eps):  # a negative eps is allowed: the pattern never reports
             raise SpringError(f"pattern {key!r}: eps is NaN")
         penalty = float(penalty)
         if not penalty >= 0 or math.isinf(penalty):
             raise SpringError(f"pattern {key!r}: penalty must be finite and >= 0, got {penalty}")
-        self._append(key, y, np.einsum("ij,ij->i", y, y), eps, penalty)
+        self._append(key, y, self._yy_of(y), eps, penalty)
 
     def add_patterns(
         self,
@@ -332,6 +358,7 @@ class SpringBank:
             raise SpringError(f"pattern {dup!r} is already in the bank")
         if (m < 1).any() or y.ndim != 2 or y.shape != (int(m.sum()), self.dim):
             raise SpringError(f"add_patterns: expected cells of shape ({int(m.sum())}, {self.dim}), got {y.shape}")
+        self._check_fits(keys[0] if q == 1 else "add_patterns", y)
         if not np.isfinite(y).all():
             raise SpringError("add_patterns: patterns contain NaN or inf")
         eps = np.asarray(eps, dtype=np.float64).reshape(-1)
@@ -343,6 +370,18 @@ class SpringBank:
         if not ((pen >= 0) & np.isfinite(pen)).all():
             raise SpringError("add_patterns: penalties must be finite and >= 0")
         self._append_block(keys, y, None if yy is None else np.asarray(yy, dtype=np.float64), m, eps, pen)
+
+    def _check_fits(self, key: Hashable, y: np.ndarray) -> None:
+        """A float32 bank stores only values float32 holds exactly (the costs must not change)."""
+        if self.cell_dtype == np.float32 and y.dtype != np.float32 and not np.array_equal(y.astype(np.float32), y):
+            raise SpringError(f"pattern {key!r}: values not exact in float32 (this bank stores float32 cells)")
+
+    @staticmethod
+    def _yy_of(y: np.ndarray) -> np.ndarray:
+        """|y|^2 per row (what ``best_ends`` expands with), the einsum of the float64 rows, contiguous
+        (the sums then do not depend on how ``y`` lies in memory)."""
+        y = np.ascontiguousarray(y, dtype=np.float64)
+        return np.einsum("ij,ij->i", y, y)
 
     def _append_block(
         self,
@@ -391,11 +430,9 @@ class SpringBank:
         if b > len(self._d):
             self._alloc_cells(max(2 * len(self._d), b))
         start = a + np.cumsum(m) - m
-        self._y[a:b] = y
-        if yy is None:  # per row: the same sums as add_pattern's einsum over each pattern
-            np.einsum("ij,ij->i", self._y[a:b], self._y[a:b], out=self._yy[a:b])
-        else:
-            self._yy[a:b] = yy
+        self._yt[:, a:b] = y.T
+        # per row: the same sums as add_pattern's einsum over each pattern
+        self._yy[a:b] = self._yy_of(y) if yy is None else yy
         if cells is None:
             self._d[a:b] = np.inf
             self._s[a:b] = 0
@@ -437,7 +474,7 @@ class SpringBank:
             self._alloc_cells(max(2 * len(self._d), self._n + m))
         a, b = self._n, self._n + m
         self._vn += m
-        self._y[a:b] = y
+        self._yt[:, a:b] = y.T
         self._yy[a:b] = yy
         self._d[a:b] = np.inf
         self._s[a:b] = 0
@@ -562,6 +599,8 @@ class SpringBank:
         none at all): used to add patterns that were caught up on history."""
         if other.dim != self.dim:
             raise SpringError(f"cannot adopt a bank of dimension {other.dim} into {self.dim}")
+        if other.cell_dtype != self.cell_dtype:
+            raise SpringError(f"cannot adopt a bank of {other.cell_dtype} cells into one of {self.cell_dtype}")
         if other._t_last is not None and other._t_last != self._t_last:
             raise SpringError(f"cannot adopt a bank at tick {other._t_last} into one at tick {self._t_last}")
         for key in other._keys:
@@ -572,7 +611,7 @@ class SpringBank:
         if not other._n_dead and np.array_equal(other._start[:q], np.cumsum(m) - m):
             # other's cells in slot order: the pattern-by-pattern append (which may compact this bank
             # once) as at most two block copies
-            self._append_block(list(other._keys), other._y[:n], other._yy[:n], m.copy(), other._eps[:q].copy(),
+            self._append_block(list(other._keys), other._yt[:, :n].T, other._yy[:n], m.copy(), other._eps[:q].copy(),
                                other._pen[:q].copy(), (other._d[:n], other._s[:n], other._len[:n]),
                                (other._dmin[:q], other._ts[:q], other._te[:q], other._lmin[:q]))  # fmt: skip
             return
@@ -583,7 +622,7 @@ class SpringBank:
         for r, key in enumerate(other._keys):
             a, m = int(other._start[r]), int(other._m[r])
             cells = slice(a, a + m)
-            n = self._append(key, other._y[cells], other._yy[cells], float(other._eps[r]), float(other._pen[r]))
+            n = self._append(key, other._yt[:, cells].T, other._yy[cells], float(other._eps[r]), float(other._pen[r]))
             b = int(self._start[n])
             self._d[b : b + m] = other._d[cells]
             self._s[b : b + m] = other._s[cells]
@@ -593,20 +632,26 @@ class SpringBank:
 
     # ------------------------------------------------------------------ stepping
     def _costs(self, x: np.ndarray, c0: int = 0, n: int | None = None) -> np.ndarray:
-        """(N,) Euclidean distance of ``x`` (D,) to every cell in use (dead cells 0); cells c0..n-1 only
-        when given (each row's arithmetic is its own: a block gets the same values)."""
+        """(N,) Euclidean distance of ``x`` (D,) float64 to every cell in use (dead cells 0); cells c0..n-1
+        only when given (each cell's arithmetic is its own: a block gets the same values)."""
         n = self._n if n is None else n
-        y = self._y[c0:n]
         if self.exact_cost:
+            y = self._yt[:, c0:n].T
             c = np.sqrt(np.einsum("nd,nd->n", y - x, y - x))
         else:
-            # einsum, not BLAS: a matrix-vector product this small gains nothing
-            # from BLAS threads and suffers badly from them on a busy machine
-            c2 = self._yy[c0:n] - 2.0 * np.einsum("nd,d->n", y, x) + x @ x
-            c = np.sqrt(np.maximum(c2, 0.0, out=c2), out=c2)
+            c = self._costs_block(x[None, :], c0, n)[0]
         if self._n_dead:
             c[self._dead[c0:n]] = 0.0
         return c
+
+    def _costs_block(self, xs: np.ndarray, c0: int, n: int) -> np.ndarray:
+        """(T, n - c0) local costs of frames ``xs`` (T, D) to cells c0..n-1, the operations of the
+        compiled ``costs``: the squared differences, float64, summed over D in order k = 0..D-1
+        (``np.add.reduce`` over a middle axis adds whole (T, N) planes one after the other)."""
+        e = np.subtract(self._yt[None, :, c0:n], xs[:, :, None], dtype=np.float64)  # (T, D, N)
+        np.multiply(e, e, out=e)
+        c = np.add.reduce(e, axis=1)
+        return np.sqrt(c, out=c)
 
     def local_costs(self, x: np.ndarray) -> np.ndarray:
         """(P, M) Euclidean distances from ``x`` (D,) to every pattern cell
@@ -640,12 +685,10 @@ class SpringBank:
             self._squeeze()  # a third of the cells are dead: drop them (no bit changes)
         k = spring_kernel.get()
         if k is not None:
-            n = self._n
             if self.exact_cost:
-                c, xx = self._costs(x), -1.0
-            else:  # the kernel finishes SpringBank._costs' arithmetic itself (same operations)
-                c, xx = np.einsum("nd,d->n", self._y[:n], x), float(x @ x)
-            return self._kernel_matches(k.advance(c, xx, self._yy, t, *self._kernel_args()))
+                return self._kernel_matches(k.advance(self._costs(x), t, *self._kernel_args()))
+            # the kernel computes SpringBank._costs itself (the same operations), then advances
+            return self._kernel_matches(k.step(x, self._yt, t, *self._kernel_args()))
         return self._advance_numpy(self._costs(x), t)
 
     def _kernel_args(self, c0: int = 0, n: int | None = None, p0: int = 0, p: int | None = None) -> tuple:
@@ -821,24 +864,22 @@ class SpringBank:
 
     def _replay(self, xs: np.ndarray, ts: np.ndarray, c0: int, n: int, p0: int, p: int) -> list[Match]:
         """``run`` over checked frames for cells c0..n-1 and patterns p0..p-1 only (``_t_last`` untouched)."""
+        k = spring_kernel.get()
+        if k is not None and not self.exact_cost:  # the costs inside the kernel, frame after frame
+            xs, ts = np.ascontiguousarray(xs), np.ascontiguousarray(ts)  # one compiled signature
+            return self._kernel_matches(k.run(xs, self._yt, ts, *self._kernel_args(c0, n, p0, p)))
         out: list[Match] = []
-        chunk = max(1, (1 << 21) // max(n - c0, 1))
+        chunk = max(1, (1 << 20) // max((n - c0) * self.dim, 1))  # the (T, D, N) squares of a chunk: <= 8 MB
         for a in range(0, len(xs), chunk):
             xc = xs[a : a + chunk]
             tc = ts[a : a + chunk]
-            k = spring_kernel.get()
-            if k is not None:
-                if self.exact_cost:
-                    dots, xx = np.array([self._costs(x, c0, n) for x in xc]), np.full(len(xc), -1.0)
-                else:
-                    dots, xx = xc @ self._y[c0:n].T, np.einsum("td,td->t", xc, xc)
-                out.extend(self._kernel_matches(k.run(dots, xx, self._yy, tc, *self._kernel_args(c0, n, p0, p))))
-                continue
             if self.exact_cost:
-                cs = [self._costs(x, c0, n) for x in xc]
+                cs = np.array([self._costs(x, c0, n) for x in xc])
+                if k is not None:
+                    out.extend(self._kernel_matches(k.run_costs(cs, tc, *self._kernel_args(c0, n, p0, p))))
+                    continue
             else:
-                c2 = self._yy[c0:n] - 2.0 * (xc @ self._y[c0:n].T) + np.einsum("td,td->t", xc, xc)[:, None]
-                cs = np.sqrt(np.maximum(c2, 0.0, out=c2), out=c2)
+                cs = self._costs_block(xc, c0, n)
                 if self._n_dead:
                     cs[:, self._dead[c0:n]] = 0.0
             for c, t in zip(cs, tc.tolist()):
@@ -882,7 +923,7 @@ class SpringBank:
         d = np.full((p, w), np.inf)
         a = np.empty((p, w))
         best = np.full(p, np.inf)
-        y = self._y[cell]
+        y = np.moveaxis(self._yt[:, cell], 0, -1).astype(np.float64)  # (p, w, D)
         y[pad] = 0.0
         y = y.reshape(p * w, self.dim)
         yy = np.where(pad, 0.0, self._yy[cell]).reshape(1, p * w)

@@ -77,13 +77,23 @@ def _load() -> None:
 
         from . import _spring_jit as k
 
-        # one call each with the bank's dtypes: compiles (first time) or loads the cached machine code
+        # one call each with the bank's dtypes: compiles (first time) or loads the cached machine code.
+        # Fresh arrays for every call: a call writes its state arrays (a report's path length into
+        # lmin, ...), and an array shared between two roles (start and lmin) sent the next call out
+        # of bounds (a corrupted heap: a rare segfault at start-up).
+        def args():
+            f, i, b = np.zeros(1), np.zeros(1, dtype=np.int64), np.ones(1, dtype=np.bool_)
+            return (0, 1, 0, 1, b, ~b, f, np.full(1, np.inf), i.copy(), i.copy(), i.copy(), i + 1, f.copy(),
+                    np.full(1, np.inf), i.copy(), i.copy(), i.copy())  # fmt: skip
+
         f = np.zeros(1)
         i = np.zeros(1, dtype=np.int64)
-        b = np.ones(1, dtype=np.bool_)
-        args = (0, 1, 0, 1, b, ~b, f, np.full(1, np.inf), i.copy(), i.copy(), i, i + 1, f, np.full(1, np.inf), i, i, i)
-        k.advance(f, 1.0, f, 0, *args)
-        k.run(f[None, :], f, f, i, *args)
+        for cells in (np.float64, np.float32):  # the bank's cell dtypes (a matcher's bank stores float32)
+            yt = np.zeros((1, 1), dtype=cells)
+            k.step(f, yt, 0, *args())
+            k.run(f[None, :], yt, i, *args())
+        k.advance(f, 0, *args())
+        k.run_costs(f[None, :], i, *args())
         k.best_positions(1, i, i + 1, f, i, i, 1, 1.0, 0)
     except Exception as e:  # ImportError without the extra; anything numba raises: numpy stays
         _error = f"{type(e).__name__}: {e}"

@@ -590,7 +590,8 @@ class StreamMatcher:
         self._scale = model.scale
         self._norm = model.norm  # d / _norm = normalized distance
         n_pat = len(self.patterns)
-        self.bank = SpringBank(self.index.n_dims, capacity=min(max(n_pat, 1), 256))
+        # cells stored as the index's scaled poses are (float32: exact, and half the memory a tick reads)
+        self.bank = SpringBank(self.index.n_dims, capacity=min(max(n_pat, 1), 256), cell_dtype=self.index.scaled.dtype)
         self._last_hit = np.full(n_pat, -(10**12), dtype=np.int64)
         self._since = np.full(n_pat, -(10**12), dtype=np.int64)  # tick of each live candidate's first kNN hit
         longest = int(self.patterns.length.max()) if n_pat else 1
