@@ -3,9 +3,8 @@
 
 ``step`` is ``SpringBank._costs`` then ``SpringBank._advance_numpy`` (numpy, the
 reference) in one call: the local costs in the same fixed order (per cell, the
-squared differences summed over the D columns left to right, as
-``np.add.reduce`` over axis 0 of the (D, N) cells does it), then one pass over the
-flat cells with the same floating-point operations in the same order: the cumulative sum, the running minimum of ``a_j - S_{j-1}`` and
+squared differences summed over the D columns left to right), then one pass
+over the flat cells with the same floating-point operations in the same order: the cumulative sum, the running minimum of ``a_j - S_{j-1}`` and
 ``d = (S + run) - pen`` are sequential in numpy as well (``np.cumsum`` and
 ``np.minimum.accumulate`` are plain left-to-right loops), and numba compiles
 without fast-math, so every d, s and L is bit for bit the numpy one (tested).

@@ -647,10 +647,12 @@ class SpringBank:
     def _costs_block(self, xs: np.ndarray, c0: int, n: int) -> np.ndarray:
         """(T, n - c0) local costs of frames ``xs`` (T, D) to cells c0..n-1, the operations of the
         compiled ``costs``: the squared differences, float64, summed over D in order k = 0..D-1
-        (``np.add.reduce`` over a middle axis adds whole (T, N) planes one after the other)."""
+        (a loop, not ``np.add.reduce``: that sums pairwise when its axis ends up innermost, e.g. N = 1)."""
         e = np.subtract(self._yt[None, :, c0:n], xs[:, :, None], dtype=np.float64)  # (T, D, N)
         np.multiply(e, e, out=e)
-        c = np.add.reduce(e, axis=1)
+        c = e[:, 0].copy()
+        for k in range(1, self.dim):
+            c += e[:, k]
         return np.sqrt(c, out=c)
 
     def local_costs(self, x: np.ndarray) -> np.ndarray:

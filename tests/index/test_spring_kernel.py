@@ -30,33 +30,56 @@ def compiled():
 
 
 def _scenario(
-    seed: int, dim: int = 3, ticks: int = 300, penalties=(0.0, 0.0, 0.4), p_remove: float = 0.08
+    seed: int,
+    dim: int = 3,
+    ticks: int = 300,
+    penalties=(0.0, 0.0, 0.4),
+    p_remove: float = 0.08,
+    cell_dtype=np.float64,
+    values=np.float64,
+    every: int = 25,
 ) -> tuple[list, list]:
     """A bank driven through adds, removals (dead cells, compaction), catch-up
-    replays adopted at the same tick and plain steps; returns everything it
-    reported and its live cell state every 25 ticks."""
+    replays adopted at the same tick, bulk catch-ups (``add_caught_up``) and
+    plain steps; returns everything it reported and its live cell state every
+    ``every`` ticks. ``cell_dtype``: the banks' storage; ``values``: patterns and
+    frames rounded to that type (float32: what a float32 bank can hold)."""
     rng = np.random.default_rng(seed)
-    bank = SpringBank(dim, capacity=2)
-    out, states, key = [], [], 0
+
+    def normal(*shape):
+        return rng.normal(size=shape).astype(values).astype(np.float64)
+
+    bank = SpringBank(dim, capacity=2, cell_dtype=cell_dtype)
+    out, states, key, hist = [], [], 0, []
     for t in range(ticks):
         if len(bank) == 0 or rng.random() < 0.12:
             m = int(rng.integers(1, 25))
             pen = float(rng.choice(penalties))
-            bank.add_pattern(key, rng.normal(size=(m, dim)), eps=float(rng.uniform(-1, 1.5 * m)), penalty=pen)
+            bank.add_pattern(key, normal(m, dim), eps=float(rng.uniform(-1, 1.5 * m)), penalty=pen)
             key += 1
         if len(bank) > 3 and rng.random() < p_remove:
             out.append(bank.remove_pattern(bank.keys[int(rng.integers(len(bank)))], flush=bool(rng.random() < 0.5)))
         if t > 30 and rng.random() < 0.1:
-            tmp = SpringBank(dim, capacity=1, cells=8)
+            tmp = SpringBank(dim, capacity=1, cells=8, cell_dtype=cell_dtype)
             for _ in range(int(rng.integers(1, 5))):
-                tmp.add_pattern(key, rng.normal(size=(int(rng.integers(1, 25)), dim)), eps=float(rng.uniform(0, 30)))
+                tmp.add_pattern(key, normal(int(rng.integers(1, 25)), dim), eps=float(rng.uniform(0, 30)))
                 key += 1
-            xs = rng.normal(size=(int(rng.integers(1, 30)), dim)) * 0.8
+            xs = normal(int(rng.integers(1, 30)), dim) * 0.8
             out.append(tmp.run(xs, ts=range(t - len(xs), t)))
             bank.adopt(tmp)
-        x = rng.normal(size=dim) * 0.8
+        if t > 30 and rng.random() < 0.1:  # the matcher's catch-up: new patterns replayed on the stream's past
+            q = int(rng.integers(1, 4))
+            lengths = rng.integers(1, 25, size=q)
+            n = int(rng.integers(1, 30))
+            joins = np.sort(rng.integers(0, n + 1, size=q))
+            ys = normal(int(lengths.sum()), dim)
+            out.append(bank.add_caught_up(list(range(key, key + q)), ys, lengths, rng.uniform(0, 30, size=q),
+                                          None, np.array(hist[-n:]), np.arange(t - n, t), joins))  # fmt: skip
+            key += q
+        x = normal(dim) * 0.8
+        hist.append(x)
         out.append(bank.step(x, t))
-        if t % 25 == 0:
+        if t % every == 0:
             states.append(
                 bank.cell_state() + bank.end_state() + bank.best_positions(3) + bank.best_positions(2, 1.5, t)
             )
@@ -75,6 +98,114 @@ def test_compiled_kernel_equals_numpy_bit_for_bit(compiled, kernel_mode, seed):
     for a, b in zip(ref_states, states):
         for x, y in zip(a, b):
             assert x.dtype == y.dtype and np.array_equal(x, y)
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_float32_cells_compiled_equals_numpy_every_tick(compiled, kernel_mode, seed):
+    """A matcher's bank (float32 cells): the two kernels agree bit for bit on
+    the reports and on the whole live state after every tick."""
+    kw = dict(dim=30, ticks=150, cell_dtype=np.float32, values=np.float32, every=1)
+    kernel_mode("numpy")
+    ref_out, ref_states = _scenario(seed, **kw)
+    kernel_mode("numba")
+    out, states = _scenario(seed, **kw)
+    assert sum(len(r) for r in ref_out if isinstance(r, list)) > 0
+    assert out == ref_out and len(states) == 150
+    for a, b in zip(ref_states, states):
+        for x, y in zip(a, b):
+            assert x.dtype == y.dtype and np.array_equal(x, y)
+
+
+@pytest.mark.parametrize("mode", ["numpy", "numba"])
+def test_float32_cells_change_no_bit(kernel_mode, mode):
+    """Storing float32-exact values as float32 (half the memory a tick reads)
+    gives the same bits as storing them as float64: the arithmetic is float64."""
+    if mode == "numba":
+        pytest.importorskip("numba", reason="numba not installed (pip install torquematch[fast])")
+    kernel_mode(mode)
+    ref_out, ref_states = _scenario(4, values=np.float32)
+    out, states = _scenario(4, values=np.float32, cell_dtype=np.float32)
+    assert out == ref_out
+    for a, b in zip(ref_states, states):
+        assert all(np.array_equal(x, y) for x, y in zip(a, b))
+
+
+@pytest.mark.parametrize("cells", [np.float32, np.float64])
+def test_local_costs_are_summed_in_one_fixed_order(compiled, cells):
+    """numpy's ``_costs_block`` (one frame and many), a plain loop adding the
+    squares column after column and the compiled ``costs``: the same bits."""
+    rng = np.random.default_rng(1)
+    bank = SpringBank(30, cell_dtype=cells)
+    for k in range(5):
+        bank.add_pattern(k, rng.normal(size=(int(rng.integers(1, 200)), 30)).astype(np.float32), eps=1.0)
+    xs = rng.normal(size=(7, 30)) * rng.uniform(0.1, 100, size=(7, 1))
+    for n, c0 in ((bank._n, 3), (4, 3), (9, 1)):  # one cell: numpy's reduce would sum it pairwise
+        _check_costs(compiled, bank, xs, c0, n)
+
+
+def _check_costs(compiled, bank, xs, c0, n):
+    y = bank._yt[:, c0:n].astype(np.float64)
+    block = bank._costs_block(xs, c0, n)
+    for f, x in enumerate(xs):
+        acc = (y[0] - x[0]) ** 2
+        for k in range(1, 30):
+            acc = acc + (y[k] - x[k]) ** 2
+        want = np.sqrt(acc)
+        got = np.empty(n - c0)
+        compiled.costs(bank._yt, x, c0, n, got)
+        assert np.array_equal(block[f], want) and np.array_equal(got, want)
+        assert np.array_equal(bank._costs_block(x[None, :], c0, n)[0], want)
+
+
+@pytest.mark.parametrize("mode", ["numpy", "numba"])
+def test_a_replay_equals_stepping_frame_by_frame(kernel_mode, mode):
+    """``run`` (the catch-up replay, costs of a chunk of frames at once or
+    inside the compiled loop) gives the bits of ``step`` one frame at a time."""
+    if mode == "numba":
+        pytest.importorskip("numba", reason="numba not installed (pip install torquematch[fast])")
+    kernel_mode(mode)
+    rng = np.random.default_rng(2)
+    banks = [SpringBank(30, cell_dtype=np.float32) for _ in range(2)]
+    for k in range(6):
+        y, m = rng.normal(size=(int(rng.integers(5, 60)), 30)).astype(np.float32), None
+        for b in banks:
+            b.add_pattern(k, y, eps=float(6 * len(y)), penalty=0.1 * (k % 2))
+    xs = (rng.normal(size=(90, 30)) * 0.5).astype(np.float32).astype(np.float64)
+    got = banks[0].run(xs, ts=range(90))
+    want = [mt for t, x in enumerate(xs) for mt in banks[1].step(x, t)]
+    assert got == want and len(got) > 0
+    assert all(np.array_equal(a, b) for a, b in zip(banks[0].cell_state(), banks[1].cell_state()))
+
+
+def test_a_float32_bank_refuses_values_it_cannot_hold():
+    bank = SpringBank(2, cell_dtype=np.float32)
+    bank.add_pattern("ok", np.array([[0.5, 1.25]]), eps=1.0)  # exact in float32
+    with pytest.raises(SpringError, match="float32"):
+        bank.add_pattern("no", np.array([[0.1, 1.0]]), eps=1.0)
+    with pytest.raises(SpringError, match="float32"):
+        bank.add_patterns(["a", "b"], np.array([[0.5, 0.5], [1 / 3, 0.0]]), [1, 1], [1.0, 1.0])
+    with pytest.raises(SpringError, match="float32 cells into one of float64"):
+        SpringBank(2).adopt(bank)
+    with pytest.raises(SpringError, match="cell_dtype"):
+        SpringBank(2, cell_dtype=np.int64)
+    assert bank.keys == ["ok"]
+
+
+def test_the_kernel_warm_up_stays_in_bounds(tmp_path):
+    """Loading the compiled kernel calls each function once on tiny arrays;
+    with numba's bounds checks on (and a fresh cache: compiled anew) no call
+    may index out of bounds (the warm-up once shared one array as pattern
+    start and path length: the second call wrote past a 1-cell array)."""
+    pytest.importorskip("numba", reason="numba not installed (pip install torquematch[fast])")
+    import os
+    import subprocess
+    import sys
+
+    code = "from torquematch.index import spring_kernel as k\nk.load()\nprint(k.status())\n"
+    env = dict(os.environ, NUMBA_BOUNDSCHECK="1", NUMBA_CACHE_DIR=str(tmp_path))
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=600, env=env)
+    assert out.returncode == 0, out.stderr
+    assert "'compiled': True" in out.stdout, out.stdout
 
 
 def test_kernels_can_be_switched_between_ticks(compiled, kernel_mode):
