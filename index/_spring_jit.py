@@ -4,14 +4,15 @@
 ``step`` is ``SpringBank._costs`` then ``SpringBank._advance_numpy`` (numpy, the
 reference) in one call: the local costs in the same fixed order (per cell, the
 squared differences summed over the D columns left to right), then one pass
-over the flat cells with the same floating-point operations in the same order: the cumulative sum, the running minimum of ``a_j - S_{j-1}`` and
+over the flat cells with the same floating-point operations in the same order:
+the cumulative sum, the running minimum of ``a_j - S_{j-1}`` and
 ``d = (S + run) - pen`` are sequential in numpy as well (``np.cumsum`` and
 ``np.minimum.accumulate`` are plain left-to-right loops), and numba compiles
-without fast-math, so every d, s and L is bit for bit the numpy one (tested).
-``run`` is the catch-up replay: ``step`` over many frames in one call, so a
-small bank stepped 90 times pays one Python call instead of ~25 numpy calls
-per tick. ``advance`` / ``run_costs`` take the local costs computed by the caller
-(``exact_cost`` banks).
+without fast-math (no fused multiply-add either), so every d, s and L is bit
+for bit the numpy one (tested). ``run`` is the catch-up replay: ``step`` over
+many frames in one call, so a small bank stepped 90 times pays one Python call
+instead of ~25 numpy calls per tick. ``advance`` / ``run_costs`` take the local
+costs computed by the caller (``exact_cost`` banks).
 
 Arguments are the bank's full arrays (not slices: a slice is a Python call)
 with the cells in use ``n`` and the patterns ``p``. Reports come back as
@@ -105,23 +106,31 @@ def _tick(c, t, c0, n, p0, p, first, dead, pen, d, s, ln, start, m, eps, dmin, t
     return k
 
 
+_BLOCK = 64  # cells whose sums are kept in a small buffer while the D columns stream by
+
+
 @njit(cache=True, nogil=True)
 def costs(yt, x, c0, n, out):
     """Local costs of cells c0..n-1 into ``out[: n - c0]``: ``sqrt(sum_k (y_ik - x_k)^2)``,
     the squares summed over k = 0..D-1 in that order, in float64 (``yt`` (D, >= n) the cells,
-    float32 or float64; ``x`` (D,) float64). ``SpringBank._costs`` does the same operations."""
-    w = n - c0
-    xk = x[0]
-    for i in range(w):
-        e = yt[0, c0 + i] - xk
-        out[i] = e * e
-    for k in range(1, yt.shape[0]):  # a column at a time: the loop over cells vectorizes, the order per cell is fixed
-        xk = x[k]
+    float32 or float64; ``x`` (D,) float64). ``SpringBank._costs`` does the same operations.
+    Blocks of cells, a column at a time: the loop over a block's cells vectorizes and its sums
+    stay in L1, the order per cell is fixed."""
+    acc = np.empty(_BLOCK)
+    d_ = yt.shape[0]
+    for b0 in range(c0, n, _BLOCK):
+        w = min(_BLOCK, n - b0)
+        xk = x[0]
         for i in range(w):
-            e = yt[k, c0 + i] - xk
-            out[i] += e * e
-    for i in range(w):
-        out[i] = math.sqrt(out[i])
+            e = yt[0, b0 + i] - xk
+            acc[i] = e * e
+        for k in range(1, d_):
+            xk = x[k]
+            for i in range(w):
+                e = yt[k, b0 + i] - xk
+                acc[i] += e * e
+        for i in range(w):
+            out[b0 - c0 + i] = math.sqrt(acc[i])
 
 
 @njit(cache=True, nogil=True)

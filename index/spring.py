@@ -112,6 +112,10 @@ class SpringBank:
     cell_dtype : float64 (default) or float32: how the pattern cells are
         stored; a float32 bank refuses pattern values float32 cannot hold
         exactly (an index's scaled poses are float32: nothing is rounded)
+    reserve : cell slots allocated up front beyond ``cells``: what a bank is
+        expected to hold, so that it does not regrow (copy every cell array)
+        in the middle of a stream. Where compactions happen (hence the cell
+        order and every bit) still follows ``cells``, as without it.
 
     Storage. Every pattern's cells lie back to back in one flat array of
     cells (no padding to the longest pattern: a bank of 8 s and 1 s patterns
@@ -128,6 +132,7 @@ class SpringBank:
         exact_cost: bool = False,
         cells: int | None = None,
         cell_dtype: type | np.dtype = np.float64,
+        reserve: int = 0,
     ):
         if dim < 1:
             raise SpringError(f"feature dimension must be >= 1, got {dim}")
@@ -150,8 +155,9 @@ class SpringBank:
         self._ar = np.arange(0)
         cap = max(int(capacity), 1)
         self._alloc_slots(cap)
-        self._alloc_cells(max(int(cells), 1) if cells else cap * 32)
-        self._vcap = len(self._d)
+        ncell = max(int(cells), 1) if cells else cap * 32
+        self._alloc_cells(max(ncell, int(reserve)))
+        self._vcap = ncell  # the layout follows ``cells`` alone: ``reserve`` changes no bit
 
     # ------------------------------------------------------------------ storage
     _SQUEEZE_MIN = 64  # dead cells before a tick squeezes them out (and at least a third of the cells)
@@ -178,7 +184,10 @@ class SpringBank:
 
     def _alloc_cells(self, cap: int) -> None:
         n = self._n
-        yt = np.zeros((self.dim, cap), dtype=self.cell_dtype)  # column-major: a tick reads a column at a time
+        # column-major: a tick reads the cells a column at a time; each row 16 values longer than the
+        # capacity, so that the D rows (read side by side) are not a power of two apart in memory, which
+        # maps them onto the same cache sets (a tick 2x slower at capacity 16384)
+        yt = np.zeros((self.dim, cap + 16), dtype=self.cell_dtype)
         if n:
             yt[:, :n] = self._yt[:, :n]
         self._yt = yt

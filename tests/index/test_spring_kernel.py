@@ -38,6 +38,7 @@ def _scenario(
     cell_dtype=np.float64,
     values=np.float64,
     every: int = 25,
+    reserve: int = 0,
 ) -> tuple[list, list]:
     """A bank driven through adds, removals (dead cells, compaction), catch-up
     replays adopted at the same tick, bulk catch-ups (``add_caught_up``) and
@@ -49,7 +50,7 @@ def _scenario(
     def normal(*shape):
         return rng.normal(size=shape).astype(values).astype(np.float64)
 
-    bank = SpringBank(dim, capacity=2, cell_dtype=cell_dtype)
+    bank = SpringBank(dim, capacity=2, cell_dtype=cell_dtype, reserve=reserve)
     out, states, key, hist = [], [], 0, []
     for t in range(ticks):
         if len(bank) == 0 or rng.random() < 0.12:
@@ -130,6 +131,32 @@ def test_float32_cells_change_no_bit(kernel_mode, mode):
         assert all(np.array_equal(x, y) for x, y in zip(a, b))
 
 
+def test_reserved_cells_change_no_bit_and_save_the_regrowths(kernel_mode):
+    """``reserve`` allocates the cells up front; compactions (the cell order,
+    hence the rounding of the scan) still happen where they did without it."""
+    kernel_mode("numpy")
+    grow = SpringBank._alloc_cells
+    calls = []
+
+    def counted(self, cap):
+        calls.append((self, cap))
+        grow(self, cap)
+
+    def main_bank(calls):  # the scenario's first bank is the one stepped (the others are catch-up banks)
+        return [cap for bank, cap in calls if bank is calls[0][0]]
+
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(SpringBank, "_alloc_cells", counted)
+        ref_out, ref_states = _scenario(5)
+        plain = main_bank(calls)
+        calls.clear()
+        out, states = _scenario(5, reserve=20000)
+    assert len(plain) > 3 and main_bank(calls) == [20000]  # regrew without, allocated once with
+    assert out == ref_out
+    for a, b in zip(ref_states, states):
+        assert all(np.array_equal(x, y) for x, y in zip(a, b))
+
+
 @pytest.mark.parametrize("cells", [np.float32, np.float64])
 def test_local_costs_are_summed_in_one_fixed_order(compiled, cells):
     """numpy's ``_costs_block`` (one frame and many), a plain loop adding the
@@ -167,7 +194,7 @@ def test_a_replay_equals_stepping_frame_by_frame(kernel_mode, mode):
     rng = np.random.default_rng(2)
     banks = [SpringBank(30, cell_dtype=np.float32) for _ in range(2)]
     for k in range(6):
-        y, m = rng.normal(size=(int(rng.integers(5, 60)), 30)).astype(np.float32), None
+        y = rng.normal(size=(int(rng.integers(5, 60)), 30)).astype(np.float32)
         for b in banks:
             b.add_pattern(k, y, eps=float(6 * len(y)), penalty=0.1 * (k % 2))
     xs = (rng.normal(size=(90, 30)) * 0.5).astype(np.float32).astype(np.float64)
