@@ -275,7 +275,7 @@ class SpringBank:
 
     @property
     def _y(self) -> np.ndarray:
-        """The cells as rows, (capacity, D): a transposed view of the column-major ``_yt``."""
+        """The cells as rows, (capacity + 16, D): a transposed view of the column-major ``_yt``."""
         return self._yt.T
 
     @property
