@@ -591,13 +591,14 @@ class StreamMatcher:
         self._norm = model.norm  # d / _norm = normalized distance
         n_pat = len(self.patterns)
         # cells stored as the index's scaled poses are (float32: exact, and half the memory a tick reads);
-        # room reserved for the live candidates of a steady stream (and as many dead cells) saves the
-        # regrowths that copied every cell array in a catch-up (one batch took 13 ms of CPU for one at 300k)
+        # room reserved for the live candidates of a steady stream (the hit ones run longer than the mean
+        # pattern, up to 1.8x at 300k) and the dead cells a tick tolerates saves the regrowths that copied
+        # every cell array in a catch-up (one took 13 ms of CPU at 300k)
         lengths = self.patterns.length
         if cfg.all_patterns or not cfg.max_candidates:
             reserve = int(lengths.sum()) if cfg.all_patterns else 0
         else:
-            reserve = int(2 * (cfg.max_candidates + cfg.max_new) * (float(lengths.mean()) if n_pat else 1.0))
+            reserve = int(3 * (cfg.max_candidates + cfg.max_new) * (float(lengths.mean()) if n_pat else 1.0))
         self.bank = SpringBank(
             self.index.n_dims,
             capacity=min(max(n_pat, 1), 256),
