@@ -934,7 +934,8 @@ class SpringBank:
         d = np.full((p, w), np.inf)
         a = np.empty((p, w))
         best = np.full(p, np.inf)
-        y = np.moveaxis(self._yt[:, cell], 0, -1).astype(np.float64)  # (p, w, D)
+        # (p, w, D) C-ordered float64, as the rows were before the cells went column-major: the same BLAS call
+        y = np.ascontiguousarray(np.moveaxis(self._yt[:, cell], 0, -1), dtype=np.float64)
         y[pad] = 0.0
         y = y.reshape(p * w, self.dim)
         yy = np.where(pad, 0.0, self._yy[cell]).reshape(1, p * w)
