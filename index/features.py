@@ -415,11 +415,19 @@ class _Frontend:
         self.axes = Z_UP_TO_Y_UP_MATRIX if up_axis == "z" else None
         # Frontends with the same key run their forward kinematics as one array computation.
         self.kinematic_key = (j, np.asarray(skeleton.parents, dtype=np.int64).tobytes(), up_axis)
+        self._same_key: tuple | None = None
 
-    def raw(self, local_rotations: np.ndarray, local_positions_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(F, J, 4), (F, J, 3) local poses -> raw landmarks (F, L, 3) and segment
-        rotations (F, S, 3, 3), world y up."""
-        return _raw_frames([self], np.zeros(len(local_rotations), dtype=np.int64), local_rotations, local_positions_m)
+    @property
+    def same_key(self) -> tuple | None:
+        """The landmark map's and body's arrays as bytes (None until the body
+        exists): frontends with equal keys (streams of one rig and one mass)
+        share one copy of them in a computation instead of one per frame."""
+        if self._same_key is None and self.body is not None:
+            lm, b = self.landmarks, self.body
+            arrays = [lm.joints, lm.weights, self.seg_driver]
+            arrays += [np.asarray(getattr(b, f.name)) for f in dataclasses.fields(BodyModel)]
+            self._same_key = tuple(np.ascontiguousarray(a).tobytes() for a in arrays)
+        return self._same_key
 
     def fit_body(self, landmarks_m: np.ndarray, drivers: np.ndarray) -> None:
         """Body model from the rest pose with segment frames fitted to the first
@@ -428,6 +436,30 @@ class _Frontend:
         self.body = body_model_from_landmarks(
             self.rest_landmarks_m, self.config.body_mass_kg, reference=(landmarks_m, drivers)
         )
+        self._same_key = None
+
+    def raw(self, local_rotations: np.ndarray, local_positions_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(F, J, 4), (F, J, 3) local poses -> raw landmarks (F, L, 3) and segment
+        rotations (F, S, 3, 3), world y up."""
+        return _raw_frames([self], np.zeros(len(local_rotations), dtype=np.int64), local_rotations, local_positions_m)
+
+
+def _distinct(fronts: list[_Frontend], rows: np.ndarray) -> tuple[list[_Frontend], np.ndarray]:
+    """``fronts`` without the repeats of a ``same_key`` (arrays equal to the
+    bit, so one copy gives the same values) and ``rows`` (indices into
+    ``fronts``, any shape) mapped onto them."""
+    if len(fronts) < 2:
+        return fronts, rows
+    slot: dict = {}
+    keep: list[_Frontend] = []
+    index = np.empty(len(fronts), dtype=np.int64)
+    for i, f in enumerate(fronts):
+        key = f.same_key if f.same_key is not None else id(f)
+        if key not in slot:
+            slot[key] = len(keep)
+            keep.append(f)
+        index[i] = slot[key]
+    return (keep, rows) if len(keep) == len(fronts) else (keep, index[rows])
 
 
 def _per_frame(values: list[np.ndarray], rows: np.ndarray) -> np.ndarray:
@@ -451,15 +483,17 @@ def _raw_frames(
     arrays are shared by every frame, several: stacked per frame."""
     f0 = fronts[0]
     pos, rot = forward_kinematics_matrices(f0.skeleton, local_rotations, local_positions_m)
-    joints = _per_frame([f.landmarks.joints for f in fronts], rows)  # (L, 2) or (m, L, 2)
-    weights = _per_frame([f.landmarks.weights for f in fronts], rows)
+    shared, srows = _distinct(fronts, rows)  # streams of one rig: its arrays once, not stacked per frame
+    joints = _per_frame([f.landmarks.joints for f in shared], srows)  # (L, 2) or (m, L, 2)
+    weights = _per_frame([f.landmarks.weights for f in shared], srows)
     lm = weights[..., 0, None] * _gather(pos, joints[..., 0]) + weights[..., 1, None] * _gather(pos, joints[..., 1])
-    drivers = _gather(rot, _per_frame([f.seg_driver for f in fronts], rows))
+    drivers = _gather(rot, _per_frame([f.seg_driver for f in shared], srows))
     for k, f in enumerate(fronts):
         if f.body is None:
             first = int(np.flatnonzero(rows == k)[0])
             f.fit_body(lm[first], drivers[first])
-    r_seg = drivers @ _per_frame([f.body.r_align for f in fronts], rows)  # (m, S, 3, 3)
+    shared, srows = _distinct(fronts, rows)  # the bodies fitted just now may differ
+    r_seg = drivers @ _per_frame([f.body.r_align for f in shared], srows)  # (m, S, 3, 3)
     if f0.axes is not None:
         lm = lm @ f0.axes.T
         r_seg = f0.axes[None, None] @ r_seg
@@ -510,16 +544,19 @@ def batch_features(
 
 
 @dataclass
-class _Request:
-    """One feature frame to compute: the raw window around it and its floor history."""
+class _Block:
+    """Feature frames of one stream to compute: their raw windows and floor histories."""
 
     stream: int  # position in the list given to advance_features
     front: _Frontend
-    landmarks: np.ndarray  # (2h+1, L, 3) raw window
-    rotations: np.ndarray  # (2h+1, S, 3, 3)
-    position: int  # the frame's sample in the window
-    frame: int  # absolute frame index
-    signals: np.ndarray  # (floor window, 3) floor signals ending at the frame
+    landmarks: np.ndarray  # (r, 2h+1, L, 3) raw windows
+    rotations: np.ndarray  # (r, 2h+1, S, 3, 3)
+    positions: np.ndarray  # (r,) each frame's sample in its window
+    frames: np.ndarray  # (r,) absolute frame indices
+    signals: np.ndarray  # (r, floor window, 3) floor signals ending at each frame
+
+
+_HISTORY_SLACK = 64  # raw rows appended before a stream's history is moved back to the front of its arrays
 
 
 class IncrementalFeatures:
@@ -591,11 +628,14 @@ class IncrementalFeatures:
     def reset(self) -> None:
         """Forget the stream (a new take starts)."""
         self._staged = []
-        # The newest 2h+1 raw frames, oldest first, and the newest floor signals
-        # (filled with the first frame's at the start: trailing_low's padding).
+        # The recent raw frames and floor signals, oldest first: row r holds frame r + _base. The
+        # floor signals start with fw rows of the first frame's (trailing_low's padding), so _base
+        # starts at -fw (the raw arrays' rows there are never read); rows 0.._rows-1 are filled.
         self._lm: np.ndarray | None = None
         self._rot: np.ndarray | None = None
         self._sig: np.ndarray | None = None
+        self._base = -self._fw
+        self._rows = 0
         self._n_pushed = 0
         self._n_emitted = 0
 
@@ -634,58 +674,77 @@ class IncrementalFeatures:
         remaining = self._n_pushed - self._n_emitted
         if remaining <= 0:
             return out
-        requests = [self._request(0, pos) for pos in range(self._w - remaining, self._w)]
+        start = self._n_pushed - self._w
+        block = self._block(0, [start] * remaining, list(range(self._w - remaining, self._w)))
         self._n_emitted = self._n_pushed
-        done, phys = _compute(requests, self.config)
-        self._last = (np.array([r.frame for r in requests]), phys, None)
+        done, phys = _compute([block], self.config)
+        self._last = (block.frames, phys, None)
         return out + _finite(done[0], 0, None, [self])
 
     # -- internals of advance_features
-    def _append(
-        self, stream: int, landmarks: np.ndarray, rotations: np.ndarray, signals: np.ndarray, out: list[_Request]
-    ) -> None:
-        """Add one raw frame to the window; the requests it completes go to ``out``."""
-        if self._n_pushed == 0:
-            self._lm = np.zeros((self._w,) + landmarks.shape)
-            self._rot = np.zeros((self._w,) + rotations.shape)
-            self._sig = np.repeat(signals[None], self._fw + self._w, axis=0)
-        for buf, row in ((self._lm, landmarks), (self._rot, rotations), (self._sig, signals)):
-            buf[:-1] = buf[1:]
-            buf[-1] = row
-        self._n_pushed += 1
-        if self._n_pushed < self._w:
-            return
-        positions = range(self._h + 1) if self._n_emitted == 0 else (self._h,)
-        out.extend(self._request(stream, pos) for pos in positions)
-        self._n_emitted = self._n_pushed - self._h
+    def _append(self, stream: int, landmarks: np.ndarray, rotations: np.ndarray, signals: np.ndarray) -> _Block | None:
+        """Add k raw frames (landmarks (k, L, 3), rotations (k, S, 3, 3), floor
+        signals (k, 3)) to the history; the block of the frames they complete, or None."""
+        k = len(landmarks)
+        if self._lm is None:
+            cap = self._fw + self._w + _HISTORY_SLACK + k
+            self._lm = np.zeros((cap,) + landmarks.shape[1:])
+            self._rot = np.zeros((cap,) + rotations.shape[1:])
+            self._sig = np.zeros((cap, 3))
+            self._sig[: self._fw] = signals[0]
+            self._rows = self._fw
+        if self._rows + k > len(self._lm):  # keep the rows still needed (fw + w), at the front
+            keep = min(self._rows, self._fw + self._w)
+            cap = max(len(self._lm), keep + k + _HISTORY_SLACK)
+            for name in ("_lm", "_rot", "_sig"):
+                buf = getattr(self, name)
+                new = buf if cap == len(buf) else np.zeros((cap,) + buf.shape[1:])
+                new[:keep] = buf[self._rows - keep : self._rows]  # (a copy first when they overlap)
+                setattr(self, name, new)
+            self._base += self._rows - keep
+            self._rows = keep
+        r = self._rows
+        self._lm[r : r + k] = landmarks
+        self._rot[r : r + k] = rotations
+        self._sig[r : r + k] = signals
+        self._rows += k
+        starts, positions = [], []
+        for n in range(self._n_pushed + 1, self._n_pushed + k + 1):  # pushes that complete a window
+            if n < self._w:
+                continue
+            if self._n_emitted == 0:  # the first window: frames 0..h, edge fits
+                starts += [0] * (self._h + 1)
+                positions += list(range(self._h + 1))
+            else:
+                starts.append(n - self._w)
+                positions.append(self._h)
+            self._n_emitted = n - self._h
+        self._n_pushed += k
+        return self._block(stream, starts, positions) if starts else None
 
-    def _request(self, stream: int, position: int) -> _Request:
-        frame = self._n_pushed - self._w + position
-        end = len(self._sig) - (self._n_pushed - 1 - frame)  # one past the frame's signal
-        return _Request(
-            stream,
-            self._front,
-            self._lm.copy(),
-            self._rot.copy(),
-            position,
-            frame,
-            self._sig[end - self._fw : end].copy(),
-        )
+    def _block(self, stream: int, starts: list[int], positions: list[int]) -> _Block:
+        """The frames ``start + position`` of windows starting at raw frames ``starts``."""
+        st = np.asarray(starts, dtype=np.int64) - self._base  # history rows of the windows' first frames
+        pos = np.asarray(positions, dtype=np.int64)
+        rows = st[:, None] + np.arange(self._w)
+        sig_rows = (st + pos)[:, None] + np.arange(1 - self._fw, 1)  # fw signals ending at the frame
+        return _Block(stream, self._front, self._lm[rows], self._rot[rows], pos, st + pos + self._base,
+                      self._sig[sig_rows])  # fmt: skip
 
 
-def _compute(
-    requests: list[_Request], config: FeatureConfig
-) -> tuple[dict[int, list[tuple[int, np.ndarray]]], Physics]:
-    """Features of the requested frames as one array computation -> per stream
-    [(frame index, features (D,))] in request order, and the Physics of all
-    the requests (request order)."""
+def _compute(blocks: list[_Block], config: FeatureConfig) -> tuple[dict[int, list[tuple[int, np.ndarray]]], Physics]:
+    """Features of the blocks' frames as one array computation -> per stream
+    [(frame index, features (D,))] in block order, and the Physics of all
+    their frames (block order)."""
     out: dict[int, list[tuple[int, np.ndarray]]] = {}
-    fronts = list({id(r.front): r.front for r in requests}.values())
+    fronts = list({id(b.front): b.front for b in blocks}.values())
+    slot = {id(f): i for i, f in enumerate(fronts)}
+    per_block = np.array([slot[id(b.front)] for b in blocks])
+    sizes = [len(b.frames) for b in blocks]
+    fronts, rows = _distinct(fronts, np.repeat(per_block, sizes))
     if len(fronts) == 1:
         body = fronts[0].body
     else:
-        slot = {id(f): i for i, f in enumerate(fronts)}
-        rows = np.array([slot[id(r.front)] for r in requests])
         stacked = _body.stack_bodies([f.body for f in fronts])
         body = dataclasses.replace(
             stacked,
@@ -696,15 +755,22 @@ def _compute(
             },
         )
     bank = fronts[0].bank
-    positions = np.array([r.position for r in requests])
-    frames = np.array([r.frame for r in requests])
-    lm_d = dyn.windows_derivatives(np.stack([r.landmarks for r in requests]), bank, positions)
-    rot_d = dyn.windows_derivatives(np.stack([r.rotations for r in requests]), bank, positions)
-    levels = dyn.floor_levels_of_windows(np.stack([r.signals for r in requests]))
+
+    def joined(name: str) -> np.ndarray:
+        return getattr(blocks[0], name) if len(blocks) == 1 else np.concatenate([getattr(b, name) for b in blocks])
+
+    positions, frames = joined("positions"), joined("frames")
+    lm_d = dyn.windows_derivatives(joined("landmarks"), bank, positions)
+    rot_d = dyn.windows_derivatives(joined("rotations"), bank, positions)
+    levels = dyn.floor_levels_of_windows(joined("signals"))
     phys = _physics_from_derivatives(body, config, lm_d, rot_d, levels, frames / config.rate_hz)
     feats = features_from_physics(phys, config.feature_set)
-    for i, r in enumerate(requests):
-        out.setdefault(r.stream, []).append((r.frame, feats[i]))
+    i = 0
+    for b in blocks:
+        mine = out.setdefault(b.stream, [])
+        for f in b.frames.tolist():
+            mine.append((f, feats[i]))
+            i += 1
     return out, phys
 
 
@@ -731,7 +797,7 @@ def advance_features(
     model). Equal to pushing each stream's frames on its own (to rounding).
 
     Returns, per stream in ``streams`` order, [(frame index, features (D,))].
-    All streams must share one FeatureConfig. If the shared computation fails,
+    All streams must share one FeatureConfig but for ``body_mass_kg``. If the shared computation fails,
     each stream is computed on its own, so one stream's failure costs only
     that stream: ``on_error(i, exc)`` is called for stream i and it gets [] (without
     ``on_error`` the exception is raised).
@@ -741,7 +807,8 @@ def advance_features(
         return results
     config = streams[0].config
     for s in streams:
-        if s.config is not config and s.config != config:
+        # the body mass may differ (a hello's performer): it is in each stream's own body model
+        if s.config is not config and dataclasses.replace(s.config, body_mass_kg=config.body_mass_kg) != config:
             raise FeatureError("advance_features: streams with different feature configurations")
     # Forward kinematics, one call per group of streams with the same joint tree.
     groups: dict[tuple, list[int]] = {}
@@ -761,34 +828,30 @@ def advance_features(
                     raw.update(_raw_group([streams[i]], [i]))
                 except Exception as exc_i:
                     _fail(on_error, i, exc_i, streams)
-    requests: list[_Request] = []
+    blocks: list[_Block] = []
     for i, (lm, rot, sig) in raw.items():
-        for k in range(lm.shape[0]):
-            streams[i]._append(i, lm[k], rot[k], sig[k], requests)
-    if not requests:
+        block = streams[i]._append(i, lm, rot, sig)
+        if block is not None:
+            blocks.append(block)
+    if not blocks:
         return results
     try:
-        done, phys = _compute(requests, config)
-        rows: dict[int, list[int]] = {}
-        for j, r in enumerate(requests):
-            rows.setdefault(r.stream, []).append(j)
-        for i, js in rows.items():
-            streams[i]._last = (
-                np.array([requests[j].frame for j in js]),
-                phys,
-                np.array(js) if len(rows) > 1 else None,
-            )
+        done, phys = _compute(blocks, config)
+        start = 0
+        for b in blocks:
+            n = len(b.frames)
+            streams[b.stream]._last = (b.frames, phys, np.arange(start, start + n) if len(blocks) > 1 else None)
+            start += n
     except Exception:
         done = {}
-        for i in sorted({r.stream for r in requests}):
-            mine = [r for r in requests if r.stream == i]
+        for b in sorted(blocks, key=lambda b: b.stream):
             try:
-                done_i, phys_i = _compute(mine, config)
+                done_i, phys_i = _compute([b], config)
             except Exception as exc_i:
-                _fail(on_error, i, exc_i, streams)
+                _fail(on_error, b.stream, exc_i, streams)
                 continue
             done.update(done_i)
-            streams[i]._last = (np.array([r.frame for r in mine]), phys_i, None)
+            streams[b.stream]._last = (b.frames, phys_i, None)
     for i, items in done.items():
         results[i] = _finite(items, i, on_error, streams)
     return results
