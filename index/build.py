@@ -38,6 +38,7 @@ import numpy as np
 from .errors import LabelFileError, TorquematchError, UsageError
 from .io import read_json_or_text
 from .matching import ModelSettings, compute_matching
+from .neighbours import COVER_CAP, COVER_RADIUS, cover_poses
 from .store import DEFAULT_SCALING, TorqueIndex, config_to_dict, save_index
 
 # ---------------------------------------------------------------------------
@@ -280,6 +281,17 @@ def compute_features(
     return feats, recs, report
 
 
+def store_search_cover(index: TorqueIndex) -> float:
+    """Compute the kNN's radius cover (``neighbours.cover_poses``, default settings) onto
+    ``index.search_cover`` for ``save_index`` to store, so that loading needs no pass over
+    the poses; returns the seconds it took (a few per 100k poses)."""
+    t = time.perf_counter()
+    settings = {"radius": COVER_RADIUS, "cap": COVER_CAP, "seed": 0}
+    index.search_cover = cover_poses(index.scaled, **settings)
+    index.search_cover_settings = settings
+    return time.perf_counter() - t
+
+
 def build_index(
     inputs: Sequence[str | os.PathLike],
     out: str | os.PathLike,
@@ -317,11 +329,15 @@ def build_index(
         print(
             f"matcher patterns and calibration: {len(index.matching.patterns)} patterns, {t_cal:.1f} s", file=progress
         )
+    t_cover = store_search_cover(index)
+    if progress:
+        print(f"kNN cover: {len(index.search_cover[0])} representatives, {t_cover:.1f} s", file=progress)
     save_index(
         index,
         out,
         build_info={
             "calibration_seconds": round(t_cal, 3),
+            "cover_seconds": round(t_cover, 3),
             "inputs": [str(Path(i).resolve()) for i in inputs],
             "n_files": report.n_files,
             "skipped": [{"path": p, "reason": r} for p, r in report.skipped],

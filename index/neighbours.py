@@ -382,10 +382,176 @@ class WarmStart(_KnnAlias):
         return self.query_warm(x, k, prev)
 
 
+#: Default two-level ("cover") settings, chosen on the 300k-pose live streams
+#: (docs/retrieval.md 5b.2): cover radius in scaled feature units, at most
+#: COVER_CAP poses per representative, COVER_REPS representatives asked per
+#: query with kd-tree eps COVER_EPS.
+COVER_RADIUS = 0.5
+COVER_CAP = 32
+COVER_REPS = 24
+COVER_EPS = 1.0
+
+
+def cover_poses(
+    features: np.ndarray, radius: float = COVER_RADIUS, cap: int = COVER_CAP, seed: int = 0
+) -> tuple[np.ndarray, np.ndarray]:
+    """Greedy radius cover of the poses: (reps (R,) int64 pose indices, rep_of (N,) int64).
+
+    Poses are visited in a fixed pseudo-random order (``seed``); a pose not yet
+    covered becomes a representative and takes the uncovered ones among its
+    ``cap`` nearest poses within ``radius``. So every pose is within ``radius``
+    of its representative ``reps[rep_of[i]]`` and no representative has more
+    than ``cap`` members (dense regions, e.g. standing still, get many small
+    groups instead of one huge one). Cost: one kd-tree query per representative."""
+    from scipy.spatial import cKDTree
+
+    x = np.asarray(features)
+    n = len(x)
+    tree = cKDTree(x, leafsize=KD_LEAFSIZE, balanced_tree=False)
+    rep_of = np.full(n, -1, dtype=np.int64)
+    reps: list[int] = []
+    cap = int(max(1, min(cap, n)))
+    ks = [i + 1 for i in range(cap)]
+    for i in np.random.default_rng(seed).permutation(n).tolist():
+        if rep_of[i] >= 0:
+            continue
+        d, nb = tree.query(x[i], k=ks, distance_upper_bound=float(radius))
+        nb = nb[np.isfinite(d)]
+        nb = nb[rep_of[nb] < 0]
+        rep_of[nb] = len(reps)
+        rep_of[i] = len(reps)  # itself, also when rounding put it just outside its own ball
+        reps.append(i)
+    return np.asarray(reps, dtype=np.int64), rep_of
+
+
+def check_cover(reps: np.ndarray, rep_of: np.ndarray, n: int) -> None:
+    """Raise ValueError unless (reps, rep_of) is a cover of n poses: rep_of (n,)
+    in [0, R), reps (R,) distinct pose indices each its own representative."""
+    reps, rep_of = np.asarray(reps), np.asarray(rep_of)
+    if reps.ndim != 1 or rep_of.shape != (n,) or (n and not len(reps)):
+        raise ValueError(f"cover arrays have shapes {reps.shape}, {rep_of.shape} for {n} poses")
+    if n and (reps.min() < 0 or reps.max() >= n or rep_of.min() < 0 or rep_of.max() >= len(reps)):
+        raise ValueError("cover arrays point outside the poses or representatives")
+    if np.any(rep_of[reps] != np.arange(len(reps))):
+        raise ValueError("a representative does not belong to its own group")
+
+
+class CoverSearcher(_KnnAlias):
+    """Two-level search: a kd-tree over the representatives of a radius cover
+    (``cover_poses``), expanded to their member poses, re-ranked exactly.
+
+    The index is full of near-duplicate poses (consecutive frames, time-warped
+    copies), so R is several times smaller than N. ``query`` asks the tree for
+    the ``reps_k`` nearest representatives (kd-tree ``eps``), takes all their
+    members and returns the k nearest of those by exact distance.
+
+    ``certify=True`` makes it exact: with U the k-th distance found (an upper
+    bound on the true k-th neighbour distance) and every member within
+    ``r_max`` of its representative, every true neighbour's representative is
+    within U + r_max of the query (triangle inequality); the rows are searched
+    again over all those representatives.
+
+    ``bound`` (optional): only poses within this distance count; the
+    representative search stops at ``bound`` + r_max, so a frame far from every
+    pose returns early with a short row (padded -1 / inf). ``cover`` = (reps,
+    rep_of) from ``cover_poses`` (stored in the .tqm by ``build``), computed
+    here when None. ``certify`` (constructor): every ``query`` certifies."""
+
+    def __init__(
+        self,
+        features: np.ndarray,
+        radius: float = COVER_RADIUS,
+        cap: int = COVER_CAP,
+        reps_k: int = COVER_REPS,
+        eps: float = COVER_EPS,
+        bound: float | None = None,
+        cover: tuple[np.ndarray, np.ndarray] | None = None,
+        leafsize: int = 16,
+        certify: bool = False,
+    ):
+        from scipy.spatial import cKDTree
+
+        self.data = np.asarray(features)
+        n, d = self.data.shape
+        if cover is None:
+            cover = cover_poses(self.data, radius, cap)
+        reps, rep_of = (np.asarray(a, dtype=np.int64) for a in cover)
+        check_cover(reps, rep_of, n)
+        self.reps, self.rep_of = reps, rep_of
+        self.reps_k = int(max(1, min(reps_k, len(reps))))
+        self.eps = float(eps)
+        self.bound = None if bound is None else float(bound)
+        self.certify = bool(certify)
+        # members of representative j: order[start[j]:start[j + 1]]
+        self.order = np.argsort(rep_of, kind="stable")
+        self.start = np.searchsorted(rep_of[self.order], np.arange(len(reps) + 1))
+        self.size = np.diff(self.start)
+        rep_pts = self.data[reps].astype(np.float64)
+        diff = self.data.astype(np.float64) - rep_pts[rep_of]
+        self.r_max = float(np.sqrt(np.einsum("nd,nd->n", diff, diff).max())) if n else 0.0
+        self.tree = cKDTree(rep_pts, leafsize=leafsize, balanced_tree=False)
+        self.name = (
+            f"cover r{radius:g} cap{cap} k'{self.reps_k} eps{self.eps:g}"
+            + (f" bound {self.bound:g}" if self.bound is not None else "")
+            + (" certified" if self.certify else "")
+        )
+        self.nbytes = int(rep_pts.nbytes + len(reps) * 8 * 3 + n * 8 * 2)
+
+    def _expand(self, q: np.ndarray, rep_rows: list[np.ndarray], k: int) -> tuple[np.ndarray, np.ndarray]:
+        """The k nearest members (exact distances) of each row's representatives."""
+        n = len(q)
+        dist = np.full((n, k), np.inf)
+        idx = np.full((n, k), -1, dtype=np.int64)
+        lens = [int(self.size[r].sum()) for r in rep_rows]
+        width = max(lens, default=0)
+        if width == 0:
+            return dist, idx
+        cand = np.full((n, width), -1, dtype=np.int64)
+        for j, r in enumerate(rep_rows):
+            if lens[j]:
+                # members of the representatives r, back to back (no Python loop over them)
+                s, m = self.start[r], self.size[r]
+                flat = np.repeat(s - (np.cumsum(m) - m), m) + np.arange(lens[j])
+                cand[j, : lens[j]] = self.order[flat]
+        ok = cand >= 0
+        diff = self.data[np.where(ok, cand, 0)].astype(np.float64) - q[:, None, :]
+        d2 = np.where(ok, np.einsum("nmd,nmd->nm", diff, diff), np.inf)
+        kk = min(k, width)
+        if kk < width:
+            part = np.argpartition(d2, kk - 1, axis=1)[:, :kk]
+            d2, cand = np.take_along_axis(d2, part, axis=1), np.take_along_axis(cand, part, axis=1)
+        o = np.argsort(d2, axis=1, kind="stable")
+        d2, cand = np.take_along_axis(d2, o, axis=1), np.take_along_axis(cand, o, axis=1)
+        if self.bound is not None:
+            d2[d2 > self.bound**2] = np.inf
+        dist[:, :kk] = np.sqrt(d2)
+        idx[:, :kk] = np.where(np.isfinite(d2), cand, -1)
+        return dist, idx
+
+    def query(self, x: np.ndarray, k: int, certify: bool | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """(dist, idx), each (n, k) for queries x (n, D), nearest first; a short
+        row (only with ``bound``) is padded with inf / -1. ``certify``: exact
+        (None: the searcher's ``certify`` setting)."""
+        certify = self.certify if certify is None else certify
+        q = _as_queries(x, self.data.shape[1])
+        k = int(max(1, min(k, len(self.data))))
+        ub = np.inf if self.bound is None else self.bound + self.r_max
+        _, ri = self.tree.query(q, k=[i + 1 for i in range(self.reps_k)], eps=self.eps, distance_upper_bound=ub)
+        n_reps = len(self.reps)
+        dist, idx = self._expand(q, [r[r < n_reps] for r in np.asarray(ri, dtype=np.int64)], k)
+        if certify:
+            u = dist[:, -1]  # inf where a row is short: then every representative (within the bound)
+            radius = np.minimum(u, np.inf if self.bound is None else self.bound) + self.r_max
+            rows = [np.asarray(self.tree.query_ball_point(q[j], radius[j]), dtype=np.int64) for j in range(len(q))]
+            dist, idx = self._expand(q, rows, k)
+        return dist, idx
+
+
 METHODS: dict[str, Callable[..., Any]] = {
     "exact": lambda f, **kw: KDTreeSearcher(f, eps=0.0, **kw),
     "eps": lambda f, eps=1.0, **kw: KDTreeSearcher(f, eps=eps, **kw),
     "pca": PCASearcher,
+    "cover": CoverSearcher,
     "hnsw": HNSWSearcher,
 }
 

@@ -23,6 +23,10 @@ File layout: a numpy ``.npz`` written with ``np.savez`` (no pickle; read with
   ``conf_distance``, ``conf_frames``, ``conf_right`` (n,), the candidates the
   ``best`` confidence was fitted on (its coefficients are in the metadata's
   ``matching.confidence``, with ``matching.sampling``, the sampling version)
+* the kNN's radius cover (optional, written by ``build``; computed at load
+  when absent): ``search_cover_rep`` (R,) int32, the representative poses, and
+  ``search_cover_of`` (N,) int32, each pose's representative number
+  (``index.neighbours.cover_poses``; its settings in the metadata's ``search``)
 * ``metadata``      uint8, UTF-8 JSON: format name ``"torquematch-index"``,
   ``format_version`` 2, the feature config (``FeatureConfig.to_dict()``), the
   scaling (method, offset, scale), per-motion metadata, build info and a
@@ -74,8 +78,10 @@ _RECORD_ARRAYS = ("cal_scale_queries", "cal_scale_scores", "cal_queries", "cal_p
 _CONFIDENCE_ARRAYS = ("conf_query", "conf_distance", "conf_frames", "conf_right")
 # the threshold run's kNN neighbours (optional: an edit merges added poses into them, CalibrationRecord.gate)
 _GATE_ARRAYS = ("cal_gate_ptr", "cal_gate_pose", "cal_gate_dist")
+# the two-level kNN's radius cover (optional: computed at load when absent, index.neighbours.cover_poses)
+_COVER_ARRAYS = ("search_cover_rep", "search_cover_of")
 #: every array a .tqm may hold, in the order the checksum reads them
-_ALL_ARRAYS = _ARRAYS + _PATTERN_ARRAYS + _RECORD_ARRAYS + _CONFIDENCE_ARRAYS + _GATE_ARRAYS
+_ALL_ARRAYS = _ARRAYS + _PATTERN_ARRAYS + _RECORD_ARRAYS + _CONFIDENCE_ARRAYS + _GATE_ARRAYS + _COVER_ARRAYS
 _MOTION_KEYS = ("name", "label", "actor", "source", "n_frames", "rate_hz")
 # Smallest scale allowed, relative to the largest: a constant dimension
 # (e.g. a joint that never moves in the database) must not blow up to inf.
@@ -277,6 +283,10 @@ class TorqueIndex:
         #: the matcher's patterns and calibration record (``index.matching``):
         #: set by ``build`` / ``load_index``, None for a plain in-memory index
         self.matching: MatchingData | None = None
+        #: the kNN's radius cover (reps (R,), rep_of (N,) int64, ``neighbours.cover_poses``) and its
+        #: settings {"radius", "cap", "seed"}: set by ``build`` / ``load_index`` (when stored), else None
+        self.search_cover: tuple[np.ndarray, np.ndarray] | None = None
+        self.search_cover_settings: dict | None = None
 
     # -- construction -------------------------------------------------------
     @classmethod
@@ -492,6 +502,11 @@ def save_index(index: TorqueIndex, path: str | os.PathLike, build_info: dict | N
             "sampling": md.sampling,
             "confidence": None if md.confidence is None else md.confidence.to_dict(),
         }
+    search = None
+    if index.search_cover is not None and len(index.search_cover[1]) == index.n_poses:
+        reps, rep_of = index.search_cover
+        arrays.update(search_cover_rep=reps.astype(np.int32), search_cover_of=rep_of.astype(np.int32))
+        search = {"cover": dict(index.search_cover_settings or {})}
     meta = {
         "format": FORMAT_NAME,
         "format_version": FORMAT_VERSION,
@@ -503,6 +518,8 @@ def save_index(index: TorqueIndex, path: str | os.PathLike, build_info: dict | N
         "build": info,
         "matching": matching,
     }
+    if search is not None:  # only when stored: an index without it keeps its old metadata (and checksum)
+        meta["search"] = search
     meta = _jsonable(meta)
     meta["checksum_sha256"] = _checksum(arrays, meta)
     blob = np.frombuffer(json.dumps(meta, sort_keys=True).encode("utf-8"), dtype=np.uint8)
@@ -623,7 +640,26 @@ def load_index(path: str | os.PathLike, expect_config: Any = None) -> TorqueInde
     except (ValueError, TypeError) as exc:
         raise IndexFileError(path, f"inconsistent contents: {exc}") from None
     index.matching = _load_matching(path, index, arrays, meta.get("matching"))
+    _load_cover(path, index, arrays, meta.get("search"))
     return index
+
+
+def _load_cover(path: Path, index: TorqueIndex, arrays: dict, info: Any) -> None:
+    """The stored kNN cover (``search_cover_*``), checked against the poses; absent: left None."""
+    if not all(a in arrays for a in _COVER_ARRAYS):
+        return
+    from .neighbours import check_cover
+
+    reps, rep_of = (np.asarray(arrays[a]) for a in _COVER_ARRAYS)
+    try:
+        if reps.dtype.kind not in "iu" or rep_of.dtype.kind not in "iu":
+            raise ValueError(f"cover arrays must be integers, got {reps.dtype}, {rep_of.dtype}")
+        check_cover(reps, rep_of, index.n_poses)
+    except ValueError as exc:
+        raise IndexFileError(path, f"inconsistent kNN cover: {exc}") from None
+    index.search_cover = (reps.astype(np.int64), rep_of.astype(np.int64))
+    cover = info.get("cover") if isinstance(info, dict) else None
+    index.search_cover_settings = dict(cover) if isinstance(cover, dict) else {}
 
 
 def _rebuild_command(path: Path, meta: dict) -> str:

@@ -125,6 +125,12 @@ class MatcherConfig(ModelSettings):
     #: docs/retrieval.md: eps 0.5 recall@16 0.99, 3-4x faster than exact)
     search: str = "eps"
     search_eps: float = 0.5
+    #: search "cover" (two-level, index.neighbours.CoverSearcher: a kd-tree over
+    #: the representatives of the index's stored radius cover, expanded to their
+    #: poses and re-ranked exactly): representatives asked per frame and the
+    #: eps of that tree
+    search_reps: int = 24
+    search_reps_eps: float = 1.0
     #: warm-start each stream's kNN from its previous frame's neighbours and
     #: their successors (index.neighbours.WarmStart: same neighbours as the
     #: plain search with eps 0, more true ones with eps > 0). Off: on the
@@ -203,6 +209,8 @@ class MatcherConfig(ModelSettings):
         checks = [
             (self.knn_k >= 1, "knn_k must be >= 1"),
             (self.knn_motions >= 0, "knn_motions must be >= 0"),
+            (self.search_reps >= 1, "search_reps must be >= 1"),
+            (self.search_reps_eps >= 0, "search_reps_eps must be >= 0"),
             (self.candidate_lifetime >= 0, "candidate_lifetime must be >= 0"),
             (self.max_candidates >= 0, "max_candidates must be >= 0"),
             (self.max_new >= 1, "max_new must be >= 1"),
@@ -328,6 +336,35 @@ def _matching_for(index: TorqueIndex, cfg: MatcherConfig) -> tuple[MatchingData,
     return md, "computed"
 
 
+def _build_search(index: TorqueIndex, cfg: MatcherConfig) -> Any:
+    """The per-frame kNN of ``cfg.search`` over ``index``. "cover" uses the cover the index
+    file stores (``build`` writes it); an index without one (an older file, an in-memory
+    index) gets it computed now, once, and kept on the index."""
+    params: dict[str, Any] = {}
+    if cfg.search == "eps":
+        params = {"eps": cfg.search_eps}
+    elif cfg.search == "cover":
+        if index.search_cover is None:
+            t = time.perf_counter()
+            settings = {"radius": neighbours.COVER_RADIUS, "cap": neighbours.COVER_CAP, "seed": 0}
+            index.search_cover = neighbours.cover_poses(index.scaled, **settings)
+            index.search_cover_settings = settings
+            log.info(
+                "kNN cover of %d poses computed in %.2f s (not stored in the index file; `build` stores it)",
+                index.n_poses,
+                time.perf_counter() - t,
+            )
+        st = index.search_cover_settings or {}
+        params = {
+            "cover": index.search_cover,
+            "radius": float(st.get("radius", neighbours.COVER_RADIUS)),
+            "cap": int(st.get("cap", neighbours.COVER_CAP)),
+            "reps_k": cfg.search_reps,
+            "eps": cfg.search_reps_eps,
+        }
+    return neighbours.build(index.scaled, cfg.search, **params)
+
+
 def prepare(index: TorqueIndex, config: MatcherConfig | None = None, search: PoseSearch | None = None) -> MatcherModel:
     """The ``MatcherModel`` of ``index`` under ``config``: patterns, scales
     and threshold from the index file's stored data (well under a second),
@@ -347,8 +384,7 @@ def prepare(index: TorqueIndex, config: MatcherConfig | None = None, search: Pos
     else:
         scale = pats.normalizer(cfg.normalize) / pats.length
     if search is None and not cfg.all_patterns:
-        params = {"eps": cfg.search_eps} if cfg.search == "eps" else {}
-        search = neighbours.build(index.scaled, cfg.search, **params)  # built now, not on the first frame
+        search = _build_search(index, cfg)  # built now, not on the first frame
         if cfg.search_warm:
             search = neighbours.WarmStart(search, index.motion_start)
     rate = index.rate_hz

@@ -358,6 +358,19 @@ STREAM_VARIANTS: list[tuple[str, dict, str | None]] = [
     ("rotated, eps 1", {"method": "eps", "eps": 1.0, "rotate": True, **_L16}, None),
     ("rotated, eps 1 + successors", {"method": "eps", "eps": 1.0, "rotate": True, **_L16}, "merge"),
     ("rotated, eps 1.25 + successors", {"method": "eps", "eps": 1.25, "rotate": True, **_L16}, "merge"),
+    # two-level: kd-tree over a radius cover's representatives, expanded to members (docs/retrieval.md 5b.2)
+    ("cover r0.5 k'24 eps1 (the default)", {"method": "cover", "radius": 0.5, "reps_k": 24, "eps": 1.0}, None),
+    ("cover r0.5 k'32 eps1", {"method": "cover", "radius": 0.5, "reps_k": 32, "eps": 1.0}, None),
+    ("cover r0.5 k'24 eps0.5", {"method": "cover", "radius": 0.5, "reps_k": 24, "eps": 0.5}, None),
+    ("cover r0.5 k'16 eps1", {"method": "cover", "radius": 0.5, "reps_k": 16, "eps": 1.0}, None),
+    ("cover r0.75 k'24 eps0.5", {"method": "cover", "radius": 0.75, "reps_k": 24, "eps": 0.5}, None),
+    ("cover r0.75 k'32 eps1", {"method": "cover", "radius": 0.75, "reps_k": 32, "eps": 1.0}, None),
+    (
+        "cover r0.5 k'24 eps1 bound 4.5",
+        {"method": "cover", "radius": 0.5, "reps_k": 24, "eps": 1.0, "bound": 4.5},
+        None,
+    ),
+    ("cover r0.5, certified (exact)", {"method": "cover", "radius": 0.5, "certify": True}, None),
 ]
 
 
@@ -373,21 +386,46 @@ def _stream_queries(ctx: Ctx, idx: TorqueIndex, n_streams: int) -> np.ndarray:
     return np.stack([idx.scale_features(c[:t]).astype(np.float64) for c in cat])
 
 
-def _run_streams(s: Any, warm: str | None, q: np.ndarray, per_call: int) -> tuple[float, np.ndarray]:
+def _run_streams(
+    s: Any, warm: str | None, q: np.ndarray, per_call: int, calls: list[float] | None = None
+) -> tuple[float, np.ndarray]:
     """(CPU seconds, found (S, T, K)): every frame of the streams q (S, T, D) in time order,
     ``per_call`` streams' frames per search call (the daemon's batch), the warm variants
-    carrying each stream's last neighbours."""
+    carrying each stream's last neighbours; ``calls`` gets each call's CPU seconds."""
     n_s, n_t, _ = q.shape
     found = np.empty((n_s, n_t, K), dtype=np.int64)
-    t0 = time.process_time()  # CPU time of this process: on a shared machine steadier than wall time
+    clock = time.process_time  # CPU time of this process: on a shared machine steadier than wall time
+    t0 = clock()
     for a in range(0, n_s, per_call):
         rows = slice(a, min(a + per_call, n_s))
         prev = None
         for t in range(n_t):
+            c0 = clock()
             _, nb = s.query(q[rows, t], K) if warm is None or prev is None else s.query_warm(q[rows, t], K, prev)
+            if calls is not None:
+                calls.append(clock() - c0)
             found[rows, t] = nb
             prev = nb
-    return time.process_time() - t0, found
+    return clock() - t0, found
+
+
+#: covers already computed, (id(features), radius, cap) -> (reps, rep_of): one per setting per size
+_COVERS: dict[tuple, tuple[np.ndarray, np.ndarray]] = {}
+
+
+def _build_variant(idx: TorqueIndex, params: dict) -> Any:
+    """A searcher of one STREAM_VARIANTS row; covers are computed once per (radius, cap)."""
+    p = dict(params)
+    method = p.pop("method")
+    if method == "cover":
+        key = (id(idx.scaled), p.get("radius", neighbours.COVER_RADIUS), p.get("cap", neighbours.COVER_CAP))
+        if key not in _COVERS:
+            t0 = time.perf_counter()
+            _COVERS[key] = neighbours.cover_poses(idx.scaled, key[1], key[2])
+            say(f"  (cover radius {key[1]:g} cap {key[2]}: {len(_COVERS[key][0])} representatives of "
+                f"{idx.n_poses} poses, {time.perf_counter() - t0:.1f} s)")  # fmt: skip
+        p["cover"] = _COVERS[key]
+    return neighbours.build(idx.scaled, method, **p)
 
 
 def measure_knn_streams(ctx: Ctx) -> None:
@@ -405,20 +443,23 @@ def measure_knn_streams(ctx: Ctx) -> None:
             f"k = {K} (load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores)"
         )
         say(f"{'variant':<34} {'build s':>8} {'1 str ms/q':>10} {f'{n_s} str ms/q':>10} {'x exact':>8} {'recall':>7} "
-            f"{'motions':>7} {'same':>6}")  # fmt: skip
+            f"{'motions':>7} {'same':>6} {'p99 call':>8} {'max call':>8} {'top1% share':>5}")  # fmt: skip
         exact, t_exact = None, None
+        pick = [w for w in (ctx.args.knn_variants or "").split(",") if w]
         for name, params, warm in STREAM_VARIANTS:
+            if exact is not None and pick and not any(w in name for w in pick):
+                continue
             t0 = time.perf_counter()
-            p = dict(params)
-            s = neighbours.build(idx.scaled, p.pop("method"), **p)
+            s = _build_variant(idx, params)
             if warm is not None:
                 s = neighbours.WarmStart(s, idx.motion_start, bound=warm == "bound")
             t_build = time.perf_counter() - t0
             times = {}
+            calls: list[float] = []
             for per_call in (1, n_s):  # best of passes within the budget: the rest measures the load
                 best, t_start = np.inf, time.perf_counter()
                 while True:
-                    secs, found = _run_streams(s, warm, q, per_call)
+                    secs, found = _run_streams(s, warm, q, per_call, calls if per_call == n_s else None)
                     best = min(best, secs)
                     if time.perf_counter() - t_start > ctx.args.budget:
                         break
@@ -430,14 +471,22 @@ def measure_knn_streams(ctx: Ctx) -> None:
             mrecall = _motion_recall(idx.pose_motion, flat, exact)
             same = float(np.mean([set(a) == set(b) for a, b in zip(flat, exact)]))
             speed = t_exact[n_s] / times[n_s]
+            # the tail of the batched calls (every pass pooled): ms, and the slowest 1 %'s share of the time
+            c = np.sort(np.asarray(calls)) * 1e3
+            p99, c_max, top = (
+                float(np.percentile(c, 99)),
+                float(c[-1]),
+                float(c[-max(1, len(c) // 100) :].sum() / c.sum()),
+            )
             rows.append({
                 "size": size, "n_poses": idx.n_poses, "variant": name, "streams": n_s, "frames": int(q.shape[1]),
                 "build_s": round(t_build, 3), "ms_per_query_1": round(times[1], 4),
                 f"ms_per_query_{n_s}": round(times[n_s], 4), "speedup_vs_exact": round(speed, 2),
                 "recall16": round(recall, 4), "motion_recall16": round(mrecall, 4), "same_as_exact": round(same, 4),
+                "call_p99_ms": round(p99, 3), "call_max_ms": round(c_max, 3), "top1pct_share": round(top, 3),
             })  # fmt: skip
             say(f"{name:<34} {t_build:8.3f} {times[1]:10.4f} {times[n_s]:10.4f} {speed:7.1f}x {recall:7.4f} "
-                f"{mrecall:7.4f} {same:6.3f}")  # fmt: skip
+                f"{mrecall:7.4f} {same:6.3f} {p99:8.2f} {c_max:8.2f} {top:5.2f}")  # fmt: skip
             del s
     ctx.results["knnstream"] = rows
 
@@ -661,6 +710,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--cache", default=str(Path.home() / ".cache" / "torquematch" / "bench_scale"))
     ap.add_argument("--jobs", type=int, default=2)
     ap.add_argument("--queries", type=int, default=2048, help="held-out query poses for the kNN figures")
+    ap.add_argument("--knn-variants", default="", help="knnstream: only the variants whose label contains one "
+                    "of these comma-separated words (the exact reference always runs)")  # fmt: skip
     ap.add_argument("--budget", type=float, default=3.0, help="seconds per kNN timing (at least 3 calls)")
     ap.add_argument("--streams", type=int, default=8, help="live streams of held-out clips for knnstream")
     ap.add_argument("--frames", type=int, default=4000, help="input frames per throughput run (all streams)")

@@ -275,3 +275,117 @@ def test_warm_start_equals_plain_on_real_shared_streams(shared_data):
     hdm = shared_data / "hdm05"
     index, streams = _real_streams(hdm, ["HDM_bd_*.amc", "HDM_bk_*.amc"], "HDM_dg_*.amc", stream_every=6)
     assert index.n_poses > 6000 and _check_warm_equals_plain(index, streams) > 300
+
+
+# -- the two-level "cover" search ---------------------------------------------------------------
+
+
+def _dup_data(n: int = 2500, d: int = 12, seed: int = 2) -> tuple[np.ndarray, np.ndarray]:
+    """_data with near-duplicate runs (consecutive-frame-like walks), the structure the cover exploits."""
+    x, q = _data(n // 5, d, seed)
+    rng = np.random.default_rng(seed)
+    walks = x[:, None, :] + np.cumsum(0.05 * rng.normal(size=(len(x), 5, d)), axis=1)
+    return walks.reshape(-1, d).astype(np.float32), q
+
+
+def test_cover_keeps_every_pose_within_radius_and_the_cap():
+    x, _ = _dup_data()
+    reps, rep_of = neighbours.cover_poses(x, radius=0.5, cap=8)
+    neighbours.check_cover(reps, rep_of, len(x))
+    gap = np.linalg.norm(x.astype(np.float64) - x[reps][rep_of], axis=1)
+    assert gap.max() <= 0.5 * (1 + 1e-6)
+    assert np.bincount(rep_of).max() <= 8
+    assert len(reps) < len(x) / 2  # the duplicates share representatives
+    with pytest.raises(ValueError, match="own group"):
+        bad = rep_of.copy()
+        bad[reps[0]] = (rep_of[reps[0]] + 1) % len(reps)
+        neighbours.check_cover(reps, bad, len(x))
+
+
+@pytest.mark.parametrize("k", [1, 16])
+def test_cover_certified_equals_brute_force(k):
+    x, q = _dup_data()
+    # few representatives asked and a loose tree: the plain query misses neighbours, certify must not
+    s = neighbours.build(x, "cover", radius=0.6, cap=16, reps_k=2, eps=2.0)
+    bd, bi = _brute(x, q, k)
+    d0, i0 = s.query(q, k)
+    d1, i1 = s.query(q, k, certify=True)
+    assert d1.shape == i1.shape == (len(q), k) and i1.dtype == np.int64
+    np.testing.assert_allclose(d1, bd, rtol=1e-5, atol=1e-5)
+    assert neighbours.recall_at_k(i1, bi) == 1.0
+    assert np.all(d0 >= bd - 1e-6)  # the plain query's distances are exact ones of real poses
+    if k == 16:
+        assert neighbours.recall_at_k(i0, bi) < 1.0  # so the certified pass had something to fix
+
+
+def test_cover_bound_pads_far_rows():
+    x, q = _dup_data()
+    far = np.vstack([q[:3], x[:1] + 1e3])  # the last row is far from every pose
+    s = neighbours.build(x, "cover", radius=0.5, bound=2.0)
+    d, i = s.query(far, 16)
+    assert np.all(i[-1] == -1) and np.all(np.isinf(d[-1]))
+    assert np.all((i[:-1] >= 0) == np.isfinite(d[:-1])) and np.all(d[np.isfinite(d)] <= 2.0)
+    bd, bi = _brute(x, far[:-1], 16)
+    d1, i1 = s.query(far, 16, certify=True)  # exact within the bound
+    keep = bd <= 2.0
+    np.testing.assert_allclose(d1[:-1][keep], bd[keep], rtol=1e-5, atol=1e-5)
+    assert np.all(np.isinf(d1[:-1][~keep])) and np.all(i1[-1] == -1)
+
+
+def _check_cover_on_streams(index, streams, min_recall: float) -> float:
+    """Certified cover == exact kd-tree on every frame; the default's recall@16 at least min_recall."""
+    exact = neighbours.build(index.scaled, "exact")
+    cover = neighbours.cover_poses(index.scaled)
+    plain = neighbours.build(index.scaled, "cover", cover=cover)
+    sure = neighbours.build(index.scaled, "cover", cover=cover, certify=True)
+    q = np.concatenate(streams).astype(np.float64)
+    de, ie = exact.query(q, 17)
+    untied = de[:, 16] - de[:, 15] > 1e-6  # the 16 nearest are one set unless the 16th ties the 17th
+    de, ie = de[:, :16], ie[:, :16]
+    dc, ic = sure.query(q, 16)
+    np.testing.assert_allclose(dc, de, rtol=1e-6, atol=1e-6)
+    assert untied.mean() > 0.5
+    assert all(set(a) == set(b) for a, b, u in zip(ic, ie, untied) if u)
+    _, ip = plain.query(q, 16)
+    recall = neighbours.recall_at_k(ip, ie)
+    assert recall >= min_recall, recall
+    return recall
+
+
+def test_cover_on_real_sample_streams(sample_dir):
+    index, streams = _real_streams(sample_dir / "hdm05", ["HDM_bd_*.amc", "HDM_bk_*.amc"], "HDM_dg_*.amc")
+    _check_cover_on_streams(index, streams, 0.9)
+
+
+def test_cover_on_real_shared_streams(shared_data):
+    hdm = shared_data / "hdm05"
+    index, streams = _real_streams(hdm, ["HDM_bd_*.amc", "HDM_bk_*.amc"], "HDM_dg_*.amc", stream_every=6)
+    assert index.n_poses > 6000
+    _check_cover_on_streams(index, streams, 0.9)
+
+
+def test_cover_round_trips_through_the_index_file(tmp_path, sample_dir):
+    from torquematch.index.build import store_search_cover
+    from torquematch.index.errors import IndexFileError
+    from torquematch.index.store import load_index, save_index
+
+    index, _ = _real_streams(sample_dir / "hdm05", ["HDM_bd_*.amc"], "HDM_dg_*.amc")
+    old = save_index(index, tmp_path / "old.tqm")  # no cover: what an older build wrote
+    loaded = load_index(old)
+    assert loaded.search_cover is None and "search" not in loaded.metadata
+    store_search_cover(index)
+    new = load_index(save_index(index, tmp_path / "new.tqm"))
+    for a, b in zip(new.search_cover, index.search_cover):
+        np.testing.assert_array_equal(a, b)
+    assert new.search_cover_settings == index.search_cover_settings
+    # the matcher uses the stored cover, and computes the same one for the old file
+    from torquematch.stream.matcher import MatcherConfig, prepare
+
+    cfg = MatcherConfig(search="cover")
+    s_new, s_old = prepare(new, cfg).search, prepare(loaded, cfg).search
+    assert s_new.reps is new.search_cover[0]
+    np.testing.assert_array_equal(s_old.rep_of, s_new.rep_of)
+    reps, rep_of = index.search_cover
+    index.search_cover = (reps, np.where(rep_of == 0, len(reps), rep_of))  # a pose without a valid group
+    with pytest.raises(IndexFileError, match="inconsistent kNN cover"):
+        load_index(save_index(index, tmp_path / "bad.tqm"))
