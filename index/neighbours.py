@@ -388,7 +388,7 @@ class WarmStart(_KnnAlias):
 #: query with kd-tree eps COVER_EPS.
 COVER_RADIUS = 0.5
 COVER_CAP = 32
-COVER_REPS = 24
+COVER_REPS = 32
 COVER_EPS = 1.0
 
 
@@ -412,15 +412,26 @@ def cover_poses(
     reps: list[int] = []
     cap = int(max(1, min(cap, n)))
     ks = [i + 1 for i in range(cap)]
-    for i in np.random.default_rng(seed).permutation(n).tolist():
-        if rep_of[i] >= 0:
+    order = np.random.default_rng(seed).permutation(n)
+    pos, batch = 0, 256
+    while pos < n:
+        # The next uncovered poses in the order, their balls asked in one tree call; walked one by
+        # one below, a pose an earlier one of the batch covered is skipped (same result as one at a time).
+        window = order[pos : pos + 8 * batch]
+        free = np.flatnonzero(rep_of[window] < 0)[:batch]
+        pos += int(free[-1]) + 1 if len(free) == batch else len(window)
+        if not len(free):
             continue
-        d, nb = tree.query(x[i], k=ks, distance_upper_bound=float(radius))
-        nb = nb[np.isfinite(d)]
-        nb = nb[rep_of[nb] < 0]
-        rep_of[nb] = len(reps)
-        rep_of[i] = len(reps)  # itself, also when rounding put it just outside its own ball
-        reps.append(i)
+        todo = window[free]
+        d, nb = tree.query(x[todo], k=ks, distance_upper_bound=float(radius))
+        for i, di, ni in zip(todo.tolist(), d, nb):
+            if rep_of[i] >= 0:
+                continue
+            ni = ni[np.isfinite(di)]
+            ni = ni[rep_of[ni] < 0]
+            rep_of[ni] = len(reps)
+            rep_of[i] = len(reps)  # itself, also when rounding put it just outside its own ball
+            reps.append(i)
     return np.asarray(reps, dtype=np.int64), rep_of
 
 

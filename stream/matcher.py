@@ -118,18 +118,21 @@ class MatcherConfig(ModelSettings):
     max_new: int = 16
     #: run SPRING over every pattern of the index, no kNN gating
     all_patterns: bool = False
-    #: the per-frame kNN (index/neighbours.py): "eps" (kd-tree, a k-th neighbour
-    #: at most 1 + search_eps times the true distance), "exact", "pca", "hnsw"
+    #: the per-frame kNN (index/neighbours.py): "cover" (two-level: a kd-tree
+    #: over the representatives of a radius cover of the poses, expanded to
+    #: their poses and re-ranked exactly), "eps" (kd-tree, a k-th neighbour at
+    #: most 1 + search_eps times the true distance), "exact", "pca", "hnsw"
     #: (faiss, extra ann), "auto". The kNN only gates which patterns SPRING
-    #: scores exactly, so near neighbours suffice (measured at 300k poses,
-    #: docs/retrieval.md: eps 0.5 recall@16 0.99, 3-4x faster than exact)
-    search: str = "eps"
+    #: scores exactly, so near neighbours suffice (measured on live streams at
+    #: 300k poses, docs/retrieval.md 5b.2: cover recall@16 0.96 at ~15x the
+    #: exact query's speed, eps 0.5 0.99 at ~4.5x)
+    search: str = "cover"
     search_eps: float = 0.5
     #: search "cover" (two-level, index.neighbours.CoverSearcher: a kd-tree over
     #: the representatives of the index's stored radius cover, expanded to their
     #: poses and re-ranked exactly): representatives asked per frame and the
     #: eps of that tree
-    search_reps: int = 24
+    search_reps: int = 32
     search_reps_eps: float = 1.0
     #: warm-start each stream's kNN from its previous frame's neighbours and
     #: their successors (index.neighbours.WarmStart: same neighbours as the

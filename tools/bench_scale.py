@@ -336,19 +336,19 @@ def measure_knn(ctx: Ctx) -> None:
 
 
 #: (label, build params, warm start): the kNN variants of ``knnstream``; the first is the
-#: exact reference. Leaf size 16 (scipy's) unless named; the default is eps 0.5 at
-#: neighbours.KD_LEAFSIZE (32), chosen on these rows.
+#: exact reference. Leaf size 16 (scipy's) unless named; the matcher's default is the two-level
+#: cover search (MatcherConfig.search "cover"), before it eps 0.5 at leaf size 32, chosen on these rows.
 _L16 = {"leafsize": 16}
 STREAM_VARIANTS: list[tuple[str, dict, str | None]] = [
     ("exact cKDTree", {"method": "exact", **_L16}, None),
-    ("eps 0.5 (the default until 2026-12-16)", {"method": "eps", "eps": 0.5, **_L16}, None),
+    ("eps 0.5 leafsize 16", {"method": "eps", "eps": 0.5, **_L16}, None),
     ("exact, warm bound", {"method": "exact", **_L16}, "bound"),
     ("eps 0.5, warm bound", {"method": "eps", "eps": 0.5, **_L16}, "bound"),
     ("eps 0.5 + successors", {"method": "eps", "eps": 0.5, **_L16}, "merge"),
     ("eps 0.75", {"method": "eps", "eps": 0.75, **_L16}, None),
     ("eps 1", {"method": "eps", "eps": 1.0, **_L16}, None),
     ("eps 1 + successors", {"method": "eps", "eps": 1.0, **_L16}, "merge"),
-    ("leafsize 32, eps 0.5 (the default)", {"method": "eps", "eps": 0.5, "leafsize": 32}, None),
+    ("leafsize 32, eps 0.5 (the old default)", {"method": "eps", "eps": 0.5, "leafsize": 32}, None),
     ("leafsize 64, eps 0.5", {"method": "eps", "eps": 0.5, "leafsize": 64}, None),
     ("rotated, eps 0.5", {"method": "eps", "eps": 0.5, "rotate": True, **_L16}, None),
     ("rotated, eps 0.6", {"method": "eps", "eps": 0.6, "rotate": True, **_L16}, None),
@@ -359,8 +359,8 @@ STREAM_VARIANTS: list[tuple[str, dict, str | None]] = [
     ("rotated, eps 1 + successors", {"method": "eps", "eps": 1.0, "rotate": True, **_L16}, "merge"),
     ("rotated, eps 1.25 + successors", {"method": "eps", "eps": 1.25, "rotate": True, **_L16}, "merge"),
     # two-level: kd-tree over a radius cover's representatives, expanded to members (docs/retrieval.md 5b.2)
-    ("cover r0.5 k'24 eps1 (the default)", {"method": "cover", "radius": 0.5, "reps_k": 24, "eps": 1.0}, None),
-    ("cover r0.5 k'32 eps1", {"method": "cover", "radius": 0.5, "reps_k": 32, "eps": 1.0}, None),
+    ("cover r0.5 k'32 eps1 (the default)", {"method": "cover", "radius": 0.5, "reps_k": 32, "eps": 1.0}, None),
+    ("cover r0.5 k'24 eps1", {"method": "cover", "radius": 0.5, "reps_k": 24, "eps": 1.0}, None),
     ("cover r0.5 k'24 eps0.5", {"method": "cover", "radius": 0.5, "reps_k": 24, "eps": 0.5}, None),
     ("cover r0.5 k'16 eps1", {"method": "cover", "radius": 0.5, "reps_k": 16, "eps": 1.0}, None),
     ("cover r0.75 k'24 eps0.5", {"method": "cover", "radius": 0.75, "reps_k": 24, "eps": 0.5}, None),
@@ -500,8 +500,14 @@ def _held_out_clips(ctx: Ctx) -> list:
 
 
 def _peers(ctx: Ctx) -> list[tuple[str, dict]]:
-    """(name, MatcherConfig fields): the default, exact cKDTree (today's floor) and no gating."""
-    return [("default", {}), ("exact kd-tree", {"search": "exact"}), ("all_patterns", {"all_patterns": True})]
+    """(name, MatcherConfig fields): the default, exact cKDTree (today's floor), the kd-tree eps 0.5
+    (the default before the cover search) and no gating."""
+    return [
+        ("default", {}),
+        ("exact kd-tree", {"search": "exact"}),
+        ("kd-tree eps 0.5", {"search": "eps", "search_eps": 0.5}),
+        ("all_patterns", {"all_patterns": True}),
+    ]
 
 
 def measure_serve(ctx: Ctx) -> None:
@@ -661,7 +667,7 @@ def measure_accuracy(ctx: Ctx) -> None:
         if size == min(ctx.paths):
             peers = _peers(ctx)
         elif size == max(ctx.paths):
-            peers = _peers(ctx)[:2]
+            peers = _peers(ctx)[:3]
         for name, cfg in peers:
             index = load_index(path)
             d = Daemon(index, matcher_config=MatcherConfig(**cfg))
