@@ -64,7 +64,7 @@ from machine import machine  # noqa: E402
 
 from torquematch.index import neighbours  # noqa: E402
 from torquematch.index.augment import augmented_features  # noqa: E402
-from torquematch.index.build import list_inputs  # noqa: E402
+from torquematch.index.build import list_inputs, store_search_cover  # noqa: E402
 from torquematch.index.features import FeatureConfig  # noqa: E402
 from torquematch.index.matching import compute_matching  # noqa: E402
 from torquematch.index.store import FORMAT_VERSION, TorqueIndex, config_to_dict, load_index, save_index  # noqa: E402
@@ -207,7 +207,8 @@ def measure_sizes(ctx: Ctx) -> None:
             t1 = time.perf_counter()
             idx.matching = compute_matching(idx, MatcherConfig().model_settings())  # what `build` stores
             t_match = time.perf_counter() - t1
-            save_index(idx, path, build_info={"matching_s": round(t_match, 2)})
+            t_cover = store_search_cover(idx)  # the kNN cover, as `build` stores it
+            save_index(idx, path, build_info={"matching_s": round(t_match, 2), "cover_s": round(t_cover, 2)})
         t_build = time.perf_counter() - t0
         rss0 = rss_mb()
         t0 = time.perf_counter()
