@@ -365,6 +365,37 @@ def test_warm_started_search_gives_the_same_reports(sample_hdm05):
     assert runs[True] == runs[False] and any(r["type"] == "match" for r in runs[True][0])
 
 
+def test_cover_search_certified_reports_equal_exact_and_short_rows_are_dropped(sample_hdm05):
+    """The certified two-level search finds the exact neighbours, so the reports equal the exact
+    kd-tree's; a bounded one returns short rows padded with -1 (frames far from every pose),
+    which push and knn_many drop instead of indexing pose -1."""
+    from torquematch.index import neighbours
+    from torquematch.stream.matcher import knn_many
+
+    index, stream = sample_hdm05
+    frames = np.concatenate([f for _, f, gap in stream for f in (f, gap)])
+
+    def run(model):
+        m, pair = StreamMatcher(model, stream="s"), [StreamMatcher(model, stream="t")]
+        out, out_pair = [], []
+        for i, x in enumerate(frames):
+            out += m.push(i, i / 30.0, x)
+            out_pair += pair[0].push(i, i / 30.0, x, neighbours=knn_many(pair, [x])[0])
+        return out + m.end(), out_pair + pair[0].end()
+
+    exact = run(prepare(index, MatcherConfig(search="exact")))
+    sure = neighbours.build(index.scaled, "cover", certify=True)
+    assert run(prepare(index, MatcherConfig(search="cover"), search=sure)) == exact
+    assert any(r["type"] == "match" for r in exact[0])
+    q = index.scale_features(frames)
+    d16 = neighbours.build(index.scaled, "exact").query(q, 16)[0][:, -1]
+    tight = neighbours.build(index.scaled, "cover", bound=float(np.median(d16)))  # half the frames come up short
+    _, nb = tight.query(q, 16)
+    assert (nb == -1).any() and (nb >= 0).any()  # some rows short, some not
+    alone, paired = run(prepare(index, MatcherConfig(search="cover"), search=tight))
+    assert alone == paired
+
+
 def test_recognizer_suppresses_rivals_and_votes():
     from torquematch.stream.matcher import Recognizer, _Report
 
