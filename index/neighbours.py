@@ -507,8 +507,12 @@ class CoverSearcher(_KnnAlias):
         self.start = np.searchsorted(rep_of[self.order], np.arange(len(reps) + 1))
         self.size = np.diff(self.start)
         rep_pts = self.data[reps].astype(np.float64)
-        diff = self.data.astype(np.float64) - rep_pts[rep_of]
-        self.r_max = float(np.sqrt(np.einsum("nd,nd->n", diff, diff).max())) if n else 0.0
+        # the largest member-to-representative distance, in the data's own dtype (float32: half the
+        # memory of a float64 pass at 1M poses), widened for its rounding: certify needs an upper bound
+        diff = self.data - self.data[reps][rep_of]
+        r2 = float(np.einsum("nd,nd->n", diff, diff).max()) if n else 0.0
+        self.r_max = float(np.sqrt(r2) * (1 + 1e-5) + 1e-6)
+        del diff
         self.tree = cKDTree(rep_pts, leafsize=leafsize, balanced_tree=False)
         self.name = (
             f"cover r{radius:g} cap{cap} k'{self.reps_k} eps{self.eps:g}"
