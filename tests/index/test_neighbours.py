@@ -389,3 +389,16 @@ def test_cover_round_trips_through_the_index_file(tmp_path, sample_dir):
     index.search_cover = (reps, np.where(rep_of == 0, len(reps), rep_of))  # a pose without a valid group
     with pytest.raises(IndexFileError, match="inconsistent kNN cover"):
         load_index(save_index(index, tmp_path / "bad.tqm"))
+
+
+def test_an_edit_keeps_a_stored_cover_valid(sample_dir):
+    """`add`/`remove` (edit.with_matching) redo the stored cover for the new poses."""
+    from torquematch.index.build import store_search_cover
+    from torquematch.index.edit import remove_motions, with_matching
+
+    index, _ = _real_streams(sample_dir / "hdm05", ["HDM_bd_*.amc", "HDM_bk_*.amc"], "HDM_dg_*.amc")
+    store_search_cover(index)
+    new = with_matching(remove_motions(index, [index.motions[0]["name"]]), index)
+    assert new.n_poses < index.n_poses and new.search_cover is not None
+    neighbours.check_cover(*new.search_cover, new.n_poses)
+    assert new.search_cover_settings == index.search_cover_settings
