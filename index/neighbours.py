@@ -7,8 +7,8 @@ structures, scipy.spatial style (arrays in, arrays out).
 ``dist`` is float64 Euclidean distance in the features' units, ``idx`` int64
 row numbers into ``features``, each row sorted nearest first; k is clamped to
 N. A row can come back short only from a ``cover`` search with a ``bound``
-(or faiss): padded with inf / -1, never with N. Every searcher has ``nbytes`` (memory it holds beyond the caller's array,
-roughly) and ``name``.
+(or faiss): padded with inf / -1, never with N. Every searcher has ``nbytes``
+(memory it holds beyond the caller's array, roughly) and ``name``.
 
 Methods (``METHODS``):
 
