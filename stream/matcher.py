@@ -629,7 +629,21 @@ class StreamMatcher:
         self._scale = model.scale
         self._norm = model.norm  # d / _norm = normalized distance
         n_pat = len(self.patterns)
-        self.bank = SpringBank(self.index.n_dims, capacity=min(max(n_pat, 1), 256))
+        # cells stored as the index's scaled poses are (float32: exact, and half the memory a tick reads);
+        # room reserved for the live candidates of a steady stream (the hit ones run longer than the mean
+        # pattern, up to 1.8x at 300k) and the dead cells a tick tolerates saves the regrowths that copied
+        # every cell array in a catch-up (one took 13 ms of CPU at 300k)
+        lengths = self.patterns.length
+        if cfg.all_patterns or not cfg.max_candidates:
+            reserve = int(lengths.sum()) if cfg.all_patterns else 0
+        else:
+            reserve = int(3 * (cfg.max_candidates + cfg.max_new) * (float(lengths.mean()) if n_pat else 1.0))
+        self.bank = SpringBank(
+            self.index.n_dims,
+            capacity=min(max(n_pat, 1), 256),
+            cell_dtype=self.index.scaled.dtype,
+            reserve=reserve,
+        )
         self._last_hit = np.full(n_pat, -(10**12), dtype=np.int64)
         self._since = np.full(n_pat, -(10**12), dtype=np.int64)  # tick of each live candidate's first kNN hit
         longest = int(self.patterns.length.max()) if n_pat else 1
