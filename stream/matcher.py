@@ -124,7 +124,8 @@ class MatcherConfig(ModelSettings):
     #: ``knn_motions`` and the bank out of other takes; a motion of a full
     #: group is skipped in the kNN's motion ranking until one of its live
     #: copies is dropped. An index without copies: every motion its own group
-    copies_per_group: int = 4
+    #: (6: with the cover kNN, 4 lost one of the 61 held-out clips at 300k poses, 6 none; docs/streaming.md)
+    copies_per_group: int = 6
     #: run SPRING over every pattern of the index, no kNN gating
     all_patterns: bool = False
     #: the per-frame kNN (index/neighbours.py): "cover" (two-level: a kd-tree
