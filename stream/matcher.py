@@ -144,6 +144,11 @@ class MatcherConfig(ModelSettings):
     #: eps of that tree
     search_reps: int = 32
     search_reps_eps: float = 1.0
+    #: the cover search needs at least this many poses per representative;
+    #: below (a small or little redundant index: 1.4-1.6 at 10-15k poses,
+    #: 4.1 at 300k) the kd-tree with ``search_eps`` serves instead, faster
+    #: and nearer to exact there (docs/retrieval.md 5b.2)
+    search_cover_min_ratio: float = 2.0
     #: warm-start each stream's kNN from its previous frame's neighbours and
     #: their successors (index.neighbours.WarmStart: same neighbours as the
     #: plain search with eps 0, more true ones with eps > 0). Off: on the
@@ -225,6 +230,7 @@ class MatcherConfig(ModelSettings):
             (self.knn_motions >= 0, "knn_motions must be >= 0"),
             (self.search_reps >= 1, "search_reps must be >= 1"),
             (self.search_reps_eps >= 0, "search_reps_eps must be >= 0"),
+            (self.search_cover_min_ratio >= 0, "search_cover_min_ratio must be >= 0"),
             (self.candidate_lifetime >= 0, "candidate_lifetime must be >= 0"),
             (self.max_candidates >= 0, "max_candidates must be >= 0"),
             (self.max_new >= 1, "max_new must be >= 1"),
@@ -356,7 +362,8 @@ def _matching_for(index: TorqueIndex, cfg: MatcherConfig) -> tuple[MatchingData,
 def _build_search(index: TorqueIndex, cfg: MatcherConfig) -> Any:
     """The per-frame kNN of ``cfg.search`` over ``index``. "cover" uses the cover the index
     file stores (``build`` writes it); an index without one (an older file, an in-memory
-    index) gets it computed now, once, and kept on the index."""
+    index) gets it computed now, once, and kept on the index. A cover with fewer than
+    ``search_cover_min_ratio`` poses per representative does not pay: the eps kd-tree then."""
     params: dict[str, Any] = {}
     if cfg.search == "eps":
         params = {"eps": cfg.search_eps}
@@ -371,6 +378,16 @@ def _build_search(index: TorqueIndex, cfg: MatcherConfig) -> Any:
                 index.n_poses,
                 time.perf_counter() - t,
             )
+        n_reps = len(index.search_cover[0])
+        if index.n_poses < cfg.search_cover_min_ratio * n_reps:
+            log.info(
+                "kNN: kd-tree eps %g (the cover has %d representatives for %d poses, under %g poses each)",
+                cfg.search_eps,
+                n_reps,
+                index.n_poses,
+                cfg.search_cover_min_ratio,
+            )
+            return neighbours.build(index.scaled, "eps", eps=cfg.search_eps)
         st = index.search_cover_settings or {}
         params = {
             "cover": index.search_cover,

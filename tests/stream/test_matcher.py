@@ -798,3 +798,20 @@ def test_making_room_evicts_the_worst_scoring_candidates_and_keeps_the_best(samp
     assert len(dropped) == n
     kept_free = [s for k, s, f in zip(keys.tolist(), score, free) if f and k in left]
     assert all(score[keys.tolist().index(k)] >= max(kept_free) for k in dropped if np.isfinite(max(kept_free)))
+
+
+def test_cover_search_serves_only_a_redundant_index(sample_hdm05, sample_with_copies):
+    """The cover kNN is used where its representatives are at least ``search_cover_min_ratio``
+    times fewer than the poses (an index with warped copies of every clip); on an index of
+    originals only (the sample's, about 1.2 poses per representative) the eps kd-tree serves."""
+    from torquematch.index import neighbours
+
+    for index, want_cover in ((sample_hdm05[0], False), (sample_with_copies[0], True)):
+        index.search_cover = None  # computed by prepare, as for an index file without one
+        model = prepare(index, MatcherConfig())
+        ratio = index.n_poses / len(index.search_cover[0])
+        assert (ratio >= 2.0) == want_cover, ratio
+        assert isinstance(model.search, neighbours.CoverSearcher) == want_cover
+        assert isinstance(prepare(index, MatcherConfig(search_cover_min_ratio=0)).search, neighbours.CoverSearcher)
+    with pytest.raises(MatcherError, match="search_cover_min_ratio"):
+        MatcherConfig(search_cover_min_ratio=-1)
