@@ -381,7 +381,7 @@ def test_cover_round_trips_through_the_index_file(tmp_path, sample_dir):
     # the matcher uses the stored cover, and computes the same one for the old file
     from torquematch.stream.matcher import MatcherConfig, prepare
 
-    cfg = MatcherConfig(search="cover")
+    cfg = MatcherConfig(search="cover", search_cover_min_ratio=0)  # the sample is small: no ratio rule
     s_new, s_old = prepare(new, cfg).search, prepare(loaded, cfg).search
     assert s_new.reps is new.search_cover[0]
     np.testing.assert_array_equal(s_old.rep_of, s_new.rep_of)
