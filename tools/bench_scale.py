@@ -675,10 +675,11 @@ def measure_accuracy(ctx: Ctx) -> None:
     rows = []
     say(f"\nlive accuracy, actor {HELD_OUT_ACTOR}'s {len(clips)} clips (no copies of them in any index), one stream")
     for size, path in sorted(ctx.paths.items()):
-        # no gating scores every pattern every frame: affordable on the smallest index only
+        # no gating scores every pattern every frame: affordable on the smallest index only, and only a
+        # small one (a lone 1M index ran it at 9 feature frames/s: 26 min for the 61 clips)
         peers = _peers(ctx)[:1]
         if size == min(ctx.paths):
-            peers = _peers(ctx)
+            peers = _peers(ctx) if size <= 50_000 else _peers(ctx)[:3]
         elif size == max(ctx.paths):
             peers = _peers(ctx)[:3]
         for name, cfg in peers:
