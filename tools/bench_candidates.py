@@ -8,7 +8,7 @@ streams' kNN is searched together (``knn_many``, not counted in the matcher time
 ``StreamMatcher.push`` is timed on its own (CPU time of this process, ``time.thread_time``).
 
 Usage: bench_candidates.py --cache /tmp/bs5 [--sizes 15000,300000] [--streams 8] [--frames 3000]
-                           [--set knn_motions=8,max_candidates=96] [--json OUT]
+                           [--set knn_motions=8 --set max_candidates=96] [--json OUT]
 """
 
 from __future__ import annotations
@@ -26,23 +26,14 @@ for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
 import numpy as np  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO / "tools"))
+sys.path.insert(0, str(REPO))
 
-from machine import machine  # noqa: E402
-
+from tools.eval_stream import _parse_set  # noqa: E402
+from tools.machine import machine  # noqa: E402
 from torquematch.index.store import load_index  # noqa: E402
 from torquematch.stream.matcher import MatcherConfig, StreamMatcher, knn_many, prepare  # noqa: E402
 
 HELD_OUT_ACTOR = "dg"
-
-
-def _value(s: str):
-    for cast in (int, float):
-        try:
-            return cast(s)
-        except ValueError:
-            pass
-    return {"None": None, "True": True, "False": False}.get(s, s)
 
 
 def _streams(pool, n_streams: int, frames: int) -> list[np.ndarray]:
@@ -115,10 +106,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--sizes", default="15000,300000")
     ap.add_argument("--streams", type=int, default=8)
     ap.add_argument("--frames", type=int, default=3000, help="feature frames per stream (at most)")
-    ap.add_argument("--set", default="", help="MatcherConfig overrides, k=v,k=v")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="MatcherConfig field (repeatable)")
     ap.add_argument("--json", type=Path)
     a = ap.parse_args(argv)
-    settings = {k: _value(v) for k, v in (kv.split("=", 1) for kv in a.set.split(",") if kv)}
+    settings = _parse_set(a.set)
     print(machine(), f"load average {os.getloadavg()[0]:.1f}", flush=True)
     pool = load_index(next(a.cache.glob("pool-*.tqm")))
     streams = _streams(pool, a.streams, a.frames)
