@@ -28,20 +28,11 @@ import numpy as np  # noqa: E402
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
+from tools.bench_scale import held_out_streams  # noqa: E402
 from tools.eval_stream import _parse_set  # noqa: E402
 from tools.machine import machine  # noqa: E402
 from torquematch.index.store import load_index  # noqa: E402
 from torquematch.stream.matcher import MatcherConfig, StreamMatcher, knn_many, prepare  # noqa: E402
-
-HELD_OUT_ACTOR = "dg"
-
-
-def _streams(pool, n_streams: int, frames: int) -> list[np.ndarray]:
-    held = [i for i, m in enumerate(pool.motions) if m.get("actor") == HELD_OUT_ACTOR and m.get("augment") is None]
-    clips = [pool.motion_features(i, scaled=False) for i in held]
-    cat = [np.concatenate(clips[j::n_streams]).astype(np.float64) for j in range(n_streams)]
-    t = min(min(len(c) for c in cat), frames)
-    return [c[:t] for c in cat]
 
 
 def _source_key(m: dict) -> str:
@@ -112,7 +103,7 @@ def main(argv: list[str] | None = None) -> int:
     settings = _parse_set(a.set)
     print(machine(), f"load average {os.getloadavg()[0]:.1f}", flush=True)
     pool = load_index(next(a.cache.glob("pool-*.tqm")))
-    streams = _streams(pool, a.streams, a.frames)
+    streams = [c.astype(np.float64) for c in held_out_streams(pool, a.streams, a.frames)]
     del pool
     from torquematch.index import spring_kernel
 

@@ -375,16 +375,21 @@ STREAM_VARIANTS: list[tuple[str, dict, str | None]] = [
 ]
 
 
-def _stream_queries(ctx: Ctx, idx: TorqueIndex, n_streams: int) -> np.ndarray:
-    """(n_streams, T, D) scaled feature frames: the held-out actor's original clips dealt
-    round-robin to n_streams streams, each stream its clips one after another (as a live
-    stream plays them), cut to the shortest stream's length T."""
-    assert ctx.pool is not None
-    held = [i for i, m in enumerate(ctx.pool.motions) if m.get("actor") == HELD_OUT_ACTOR and m.get("augment") is None]
-    clips = [ctx.pool.motion_features(i, scaled=False) for i in held]
+def held_out_streams(pool: TorqueIndex, n_streams: int, frames: int | None = None) -> list[np.ndarray]:
+    """n_streams raw feature streams (T, D): the held-out actor's original clips of the pool dealt
+    round-robin, each stream its clips one after another (as a live stream plays them), cut to
+    the shortest stream's length T (and to ``frames``)."""
+    held = [i for i, m in enumerate(pool.motions) if m.get("actor") == HELD_OUT_ACTOR and m.get("augment") is None]
+    clips = [pool.motion_features(i, scaled=False) for i in held]
     cat = [np.concatenate(clips[j::n_streams]) for j in range(n_streams)]
-    t = min(len(c) for c in cat)
-    return np.stack([idx.scale_features(c[:t]).astype(np.float64) for c in cat])
+    t = min(min(len(c) for c in cat), frames if frames is not None else np.inf)
+    return [c[: int(t)] for c in cat]
+
+
+def _stream_queries(ctx: Ctx, idx: TorqueIndex, n_streams: int) -> np.ndarray:
+    """(n_streams, T, D) scaled feature frames of ``held_out_streams``."""
+    assert ctx.pool is not None
+    return np.stack([idx.scale_features(c).astype(np.float64) for c in held_out_streams(ctx.pool, n_streams)])
 
 
 def _run_streams(
