@@ -49,7 +49,7 @@ from typing import Any, TextIO
 import numpy as np
 
 from .errors import UsageError
-from .store import TorqueIndex
+from .store import TorqueIndex, compute_scaling
 
 #: largest relative change of any dimension's scale for which an edit keeps
 #: the stored scaling (and so reuses the stored calibration scores)
@@ -104,17 +104,17 @@ def _rebuilt(
     meta = dict(index.metadata or {})
     build = dict(meta.get("build") or {})
     build["edits"] = list(build.get("edits") or []) + [change]
-    new = TorqueIndex.from_features(feats, recs, index.config, scaling=index.scaling, metadata={"build": build})
-    drift = scale_drift(index.scale, new.scale)
+    x, pose_motion, pose_frame, motion_start, motions, groups = TorqueIndex.assemble(feats, recs, index.config)
+    offset, scale = compute_scaling(x, index.scaling, groups)
+    drift = scale_drift(index.scale, scale)
     change["scale_drift"] = float(f"{drift:.3g}")
-    if drift > max_scale_drift:
-        change["scaling"] = "recomputed"
-        return new
-    change["scaling"] = "kept"
+    change["scaling"] = "recomputed" if drift > max_scale_drift else "kept"
+    if change["scaling"] == "kept":
+        offset, scale = index.offset, index.scale
+    # one index, scaled once (the scaled copy of every pose is the costly part: ~1 s at 1M poses)
     return TorqueIndex(
-        new.features, new.pose_motion, new.pose_frame, new.motion_start, index.offset, index.scale,
-        new.motions, index.config, {"build": build}, index.scaling,
-    )  # fmt: skip
+        x, pose_motion, pose_frame, motion_start, offset, scale, motions, index.config, {"build": build}, index.scaling
+    )
 
 
 def add_features(

@@ -300,6 +300,17 @@ class TorqueIndex:
     ) -> TorqueIndex:
         """An in-memory index from per-motion feature arrays (F_i, D); the
         scaling is computed on all of them."""
+        feats, pose_motion, pose_frame, motion_start, recs, groups = cls.assemble(features_per_motion, motions, config)
+        offset, scale = compute_scaling(feats, scaling, groups)
+        return cls(feats, pose_motion, pose_frame, motion_start, offset, scale, recs, config, metadata, scaling)
+
+    @staticmethod
+    def assemble(
+        features_per_motion: Sequence[np.ndarray], motions: Sequence[dict], config: Any
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, list[dict], Any]:
+        """What ``from_features`` makes an index of, before the scaling: (features (N, D)
+        float32, pose_motion (N,), pose_frame (N,), motion_start (M+1,), motion records, the
+        feature groups ``compute_scaling`` takes); checks shapes and finiteness."""
         if len(features_per_motion) != len(motions):
             raise ValueError(f"{len(features_per_motion)} feature arrays but {len(motions)} motion records")
         if len(motions) == 0:
@@ -322,9 +333,7 @@ class TorqueIndex:
             raise ValueError(f"non-finite features in motion(s) {', '.join(names)}")
         pose_motion = np.repeat(np.arange(len(motions), dtype=np.int32), lengths)
         pose_frame = (np.arange(len(feats), dtype=np.int64) - np.repeat(motion_start[:-1], lengths)).astype(np.int32)
-        cfg = config_to_dict(config)
-        groups = feature_groups(cfg.get("feature_set", ""), d)
-        offset, scale = compute_scaling(feats, scaling, groups)
+        groups = feature_groups(config_to_dict(config).get("feature_set", ""), d)
         recs = []
         for m, n_poses in zip(motions, lengths):
             r = {k: m.get(k) for k in _MOTION_KEYS}
@@ -332,7 +341,7 @@ class TorqueIndex:
             if r["n_frames"] is None:
                 r["n_frames"] = int(n_poses)
             recs.append(r)
-        return cls(feats, pose_motion, pose_frame, motion_start, offset, scale, recs, config, metadata, scaling)
+        return feats, pose_motion, pose_frame, motion_start, recs, groups
 
     # -- queries ------------------------------------------------------------
     @property
