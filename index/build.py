@@ -281,14 +281,16 @@ def compute_features(
     return feats, recs, report
 
 
-def store_search_cover(index: TorqueIndex) -> float:
-    """Compute the kNN's radius cover (``neighbours.cover_poses``, default settings) onto
-    ``index.search_cover`` for ``save_index`` to store, so that loading needs no pass over
-    the poses; returns the seconds it took (a few per 100k poses)."""
+def store_search_cover(index: TorqueIndex, settings: dict | None = None) -> float:
+    """Compute the kNN's radius cover (``neighbours.cover_poses``; default settings, or the
+    "radius", "cap" and "seed" of ``settings``, e.g. the stored cover's of an index being
+    edited) onto ``index.search_cover`` for ``save_index`` to store, so that loading needs no
+    pass over the poses; returns the seconds it took (a few per 100k poses)."""
     t = time.perf_counter()
-    settings = {"radius": COVER_RADIUS, "cap": COVER_CAP, "seed": 0}
-    index.search_cover = cover_poses(index.scaled, **settings)
-    index.search_cover_settings = settings
+    kept = {k: v for k, v in (settings or {}).items() if k in ("radius", "cap", "seed")}
+    cs = {"radius": COVER_RADIUS, "cap": COVER_CAP, "seed": 0, **kept}
+    index.search_cover = cover_poses(index.scaled, **cs)
+    index.search_cover_settings = cs
     return time.perf_counter() - t
 
 

@@ -76,11 +76,9 @@ def with_matching(index: TorqueIndex, like: TorqueIndex | None = None) -> Torque
     reuse, why = reusable_pairs(like, index, settings) if like is not None else ({}, "no previous index")
     index.matching = compute_matching(index, settings, reuse, like if reuse else None)
     if like is not None and like.search_cover is not None:  # the kNN cover `build` stored: redo it for these poses
-        from .neighbours import COVER_CAP, COVER_RADIUS, cover_poses
+        from .build import store_search_cover
 
-        kept = {k: v for k, v in (like.search_cover_settings or {}).items() if k in ("radius", "cap", "seed")}
-        cs = {"radius": COVER_RADIUS, "cap": COVER_CAP, "seed": 0, **kept}
-        index.search_cover, index.search_cover_settings = cover_poses(index.scaled, **cs), cs
+        store_search_cover(index, like.search_cover_settings)
     rec = index.matching.record
     edits = (index.metadata or {}).get("build", {}).get("edits")
     if edits and rec is not None:

@@ -369,14 +369,12 @@ def _build_search(index: TorqueIndex, cfg: MatcherConfig) -> Any:
         params = {"eps": cfg.search_eps}
     elif cfg.search == "cover":
         if index.search_cover is None:
-            t = time.perf_counter()
-            settings = {"radius": neighbours.COVER_RADIUS, "cap": neighbours.COVER_CAP, "seed": 0}
-            index.search_cover = neighbours.cover_poses(index.scaled, **settings)
-            index.search_cover_settings = settings
+            from ..index.build import store_search_cover
+
             log.info(
                 "kNN cover of %d poses computed in %.2f s (not stored in the index file; `build` stores it)",
                 index.n_poses,
-                time.perf_counter() - t,
+                store_search_cover(index),
             )
         n_reps = len(index.search_cover[0])
         if index.n_poses < cfg.search_cover_min_ratio * n_reps:
