@@ -54,6 +54,7 @@ docs/retrieval.md "Candidate search at scale" has the measurements
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable
 from typing import Any, Protocol
 
@@ -508,12 +509,7 @@ class CoverSearcher(_KnnAlias):
         self.start = np.searchsorted(rep_of[self.order], np.arange(len(reps) + 1))
         self.size = np.diff(self.start)
         rep_pts = self.data[reps].astype(np.float64)
-        # the largest member-to-representative distance, in the data's own dtype (float32: half the
-        # memory of a float64 pass at 1M poses), widened for its rounding: certify needs an upper bound
-        diff = self.data - self.data[reps][rep_of]
-        r2 = float(np.einsum("nd,nd->n", diff, diff).max()) if n else 0.0
-        self.r_max = float(np.sqrt(r2) * (1 + 1e-5) + 1e-6)
-        del diff
+        self._ks = [i + 1 for i in range(self.reps_k)]  # a list k keeps cKDTree's (n, k) shape
         self.tree = cKDTree(rep_pts, leafsize=leafsize, balanced_tree=False)
         self.name = (
             f"cover r{radius:g} cap{cap} k'{self.reps_k} eps{self.eps:g}"
@@ -521,6 +517,16 @@ class CoverSearcher(_KnnAlias):
             + (" certified" if self.certify else "")
         )
         self.nbytes = int(rep_pts.nbytes + len(reps) * 8 * 3 + n * 8 * 2)
+
+    @functools.cached_property
+    def r_max(self) -> float:
+        """The largest member-to-representative distance, widened for its rounding (certify
+        needs an upper bound); only ``bound`` and ``certify`` read it, so it is computed on
+        their first use, not at start-up (a pass over every pose: ~120 MB at 1M poses). In the
+        data's own dtype: float32 is half the memory of a float64 pass."""
+        diff = self.data - self.data[self.reps][self.rep_of]
+        r2 = float(np.einsum("nd,nd->n", diff, diff).max()) if len(diff) else 0.0
+        return float(np.sqrt(r2) * (1 + 1e-5) + 1e-6)
 
     def _expand(self, q: np.ndarray, rep_rows: list[np.ndarray], k: int) -> tuple[np.ndarray, np.ndarray]:
         """The k nearest members (exact distances) of each row's representatives."""
@@ -561,7 +567,7 @@ class CoverSearcher(_KnnAlias):
         q = _as_queries(x, self.data.shape[1])
         k = int(max(1, min(k, len(self.data))))
         ub = np.inf if self.bound is None else self.bound + self.r_max
-        _, ri = self.tree.query(q, k=[i + 1 for i in range(self.reps_k)], eps=self.eps, distance_upper_bound=ub)
+        _, ri = self.tree.query(q, k=self._ks, eps=self.eps, distance_upper_bound=ub)
         n_reps = len(self.reps)
         dist, idx = self._expand(q, [r[r < n_reps] for r in np.asarray(ri, dtype=np.int64)], k)
         if certify:
