@@ -162,7 +162,6 @@ class SpringBank:
     # ------------------------------------------------------------------ storage
     _SQUEEZE_MIN = 64  # dead cells before a tick squeezes them out (and at least a third of the cells)
     _CELL = {  # per cell: dtype, fill of a free cell
-        "_yy": (np.float64, 0.0),
         "_d": (np.float64, np.inf),
         "_s": (np.int64, 0),
         "_len": (np.int64, 0),
@@ -334,7 +333,7 @@ class SpringBank:
         penalty = float(penalty)
         if not penalty >= 0 or math.isinf(penalty):
             raise SpringError(f"pattern {key!r}: penalty must be finite and >= 0, got {penalty}")
-        self._append(key, y, self._yy_of(y), eps, penalty)
+        self._append(key, y, eps, penalty)
 
     def add_patterns(
         self,
@@ -343,13 +342,11 @@ class SpringBank:
         lengths: np.ndarray,
         eps: np.ndarray,
         penalty: np.ndarray | None = None,
-        yy: np.ndarray | None = None,
     ) -> None:
         """Add many patterns at once: ``keys`` (q,), their cells back to back in
         ``ys`` (sum(lengths), D; float32 is stored widened, as ``add_pattern``
         widens it), ``lengths`` (q,) m each, ``eps`` and ``penalty`` (q,) as
-        ``add_pattern`` takes them; ``yy`` (sum(lengths),): each cell's |y|^2
-        when the caller has it (else computed per row, as ``add_pattern`` does). The bank ends up exactly as
+        ``add_pattern`` takes them. The bank ends up exactly as
         after ``add_pattern`` of each in turn (the same cell layout, hence the
         same bits), without a Python call per pattern."""
         keys = list(keys)
@@ -378,32 +375,24 @@ class SpringBank:
             raise SpringError("add_patterns: an eps is NaN")
         if not ((pen >= 0) & np.isfinite(pen)).all():
             raise SpringError("add_patterns: penalties must be finite and >= 0")
-        self._append_block(keys, y, None if yy is None else np.asarray(yy, dtype=np.float64), m, eps, pen)
+        self._append_block(keys, y, m, eps, pen)
 
     def _check_fits(self, key: Hashable, y: np.ndarray) -> None:
         """A float32 bank stores only values float32 holds exactly (the costs must not change)."""
         if self.cell_dtype == np.float32 and y.dtype != np.float32 and not np.array_equal(y.astype(np.float32), y):
             raise SpringError(f"pattern {key!r}: values not exact in float32 (this bank stores float32 cells)")
 
-    @staticmethod
-    def _yy_of(y: np.ndarray) -> np.ndarray:
-        """|y|^2 per row (what ``best_ends`` expands with), the einsum of the float64 rows, contiguous
-        (the sums then do not depend on how ``y`` lies in memory)."""
-        y = np.ascontiguousarray(y, dtype=np.float64)
-        return np.einsum("ij,ij->i", y, y)
-
     def _append_block(
         self,
         keys: list[Hashable],
         y: np.ndarray,
-        yy: np.ndarray,
         m: np.ndarray,
         eps: np.ndarray,
         pen: np.ndarray,
         cells: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
         slots: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None = None,
     ) -> None:
-        """``_append`` of each pattern in turn, in (at most) two block copies (``yy`` None: computed):
+        """``_append`` of each pattern in turn, in (at most) two block copies:
         ``_append`` compacts at most once in a row of appends (nothing dies in
         between), and where it would is found on the counts alone. ``cells``:
         the patterns' (d, s, L) per cell, ``slots``: their (d_min, t_s, t_e,
@@ -418,15 +407,15 @@ class SpringBank:
                     vcap = max(2 * vcap, vn + mr)
             vn += mr
         c_cut = int(m[:cut].sum())
-        self._write_block(keys[:cut], y[:c_cut], None if yy is None else yy[:c_cut], m[:cut], eps[:cut], pen[:cut],
-                          _part(cells, 0, c_cut), _part(slots, 0, cut))  # fmt: skip
+        self._write_block(keys[:cut], y[:c_cut], m[:cut], eps[:cut], pen[:cut], _part(cells, 0, c_cut),
+                          _part(slots, 0, cut))  # fmt: skip
         if cut < len(keys):
             self._compact()
-            self._write_block(keys[cut:], y[c_cut:], None if yy is None else yy[c_cut:], m[cut:], eps[cut:],
-                              pen[cut:], _part(cells, c_cut, None), _part(slots, cut, None))  # fmt: skip
+            self._write_block(keys[cut:], y[c_cut:], m[cut:], eps[cut:], pen[cut:], _part(cells, c_cut, None),
+                              _part(slots, cut, None))  # fmt: skip
         self._vcap = vcap
 
-    def _write_block(self, keys, y, yy, m, eps, pen, cells, slots) -> None:
+    def _write_block(self, keys, y, m, eps, pen, cells, slots) -> None:
         """Lay out patterns after the cells in use (no compaction: ``_append_block`` decides)."""
         q = len(keys)
         if not q:
@@ -440,8 +429,6 @@ class SpringBank:
             self._alloc_cells(max(2 * len(self._d), b))
         start = a + np.cumsum(m) - m
         self._yt[:, a:b] = y.T
-        # per row: the same sums as add_pattern's einsum over each pattern
-        self._yy[a:b] = self._yy_of(y) if yy is None else yy
         if cells is None:
             self._d[a:b] = np.inf
             self._s[a:b] = 0
@@ -468,8 +455,8 @@ class SpringBank:
         self._slot.update((key, p + r) for r, key in enumerate(keys))
         self._grid_cache = None
 
-    def _append(self, key: Hashable, y: np.ndarray, yy: np.ndarray, eps: float, penalty: float) -> int:
-        """Add a checked pattern with its |y|^2 per cell; returns its slot."""
+    def _append(self, key: Hashable, y: np.ndarray, eps: float, penalty: float) -> int:
+        """Add a checked pattern; returns its slot."""
         m = y.shape[0]
         n = len(self._keys)
         if n == len(self._m):
@@ -484,7 +471,6 @@ class SpringBank:
         a, b = self._n, self._n + m
         self._vn += m
         self._yt[:, a:b] = y.T
-        self._yy[a:b] = yy
         self._d[a:b] = np.inf
         self._s[a:b] = 0
         self._len[a:b] = 0
@@ -620,7 +606,7 @@ class SpringBank:
         if not other._n_dead and np.array_equal(other._start[:q], np.cumsum(m) - m):
             # other's cells in slot order: the pattern-by-pattern append (which may compact this bank
             # once) as at most two block copies
-            self._append_block(list(other._keys), other._yt[:, :n].T, other._yy[:n], m.copy(), other._eps[:q].copy(),
+            self._append_block(list(other._keys), other._yt[:, :n].T, m.copy(), other._eps[:q].copy(),
                                other._pen[:q].copy(), (other._d[:n], other._s[:n], other._len[:n]),
                                (other._dmin[:q], other._ts[:q], other._te[:q], other._lmin[:q]))  # fmt: skip
             return
@@ -631,7 +617,7 @@ class SpringBank:
         for r, key in enumerate(other._keys):
             a, m = int(other._start[r]), int(other._m[r])
             cells = slice(a, a + m)
-            n = self._append(key, other._yt[:, cells].T, other._yy[cells], float(other._eps[r]), float(other._pen[r]))
+            n = self._append(key, other._yt[:, cells].T, float(other._eps[r]), float(other._pen[r]))
             b = int(self._start[n])
             self._d[b : b + m] = other._d[cells]
             self._s[b : b + m] = other._s[cells]
@@ -836,7 +822,6 @@ class SpringBank:
         xs: np.ndarray,
         ts: np.ndarray,
         joins: np.ndarray,
-        yy: np.ndarray | None = None,
     ) -> list[Match]:
         """Add patterns (as ``add_patterns``) caught up on past frames ``xs``
         (T, D) at ticks ``ts`` (T,), increasing, none after the bank's last
@@ -860,7 +845,7 @@ class SpringBank:
         if len(ts) and ((np.diff(ts) <= 0).any() or (self._t_last is not None and ts[-1] > self._t_last)):
             raise SpringError(f"add_caught_up: ticks must increase and end by the bank's last tick {self._t_last}")
         p0 = len(self._keys)
-        self.add_patterns(keys, ys, lengths, eps, penalty, yy)
+        self.add_patterns(keys, ys, lengths, eps, penalty)
         if not q:
             return []
         c0 = int(self._start[p0])  # after any compaction: the new cells are the last ones, in order
@@ -938,7 +923,9 @@ class SpringBank:
         y = np.ascontiguousarray(np.moveaxis(self._yt[:, cell], 0, -1), dtype=np.float64)
         y[pad] = 0.0
         y = y.reshape(p * w, self.dim)
-        yy = np.where(pad, 0.0, self._yy[cell]).reshape(1, p * w)
+        # |y|^2 per cell (0 where padded) from these contiguous float64 rows: computed here, the one
+        # place that expands with it, instead of kept per cell by every add on the live path
+        yy = np.einsum("ij,ij->i", y, y).reshape(1, p * w)
         chunk = max(1, (1 << 22) // (p * w))  # local costs of many frames at once: one matrix product
         for t0 in range(0, len(xs), chunk):
             xc = xs[t0 : t0 + chunk]
