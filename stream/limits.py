@@ -132,10 +132,16 @@ class BoundedCounters:
         return len(self._d)
 
 
+def implausible_poses(local_positions_m: np.ndarray, limit_m: float = MAX_POSITION_M) -> np.ndarray:
+    """(k,) bool: which of k validated poses (k, J, 3) local translations in m cannot be a body
+    (the check ``implausible_pose`` explains; a poll batch's frames are checked with it at once)."""
+    x = np.asarray(local_positions_m)
+    return (np.abs(x) > limit_m).reshape(len(x), -1).any(axis=1)
+
+
 def implausible_pose(local_positions_m: np.ndarray) -> str | None:
     """Why a validated pose (J, 3) local translations in m cannot be a body, or None."""
-    big = np.abs(local_positions_m) > MAX_POSITION_M
-    if big.any():
-        j, a = np.argwhere(big)[0].tolist()
-        return f"joint {j} position component {a} is {local_positions_m[j, a]:.3g} m (limit {MAX_POSITION_M:g} m)"
-    return None
+    if not implausible_poses(local_positions_m[None])[0]:
+        return None
+    j, a = np.argwhere(np.abs(local_positions_m) > MAX_POSITION_M)[0].tolist()
+    return f"joint {j} position component {a} is {local_positions_m[j, a]:.3g} m (limit {MAX_POSITION_M:g} m)"

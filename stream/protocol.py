@@ -62,7 +62,7 @@ from ..index.errors import ERROR_CODES, ProtocolError
 from ..index.motion import Skeleton
 from .channels import ChannelLayout
 from .codec import BadExt, decode_raw, encode
-from .limits import safe_repr
+from .limits import implausible_poses, safe_repr
 from .unity import PRESET as UNITY_PRESET
 from .unity import unity_skeleton
 
@@ -450,7 +450,7 @@ def parse_frames(
                     pos = np.repeat(skel.offsets_m[None], k, axis=0)
                 pos[:, 0] = root * hello.length_unit_m
             if max_position_m is not None:
-                ok &= ~(np.abs(pos) > max_position_m).reshape(k, -1).any(axis=1)
+                ok &= ~implausible_poses(pos, max_position_m)
         for j in np.flatnonzero(ok).tolist():
             obj = objs[idx[j]]
             out[idx[j]] = Frame(hellos[idx[j]].stream, obj["seq"], float(obj["t"]), rot[j], pos[j])
