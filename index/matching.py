@@ -635,13 +635,20 @@ def score_threshold_run(
     pose_group = group[index.pose_motion]
     width = settings.knn_k
     old_rows, added = gate_reuse if gate_reuse is not None else ({}, np.zeros(index.n_poses, dtype=bool))
+    pose_lists: dict[tuple[int, bool], np.ndarray] = {}
     trees: dict[tuple[int, bool], tuple[cKDTree, np.ndarray]] = {}
+
+    def poses(g: int, only_added: bool) -> np.ndarray:
+        """The poses a query of group g may find (outside its group; only the added ones), once per group."""
+        if (g, only_added) not in pose_lists:
+            ok = pose_group != g if g >= 0 else np.ones(index.n_poses, dtype=bool)
+            pose_lists[(g, only_added)] = np.flatnonzero(ok & added if only_added else ok)
+        return pose_lists[(g, only_added)]
 
     def tree(g: int, only_added: bool) -> tuple[cKDTree, np.ndarray]:
         if (g, only_added) not in trees:
-            ok = pose_group != g if g >= 0 else np.ones(index.n_poses, dtype=bool)
-            poses = np.flatnonzero(ok & added if only_added else ok)
-            trees[(g, only_added)] = (cKDTree(index.scaled[poses]), poses)
+            p = poses(g, only_added)
+            trees[(g, only_added)] = (cKDTree(index.scaled[p]), p)
         return trees[(g, only_added)]
 
     names = scorer.names
@@ -650,7 +657,7 @@ def score_threshold_run(
     for q in queries.tolist():
         g = int(group[q])
         allowed = group[pats.motion] != g if g >= 0 else pats.motion != q
-        n_ok = int(np.sum(pose_group != g)) if g >= 0 else index.n_poses
+        n_ok = len(poses(g, False))
         k = min(settings.knn_k, n_ok)
         xq = scorer.frames(q)
         xs = xq[:: max(1, settings.gate_stride)]
@@ -663,7 +670,7 @@ def score_threshold_run(
             keep = ~lost
             scorer.stats.knn_rows_full += int(lost.sum())
             scorer.stats.knn_rows_merged += int(keep.sum())
-            n_add = int(np.sum(added & (pose_group != g))) if g >= 0 else int(added.sum())
+            n_add = len(poses(g, True))
             k2 = min(k, n_add)
             if k2 and keep.any():
                 ai, ad = _knn_rows(*tree(g, True), xs[keep], k2, k2)
