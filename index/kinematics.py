@@ -71,11 +71,36 @@ def _propagate(
     rotations = np.empty_like(local_rotations)
     positions[:, 0] = local_positions[:, 0]
     rotations[:, 0] = local_rotations[:, 0]
-    for j in range(1, len(parents)):
-        p = parents[j]
-        positions[:, j] = positions[:, p] + rotate(rotations[:, p], local_positions[:, j])
-        rotations[:, j] = compose(rotations[:, p], local_rotations[:, j])
+    # Every joint of one depth at once (their parents are one level up, done): ~8 steps instead of one per
+    # joint (31 for HDM05), the same products on the same operands, so the same bits. The per-step numpy
+    # overhead dominated the forward kinematics of a live poll batch (a few frames).
+    for js, ps in _depth_levels(parents):
+        rp = rotations[:, ps]
+        positions[:, js] = positions[:, ps] + rotate(rp, local_positions[:, js])
+        rotations[:, js] = compose(rp, local_rotations[:, js])
     return positions, rotations
+
+
+_LEVELS: dict[bytes, list[tuple[np.ndarray, np.ndarray]]] = {}
+
+
+def _depth_levels(parents: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
+    """(joints, their parents) per depth 1, 2, ... of a topologically ordered
+    tree (parents (J,), the root's ignored); cached per tree."""
+    parents = np.asarray(parents, dtype=np.int64)
+    key = parents.tobytes()
+    levels = _LEVELS.get(key)
+    if levels is None:
+        depth = np.zeros(len(parents), dtype=np.int64)
+        for j in range(1, len(parents)):
+            depth[j] = depth[parents[j]] + 1
+        levels = []
+        for d in range(1, int(depth.max(initial=0)) + 1):
+            js = np.flatnonzero(depth == d)
+            levels.append((js, parents[js]))
+        if len(_LEVELS) < 256:  # a handful of skeletons in practice; bounded all the same
+            _LEVELS[key] = levels
+    return levels
 
 
 def _matrix_apply(r: np.ndarray, v: np.ndarray) -> np.ndarray:

@@ -73,6 +73,12 @@ def _serve_args(p: argparse.ArgumentParser) -> None:
         help="publish each frame's reports once its matcher is done (default: at the end of the poll batch)",
     )
     p.add_argument(
+        "--no-top-up",
+        action="store_true",
+        help="compute a poll batch's frames with only what the poll read (default: what arrived while it was "
+        "decoded joins it, so a burst of many streams' frames is not split)",
+    )
+    p.add_argument(
         "--debug-timing",
         action="store_true",
         help="features reports (--debug-features) carry when their frame was read, matched and published "
@@ -328,7 +334,7 @@ def _serve_sockets(daemon: Any, args: argparse.Namespace, executor: Any = None) 
         # 10k poses (measured). Until it is there the banks run numpy: the same reports, bit for bit.
         on_ready=lambda _ready: spring_kernel.preload(),
         executor=executor,
-        settings=SocketSettings(early_reports=args.early_reports),
+        settings=SocketSettings(early_reports=args.early_reports, top_up=not args.no_top_up),
         zmq_in=args.zmq_in,
         pub=args.pub,
         osc_in_port=args.osc_in,

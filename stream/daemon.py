@@ -564,7 +564,12 @@ class Daemon:
         """One encoded wire message -> reports."""
         return self.handle_batch([data])
 
-    def handle_batch(self, messages: list[bytes], emit: Callable[[list[dict]], None] | None = None) -> list[dict]:
+    def handle_batch(
+        self,
+        messages: list[bytes],
+        emit: Callable[[list[dict]], None] | None = None,
+        more: Callable[[], list[bytes]] | None = None,
+    ) -> list[dict]:
         """Several encoded wire messages (those ready in one poll) -> reports,
         the feature frames of all of them computed together.
 
@@ -584,10 +589,51 @@ class Daemon:
         they are made (the protocol replies after the decoding, then each
         feature frame's once its stream's matcher handled it), so a stream's
         reports leave before the rest of a big batch is computed; the returned
-        list is then empty."""
+        list is then empty.
+
+        ``more``: called once the messages are staged, before any feature
+        frame is computed; the messages it returns (those that arrived
+        meanwhile: the rest of a burst of many streams' frames sent at one
+        instant) join the batch, and it is called again until it returns none.
+        Otherwise a burst split by a poll that woke on its first message waits,
+        in part, for the whole computation of the part read first."""
         t0, c0 = time.perf_counter(), time.thread_time()
         self._trace = {} if self.debug_timing else None
         self._batch_frames = self._batch_features = self._batch_best = 0
+        out = self._stage_messages(messages)
+        n_messages = len(messages)
+        while more is not None:
+            extra = more()
+            if not extra:
+                break
+            n_messages += len(extra)
+            out.extend(self._stage_messages(extra))
+            if self._trace is not None:
+                self._trace["topped_up"] = self._trace.get("topped_up", 0) + len(extra)
+        tm = self.timings
+        tm.phase_s["decode"].add(time.perf_counter() - t0)
+        out = _hand_over(out, emit)
+        out.extend(self._settle(list(self._staged.values()), emit))
+        wall, cpu = time.perf_counter() - t0, time.thread_time() - c0
+        n_best = self._batch_best
+        tm.batch_s.add(wall)
+        tm.batch_cpu_s.add(cpu)
+        tm.batches += 1
+        tm.batch_messages.add(n_messages)
+        tm.batch_frames.add(self._batch_frames)
+        tm.batch_features.add(self._batch_features)
+        tm.batch_best.add(n_best)
+        if self._trace is not None and wall > SLOW_BATCH_S:  # --debug-timing: what a slow poll did
+            log.warning("slow batch: %s", {"at": round(time.monotonic(), 4), "wall_ms": round(wall * 1e3, 2),
+                        "cpu_ms": round(cpu * 1e3, 2), "messages": n_messages, "frames": self._batch_frames,
+                        "features": self._batch_features, "best": n_best,
+                        **{k: round(v, 2) if isinstance(v, float) else v for k, v in self._trace.items()}})  # fmt: skip
+        self._trace = None
+        return out
+
+    def _stage_messages(self, messages: list[bytes]) -> list[dict]:
+        """Decode, check and dispatch encoded messages in order, their frames
+        staged (not computed); the protocol replies."""
         out: list[dict] = []
         objs: list[Any] = []
         for data in messages:  # decoding changes no state: all first, so that frames are checked together
@@ -602,25 +648,6 @@ class Daemon:
                 out.extend(self._error(obj, None))
                 continue
             out.extend(self._dispatch(obj, parsed.get(i)))
-        tm = self.timings
-        tm.phase_s["decode"].add(time.perf_counter() - t0)
-        out = _hand_over(out, emit)
-        out.extend(self._settle(list(self._staged.values()), emit))
-        wall, cpu = time.perf_counter() - t0, time.thread_time() - c0
-        n_best = self._batch_best
-        tm.batch_s.add(wall)
-        tm.batch_cpu_s.add(cpu)
-        tm.batches += 1
-        tm.batch_messages.add(len(messages))
-        tm.batch_frames.add(self._batch_frames)
-        tm.batch_features.add(self._batch_features)
-        tm.batch_best.add(n_best)
-        if self._trace is not None and wall > SLOW_BATCH_S:  # --debug-timing: what a slow poll did
-            log.warning("slow batch: %s", {"at": round(time.monotonic(), 4), "wall_ms": round(wall * 1e3, 2),
-                        "cpu_ms": round(cpu * 1e3, 2), "messages": len(messages), "frames": self._batch_frames,
-                        "features": self._batch_features, "best": n_best,
-                        **{k: round(v, 2) if isinstance(v, float) else v for k, v in self._trace.items()}})  # fmt: skip
-        self._trace = None
         return out
 
     def handle_message(self, obj: Any) -> list[dict]:

@@ -17,6 +17,7 @@ index; the result is swapped in by the poll loop, between two messages.
 
 from __future__ import annotations
 
+import inspect
 import json
 import logging
 import queue
@@ -57,6 +58,19 @@ class SocketSettings:
     # publish each frame's reports once made instead of at the end of its poll batch: lower p50, but on this
     # loaded 2-core machine a worse p99 (every send wakes ZeroMQ's I/O thread mid-batch; docs/streaming.md)
     early_reports: bool = False
+    # before a batch's feature frames are computed, read what arrived while it was decoded (the rest of a
+    # burst of many streams' frames sent at one instant) into it: not left waiting for the whole batch
+    top_up: bool = True
+
+
+def _takes_more(daemon: Any) -> bool:
+    """Whether ``daemon.handle_batch`` takes ``emit`` and ``more`` (a Daemon; not a stand-in such as
+    physics_feed.LiveFeed)."""
+    handle = getattr(daemon, "handle_batch", None)
+    if handle is None:
+        return False
+    params = inspect.signature(handle).parameters
+    return "emit" in params and "more" in params
 
 
 class Server:
@@ -244,25 +258,44 @@ class Server:
         time.monotonic()), in batches of at most ``settings.batch`` messages:
         what is ready is read, then handled together (``Daemon.handle_batch``:
         one feature computation for every stream). Returns how many were served."""
-        import zmq
-
         n = 0
         more = True
         while more and n < limit and (deadline is None or time.monotonic() < deadline):
+            cap = min(self.settings.batch, limit - n)
             batch: list[bytes] = []
-            while len(batch) < min(self.settings.batch, limit - n):
-                try:
-                    batch.append(sock.recv(zmq.NOBLOCK))
-                except zmq.Again:
-                    more = False
-                    break
+            more = self._read(sock, batch, cap)
             if batch:
-                self.emit(self._submit(batch))
+                top_up = None
+                if self.settings.top_up and more is False:  # the socket was emptied: what arrives next joins
+
+                    def top_up(got: list = batch, cap: int = cap) -> list[bytes]:
+                        extra: list[bytes] = []
+                        self._read(sock, extra, cap - len(got))
+                        got.extend(extra)  # counted in n below
+                        return extra
+
+                self.emit(self._submit(list(batch), top_up))
             n += len(batch)
         return n
 
-    def _submit(self, batch: list[bytes]) -> list[dict]:
-        # early_reports: a stream's reports leave as soon as made, before the rest of a big batch is computed
+    @staticmethod
+    def _read(sock: Any, into: list[bytes], cap: int) -> bool:
+        """Append up to ``cap`` waiting messages of ``sock`` to ``into``; False when it was emptied."""
+        import zmq
+
+        while len(into) < cap:
+            try:
+                into.append(sock.recv(zmq.NOBLOCK))
+            except zmq.Again:
+                return False
+        return True
+
+    def _submit(self, batch: list[bytes], more: Callable[[], list[bytes]] | None = None) -> list[dict]:
+        # in process, the daemon itself: early_reports (a stream's reports leave as soon as made, before
+        # the rest of a big batch is computed) and the top-up (``more``: Daemon.handle_batch)
+        if isinstance(self.executor, InProcessExecutor) and _takes_more(self.executor.daemon):
+            emit = self.emit if self.settings.early_reports else None
+            return self.executor.daemon.handle_batch(batch, emit, more)
         if self.settings.early_reports and isinstance(self.executor, InProcessExecutor):
             return self.executor.submit_batch(batch, emit=self.emit)
         return self.executor.submit_batch(batch)

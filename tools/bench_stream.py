@@ -356,6 +356,7 @@ def bench_latency(
         step = int(round(120.0 / rate))
         offset = {sid: (i % step if phase == "spread" else 0) for i, sid in enumerate(encoded)}
         schedule = sorted((f + offset[sid], i, sid, f) for i, sid in enumerate(encoded) for f in range(n))
+        span: dict[int, list[float]] = {}  # send slot -> [first, last] send time (how long a burst took to send)
         for slot, _i, sid, f in schedule:
             due = start + slot / 120.0
             wait = due - clock()
@@ -364,6 +365,7 @@ def bench_latency(
             sent[(sid, f)] = now = clock()  # stamped before the send: a GIL switch must not shorten it
             slip.append(now - due)
             push.send(encoded[sid][f])
+            span.setdefault(slot, [now, now])[1] = now
         deadline = clock() + 30
         expect = n_streams * (int(n / 120.0 * rate) - lag - 1)
         while len(recv) < expect and clock() < deadline:
@@ -389,6 +391,9 @@ def bench_latency(
             else:
                 parts.append((np.nan,) * 4)
     lat_a, parts_a, when_a = np.asarray(lat), np.asarray(parts).reshape(-1, 4), np.asarray(when)
+    reads = _burst_reads(recv, sent, lag, step, offset)
+    late_read = np.asarray([reads["late"].get((sid, k), False) for sid, k, _, _ in recv if
+                            (sid, max(k + lag, 2 * lag) * step) in sent], dtype=bool)  # fmt: skip
     names = ("wait", "daemon", "held", "deliver")
     breakdown: dict = {}
     if lat_a.size:
@@ -402,6 +407,8 @@ def bench_latency(
                 "tail_mean_ms": float(np.nanmean(col[tail])) * 1e3 if (tail & ok).any() else float("nan"),
             }
         breakdown["tail_frames"] = int(tail.sum())
+        if late_read.size == tail.size:  # the tail's frames that were not read with the first of their burst
+            breakdown["tail_late_read"] = float(late_read[tail].mean())
         breakdown["tail_mean_ms"] = float(lat_a[tail].mean()) * 1e3
     by_second = [round(pct(lat_a[(when_a >= s) & (when_a < s + 1)], 99) * 1e3, 1) for s in range(int(np.ceil(seconds)))]
     timing = next((h.get("timing") for h in reversed(health) if h.get("timing")), None)
@@ -421,11 +428,42 @@ def bench_latency(
         "slip_p50_ms": pct(slip, 50) * 1e3,
         "slip_p99_ms": pct(slip, 99) * 1e3,
         "slip_max_ms": max(slip) * 1e3 if slip else float("nan"),
+        "send_span_p50_ms": pct([b - a for a, b in span.values()], 50) * 1e3,
+        "send_span_p99_ms": pct([b - a for a, b in span.values()], 99) * 1e3,
         "breakdown": breakdown,
+        "burst_reads": reads["hist"],
+        "split_first_read": reads["first"],
         "by_second": by_second,
         "timing": timing,
         "slow_batches": [line.split("slow batch: ", 1)[1].strip() for line in serve.log if "slow batch: " in line],
     }
+
+
+def _burst_reads(recv: list, sent: dict, lag: int, step: int, offset: dict) -> dict:
+    """How the daemon read each burst: the feature frames whose input frames
+    were sent in one 120 Hz slot (all streams' with phase "sync") and the poll
+    reads they came in (their ``t_read`` stamps more than 1 ms apart: another
+    read, after a batch was computed). ``hist``: {reads: bursts};
+    ``late``: (stream, feature frame) -> read after its burst's first read."""
+    bursts: dict[int, list[tuple[float, str, int]]] = {}
+    for sid, k, _now, (t_read, _d, _o) in recv:
+        f = max(k + lag, 2 * lag) * step
+        if t_read is not None and (sid, f) in sent:
+            bursts.setdefault(f + offset[sid], []).append((t_read, sid, k))
+    hist: dict[int, int] = {}
+    first: dict[int, int] = {}  # split bursts by the number of frames in their first read
+    late: dict[tuple[str, int], bool] = {}
+    for items in bursts.values():
+        items.sort()
+        n = 1
+        for j, (t, sid, k) in enumerate(items):
+            if j and t - items[j - 1][0] > 1e-3:
+                n += 1
+                if n == 2:
+                    first[j] = first.get(j, 0) + 1
+            late[(sid, k)] = n > 1
+        hist[n] = hist.get(n, 0) + 1
+    return {"hist": dict(sorted(hist.items())), "first": dict(sorted(first.items())), "late": late}
 
 
 def latency_lines(r: dict) -> list[str]:
@@ -433,7 +471,9 @@ def latency_lines(r: dict) -> list[str]:
     b = r.get("breakdown") or {}
     out = [
         f"    frames from {r['settle_s']:.2f} s after the hellos ({r['streams_started']} stream_start back); "
-        f"sender slip p50/p99/max {r['slip_p50_ms']:.2f}/{r['slip_p99_ms']:.2f}/{r['slip_max_ms']:.1f} ms"
+        f"sender slip p50/p99/max {r['slip_p50_ms']:.2f}/{r['slip_p99_ms']:.2f}/{r['slip_max_ms']:.1f} ms; "
+        f"one slot's frames sent within p50/p99 {r.get('send_span_p50_ms', float('nan')):.2f}/"
+        f"{r.get('send_span_p99_ms', float('nan')):.2f} ms"
     ]
     if b:
         out.append(
@@ -443,6 +483,12 @@ def latency_lines(r: dict) -> list[str]:
                 f"{k} {b[k]['p50_ms']:.1f}/{b[k]['p99_ms']:.1f}/{b[k]['tail_mean_ms']:.1f}"
                 for k in ("wait", "daemon", "held", "deliver")
             )
+        )
+    if r.get("burst_reads"):
+        out.append(
+            f"    bursts (one send slot's feature frames) by the poll reads they came in: {r['burst_reads']}; "
+            f"split ones by the frames in their first read: {r.get('split_first_read')}; "
+            f"share of the tail frames read after their burst's first read: {b.get('tail_late_read', float('nan')):.2f}"
         )
     out.append(f"    p99 per second of the run, ms: {r['by_second']}")
     t = r.get("timing")

@@ -246,3 +246,41 @@ def test_quaternion_helpers_equal_numpys_to_the_bit():
     u, w, v = q[:, :3], q[:, 3:4], rng.normal(size=(40, 3))
     t = 2.0 * np.cross(u, v)
     assert K.quat_apply(q, v).tobytes() == (v + w * t + np.cross(u, t)).tobytes()
+
+
+def test_forward_kinematics_by_depth_equals_the_joint_by_joint_recursion_to_the_bit(sample_dir: Path):
+    """_propagate steps through the tree one depth at a time (all joints of a depth at once);
+    the world poses equal those of one step per joint, bit for bit, for both rotation forms
+    (live reports must not change), on a real clip and a branching toy tree."""
+    from torquematch.index import kinematics as K
+
+    def per_joint(parents, rots, locs, compose, rotate):
+        pos, rot = np.empty_like(locs), np.empty_like(rots)
+        pos[:, 0], rot[:, 0] = locs[:, 0], rots[:, 0]
+        for j in range(1, len(parents)):
+            p = parents[j]
+            pos[:, j] = pos[:, p] + rotate(rot[:, p], locs[:, j])
+            rot[:, j] = compose(rot[:, p], rots[:, j])
+        return pos, rot
+
+    m = load_motion(sample_dir / "hdm05" / "HDM_dg_squat1Reps_033_120.amc")
+    q, x = m.local_rotations[:9], m.local_positions_m[:9]
+    levels = K._depth_levels(m.skeleton.parents)
+    assert 1 < len(levels) < m.skeleton.n_joints - 1 and sum(len(js) for js, _ in levels) == m.skeleton.n_joints - 1
+    mats = K.quat_to_matrix(q)
+    for got, want in (
+        (K._propagate(m.skeleton.parents, mats, x, np.matmul, K._matrix_apply),
+         per_joint(m.skeleton.parents, mats, x, np.matmul, K._matrix_apply)),
+        (K._propagate(m.skeleton.parents, q, x, K.quat_multiply, K.quat_apply),
+         per_joint(m.skeleton.parents, q, x, K.quat_multiply, K.quat_apply)),
+    ):  # fmt: skip
+        assert np.array_equal(got[0], want[0]) and np.array_equal(got[1], want[1])
+    toy = np.array([-1, 0, 1, 0, 3, 1, 5])  # depths 1, 2, 1, 2, 2, 3
+    assert [js.tolist() for js, _ in K._depth_levels(toy)] == [[1, 3], [2, 4, 5], [6]]
+    rng = np.random.default_rng(3)
+    tq = rng.normal(size=(4, 7, 4))
+    tq /= np.linalg.norm(tq, axis=-1, keepdims=True)
+    tx = rng.normal(size=(4, 7, 3))
+    got = K._propagate(toy, tq, tx, K.quat_multiply, K.quat_apply)
+    want = per_joint(toy, tq, tx, K.quat_multiply, K.quat_apply)
+    assert np.array_equal(got[0], want[0]) and np.array_equal(got[1], want[1])

@@ -500,3 +500,37 @@ def test_prepare_computes_the_feature_filter_before_the_first_hello():
     assert dynamics._savgol_bank.cache_info().currsize == 1
     dynamics.savgol_bank(cfg.filter_half_width, cfg.filter_polyorder, cfg.rate_hz)
     assert dynamics._savgol_bank.cache_info().hits >= 1  # the same key a window asks for
+
+
+def test_messages_handed_in_by_more_join_the_batch_with_the_same_reports(sample_index, clips, sample_dir):
+    """handle_batch(..., more): the messages ``more`` returns (until it returns none) are
+    staged with the batch's before any feature frame is computed; every stream's reports
+    (a hostile one in the mix, the real matcher) are those of the same messages in one batch."""
+    cmu = load_motion(sample_dir / "cmu" / "13_11.bvh")
+    streams = [[P.encode(m) for m in stream_messages([clips[i % 2]], f"s{i}")] for i in range(3)]
+    streams.append(_hostile_stream(clips[::-1], cmu))
+    mixed = []
+    for i in range(max(map(len, streams))):
+        mixed += [s[i] for s in streams if i < len(s)]
+    sizes = (1, 7, 64, 3, 256, 2)
+    ref = _in_batches(Daemon(sample_index, clock=lambda: 0.0), mixed, sizes)
+    d = Daemon(sample_index, clock=lambda: 0.0)
+    flat, calls, i, k = [], [], 0, 0
+    with np.errstate(all="ignore"):
+        while i < len(mixed):
+            n = sizes[k % len(sizes)]
+            part = mixed[i : i + n]
+            pieces = [part[j : j + 2] for j in range(1, len(part), 2)]  # the rest of the batch, two at a time
+            calls.append(0)
+
+            def more(pieces: list = pieces) -> list[bytes]:
+                calls[-1] += 1
+                return pieces.pop(0) if pieces else []
+
+            flat += d.handle_batch(part[:1], more=more)
+            assert not pieces and calls[-1] == (len(part) - 1 + 1) // 2 + 1  # called until it had none
+            i, k = i + n, k + 1
+    for sid in ["s0", "s1", "s2", "b"]:
+        assert _reports_of(flat, sid) == _reports_of(ref, sid), sid
+    assert sum(r["type"] == "best" for r in flat) >= 10 and any(r["type"] == "error" for r in flat)
+    assert d.timings.batches == k and d.timings.batch_messages.n == k

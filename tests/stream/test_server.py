@@ -180,3 +180,72 @@ def test_debug_timing_stamps_survive_the_socket_in_order_and_health_has_gc_pause
             push.close(0)
             sub.close(0)
     assert timer._callback not in gc.callbacks
+
+
+class _ArrivingSocket:
+    """A PULL socket stand-in: ``first`` is waiting; ``later`` arrives right after the
+    first read that found the socket empty (the rest of a burst, sent while the
+    daemon decoded the first part)."""
+
+    def __init__(self, first: list[bytes], later: list[bytes]):
+        self.queue, self.later = list(first), list(later)
+
+    def recv(self, flags: int = 0) -> bytes:
+        if self.queue:
+            return self.queue.pop(0)
+        self.queue, self.later = self.later, []
+        raise zmq.Again()
+
+
+@pytest.mark.parametrize("top_up", [True, False])
+def test_a_burst_that_arrives_while_a_batch_is_decoded_joins_it_before_its_features(sample_dir, top_up):
+    """SocketSettings.top_up: what arrives while a poll batch is decoded is read into it
+    before its feature frames are computed (one handle_batch for the whole burst); off,
+    the rest waits for the next poll. The reports are the same either way."""
+    from torquematch.stream.replay import stream_messages
+
+    clip = load_motion(sample_dir / "hdm05" / "HDM_dg_squat1Reps_033_120.amc")
+    streams = [[P.encode(m) for m in stream_messages([clip], f"s{i}") if m["type"] != "end"][:60] for i in range(3)]
+    hellos = [s[0] for s in streams]
+    frames = [m for group in zip(*[s[1:] for s in streams]) for m in group]
+    frames = frames[: len(frames) // 6 * 6]
+
+    def run(top: bool) -> tuple[list[dict], list[int]]:
+        daemon = Daemon(FakeIndex(), matcher_factory=FakeMatcher, debug_features=True, clock=lambda: 0.0)
+        batches: list[int] = []
+        handle = daemon.handle_batch
+
+        def counting(messages, emit=None, more=None):
+            got = [len(messages)]
+            wrapped = None
+            if more is not None:
+
+                def wrapped():
+                    extra = more()
+                    got[0] += len(extra)
+                    return extra
+
+            out = handle(messages, emit, wrapped)
+            batches.append(got[0])
+            return out
+
+        daemon.handle_batch = counting
+        reports: list[dict] = []
+        with Server(daemon, LOOPBACK, LOOPBACK, settings=SocketSettings(top_up=top)) as server:
+            server.emit = reports.extend
+            served = server.dispatch(_ArrivingSocket(hellos, []), 1000)
+            for i in range(0, len(frames), 6):  # bursts of 6: 2 read first, 4 arrive during their decoding
+                sock = _ArrivingSocket(frames[i : i + 2], frames[i + 2 : i + 6])
+                served += server.dispatch(sock, 1000)
+                served += server.dispatch(sock, 1000)  # the next poll: what is still waiting
+        assert served == len(hellos) + len(frames)
+        return reports, batches
+
+    reports, batches = run(top_up)
+    ref, _ = run(not top_up)
+    for sid in ("s0", "s1", "s2"):
+        mine = [(r["type"], r.get("frame_index")) for r in reports if r.get("stream") == sid]
+        theirs = [(r["type"], r.get("frame_index")) for r in ref if r.get("stream") == sid]
+        assert mine == theirs and sum(t == "features" for t, _ in mine) > 10
+    bursts = batches[1:]
+    assert bursts == ([6] * (len(frames) // 6) if top_up else [2, 4] * (len(frames) // 6))
