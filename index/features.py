@@ -315,6 +315,7 @@ def _physics_from_derivatives(
     )
 
 
+_UP = np.array([0.0, 1.0, 0.0])
 _JOINT_INDEX = {j: i for i, j in enumerate(JOINTS)}
 _LM_INDEX = {n: i for i, n in enumerate(LANDMARKS)}
 
@@ -328,8 +329,7 @@ def heading_frames(landmarks_m: np.ndarray, floor_m: np.ndarray) -> tuple[np.nda
     left = (lm[:, _LM_INDEX["l_hip"]] - lm[:, _LM_INDEX["r_hip"]]) + (
         lm[:, _LM_INDEX["l_shoulder"]] - lm[:, _LM_INDEX["r_shoulder"]]
     )
-    up = np.array([0.0, 1.0, 0.0])
-    fwd = np.cross(left, up)
+    fwd = dyn.cross(left, _UP)  # np.cross's products and differences without its fixed overhead: the same bits
     fwd[:, 1] = 0.0
     norm = np.linalg.norm(fwd, axis=1, keepdims=True)
     fwd = np.where(norm > 1e-9, fwd / np.maximum(norm, 1e-300), np.array([0.0, 0.0, 1.0]))

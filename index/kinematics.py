@@ -465,5 +465,5 @@ def heading_axes(facing: np.ndarray) -> np.ndarray:
     (F, 3, 3) rows x (the body's left, up x facing), y (up), z (facing).
     """
     up = np.array([0.0, 1.0, 0.0])
-    x = np.cross(up, facing)
+    x = _cross(up, facing)  # np.cross's arithmetic, without its fixed overhead (live batches are a few frames)
     return np.stack([x, np.broadcast_to(up, x.shape), facing], axis=1)
