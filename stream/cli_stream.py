@@ -79,6 +79,14 @@ def _serve_args(p: argparse.ArgumentParser) -> None:
         "decoded joins it, so a burst of many streams' frames is not split)",
     )
     p.add_argument(
+        "--coalesce-ms",
+        type=float,
+        default=0.5,
+        metavar="MS",
+        help="with the top-up, a batch with feature frames to compute waits this long for the rest of a burst "
+        "when nothing more is there yet (at most 4x per batch; default 0.5, 0: never)",
+    )
+    p.add_argument(
         "--debug-timing",
         action="store_true",
         help="features reports (--debug-features) carry when their frame was read, matched and published "
@@ -334,7 +342,12 @@ def _serve_sockets(daemon: Any, args: argparse.Namespace, executor: Any = None) 
         # 10k poses (measured). Until it is there the banks run numpy: the same reports, bit for bit.
         on_ready=lambda _ready: spring_kernel.preload(),
         executor=executor,
-        settings=SocketSettings(early_reports=args.early_reports, top_up=not args.no_top_up),
+        settings=SocketSettings(
+            early_reports=args.early_reports,
+            top_up=not args.no_top_up,
+            coalesce_s=max(0.0, args.coalesce_ms) / 1e3,
+            coalesce_max_s=4 * max(0.0, args.coalesce_ms) / 1e3,
+        ),
         zmq_in=args.zmq_in,
         pub=args.pub,
         osc_in_port=args.osc_in,

@@ -568,7 +568,7 @@ class Daemon:
         self,
         messages: list[bytes],
         emit: Callable[[list[dict]], None] | None = None,
-        more: Callable[[], list[bytes]] | None = None,
+        more: Callable[[bool], list[bytes]] | None = None,
     ) -> list[dict]:
         """Several encoded wire messages (those ready in one poll) -> reports,
         the feature frames of all of them computed together.
@@ -591,19 +591,21 @@ class Daemon:
         reports leave before the rest of a big batch is computed; the returned
         list is then empty.
 
-        ``more``: called once the messages are staged, before any feature
-        frame is computed; the messages it returns (those that arrived
-        meanwhile: the rest of a burst of many streams' frames sent at one
-        instant) join the batch, and it is called again until it returns none.
-        Otherwise a burst split by a poll that woke on its first message waits,
-        in part, for the whole computation of the part read first."""
+        ``more(pending)``: called once the messages are staged, before any
+        feature frame is computed (``pending``: some are to be computed, so
+        that waiting a moment for the rest of a burst pays); the messages it
+        returns (those that arrived meanwhile: the rest of a burst of many
+        streams' frames sent at one instant) join the batch, and it is called
+        again until it returns none. Otherwise a burst split by a poll that
+        woke on its first message waits, in part, for the whole computation
+        of the part read first, which then also runs twice."""
         t0, c0 = time.perf_counter(), time.thread_time()
         self._trace = {} if self.debug_timing else None
         self._batch_frames = self._batch_features = self._batch_best = 0
         out = self._stage_messages(messages)
         n_messages = len(messages)
         while more is not None:
-            extra = more()
+            extra = more(self._features_pending())
             if not extra:
                 break
             n_messages += len(extra)
@@ -630,6 +632,14 @@ class Daemon:
                         **{k: round(v, 2) if isinstance(v, float) else v for k, v in self._trace.items()}})  # fmt: skip
         self._trace = None
         return out
+
+    def _features_pending(self) -> bool:
+        """Whether the staged frames complete a feature frame to compute (the batch's costly part)."""
+        for st in self._staged.values():
+            w = st.window
+            if getattr(w.features, "n_staged", 0) or getattr(w, "_ready", None):
+                return True
+        return False
 
     def _stage_messages(self, messages: list[bytes]) -> list[dict]:
         """Decode, check and dispatch encoded messages in order, their frames

@@ -61,6 +61,11 @@ class SocketSettings:
     # before a batch's feature frames are computed, read what arrived while it was decoded (the rest of a
     # burst of many streams' frames sent at one instant) into it: not left waiting for the whole batch
     top_up: bool = True
+    # and when the batch has feature frames to compute and nothing more is there yet, wait this long (s) for
+    # the rest of such a burst (a poll that woke on its first message finds the others still in transit),
+    # at most coalesce_max_s per batch; 0: never wait
+    coalesce_s: float = 0.0005
+    coalesce_max_s: float = 0.002
 
 
 def _takes_more(daemon: Any) -> bool:
@@ -265,18 +270,41 @@ class Server:
             batch: list[bytes] = []
             more = self._read(sock, batch, cap)
             if batch:
-                top_up = None
-                if self.settings.top_up and more is False:  # the socket was emptied: what arrives next joins
-
-                    def top_up(got: list = batch, cap: int = cap) -> list[bytes]:
-                        extra: list[bytes] = []
-                        self._read(sock, extra, cap - len(got))
-                        got.extend(extra)  # counted in n below
-                        return extra
-
+                # the socket was emptied: what arrives while the batch is decoded joins it (SocketSettings.top_up)
+                top_up = self._top_up(sock, batch, cap) if self.settings.top_up and more is False else None
                 self.emit(self._submit(list(batch), top_up))
             n += len(batch)
         return n
+
+    def _top_up(self, sock: Any, got: list[bytes], cap: int) -> Callable[[bool], list[bytes]]:
+        """A batch's ``more`` for ``Daemon.handle_batch``: what waits on ``sock`` now, up to ``cap``
+        messages in all (appended to ``got`` too, so the caller counts them); with feature frames
+        ``pending`` and nothing there yet, what arrives within ``coalesce_s`` (``coalesce_max_s`` in all)."""
+        settings = self.settings
+        until: list[float | None] = [None]  # the batch's coalescing deadline, set by its first wait
+
+        def more(pending: bool = False) -> list[bytes]:
+            extra: list[bytes] = []
+            self._read(sock, extra, cap - len(got))
+            if not extra and pending and settings.coalesce_s > 0 and len(got) < cap:
+                now = time.monotonic()
+                if until[0] is None:
+                    until[0] = now + settings.coalesce_max_s
+                self._await(sock, extra, cap - len(got), min(now + settings.coalesce_s, until[0]))
+            got.extend(extra)
+            return extra
+
+        return more
+
+    @classmethod
+    def _await(cls, sock: Any, into: list[bytes], cap: int, until: float) -> None:
+        """Read what arrives on ``sock`` until ``until`` (time.monotonic()), returning at the first
+        arrival; at least one try. A short sleep between tries (ZeroMQ's poll timeout is whole ms)."""
+        while True:
+            time.sleep(0.0001)
+            cls._read(sock, into, cap)
+            if into or time.monotonic() >= until:
+                return
 
     @staticmethod
     def _read(sock: Any, into: list[bytes], cap: int) -> bool:

@@ -28,7 +28,9 @@ machine line and the load average are printed with them).
    streams (held-out clips, 120 Hz input), peers at 8 streams: exact cKDTree
    (today's floor) and ``all_patterns=True`` (no gating).
 6. ``latency``: p50/p99 frame in -> feature report out through ZeroMQ at 8
-   real-time streams (tools/bench_stream.py's client).
+   real-time streams (tools/bench_stream.py's client), with phase-aligned
+   senders (every stream's feature frame in the same instant, the worst case)
+   and with spread ones (stream i i mod 4 input frames late); ``--latency-phases``.
 7. ``accuracy``: live recognition of the held-out actor's clips (one stream,
    in-process), the peers at the largest size.
 
@@ -657,15 +659,17 @@ def measure_latency(ctx: Ctx) -> None:
     clips = _held_out_clips(ctx)[:8]
     rows = []
     say("\nlatency through ZeroMQ, 8 real-time 120 Hz streams, frame in -> feature report out")
+    phases = [p for p in ctx.args.latency_phases.split(",") if p]
     for size, path in sorted(ctx.paths.items()):
-        r = bench_latency(path, clips, 8, ctx.args.latency_s)
-        rows.append({"size": size, **r})
-        say(
-            f"  {size:>8} poses: p50 {r['p50_ms']:.1f} ms, p99 {r['p99_ms']:.1f} ms, max {r['max_ms']:.1f} ms "
-            f"({r['received']} of {r['expected']} feature frames)"
-        )
-        for line in latency_lines(r):
-            say(line)
+        for phase in phases:  # sync: every stream's feature frame at one instant; spread: i mod 4 frames late
+            r = bench_latency(path, clips, 8, ctx.args.latency_s, phase=phase)
+            rows.append({"size": size, "phase": phase, **r})
+            say(
+                f"  {size:>8} poses, senders {phase}: p50 {r['p50_ms']:.1f} ms, p99 {r['p99_ms']:.1f} ms, "
+                f"max {r['max_ms']:.1f} ms ({r['received']} of {r['expected']} feature frames)"
+            )
+            for line in latency_lines(r):
+                say(line)
     ctx.results["latency"] = rows
 
 
@@ -741,6 +745,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--streams", type=int, default=8, help="live streams of held-out clips for knnstream")
     ap.add_argument("--frames", type=int, default=4000, help="input frames per throughput run (all streams)")
     ap.add_argument("--latency-s", type=float, default=10.0, help="seconds of capture per latency stream")
+    ap.add_argument(
+        "--latency-phases",
+        default="sync,spread",
+        help="latency senders: sync (phase-aligned, the worst case), spread (i mod 4 input frames late), or both",
+    )
     ap.add_argument("--json", help="write every figure to this file")
     args = ap.parse_args(argv)
     args.sizes = [int(s) for s in args.sizes.split(",") if s]

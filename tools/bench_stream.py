@@ -292,6 +292,8 @@ def bench_latency(
     old way): frames 0.5 s after the hellos, the start-up in the figures."""
     import zmq
 
+    if phase not in ("sync", "spread"):
+        raise ValueError(f"phase must be 'sync' or 'spread', got {phase!r}")
     opts = ["--debug-features", *(["--debug-timing"] if timing else []), "--health", "1", *(extra or [])]
     serve, ready = _start_serve(db, opts, python)
     clock = time.monotonic  # the daemon's t_read/t_done/t_out are time.monotonic() too
@@ -521,6 +523,11 @@ def main() -> int:
     ap.add_argument("--quick", action="store_true", help="only the bd+bk index, 1 and 8 streams")
     ap.add_argument("--streams", default="1,8,32,64", help="stream counts of the throughput runs")
     ap.add_argument("--latency-streams", default="8", help="stream counts of the real-time latency runs")
+    ap.add_argument(
+        "--phases",
+        default="sync,spread",
+        help="latency senders: sync (every stream's feature frame at one instant, the worst case), spread",
+    )
     ap.add_argument("--indexes", default="bd,bd+bk+dg", help="actor sets of the indexes, e.g. bd,bd+bk,bd+bk+dg")
     ap.add_argument(
         "--index-file",
@@ -581,10 +588,11 @@ def main() -> int:
     lat_streams = [1, 2] if args.quick else [int(x) for x in args.latency_streams.split(",")]
     for db in dbs:
         idx = load_index(str(db))
-        for n in lat_streams:
-            r = bench_latency(db, clips, n, args.seconds)
+        for n, phase in [(n, p) for n in lat_streams for p in args.phases.split(",") if p]:
+            r = bench_latency(db, clips, n, args.seconds, phase=phase)
             print(
-                f"  index {db.stem:22s} {idx.n_poses:6d} poses, {n} stream(s): p50 {r['p50_ms']:6.2f} ms  "
+                f"  index {db.stem:22s} {idx.n_poses:6d} poses, {n} stream(s), senders {phase}: "
+                f"p50 {r['p50_ms']:6.2f} ms  "
                 f"p99 {r['p99_ms']:7.2f} ms  max {r['max_ms']:7.1f} ms "
                 f" ({r['received']}/{r['expected']} feature frames)",
                 flush=True,

@@ -515,7 +515,7 @@ def test_messages_handed_in_by_more_join_the_batch_with_the_same_reports(sample_
     sizes = (1, 7, 64, 3, 256, 2)
     ref = _in_batches(Daemon(sample_index, clock=lambda: 0.0), mixed, sizes)
     d = Daemon(sample_index, clock=lambda: 0.0)
-    flat, calls, i, k = [], [], 0, 0
+    flat, calls, pendings, i, k = [], [], [], 0, 0
     with np.errstate(all="ignore"):
         while i < len(mixed):
             n = sizes[k % len(sizes)]
@@ -523,8 +523,9 @@ def test_messages_handed_in_by_more_join_the_batch_with_the_same_reports(sample_
             pieces = [part[j : j + 2] for j in range(1, len(part), 2)]  # the rest of the batch, two at a time
             calls.append(0)
 
-            def more(pieces: list = pieces) -> list[bytes]:
+            def more(pending: bool, pieces: list = pieces) -> list[bytes]:
                 calls[-1] += 1
+                pendings.append(pending)
                 return pieces.pop(0) if pieces else []
 
             flat += d.handle_batch(part[:1], more=more)
@@ -534,3 +535,4 @@ def test_messages_handed_in_by_more_join_the_batch_with_the_same_reports(sample_
         assert _reports_of(flat, sid) == _reports_of(ref, sid), sid
     assert sum(r["type"] == "best" for r in flat) >= 10 and any(r["type"] == "error" for r in flat)
     assert d.timings.batches == k and d.timings.batch_messages.n == k
+    assert any(pendings) and not all(pendings)  # told whether feature frames wait to be computed

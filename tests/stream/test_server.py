@@ -183,25 +183,36 @@ def test_debug_timing_stamps_survive_the_socket_in_order_and_health_has_gc_pause
 
 
 class _ArrivingSocket:
-    """A PULL socket stand-in: ``first`` is waiting; ``later`` arrives right after the
-    first read that found the socket empty (the rest of a burst, sent while the
-    daemon decoded the first part)."""
+    """A PULL socket stand-in: ``first`` is waiting; ``later`` arrives at the
+    ``empty``-th read that finds the socket empty (1: after the first such read, the
+    rest of a burst sent while the daemon decoded the first part; 2: at the next
+    try, one still in transit), whenever that read happens (no timing)."""
 
-    def __init__(self, first: list[bytes], later: list[bytes]):
-        self.queue, self.later = list(first), list(later)
+    def __init__(self, first: list[bytes], later: list[bytes], empty: int = 1):
+        self.queue, self.later, self.empty = list(first), list(later), empty
 
     def recv(self, flags: int = 0) -> bytes:
-        if self.queue:
-            return self.queue.pop(0)
-        self.queue, self.later = self.later, []
-        raise zmq.Again()
+        if not self.queue:
+            self.empty -= 1
+            if self.empty <= 0 and self.later:
+                self.queue, self.later = self.later, []
+                if self.empty < 0:  # (empty 2:) this very read finds it
+                    return self.queue.pop(0)
+            raise zmq.Again()
+        return self.queue.pop(0)
 
 
-@pytest.mark.parametrize("top_up", [True, False])
-def test_a_burst_that_arrives_while_a_batch_is_decoded_joins_it_before_its_features(sample_dir, top_up):
+@pytest.mark.parametrize(
+    "top_up, empty, coalesce_s, joined",
+    [(True, 1, 0.0, True), (False, 1, 0.0, False), (True, 2, 0.0, False), (True, 2, 0.001, True)],
+)
+def test_a_burst_that_arrives_while_a_batch_is_decoded_joins_it_before_its_features(
+    sample_dir, top_up, empty, coalesce_s, joined
+):
     """SocketSettings.top_up: what arrives while a poll batch is decoded is read into it
     before its feature frames are computed (one handle_batch for the whole burst); off,
-    the rest waits for the next poll. The reports are the same either way."""
+    the rest waits for the next poll. What is still in transit then (``empty`` 2) joins
+    only with a coalescing wait (``coalesce_s``). The reports are the same either way."""
     from torquematch.stream.replay import stream_messages
 
     clip = load_motion(sample_dir / "hdm05" / "HDM_dg_squat1Reps_033_120.amc")
@@ -210,9 +221,12 @@ def test_a_burst_that_arrives_while_a_batch_is_decoded_joins_it_before_its_featu
     frames = [m for group in zip(*[s[1:] for s in streams]) for m in group]
     frames = frames[: len(frames) // 6 * 6]
 
-    def run(top: bool) -> tuple[list[dict], list[int]]:
+    first_pending: list[bool] = []  # per batch of the run: the daemon had feature frames to compute
+
+    def run(top: bool, empty: int = 1, coalesce_s: float = 0.0) -> tuple[list[dict], list[int]]:
         daemon = Daemon(FakeIndex(), matcher_factory=FakeMatcher, debug_features=True, clock=lambda: 0.0)
         batches: list[int] = []
+        first_pending.clear()
         handle = daemon.handle_batch
 
         def counting(messages, emit=None, more=None):
@@ -220,8 +234,10 @@ def test_a_burst_that_arrives_while_a_batch_is_decoded_joins_it_before_its_featu
             wrapped = None
             if more is not None:
 
-                def wrapped():
-                    extra = more()
+                def wrapped(pending: bool):
+                    if got[0] == len(messages):  # the first call: do the first part's frames complete features?
+                        first_pending.append(pending)
+                    extra = more(pending)
                     got[0] += len(extra)
                     return extra
 
@@ -231,21 +247,29 @@ def test_a_burst_that_arrives_while_a_batch_is_decoded_joins_it_before_its_featu
 
         daemon.handle_batch = counting
         reports: list[dict] = []
-        with Server(daemon, LOOPBACK, LOOPBACK, settings=SocketSettings(top_up=top)) as server:
+        settings = SocketSettings(top_up=top, coalesce_s=coalesce_s, coalesce_max_s=4 * coalesce_s)
+        with Server(daemon, LOOPBACK, LOOPBACK, settings=settings) as server:
             server.emit = reports.extend
             served = server.dispatch(_ArrivingSocket(hellos, []), 1000)
             for i in range(0, len(frames), 6):  # bursts of 6: 2 read first, 4 arrive during their decoding
-                sock = _ArrivingSocket(frames[i : i + 2], frames[i + 2 : i + 6])
+                sock = _ArrivingSocket(frames[i : i + 2], frames[i + 2 : i + 6], empty)
                 served += server.dispatch(sock, 1000)
                 served += server.dispatch(sock, 1000)  # the next poll: what is still waiting
         assert served == len(hellos) + len(frames)
         return reports, batches
 
-    reports, batches = run(top_up)
-    ref, _ = run(not top_up)
+    ref, _ = run(False)
+    reports, batches = run(top_up, empty, coalesce_s)
     for sid in ("s0", "s1", "s2"):
         mine = [(r["type"], r.get("frame_index")) for r in reports if r.get("stream") == sid]
         theirs = [(r["type"], r.get("frame_index")) for r in ref if r.get("stream") == sid]
         assert mine == theirs and sum(t == "features" for t, _ in mine) > 10
     bursts = batches[1:]
-    assert bursts == ([6] * (len(frames) // 6) if top_up else [2, 4] * (len(frames) // 6))
+    if coalesce_s > 0:  # it waits only for a batch with feature frames to compute (the costly part)
+        pending = first_pending[1:]  # one per batch, as bursts
+        assert len(pending) == len(bursts) and 6 in bursts and 2 in bursts
+        assert all(p for n, p in zip(bursts, pending) if n == 6) and not any(
+            p for n, p in zip(bursts, pending) if n == 2
+        )
+    else:
+        assert bursts == ([6] * (len(frames) // 6) if joined else [2, 4] * (len(frames) // 6))
