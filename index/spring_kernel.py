@@ -75,6 +75,13 @@ def _load() -> None:
     try:
         import numpy as np
 
+        # numba colours its error messages with colorama whenever colorama is importable (importing
+        # Ray puts its vendored copy on sys.path), and each message it builds, thousands per compile,
+        # calls colorama's init()/deinit(), which replace sys.stdout and sys.stderr. From this
+        # background thread that races the main thread's own swaps (pytest's capture, a host's
+        # redirect_stdout) and puts a stale stream back: the main thread's output goes astray. Plain
+        # messages instead; only effective before numba's first import, so set before ours.
+        os.environ.setdefault("NUMBA_DISABLE_ERROR_MESSAGE_HIGHLIGHTING", "1")
         from . import _spring_jit as k
 
         # one call each with the bank's dtypes: compiles (first time) or loads the cached machine code.

@@ -11,6 +11,12 @@ from pathlib import Path
 
 import pytest
 
+# Before any test imports numba: no colorama-coloured numba messages, whose init()/deinit() swap
+# sys.stdout/sys.stderr and, from the kernel's loading thread, raced pytest's capture (the package
+# sets this too when it loads the kernel, see tests/index/test_spring_kernel_streams.py; here it
+# also covers a test importing numba itself first).
+os.environ.setdefault("NUMBA_DISABLE_ERROR_MESSAGE_HIGHLIGHTING", "1")
+
 REPO = Path(__file__).resolve().parents[1]
 SAMPLE = REPO / "data" / "sample"
 
