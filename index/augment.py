@@ -37,6 +37,7 @@ import numpy as np
 from .errors import MotionFormatError
 from .kinematics import resample_times
 from .motion import Motion, Skeleton
+from .progress import STDERR
 
 #: Duration factors of the time-warped copies (0.8x to 1.25x).
 DEFAULT_WARPS = (0.8, 0.9, 1.1, 1.25)
@@ -275,7 +276,7 @@ def augmented_features(
     mirrored: bool = True,
     warp_mirrored: bool = True,
     jobs: int = 2,
-    progress: TextIO | None = sys.stderr,
+    progress: TextIO | None = STDERR,
 ) -> tuple[list[np.ndarray], list[dict], list[tuple[str, str]]]:
     """Features (F_i, D) float32 and records of every file and its copies.
 

@@ -39,6 +39,7 @@ from .errors import LabelFileError, TorquematchError, UsageError
 from .io import read_json_or_text
 from .matching import ModelSettings, compute_matching
 from .neighbours import COVER_CAP, COVER_RADIUS, cover_poses
+from .progress import STDERR
 from .store import DEFAULT_SCALING, TorqueIndex, config_to_dict, save_index
 
 # ---------------------------------------------------------------------------
@@ -218,7 +219,7 @@ def compute_features(
     config: Any,
     labels: dict[str, str] | str | os.PathLike | None = None,
     jobs: int = 2,
-    progress: TextIO | None = sys.stderr,
+    progress: TextIO | None = STDERR,
     files: Sequence[tuple[Path, str]] | None = None,
     feature_sets: Sequence[str] | None = None,
     ray: str | None = None,
@@ -301,7 +302,7 @@ def build_index(
     labels: dict[str, str] | str | os.PathLike | None = None,
     jobs: int = 2,
     scaling: str = DEFAULT_SCALING,
-    progress: TextIO | None = sys.stderr,
+    progress: TextIO | None = STDERR,
     matching: ModelSettings | None = None,
     ray: str | None = None,
 ) -> tuple[TorqueIndex, BuildReport]:

@@ -30,7 +30,6 @@ from __future__ import annotations
 
 import json
 import os
-import sys
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -40,6 +39,7 @@ from typing import Any, TextIO
 import numpy as np
 
 from .errors import UsageError
+from .progress import STDERR
 from .search import DEFAULT_DISTANCE, DistanceParams, candidate_motions, rank_motions
 from .store import DEFAULT_SCALING, TorqueIndex
 
@@ -151,7 +151,7 @@ def evaluate(
     knn_k: int = 16,
     scaling: str = DEFAULT_SCALING,
     params: DistanceParams = DEFAULT_DISTANCE,
-    progress: TextIO | None = sys.stderr,
+    progress: TextIO | None = STDERR,
     feature_set: str | None = None,
 ) -> EvalResult:
     """Run the retrieval experiment on labelled motions.

@@ -1,0 +1,29 @@
+"""Where the long jobs (build, augment, evaluate) write their progress lines
+by default: ``STDERR``, the process's ``sys.stderr`` at the moment a line is
+written. A default argument ``progress=sys.stderr`` would instead keep the
+stream of import time: one later replaced (a test's capture, a host's
+``redirect_stderr``, a closed file) would still receive them."""
+
+from __future__ import annotations
+
+import io
+import sys
+
+__all__ = ["STDERR"]
+
+
+class _CurrentStderr(io.TextIOBase):
+    """A text stream that forwards to whatever ``sys.stderr`` is when written to."""
+
+    def write(self, text: str) -> int:
+        return sys.stderr.write(text)
+
+    def flush(self) -> None:
+        sys.stderr.flush()
+
+    def __repr__(self) -> str:
+        return "<sys.stderr, looked up at each write>"
+
+
+#: the default ``progress`` stream of ``compute_features``, ``build_index``, ``augmented_features``, ``evaluate``
+STDERR = _CurrentStderr()
