@@ -336,28 +336,64 @@ def parse_frame(obj: dict, hello: Hello) -> Frame:
     has_q = "rotations" in obj or "root_pos" in obj
     if has_ch == has_q:
         raise ProtocolError("bad_schema", "a frame carries either 'channels' or 'root_pos' + 'rotations'", sid)
-    skel = hello.skeleton
     if has_ch:
         ch = _float_array(obj["channels"], (hello.layout.n_channels,), "channels", sid)
         rot, pos = hello.layout.to_local(ch[None])
         return Frame(sid, seq, t, rot[0], pos[0])
-    order = hello.bone_order
-    n_rot = len(order) if order is not None else skel.n_joints
+    n_rot = _n_rotations(hello)
     root = _float_array(_req(obj, "root_pos", sid), (3,), "root_pos", sid)
     q = _float_array(_req(obj, "rotations", sid), (n_rot, 4), "rotations", sid)
-    norms = np.sqrt(np.einsum("ij,ij->i", q, q))
-    if (np.abs(norms - 1.0) > 1e-3).any():
+    norms, q = _normalised(q)
+    if _off_unit(norms).any():
         bad = int(np.argmax(np.abs(norms - 1.0)))
         raise ProtocolError("bad_value", f"rotation {bad} is not a unit quaternion (norm {norms[bad]:.6g})", sid)
-    q = q / norms[:, None]
-    rot = q[order] if order is not None else q
-    if "positions" in obj:
-        lp = _float_array(obj["positions"], (n_rot, 3), "positions", sid) * hello.length_unit_m
-        pos = lp[order] if order is not None else lp
+    lp = _float_array(obj["positions"], (n_rot, 3), "positions", sid)[None] if "positions" in obj else None
+    rot, pos = _local_pose(hello, root[None], q[None], lp)
+    return Frame(sid, seq, t, rot[0], pos[0])
+
+
+# The quaternion form's conversion, shared by parse_frame (one frame) and parse_frames (a batch) so that
+# the two agree bit for bit: the same operations on the same rows, whatever the batch size.
+
+#: a rotation whose quaternion norm is further than this from 1 is rejected (not silently normalised)
+UNIT_QUATERNION_TOLERANCE = 1e-3
+
+
+def _n_rotations(hello: Hello) -> int:
+    """How many rotations (and local translations) a quaternion-form frame of ``hello``'s stream carries."""
+    return len(hello.bone_order) if hello.bone_order is not None else hello.skeleton.n_joints
+
+
+def _normalised(q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(N, 4) quaternions -> (their norms (N,), the quaternions divided by them (N, 4))."""
+    norms = np.sqrt(np.einsum("ij,ij->i", q, q))
+    with np.errstate(divide="ignore", invalid="ignore"):  # a zero norm: the caller rejects that frame
+        return norms, q / norms[:, None]
+
+
+def _off_unit(norms: np.ndarray) -> np.ndarray:
+    """True where a quaternion's norm is not 1 within ``UNIT_QUATERNION_TOLERANCE``."""
+    return np.abs(norms - 1.0) > UNIT_QUATERNION_TOLERANCE
+
+
+def _local_pose(
+    hello: Hello, root: np.ndarray, rot: np.ndarray, positions: np.ndarray | None
+) -> tuple[np.ndarray, np.ndarray]:
+    """k frames' local pose in the Motion conventions from the sender's: ``root`` (k, 3) and
+    ``positions`` (k, n, 3) local translations in file units (None: the skeleton's rest offsets),
+    ``rot`` (k, n, 4) unit quaternions, both in the sender's bone order (``hello.bone_order``).
+    Returns (local rotations (k, J, 4), local positions (k, J, 3) m) in skeleton order."""
+    order = hello.bone_order
+    if positions is not None:
+        pos = positions * hello.length_unit_m
+        if order is not None:
+            pos = pos[:, order]
     else:
-        pos = skel.offsets_m.copy()
-    pos[0] = root * hello.length_unit_m
-    return Frame(sid, seq, t, rot, pos)
+        pos = np.repeat(hello.skeleton.offsets_m[None], len(root), axis=0)
+    if order is not None:
+        rot = rot[:, order]
+    pos[:, 0] = root * hello.length_unit_m
+    return rot, pos
 
 
 def _plain_array(value: Any, n: int) -> bool:
@@ -392,9 +428,7 @@ def parse_frames(
     if not objs:
         return out
     hello = hellos[0]
-    skel = hello.skeleton
-    order = hello.bone_order
-    n_rot = len(order) if order is not None else skel.n_joints
+    n_rot = _n_rotations(hello)
     n_ch = hello.layout.n_channels
     # form -> (positions in objs, their arrays): channels; root + rotations; root + rotations + positions
     groups: dict[str, tuple[list[int], list[tuple]]] = {"ch": ([], []), "q": ([], []), "qp": ([], [])}
@@ -431,24 +465,17 @@ def parse_frames(
             else:
                 root = np.concatenate([a[0].reshape(-1) for a in arrays]).reshape(k, 3)
                 q = np.concatenate([a[1].reshape(-1) for a in arrays]).reshape(k * n_rot, 4)
-                norms = np.sqrt(np.einsum("ij,ij->i", q, q))  # parse_frame's arithmetic, row by row
+                norms, unit = _normalised(q)
                 ok = (
                     np.isfinite(root).all(axis=1)
                     & np.isfinite(q).reshape(k, -1).all(axis=1)
-                    & ~(np.abs(norms - 1.0) > 1e-3).reshape(k, n_rot).any(axis=1)
+                    & ~_off_unit(norms).reshape(k, n_rot).any(axis=1)
                 )
-                rot = (q / norms[:, None]).reshape(k, n_rot, 4)
-                if order is not None:
-                    rot = rot[:, order]
+                lp = None
                 if form == "qp":
                     lp = np.concatenate([a[2].reshape(-1) for a in arrays]).reshape(k, n_rot, 3)
                     ok &= np.isfinite(lp).reshape(k, -1).all(axis=1)
-                    pos = lp * hello.length_unit_m
-                    if order is not None:
-                        pos = pos[:, order]
-                else:
-                    pos = np.repeat(skel.offsets_m[None], k, axis=0)
-                pos[:, 0] = root * hello.length_unit_m
+                rot, pos = _local_pose(hello, root, unit.reshape(k, n_rot, 4), lp)
             if max_position_m is not None:
                 ok &= ~implausible_poses(pos, max_position_m)
         for j in np.flatnonzero(ok).tolist():
