@@ -47,6 +47,7 @@ from __future__ import annotations
 
 import hashlib
 import time
+from collections import Counter
 from dataclasses import asdict, dataclass, field, fields
 from types import SimpleNamespace
 from typing import TYPE_CHECKING, Any, Protocol
@@ -73,6 +74,10 @@ __all__ = [
     "pick_stable",
     "top_per_motion",
     "PairScorer",
+    "PairKeys",
+    "motion_names",
+    "pattern_keys",
+    "same_scaling",
     "RunStats",
     "reusable_pairs",
     "SAMPLING_VERSION",
@@ -462,6 +467,47 @@ class RunStats:
 PairKey = tuple[str, str, int, int]  # (query motion name, pattern's motion name, offset, length)
 
 
+# What ties stored work (pair scores, kNN gating rows, confidence rows) to the motions and patterns
+# of another index: names, and the scaling. One definition for every reuse below.
+
+
+def motion_names(index: TorqueIndex) -> tuple[list[str], np.ndarray]:
+    """Each motion's name and (M,) bool: whether no other motion of the index
+    has it. Work is found again by name, so only a unique name's is reused."""
+    names = [str(m.get("name")) for m in index.motions]
+    counts = Counter(names)
+    return names, np.array([counts[n] == 1 for n in names], dtype=bool)
+
+
+def pattern_keys(names: list[str], pats: PatternSet, ids: np.ndarray | None = None) -> list[tuple[str, int, int]]:
+    """(motion name, offset, length) of patterns ``ids`` (default: all), what
+    identifies a pattern in another index; ``names`` from ``motion_names``."""
+    ids = np.arange(len(pats)) if ids is None else ids
+    return [(names[pats.motion[p]], int(pats.offset[p]), int(pats.length[p])) for p in ids.tolist()]
+
+
+def same_scaling(old: TorqueIndex, new: TorqueIndex) -> bool:
+    """Both indexes scale features the same, bit for bit (offset and scale): the
+    scaled features, hence every SPRING distance and kNN row, are then the same."""
+    return bool(np.array_equal(old.offset, new.offset) and np.array_equal(old.scale, new.scale))
+
+
+class PairKeys:
+    """``keys(q, p)``: the ``PairKey`` the score of query motion ``q`` against
+    pattern ``p`` is stored and reused under, or None when either motion's
+    name is not unique in ``index``."""
+
+    def __init__(self, index: TorqueIndex, pats: PatternSet):
+        self.names, self.unique = motion_names(index)
+        self.patterns = pattern_keys(self.names, pats)
+        self.pattern_unique = self.unique[pats.motion]
+
+    def __call__(self, q: int, p: int) -> PairKey | None:
+        if not (self.unique[q] and self.pattern_unique[p]):
+            return None
+        return (self.names[q], *self.patterns[p])
+
+
 class PairScorer:
     """Best whole-pattern d/m of warped queries against patterns: what both
     calibration runs are made of. A pair's score depends only on the query
@@ -480,21 +526,12 @@ class PairScorer:
         chunk: int = 256,
     ):
         self.index, self.pats, self.settings, self.chunk = index, pats, settings, chunk
-        self.names = [str(m.get("name")) for m in index.motions]
-        counts: dict[str, int] = {}
-        for n in self.names:
-            counts[n] = counts.get(n, 0) + 1
-        self.unique = np.array([counts[n] == 1 for n in self.names], dtype=bool)
+        self.pair_key = PairKeys(index, pats)
+        self.names, self.unique = self.pair_key.names, self.pair_key.unique  # the gate's reuse asks them too
         self.keys = motion_keys(index, settings.calibration_seed)
         self.cache: dict[PairKey, float] = dict(reuse or {})
         self.stats = RunStats()
         self._frames: dict[int, np.ndarray] = {}
-
-    def pair_key(self, q: int, p: int) -> PairKey | None:
-        m = int(self.pats.motion[p])
-        if not (self.unique[q] and self.unique[m]):
-            return None
-        return (self.names[q], self.names[m], int(self.pats.offset[p]), int(self.pats.length[p]))
 
     def frames(self, q: int) -> np.ndarray:
         """The warped query frames of motion ``q`` (the last one kept: the
@@ -715,13 +752,10 @@ def reusable_gate(old: TorqueIndex, new: TorqueIndex, settings: ModelSettings) -
     too) and every motion kept keep its actor group."""
     md = old.matching
     rec = md.record if md is not None else None
-    if rec is None or rec.gate is None or md.settings.run_key() != settings.run_key():
+    if rec is None or rec.gate is None or md.settings.run_key() != settings.run_key() or not same_scaling(old, new):
         return None
-    if not (np.array_equal(old.offset, new.offset) and np.array_equal(old.scale, new.scale)):
-        return None
-    on = [str(m.get("name")) for m in old.motions]
-    nn = [str(m.get("name")) for m in new.motions]
-    if len(set(on)) != len(on) or len(set(nn)) != len(nn):
+    (on, o_unique), (nn, n_unique) = motion_names(old), motion_names(new)
+    if not (o_unique.all() and n_unique.all()):
         return None
     og = actor_groups(*_labels_actors(old))
     ng = actor_groups(*_labels_actors(new))
@@ -780,22 +814,15 @@ def reusable_pairs(old: TorqueIndex, new: TorqueIndex, settings: ModelSettings) 
         return {}, f"its calibration record uses sampling version {md.sampling} (now {SAMPLING_VERSION})"
     if md.settings.run_key() != settings.run_key():
         return {}, "its calibration record was made with other run settings"
-    if not (np.array_equal(old.offset, new.offset) and np.array_equal(old.scale, new.scale)):
+    if not same_scaling(old, new):
         return {}, "the scaling changed"
-    rec, pats = md.record, md.patterns
-    names = [str(m.get("name")) for m in old.motions]
-    counts: dict[str, int] = {}
-    for n in names:
-        counts[n] = counts.get(n, 0) + 1
-    pk = [
-        (names[m], int(o), int(n)) for m, o, n in zip(pats.motion.tolist(), pats.offset.tolist(), pats.length.tolist())
-    ]
-    pu = [counts[names[m]] == 1 for m in pats.motion.tolist()]
+    rec = md.record
+    keys = PairKeys(old, md.patterns)
     out: dict[PairKey, float] = {}
 
     def put(q: int, p: int, v: float) -> None:
-        if q >= 0 and np.isfinite(v) and pu[p] and counts[names[q]] == 1:
-            out[(names[q], *pk[p])] = float(v)
+        if q >= 0 and np.isfinite(v) and (key := keys(q, p)) is not None:
+            out[key] = float(v)
 
     for p, (qs, vs) in enumerate(zip(rec.scale_queries.tolist(), rec.scale_scores.tolist())):
         for q, v in zip(qs, vs):
@@ -1074,21 +1101,16 @@ def reusable_rows(
         return {}
     if oc.fit.get("threshold") != float(threshold) or any(oc.fit.get(k) != v for k, v in live.items()):
         return {}
-    if not (np.array_equal(old.offset, new.offset) and np.array_equal(old.scale, new.scale)):
+    if not same_scaling(old, new):
         return {}
     try:
         old_scale = omd.calibration(old, omd.settings).scale
     except MatcherError:
         return {}
-    on = [str(m.get("name")) for m in old.motions]
-    nn = [str(m.get("name")) for m in new.motions]
-    if len(set(on)) != len(on) or len(set(nn)) != len(nn):
+    (on, o_unique), (nn, n_unique) = motion_names(old), motion_names(new)
+    if not (o_unique.all() and n_unique.all()):
         return {}
     orec, opats, nrec, npats = omd.record, omd.patterns, md.record, md.patterns
-
-    def pattern_keys(names: list[str], pats: PatternSet, ids: np.ndarray) -> list[tuple]:
-        return [(names[pats.motion[p]], int(pats.offset[p]), int(pats.length[p])) for p in ids.tolist()]
-
     old_row = {on[q]: i for i, q in enumerate(orec.queries.tolist())}
     qrows, d, n, r = oc.rows
     out = {}
