@@ -349,8 +349,11 @@ _GOLDEN = np.uint64(0x9E3779B97F4A7C15)
 
 
 def stable_hash(text: str) -> int:
-    """64-bit hash of ``text`` (BLAKE2b), the same in every process."""
-    return int.from_bytes(hashlib.blake2b(text.encode("utf-8"), digest_size=8).digest(), "little")
+    """64-bit hash of ``text`` (BLAKE2b), the same in every process and run
+    (unlike the salted ``hash``): the calibration's sampling choices, and
+    which worker owns a stream (stream/executor.py). A lone surrogate (a
+    stream id or file name that is not valid UTF-8) hashes too."""
+    return int.from_bytes(hashlib.blake2b(text.encode("utf-8", "surrogatepass"), digest_size=8).digest(), "little")
 
 
 def mix64(a: np.ndarray | int, b: np.ndarray | int) -> np.ndarray:

@@ -6,9 +6,10 @@ hands every wire message to an ``Executor``:
 * ``InProcessExecutor`` (the default): today's behaviour, one ``Daemon`` on the
   server's thread, reports returned at once.
 * ``ShardedExecutor``: N workers, each with its own ``Daemon``; a stream is
-  owned by one worker, chosen by rendezvous hashing of its id (sha1, stable
-  across processes and runs, unlike Python's salted ``hash``), so its window
-  and matcher state never move while it is live. Workers are a ``backend``:
+  owned by one worker, chosen by rendezvous hashing of its id (BLAKE2b,
+  ``index.matching.stable_hash``: stable across processes and runs, unlike
+  Python's salted ``hash``), so its window and matcher state never move
+  while it is live. Workers are a ``backend``:
   threads here (``ThreadBackend``: tests, one core), Ray actors in
   stream/ray_executor.py (many cores, many machines).
 
@@ -91,7 +92,6 @@ new index).
 
 from __future__ import annotations
 
-import hashlib
 import inspect
 import logging
 import os
@@ -104,6 +104,7 @@ from concurrent.futures import wait as futures_wait
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
+from ..index.matching import stable_hash
 from . import protocol as P
 from .daemon import Daemon
 
@@ -244,11 +245,6 @@ def as_executor(daemon_or_executor: Any) -> Any:
 
 
 # --------------------------------------------------------------------------- routing
-
-
-def stable_hash(text: str) -> int:
-    """A 64-bit hash of ``text`` that is the same in every process and run."""
-    return int.from_bytes(hashlib.sha1(text.encode("utf-8", "surrogatepass")).digest()[:8], "big")
 
 
 def choose_worker(stream: str, alive: list[int]) -> int:
