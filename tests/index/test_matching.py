@@ -95,3 +95,16 @@ def test_row_nanquantile_equals_numpy_bit_for_bit(sample_dir, tmp_path):
     assert np.array_equal(row_nanquantile(rows, 0.1), np.nanquantile(rows, 0.1, axis=1))
     with pytest.raises(ValueError, match=r"\(R, K\)"):
         row_nanquantile(np.zeros(3), 0.5)
+
+
+def test_stable_hash_values_are_those_stored_records_were_sampled_with():
+    """Calibration sampling is a hash of names: a changed value would change every
+    stored record's choices (a SAMPLING_VERSION bump). Values from before the
+    executor's rendezvous hashing shared this function; lone surrogates hash too."""
+    from torquematch.index.matching import stable_hash
+    from torquematch.stream import executor
+
+    assert stable_hash("warp") == 10937610006168240223
+    assert stable_hash("7|HDM_bd_kickLFront1Reps_003_120") == 3993442621534020343
+    assert executor.stable_hash is stable_hash
+    assert stable_hash("cam\udcff") != stable_hash("cam\udcfe")
