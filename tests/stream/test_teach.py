@@ -97,10 +97,14 @@ def test_record_one_clip_then_another_actor_is_recognized(without_x, tmp_path, w
     probe = load_motion(next(folder.glob(f"HDM_dg_{X}_*.amc")))
     frame_s = 1.0 / index.config.rate_hz
     executor = None
+    tid = "teacher"  # the teacher's stream id
     if workers:
         from torquematch.stream.executor import ShardedExecutor, ThreadBackend, choose_worker
 
-        assert choose_worker("probe", [0, 1]) != choose_worker("teacher", [0, 1]), "the test wants 2 workers used"
+        # the recording on the other worker than the probe's, whatever the routing hash makes of the names
+        tid = next(
+            f"teacher{i}" for i in range(64) if choose_worker(f"teacher{i}", [0, 1]) != choose_worker("probe", [0, 1])
+        )
         executor = ShardedExecutor(ThreadBackend(lambda: Daemon(index, record_dir=rec_dir), workers), index)
     bg = BackgroundDaemon(daemon, executor=executor).start()
     col = ReportCollector(bg.endpoints["pub"])
@@ -111,11 +115,11 @@ def test_record_one_clip_then_another_actor_is_recognized(without_x, tmp_path, w
         tx.hello("probe", probe)
         before = tx.clip("probe", probe)
         # 2. record bd's squat on another stream; the daemon saves, adds, reloads
-        tx.hello("teacher", teacher)
-        tx.send(P.record_start_message("teacher", X))
-        tx.clip("teacher", teacher)
-        tx.send(P.record_stop_message("teacher"))
-        tx.send(P.end_message("teacher"))
+        tx.hello(tid, teacher)
+        tx.send(P.record_start_message(tid, X))
+        tx.clip(tid, teacher)
+        tx.send(P.record_stop_message(tid))
+        tx.send(P.end_message(tid))
         n_index = max(1, workers)  # one index report per worker
 
         def _index_reports() -> list[dict]:
@@ -129,7 +133,7 @@ def test_record_one_clip_then_another_actor_is_recognized(without_x, tmp_path, w
         with col.lock:
             reports = list(col.reports)
         saved = [r for r in reports if r.get("type") == "record" and r.get("state") == "saved"]
-        assert len(saved) == 1 and saved[0]["label"] == X and saved[0]["stream"] == "teacher"
+        assert len(saved) == 1 and saved[0]["label"] == X and saved[0]["stream"] == tid
         idx_reps = _index_reports()
         assert len(idx_reps) == n_index
         if workers:
