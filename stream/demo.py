@@ -42,11 +42,11 @@ def demo_inputs(sample: Path = HDM05_DIR) -> tuple[list[Path], list[Path]]:
     return index, test
 
 
-def ensure_index(
-    path: Path, inputs: Sequence[Path], out: Any = sys.stdout, feature_set: str = LIVE_FEATURE_SET
-) -> None:
+def ensure_index(path: Path, inputs: Sequence[Path], out: Any = None, feature_set: str = LIVE_FEATURE_SET) -> None:
     """Build the index of ``inputs`` at ``path`` unless a current one exists
-    (one built with ``feature_set`` and today's feature configuration)."""
+    (one built with ``feature_set`` and today's feature configuration).
+    ``out``: where its lines go, default ``sys.stdout`` as it is when called."""
+    out = sys.stdout if out is None else out
     from ..index.build import build_index
     from ..index.features import FeatureConfig
     from ..index.store import IndexFileError, load_index
@@ -63,9 +63,11 @@ def ensure_index(
     build_index([str(p) for p in inputs], str(path), config, progress=None)
 
 
-def run_demo(index_path: Path, speed: float = 0.0, out: Any = sys.stdout) -> int:
-    """The demo, printing on ``out``; builds the index at ``index_path`` if
-    needed. ``speed`` as in replay (0: as fast as possible). Returns the exit code."""
+def run_demo(index_path: Path, speed: float = 0.0, out: Any = None) -> int:
+    """The demo, printing on ``out`` (default ``sys.stdout`` as it is when called);
+    builds the index at ``index_path`` if needed. ``speed`` as in replay (0: as fast
+    as possible). Returns the exit code."""
+    out = sys.stdout if out is None else out
     import logging
 
     from .daemon import Daemon, load_daemon_index, setup_logging
