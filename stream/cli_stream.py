@@ -73,18 +73,18 @@ def _serve_args(p: argparse.ArgumentParser) -> None:
         help="publish each frame's reports once its matcher is done (default: at the end of the poll batch)",
     )
     p.add_argument(
-        "--no-top-up",
+        "--top-up",
         action="store_true",
-        help="compute a poll batch's frames with only what the poll read (default: what arrived while it was "
-        "decoded joins it, so a burst of many streams' frames is not split)",
+        help="what arrives while a poll batch is decoded joins it before its feature frames are computed "
+        "(a burst of many streams' frames is split less; default: only what the poll read)",
     )
     p.add_argument(
         "--coalesce-ms",
         type=float,
-        default=0.5,
+        default=0.0,
         metavar="MS",
-        help="with the top-up, a batch with feature frames to compute waits this long for the rest of a burst "
-        "when nothing more is there yet (at most 4x per batch; default 0.5, 0: never)",
+        help="with --top-up, a batch with feature frames to compute waits this long for the rest of a burst "
+        "when nothing more is there yet (at most 4x per batch; e.g. 0.5; default 0: never)",
     )
     p.add_argument(
         "--debug-timing",
@@ -344,7 +344,7 @@ def _serve_sockets(daemon: Any, args: argparse.Namespace, executor: Any = None) 
         executor=executor,
         settings=SocketSettings(
             early_reports=args.early_reports,
-            top_up=not args.no_top_up,
+            top_up=args.top_up,
             coalesce_s=max(0.0, args.coalesce_ms) / 1e3,
             coalesce_max_s=4 * max(0.0, args.coalesce_ms) / 1e3,
         ),

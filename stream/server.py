@@ -59,12 +59,15 @@ class SocketSettings:
     # loaded 2-core machine a worse p99 (every send wakes ZeroMQ's I/O thread mid-batch; docs/streaming.md)
     early_reports: bool = False
     # before a batch's feature frames are computed, read what arrived while it was decoded (the rest of a
-    # burst of many streams' frames sent at one instant) into it: not left waiting for the whole batch
-    top_up: bool = True
+    # burst of many streams' frames sent at one instant) into it: not left waiting for the whole batch, nor
+    # its fixed work done twice (1.7 ms CPU per split burst at 300k). Off by default: through ZeroMQ on this
+    # loaded machine its p99 gain did not show above the noise (docs/streaming.md, "Bursts")
+    top_up: bool = False
     # and when the batch has feature frames to compute and nothing more is there yet, wait this long (s) for
     # the rest of such a burst (a poll that woke on its first message finds the others still in transit),
-    # at most coalesce_max_s per batch; 0: never wait
-    coalesce_s: float = 0.0005
+    # at most coalesce_max_s per batch; 0 (default): never wait. It ends split bursts, but costs every feature
+    # batch the wait and on this loaded 2-core machine no p99 gain showed (docs/streaming.md, "Bursts")
+    coalesce_s: float = 0.0
     coalesce_max_s: float = 0.002
 
 
