@@ -55,6 +55,7 @@ docs/retrieval.md "Candidate search at scale" has the measurements
 from __future__ import annotations
 
 import functools
+import threading
 from collections.abc import Callable
 from typing import Any, Protocol
 
@@ -394,26 +395,57 @@ class WarmStart(_KnnAlias):
 
 
 #: Default two-level ("cover") settings, chosen on the 300k-pose live streams
-#: (docs/retrieval.md 5b.2): cover radius in scaled feature units, at most
-#: COVER_CAP poses per representative, COVER_REPS representatives asked per
-#: query with kd-tree eps COVER_EPS.
+#: (docs/retrieval.md 5b.3): the greedy cover's radius in scaled feature units
+#: and its cap of poses per group, then COVER_REFINE k-means (Lloyd) passes
+#: that move each pose to its nearest group mean; a query asks the kd-tree over
+#: the group means for COVER_REPS of them with eps COVER_EPS.
 COVER_RADIUS = 0.5
 COVER_CAP = 32
+COVER_REFINE = 0
 COVER_REPS = 32
 COVER_EPS = 1.0
 
 
-def cover_poses(
-    features: np.ndarray, radius: float = COVER_RADIUS, cap: int = COVER_CAP, seed: int = 0
-) -> tuple[np.ndarray, np.ndarray]:
-    """Greedy radius cover of the poses: (reps (R,) int64 pose indices, rep_of (N,) int64).
+def cover_centers(features: np.ndarray, rep_of: np.ndarray, n_groups: int) -> np.ndarray:
+    """(R, D) float64: the mean of each group's poses (rep_of (N,) in [0, R), no group empty).
+    One sparse (R x N) product in the features' dtype (float32: ~0.1 s at 1M poses), not a
+    float64 copy of every pose."""
+    import scipy.sparse as sp
 
-    Poses are visited in a fixed pseudo-random order (``seed``); a pose not yet
-    covered becomes a representative and takes the uncovered ones among its
-    ``cap`` nearest poses within ``radius``. So every pose is within ``radius``
-    of its representative ``reps[rep_of[i]]`` and no representative has more
-    than ``cap`` members (dense regions, e.g. standing still, get many small
-    groups instead of one huge one). Cost: one kd-tree query per representative."""
+    x = np.asarray(features)
+    rep_of = np.asarray(rep_of, dtype=np.int64)
+    order = np.argsort(rep_of, kind="stable")
+    start = np.searchsorted(rep_of[order], np.arange(n_groups + 1))
+    size = np.diff(start)
+    w = np.repeat(1.0 / np.maximum(size, 1), size).astype(x.dtype if x.dtype.kind == "f" else np.float64)
+    m = sp.csr_matrix((w, order, start), shape=(n_groups, len(x)))
+    return np.asarray(m @ x, dtype=np.float64)
+
+
+def cover_poses(
+    features: np.ndarray,
+    radius: float = COVER_RADIUS,
+    cap: int = COVER_CAP,
+    seed: int = 0,
+    refine: int = COVER_REFINE,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Group the poses for the two-level search: (reps (R,) int64 pose indices, rep_of (N,) int64).
+
+    First a greedy radius cover: poses are visited in a fixed pseudo-random order
+    (``seed``); a pose not yet covered becomes a representative and takes the
+    uncovered ones among its ``cap`` nearest poses within ``radius``. So every pose
+    is within ``radius`` of its representative ``reps[rep_of[i]]`` and no group has
+    more than ``cap`` members (dense regions, e.g. standing still, get many small
+    groups instead of one huge one). Cost: one kd-tree query per representative.
+
+    Then ``refine`` k-means (Lloyd) passes: every pose moves to the group whose mean
+    is nearest (a kd-tree over the R means, one k = 1 query per pose), the means
+    are recomputed; a group left empty is dropped. The greedy groups are lopsided
+    (a representative is the first pose of its ball, often at its edge, and half the
+    groups are single poses); the refined ones are compact, so the few groups nearest
+    a query hold more of its true neighbours (docs/retrieval.md 5b.3). The radius and
+    cap then hold only before refining; each group's representative becomes its
+    member nearest the group mean."""
     from scipy.spatial import cKDTree
 
     x = np.asarray(features)
@@ -443,7 +475,26 @@ def cover_poses(
             rep_of[ni] = len(reps)
             rep_of[i] = len(reps)  # itself, also when rounding put it just outside its own ball
             reps.append(i)
-    return np.asarray(reps, dtype=np.int64), rep_of
+    rep_arr = np.asarray(reps, dtype=np.int64)
+    if refine <= 0 or n == 0:
+        return rep_arr, rep_of
+    del tree
+    centers = cover_centers(x, rep_of, len(rep_arr))
+    for _ in range(int(refine)):
+        _, rep_of = cKDTree(centers, leafsize=16, balanced_tree=False).query(x, k=1)
+        used = np.flatnonzero(np.bincount(rep_of, minlength=len(centers)))
+        renum = np.full(len(centers), -1, dtype=np.int64)
+        renum[used] = np.arange(len(used))
+        rep_of = renum[np.asarray(rep_of, dtype=np.int64)]
+        centers = cover_centers(x, rep_of, len(used))
+    # each group's member nearest its mean stands for it (the file format's representative pose)
+    d2 = np.empty(n)
+    for a in range(0, n, 1 << 16):
+        diff = x[a : a + (1 << 16)] - centers[rep_of[a : a + (1 << 16)]]
+        d2[a : a + (1 << 16)] = np.einsum("nd,nd->n", diff, diff)
+    by = np.lexsort((np.arange(n), d2, rep_of))
+    first = by[np.searchsorted(rep_of[by], np.arange(len(centers)))]
+    return first.astype(np.int64), rep_of
 
 
 def check_cover(reps: np.ndarray, rep_of: np.ndarray, n: int) -> None:
@@ -458,26 +509,83 @@ def check_cover(reps: np.ndarray, rep_of: np.ndarray, n: int) -> None:
         raise ValueError("a representative does not belong to its own group")
 
 
+# -- the compiled re-rank (extra ``fast``) ------------------------------------------------------
+
+_jit_lock = threading.Lock()
+_jit: Any = None  # index._cover_jit once loaded
+_jit_error: str | None = None  # why it could not be loaded
+_jit_thread: threading.Thread | None = None
+
+
+def _load_cover_jit() -> None:
+    global _jit, _jit_error
+    try:
+        from . import _cover_jit as k
+
+        # one call per data dtype: compiles (the first time ever) or loads numba's cached machine code
+        for dt in (np.float32, np.float64):
+            i = np.zeros(1, dtype=np.int64)
+            k.expand(np.zeros((1, 1), dt), np.zeros((1, 1)), i[None], np.array([0, 1]), i, np.inf,
+                     np.zeros((1, 1)), i[None].copy())  # fmt: skip
+    except Exception as e:  # ImportError without the extra; anything numba raises: numpy stays
+        _jit_error = f"{type(e).__name__}: {e}"
+        return
+    _jit = k
+
+
+def cover_kernel() -> Any:
+    """The compiled cover re-rank (``index._cover_jit``) or None: use numpy. Follows the SPRING
+    kernel's mode (``TORQUEMATCH_KERNEL``, ``spring_kernel.mode()``): "numpy" never, "numba" loaded
+    now in the caller's thread, "auto" loaded in a background thread on first use (numpy meanwhile).
+    Both give the same neighbours and distances bit for bit, so switching mid-stream is invisible."""
+    global _jit_thread
+    from . import spring_kernel
+
+    m = spring_kernel.mode()
+    if m == "numpy":
+        return None
+    if _jit is not None or _jit_error is not None:
+        return _jit
+    with _jit_lock:
+        if m == "numba":
+            if _jit_thread is not None:
+                _jit_thread.join()
+            elif _jit is None and _jit_error is None:
+                _load_cover_jit()
+            return _jit
+        if _jit_thread is None:
+            _jit_thread = threading.Thread(target=_load_cover_jit, name="cover-kernel-load", daemon=True)
+            _jit_thread.start()
+    return None
+
+
 class CoverSearcher(_KnnAlias):
-    """Two-level search: a kd-tree over the representatives of a radius cover
-    (``cover_poses``), expanded to their member poses, re-ranked exactly.
+    """Two-level search: a kd-tree over the group means of a cover of the poses
+    (``cover_poses``), expanded to the groups' poses, re-ranked exactly.
 
     The index is full of near-duplicate poses (consecutive frames, time-warped
     copies), so R is several times smaller than N. ``query`` asks the tree for
-    the ``reps_k`` nearest representatives (kd-tree ``eps``), takes all their
-    members and returns the k nearest of those by exact distance.
+    the ``reps_k`` nearest group centres (kd-tree ``eps``), takes all their
+    members and returns the k nearest of those by exact distance, ties broken
+    by pose index (the compiled re-rank of the ``fast`` extra and the numpy one
+    give the same rows bit for bit).
+
+    ``centers``: "mean" (default) the mean of each group's poses, computed here
+    from ``rep_of`` (not stored); "reps" the representative poses themselves
+    (how the search worked before; a mean is nearer the middle of its group).
 
     ``certify=True`` makes it exact: with U the k-th distance found (an upper
     bound on the true k-th neighbour distance) and every member within
-    ``r_max`` of its representative, every true neighbour's representative is
-    within U + r_max of the query (triangle inequality); the rows are searched
-    again over all those representatives.
+    ``r_max`` of its centre, every true neighbour's centre is within U + r_max
+    of the query (triangle inequality); the rows are searched again over all
+    those centres.
 
-    ``bound`` (optional): only poses within this distance count; the
-    representative search stops at ``bound`` + r_max, so a frame far from every
-    pose returns early with a short row (padded -1 / inf). ``cover`` = (reps,
-    rep_of) from ``cover_poses`` (stored in the .tqm by ``build``), computed
-    here when None. ``certify`` (constructor): every ``query`` certifies."""
+    ``bound`` (optional): only poses within this distance count; the centre
+    search stops at ``bound`` + r_max, so a frame far from every pose returns
+    early with a short row (padded -1 / inf). ``cover`` = (reps, rep_of) from
+    ``cover_poses`` (stored in the .tqm by ``build``), computed here when None
+    (with ``radius``, ``cap``, ``refine``). ``certify`` (constructor): every
+    ``query`` certifies."""
 
     def __init__(
         self,
@@ -490,13 +598,17 @@ class CoverSearcher(_KnnAlias):
         cover: tuple[np.ndarray, np.ndarray] | None = None,
         leafsize: int = 16,
         certify: bool = False,
+        refine: int = COVER_REFINE,
+        centers: str = "mean",
     ):
         from scipy.spatial import cKDTree
 
-        self.data = np.asarray(features)
+        if centers not in ("mean", "reps"):
+            raise ValueError(f"centers must be 'mean' or 'reps', got {centers!r}")
+        self.data = np.ascontiguousarray(features)
         n, d = self.data.shape
         if cover is None:
-            cover = cover_poses(self.data, radius, cap)
+            cover = cover_poses(self.data, radius, cap, refine=refine)
         reps, rep_of = (np.asarray(a, dtype=np.int64) for a in cover)
         check_cover(reps, rep_of, n)
         self.reps, self.rep_of = reps, rep_of
@@ -504,60 +616,75 @@ class CoverSearcher(_KnnAlias):
         self.eps = float(eps)
         self.bound = None if bound is None else float(bound)
         self.certify = bool(certify)
-        # members of representative j: order[start[j]:start[j + 1]]
+        # members of group j: order[start[j]:start[j + 1]]
         self.order = np.argsort(rep_of, kind="stable")
         self.start = np.searchsorted(rep_of[self.order], np.arange(len(reps) + 1))
         self.size = np.diff(self.start)
-        rep_pts = self.data[reps].astype(np.float64)
+        self.centers = cover_centers(self.data, rep_of, len(reps)) if centers == "mean" else None
+        pts = self.centers if self.centers is not None else self.data[reps].astype(np.float64)
         self._ks = [i + 1 for i in range(self.reps_k)]  # a list k keeps cKDTree's (n, k) shape
-        self.tree = cKDTree(rep_pts, leafsize=leafsize, balanced_tree=False)
+        self.tree = cKDTree(pts, leafsize=leafsize, balanced_tree=False)
         self.name = (
             f"cover r{radius:g} cap{cap} k'{self.reps_k} eps{self.eps:g}"
+            + (" on reps" if centers == "reps" else "")
             + (f" bound {self.bound:g}" if self.bound is not None else "")
             + (" certified" if self.certify else "")
         )
-        self.nbytes = int(rep_pts.nbytes + len(reps) * 8 * 3 + n * 8 * 2)
+        self.nbytes = int(pts.nbytes * (2 if self.centers is not None else 1) + len(reps) * 8 * 3 + n * 8 * 2)
 
     @functools.cached_property
     def r_max(self) -> float:
-        """The largest member-to-representative distance, widened for its rounding (certify
-        needs an upper bound); only ``bound`` and ``certify`` read it, so it is computed on
-        their first use, not at start-up (a pass over every pose: ~120 MB at 1M poses). In the
-        data's own dtype: float32 is half the memory of a float64 pass."""
-        diff = self.data - self.data[self.reps][self.rep_of]
-        r2 = float(np.einsum("nd,nd->n", diff, diff).max()) if len(diff) else 0.0
+        """The largest member-to-centre distance, widened for its rounding (certify needs an
+        upper bound); only ``bound`` and ``certify`` read it, so it is computed on their first
+        use, not at start-up (a pass over every pose, in blocks: no copy of them all)."""
+        pts = self.tree.data
+        r2, step = 0.0, 1 << 16
+        for a in range(0, len(self.data), step):
+            diff = self.data[a : a + step].astype(np.float64) - pts[self.rep_of[a : a + step]]
+            r2 = max(r2, float(np.einsum("nd,nd->n", diff, diff).max()))
         return float(np.sqrt(r2) * (1 + 1e-5) + 1e-6)
 
-    def _expand(self, q: np.ndarray, rep_rows: list[np.ndarray], k: int) -> tuple[np.ndarray, np.ndarray]:
-        """The k nearest members (exact distances) of each row's representatives."""
-        n = len(q)
-        dist = np.full((n, k), np.inf)
-        idx = np.full((n, k), -1, dtype=np.int64)
-        lens = [int(self.size[r].sum()) for r in rep_rows]
-        width = max(lens, default=0)
-        if width == 0:
-            return dist, idx
+    def _expand(self, q: np.ndarray, groups: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+        """The k nearest members (exact distances, ties by pose index) of each row's groups
+        (n, m) int64 (a number >= R or < 0: none): compiled when the ``fast`` extra is there."""
+        bound2 = np.inf if self.bound is None else self.bound**2
+        kern = cover_kernel()
+        if kern is not None:
+            d2 = np.empty((len(q), k))
+            idx = np.empty((len(q), k), dtype=np.int64)
+            # C-contiguous arguments: one compiled signature per data dtype, no compile on a new layout
+            q, groups = np.ascontiguousarray(q), np.ascontiguousarray(groups)
+            kern.expand(self.data, q, groups, self.start, self.order, bound2, d2, idx)
+        else:
+            d2, idx = self._expand_numpy(q, groups, k, bound2)
+        return np.sqrt(d2), idx
+
+    def _expand_numpy(self, q: np.ndarray, groups: np.ndarray, k: int, bound2: float) -> tuple[np.ndarray, np.ndarray]:
+        """``_cover_jit.expand`` in numpy: squared distances (n, k) (inf: none) and poses (-1)."""
+        n, n_reps = len(q), len(self.reps)
+        g = np.where((groups >= 0) & (groups < n_reps), groups, n_reps)
+        sizes = np.append(self.size, 0)[g]  # (n, m); the padding group has no members
+        lens = sizes.sum(axis=1)
+        width = max(int(lens.max(initial=0)), k)
         cand = np.full((n, width), -1, dtype=np.int64)
-        for j, r in enumerate(rep_rows):
+        starts = np.append(self.start[:-1], 0)[g]
+        for j in range(n):
             if lens[j]:
-                # members of the representatives r, back to back (no Python loop over them)
-                s, m = self.start[r], self.size[r]
+                # members of the row's groups, back to back (no Python loop over them)
+                s, m = starts[j], sizes[j]
                 flat = np.repeat(s - (np.cumsum(m) - m), m) + np.arange(lens[j])
                 cand[j, : lens[j]] = self.order[flat]
         ok = cand >= 0
         diff = self.data[np.where(ok, cand, 0)].astype(np.float64) - q[:, None, :]
-        d2 = np.where(ok, np.einsum("nmd,nmd->nm", diff, diff), np.inf)
-        kk = min(k, width)
-        if kk < width:
-            part = np.argpartition(d2, kk - 1, axis=1)[:, :kk]
-            d2, cand = np.take_along_axis(d2, part, axis=1), np.take_along_axis(cand, part, axis=1)
-        o = np.argsort(d2, axis=1, kind="stable")
+        # summed over the columns left to right, as the compiled loop does (bit for bit the same)
+        d2 = diff[..., 0] * diff[..., 0]
+        for c in range(1, diff.shape[2]):
+            d2 += diff[..., c] * diff[..., c]
+        d2[~ok | (d2 > bound2)] = np.inf
+        o = np.lexsort((cand, d2), axis=1)[:, :k]  # by distance, then pose index
         d2, cand = np.take_along_axis(d2, o, axis=1), np.take_along_axis(cand, o, axis=1)
-        if self.bound is not None:
-            d2[d2 > self.bound**2] = np.inf
-        dist[:, :kk] = np.sqrt(d2)
-        idx[:, :kk] = np.where(np.isfinite(d2), cand, -1)
-        return dist, idx
+        cand[~np.isfinite(d2)] = -1
+        return d2, cand
 
     def query(self, x: np.ndarray, k: int, certify: bool | None = None) -> tuple[np.ndarray, np.ndarray]:
         """(dist, idx), each (n, k) for queries x (n, D), nearest first; a short
@@ -568,13 +695,15 @@ class CoverSearcher(_KnnAlias):
         k = int(max(1, min(k, len(self.data))))
         ub = np.inf if self.bound is None else self.bound + self.r_max
         _, ri = self.tree.query(q, k=self._ks, eps=self.eps, distance_upper_bound=ub)
-        n_reps = len(self.reps)
-        dist, idx = self._expand(q, [r[r < n_reps] for r in np.asarray(ri, dtype=np.int64)], k)
+        dist, idx = self._expand(q, np.asarray(ri, dtype=np.int64), k)
         if certify:
-            u = dist[:, -1]  # inf where a row is short: then every representative (within the bound)
+            u = dist[:, -1]  # inf where a row is short: then every centre (within the bound)
             radius = np.minimum(u, np.inf if self.bound is None else self.bound) + self.r_max
             rows = [np.asarray(self.tree.query_ball_point(q[j], radius[j]), dtype=np.int64) for j in range(len(q))]
-            dist, idx = self._expand(q, rows, k)
+            groups = np.full((len(q), max(map(len, rows), default=0)), -1, dtype=np.int64)
+            for j, r in enumerate(rows):
+                groups[j, : len(r)] = r
+            dist, idx = self._expand(q, groups, k)
         return dist, idx
 
 
