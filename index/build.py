@@ -38,7 +38,7 @@ import numpy as np
 from .errors import LabelFileError, TorquematchError, UsageError
 from .io import read_json_or_text
 from .matching import ModelSettings, compute_matching
-from .neighbours import COVER_CAP, COVER_RADIUS, cover_poses
+from .neighbours import COVER_CAP, COVER_RADIUS, COVER_REFINE, cover_poses
 from .store import DEFAULT_SCALING, TorqueIndex, config_to_dict, save_index
 
 # ---------------------------------------------------------------------------
@@ -282,13 +282,17 @@ def compute_features(
 
 
 def store_search_cover(index: TorqueIndex, settings: dict | None = None) -> float:
-    """Compute the kNN's radius cover (``neighbours.cover_poses``; default settings, or the
-    "radius", "cap" and "seed" of ``settings``, e.g. the stored cover's of an index being
-    edited) onto ``index.search_cover`` for ``save_index`` to store, so that loading needs no
-    pass over the poses; returns the seconds it took (a few per 100k poses)."""
+    """Compute the kNN's cover (``neighbours.cover_poses``; default settings, or the "radius",
+    "cap", "seed" and "refine" of ``settings``, e.g. the stored cover's of an index being
+    edited: a cover stored without "refine" was not refined, and its edit is not either) onto
+    ``index.search_cover`` for ``save_index`` to store, so that loading needs no pass over the
+    poses; returns the seconds it took (~10 s per 100k poses, most of it the greedy cover)."""
     t = time.perf_counter()
-    kept = {k: v for k, v in (settings or {}).items() if k in ("radius", "cap", "seed")}
-    cs = {"radius": COVER_RADIUS, "cap": COVER_CAP, "seed": 0, **kept}
+    if settings is None:
+        cs = {"radius": COVER_RADIUS, "cap": COVER_CAP, "seed": 0, "refine": COVER_REFINE}
+    else:
+        kept = {k: v for k, v in settings.items() if k in ("radius", "cap", "seed", "refine")}
+        cs = {"radius": COVER_RADIUS, "cap": COVER_CAP, "seed": 0, "refine": 0, **kept}
     index.search_cover = cover_poses(index.scaled, **cs)
     index.search_cover_settings = cs
     return time.perf_counter() - t

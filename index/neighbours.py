@@ -399,9 +399,9 @@ class WarmStart(_KnnAlias):
 #: and its cap of poses per group, then COVER_REFINE k-means (Lloyd) passes
 #: that move each pose to its nearest group mean; a query asks the kd-tree over
 #: the group means for COVER_REPS of them with eps COVER_EPS.
-COVER_RADIUS = 0.5
+COVER_RADIUS = 1.0
 COVER_CAP = 32
-COVER_REFINE = 0
+COVER_REFINE = 4
 COVER_REPS = 32
 COVER_EPS = 1.0
 

@@ -290,7 +290,7 @@ def _dup_data(n: int = 2500, d: int = 12, seed: int = 2) -> tuple[np.ndarray, np
 
 def test_cover_keeps_every_pose_within_radius_and_the_cap():
     x, _ = _dup_data()
-    reps, rep_of = neighbours.cover_poses(x, radius=0.5, cap=8)
+    reps, rep_of = neighbours.cover_poses(x, radius=0.5, cap=8, refine=0)  # the greedy cover alone
     neighbours.check_cover(reps, rep_of, len(x))
     gap = np.linalg.norm(x.astype(np.float64) - x[reps][rep_of], axis=1)
     assert gap.max() <= 0.5 * (1 + 1e-6)
@@ -300,6 +300,74 @@ def test_cover_keeps_every_pose_within_radius_and_the_cap():
         bad = rep_of.copy()
         bad[reps[0]] = (rep_of[reps[0]] + 1) % len(reps)
         neighbours.check_cover(reps, bad, len(x))
+
+
+def test_refined_cover_groups_are_tighter_and_valid():
+    """k-means passes after the greedy cover: still a valid cover, each representative its group's
+    member nearest the group mean, members nearer their mean than in the greedy groups, reproducible."""
+    x, _ = _data(n=3000, d=6)  # smooth data: greedy balls overlap (the walks of _dup_data are groups already)
+    greedy = neighbours.cover_poses(x, radius=1.0, cap=16, refine=0)
+    reps, rep_of = neighbours.cover_poses(x, radius=1.0, cap=16, refine=3)
+    neighbours.check_cover(reps, rep_of, len(x))
+    xd = x.astype(np.float64)
+
+    def spread(ro):
+        c = neighbours.cover_centers(x, ro, int(ro.max()) + 1)
+        np.testing.assert_allclose(c[0], xd[ro == 0].mean(axis=0), rtol=1e-5, atol=1e-5)
+        return np.linalg.norm(xd - c[ro], axis=1), c
+
+    d_greedy, _ = spread(greedy[1])
+    d, c = spread(rep_of)
+    assert d.mean() < 0.95 * d_greedy.mean()
+    for g in range(0, len(reps), max(1, len(reps) // 50)):
+        members = np.flatnonzero(rep_of == g)
+        assert d[reps[g]] == d[members].min()
+    again = neighbours.cover_poses(x, radius=1.0, cap=16, refine=3)
+    np.testing.assert_array_equal(again[1], rep_of)
+    np.testing.assert_array_equal(again[0], reps)
+
+
+@pytest.mark.parametrize("centers", ["mean", "reps"])
+def test_cover_centers_mean_or_reps_certify_exactly(centers):
+    x, q = _dup_data()
+    s = neighbours.build(x, "cover", radius=0.6, cap=16, reps_k=3, eps=1.0, centers=centers)
+    assert s.tree.n == len(s.reps)
+    bd, bi = _brute(x, q, 16)
+    d1, i1 = s.query(q, 16, certify=True)
+    np.testing.assert_allclose(d1, bd, rtol=1e-5, atol=1e-5)
+    with pytest.raises(ValueError, match="centers"):
+        neighbours.build(x, "cover", centers="median")
+
+
+@pytest.mark.parametrize("refine", [0, 2])
+def test_cover_compiled_rerank_equals_numpy_bit_for_bit(refine):
+    """The numba re-rank (extra ``fast``) and the numpy one: the same poses and distances, ties
+    (exactly repeated poses) broken the same way (by pose index), with a bound and certified too."""
+    pytest.importorskip("numba")
+    from torquematch.index import spring_kernel
+
+    x, q = _dup_data()
+    x[-200:] = x[:200]  # exact duplicates: equal distances
+    q = np.vstack([q, x[:20].astype(np.float64)])
+    old = spring_kernel.mode()
+    try:
+        for kw in ({}, {"bound": 1.5}):
+            s = neighbours.build(x, "cover", radius=0.6, cap=16, reps_k=4, eps=1.0, refine=refine, **kw)
+            out = {}
+            for mode in ("numpy", "numba"):
+                spring_kernel.set_mode(mode)
+                out[mode] = [s.query(q, k) for k in (1, 16)] + [s.query(q, 16, certify=True)]
+            assert neighbours.cover_kernel() is not None  # the compiled one did run
+            for (d0, i0), (d1, i1) in zip(out["numpy"], out["numba"]):
+                np.testing.assert_array_equal(i0, i1)
+                np.testing.assert_array_equal(d0, d1)
+            d, i = out["numba"][1]
+            step = np.diff(np.where(np.isfinite(d), d, 1e300), axis=1)
+            assert np.all(step >= 0) and np.all(np.isfinite(d) == (i >= 0))
+            tie = (step == 0) & (i[:, 1:] >= 0)
+            assert tie.any() and np.all(i[:, 1:][tie] > i[:, :-1][tie])  # ties: the lower pose first
+    finally:
+        spring_kernel.set_mode(old)
 
 
 @pytest.mark.parametrize("k", [1, 16])
@@ -402,3 +470,16 @@ def test_an_edit_keeps_a_stored_cover_valid(sample_dir):
     assert new.n_poses < index.n_poses and new.search_cover is not None
     neighbours.check_cover(*new.search_cover, new.n_poses)
     assert new.search_cover_settings == index.search_cover_settings
+
+
+def test_an_edit_of_an_unrefined_cover_stays_unrefined(sample_dir):
+    """A cover stored before the k-means passes (settings without "refine") is redone as it was."""
+    from torquematch.index.build import store_search_cover
+
+    index, _ = _real_streams(sample_dir / "hdm05", ["HDM_bd_*.amc"], "HDM_dg_*.amc")
+    store_search_cover(index, {"radius": 0.5, "cap": 32, "seed": 0})
+    assert index.search_cover_settings["refine"] == 0
+    greedy = neighbours.cover_poses(index.scaled, 0.5, 32, refine=0)
+    np.testing.assert_array_equal(index.search_cover[1], greedy[1])
+    store_search_cover(index)
+    assert index.search_cover_settings["refine"] == neighbours.COVER_REFINE > 0
