@@ -22,15 +22,17 @@ Methods (``METHODS``):
   largest projected distance among its candidates; ``query(..., certify=True)``
   widens the search for the rows where this fails until it holds, which
   makes ``pca`` exact (the bound is what the tests check).
-* ``cover``: two levels. ``cover_poses`` groups the poses around
-  representatives (every pose within ``radius`` of its representative, at
-  most ``cap`` per group; the index's near-duplicate poses share one); a
-  cKDTree over the representatives only (several times fewer) is asked for
-  ``reps_k`` of them with ``eps``, their member poses are re-ranked by exact
-  distance. ``query(..., certify=True)`` is exact (triangle inequality: every
-  true neighbour's representative lies within the k-th distance found plus
-  the largest group radius). The matcher's default (``MatcherConfig.search``),
-  with the cover stored in the .tqm by ``build``.
+* ``cover``: two levels. ``cover_poses`` groups the poses (a greedy radius
+  cover, at most ``cap`` poses per group, then ``refine`` k-means passes:
+  compact groups; the index's near-duplicate poses share one); a cKDTree over
+  the group means only (several times fewer) is asked for ``reps_k`` of them
+  with ``eps``, their member poses are re-ranked by exact distance (compiled
+  with numba when the ``fast`` extra is installed: the same rows bit for bit
+  as numpy, ties broken by pose index). ``query(..., certify=True)`` is exact
+  (triangle inequality: every true neighbour's group mean lies within the
+  k-th distance found plus the largest member-to-mean distance). The
+  matcher's default (``MatcherConfig.search``), with the cover stored in the
+  .tqm by ``build``.
 * ``auto`` (``build``'s default): ``hnsw`` when faiss-cpu is installed, else ``eps``
   with eps = 0.5 (``resolve_method`` says which).
 * ``hnsw``: faiss-cpu HNSW graph (optional extra ``torquematch[ann]``),

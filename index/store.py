@@ -23,10 +23,13 @@ File layout: a numpy ``.npz`` written with ``np.savez`` (no pickle; read with
   ``conf_distance``, ``conf_frames``, ``conf_right`` (n,), the candidates the
   ``best`` confidence was fitted on (its coefficients are in the metadata's
   ``matching.confidence``, with ``matching.sampling``, the sampling version)
-* the kNN's radius cover (optional, written by ``build``; computed at load
-  when absent): ``search_cover_rep`` (R,) int32, the representative poses, and
-  ``search_cover_of`` (N,) int32, each pose's representative number
-  (``index.neighbours.cover_poses``; its settings in the metadata's ``search``)
+* the kNN's cover (optional, written by ``build``; computed at load
+  when absent): ``search_cover_rep`` (R,) int32, one member pose per group
+  (the representative: since the k-means refinement the member nearest the
+  group mean; the search itself uses the means, computed at load), and
+  ``search_cover_of`` (N,) int32, each pose's group number
+  (``index.neighbours.cover_poses``; its settings in the metadata's ``search``,
+  "refine" absent in files written before it: an unrefined greedy cover)
 * ``metadata``      uint8, UTF-8 JSON: format name ``"torquematch-index"``,
   ``format_version`` 2, the feature config (``FeatureConfig.to_dict()``), the
   scaling (method, offset, scale), per-motion metadata, build info and a
