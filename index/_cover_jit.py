@@ -2,7 +2,8 @@
 by ``index.neighbours`` (``cover_kernel``), never when numba is absent.
 
 ``expand`` is ``CoverSearcher._expand_numpy`` in one call: for each query row,
-every member of its representatives, the squared distance summed over the D
+every member of its groups (read from a copy of the poses in group order: the
+random-row gathers were most of its time once the kd-tree had evicted them), the squared distance summed over the D
 columns left to right in float64 (the numpy path sums the columns in the same
 order, and numba compiles without fast-math, so no reordering and no fused
 multiply-add: the distances are equal bit for bit), the k best kept by
@@ -19,9 +20,11 @@ __all__ = ["expand"]
 
 
 @njit(cache=True, nogil=True)
-def expand(data, q, ri, start, order, bound2, d2_out, idx_out):  # pragma: no cover - compiled
-    # data (N, D) float32/64, q (n, D) float64, ri (n, m) int64 representative numbers (>= R: none),
-    # start (R + 1,) and order (N,) int64 (members of r: order[start[r]:start[r + 1]]), bound2 the
+def expand(grouped, q, ri, start, order, bound2, d2_out, idx_out):  # pragma: no cover - compiled
+    # grouped (N, D) float32/64: the poses in group order (row p is pose order[p]), so a group's
+    # members are adjacent rows (a few cache lines, not one random row each); q (n, D) float64,
+    # ri (n, m) int64 group numbers (>= R: none), start (R + 1,) and order (N,) int64 (members of
+    # group r: rows start[r]:start[r + 1], poses order[start[r]:start[r + 1]]), bound2 the
     # largest squared distance kept (inf: all). Writes d2_out (n, k) float64 (inf: none) and
     # idx_out (n, k) int64 (-1: none), the k best of each row by (d2, pose) ascending.
     n, m = ri.shape
@@ -43,7 +46,7 @@ def expand(data, q, ri, start, order, bound2, d2_out, idx_out):  # pragma: no co
                 i = order[p]
                 s = 0.0
                 for c in range(n_dim):
-                    t = np.float64(data[i, c]) - q[j, c]
+                    t = np.float64(grouped[p, c]) - q[j, c]
                     s += t * t
                     if s > worst:  # partial sums only grow: it cannot enter the k best
                         break

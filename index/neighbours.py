@@ -623,6 +623,7 @@ class CoverSearcher(_KnnAlias):
         self.start = np.searchsorted(rep_of[self.order], np.arange(len(reps) + 1))
         self.size = np.diff(self.start)
         self.centers = cover_centers(self.data, rep_of, len(reps)) if centers == "mean" else None
+        self._grouped: np.ndarray | None = None  # the poses in group order, for the compiled re-rank
         pts = self.centers if self.centers is not None else self.data[reps].astype(np.float64)
         self._ks = [i + 1 for i in range(self.reps_k)]  # a list k keeps cKDTree's (n, k) shape
         self.tree = cKDTree(pts, leafsize=leafsize, balanced_tree=False)
@@ -632,7 +633,9 @@ class CoverSearcher(_KnnAlias):
             + (f" bound {self.bound:g}" if self.bound is not None else "")
             + (" certified" if self.certify else "")
         )
+        # + the grouped copy of the poses (the compiled re-rank's, made on its first use)
         self.nbytes = int(pts.nbytes * (2 if self.centers is not None else 1) + len(reps) * 8 * 3 + n * 8 * 2)
+        self.nbytes += int(self.data.nbytes)
 
     @functools.cached_property
     def r_max(self) -> float:
@@ -656,7 +659,9 @@ class CoverSearcher(_KnnAlias):
             idx = np.empty((len(q), k), dtype=np.int64)
             # C-contiguous arguments: one compiled signature per data dtype, no compile on a new layout
             q, groups = np.ascontiguousarray(q), np.ascontiguousarray(groups)
-            kern.expand(self.data, q, groups, self.start, self.order, bound2, d2, idx)
+            if self._grouped is None:  # on first use: a numpy-only searcher never holds the copy
+                self._grouped = np.ascontiguousarray(self.data[self.order])
+            kern.expand(self._grouped, q, groups, self.start, self.order, bound2, d2, idx)
         else:
             d2, idx = self._expand_numpy(q, groups, k, bound2)
         return np.sqrt(d2), idx
