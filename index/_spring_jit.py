@@ -31,7 +31,7 @@ __all__ = ["advance", "best_positions", "costs", "run", "run_costs", "step"]
 
 
 @njit(cache=True, nogil=True)
-def _tick(c, t, c0, n, p0, p, first, dead, pen, d, s, ln, start, m, eps, dmin, ts, te, lmin, a_s, a_l, out, k):
+def _tick(c, t, c0, n, p0, p, first, dead, pen, d, s, ln, start, m, eps, dmin, ts, te, lmin, out, k):
     # a_i = min(d(t-1, i) + pen, d(t-1, i-1)) (vertical wins ties), a = 0 at a pattern's first cell
     # (star, start t); then the min-plus scan over the flat cells as SpringBank._advance_numpy does it.
     # Only cells c0..n-1 and patterns p0..p-1 (a block of patterns being caught up), c[i - c0] the
@@ -42,21 +42,25 @@ def _tick(c, t, c0, n, p0, p, first, dead, pen, d, s, ln, start, m, eps, dmin, t
     prev_l = 0
     s_prev = 0.0  # S_i, the cumulative sum of c + pen over the flat cells (dead ones too, as numpy)
     run = np.inf
-    j = 0
+    # the start tick and L - j of the cell j where the running minimum was last lowered or a pattern
+    # starts: j only ever moves to the current cell, so two scalars stand for numpy's a_s[j], a_l[j]
+    s_j = 0
+    l_j = 0
     for i in range(c0, n):
-        ci = 0.0 if dead[i] else c[i - c0]
-        ci += pen[i]
-        s_im1 = s_prev  # S_{i-1}
-        s_cum = ci if i == c0 else s_im1 + ci
-        s_prev = s_cum
         di, si, li = d[i], s[i], ln[i]
         if dead[i]:
             # A dead cell adds its cost (0) and stale penalty to S, as in numpy, and is inf; its own s, L and
             # any lowering of the running minimum it causes cannot reach a live cell: the next live cell is a
             # pattern's first, where a = 0 and -S_{i-1} is the minimum (S never decreases).
+            ci = 0.0 + pen[i]
+            s_prev = ci if i == c0 else s_prev + ci
             d[i] = inf
             prev_d, prev_s, prev_l = di, si, li
             continue
+        ci = c[i - c0] + pen[i]
+        s_im1 = s_prev  # S_{i-1}
+        s_cum = ci if i == c0 else s_im1 + ci
+        s_prev = s_cum
         a = di + pen[i]
         sa, la = si, li
         if i > c0 and a > prev_d:
@@ -64,22 +68,19 @@ def _tick(c, t, c0, n, p0, p, first, dead, pen, d, s, ln, start, m, eps, dmin, t
         start_cell = first[i]
         if start_cell:
             a, sa, la = 0.0, t, 0
-        a_s[i] = sa
-        a_l[i] = la
         prev_d, prev_s, prev_l = di, si, li
         if i == c0:
             run = a
-            j = c0
+            s_j, l_j = sa, la - i
         else:
             v = a - s_im1
-            if v < run:
-                run = v
-                j = i
-            elif start_cell:
-                j = i
+            if v < run or start_cell:
+                if v < run:
+                    run = v
+                s_j, l_j = sa, la - i
         d[i] = (s_cum + run) - pen[i]
-        s[i] = a_s[j]
-        ln[i] = a_l[j] - j + i + 1
+        s[i] = s_j
+        ln[i] = l_j + i + 1
 
     for r in range(p0, p):
         a0, mr = start[r], m[r]
@@ -146,41 +147,30 @@ def step(x, yt, t, c0, n, p0, p, first, dead, pen, d, s, ln, start, m, eps, dmin
 @njit(cache=True, nogil=True)
 def advance(c, t, c0, n, p0, p, first, dead, pen, d, s, ln, start, m, eps, dmin, ts, te, lmin):
     """One tick with the local costs ``c`` (>= n - c0,) given (``c[i - c0]`` cell i's); reports as ``step``."""
-    a_s = np.empty(n, dtype=np.int64)
-    a_l = np.empty(n, dtype=np.int64)
     out = np.empty((6, p), dtype=np.float64)
-    k = _tick(c, t, c0, n, p0, p, first, dead, pen, d, s, ln, start, m, eps, dmin, ts, te, lmin, a_s, a_l, out, 0)
+    k = _tick(c, t, c0, n, p0, p, first, dead, pen, d, s, ln, start, m, eps, dmin, ts, te, lmin, out, 0)
     return out[:, :k]
 
 
 @njit(cache=True, nogil=True)
 def run(xs, yt, ticks, c0, n, p0, p, first, dead, pen, d, s, ln, start, m, eps, dmin, ts, te, lmin):
     """``step`` over frames ``xs`` (T, D) at ``ticks`` (T,); the reports in tick order."""
-    a_s = np.empty(n, dtype=np.int64)
-    a_l = np.empty(n, dtype=np.int64)
     c = np.empty(n - c0)
     out = np.empty((6, p * xs.shape[0]), dtype=np.float64)
     k = 0
     for f in range(xs.shape[0]):
         costs(yt, xs[f], c0, n, c)
-        k = _tick(
-            c, ticks[f], c0, n, p0, p, first, dead, pen, d, s, ln, start, m, eps, dmin, ts, te, lmin, a_s, a_l, out, k
-        )
+        k = _tick(c, ticks[f], c0, n, p0, p, first, dead, pen, d, s, ln, start, m, eps, dmin, ts, te, lmin, out, k)
     return out[:, :k]
 
 
 @njit(cache=True, nogil=True)
 def run_costs(cs, ticks, c0, n, p0, p, first, dead, pen, d, s, ln, start, m, eps, dmin, ts, te, lmin):
     """``advance`` over frames at ``ticks`` (T,) with their local costs ``cs`` (T, >= n - c0)."""
-    a_s = np.empty(n, dtype=np.int64)
-    a_l = np.empty(n, dtype=np.int64)
     out = np.empty((6, p * cs.shape[0]), dtype=np.float64)
     k = 0
     for f in range(cs.shape[0]):
-        k = _tick(
-            cs[f], ticks[f], c0, n, p0, p, first, dead, pen, d, s, ln, start, m, eps, dmin, ts, te, lmin, a_s, a_l,
-            out, k,
-        )  # fmt: skip
+        k = _tick(cs[f], ticks[f], c0, n, p0, p, first, dead, pen, d, s, ln, start, m, eps, dmin, ts, te, lmin, out, k)
     return out[:, :k]
 
 
