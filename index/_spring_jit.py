@@ -27,7 +27,7 @@ import math
 import numpy as np
 from numba import njit
 
-__all__ = ["advance", "best_positions", "costs", "run", "run_costs", "step"]
+__all__ = ["advance", "best_positions", "costs", "keep_cells", "run", "run_costs", "step"]
 
 
 @njit(cache=True, nogil=True)
@@ -202,3 +202,42 @@ def best_positions(p, start, m, d, s, ln, min_path, warp, tick):
         score[r] = best
         st[r] = s[a0 + bi]
     return pos, score, st
+
+
+@njit(cache=True, nogil=True)
+def keep_cells(cells, n, yt, d, s, ln, cpen, first, dead, cslot):
+    """``SpringBank._keep_cells``: the cells at indices ``cells`` (in that order) moved to the front of
+    ``yt`` (D, >= n) and every per-cell array, the rest of the ``n`` in use reset to free cells (yt 0,
+    d inf, s and L 0, penalty 0, first and dead True, slot -1). Ascending ``cells`` (a squeeze) move in
+    place, row by row; any other order (a compaction in slot order) goes through a copy."""
+    k = cells.size
+    ascending = True
+    for j in range(1, k):
+        if cells[j] <= cells[j - 1]:
+            ascending = False
+            break
+    if ascending:
+        for r in range(yt.shape[0]):
+            for j in range(k):
+                yt[r, j] = yt[r, cells[j]]
+        for j in range(k):
+            i = cells[j]
+            d[j], s[j], ln[j], cpen[j] = d[i], s[i], ln[i], cpen[i]
+            first[j], dead[j], cslot[j] = first[i], dead[i], cslot[i]
+    else:
+        tmp = np.empty(k, dtype=yt.dtype)
+        for r in range(yt.shape[0]):
+            for j in range(k):
+                tmp[j] = yt[r, cells[j]]
+            yt[r, :k] = tmp
+        d[:k], s[:k], ln[:k], cpen[:k] = d[cells], s[cells], ln[cells], cpen[cells]
+        first[:k], dead[:k], cslot[:k] = first[cells], dead[cells], cslot[cells]
+    for r in range(yt.shape[0]):
+        yt[r, k:n] = 0.0
+    d[k:n] = np.inf
+    s[k:n] = 0
+    ln[k:n] = 0
+    cpen[k:n] = 0.0
+    first[k:n] = True
+    dead[k:n] = True
+    cslot[k:n] = -1

@@ -220,6 +220,11 @@ class SpringBank:
         """Move the cells at indices ``cells`` (in that order) to the front of
         every per-cell array and reset the rest of the ``_n`` in use to free
         cells; the caller fixes ``_start``, ``_n`` and the dead counts."""
+        kern = spring_kernel.get()
+        if kern is not None:  # one compiled pass (numpy's fancy indexing of the (D, N) cells took ~1 ms at 300k)
+            kern.keep_cells(np.ascontiguousarray(cells, dtype=np.int64), self._n, self._yt, self._d, self._s,
+                            self._len, self._cpen, self._first, self._dead, self._cslot)  # fmt: skip
+            return
         k = len(cells)
         self._yt[:, :k] = self._yt[:, cells]  # fancy indexing copies first
         self._yt[:, k : self._n] = 0.0

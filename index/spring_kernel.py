@@ -92,6 +92,8 @@ def _load() -> None:
             yt = np.zeros((1, 1), dtype=cells)
             k.step(f, yt, 0, *args())
             k.run(f[None, :], yt, i, *args())
+            b = np.ones(1, dtype=np.bool_)
+            k.keep_cells(i.copy(), 1, yt, np.full(1, np.inf), i.copy(), i.copy(), f.copy(), b, b.copy(), i - 1)
         k.advance(f, 0, *args())
         k.run_costs(f[None, :], i, *args())
         k.best_positions(1, i, i + 1, f, i, i, 1, 1.0, 0)

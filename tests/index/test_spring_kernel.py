@@ -383,3 +383,33 @@ def test_numba_is_not_imported_before_the_first_tick():
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, env=env)
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == "False"
+
+
+@pytest.mark.parametrize("order", ["ascending", "slot"])
+@pytest.mark.parametrize("cells", [np.float64, np.float32])
+def test_compiled_cell_move_equals_numpy(compiled, kernel_mode, order, cells):
+    """``_keep_cells`` (a squeeze: ascending cells; a compaction: cells in slot
+    order) leaves every per-cell array, free cells included, as numpy's."""
+    import copy
+
+    rng = np.random.default_rng(5)
+    bank = SpringBank(3, capacity=2, cell_dtype=cells)
+    for k in range(8):
+        bank.add_pattern(k, rng.normal(size=(int(rng.integers(2, 20)), 3)).astype(cells), eps=5.0, penalty=0.1 * k)
+    bank.run(rng.normal(size=(12, 3)), ts=range(12))
+    bank.remove_patterns([1, 5, 2])  # dead cells and swapped slots: slot order is not cell order
+    if order == "ascending":
+        idx = np.flatnonzero(~bank._dead[: bank._n])
+    else:
+        idx = bank._cells(np.arange(len(bank)))
+        assert (np.diff(idx) < 0).any()
+    banks = []
+    for mode in ("numpy", "numba"):
+        kernel_mode(mode)
+        b = copy.deepcopy(bank)
+        b._keep_cells(idx)
+        banks.append(b)
+    a, b = banks
+    assert np.array_equal(a._yt, b._yt)
+    for name in SpringBank._CELL:
+        assert np.array_equal(getattr(a, name), getattr(b, name)), name
