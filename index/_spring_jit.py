@@ -27,7 +27,7 @@ import math
 import numpy as np
 from numba import njit
 
-__all__ = ["advance", "best_positions", "costs", "keep_cells", "run", "run_costs", "step"]
+__all__ = ["advance", "best_positions", "costs", "keep_cells", "path_scores", "run", "run_costs", "step"]
 
 
 @njit(cache=True, nogil=True)
@@ -241,3 +241,23 @@ def keep_cells(cells, n, yt, d, s, ln, cpen, first, dead, cslot):
     first[k:n] = True
     dead[k:n] = True
     cslot[k:n] = -1
+
+
+@njit(cache=True, nogil=True)
+def path_scores(n, d, s, cslot, start, m, per_cell, frac):
+    """``SpringBank.path_scores``: over cells 0..n-1 holding a path (finite d, live) at least ``frac`` of
+    their pattern in (i + 1 >= frac * m), in cell order, ``d / ((i + 1) * per_cell[slot])`` and the
+    path's start tick; the float operations of the numpy code."""
+    score = np.empty(n)
+    st = np.empty(n, dtype=np.int64)
+    k = 0
+    for c in range(n):
+        r = cslot[c]
+        if r < 0 or not np.isfinite(d[c]):
+            continue
+        cells = c - start[r] + 1
+        if cells >= frac * m[r]:
+            score[k] = d[c] / (cells * per_cell[r])
+            st[k] = s[c]
+            k += 1
+    return score[:k], st[:k]

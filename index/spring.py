@@ -998,6 +998,24 @@ class SpringBank:
             idx, slot = idx[slot >= 0], slot[slot >= 0]
         return self._d[idx], self._s[idx], slot, idx - self._start[slot]
 
+    def path_scores(self, frac: float, per_cell: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The live paths at least ``frac`` of their pattern in: per live cell i (0-based) holding a
+        path (finite d) with ``i + 1 >= frac * m``, ``d / ((i + 1) * per_cell[slot])`` and its start
+        tick, each (K,), cell order; ``per_cell`` (P,) a divisor per cell of each slot's pattern (the
+        matcher's: normalized like a match over the cells covered so far). What ``path_cells`` gives,
+        reduced in one compiled pass with the kernel loaded."""
+        p = len(self._keys)
+        per_cell = np.ascontiguousarray(per_cell, dtype=np.float64)
+        if per_cell.shape != (p,):
+            raise SpringError(f"path_scores: expected {p} divisors, got shape {per_cell.shape}")
+        k = spring_kernel.get()
+        if k is not None:
+            return k.path_scores(self._n, self._d, self._s, self._cslot, self._start, self._m, per_cell, float(frac))
+        d, s, slot, pos = self.path_cells()
+        cells = pos + 1
+        ok = cells >= frac * self._m[slot]
+        return d[ok] / (cells[ok] * per_cell[slot[ok]]), s[ok]
+
     def end_state(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(d(t, m), s(t, m), L(t, m)) per pattern, each (P,), slot order."""
         p = len(self._keys)

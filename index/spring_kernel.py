@@ -97,6 +97,7 @@ def _load() -> None:
         k.advance(f, 0, *args())
         k.run_costs(f[None, :], i, *args())
         k.best_positions(1, i, i + 1, f, i, i, 1, 1.0, 0)
+        k.path_scores(1, f, i, i, i, i + 1, f + 1.0, 0.5)
     except Exception as e:  # ImportError without the extra; anything numba raises: numpy stays
         _error = f"{type(e).__name__}: {e}"
         log.info("SPRING kernel: numpy (%s)", _error)

@@ -919,14 +919,11 @@ class StreamMatcher:
         keys, dmin, ts = self.bank.pending_arrays()
         score, start = [dmin / self._norm[np.asarray(keys, dtype=np.int64)]], [ts]
         frac = self.config.threat_progress
-        if frac is not None:
-            d, s, slot, pos = self.bank.path_cells()  # flat over the live cells holding a path
+        if frac is not None:  # flat over the live cells holding a path that far in
             keys = np.asarray(self.bank.keys, dtype=np.int64)
-            cells = pos + 1
-            ok = cells >= frac * self.bank.lengths()[slot]
-            per_cell = (self._norm[keys] / self.patterns.length[keys])[slot[ok]]
-            score.append(d[ok] / (cells[ok] * per_cell))
-            start.append(s[ok])
+            d, s = self.bank.path_scores(frac, self._norm[keys] / self.patterns.length[keys])
+            score.append(d)
+            start.append(s)
         return np.concatenate(score), np.concatenate(start)
 
     def _active(self, mt: Match) -> bool:

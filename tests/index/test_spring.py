@@ -503,6 +503,13 @@ def test_bulk_add_remove_and_catch_up_equal_the_one_by_one_calls(penalty):
     fin = np.isfinite(dd)
     for got, want in zip((d, s, slot, pos), (dd[fin], ss[fin], slot2[fin], pos2[fin])):
         np.testing.assert_array_equal(got, want)
+    # path_scores: those of them at least half their pattern in, over cells covered and a per-slot divisor
+    div = 0.5 + 0.01 * np.arange(len(bulk))
+    sc, st = bulk.path_scores(0.5, div)
+    ok = pos + 1 >= 0.5 * bulk.lengths()[slot]
+    assert ok.any() and not ok.all()
+    np.testing.assert_array_equal(sc, d[ok] / ((pos[ok] + 1) * div[slot[ok]]))
+    np.testing.assert_array_equal(st, s[ok])
 
 
 def test_bulk_calls_refuse_bad_input():

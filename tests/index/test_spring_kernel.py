@@ -83,7 +83,8 @@ def _scenario(
         if t % every == 0:
             states.append(
                 bank.cell_state() + bank.end_state() + bank.best_positions(3) + bank.best_positions(2, 1.5, t)
-            )
+                + bank.path_scores(0.5, 0.5 + 0.1 * bank.lengths())
+            )  # fmt: skip
     out.append(bank.flush())
     return out, states
 
