@@ -112,8 +112,12 @@ class MatcherConfig(ModelSettings):
     #: cap on live candidate patterns (0: no cap); when full, stale then
     #: worst-scoring non-pending candidates make room. With max_new,
     #: catchup_frames and catchup_every it bounds the SPRING work per frame
-    #: by settings, not by the index size (docs/streaming.md "At scale")
-    max_candidates: int = 96
+    #: by settings, not by the index size (docs/streaming.md "At scale").
+    #: 64 (was 96): at 300k poses the bank sat at 96 (mean 88 live, 15k: 56),
+    #: and each live cell is SPRING work every frame; 64 kept every accuracy
+    #: figure (300k 50/61, eval_stream T30 and T30+P30 of all three actors:
+    #: the same totals), 48 did not (300k 49/61; dg T30 51, T30+P30 55)
+    max_candidates: int = 64
     #: at most this many new candidates per catch-up (the nearest first;
     #: caught up on history together)
     max_new: int = 16
