@@ -964,8 +964,13 @@ class StreamMatcher:
         lo = max(t0, self._tick - self._n_hist + 1)
         if lo > t1:
             return None
-        nb = self._hist_nb[np.arange(lo, t1 + 1) % self._hist_len]
-        return float(np.sum(nb == self._label_ids[motion]) / max(int(np.sum(nb >= 0)), 1))
+        # the ring's rows of ticks lo..t1 as at most two views (no gather), counted, not summed
+        a, b, n = lo % self._hist_len, t1 % self._hist_len, self._hist_len
+        parts = (self._hist_nb[a : b + 1],) if a <= b else (self._hist_nb[a:n], self._hist_nb[: b + 1])
+        label = self._label_ids[motion]
+        hit = sum(np.count_nonzero(nb == label) for nb in parts)
+        valid = sum(np.count_nonzero(nb >= 0) for nb in parts)
+        return float(hit / max(valid, 1))
 
     def _to_report(self, mt: Match) -> _Report:
         p = int(mt.key)
