@@ -11,7 +11,7 @@ checkout's (``--compare DIR``): run it from an older tree's venv the same way.
 
 Usage: bench_kernel.py --cache DIR [--sizes 10000,300000] [--streams 1,8,32,64]
                        [--modes numpy,numba] [--frames 4000] [--dump DIR] [--compare DIR]
-                       [--latency S] [--serve] [--emit]
+                       [--latency S] [--serve] [--emit] [--set max_candidates=96]
 
 ``--latency S``: p50/p99 frame in -> feature report out through ZeroMQ at 8
 real-time streams (``bench_stream.bench_latency``, a ``serve`` process) per
@@ -25,6 +25,7 @@ import argparse
 import hashlib
 import json
 import os
+import re
 import sys
 import time
 from pathlib import Path
@@ -44,6 +45,10 @@ except ImportError:  # an older tree: numpy only
     spring_kernel = None
 
 
+#: HDM05 clip names: HDM_<actor>_<label>_<take>_<rate>
+_LABEL = re.compile(r"HDM_[a-z]+_(.+)_\d+_\d+$")
+
+
 def _round(o):
     if isinstance(o, float):
         return float(f"{o:.12g}")
@@ -54,13 +59,22 @@ def _round(o):
     return o
 
 
-def run_once(path: Path, clips: list, n_streams: int, frames_per_stream: int, emit: bool = False) -> tuple[dict, list]:
+def run_once(
+    path: Path, clips: list, n_streams: int, frames_per_stream: int, emit: bool = False, matcher: dict | None = None
+) -> tuple[dict, list]:
     """bench_scale._throughput with the default matcher, keeping the match and best reports (rounded);
     ``emit``: as the server gets them, frame by frame (``handle_batch(..., emit)``)."""
     kw = {"emit": True} if emit else {}  # an older tree's _throughput has no emit
-    r = bench_scale._throughput(path, clips, n_streams, {}, frames_per_stream, keep_reports=True, **kw)
+    r = bench_scale._throughput(path, clips, n_streams, matcher or {}, frames_per_stream, keep_reports=True, **kw)
     reports = [_round(x) for x in r.pop("reports") if x.get("type") in ("match", "best")]
     r["n_match"] = sum(x["type"] == "match" for x in reports)
+    # stream s<i> replays clip i % len(clips) (bench_scale._throughput): a match is right when it carries the
+    # clip's label (a rough recall / precision cue beside the hashes: one clip per stream, repeated)
+    truth = [m.group(1) if (m := _LABEL.match(str(c.name))) else None for c in clips]
+    r["n_right"] = sum(
+        x["type"] == "match" and x.get("label") == truth[int(str(x.get("stream", "s-1"))[1:]) % len(clips)]
+        for x in reports
+    )
     r["n_best"] = sum(x["type"] == "best" for x in reports)
     return r, reports
 
@@ -77,10 +91,18 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--dump", help="write each run's reports here as JSON")
     ap.add_argument("--compare", help="a --dump of another run: check the reports equal")
     ap.add_argument("--label", default="", help="name of this tree in the table")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="MatcherConfig field (repeatable)")
     ap.add_argument("--emit", action="store_true", help="reports handed out frame by frame, as the server gets them")
     ap.add_argument("--latency", type=float, default=0.0, help="also latency through ZeroMQ, 8 streams, this many s")
     ap.add_argument("--serve", action="store_true", help="also `serve` spawn -> ready (TORQUEMATCH_KERNEL as set)")
     args = ap.parse_args(argv)
+    matcher = {}
+    for kv in args.set:  # numbers as numbers, the rest as given
+        key, _, val = kv.partition("=")
+        try:
+            matcher[key] = json.loads(val)
+        except ValueError:
+            matcher[key] = val
     sargs = argparse.Namespace(
         inputs=args.inputs, sizes=[int(s) for s in args.sizes.split(",")], warps=args.warps, cache=args.cache, jobs=1
     )
@@ -99,7 +121,7 @@ def main(argv: list[str] | None = None) -> int:
         ok = spring_kernel.load() is not None
         print(f"numba kernel: {'loaded' if ok else 'unavailable'} in {time.perf_counter() - t:.2f} s", flush=True)
     print(f"{'tree':<8} {'kernel':<7} {'poses':>7} {'streams':>7} {'feat fr/s':>9} {'CPU ms/feat':>11} "
-          f"{'fr/CPU s':>8} {'match':>5} {'best':>5} {'load':>4}  reports")  # fmt: skip
+          f"{'fr/CPU s':>8} {'match':>5} {'right':>5} {'best':>5} {'load':>4}  reports")  # fmt: skip
     if args.serve:
         ctx.paths = paths
         bench_scale.measure_serve(ctx)
@@ -128,7 +150,7 @@ def main(argv: list[str] | None = None) -> int:
             for mode in modes:
                 if spring_kernel is not None:
                     spring_kernel.set_mode(mode)
-                r, reports = run_once(paths[size], clips, n, max(240, args.frames // n), args.emit)
+                r, reports = run_once(paths[size], clips, n, max(240, args.frames // n), args.emit, matcher)
                 blob = json.dumps(reports, sort_keys=True).encode()
                 hashes[mode] = h = hashlib.sha256(blob).hexdigest()[:12]
                 same = ""
@@ -144,7 +166,7 @@ def main(argv: list[str] | None = None) -> int:
                 print(
                     f"{args.label:<8} {mode:<7} {size:>7} {n:>7} {r['feature_fps']:>9.0f} "
                     f"{r['cpu_ms_per_feature']:>11.2f} {r['feature_per_cpu_s']:>8.0f} {r['n_match']:>5} "
-                    f"{r['n_best']:>5} {os.getloadavg()[0]:>4.1f}  {h}{same}",
+                    f"{r['n_right']:>5} {r['n_best']:>5} {os.getloadavg()[0]:>4.1f}  {h}{same}",
                     flush=True,
                 )
             if len(set(hashes.values())) > 1:
