@@ -220,6 +220,11 @@ class SpringBank:
         """Move the cells at indices ``cells`` (in that order) to the front of
         every per-cell array and reset the rest of the ``_n`` in use to free
         cells; the caller fixes ``_start``, ``_n`` and the dead counts."""
+        kern = spring_kernel.get()
+        if kern is not None:  # one compiled pass (numpy's fancy indexing of the (D, N) cells took ~1 ms at 300k)
+            kern.keep_cells(np.ascontiguousarray(cells, dtype=np.int64), self._n, self._yt, self._d, self._s,
+                            self._len, self._cpen, self._first, self._dead, self._cslot)  # fmt: skip
+            return
         k = len(cells)
         self._yt[:, :k] = self._yt[:, cells]  # fancy indexing copies first
         self._yt[:, k : self._n] = 0.0
@@ -992,6 +997,24 @@ class SpringBank:
         if (slot < 0).any():  # dead cells are inf; never let one through
             idx, slot = idx[slot >= 0], slot[slot >= 0]
         return self._d[idx], self._s[idx], slot, idx - self._start[slot]
+
+    def path_scores(self, frac: float, per_cell: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The live paths at least ``frac`` of their pattern in: per live cell i (0-based) holding a
+        path (finite d) with ``i + 1 >= frac * m``, ``d / ((i + 1) * per_cell[slot])`` and its start
+        tick, each (K,), cell order; ``per_cell`` (P,) a divisor per cell of each slot's pattern (the
+        matcher's: normalized like a match over the cells covered so far). What ``path_cells`` gives,
+        reduced in one compiled pass with the kernel loaded."""
+        p = len(self._keys)
+        per_cell = np.ascontiguousarray(per_cell, dtype=np.float64)
+        if per_cell.shape != (p,):
+            raise SpringError(f"path_scores: expected {p} divisors, got shape {per_cell.shape}")
+        k = spring_kernel.get()
+        if k is not None:
+            return k.path_scores(self._n, self._d, self._s, self._cslot, self._start, self._m, per_cell, float(frac))
+        d, s, slot, pos = self.path_cells()
+        cells = pos + 1
+        ok = cells >= frac * self._m[slot]
+        return d[ok] / (cells[ok] * per_cell[slot[ok]]), s[ok]
 
     def end_state(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(d(t, m), s(t, m), L(t, m)) per pattern, each (P,), slot order."""
