@@ -396,14 +396,17 @@ class WarmStart(_KnnAlias):
         return self.query_warm(x, k, prev)
 
 
-#: Default two-level ("cover") settings, chosen on the 300k-pose live streams
-#: (docs/retrieval.md 5b.3): the greedy cover's radius in scaled feature units
-#: and its cap of poses per group, then COVER_REFINE k-means (Lloyd) passes
-#: that move each pose to its nearest group mean; a query asks the kd-tree over
-#: the group means for COVER_REPS of them with eps COVER_EPS.
-COVER_RADIUS = 1.0
+#: Default two-level ("cover") settings (docs/retrieval.md 5b.2, 5b.3): the greedy
+#: cover's radius in scaled feature units and its cap of poses per group, then
+#: COVER_REFINE k-means (Lloyd) passes that move each pose to its nearest group
+#: mean (0: none; a refined cover is searched by its group means, a greedy one by
+#: its representative poses); a query asks the kd-tree for COVER_REPS groups with
+#: eps COVER_EPS. The refined cover (radius 1, 4 passes) reaches a higher recall
+#: and speed but costs 2-3x the build time and was 2 clips worse on the 300k live
+#: pass (48 against 50 of 61), so it is an option, not the default.
+COVER_RADIUS = 0.5
 COVER_CAP = 32
-COVER_REFINE = 4
+COVER_REFINE = 0
 COVER_REPS = 32
 COVER_EPS = 1.0
 
@@ -572,9 +575,11 @@ class CoverSearcher(_KnnAlias):
     by pose index (the compiled re-rank of the ``fast`` extra and the numpy one
     give the same rows bit for bit).
 
-    ``centers``: "mean" (default) the mean of each group's poses, computed here
-    from ``rep_of`` (not stored); "reps" the representative poses themselves
-    (how the search worked before; a mean is nearer the middle of its group).
+    ``centers``: "mean" the mean of each group's poses, computed here from
+    ``rep_of`` (not stored); "reps" the representative poses themselves; None
+    (default): "mean" for a refined cover (``refine`` > 0: its groups are
+    k-means cells), "reps" for a greedy one (each group a ball round its
+    representative).
 
     ``certify=True`` makes it exact: with U the k-th distance found (an upper
     bound on the true k-th neighbour distance) and every member within
@@ -601,10 +606,12 @@ class CoverSearcher(_KnnAlias):
         leafsize: int = 16,
         certify: bool = False,
         refine: int = COVER_REFINE,
-        centers: str = "mean",
+        centers: str | None = None,
     ):
         from scipy.spatial import cKDTree
 
+        if centers is None:
+            centers = "mean" if refine > 0 else "reps"
         if centers not in ("mean", "reps"):
             raise ValueError(f"centers must be 'mean' or 'reps', got {centers!r}")
         self.data = np.ascontiguousarray(features)

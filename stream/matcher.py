@@ -395,6 +395,7 @@ def _build_search(index: TorqueIndex, cfg: MatcherConfig) -> Any:
             "cover": index.search_cover,
             "radius": float(st.get("radius", neighbours.COVER_RADIUS)),
             "cap": int(st.get("cap", neighbours.COVER_CAP)),
+            "refine": int(st.get("refine", 0)),  # how the groups were made: what the tree is over
             "reps_k": cfg.search_reps,
             "eps": cfg.search_reps_eps,
         }

@@ -361,20 +361,20 @@ STREAM_VARIANTS: list[tuple[str, dict, str | None]] = [
     ("rotated, eps 1.25 + successors", {"method": "eps", "eps": 1.25, "rotate": True, **_L16}, "merge"),
     # two-level: a kd-tree over the groups of a cover, expanded to members (docs/retrieval.md 5b.2, 5b.3);
     # the default: the matcher's (MatcherConfig.search_reps 32, search_reps_eps 1) on the default cover
-    # (build.store_search_cover: greedy radius 1, cap 32, 4 k-means passes), the tree over the group means
+    # (build.store_search_cover: greedy radius 0.5, cap 32, not refined), the tree over the representatives
     ("cover k'32 eps1 (the default)", {"method": "cover", "reps_k": 32, "eps": 1.0}, None),
+    # the refined cover (greedy radius 1, 4 k-means passes), the tree over the group means
+    ("cover r1 refine 4 k'32 eps1", {"method": "cover", "radius": 1.0, "refine": 4, "reps_k": 32, "eps": 1.0}, None),
     ("cover k'24 eps1", {"method": "cover", "reps_k": 24, "eps": 1.0}, None),
     ("cover k'16 eps1", {"method": "cover", "reps_k": 16, "eps": 1.0}, None),
     ("cover k'32 eps1.25", {"method": "cover", "reps_k": 32, "eps": 1.25}, None),
     ("cover r0.5 refine 4 k'24 eps1", {"method": "cover", "radius": 0.5, "refine": 4, "reps_k": 24, "eps": 1.0}, None),
     ("cover r1.5 refine 4 k'24 eps1", {"method": "cover", "radius": 1.5, "refine": 4, "reps_k": 24, "eps": 1.0}, None),
-    # the session-6 default: greedy radius 0.5 cover, not refined, tree over the representative poses
     (
-        "cover r0.5 greedy, reps k'32 (old)",
-        {"method": "cover", "radius": 0.5, "refine": 0, "reps_k": 32, "eps": 1.0, "centers": "reps"},
+        "cover r0.5 greedy, means k'32",
+        {"method": "cover", "radius": 0.5, "refine": 0, "reps_k": 32, "eps": 1.0, "centers": "mean"},
         None,
     ),
-    ("cover r0.5 greedy, means k'32", {"method": "cover", "radius": 0.5, "refine": 0, "reps_k": 32, "eps": 1.0}, None),
     ("cover k'24 eps1 bound 4.5", {"method": "cover", "reps_k": 24, "eps": 1.0, "bound": 4.5}, None),
     ("cover, certified (exact)", {"method": "cover", "certify": True}, None),
 ]
@@ -440,7 +440,7 @@ def _build_variant(idx: TorqueIndex, params: dict) -> Any:
             _COVERS[key] = neighbours.cover_poses(idx.scaled, key[1], key[2], refine=key[3])
             say(f"  (cover radius {key[1]:g} cap {key[2]} refine {key[3]}: {len(_COVERS[key][0])} groups of "
                 f"{idx.n_poses} poses, {time.perf_counter() - t0:.1f} s)")  # fmt: skip
-        p.update(cover=_COVERS[key], radius=key[1], cap=key[2])
+        p.update(cover=_COVERS[key], radius=key[1], cap=key[2], refine=key[3])
     return neighbours.build(idx.scaled, method, **p)
 
 

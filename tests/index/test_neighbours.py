@@ -481,5 +481,7 @@ def test_an_edit_of_an_unrefined_cover_stays_unrefined(sample_dir):
     assert index.search_cover_settings["refine"] == 0
     greedy = neighbours.cover_poses(index.scaled, 0.5, 32, refine=0)
     np.testing.assert_array_equal(index.search_cover[1], greedy[1])
-    store_search_cover(index)
-    assert index.search_cover_settings["refine"] == neighbours.COVER_REFINE > 0
+    store_search_cover(index, {"radius": 1.0, "refine": 2})
+    assert index.search_cover_settings["refine"] == 2
+    refined = neighbours.cover_poses(index.scaled, 1.0, 32, refine=2)
+    np.testing.assert_array_equal(index.search_cover[1], refined[1])
