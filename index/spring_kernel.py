@@ -99,9 +99,12 @@ def _load() -> None:
             yt = np.zeros((1, 1), dtype=cells)
             k.step(f, yt, 0, *args())
             k.run(f[None, :], yt, i, *args())
+            b = np.ones(1, dtype=np.bool_)
+            k.keep_cells(i.copy(), 1, yt, np.full(1, np.inf), i.copy(), i.copy(), f.copy(), b, b.copy(), i - 1)
         k.advance(f, 0, *args())
         k.run_costs(f[None, :], i, *args())
         k.best_positions(1, i, i + 1, f, i, i, 1, 1.0, 0)
+        k.path_scores(1, f, i, i, i, i + 1, f + 1.0, 0.5)
     except Exception as e:  # ImportError without the extra; anything numba raises: numpy stays
         _error = f"{type(e).__name__}: {e}"
         log.info("SPRING kernel: numpy (%s)", _error)

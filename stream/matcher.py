@@ -112,8 +112,12 @@ class MatcherConfig(ModelSettings):
     #: cap on live candidate patterns (0: no cap); when full, stale then
     #: worst-scoring non-pending candidates make room. With max_new,
     #: catchup_frames and catchup_every it bounds the SPRING work per frame
-    #: by settings, not by the index size (docs/streaming.md "At scale")
-    max_candidates: int = 96
+    #: by settings, not by the index size (docs/streaming.md "At scale").
+    #: 64 (was 96): at 300k poses the bank sat at 96 (mean 88 live, 15k: 56),
+    #: and each live cell is SPRING work every frame; 64 kept every accuracy
+    #: figure (300k 50/61, eval_stream T30 and T30+P30 of all three actors:
+    #: the same totals), 48 did not (300k 49/61; dg T30 51, T30+P30 55)
+    max_candidates: int = 64
     #: at most this many new candidates per catch-up (the nearest first;
     #: caught up on history together)
     max_new: int = 16
@@ -391,6 +395,7 @@ def _build_search(index: TorqueIndex, cfg: MatcherConfig) -> Any:
             "cover": index.search_cover,
             "radius": float(st.get("radius", neighbours.COVER_RADIUS)),
             "cap": int(st.get("cap", neighbours.COVER_CAP)),
+            "refine": int(st.get("refine", 0)),  # how the groups were made: what the tree is over
             "reps_k": cfg.search_reps,
             "eps": cfg.search_reps_eps,
         }
@@ -919,14 +924,11 @@ class StreamMatcher:
         keys, dmin, ts = self.bank.pending_arrays()
         score, start = [dmin / self._norm[np.asarray(keys, dtype=np.int64)]], [ts]
         frac = self.config.threat_progress
-        if frac is not None:
-            d, s, slot, pos = self.bank.path_cells()  # flat over the live cells holding a path
+        if frac is not None:  # flat over the live cells holding a path that far in
             keys = np.asarray(self.bank.keys, dtype=np.int64)
-            cells = pos + 1
-            ok = cells >= frac * self.bank.lengths()[slot]
-            per_cell = (self._norm[keys] / self.patterns.length[keys])[slot[ok]]
-            score.append(d[ok] / (cells[ok] * per_cell))
-            start.append(s[ok])
+            d, s = self.bank.path_scores(frac, self._norm[keys] / self.patterns.length[keys])
+            score.append(d)
+            start.append(s)
         return np.concatenate(score), np.concatenate(start)
 
     def _active(self, mt: Match) -> bool:
@@ -963,8 +965,13 @@ class StreamMatcher:
         lo = max(t0, self._tick - self._n_hist + 1)
         if lo > t1:
             return None
-        nb = self._hist_nb[np.arange(lo, t1 + 1) % self._hist_len]
-        return float(np.sum(nb == self._label_ids[motion]) / max(int(np.sum(nb >= 0)), 1))
+        # the ring's rows of ticks lo..t1 as at most two views (no gather), counted, not summed
+        a, b, n = lo % self._hist_len, t1 % self._hist_len, self._hist_len
+        parts = (self._hist_nb[a : b + 1],) if a <= b else (self._hist_nb[a:n], self._hist_nb[: b + 1])
+        label = self._label_ids[motion]
+        hit = sum(np.count_nonzero(nb == label) for nb in parts)
+        valid = sum(np.count_nonzero(nb >= 0) for nb in parts)
+        return float(hit / max(valid, 1))
 
     def _to_report(self, mt: Match) -> _Report:
         p = int(mt.key)
