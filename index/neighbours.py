@@ -656,6 +656,18 @@ class CoverSearcher(_KnnAlias):
             r2 = max(r2, float(np.einsum("nd,nd->n", diff, diff).max()))
         return float(np.sqrt(r2) * (1 + 1e-5) + 1e-6)
 
+    def warm(self) -> None:
+        """Ready the compiled re-rank before the first query: start its load (``cover_kernel``;
+        in the background in "auto" mode) and make the poses' copy in group order now, not
+        inside the first live frame. Nothing in "numpy" mode (no copy is held then)."""
+        from . import spring_kernel
+
+        if spring_kernel.mode() == "numpy":
+            return
+        cover_kernel()
+        if self._grouped is None:
+            self._grouped = np.ascontiguousarray(self.data[self.order])
+
     def _expand(self, q: np.ndarray, groups: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
         """The k nearest members (exact distances, ties by pose index) of each row's groups
         (n, m) int64 (a number >= R or < 0: none): compiled when the ``fast`` extra is there."""

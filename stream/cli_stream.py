@@ -332,7 +332,6 @@ def _run_serve(args: argparse.Namespace) -> int:
 
 
 def _serve_sockets(daemon: Any, args: argparse.Namespace, executor: Any = None) -> int:
-    from ..index import spring_kernel
     from .server import SocketSettings, serve
 
     return serve(
@@ -340,7 +339,7 @@ def _serve_sockets(daemon: Any, args: argparse.Namespace, executor: Any = None) 
         # The compiled kernel (extra fast) loads in the background once the sockets are up: its import holds
         # the interpreter lock for most of ~1 s and, run beside the start-up, cost "ready" 0.5-0.8 s at
         # 10k poses (measured). Until it is there the banks run numpy: the same reports, bit for bit.
-        on_ready=lambda _ready: spring_kernel.preload(),
+        on_ready=lambda _ready: daemon.warm_compiled(),
         executor=executor,
         settings=SocketSettings(
             early_reports=args.early_reports,

@@ -244,6 +244,19 @@ class Daemon:
         if warm is not None:
             warm(self.index, self.matcher_config)
 
+    def warm_compiled(self) -> None:
+        """Once ready (``serve``'s on_ready): start loading the compiled kernels (extra ``fast``)
+        in the background, and let the shared kNN ready its compiled path (the cover search's
+        rows in group order, 36 MB at 300k poses), which a first query would otherwise make
+        inside a live frame (a 0.26-0.34 s stall, measured). Nothing in "numpy" mode."""
+        from ..index import spring_kernel
+
+        spring_kernel.preload()
+        model = getattr(self.matcher_factory, "model", None)
+        warm = getattr(getattr(model, "search", None), "warm", None)
+        if warm is not None:
+            warm()
+
     # ------------------------------------------------------------------ helpers
     def _error(self, exc: P.ProtocolError | None, stream: str | None, code: str | None = None,
                message: str | None = None) -> list[dict]:  # fmt: skip

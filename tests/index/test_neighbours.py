@@ -485,3 +485,27 @@ def test_an_edit_of_an_unrefined_cover_stays_unrefined(sample_dir):
     assert index.search_cover_settings["refine"] == 2
     refined = neighbours.cover_poses(index.scaled, 1.0, 32, refine=2)
     np.testing.assert_array_equal(index.search_cover[1], refined[1])
+
+
+def test_cover_warm_makes_the_compiled_path_ready_outside_a_query():
+    """``warm`` (serve's on_ready) makes the grouped rows before the first query; in "numpy"
+    mode it holds no copy. The neighbours after it are the same as without it."""
+    from torquematch.index import spring_kernel
+
+    x, q = _dup_data()
+    old = spring_kernel.mode()
+    try:
+        spring_kernel.set_mode("numpy")
+        s = neighbours.build(x, "cover", radius=0.6, cap=16, reps_k=4, eps=1.0)
+        s.warm()
+        assert s._grouped is None
+        before = s.query(q, 16)
+        spring_kernel.set_mode("auto")
+        s.warm()
+        assert s._grouped is not None and s._grouped.shape == x.shape
+        np.testing.assert_array_equal(s._grouped, x[s.order])
+        after = s.query(q, 16)
+        np.testing.assert_array_equal(before[1], after[1])
+        np.testing.assert_array_equal(before[0], after[0])
+    finally:
+        spring_kernel.set_mode(old)
