@@ -27,7 +27,7 @@ import math
 import numpy as np
 from numba import njit
 
-__all__ = ["advance", "best_positions", "costs", "keep_cells", "path_scores", "run", "run_costs", "step"]
+__all__ = ["advance", "best_positions", "costs", "keep_cells", "path_scores", "run", "run_costs", "run_joins", "step"]
 
 
 @njit(cache=True, nogil=True)
@@ -161,6 +161,26 @@ def run(xs, yt, ticks, c0, n, p0, p, first, dead, pen, d, s, ln, start, m, eps, 
     for f in range(xs.shape[0]):
         costs(yt, xs[f], c0, n, c)
         k = _tick(c, ticks[f], c0, n, p0, p, first, dead, pen, d, s, ln, start, m, eps, dmin, ts, te, lmin, out, k)
+    return out[:, :k]
+
+
+@njit(cache=True, nogil=True)
+def run_joins(xs, yt, ticks, joins, ends, c0, p0, first, dead, pen, d, s, ln, start, m, eps, dmin, ts, te, lmin):
+    """The catch-up replay of ``SpringBank.add_caught_up`` in one call: ``run`` of frames
+    ``joins[g]`` .. ``joins[g + 1] - 1`` (the last group: to the end of ``xs``) over cells
+    ``c0 .. ends[g] - 1`` and patterns ``p0 .. p0 + g``, for g = 0 .. q - 1 in turn (``joins``
+    ascending, (q,)); the same ticks, hence reports, as those q ``run`` calls."""
+    q = joins.size
+    c = np.empty(max(ends[q - 1] - c0, 0) if q else 0)
+    out = np.empty((6, q * xs.shape[0]), dtype=np.float64)  # a report per pattern per tick at most
+    k = 0
+    for g in range(q):
+        b = joins[g + 1] if g + 1 < q else xs.shape[0]
+        n = ends[g]
+        for f in range(joins[g], b):
+            costs(yt, xs[f], c0, n, c)
+            k = _tick(c, ticks[f], c0, n, p0, p0 + g + 1, first, dead, pen, d, s, ln, start, m, eps, dmin, ts, te,
+                      lmin, out, k)  # fmt: skip
     return out[:, :k]
 
 

@@ -851,10 +851,43 @@ class SpringBank:
             raise SpringError(f"add_caught_up: ticks must increase and end by the bank's last tick {self._t_last}")
         p0 = len(self._keys)
         self.add_patterns(keys, ys, lengths, eps, penalty)
+        return self._catch_up(p0, xs, ts, joins)
+
+    def _add_caught_up(
+        self,
+        keys: list[Hashable],
+        ys: np.ndarray,
+        lengths: np.ndarray,
+        eps: np.ndarray,
+        penalty: np.ndarray,
+        xs: np.ndarray,
+        ts: np.ndarray,
+        joins: np.ndarray,
+    ) -> list[Match]:
+        """``add_caught_up`` of arguments known good, unchecked (a matcher's catch-up each frame, where
+        the ~20 checks cost as much as the replay): ``keys`` new and distinct, ``ys`` float32 or float64
+        finite (sum(lengths), D) values this bank holds exactly, ``lengths`` int64 >= 1, ``eps`` and
+        ``penalty`` (q,) float64 (eps not NaN, penalty finite >= 0), ``xs`` float64 finite (T, D),
+        ``ts`` int64 increasing up to the last tick, ``joins`` int64 ascending in 0..T."""
+        p0 = len(self._keys)
+        if not keys:
+            return []
+        self._append_block(list(keys), ys, lengths, eps, penalty)
+        return self._catch_up(p0, xs, ts, joins)
+
+    def _catch_up(self, p0: int, xs: np.ndarray, ts: np.ndarray, joins: np.ndarray) -> list[Match]:
+        """The replay of ``add_caught_up``: the patterns from slot ``p0`` on, just added, over ``xs``."""
+        q = len(self._keys) - p0
         if not q:
             return []
         c0 = int(self._start[p0])  # after any compaction: the new cells are the last ones, in order
-        ends = c0 + np.cumsum(np.asarray(lengths, dtype=np.int64))
+        ends = c0 + np.cumsum(self._m[p0 : p0 + q])
+        k = spring_kernel.get()
+        if k is not None and not self.exact_cost:  # every join group in one compiled call
+            args = self._kernel_args(c0, 0, p0, 0)
+            xs, ts = np.ascontiguousarray(xs, dtype=np.float64), np.ascontiguousarray(ts, dtype=np.int64)
+            joins = np.ascontiguousarray(joins, dtype=np.int64)
+            return self._kernel_matches(k.run_joins(xs, self._yt, ts, joins, ends, c0, p0, *args[4:]))
         out: list[Match] = []
         jl = joins.tolist()
         for g in range(q):

@@ -99,6 +99,8 @@ def _load() -> None:
             yt = np.zeros((1, 1), dtype=cells)
             k.step(f, yt, 0, *args())
             k.run(f[None, :], yt, i, *args())
+            a = args()  # run_joins takes c0 and p0 but not n and p
+            k.run_joins(f[None, :], yt, i, i.copy(), i + 1, a[0], a[2], *a[4:])
             b = np.ones(1, dtype=np.bool_)
             k.keep_cells(i.copy(), 1, yt, np.full(1, np.inf), i.copy(), i.copy(), f.copy(), b, b.copy(), i - 1)
         k.advance(f, 0, *args())

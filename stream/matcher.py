@@ -804,10 +804,13 @@ class StreamMatcher:
         kNN hit it."""
         cfg = self.config
         self._last_hit[hits] = self._tick
+        live, waiting = self.bank._slot, self._waiting  # the bank's key -> slot dict: no call per hit
+        added = []
         for p, i in zip(hits.tolist(), cells.tolist()):
-            if p not in self.bank and p not in self._waiting and len(self._waiting) < cfg.max_new:
-                self._waiting[p] = (self._tick, i)
-                self._count([p], 1)
+            if p not in live and p not in waiting and len(waiting) < cfg.max_new:
+                waiting[p] = (self._tick, i)
+                added.append(p)
+        self._count(added, 1)
         if not self._waiting or (
             len(self._waiting) < cfg.max_new
             and self._tick - min(t for t, _ in self._waiting.values()) + 1 < cfg.catchup_every
@@ -841,13 +844,14 @@ class StreamMatcher:
         order = np.argsort(starts, kind="stable")
         keys = np.asarray(new, dtype=np.int64)[order]
         st = starts[order]
-        lengths = self.patterns.length[keys]
+        lengths = self.patterns.length[keys].astype(np.int64, copy=False)
         ys = self._pattern_cells(keys)
-        eps = self.threshold * self._norm[keys]
-        pen = self.config.step_penalty * self.patterns.spread[keys]
+        eps = (self.threshold * self._norm[keys]).astype(np.float64, copy=False)
+        pen = (self.config.step_penalty * self.patterns.spread[keys]).astype(np.float64, copy=False)
         a = int(st[0])  # the replayed history: ticks a .. tick - 1, ring positions oldest first
         ticks = np.arange(a, self._tick)
-        reports = self.bank.add_caught_up(
+        # unchecked: new distinct keys, the index's finite float32 poses, the (checked) history frames
+        reports = self.bank._add_caught_up(
             keys.tolist(), ys, lengths, eps, pen, self._hist[ticks % self._hist_len], ticks, st - a
         )
         self._since[keys] = [waiting[p][0] for p in keys.tolist()]
