@@ -414,3 +414,48 @@ def test_compiled_cell_move_equals_numpy(compiled, kernel_mode, order, cells):
     assert np.array_equal(a._yt, b._yt)
     for name in SpringBank._CELL:
         assert np.array_equal(getattr(a, name), getattr(b, name)), name
+
+
+@pytest.mark.parametrize("mode", ["numpy", "numba"])
+def test_unchecked_catch_up_equals_add_caught_up(compiled, kernel_mode, mode):
+    """The matcher's unchecked ``_add_caught_up`` (under numba: every join group
+    in one ``run_joins`` call) reports and leaves the bank as the checked
+    ``add_caught_up`` under numpy (one replay per join group), bit for bit,
+    with float32 cells, step penalties, dead cells and equal joins."""
+    rng = np.random.default_rng(9)
+    dim = 4
+    stream = rng.normal(size=(120, dim)).astype(np.float32).astype(np.float64)
+    banks = []
+    reports = []
+    for m_, method in (("numpy", "add_caught_up"), (mode, "_add_caught_up")):
+        kernel_mode(m_)
+        rng = np.random.default_rng(10)
+        bank = SpringBank(dim, capacity=2, cell_dtype=np.float32)
+        out, key = [], 0
+        for t, x in enumerate(stream):
+            if t >= 10 and rng.random() < 0.3:
+                q = int(rng.integers(1, 6))
+                m = rng.integers(1, 20, size=q).astype(np.int64)
+                ys = rng.normal(size=(int(m.sum()), dim)).astype(np.float32)
+                eps = rng.uniform(0.5, 2.0, size=q) * m
+                pen = rng.choice([0.0, 0.3], size=q)
+                joins = np.sort(rng.integers(0, 11, size=q)).astype(np.int64)
+                ticks = np.arange(t - 10, t)
+                keys = list(range(key, key + q))
+                key += q
+                out.append(getattr(bank, method)(keys, ys, m, eps, pen, stream[t - 10 : t], ticks, joins))
+            if len(bank) > 6 and rng.random() < 0.3:
+                bank.remove_patterns([bank.keys[int(i)] for i in rng.choice(len(bank), size=2, replace=False)])
+            out.append(bank.step(x, t))
+        banks.append(bank)
+        reports.append(out)
+    assert reports[0] == reports[1]
+    assert sum(len(r) for r in reports[0]) > 0  # the scenario does report
+    a, b = banks
+    assert a.keys == b.keys and a._n == b._n
+    assert np.array_equal(a._yt, b._yt)
+    live = ~a._dead
+    for name in (*SpringBank._CELL, *SpringBank._SLOT):
+        # numba leaves a dead cell's s and L as they were (numpy overwrites them): only live cells count
+        x, y = getattr(a, name), getattr(b, name)
+        assert np.array_equal(x[live], y[live]) if name in ("_s", "_len") else np.array_equal(x, y), name
