@@ -567,9 +567,9 @@ class SpringBank:
         self._vdead += len(cells)
         # the swap-removes on slot numbers alone: perm[r] = the old slot now at r
         perm = list(range(len(self._keys)))
-        where = {r: r for r in perm}
+        where: dict[int, int] = {}  # old slot -> where it is now, for the moved ones only
         for r0 in rows:
-            r, last = where.pop(r0), len(perm) - 1
+            r, last = where.pop(r0, r0), len(perm) - 1
             moved = perm.pop()
             if r != last:
                 perm[r] = moved

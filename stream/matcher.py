@@ -811,9 +811,9 @@ class StreamMatcher:
                 waiting[p] = (self._tick, i)
                 added.append(p)
         self._count(added, 1)
-        if not self._waiting or (
-            len(self._waiting) < cfg.max_new
-            and self._tick - min(t for t, _ in self._waiting.values()) + 1 < cfg.catchup_every
+        # the oldest waiting one is the first: entries go in at increasing ticks and stay in order
+        if not waiting or (
+            len(waiting) < cfg.max_new and self._tick - next(iter(waiting.values()))[0] + 1 < cfg.catchup_every
         ):
             return []
         waiting, self._waiting = self._waiting, {}
