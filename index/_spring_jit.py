@@ -27,7 +27,18 @@ import math
 import numpy as np
 from numba import njit
 
-__all__ = ["advance", "best_positions", "costs", "keep_cells", "path_scores", "run", "run_costs", "run_joins", "step"]
+__all__ = [
+    "advance",
+    "best_positions",
+    "costs",
+    "keep_cells",
+    "path_scores",
+    "run",
+    "run_costs",
+    "run_joins",
+    "set_cells",
+    "step",
+]
 
 
 @njit(cache=True, nogil=True)
@@ -192,6 +203,24 @@ def run_costs(cs, ticks, c0, n, p0, p, first, dead, pen, d, s, ln, start, m, eps
     for f in range(cs.shape[0]):
         k = _tick(cs[f], ticks[f], c0, n, p0, p, first, dead, pen, d, s, ln, start, m, eps, dmin, ts, te, lmin, out, k)
     return out[:, :k]
+
+
+@njit(cache=True, nogil=True)
+def set_cells(slots, start, m, owner, dead, first, d, cslot):
+    """The cells of patterns ``slots`` (each ``start[r] .. start[r] + m[r] - 1``) given to slot
+    ``owner[j]`` of ``slots[j]``: live (``cslot`` the owner) when ``owner[j] >= 0``; else dead (dead
+    and first True, d inf, cslot -1). ``SpringBank.remove_patterns`` in one call, not ~10 fancy-indexed ones."""
+    for j in range(slots.size):
+        a = start[slots[j]]
+        b = a + m[slots[j]]
+        o = owner[j]
+        if o >= 0:
+            cslot[a:b] = o
+        else:
+            dead[a:b] = True
+            first[a:b] = True
+            d[a:b] = np.inf
+            cslot[a:b] = -1
 
 
 @njit(cache=True, nogil=True)

@@ -558,13 +558,20 @@ class SpringBank:
         if len(set(rows)) != len(rows):
             dup = next(k for i, k in enumerate(keys) if k in keys[:i])
             raise SpringError(f"no pattern {dup!r} in the bank")  # as the second remove_pattern would say
-        cells = self._cells(np.asarray(rows, dtype=np.int64))
-        self._dead[cells] = True
-        self._first[cells] = True
-        self._d[cells] = np.inf
-        self._cslot[cells] = -1
-        self._n_dead += len(cells)
-        self._vdead += len(cells)
+        ra = np.asarray(rows, dtype=np.int64)
+        kern = spring_kernel.get()
+        if kern is not None:  # one compiled pass over their cells
+            kern.set_cells(ra, self._start, self._m, np.full(ra.size, -1, dtype=np.int64), self._dead, self._first,
+                           self._d, self._cslot)  # fmt: skip
+        else:
+            cells = self._cells(ra)
+            self._dead[cells] = True
+            self._first[cells] = True
+            self._d[cells] = np.inf
+            self._cslot[cells] = -1
+        gone = int(self._m[ra].sum())
+        self._n_dead += gone
+        self._vdead += gone
         # the swap-removes on slot numbers alone: perm[r] = the old slot now at r
         perm = list(range(len(self._keys)))
         where: dict[int, int] = {}  # old slot -> where it is now, for the moved ones only
@@ -590,7 +597,10 @@ class SpringBank:
                 arr[changed] = arr[pa[changed]]
             for r in changed.tolist():
                 self._slot[self._keys[r]] = r
-            self._cslot[self._cells(changed)] = np.repeat(changed, self._m[changed])
+            if kern is not None:
+                kern.set_cells(changed, self._start, self._m, changed, self._dead, self._first, self._d, self._cslot)
+            else:
+                self._cslot[self._cells(changed)] = np.repeat(changed, self._m[changed])
         self._grid_cache = None
 
     def adopt(self, other: SpringBank) -> None:

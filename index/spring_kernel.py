@@ -104,6 +104,8 @@ def _load() -> None:
             b = np.ones(1, dtype=np.bool_)
             k.keep_cells(i.copy(), 1, yt, np.full(1, np.inf), i.copy(), i.copy(), f.copy(), b, b.copy(), i - 1)
         k.advance(f, 0, *args())
+        b = np.ones(1, dtype=np.bool_)
+        k.set_cells(i.copy(), i.copy(), i + 1, i - 1, b, b.copy(), f.copy(), i.copy())
         k.run_costs(f[None, :], i, *args())
         k.best_positions(1, i, i + 1, f, i, i, 1, 1.0, 0)
         k.path_scores(1, f, i, i, i, i + 1, f + 1.0, 0.5)
