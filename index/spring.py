@@ -558,18 +558,25 @@ class SpringBank:
         if len(set(rows)) != len(rows):
             dup = next(k for i, k in enumerate(keys) if k in keys[:i])
             raise SpringError(f"no pattern {dup!r} in the bank")  # as the second remove_pattern would say
-        cells = self._cells(np.asarray(rows, dtype=np.int64))
-        self._dead[cells] = True
-        self._first[cells] = True
-        self._d[cells] = np.inf
-        self._cslot[cells] = -1
-        self._n_dead += len(cells)
-        self._vdead += len(cells)
+        ra = np.asarray(rows, dtype=np.int64)
+        kern = spring_kernel.get()
+        if kern is not None:  # one compiled pass over their cells
+            kern.set_cells(ra, self._start, self._m, np.full(ra.size, -1, dtype=np.int64), self._dead, self._first,
+                           self._d, self._cslot)  # fmt: skip
+        else:
+            cells = self._cells(ra)
+            self._dead[cells] = True
+            self._first[cells] = True
+            self._d[cells] = np.inf
+            self._cslot[cells] = -1
+        gone = int(self._m[ra].sum())
+        self._n_dead += gone
+        self._vdead += gone
         # the swap-removes on slot numbers alone: perm[r] = the old slot now at r
         perm = list(range(len(self._keys)))
-        where = {r: r for r in perm}
+        where: dict[int, int] = {}  # old slot -> where it is now, for the moved ones only
         for r0 in rows:
-            r, last = where.pop(r0), len(perm) - 1
+            r, last = where.pop(r0, r0), len(perm) - 1
             moved = perm.pop()
             if r != last:
                 perm[r] = moved
@@ -590,7 +597,10 @@ class SpringBank:
                 arr[changed] = arr[pa[changed]]
             for r in changed.tolist():
                 self._slot[self._keys[r]] = r
-            self._cslot[self._cells(changed)] = np.repeat(changed, self._m[changed])
+            if kern is not None:
+                kern.set_cells(changed, self._start, self._m, changed, self._dead, self._first, self._d, self._cslot)
+            else:
+                self._cslot[self._cells(changed)] = np.repeat(changed, self._m[changed])
         self._grid_cache = None
 
     def adopt(self, other: SpringBank) -> None:
@@ -851,10 +861,43 @@ class SpringBank:
             raise SpringError(f"add_caught_up: ticks must increase and end by the bank's last tick {self._t_last}")
         p0 = len(self._keys)
         self.add_patterns(keys, ys, lengths, eps, penalty)
+        return self._catch_up(p0, xs, ts, joins)
+
+    def _add_caught_up(
+        self,
+        keys: list[Hashable],
+        ys: np.ndarray,
+        lengths: np.ndarray,
+        eps: np.ndarray,
+        penalty: np.ndarray,
+        xs: np.ndarray,
+        ts: np.ndarray,
+        joins: np.ndarray,
+    ) -> list[Match]:
+        """``add_caught_up`` of arguments known good, unchecked (a matcher's catch-up each frame, where
+        the ~20 checks cost as much as the replay): ``keys`` new and distinct, ``ys`` float32 or float64
+        finite (sum(lengths), D) values this bank holds exactly, ``lengths`` int64 >= 1, ``eps`` and
+        ``penalty`` (q,) float64 (eps not NaN, penalty finite >= 0), ``xs`` float64 finite (T, D),
+        ``ts`` int64 increasing up to the last tick, ``joins`` int64 ascending in 0..T."""
+        p0 = len(self._keys)
+        if not keys:
+            return []
+        self._append_block(list(keys), ys, lengths, eps, penalty)
+        return self._catch_up(p0, xs, ts, joins)
+
+    def _catch_up(self, p0: int, xs: np.ndarray, ts: np.ndarray, joins: np.ndarray) -> list[Match]:
+        """The replay of ``add_caught_up``: the patterns from slot ``p0`` on, just added, over ``xs``."""
+        q = len(self._keys) - p0
         if not q:
             return []
         c0 = int(self._start[p0])  # after any compaction: the new cells are the last ones, in order
-        ends = c0 + np.cumsum(np.asarray(lengths, dtype=np.int64))
+        ends = c0 + np.cumsum(self._m[p0 : p0 + q])
+        k = spring_kernel.get()
+        if k is not None and not self.exact_cost:  # every join group in one compiled call
+            args = self._kernel_args(c0, 0, p0, 0)
+            xs, ts = np.ascontiguousarray(xs, dtype=np.float64), np.ascontiguousarray(ts, dtype=np.int64)
+            joins = np.ascontiguousarray(joins, dtype=np.int64)
+            return self._kernel_matches(k.run_joins(xs, self._yt, ts, joins, ends, c0, p0, *args[4:]))
         out: list[Match] = []
         jl = joins.tolist()
         for g in range(q):
