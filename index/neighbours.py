@@ -23,16 +23,17 @@ Methods (``METHODS``):
   widens the search for the rows where this fails until it holds, which
   makes ``pca`` exact (the bound is what the tests check).
 * ``cover``: two levels. ``cover_poses`` groups the poses (a greedy radius
-  cover, at most ``cap`` poses per group, then ``refine`` k-means passes:
-  compact groups; the index's near-duplicate poses share one); a cKDTree over
-  the group means only (several times fewer) is asked for ``reps_k`` of them
-  with ``eps``, their member poses are re-ranked by exact distance (compiled
-  with numba when the ``fast`` extra is installed: the same rows bit for bit
-  as numpy, ties broken by pose index). ``query(..., certify=True)`` is exact
-  (triangle inequality: every true neighbour's group mean lies within the
-  k-th distance found plus the largest member-to-mean distance). The
-  matcher's default (``MatcherConfig.search``), with the cover stored in the
-  .tqm by ``build``.
+  cover, at most ``cap`` poses per group: the index's near-duplicate poses
+  share one; optionally ``refine`` k-means passes after it); a cKDTree over
+  the group centres only (several times fewer: the representatives of a
+  greedy cover, the group means of a refined one) is asked for ``reps_k`` of
+  them with ``eps``, their member poses are re-ranked by exact distance
+  (compiled with numba when the ``fast`` extra is installed: the same rows
+  bit for bit as numpy, ties broken by pose index). ``query(...,
+  certify=True)`` is exact (triangle inequality: every true neighbour's
+  group centre lies within the k-th distance found plus the largest
+  member-to-centre distance). The matcher's default (``MatcherConfig.search``),
+  with the cover stored in the .tqm by ``build``.
 * ``auto`` (``build``'s default): ``hnsw`` when faiss-cpu is installed, else ``eps``
   with eps = 0.5 (``resolve_method`` says which).
 * ``hnsw``: faiss-cpu HNSW graph (optional extra ``torquematch[ann]``),
@@ -440,7 +441,8 @@ def cover_poses(
     (``seed``); a pose not yet covered becomes a representative and takes the
     uncovered ones among its ``cap`` nearest poses within ``radius``. So every pose
     is within ``radius`` of its representative ``reps[rep_of[i]]`` and no group has
-    more than ``cap`` members (dense regions, e.g. standing still, get many small
+    more than ``cap`` + 1 members (+1: the representative itself, when its ``cap``
+    nearest are all other copies of it; dense regions, e.g. standing still, get many small
     groups instead of one huge one). Cost: one kd-tree query per representative.
 
     Then ``refine`` k-means (Lloyd) passes: every pose moves to the group whose mean
@@ -448,9 +450,10 @@ def cover_poses(
     are recomputed; a group left empty is dropped. The greedy groups are lopsided
     (a representative is the first pose of its ball, often at its edge, and half the
     groups are single poses); the refined ones are compact, so the few groups nearest
-    a query hold more of its true neighbours (docs/retrieval.md 5b.3). The radius and
-    cap then hold only before refining; each group's representative becomes its
-    member nearest the group mean."""
+    a query hold more of its true neighbours (docs/retrieval.md 5b.3). The radius
+    then holds only before refining; the cap holds after it too (a group over it,
+    e.g. the copies of one repeated pose, is split into chunks of ``cap``); each
+    group's representative becomes its member nearest the group mean."""
     from scipy.spatial import cKDTree
 
     x = np.asarray(features)
@@ -492,6 +495,18 @@ def cover_poses(
         renum[used] = np.arange(len(used))
         rep_of = renum[np.asarray(rep_of, dtype=np.int64)]
         centers = cover_centers(x, rep_of, len(used))
+    # A pose repeated many times (standing still) fills many greedy groups of `cap`, all with one
+    # mean, and the k = 1 pass sends them all to the first: split a group over the cap again, into
+    # chunks of `cap` in pose order, so that no query re-ranks thousands of poses.
+    size = np.bincount(rep_of, minlength=len(centers))
+    if (size > cap).any():
+        by_group = np.argsort(rep_of, kind="stable")
+        g = rep_of[by_group]
+        chunk = (np.arange(n) - np.searchsorted(g, g)) // cap  # rank within the group // cap
+        _, renum = np.unique(g * (n // cap + 1) + chunk, return_inverse=True)
+        rep_of = np.empty(n, dtype=np.int64)
+        rep_of[by_group] = renum.reshape(-1)
+        centers = cover_centers(x, rep_of, int(rep_of.max()) + 1)
     # each group's member nearest its mean stands for it (the file format's representative pose)
     d2 = np.empty(n)
     for a in range(0, n, 1 << 16):
@@ -524,7 +539,10 @@ _jit_thread: threading.Thread | None = None
 
 def _load_cover_jit() -> None:
     global _jit, _jit_error
+    from . import spring_kernel
+
     try:
+        spring_kernel.quiet_numba()  # before numba's first import, which this thread may be
         from . import _cover_jit as k
 
         # one call per data dtype: compiles (the first time ever) or loads numba's cached machine code
@@ -542,7 +560,9 @@ def cover_kernel() -> Any:
     """The compiled cover re-rank (``index._cover_jit``) or None: use numpy. Follows the SPRING
     kernel's mode (``TORQUEMATCH_KERNEL``, ``spring_kernel.mode()``): "numpy" never, "numba" loaded
     now in the caller's thread, "auto" loaded in a background thread on first use (numpy meanwhile).
-    Both give the same neighbours and distances bit for bit, so switching mid-stream is invisible."""
+    Both give the same neighbours and distances bit for bit, so switching mid-stream is invisible.
+    Unlike the SPRING kernel, "numba" without numba is not an error here: numpy serves (the SPRING
+    kernel's ``get`` already raises for it at the first tick)."""
     global _jit_thread
     from . import spring_kernel
 
@@ -565,7 +585,7 @@ def cover_kernel() -> Any:
 
 
 class CoverSearcher(_KnnAlias):
-    """Two-level search: a kd-tree over the group means of a cover of the poses
+    """Two-level search: a kd-tree over the group centres of a cover of the poses
     (``cover_poses``), expanded to the groups' poses, re-ranked exactly.
 
     The index is full of near-duplicate poses (consecutive frames, time-warped
@@ -634,15 +654,22 @@ class CoverSearcher(_KnnAlias):
         pts = self.centers if self.centers is not None else self.data[reps].astype(np.float64)
         self._ks = [i + 1 for i in range(self.reps_k)]  # a list k keeps cKDTree's (n, k) shape
         self.tree = cKDTree(pts, leafsize=leafsize, balanced_tree=False)
+        usual = "mean" if refine > 0 else "reps"  # what a cover made this way is searched by
         self.name = (
-            f"cover r{radius:g} cap{cap} k'{self.reps_k} eps{self.eps:g}"
-            + (" on reps" if centers == "reps" else "")
+            f"cover r{radius:g} cap{cap}"
+            + (f" refine{refine}" if refine > 0 else "")
+            + f" k'{self.reps_k} eps{self.eps:g}"
+            + (f" on {centers}" if centers != usual else "")
             + (f" bound {self.bound:g}" if self.bound is not None else "")
             + (" certified" if self.certify else "")
         )
-        # + the grouped copy of the poses (the compiled re-rank's, made on its first use)
-        self.nbytes = int(pts.nbytes * (2 if self.centers is not None else 1) + len(reps) * 8 * 3 + n * 8 * 2)
-        self.nbytes += int(self.data.nbytes)
+        # the centres (the tree uses them in place), reps/order/start, rep_of and the sort's scratch
+        self._nbytes = int(pts.nbytes + len(reps) * 8 * 3 + n * 8 * 2)
+
+    @property
+    def nbytes(self) -> int:
+        """Memory held beyond the caller's array, with the grouped copy once made (``warm``)."""
+        return self._nbytes + (0 if self._grouped is None else int(self._grouped.nbytes))
 
     @functools.cached_property
     def r_max(self) -> float:
@@ -659,14 +686,22 @@ class CoverSearcher(_KnnAlias):
     def warm(self) -> None:
         """Ready the compiled re-rank before the first query: start its load (``cover_kernel``;
         in the background in "auto" mode) and make the poses' copy in group order now, not
-        inside the first live frame. Nothing in "numpy" mode (no copy is held then)."""
+        inside the first live frame. Nothing in "numpy" mode or without numba (the ``fast``
+        extra): no copy is held then."""
+        import importlib.util
+
         from . import spring_kernel
 
-        if spring_kernel.mode() == "numpy":
+        if spring_kernel.mode() == "numpy" or _jit_error is not None or importlib.util.find_spec("numba") is None:
             return
         cover_kernel()
+        self._grouped_rows()
+
+    def _grouped_rows(self) -> np.ndarray:
+        """The poses in group order (a group's members adjacent), the compiled re-rank's; made once."""
         if self._grouped is None:
             self._grouped = np.ascontiguousarray(self.data[self.order])
+        return self._grouped
 
     def _expand(self, q: np.ndarray, groups: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
         """The k nearest members (exact distances, ties by pose index) of each row's groups
@@ -678,9 +713,8 @@ class CoverSearcher(_KnnAlias):
             idx = np.empty((len(q), k), dtype=np.int64)
             # C-contiguous arguments: one compiled signature per data dtype, no compile on a new layout
             q, groups = np.ascontiguousarray(q), np.ascontiguousarray(groups)
-            if self._grouped is None:  # on first use: a numpy-only searcher never holds the copy
-                self._grouped = np.ascontiguousarray(self.data[self.order])
-            kern.expand(self._grouped, q, groups, self.start, self.order, bound2, d2, idx)
+            # made on first use (or by warm): a numpy-only searcher never holds the copy
+            kern.expand(self._grouped_rows(), q, groups, self.start, self.order, bound2, d2, idx)
         else:
             d2, idx = self._expand_numpy(q, groups, k, bound2)
         return np.sqrt(d2), idx

@@ -848,6 +848,8 @@ class SpringBank:
         at their first, as in a bank of their own), without building it."""
         keys = list(keys)
         xs = np.asarray(xs, dtype=np.float64)
+        if not xs.size:  # no frames (any shape): (0, D), the one layout the compiled replay takes
+            xs = xs.reshape(0, self.dim)
         ts = np.asarray(ts, dtype=np.int64).reshape(-1)
         joins = np.asarray(joins, dtype=np.int64).reshape(-1)
         q = len(keys)

@@ -68,6 +68,18 @@ def set_mode(m: str) -> str:
     return old
 
 
+def quiet_numba() -> None:
+    """Call before importing numba (every loader of a compiled kernel does, in its own thread).
+
+    numba colours its error messages with colorama whenever colorama is importable (importing
+    Ray puts its vendored copy on sys.path), and each message it builds, thousands per compile,
+    calls colorama's init()/deinit(), which replace sys.stdout and sys.stderr. From a background
+    thread that races the main thread's own swaps (pytest's capture, a host's redirect_stdout)
+    and puts a stale stream back: the main thread's output goes astray. Plain messages instead;
+    only effective before numba's first import (a user's own setting wins)."""
+    os.environ.setdefault("NUMBA_DISABLE_ERROR_MESSAGE_HIGHLIGHTING", "1")
+
+
 def _load() -> None:
     """Import numba's kernel and make it compile (or load from cache) every signature the bank uses."""
     global _kernel, _error, _load_s
@@ -75,13 +87,7 @@ def _load() -> None:
     try:
         import numpy as np
 
-        # numba colours its error messages with colorama whenever colorama is importable (importing
-        # Ray puts its vendored copy on sys.path), and each message it builds, thousands per compile,
-        # calls colorama's init()/deinit(), which replace sys.stdout and sys.stderr. From this
-        # background thread that races the main thread's own swaps (pytest's capture, a host's
-        # redirect_stdout) and puts a stale stream back: the main thread's output goes astray. Plain
-        # messages instead; only effective before numba's first import, so set before ours.
-        os.environ.setdefault("NUMBA_DISABLE_ERROR_MESSAGE_HIGHLIGHTING", "1")
+        quiet_numba()
         from . import _spring_jit as k
 
         # one call each with the bank's dtypes: compiles (first time) or loads the cached machine code.

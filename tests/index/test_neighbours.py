@@ -509,3 +509,18 @@ def test_cover_warm_makes_the_compiled_path_ready_outside_a_query():
         np.testing.assert_array_equal(before[0], after[0])
     finally:
         spring_kernel.set_mode(old)
+
+
+def test_refined_cover_keeps_the_cap_on_repeated_poses():
+    """2,000 copies of one pose (standing still) fill many greedy groups with one mean; the
+    k-means passes must not merge them into one group of 2,000 (each query would re-rank it)."""
+    rng = np.random.default_rng(3)
+    x = np.vstack([np.tile(rng.normal(size=(1, 6)), (2000, 1)), rng.normal(size=(3000, 6))]).astype(np.float32)
+    for refine, most in ((0, 33), (2, 32)):  # greedy: + the representative itself, past its cap copies
+        reps, rep_of = neighbours.cover_poses(x, radius=0.5, cap=32, refine=refine)
+        neighbours.check_cover(reps, rep_of, len(x))
+        assert np.bincount(rep_of).max() <= most
+    s = neighbours.build(x, "cover", cover=(reps, rep_of), refine=2, reps_k=4)
+    d, i = s.query(x[:5].astype(np.float64), 16, certify=True)
+    exact = neighbours.build(x, "exact").query(x[:5].astype(np.float64), 16)
+    np.testing.assert_allclose(d, exact[0], rtol=1e-6, atol=1e-6)

@@ -459,3 +459,21 @@ def test_unchecked_catch_up_equals_add_caught_up(compiled, kernel_mode, mode):
         # numba leaves a dead cell's s and L as they were (numpy overwrites them): only live cells count
         x, y = getattr(a, name), getattr(b, name)
         assert np.array_equal(x[live], y[live]) if name in ("_s", "_len") else np.array_equal(x, y), name
+
+
+@pytest.mark.parametrize("mode", ["numpy", "numba"])
+def test_catch_up_over_no_frames_adds_the_patterns_in_both_kernels(mode):
+    """No past frames given flat (``np.zeros(0)``): nothing to replay, the patterns join, no error
+    (the compiled replay took only a (T, D) layout and raised after the patterns were added)."""
+    if mode == "numba":
+        pytest.importorskip("numba")
+    old = spring_kernel.mode()
+    try:
+        spring_kernel.set_mode(mode)
+        b = SpringBank(dim=2)
+        b.add_pattern("a", np.zeros((3, 2)), 1.0)
+        b.step(np.zeros(2), 0)
+        assert b.add_caught_up(["b"], np.zeros((2, 2)), [2], [1.0], None, np.zeros(0), [], [0]) == []
+        assert list(b._keys) == ["a", "b"]
+    finally:
+        spring_kernel.set_mode(old)
