@@ -16,10 +16,18 @@ class _CurrentStderr(io.TextIOBase):
     """A text stream that forwards to whatever ``sys.stderr`` is when written to."""
 
     def write(self, text: str) -> int:
-        return sys.stderr.write(text)
+        err = sys.stderr
+        return len(text) if err is None else err.write(text)  # None (pythonw, some hosts): nowhere to go
 
     def flush(self) -> None:
-        sys.stderr.flush()
+        if sys.stderr is not None:
+            sys.stderr.flush()
+
+    def writable(self) -> bool:
+        return True
+
+    def isatty(self) -> bool:
+        return sys.stderr is not None and sys.stderr.isatty()
 
     def __repr__(self) -> str:
         return "<sys.stderr, looked up at each write>"

@@ -269,6 +269,12 @@ def _run_serve(args: argparse.Namespace) -> int:
         raise UsageError("--resume-history needs --ray (in one process a stream's state never moves)")
     if args.resume_history < 0:
         raise UsageError(f"--resume-history must be >= 0, got {args.resume_history}")
+    if not (0.0 <= args.coalesce_ms <= 50.0):  # also NaN and inf: the poll thread would wait on and on
+        raise UsageError(f"--coalesce-ms must be between 0 and 50, got {args.coalesce_ms:g}")
+    if args.coalesce_ms and not args.top_up:
+        raise UsageError("--coalesce-ms needs --top-up (it is how long a topped-up batch waits)")
+    if args.top_up and (args.ray is not None or args.http or args.physics):
+        raise UsageError("--top-up works with the streams in this process only (not with --ray, --http, --physics)")
     if args.record_dir is not None and Path(args.record_dir).exists() and not Path(args.record_dir).is_dir():
         raise UsageError(f"--record-dir {args.record_dir} is not a folder")
     mcfg = matcher_config_from_args(args.matcher_config, args.threshold)
@@ -339,13 +345,14 @@ def _serve_sockets(daemon: Any, args: argparse.Namespace, executor: Any = None) 
         # The compiled kernel (extra fast) loads in the background once the sockets are up: its import holds
         # the interpreter lock for most of ~1 s and, run beside the start-up, cost "ready" 0.5-0.8 s at
         # 10k poses (measured). Until it is there the banks run numpy: the same reports, bit for bit.
-        on_ready=lambda _ready: daemon.warm_compiled(),
+        # With --ray the workers query (each warms itself); this process only routes.
+        on_ready=(lambda _ready: daemon.warm_compiled()) if executor is None else None,
         executor=executor,
         settings=SocketSettings(
             early_reports=args.early_reports,
             top_up=args.top_up,
-            coalesce_s=max(0.0, args.coalesce_ms) / 1e3,
-            coalesce_max_s=4 * max(0.0, args.coalesce_ms) / 1e3,
+            coalesce_s=args.coalesce_ms / 1e3,
+            coalesce_max_s=4 * args.coalesce_ms / 1e3,
         ),
         zmq_in=args.zmq_in,
         pub=args.pub,

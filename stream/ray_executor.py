@@ -111,6 +111,7 @@ class RayShardWorker(ShardWorker):
         # structure over the shared scaled array, built here once per worker, before the first frame
         daemon.prepare()
         self.setup_s = time.perf_counter() - t
+        daemon.warm_compiled()  # the compiled kernels load in the background: not in the first frame
         super().__init__(daemon, feed)
 
     def shared_index(self, payload: Any) -> Any:

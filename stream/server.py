@@ -293,7 +293,8 @@ class Server:
                 now = time.monotonic()
                 if until[0] is None:
                     until[0] = now + settings.coalesce_max_s
-                self._await(sock, extra, cap - len(got), min(now + settings.coalesce_s, until[0]))
+                if now < until[0]:  # past the batch's deadline: no more waiting (a trickle would grow it to cap)
+                    self._await(sock, extra, cap - len(got), min(now + settings.coalesce_s, until[0]))
             got.extend(extra)
             return extra
 
@@ -321,7 +322,7 @@ class Server:
                 return False
         return True
 
-    def _submit(self, batch: list[bytes], more: Callable[[], list[bytes]] | None = None) -> list[dict]:
+    def _submit(self, batch: list[bytes], more: Callable[[bool], list[bytes]] | None = None) -> list[dict]:
         # in process, the daemon itself: early_reports (a stream's reports leave as soon as made, before
         # the rest of a big batch is computed) and the top-up (``more``: Daemon.handle_batch)
         if isinstance(self.executor, InProcessExecutor) and _takes_more(self.executor.daemon):

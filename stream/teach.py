@@ -36,7 +36,15 @@ def factory_prepare(factory: Any) -> Callable[[Any, Any], Any]:
     from .matcher import prepare
 
     search = getattr(factory, "search", None)
-    return lambda index, config: prepare(index, config, search)
+
+    def prepared(index: Any, config: Any) -> Any:
+        model = prepare(index, config, search)
+        warm = getattr(model.search, "warm", None)  # off the poll thread: not in the first frame after it
+        if warm is not None:
+            warm()
+        return model
+
+    return prepared
 
 
 def _default_prepare(index: Any, matcher_config: Any) -> Any:

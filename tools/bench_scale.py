@@ -30,7 +30,7 @@ machine line and the load average are printed with them).
 6. ``latency``: p50/p99 frame in -> feature report out through ZeroMQ at 8
    real-time streams (tools/bench_stream.py's client), with phase-aligned
    senders (every stream's feature frame in the same instant, the worst case)
-   and with spread ones (stream i i mod 4 input frames late); ``--latency-phases``.
+   and with spread ones (stream i is i mod 4 input frames late); ``--latency-phases``.
 7. ``accuracy``: live recognition of the held-out actor's clips (one stream,
    in-process), the peers at the largest size.
 

@@ -48,3 +48,19 @@ def test_workers_without_ray_is_a_one_line_usage_error(capsys, tmp_path):
     assert main(["serve", "--index", str(tmp_path / "x.tqm"), "--resume-history", "100"]) == 1
     err = capsys.readouterr().err.strip()
     assert err == "torquematch serve: error: --resume-history needs --ray (in one process a stream's state never moves)"
+
+
+@pytest.mark.parametrize(
+    "extra, message",
+    [
+        (["--top-up", "--coalesce-ms", "inf"], "--coalesce-ms must be between 0 and 50"),
+        (["--top-up", "--coalesce-ms", "-1"], "--coalesce-ms must be between 0 and 50"),
+        (["--coalesce-ms", "0.5"], "--coalesce-ms needs --top-up"),
+        (["--top-up", "--physics"], "--top-up works with the streams in this process only"),
+    ],
+)
+def test_serve_refuses_batching_options_it_cannot_honour(tmp_path, capsys, extra, message):
+    """Said in one line before anything starts (an endless wait would hang the poll thread)."""
+    assert main(["serve", "--index", str(tmp_path / "none.tqm"), *extra]) == 1
+    err = capsys.readouterr().err
+    assert message in err and err.count("\n") == 1

@@ -273,3 +273,41 @@ def test_a_burst_that_arrives_while_a_batch_is_decoded_joins_it_before_its_featu
         )
     else:
         assert bursts == ([6] * (len(frames) // 6) if joined else [2, 4] * (len(frames) // 6))
+
+
+def test_coalescing_stops_at_the_batch_deadline_under_a_trickle(monkeypatch):
+    """A message every 50 us (many spread streams): each wait finds one, and the batch asks again;
+    the waiting must end at ``coalesce_max_s`` (4x the wait), not grow the batch to its cap.
+    On a fake clock (``time.sleep`` advances it), so nothing depends on the machine's speed."""
+    import types
+
+    import torquematch.stream.server as server_module
+
+    class Clock:
+        t = 0.0
+
+        def monotonic(self) -> float:
+            return self.t
+
+        def sleep(self, dt: float) -> None:
+            self.t += dt
+
+    clock = Clock()
+    monkeypatch.setattr(server_module, "time", clock)
+
+    class Trickle:
+        last = -1.0
+
+        def recv(self, flags: int = 0) -> bytes:
+            if clock.t - self.last >= 50e-6:
+                self.last = clock.t
+                return b"frame"
+            raise zmq.Again()
+
+    settings = SocketSettings(top_up=True, coalesce_s=0.5e-3, coalesce_max_s=2e-3)
+    owner = types.SimpleNamespace(settings=settings, _read=Server._read, _await=Server._await)
+    got: list[bytes] = []
+    more = Server._top_up(owner, Trickle(), got, 256)
+    while more(True):  # as Daemon.handle_batch does while frames are pending
+        pass
+    assert clock.t <= 2e-3 + 0.5e-3 and 0 < len(got) < 256
