@@ -1,5 +1,6 @@
 """The cover search's re-rank compiled with numba (extra ``fast``): imported only
-by ``index.neighbours`` (``cover_kernel``), never when numba is absent.
+by ``index.spring_kernel``'s loader (``cover``, used by ``neighbours.cover_kernel``),
+never when numba is absent.
 
 ``expand`` is ``CoverSearcher._expand_numpy`` in one call: for each query row,
 every member of its groups (read from a copy of the poses in group order: the

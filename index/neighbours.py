@@ -58,7 +58,6 @@ docs/retrieval.md "Candidate search at scale" has the measurements
 from __future__ import annotations
 
 import functools
-import threading
 from collections.abc import Callable
 from typing import Any, Protocol
 
@@ -529,59 +528,12 @@ def check_cover(reps: np.ndarray, rep_of: np.ndarray, n: int) -> None:
         raise ValueError("a representative does not belong to its own group")
 
 
-# -- the compiled re-rank (extra ``fast``) ------------------------------------------------------
-
-_jit_lock = threading.Lock()
-_jit: Any = None  # index._cover_jit once loaded
-_jit_error: str | None = None  # why it could not be loaded
-_jit_thread: threading.Thread | None = None
-
-
-def _load_cover_jit() -> None:
-    global _jit, _jit_error
-    from . import spring_kernel
-
-    try:
-        spring_kernel.quiet_numba()  # before numba's first import, which this thread may be
-        from . import _cover_jit as k
-
-        # one call per data dtype: compiles (the first time ever) or loads numba's cached machine code
-        for dt in (np.float32, np.float64):
-            i = np.zeros(1, dtype=np.int64)
-            k.expand(np.zeros((1, 1), dt), np.zeros((1, 1)), i[None], np.array([0, 1]), i, np.inf,
-                     np.zeros((1, 1)), i[None].copy())  # fmt: skip
-    except Exception as e:  # ImportError without the extra; anything numba raises: numpy stays
-        _jit_error = f"{type(e).__name__}: {e}"
-        return
-    _jit = k
-
-
 def cover_kernel() -> Any:
-    """The compiled cover re-rank (``index._cover_jit``) or None: use numpy. Follows the SPRING
-    kernel's mode (``TORQUEMATCH_KERNEL``, ``spring_kernel.mode()``): "numpy" never, "numba" loaded
-    now in the caller's thread, "auto" loaded in a background thread on first use (numpy meanwhile).
-    Both give the same neighbours and distances bit for bit, so switching mid-stream is invisible.
-    Unlike the SPRING kernel, "numba" without numba is not an error here: numpy serves (the SPRING
-    kernel's ``get`` already raises for it at the first tick)."""
-    global _jit_thread
+    """The compiled cover re-rank (``index._cover_jit``) or None: use numpy. Loaded with the SPRING
+    kernel and following its mode (``spring_kernel.cover``)."""
     from . import spring_kernel
 
-    m = spring_kernel.mode()
-    if m == "numpy":
-        return None
-    if _jit is not None or _jit_error is not None:
-        return _jit
-    with _jit_lock:
-        if m == "numba":
-            if _jit_thread is not None:
-                _jit_thread.join()
-            elif _jit is None and _jit_error is None:
-                _load_cover_jit()
-            return _jit
-        if _jit_thread is None:
-            _jit_thread = threading.Thread(target=_load_cover_jit, name="cover-kernel-load", daemon=True)
-            _jit_thread.start()
-    return None
+    return spring_kernel.cover()
 
 
 class CoverSearcher(_KnnAlias):
@@ -692,7 +644,11 @@ class CoverSearcher(_KnnAlias):
 
         from . import spring_kernel
 
-        if spring_kernel.mode() == "numpy" or _jit_error is not None or importlib.util.find_spec("numba") is None:
+        if (
+            spring_kernel.mode() == "numpy"
+            or spring_kernel.status()["error"] is not None
+            or importlib.util.find_spec("numba") is None
+        ):
             return
         cover_kernel()
         self._grouped_rows()

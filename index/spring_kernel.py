@@ -19,6 +19,10 @@ Mode: the environment variable ``TORQUEMATCH_KERNEL`` (read once), or
   tests); an error when numba is missing.
 * ``numpy``: never use numba.
 
+The same load brings the kNN cover search's compiled re-rank
+(``index._cover_jit``, ``cover``), which follows the same mode; one loader, one
+background thread, so numba is imported once, quietly (``quiet_numba``).
+
 The compiled code is cached by numba (``cache=True``): next to the package's
 sources when writable, else in the user's cache dir, or ``NUMBA_CACHE_DIR``.
 """
@@ -33,7 +37,7 @@ from types import ModuleType
 
 from .errors import SpringError
 
-__all__ = ["MODES", "get", "load", "mode", "preload", "set_mode", "status"]
+__all__ = ["MODES", "cover", "get", "load", "mode", "preload", "set_mode", "status"]
 
 log = logging.getLogger("torquematch.spring")
 
@@ -42,6 +46,7 @@ MODES = ("auto", "numba", "numpy")
 _lock = threading.Lock()
 _mode: str | None = None  # None: not read from the environment yet
 _kernel: ModuleType | None = None  # the compiled kernel once loaded
+_cover: ModuleType | None = None  # the cover search's compiled re-rank, loaded with it
 _thread: threading.Thread | None = None
 _error: str | None = None  # why numba could not be loaded
 _load_s: float | None = None  # import + load/compile time, s
@@ -81,8 +86,9 @@ def quiet_numba() -> None:
 
 
 def _load() -> None:
-    """Import numba's kernel and make it compile (or load from cache) every signature the bank uses."""
-    global _kernel, _error, _load_s
+    """Import numba's kernel and make it compile (or load from cache) every signature the bank
+    uses, then the cover search's re-rank (its failure leaves the SPRING kernel in use)."""
+    global _kernel, _cover, _error, _load_s
     t0 = time.perf_counter()
     try:
         import numpy as np
@@ -119,6 +125,16 @@ def _load() -> None:
         _error = f"{type(e).__name__}: {e}"
         log.info("SPRING kernel: numpy (%s)", _error)
         return
+    try:
+        from . import _cover_jit as c
+
+        # one call per data dtype: compiles (the first time ever) or loads numba's cached machine code
+        for dt in (np.float32, np.float64):
+            c.expand(np.zeros((1, 1), dt), np.zeros((1, 1)), i[None], np.array([0, 1]), i, np.inf,
+                     np.zeros((1, 1)), i[None].copy())  # fmt: skip
+        _cover = c
+    except Exception as e:  # the kNN's numpy re-rank gives the same rows
+        log.info("kNN cover re-rank: numpy (%s: %s)", type(e).__name__, e)
     _load_s = time.perf_counter() - t0
     _kernel = k
     log.info("SPRING kernel: numba, loaded in %.2f s", _load_s)
@@ -152,6 +168,23 @@ def get() -> ModuleType | None:
             raise SpringError(f"TORQUEMATCH_KERNEL=numba but the compiled kernel is unavailable ({_error})")
         return _kernel
     _load_in_background()  # auto: numpy meanwhile
+    return None
+
+
+def cover() -> ModuleType | None:
+    """The cover search's compiled re-rank (``index._cover_jit``) to use now, or None: numpy (the
+    same rows bit for bit, so switching mid-stream is invisible). As ``get`` ("auto": loading in
+    the background, numpy meanwhile; "numba": loaded now), except that it never raises: without
+    numba the numpy re-rank serves (in "numba" mode ``get`` raises at the first tick)."""
+    if _kernel is not None and _mode != "numpy" and _mode is not None:
+        return _cover
+    m = mode()
+    if m == "numpy" or _error is not None:
+        return None
+    if m == "numba":
+        load()
+        return _cover
+    _load_in_background()
     return None
 
 
