@@ -186,20 +186,32 @@ class InProcessExecutor:
         self.index = daemon.index
         self.feature_config = daemon.feature_config
         handle = getattr(daemon, "handle_batch", None)
-        # a Daemon hands out reports as they are made; a stand-in (physics_feed.LiveFeed) returns them
-        self._streams_reports = handle is not None and "emit" in inspect.signature(handle).parameters
+        params = inspect.signature(handle).parameters if handle is not None else {}
+        # a Daemon hands out reports as they are made and tops a batch up; a stand-in
+        # (physics_feed.LiveFeed) returns its reports and takes the batch as read
+        self._streams_reports = "emit" in params
+        self._tops_up = "emit" in params and "more" in params
 
     def submit(self, data: bytes) -> list[dict]:
         return self.daemon.handle_bytes(data)
 
-    def submit_batch(self, batch: list[bytes], emit: Callable[[list[dict]], None] | None = None) -> list[dict]:
+    def submit_batch(
+        self,
+        batch: list[bytes],
+        emit: Callable[[list[dict]], None] | None = None,
+        more: Callable[[bool], list[bytes]] | None = None,
+    ) -> list[dict]:
         """What one poll read, in one call (Daemon.handle_batch: one feature
         computation and one kNN search for every stream). ``emit``: reports
         are handed to it as soon as they are made where the daemon can
-        (``Daemon.handle_batch(..., emit)``); the rest are returned."""
+        (``Daemon.handle_batch(..., emit)``); the rest are returned. ``more``:
+        the server's top-up (``Daemon.handle_batch(..., more)``), where the
+        daemon takes one."""
         handle = getattr(self.daemon, "handle_batch", None)
         if handle is None:
             return [r for data in batch for r in self.daemon.handle_bytes(data)]
+        if self._tops_up:
+            return handle(batch, emit, more)
         if emit is not None and self._streams_reports:
             return handle(batch, emit)
         return handle(batch)

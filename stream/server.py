@@ -17,7 +17,6 @@ index; the result is swapped in by the poll loop, between two messages.
 
 from __future__ import annotations
 
-import inspect
 import json
 import logging
 import queue
@@ -69,16 +68,6 @@ class SocketSettings:
     # batch the wait and on this loaded 2-core machine no p99 gain showed (docs/streaming.md, "Bursts")
     coalesce_s: float = 0.0
     coalesce_max_s: float = 0.002
-
-
-def _takes_more(daemon: Any) -> bool:
-    """Whether ``daemon.handle_batch`` takes ``emit`` and ``more`` (a Daemon; not a stand-in such as
-    physics_feed.LiveFeed)."""
-    handle = getattr(daemon, "handle_batch", None)
-    if handle is None:
-        return False
-    params = inspect.signature(handle).parameters
-    return "emit" in params and "more" in params
 
 
 class Server:
@@ -325,11 +314,8 @@ class Server:
     def _submit(self, batch: list[bytes], more: Callable[[bool], list[bytes]] | None = None) -> list[dict]:
         # in process, the daemon itself: early_reports (a stream's reports leave as soon as made, before
         # the rest of a big batch is computed) and the top-up (``more``: Daemon.handle_batch)
-        if isinstance(self.executor, InProcessExecutor) and _takes_more(self.executor.daemon):
-            emit = self.emit if self.settings.early_reports else None
-            return self.executor.daemon.handle_batch(batch, emit, more)
-        if self.settings.early_reports and isinstance(self.executor, InProcessExecutor):
-            return self.executor.submit_batch(batch, emit=self.emit)
+        if isinstance(self.executor, InProcessExecutor):
+            return self.executor.submit_batch(batch, self.emit if self.settings.early_reports else None, more)
         return self.executor.submit_batch(batch)
 
     # ------------------------------------------------------------------ reload and recordings
