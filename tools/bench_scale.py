@@ -64,7 +64,7 @@ sys.path.insert(0, str(REPO / "tools"))
 
 from machine import machine  # noqa: E402
 
-from torquematch.index import neighbours  # noqa: E402
+from torquematch.index import neighbours, spring_kernel  # noqa: E402
 from torquematch.index.augment import augmented_features  # noqa: E402
 from torquematch.index.build import list_inputs, store_search_cover  # noqa: E402
 from torquematch.index.features import FeatureConfig  # noqa: E402
@@ -604,6 +604,10 @@ def _throughput(
     index = load_index(path)
     d = Daemon(index, matcher_config=MatcherConfig(**matcher))
     d.prepare()
+    # what serve's on_ready does: the compiled kernels and the kNN's grouped copy (36 MB at 300k, 120 MB
+    # at 1M) are made here, outside the timing, not inside the first measured query
+    d.warm_compiled()
+    spring_kernel.load()
     per = []
     for i in range(n_streams):
         msgs = []
