@@ -536,6 +536,55 @@ def cover_kernel() -> Any:
     return spring_kernel.cover()
 
 
+def flat_tree(tree: Any, points: np.ndarray) -> tuple:
+    """scipy cKDTree ``tree`` (over ``points`` (R, D), the array it was built from) as the flat
+    arrays of ``_cover_jit.search`` / ``tree_query``, which walk this very tree as cKDTree's
+    ``query`` does (same nodes visited, same neighbours, bit for bit):
+
+    (tcols, tidx, sdim, split, less, greater, lo, hi, blo, bhi, mins, maxes, leafmax): the points
+    in leaf order (tidx (R,) their numbers), each leaf's block column by column (leaf [lo, hi):
+    tcols[lo * D + c * (hi - lo) + p], ``points``' dtype: float32 poses are exact in float64);
+    per node in depth-first order (root 0) its split dimension (-1: a leaf), split value,
+    children, point range and the bounds [blo, bhi] of its cell along its split dimension (the
+    cell cKDTree's query measures: the data's bounds cut by the splits above); the data's
+    bounds; the largest leaf."""
+    nodes, stack = [], [tree.tree]
+    while stack:  # depth-first, lesser child first
+        nd = stack.pop()
+        nodes.append(nd)
+        if nd.split_dim != -1:
+            stack += [nd.greater, nd.lesser]
+    num = {id(nd): i for i, nd in enumerate(nodes)}
+    inner = [nd.split_dim != -1 for nd in nodes]
+    sdim = np.array([nd.split_dim for nd in nodes], dtype=np.int64)
+    split = np.array([nd.split for nd in nodes], dtype=np.float64)
+    less = np.array([num[id(nd.lesser)] if i else -1 for nd, i in zip(nodes, inner)], dtype=np.int64)
+    greater = np.array([num[id(nd.greater)] if i else -1 for nd, i in zip(nodes, inner)], dtype=np.int64)
+    lo = np.array([nd.start_idx for nd in nodes], dtype=np.int64)
+    hi = np.array([nd.end_idx for nd in nodes], dtype=np.int64)
+    mins = np.asarray(tree.mins, dtype=np.float64).copy()
+    maxes = np.asarray(tree.maxes, dtype=np.float64).copy()
+    blo, bhi = np.zeros(len(nodes)), np.zeros(len(nodes))
+    cells = [(0, mins, maxes)]
+    while cells:
+        j, cl, ch = cells.pop()
+        d = sdim[j]
+        if d < 0:
+            continue
+        blo[j], bhi[j] = cl[d], ch[d]
+        h2, l2 = ch.copy(), cl.copy()
+        h2[d] = l2[d] = split[j]
+        cells += [(less[j], cl, h2), (greater[j], l2, ch)]
+    tidx = np.asarray(tree.indices, dtype=np.int64).copy()
+    pts = np.asarray(points)[tidx]
+    n_dim = pts.shape[1]
+    tcols = np.empty(pts.size, dtype=pts.dtype)
+    for j in np.flatnonzero(sdim == -1):
+        tcols[lo[j] * n_dim : hi[j] * n_dim] = pts[lo[j] : hi[j]].T.reshape(-1)
+    leafmax = int(max(1, (hi - lo)[sdim == -1].max(initial=1)))
+    return tcols, tidx, sdim, split, less, greater, lo, hi, blo, bhi, mins, maxes, leafmax
+
+
 class CoverSearcher(_KnnAlias):
     """Two-level search: a kd-tree over the group centres of a cover of the poses
     (``cover_poses``), expanded to the groups' poses, re-ranked exactly.
@@ -606,6 +655,11 @@ class CoverSearcher(_KnnAlias):
         pts = self.centers if self.centers is not None else self.data[reps].astype(np.float64)
         self._ks = [i + 1 for i in range(self.reps_k)]  # a list k keeps cKDTree's (n, k) shape
         self.tree = cKDTree(pts, leafsize=leafsize, balanced_tree=False)
+        # the compiled search's copy of the tree (flat_tree), made on first use or by warm; its
+        # points in the poses' dtype when that is exact (float32 representatives), else float64
+        self._tree_pts = self.data[reps] if self.centers is None and self.data.dtype == np.float32 else pts
+        self._flat: tuple | None = None
+        self._epsfac = 1.0 / ((1.0 + self.eps) * (1.0 + self.eps))  # cKDTree's, as it computes it
         usual = "mean" if refine > 0 else "reps"  # what a cover made this way is searched by
         self.name = (
             f"cover r{radius:g} cap{cap}"
@@ -620,8 +674,9 @@ class CoverSearcher(_KnnAlias):
 
     @property
     def nbytes(self) -> int:
-        """Memory held beyond the caller's array, with the grouped copy once made (``warm``)."""
-        return self._nbytes + (0 if self._grouped is None else int(self._grouped.nbytes))
+        """Memory held beyond the caller's array, with the compiled search's copies once made (``warm``)."""
+        flat = 0 if self._flat is None else sum(a.nbytes for a in self._flat[:-1])
+        return self._nbytes + (0 if self._grouped is None else int(self._grouped.nbytes)) + flat
 
     @functools.cached_property
     def r_max(self) -> float:
@@ -652,12 +707,29 @@ class CoverSearcher(_KnnAlias):
             return
         cover_kernel()
         self._grouped_rows()
+        self._flat_tree()
 
     def _grouped_rows(self) -> np.ndarray:
         """The poses in group order (a group's members adjacent), the compiled re-rank's; made once."""
         if self._grouped is None:
             self._grouped = np.ascontiguousarray(self.data[self.order])
         return self._grouped
+
+    def _flat_tree(self) -> tuple:
+        """The kd-tree as the compiled search's flat arrays (``flat_tree``); made once."""
+        if self._flat is None:
+            self._flat = flat_tree(self.tree, self._tree_pts)
+        return self._flat
+
+    def _search(self, kern: Any, q: np.ndarray, k: int, ub: float) -> tuple[np.ndarray, np.ndarray]:
+        """The plain query compiled in one call (``_cover_jit.search``): the same centres as
+        ``self.tree.query`` (it walks the same tree the same way), then ``_expand``'s re-rank."""
+        bound2 = np.inf if self.bound is None else self.bound**2
+        d2 = np.empty((len(q), k))
+        idx = np.empty((len(q), k), dtype=np.int64)
+        kern.search(*self._flat_tree(), self.reps_k, self._epsfac, ub * ub, self._grouped_rows(),
+                    np.ascontiguousarray(q), self.start, self.order, bound2, d2, idx)  # fmt: skip
+        return np.sqrt(d2), idx
 
     def _expand(self, q: np.ndarray, groups: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
         """The k nearest members (exact distances, ties by pose index) of each row's groups
@@ -710,8 +782,12 @@ class CoverSearcher(_KnnAlias):
         q = _as_queries(x, self.data.shape[1])
         k = int(max(1, min(k, len(self.data))))
         ub = np.inf if self.bound is None else self.bound + self.r_max
-        _, ri = self.tree.query(q, k=self._ks, eps=self.eps, distance_upper_bound=ub)
-        dist, idx = self._expand(q, np.asarray(ri, dtype=np.int64), k)
+        kern = cover_kernel()
+        if kern is not None:
+            dist, idx = self._search(kern, q, k, ub)
+        else:
+            _, ri = self.tree.query(q, k=self._ks, eps=self.eps, distance_upper_bound=ub)
+            dist, idx = self._expand(q, np.asarray(ri, dtype=np.int64), k)
         if certify:
             u = dist[:, -1]  # inf where a row is short: then every centre (within the bound)
             radius = np.minimum(u, np.inf if self.bound is None else self.bound) + self.r_max

@@ -128,10 +128,7 @@ def _load() -> None:
     try:
         from . import _cover_jit as c
 
-        # one call per data dtype: compiles (the first time ever) or loads numba's cached machine code
-        for dt in (np.float32, np.float64):
-            c.expand(np.zeros((1, 1), dt), np.zeros((1, 1)), i[None], np.array([0, 1]), i, np.inf,
-                     np.zeros((1, 1)), i[None].copy())  # fmt: skip
+        c.warm()  # compiles (the first time ever) or loads numba's cached machine code, every signature
         _cover = c
     except Exception as e:  # the kNN's numpy re-rank gives the same rows
         log.info("kNN cover re-rank: numpy (%s: %s)", type(e).__name__, e)

@@ -370,6 +370,31 @@ def test_cover_compiled_rerank_equals_numpy_bit_for_bit(refine):
         spring_kernel.set_mode(old)
 
 
+@pytest.mark.parametrize("leafsize", [2, 16])
+def test_compiled_tree_search_returns_ckdtrees_neighbours(leafsize):
+    """``_cover_jit.tree_query`` over ``flat_tree`` walks cKDTree's own tree as its query does: the
+    same neighbour set for every row, at eps 0 and > 0, with an upper bound, and on heavy ties
+    (repeated and rounded points: the same heap, so the same one of equal points is kept)."""
+    pytest.importorskip("numba")
+    from scipy.spatial import cKDTree
+
+    from torquematch.index import _cover_jit
+
+    rng = np.random.default_rng(4)
+    x, q = _dup_data()
+    tied = np.round(rng.normal(size=(1500, 5)), 1)
+    tied[-300:] = tied[:300]
+    for pts, qq in ((x.astype(np.float64), q), (x, q), (tied, np.round(rng.normal(size=(400, 5)), 1))):
+        tree = cKDTree(np.asarray(pts, dtype=np.float64), leafsize=leafsize, balanced_tree=False)
+        flat = neighbours.flat_tree(tree, pts)
+        for kmax, eps, ub in ((1, 0.0, np.inf), (16, 0.0, np.inf), (32, 1.0, np.inf), (40, 2.0, 1.5)):
+            _, want = tree.query(qq, k=list(range(1, kmax + 1)), eps=eps, distance_upper_bound=ub)
+            got = np.empty((len(qq), kmax), dtype=np.int64)
+            _cover_jit.tree_query(*flat, np.ascontiguousarray(qq), 1.0 / (1.0 + eps) ** 2, ub * ub, got)
+            for a, b in zip(want, got):
+                assert np.array_equal(np.sort(a), np.sort(b))
+
+
 @pytest.mark.parametrize("k", [1, 16])
 def test_cover_certified_equals_brute_force(k):
     x, q = _dup_data()
