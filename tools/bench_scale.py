@@ -472,6 +472,12 @@ def measure_knn_streams(ctx: Ctx) -> None:
             if warm is not None:
                 s = neighbours.WarmStart(s, idx.motion_start, bound=warm == "bound")
             t_build = time.perf_counter() - t0
+            # as serve does before its first frame: compiled kernels loaded (compiled the first time
+            # ever) and the searcher's copies made, so that no timed pass holds them
+            if spring_kernel.mode() != "numpy":
+                spring_kernel.load()
+            getattr(s, "warm", getattr(getattr(s, "base", None), "warm", lambda: None))()
+            s.query(q[:, 0], K)
             times = {}
             calls: list[float] = []
             for per_call in (1, n_s):  # best of passes within the budget: the rest measures the load
