@@ -373,22 +373,38 @@ def _logistic(x: np.ndarray) -> np.ndarray:
     return 0.5 * (1.0 + np.tanh(0.5 * x))
 
 
+# Each candidate is the mean of one or two landmarks: w_a x[a] + w_b x[b] (one landmark: a = b, w_b = 0), the
+# values of _CANDIDATE_MATRIX's products with the other landmarks' zero weights left out (they add exact zeros),
+# with two gathers instead of a (C, L) einsum (a tenth of its time on a batch's frames; the same bits).
+_CAND_A = np.array([_LM[c[2][0]] for c in CANDIDATES])
+_CAND_B = np.array([_LM[c[2][-1]] for c in CANDIDATES])
+_CAND_WA = np.array([1.0 / len(c[2]) for c in CANDIDATES])[:, None]
+_CAND_WB = np.array([1.0 / len(c[2]) if len(c[2]) == 2 else 0.0 for c in CANDIDATES])[:, None]
+assert all(len(c[2]) in (1, 2) for c in CANDIDATES)
+
+
+def _candidates_of(x: np.ndarray) -> np.ndarray:
+    """(n, L, 3) landmark values -> (n, C, 3) candidate values (``_CANDIDATE_MATRIX`` applied)."""
+    return _CAND_WA * x[:, _CAND_A] + _CAND_WB * x[:, _CAND_B]
+
+
 def candidate_points(landmarks_m: np.ndarray, landmarks_vel_m_s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Positions and velocities (n, C, 3) of the contact candidates (detection)."""
-    return (
-        np.einsum("pl,nlk->npk", _CANDIDATE_MATRIX, landmarks_m),
-        np.einsum("pl,nlk->npk", _CANDIDATE_MATRIX, landmarks_vel_m_s),
-    )
+    return _candidates_of(landmarks_m), _candidates_of(landmarks_vel_m_s)
 
 
 def contact_points(
-    landmarks_m: np.ndarray, landmarks_vel_m_s: np.ndarray, foot_half_width_m: float = FOOT_HALF_WIDTH_M
+    landmarks_m: np.ndarray,
+    landmarks_vel_m_s: np.ndarray,
+    foot_half_width_m: float = FOOT_HALF_WIDTH_M,
+    candidates: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Positions and velocities (n, Q, 3) of the force points (``CONTACT_NAMES``)
     at landmark height: heels and toes shifted half a foot width sideways,
     perpendicular to the horizontal ankle -> toe axis (velocities are the
-    candidates' own)."""
-    cand, cand_vel = candidate_points(landmarks_m, landmarks_vel_m_s)
+    candidates' own). ``candidates``: ``candidate_points`` of these landmarks
+    when the caller has them already."""
+    cand, cand_vel = candidates if candidates is not None else candidate_points(landmarks_m, landmarks_vel_m_s)
     pts = cand[:, CONTACT_SOURCE].copy()
     up = np.array([0.0, 1.0, 0.0])
     for heel, toe, rows in ((0, 1, slice(0, 4)), (2, 3, slice(4, 8))):
@@ -481,12 +497,15 @@ def whole_body_com(body: BodyModel, kin: SegmentKinematics) -> tuple[np.ndarray,
     return (m * kin.com_m).sum(1), (m * kin.com_vel_m_s).sum(1), (m * kin.com_acc_m_s2).sum(1)
 
 
-def whole_body_wrench(body: BodyModel, kin: SegmentKinematics) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def whole_body_wrench(
+    body: BodyModel, kin: SegmentKinematics, wrenches: tuple[np.ndarray, np.ndarray] | None = None
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """External wrench the motion requires, about the whole-body COM.
 
     Returns com_m (n, 3), force_n (n, 3) = sum m_i (a_i - g), moment_nm (n, 3) =
-    rate of angular momentum about the COM (world frame)."""
-    f, n = segment_wrenches(body, kin)
+    rate of angular momentum about the COM (world frame). ``wrenches``:
+    ``segment_wrenches(body, kin)`` when the caller has them already."""
+    f, n = wrenches if wrenches is not None else segment_wrenches(body, kin)
     m = body.segment_mass_kg[..., :, None]
     com = (m * kin.com_m).sum(axis=1) / body.segment_mass_kg.sum(axis=-1)[..., None]
     moment = (cross(kin.com_m - com[:, None, :], f) + n).sum(axis=1)
@@ -614,12 +633,27 @@ def _subtree_matrix() -> np.ndarray:
 _SUBTREE = _subtree_matrix()
 
 
+def _per_segment(x: np.ndarray, segments: np.ndarray, n_seg: int) -> np.ndarray:
+    """(n, Q, 3) per contact point -> (n, S, 3) summed per segment (``segments`` (Q,)), the points of a
+    segment added in Q order: the sums (and bits) of the one-hot einsum ``qs,nqi->nsi`` it replaces, at a
+    fraction of its cost (most segments get one point or none)."""
+    out = np.zeros((x.shape[0], n_seg, x.shape[2]))
+    for s in np.unique(segments).tolist():
+        (qs,) = np.nonzero(segments == s)
+        acc = x[:, qs[0]].copy()
+        for q in qs[1:].tolist():
+            acc += x[:, q]
+        out[:, s] = acc
+    return out
+
+
 def newton_euler(
     body: BodyModel,
     kin: SegmentKinematics,
     contact_points_m: np.ndarray,
     contact_forces_n: np.ndarray,
     contact_segments: np.ndarray = CONTACT_SEGMENTS,
+    wrenches: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Net joint forces and torques, leaves to root.
 
@@ -635,6 +669,7 @@ def newton_euler(
     ----------
     contact_points_m, contact_forces_n : (n, Q, 3) world points and floor forces
     contact_segments : (Q,) segment each force acts on
+    wrenches : ``segment_wrenches(body, kin)`` when the caller has them already
 
     Returns
     -------
@@ -644,15 +679,13 @@ def newton_euler(
         the root segment would need on top of the contacts (zero if the contact
         forces explained the motion), world frame
     """
-    f_net, n_net = segment_wrenches(body, kin)
+    f_net, n_net = wrenches if wrenches is not None else segment_wrenches(body, kin)
     # Moments about the root COM (per frame) keep the numbers small where the
     # actor stands far from the origin.
     ref = kin.com_m[:, 0:1]
     n_seg = f_net.shape[1]
-    member = np.zeros((len(contact_segments), n_seg))
-    member[np.arange(len(contact_segments)), contact_segments] = 1.0
-    ext_f = np.einsum("qs,nqi->nsi", member, contact_forces_n)
-    ext_m = np.einsum("qs,nqi->nsi", member, cross(contact_points_m - ref, contact_forces_n))
+    ext_f = _per_segment(contact_forces_n, contact_segments, n_seg)
+    ext_m = _per_segment(cross(contact_points_m - ref, contact_forces_n), contact_segments, n_seg)
     need_f = f_net - ext_f  # (n, S, 3)
     need_m = n_net + cross(kin.com_m - ref, f_net) - ext_m  # about ref
     jf = np.einsum("ks,nsi->nki", _SUBTREE, need_f)

@@ -277,14 +277,17 @@ def _physics_from_derivatives(
     rotations (3, n, S, 3, 3) (value, 1st, 2nd derivative) and floor levels
     (n, 3); ``body`` is one BodyModel or one per frame (``body.stack_bodies``)."""
     kin = dyn.segment_kinematics(body, lm_d, rot_d)
-    com, force, moment = dyn.whole_body_wrench(body, kin)
+    wrenches = dyn.segment_wrenches(body, kin)  # once, for the whole-body wrench and Newton-Euler
+    com, force, moment = dyn.whole_body_wrench(body, kin, wrenches)
     _, com_vel, com_acc = dyn.whole_body_com(body, kin)
     params = config.contact
     cand, cand_vel = dyn.candidate_points(kin.landmarks_m, kin.landmarks_vel_m_s)
     support = force[:, 1] / (body.mass_kg * -dyn.GRAVITY_M_S2[1])
     weights = dyn.contact_weights(cand, cand_vel, levels, params, com_vel, support)[:, dyn.CONTACT_SOURCE]
     # Forces act where the skin meets the floor, under the landmarks (joint centres).
-    pts, _ = dyn.contact_points(kin.landmarks_m, kin.landmarks_vel_m_s, params.foot_half_width_m)
+    pts, _ = dyn.contact_points(
+        kin.landmarks_m, kin.landmarks_vel_m_s, params.foot_half_width_m, candidates=(cand, cand_vel)
+    )
     sole = dyn.floor_projection(pts, levels[:, 0])
     # The body's left (heading frame x) bounds the preferred force directions
     # to the sagittal plane (dynamics.contact_wrenches).
@@ -292,7 +295,7 @@ def _physics_from_derivatives(
     forces, residual = dyn.contact_wrenches(
         sole, weights, com, force, moment, params.friction, lateral_axis=heading_axes[:, 0]
     )
-    jf, jt, _ = dyn.newton_euler(body, kin, sole, forces)
+    jf, jt, _ = dyn.newton_euler(body, kin, sole, forces, wrenches=wrenches)
     return Physics(
         time_s=np.asarray(time_s, dtype=np.float64),
         contact_names=dyn.CONTACT_NAMES,
