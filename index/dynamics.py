@@ -550,7 +550,10 @@ def contact_wrenches(
     r = points_m - com_m[:, None, :]
     a = np.zeros((n, p, 6, 3))
     a[:, :, 0:3, :] = np.eye(3)
-    a[:, :, 3:6, :] = _skew(r)
+    # the rows 3..5 are _skew(r), written in place (the same values without its stacked temporaries)
+    a[:, :, 3, 1], a[:, :, 3, 2] = -r[..., 2], r[..., 1]
+    a[:, :, 4, 0], a[:, :, 4, 2] = r[..., 2], -r[..., 0]
+    a[:, :, 5, 0], a[:, :, 5, 1] = -r[..., 1], r[..., 0]
     # Regularization: force rows nearly hard, horizontal-axis moment rows a
     # little softer (1 cm lever), the vertical-axis (twist) row practically
     # free: point contacts could only make twist with opposed shear forces,
@@ -586,19 +589,26 @@ def contact_wrenches(
     c2 = (friction / 2) ** 2
     metric = c2 * np.eye(3) + (1.0 - c2) * u[..., :, None] * u[..., None, :]  # (n, P, 3, 3)
     # Active set: drop the points that would pull and solve again (at most
-    # P rounds, usually one or two), then nothing pulls.
+    # P rounds, usually one or two), then nothing pulls. Every frame is its own
+    # system, so a round solves again only the frames whose points pulled in the
+    # previous one (the others' weights, hence solutions, are those they have).
     am = a @ metric  # (n, P, 6, 3)
     a_flat = a.transpose(0, 2, 1, 3).reshape(n, 6, p * 3)
+    rows = np.arange(n)  # frames still to solve
     for _ in range(p):
-        ad = am * w[:, :, None, None]  # A_i D_i with D_i = w_i metric_i
-        ad_flat = ad.transpose(0, 2, 1, 3).reshape(n, 6, p * 3)
-        ada = ad_flat @ np.swapaxes(a_flat, 1, 2) + reg
-        y = np.linalg.solve(ada, b[..., None])  # (n, 6, 1)
-        forces = (np.swapaxes(ad_flat, 1, 2) @ y).reshape(n, p, 3)  # D_i A_i^T y
-        pulling = forces[..., 1] < 0.0
-        if not pulling.any():
+        ad = am[rows] * w[rows, :, None, None] if len(rows) < n else am * w[:, :, None, None]  # A_i D_i, D_i = w_i M_i
+        ad_flat = ad.transpose(0, 2, 1, 3).reshape(len(rows), 6, p * 3)
+        at = a_flat[rows] if len(rows) < n else a_flat
+        ada = ad_flat @ np.swapaxes(at, 1, 2) + reg
+        y = np.linalg.solve(ada, b[rows, :, None])  # (r, 6, 1)
+        f_rows = (np.swapaxes(ad_flat, 1, 2) @ y).reshape(len(rows), p, 3)  # D_i A_i^T y
+        forces[rows] = f_rows
+        pulling = f_rows[..., 1] < 0.0
+        again = pulling.any(axis=1)
+        if not again.any():
             break
-        w = np.where(pulling, 0.0, w)
+        w[rows] = np.where(pulling, 0.0, w[rows])
+        rows = rows[again]
     forces = np.where((w[..., None] > 0.0) & (forces[..., 1:2] >= 0.0), forces, 0.0)
     horiz = np.linalg.norm(forces[..., [0, 2]], axis=-1)
     limit = friction * forces[..., 1]
