@@ -642,12 +642,17 @@ class IncrementalFeatures:
         self._n_pushed = 0
         self._n_emitted = 0
 
-    def stage(self, local_rotations: np.ndarray, local_positions_m: np.ndarray) -> None:
+    def stage(self, local_rotations: np.ndarray, local_positions_m: np.ndarray, checked: bool = False) -> None:
         """Queue one frame (local rotations (J, 4) quaternions (x, y, z, w),
         local positions (J, 3) m) for the next ``advance_features``. A frame
         of the wrong size or with non-finite values is refused here
         (FeatureError), so it never reaches a computation shared with other
-        streams."""
+        streams. ``checked``: the caller guarantees float64 arrays of exactly
+        those shapes with finite values (the daemon's parsed and resampled
+        frames, ``stream.protocol``), which are queued as they are."""
+        if checked:
+            self._staged.append((local_rotations, local_positions_m))
+            return
         q = np.asarray(local_rotations, dtype=np.float64).reshape(-1, 4)
         p = np.asarray(local_positions_m, dtype=np.float64).reshape(-1, 3)
         if q.shape[0] != self._n_joints or p.shape[0] != self._n_joints:
@@ -680,9 +685,9 @@ class IncrementalFeatures:
         start = self._n_pushed - self._w
         block = self._block(0, [start] * remaining, list(range(self._w - remaining, self._w)))
         self._n_emitted = self._n_pushed
-        done, phys = _compute([block], self.config)
+        done, phys, finite = _compute([block], self.config)
         self._last = (block.frames, phys, None)
-        return out + _finite(done[0], 0, None, [self])
+        return out + (done[0] if finite else _finite(done[0], 0, None, [self]))
 
     # -- internals of advance_features
     def _append(self, stream: int, landmarks: np.ndarray, rotations: np.ndarray, signals: np.ndarray) -> _Block | None:
@@ -735,10 +740,13 @@ class IncrementalFeatures:
                       self._sig[sig_rows])  # fmt: skip
 
 
-def _compute(blocks: list[_Block], config: FeatureConfig) -> tuple[dict[int, list[tuple[int, np.ndarray]]], Physics]:
+def _compute(
+    blocks: list[_Block], config: FeatureConfig
+) -> tuple[dict[int, list[tuple[int, np.ndarray]]], Physics, bool]:
     """Features of the blocks' frames as one array computation -> per stream
-    [(frame index, features (D,))] in block order, and the Physics of all
-    their frames (block order)."""
+    [(frame index, features (D,))] in block order, the Physics of all
+    their frames (block order), and whether every feature is finite (one
+    test of the whole matrix instead of one per frame)."""
     out: dict[int, list[tuple[int, np.ndarray]]] = {}
     fronts = list({id(b.front): b.front for b in blocks}.values())
     slot = {id(f): i for i, f in enumerate(fronts)}
@@ -774,7 +782,7 @@ def _compute(blocks: list[_Block], config: FeatureConfig) -> tuple[dict[int, lis
         for f in b.frames.tolist():
             mine.append((f, feats[i]))
             i += 1
-    return out, phys
+    return out, phys, bool(np.isfinite(feats).all())
 
 
 def _physics_rows(phys: Physics, rows: np.ndarray, body: BodyModel | None) -> Physics:
@@ -838,8 +846,10 @@ def advance_features(
             blocks.append(block)
     if not blocks:
         return results
+    finite = {}
     try:
-        done, phys = _compute(blocks, config)
+        done, phys, all_finite = _compute(blocks, config)
+        finite = dict.fromkeys(done, all_finite)
         start = 0
         for b in blocks:
             n = len(b.frames)
@@ -849,14 +859,15 @@ def advance_features(
         done = {}
         for b in sorted(blocks, key=lambda b: b.stream):
             try:
-                done_i, phys_i = _compute([b], config)
+                done_i, phys_i, finite_i = _compute([b], config)
             except Exception as exc_i:
                 _fail(on_error, b.stream, exc_i, streams)
                 continue
             done.update(done_i)
+            finite[b.stream] = finite_i
             streams[b.stream]._last = (b.frames, phys_i, None)
     for i, items in done.items():
-        results[i] = _finite(items, i, on_error, streams)
+        results[i] = items if finite[i] else _finite(items, i, on_error, streams)
     return results
 
 

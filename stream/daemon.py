@@ -404,8 +404,9 @@ class Daemon:
         made them (and not returned)."""
         out: list[dict] = []
         sid = st.hello.stream
+        checked = st.window.features_finite  # the pipeline dropped non-finite frames (its stream's error)
         for j, (frame_index, t_s, feats) in enumerate(items):
-            if not np.isfinite(feats).all():  # finite but extreme poses overflow; the matcher must never see it
+            if not checked and not np.isfinite(feats).all():  # extreme poses overflow; the matcher must never see it
                 out.extend(
                     self._error(
                         None,
@@ -862,7 +863,7 @@ class Daemon:
             st.window, st.matcher, st.segments = fresh.window, fresh.matcher, st.segments + 1
             st.first_wall_s = st.first_t = None  # the lag restarts with the new segment
         try:
-            st.window.stage(fr.t_s, fr.local_rotations, fr.local_positions_m)
+            st.window.stage(fr.t_s, fr.local_rotations, fr.local_positions_m, checked=True)
         except ValueError as exc:
             if not isinstance(exc, TorquematchError):
                 raise

@@ -154,6 +154,11 @@ class StreamWindow:
         factory = features_factory or _feature_class()
         self.features = factory(full, config, up_axis=up_axis, landmark_map=lmap)
         self._batchable = hasattr(self.features, "stage")
+        from ..index.features import IncrementalFeatures
+
+        #: the feature pipeline drops non-finite feature frames itself (its stream's error), and takes
+        #: frames the daemon checked without checking them again (``stage(..., checked=True)``)
+        self.features_finite = isinstance(self.features, IncrementalFeatures)
         self._ready: list[tuple[int, np.ndarray]] = []  # computed at stage time (not batchable)
         self._input_t: dict[int, float] = {}  # resampled frame -> capture time of the input that produced it
         self.n_in = 0
@@ -178,10 +183,16 @@ class StreamWindow:
         self.stage(t_s, local_rotations, local_positions_m)
         return advance_windows([self])[0]
 
-    def stage(self, t_s: float, local_rotations: np.ndarray, local_positions_m: np.ndarray) -> None:
+    def stage(
+        self, t_s: float, local_rotations: np.ndarray, local_positions_m: np.ndarray, checked: bool = False
+    ) -> None:
         """``push`` without computing: the resampled frames wait for the next
         ``advance_windows`` (many streams' feature frames in one computation).
-        Feature pipelines without ``stage`` (test stand-ins) compute here."""
+        Feature pipelines without ``stage`` (test stand-ins) compute here.
+        ``checked``: the pose is float64 (J, 4), (J, 3), finite and within
+        the protocol's limits (``stream.protocol``'s parsing did it), so the
+        resampled frames made of it need no second check."""
+        checked = checked and self.features_finite
         self.n_in += 1
         for k, _t, rot, pos in self.resampler.push(t_s, local_rotations, local_positions_m):
             self.n_resampled += 1
@@ -192,7 +203,9 @@ class StreamWindow:
             self._input_t[k] = t_s
             if len(self._input_t) > 1024:  # keep the recent half (a batch stages far fewer)
                 self._input_t = {j: t for j, t in self._input_t.items() if j >= k - 512}
-            if self._batchable:
+            if checked:
+                self.features.stage(rot, pos, checked=True)
+            elif self._batchable:
                 self.features.stage(rot, pos)
             else:
                 done = self.features.push(rot, pos)
