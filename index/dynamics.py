@@ -177,10 +177,13 @@ def _vee_skew(m: np.ndarray) -> np.ndarray:
 
 
 def _skew(v: np.ndarray) -> np.ndarray:
-    """(..., 3) -> (..., 3, 3) cross-product matrices."""
-    z = np.zeros(v.shape[:-1])
+    """(..., 3) -> (..., 3, 3) cross-product matrices (written into zeros: no stacked temporaries)."""
+    out = np.zeros(v.shape + (3,))
     x, y, w = v[..., 0], v[..., 1], v[..., 2]
-    return np.stack([np.stack([z, -w, y], -1), np.stack([w, z, -x], -1), np.stack([-y, x, z], -1)], axis=-2)
+    out[..., 0, 1], out[..., 0, 2] = -w, y
+    out[..., 1, 0], out[..., 1, 2] = w, -x
+    out[..., 2, 0], out[..., 2, 1] = -y, x
+    return out
 
 
 def orthonormalize(m: np.ndarray) -> np.ndarray:
@@ -211,7 +214,9 @@ def segment_kinematics(body: BodyModel, landmark_d: np.ndarray, rotation_d: np.n
         rotation matrices ``R_world[driver] @ r_align``
     """
     r = orthonormalize(rotation_d[0])
-    rt = np.swapaxes(r, -1, -2)
+    # contiguous: numpy's matmul of stacked 3x3 matrices takes a view's transpose several times slower
+    # (the same products, the same bits)
+    rt = np.ascontiguousarray(np.swapaxes(r, -1, -2))
     w_hat = rotation_d[1] @ rt
     omega = _vee_skew(w_hat)
     wh = _skew(omega)
@@ -485,7 +490,7 @@ def segment_wrenches(body: BodyModel, kin: SegmentKinematics) -> tuple[np.ndarra
     N = I alpha + omega x I omega (world frame)."""
     f = body.segment_mass_kg[..., :, None] * (kin.com_acc_m_s2 - GRAVITY_M_S2)
     r = kin.rotation
-    i_world = r @ (body.inertia_kgm2[..., :, :, None] * np.swapaxes(r, -1, -2))
+    i_world = r @ np.ascontiguousarray(body.inertia_kgm2[..., :, :, None] * np.swapaxes(r, -1, -2))  # see above
     iw = np.einsum("nsij,nsj->nsi", i_world, kin.omega_rad_s)
     ia = np.einsum("nsij,nsj->nsi", i_world, kin.alpha_rad_s2)
     return f, ia + cross(kin.omega_rad_s, iw)
