@@ -222,7 +222,9 @@ def segment_kinematics(body: BodyModel, landmark_d: np.ndarray, rotation_d: np.n
     wh = _skew(omega)
     alpha = _vee_skew(rotation_d[2] @ rt - wh @ wh)
     frac = body.com_fraction[..., :, None]  # (S, 1), or (n, S, 1) for per-frame bodies
-    com = [ld[:, _PROX] + frac * (ld[:, _DIST] - ld[:, _PROX]) for ld in landmark_d]
+    landmark_d = np.asarray(landmark_d)
+    prox = landmark_d[:, :, _PROX]  # value, velocity, acceleration at once (the same arithmetic per element)
+    com = prox + frac * (landmark_d[:, :, _DIST] - prox)
     return SegmentKinematics(
         rotation=r,
         omega_rad_s=omega,
