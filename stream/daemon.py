@@ -434,8 +434,9 @@ class Daemon:
             )
             if fr_rep is not None and self.debug_timing:
                 fr_rep["t_done"] = time.monotonic()
-            self._batch_best += sum(1 for r in reports if r.get("type") == "best")
-            out.extend(self._tag(self._open_set(reports, st.matcher), st, done_at))
+            if reports:  # most feature frames make none
+                self._batch_best += sum(1 for r in reports if r.get("type") == "best")
+                out.extend(self._tag(self._open_set(reports, st.matcher), st, done_at))
             out = _hand_over(out, emit)
         return out
 

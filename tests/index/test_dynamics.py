@@ -274,3 +274,60 @@ def test_root_residual_matches_contact_residual(sample_dir):
     np.testing.assert_allclose(root[:, :3], ph.residual[:, :3], atol=1e-6 * 700)
     moved = root[:, 3:] + dyn.cross(ph.kin.com_m[:, 0] - ph.com_m, root[:, :3])
     np.testing.assert_allclose(moved, ph.residual[:, 3:], atol=1e-6 * 700)
+
+
+# ------------------------------------------------------------------ the batch's cheaper forms (session 8): same bits
+
+
+def _kin_of(path):
+    """A real clip's Physics (its kinematics, contact points and weights are the inputs here)."""
+    return batch_physics(load_motion(path), FeatureConfig())
+
+
+def test_candidate_gathers_equal_the_candidate_matrix(sample_dir):
+    ph = _kin_of(next((sample_dir / "hdm05").glob("HDM_dg_jog*.amc")))
+    for x in (ph.kin.landmarks_m, ph.kin.landmarks_vel_m_s):
+        assert np.array_equal(dyn._candidates_of(x), np.einsum("pl,nlk->npk", dyn._CANDIDATE_MATRIX, x))
+    lm, vel = ph.kin.landmarks_m, ph.kin.landmarks_vel_m_s
+    given = dyn.contact_points(lm, vel, candidates=dyn.candidate_points(lm, vel))
+    own = dyn.contact_points(lm, vel)
+    assert all(np.array_equal(a, b) for a, b in zip(given, own))
+
+
+def test_per_segment_sums_equal_the_one_hot_einsum():
+    rng = np.random.default_rng(5)
+    x = rng.standard_normal((40, len(dyn.CONTACT_SEGMENTS), 3)) * 300
+    member = np.zeros((len(dyn.CONTACT_SEGMENTS), len(B.SEGMENTS)))
+    member[np.arange(len(dyn.CONTACT_SEGMENTS)), dyn.CONTACT_SEGMENTS] = 1.0
+    want = np.einsum("qs,nqi->nsi", member, x)
+    assert np.array_equal(dyn._per_segment(x, dyn.CONTACT_SEGMENTS, len(B.SEGMENTS)), want)
+
+
+def test_skew_is_the_cross_product_matrix():
+    rng = np.random.default_rng(6)
+    v, u = rng.standard_normal((2, 50, 16, 3))
+    s = dyn._skew(v)
+    np.testing.assert_allclose((s @ u[..., None])[..., 0], dyn.cross(v, u), rtol=1e-12, atol=1e-12)
+    assert np.array_equal(s, -np.swapaxes(s, -1, -2))
+
+
+def test_contact_split_of_a_batch_is_each_frames_own(sample_dir, monkeypatch):
+    """The active-set rounds re-solve only the frames whose points pulled: every frame of a batch
+    gets, bit for bit, the forces it gets alone (the frames here need several rounds)."""
+    ph = _kin_of(next((sample_dir / "hdm05").glob("HDM_dg_jog*.amc")))
+    body = ph.body
+    wrenches = dyn.segment_wrenches(body, ph.kin)
+    com, force, moment = dyn.whole_body_wrench(body, ph.kin, wrenches)
+    assert all(np.array_equal(a, b) for a, b in zip((com, force, moment), dyn.whole_body_wrench(body, ph.kin)))
+    lateral = np.cross(np.array([0.0, 1.0, 0.0]), np.array([0.0, 0.0, 1.0]))[None].repeat(len(com), 0)
+    pts, w = ph.contact_points_m, ph.contact_weights
+    solve, solved = np.linalg.solve, []
+    monkeypatch.setattr(np.linalg, "solve", lambda a, b: solved.append(len(a)) or solve(a, b))
+    forces, residual = dyn.contact_wrenches(pts, w, com, force, moment, 0.8, lateral_axis=lateral)
+    monkeypatch.setattr(np.linalg, "solve", solve)
+    # several rounds, the later ones on fewer frames than the batch
+    assert len(solved) >= 2 and solved[0] == len(com) and solved[1] < len(com)
+    for i in range(0, len(com), 7):
+        f_i, r_i = dyn.contact_wrenches(pts[i : i + 1], w[i : i + 1], com[i : i + 1], force[i : i + 1],
+                                        moment[i : i + 1], 0.8, lateral_axis=lateral[i : i + 1])  # fmt: skip
+        assert np.array_equal(f_i[0], forces[i]) and np.array_equal(r_i[0], residual[i]), i

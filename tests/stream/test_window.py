@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from torquematch.index.bvh import read_bvh
-from torquematch.stream.window import Resampler, StreamWindow
+from torquematch.stream.window import Resampler, StreamWindow, advance_windows
 
 
 @pytest.fixture(scope="module")
@@ -127,3 +127,28 @@ def test_stream_window_times_and_flush(clip):
     for i, t, feat in got:
         assert abs(t - (10.0 + i / 30.0)) < 1e-12
         assert np.array_equal(feat, clip.local_positions_m[4 * i, 0])
+
+
+def test_checked_frames_give_the_same_features_and_unchecked_bad_ones_are_refused(clip):
+    """``stage(..., checked=True)`` (the daemon's parsed frames) skips the second validation: the same
+    features bit for bit; without it a non-finite frame is still refused with a FeatureError."""
+    from torquematch.index.errors import FeatureError
+    from torquematch.index.features import FeatureConfig
+
+    a, b = StreamWindow(clip.skeleton, FeatureConfig()), StreamWindow(clip.skeleton, FeatureConfig())
+    got_a, got_b = [], []
+    for f in range(0, 200):
+        t, rot, pos = 1.0 + f / 120.0, clip.local_rotations[f], clip.local_positions_m[f]
+        a.stage(t, rot, pos)
+        b.stage(t, rot, pos, checked=True)
+        if f % 16 == 15:
+            got_a += advance_windows([a])[0]
+            got_b += advance_windows([b])[0]
+    got_a += a.flush()
+    got_b += b.flush()
+    assert len(got_a) == len(got_b) > 40
+    assert all(i == j and s == t and np.array_equal(x, y) for (i, s, x), (j, t, y) in zip(got_a, got_b))
+    bad = clip.local_rotations[200].copy()
+    bad[3, 0] = np.nan
+    with pytest.raises(FeatureError, match="non-finite"):
+        a.features.stage(bad, clip.local_positions_m[200])
