@@ -722,7 +722,12 @@ class Daemon:
         out = self.housekeeping() if self.clock() >= self._next_housekeeping else []
         sid = obj.get("stream") if isinstance(obj, dict) and isinstance(obj.get("stream"), str) else None
         try:
-            mtype, sid = P.parse_envelope(obj)
+            if parsed is not None and obj.get("v") == P.VERSION:
+                # a frame parse_frames took (type "frame", the id of a stream opened by a valid hello):
+                # the envelope holds, but for the version, checked here
+                mtype = "frame"
+            else:
+                mtype, sid = P.parse_envelope(obj)
             if mtype == "frame":
                 return out + self._frame(obj, sid, parsed)
             if mtype == "hello":
@@ -840,7 +845,8 @@ class Daemon:
         st = self.streams.get(sid)
         if st is None:
             return self._dropped(sid, "frame")
-        check_owner(st.session, obj, sid, "frame")
+        if st.session is not None:
+            check_owner(st.session, obj, sid, "frame")
         if parsed is not None and parsed[0] is st.hello:  # parsed with the batch, its pose limits checked
             fr, why = parsed[1], None
         else:
