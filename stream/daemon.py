@@ -109,7 +109,9 @@ class StreamState:
     recording: Recording | None = None
     #: debug_timing: capture time -> time.monotonic() when read, of the frames staged in this batch
     read_at: dict = field(default_factory=dict)
-    frame_key: tuple | None = None  # protocol.frame_layout_key of the hello, once a batch needed it
+    #: the daemon's number for protocol.frame_layout_key of the hello (equal keys, one number), once a
+    #: batch needed it: a batch groups its frames by it without hashing the key's tuple per frame
+    frame_key: int | None = None
 
 
 def _hand_over(out: list[dict], emit: Callable[[list[dict]], None] | None) -> list[dict]:
@@ -226,6 +228,8 @@ class Daemon:
         self.dropping: OrderedDict[str, _Dropping] = OrderedDict()
         # streams with frames staged on their window, waiting for the batch's advance_windows
         self._staged: dict[str, StreamState] = {}
+        self._layout_ids: dict[tuple, int] = {}  # frame_layout_key -> its number (StreamState.frame_key)
+        self._next_layout_id = 0
         #: more counters for the health report's ``executor`` field (a sharded executor's
         #: ``health_fields``: per-worker backlog, drops, restarts); set by the Server, None: none
         self.health_extra: Callable[[], dict | None] | None = None
@@ -688,17 +692,20 @@ class Daemon:
         leaves out (other forms, bad frames, a lone frame) ``_frame`` parses
         on its own, with the error it gives; a frame whose stream has another
         hello by the time it is handled is parsed again too."""
-        groups: dict[tuple, tuple[list[int], list[P.Hello]]] = {}  # streams of one frame layout together
+        groups: dict[int, tuple[list[int], list[P.Hello]]] = {}  # streams of one frame layout together
         for i, obj in enumerate(objs):
             if type(obj) is dict and obj.get("type") == "frame":
                 sid = obj.get("stream")
                 st = self.streams.get(sid) if type(sid) is str else None
                 if st is not None:
-                    if st.frame_key is None:
-                        st.frame_key = P.frame_layout_key(st.hello)
-                    idx, hellos = groups.setdefault(st.frame_key, ([], []))
-                    idx.append(i)
-                    hellos.append(st.hello)
+                    key = st.frame_key
+                    if key is None:
+                        key = st.frame_key = self._layout_id(P.frame_layout_key(st.hello))
+                    group = groups.get(key)
+                    if group is None:
+                        group = groups[key] = ([], [])
+                    group[0].append(i)
+                    group[1].append(st.hello)
         out: dict[int, tuple[P.Hello, P.Frame]] = {}
         for idx, hellos in groups.values():
             if len(idx) < 2:
@@ -713,6 +720,17 @@ class Daemon:
                 if fr is not None:
                     out[i] = (hello, fr)
         return out
+
+    def _layout_id(self, key: tuple) -> int:
+        """The number of a ``protocol.frame_layout_key`` (one per distinct key). The table is bounded:
+        when it is cleared, numbers are not reused, so streams keyed before and after only group apart."""
+        n = self._layout_ids.get(key)
+        if n is None:
+            if len(self._layout_ids) >= 256:  # many rigs seen (streams come and go): start over
+                self._layout_ids.clear()
+            n = self._layout_ids[key] = self._next_layout_id
+            self._next_layout_id += 1
+        return n
 
     def _dispatch(self, obj: Any, parsed: tuple[P.Hello, P.Frame] | None = None) -> list[dict]:
         """One decoded message -> its protocol replies (and any due

@@ -536,3 +536,27 @@ def test_messages_handed_in_by_more_join_the_batch_with_the_same_reports(sample_
     assert sum(r["type"] == "best" for r in flat) >= 10 and any(r["type"] == "error" for r in flat)
     assert d.timings.batches == k and d.timings.batch_messages.n == k
     assert any(pendings) and not all(pendings)  # told whether feature frames wait to be computed
+
+
+def test_frame_layout_numbers_group_equal_layouts_and_stay_unique():
+    """A batch groups its frames by a number per ``frame_layout_key`` (not the key's tuple): equal keys
+    share it, other keys get others, and a cleared table never hands out a number again."""
+    d = Daemon(FakeIndex(), matcher_factory=FakeMatcher)
+    a, b, c = (("rig", 1), 2), (("rig", 1), 2), (("rig", 2), 2)
+    assert d._layout_id(a) == d._layout_id(b) != d._layout_id(c)
+    seen = {d._layout_id(a), d._layout_id(c)}
+    for i in range(600):  # past the table's bound: it is cleared, numbers go on
+        n = d._layout_id(("other", i))
+        assert n not in seen
+        seen.add(n)
+    assert len(d._layout_ids) <= 256 and d._layout_id(a) not in (0, 1)  # a is numbered anew after the clear
+
+
+def test_streams_of_one_rig_parse_their_frames_together(clips):
+    """Two streams of one skeleton get one layout number, so their frames of a batch are one group."""
+    d = Daemon(FakeIndex(), matcher_factory=FakeMatcher)
+    msgs = [list(stream_messages([clips[0]], sid))[:6] for sid in ("x", "y")]
+    d.handle_batch([P.encode(m[0]) for m in msgs])
+    d.handle_batch([P.encode(f) for pair in zip(msgs[0][1:], msgs[1][1:]) for f in pair])
+    assert d.streams["x"].frame_key is not None and d.streams["x"].frame_key == d.streams["y"].frame_key
+    assert d.streams["x"].frames_in == d.streams["y"].frames_in == 5
