@@ -29,7 +29,9 @@ Methods (``METHODS``):
   greedy cover, the group means of a refined one) is asked for ``reps_k`` of
   them with ``eps``, their member poses are re-ranked by exact distance
   (compiled with numba when the ``fast`` extra is installed: the same rows
-  bit for bit as numpy, ties broken by pose index). ``query(...,
+  bit for bit as numpy, ties broken by pose index; compiled, the tree search
+  and the re-rank are one call, ``_cover_jit.search``, which walks cKDTree's
+  own tree as its query does: the same centres). ``query(...,
   certify=True)`` is exact (triangle inequality: every true neighbour's
   group centre lies within the k-th distance found plus the largest
   member-to-centre distance). The matcher's default (``MatcherConfig.search``),
@@ -593,7 +595,8 @@ class CoverSearcher(_KnnAlias):
     copies), so R is several times smaller than N. ``query`` asks the tree for
     the ``reps_k`` nearest group centres (kd-tree ``eps``), takes all their
     members and returns the k nearest of those by exact distance, ties broken
-    by pose index (the compiled re-rank of the ``fast`` extra and the numpy one
+    by pose index (the compiled query of the ``fast`` extra, tree search and
+    re-rank in one call over ``flat_tree``'s copy of the tree, and the numpy one
     give the same rows bit for bit).
 
     ``centers``: "mean" the mean of each group's poses, computed here from
