@@ -118,7 +118,7 @@ def _tick(c, t, c0, n, p0, p, first, dead, pen, d, s, ln, start, m, eps, dmin, t
     return k
 
 
-_BLOCK = 64  # cells whose sums are kept in a small buffer while the D columns stream by
+_BLOCK = 256  # cells whose sums are kept in a small buffer (2 KB, in L1) while the D columns stream by
 
 
 @njit(cache=True, nogil=True)
@@ -126,23 +126,39 @@ def costs(yt, x, c0, n, out):
     """Local costs of cells c0..n-1 into ``out[: n - c0]``: ``sqrt(sum_k (y_ik - x_k)^2)``,
     the squares summed over k = 0..D-1 in that order, in float64 (``yt`` (D, >= n) the cells,
     float32 or float64; ``x`` (D,) float64). ``SpringBank._costs`` does the same operations.
-    Blocks of cells, a column at a time: the loop over a block's cells vectorizes and its sums
-    stay in L1, the order per cell is fixed."""
+    Blocks of cells, two columns at a time: each inner loop runs over contiguous 1-d row slices
+    (what lets LLVM vectorize it: the 2-d indexing of a row did not, 3x slower), ``acc`` stays in
+    L1, and per cell the order is still ((acc + e_k^2) + e_k+1^2): the same bits."""
     acc = np.empty(_BLOCK)
     d_ = yt.shape[0]
     for b0 in range(c0, n, _BLOCK):
         w = min(_BLOCK, n - b0)
-        xk = x[0]
+        a = acc[:w]
+        r0 = yt[0, b0 : b0 + w]
+        x0 = x[0]
         for i in range(w):
-            e = yt[0, b0 + i] - xk
-            acc[i] = e * e
-        for k in range(1, d_):
-            xk = x[k]
+            e0 = np.float64(r0[i]) - x0
+            a[i] = e0 * e0
+        k = 1
+        while k + 1 < d_:
+            r0 = yt[k, b0 : b0 + w]
+            r1 = yt[k + 1, b0 : b0 + w]
+            x0 = x[k]
+            x1 = x[k + 1]
             for i in range(w):
-                e = yt[k, b0 + i] - xk
-                acc[i] += e * e
+                e0 = np.float64(r0[i]) - x0
+                e1 = np.float64(r1[i]) - x1
+                a[i] = (a[i] + e0 * e0) + e1 * e1
+            k += 2
+        if k < d_:
+            r0 = yt[k, b0 : b0 + w]
+            x0 = x[k]
+            for i in range(w):
+                e0 = np.float64(r0[i]) - x0
+                a[i] += e0 * e0
+        o = out[b0 - c0 : b0 - c0 + w]
         for i in range(w):
-            out[b0 - c0 + i] = math.sqrt(acc[i])
+            o[i] = math.sqrt(a[i])
 
 
 @njit(cache=True, nogil=True)
