@@ -158,6 +158,8 @@ class SpringBank:
         ncell = max(int(cells), 1) if cells else cap * 32
         self._alloc_cells(max(ncell, int(reserve)))
         self._vcap = ncell  # the layout follows ``cells`` alone: ``reserve`` changes no bit
+        #: True: ticks leave dead cells in place; ``housekeeping`` drops them (the same reports either way)
+        self.defer_squeeze = False
 
     # ------------------------------------------------------------------ storage
     _SQUEEZE_MIN = 64  # dead cells before a tick squeezes them out (and at least a third of the cells)
@@ -232,6 +234,19 @@ class SpringBank:
             arr = getattr(self, name)
             arr[:k] = arr[cells]
             arr[k : self._n] = self._CELL[name][1]
+
+    def _wants_squeeze(self) -> bool:
+        """Enough dead cells (``_SQUEEZE_MIN``, and a third of the cells) to drop them."""
+        return self._n_dead >= self._SQUEEZE_MIN and 3 * self._n_dead > self._n
+
+    def housekeeping(self) -> bool:
+        """The squeeze a tick would have made (dead cells dropped, no bit changes), made now: what a
+        caller with ``defer_squeeze`` runs off its hot path (after publishing a batch's reports).
+        Returns whether there was work. Ticks in between pay for the dead cells' costs only."""
+        if not self._keys or not self._wants_squeeze():
+            return False
+        self._squeeze()
+        return True
 
     def _squeeze(self) -> None:
         """Drop the dead cells, the live ones keeping their order: a tick then
@@ -693,7 +708,7 @@ class SpringBank:
         self._t_last = t
         if not self._keys:
             return []
-        if self._n_dead >= self._SQUEEZE_MIN and 3 * self._n_dead > self._n:
+        if not self.defer_squeeze and self._wants_squeeze():
             self._squeeze()  # a third of the cells are dead: drop them (no bit changes)
         k = spring_kernel.get()
         if k is not None:

@@ -1129,6 +1129,25 @@ class StreamMatcher:
         return [self._event(r) for r in self.recognizer.poll(self._tick, final=True)]
 
     @property
+    def defer_housekeeping(self) -> bool:
+        """True: ``push`` leaves the SPRING bank's dead cells in place (the squeeze a tick would make
+        when a third of the cells are dead, ~0.2-0.3 ms at 300k poses) for ``housekeeping`` to drop,
+        e.g. after a batch's reports are published. The reports are the same either way (the squeeze
+        changes no bit); the ticks in between pay for the dead cells' local costs. Default False.
+        Candidate admission and eviction (``_make_room``, ``_evict``) and the compaction a new pattern
+        may need stay in ``push``: when they run decides which patterns are live, hence the reports."""
+        return self.bank.defer_squeeze
+
+    @defer_housekeeping.setter
+    def defer_housekeeping(self, on: bool) -> None:
+        self.bank.defer_squeeze = bool(on)
+
+    def housekeeping(self) -> bool:
+        """The housekeeping ``defer_housekeeping`` held back, run now (cheap when there is none: a
+        couple of integer tests); returns whether there was work. Call it between pushes only."""
+        return self.bank.housekeeping()
+
+    @property
     def n_live(self) -> int:
         """Live candidate patterns."""
         return len(self.bank)

@@ -11,6 +11,7 @@ from tests.stream.helpers import sample_t30_index
 from torquematch.index import spring_kernel
 from torquematch.index.features import FeatureConfig, batch_features
 from torquematch.index.io import load_motion
+from torquematch.index.spring import SpringBank
 from torquematch.index.store import TorqueIndex
 from torquematch.stream.matcher import MatcherConfig, StreamMatcher, prepare
 
@@ -84,3 +85,34 @@ def test_shared_clips_report_the_same_with_both_kernels(compiled, shared_data):
     frames = _stream(sorted((shared_data / "hdm05").glob("HDM_dg_*.amc"))[::6][:10])
     ref = _check_same(model, frames)
     assert sum(r["type"] == "match" for r in ref) >= 3
+
+
+@pytest.mark.parametrize("mode", ["numpy", "numba"])
+def test_deferred_housekeeping_gives_the_same_reports(sample_dir, mode):
+    """``defer_housekeeping``: the bank's dead cells stay until ``housekeeping`` (here every 8 frames, as
+    after a batch), and every report is the one of the default matcher; the work was really deferred."""
+    if mode == "numba":
+        pytest.importorskip("numba", reason="numba not installed (pip install torquematch[fast])")
+        if spring_kernel.load() is None:
+            pytest.skip(f"the compiled kernel did not load: {spring_kernel.status()['error']}")
+    model = prepare(sample_t30_index(sample_dir), MatcherConfig(max_candidates=12))
+    frames = _stream(sorted((sample_dir / "hdm05").glob("HDM_dg_*.amc")))
+    old = spring_kernel.set_mode(mode)
+    try:
+        ref, lazy = StreamMatcher(model, stream="a"), StreamMatcher(model, stream="b")
+        lazy.defer_housekeeping = True
+        assert lazy.defer_housekeeping and not ref.defer_housekeeping
+        out_ref, out_lazy, held, done = [], [], 0, 0
+        for i, x in enumerate(frames):
+            out_ref += ref.push(i, i / 30.0, x)
+            out_lazy += lazy.push(i, i / 30.0, x)
+            held = max(held, lazy.bank._n_dead)
+            if i % 8 == 7:
+                done += lazy.housekeeping()
+                assert not lazy.bank._wants_squeeze()
+        out_ref += ref.end()
+        out_lazy += lazy.end()
+    finally:
+        spring_kernel.set_mode(old)
+    assert out_lazy == out_ref and sum(r["type"] == "match" for r in out_ref) >= 2
+    assert done >= 1 and held >= SpringBank._SQUEEZE_MIN  # dead cells piled up and were dropped later
