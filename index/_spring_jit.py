@@ -31,7 +31,9 @@ __all__ = [
     "advance",
     "best_positions",
     "costs",
+    "count_motions",
     "keep_cells",
+    "knn_hits",
     "path_scores",
     "run",
     "run_costs",
@@ -326,3 +328,88 @@ def path_scores(n, d, s, cslot, start, m, per_cell, frac):
             st[k] = s[c]
             k += 1
     return score[:k], st[:k]
+
+
+@njit(cache=True, nogil=True)
+def knn_hits(idx, pose_motion, motion_n, group, group_n, cap, per, pose_patterns, first_pose):
+    """``StreamMatcher._hits`` after the search (the matcher's gating, here beside the bank it feeds):
+    of the kNN poses ``idx`` (K,) nearest first (-1: no pose), those of the first ``cap`` distinct
+    motions (0: all), a motion not yet a candidate (``motion_n`` 0) skipped when its copy group
+    ``group[motion]`` would exceed ``per`` candidate motions (0: no cap; ``group_n`` the group's
+    count); then the patterns ``pose_patterns[pose]`` (-1 padded) of those poses, each once, in
+    (pose, column) order, and the cell of the first pose hitting each (pose - ``first_pose``).
+    Returns (hits, cells), int64 each. Linear searches: K is ~16 and the hits ~50."""
+    nk = idx.size
+    keep = np.zeros(nk, dtype=np.bool_)
+    seen = np.empty(nk, dtype=np.int64)  # distinct motions so far and whether each is kept
+    seen_ok = np.empty(nk, dtype=np.bool_)
+    tg = np.empty(nk, dtype=np.int64)  # copy groups of new motions kept, and how many
+    tc = np.empty(nk, dtype=np.int64)
+    ns = nt = kept = 0
+    for j in range(nk):
+        pose = idx[j]
+        if pose < 0:
+            continue
+        if cap == 0 and per == 0:
+            keep[j] = True
+            continue
+        mo = pose_motion[pose]
+        q = 0
+        while q < ns and seen[q] != mo:
+            q += 1
+        if q < ns:
+            keep[j] = seen_ok[q]
+            continue
+        ok = cap == 0 or kept < cap
+        if ok and per != 0 and motion_n[mo] == 0:
+            g = group[mo]
+            u = 0
+            while u < nt and tg[u] != g:
+                u += 1
+            ok = group_n[g] + (tc[u] if u < nt else 0) < per
+            if ok:
+                if u < nt:
+                    tc[u] += 1
+                else:
+                    tg[nt] = g
+                    tc[nt] = 1
+                    nt += 1
+        seen[ns] = mo
+        seen_ok[ns] = ok
+        ns += 1
+        if ok:
+            kept += 1
+        keep[j] = ok
+    k = pose_patterns.shape[1]
+    hits = np.empty(nk * k, dtype=np.int64)
+    cells = np.empty(nk * k, dtype=np.int64)
+    nh = 0
+    for j in range(nk):
+        if not keep[j]:
+            continue
+        pose = idx[j]
+        for c in range(k):
+            h = pose_patterns[pose, c]
+            if h < 0:
+                continue
+            q = 0
+            while q < nh and hits[q] != h:
+                q += 1
+            if q == nh:
+                hits[nh] = h
+                cells[nh] = pose - first_pose[h]
+                nh += 1
+    return hits[:nh], cells[:nh]
+
+
+@njit(cache=True, nogil=True)
+def count_motions(keys, motion, motion_n, group, group_n, d):
+    """``StreamMatcher._count``: patterns ``keys`` counted in (d = 1) or out (d = -1) of their motions'
+    candidate counts ``motion_n``, and a motion that became or stopped being a candidate in or out of
+    its copy group's ``group_n``, key after key."""
+    for j in range(keys.size):
+        mo = motion[keys[j]]
+        n = motion_n[mo]
+        motion_n[mo] = n + d
+        if (n == 0) != (n + d == 0):
+            group_n[group[mo]] += d

@@ -121,6 +121,10 @@ def _load() -> None:
         k.run_costs(f[None, :], i, *args())
         k.best_positions(1, i, i + 1, f, i, i, 1, 1.0, 0)
         k.path_scores(1, f, i, i, i, i + 1, f + 1.0, 0.5)
+        # the matcher's kNN gating: pose_motion int32 (an index's), counts and groups int64, pose_patterns int64
+        i32 = np.zeros(1, dtype=np.int32)
+        k.knn_hits(i.copy(), i32, i.copy(), i.copy(), i.copy(), 1, 1, np.zeros((1, 1), dtype=np.int64), i.copy())
+        k.count_motions(i.copy(), i.copy(), i.copy(), i.copy(), i.copy(), 1)
     except Exception as e:  # ImportError without the extra; anything numba raises: numpy stays
         _error = f"{type(e).__name__}: {e}"
         log.info("SPRING kernel: numpy (%s)", _error)

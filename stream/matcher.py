@@ -59,7 +59,7 @@ from typing import Any
 
 import numpy as np
 
-from ..index import neighbours
+from ..index import neighbours, spring_kernel
 from ..index.errors import MatcherError
 from ..index.matching import (
     Calibration,
@@ -729,11 +729,17 @@ class StreamMatcher:
         self._waiting: dict[int, tuple[int, int]] = {}  # new candidates not yet caught up: tick and cell of the hit
         # copies_per_group: live or waiting patterns per motion, and motions with any per copy group
         group = model.copy_group if model.copy_group is not None else copy_groups(self.index.motions)
-        self._group = group.tolist()
-        self._motion_n = [0] * len(group)
-        self._group_n = [0] * (int(group.max()) + 1 if group.size else 0)
+        # int64 arrays (what the compiled gating, spring_kernel's knn_hits and count_motions, takes)
+        self._group = np.ascontiguousarray(group, dtype=np.int64)
+        self._motion_n = np.zeros(len(group), dtype=np.int64)
+        self._group_n = np.zeros(int(group.max()) + 1 if group.size else 0, dtype=np.int64)
         pats = self.patterns
-        self._first_pose = np.asarray(self.index.motion_start)[pats.motion] + pats.offset  # each pattern's first pose
+        self._pat_motion = np.ascontiguousarray(pats.motion, dtype=np.int64)
+        # each pattern's first pose
+        self._first_pose = np.ascontiguousarray(np.asarray(self.index.motion_start)[pats.motion] + pats.offset,
+                                                dtype=np.int64)  # fmt: skip
+        self._pose_motion = np.ascontiguousarray(self.index.pose_motion)
+        self._pose_patterns = np.ascontiguousarray(pats.pose_patterns, dtype=np.int64)
         if cfg.all_patterns:
             for p in range(n_pat):
                 self._add_live(p)
@@ -764,9 +770,13 @@ class StreamMatcher:
         if neighbours is None:
             _, neighbours = self.model.search.knn(x[None, :], self.config.knn_k)
         idx = np.ravel(neighbours)  # nearest first
+        cap, per = self.config.knn_motions, self.config.copies_per_group
+        kern = spring_kernel.get()
+        if kern is not None:  # the same gating compiled: one call instead of ~30 small Python and numpy steps
+            return kern.knn_hits(np.ascontiguousarray(idx, dtype=np.int64), self._pose_motion, self._motion_n,
+                                 self._group, self._group_n, cap, per, self._pose_patterns, self._first_pose)  # fmt: skip
         if idx.size and idx.min() < 0:  # an approximate search (faiss) pads a short row with -1: no pose
             idx = idx[idx >= 0]
-        cap, per = self.config.knn_motions, self.config.copies_per_group
         if cap or per:
             # the first `cap` distinct motions in neighbour order, skipping new motions of a copy group
             # that has `per` candidate motions already (a dict on ~16 ints: cheaper than np.unique)
@@ -894,6 +904,12 @@ class StreamMatcher:
     def _count(self, keys: list[int], d: int) -> None:
         """Count patterns ``keys`` in (d = 1) or out of (d = -1) the candidates of their motions and copy
         groups (``copies_per_group``)."""
+        kern = spring_kernel.get()
+        if kern is not None:
+            if len(keys):
+                kern.count_motions(np.asarray(keys, dtype=np.int64), self._pat_motion, self._motion_n, self._group,
+                                   self._group_n, d)  # fmt: skip
+            return
         motion = self.patterns.motion
         for p in keys:
             mo = int(motion[p])

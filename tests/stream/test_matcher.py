@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from tests.stream.helpers import sample_t30_index
+from torquematch.index import spring_kernel
 from torquematch.index.errors import TorquematchError
 from torquematch.index.store import TorqueIndex
 from torquematch.stream.matcher import (
@@ -695,6 +696,39 @@ def test_hits_equal_the_unique_based_reference(synth, cap):
             np.testing.assert_array_equal(got[1], want[1])
             seen += got[0].size
     assert seen > 0
+
+
+@pytest.mark.parametrize("cap,per", [(0, 0), (0, 2), (3, 0), (8, 1), (8, 6)])
+def test_compiled_gating_equals_the_python_one(sample_with_copies, cap, per):
+    """``_hits`` and ``_count`` compiled (spring_kernel's knn_hits, count_motions) and in Python: the
+    same patterns, order, cells and copy-group counts, with candidates live in some groups and -1 padding."""
+    pytest.importorskip("numba", reason="numba not installed (pip install torquematch[fast])")
+    if spring_kernel.load() is None:
+        pytest.skip(f"the compiled kernel did not load: {spring_kernel.status()['error']}")
+    m = StreamMatcher(sample_with_copies[0], MatcherConfig(knn_motions=cap, copies_per_group=per))
+    rng = np.random.default_rng(10 * cap + per)
+    n, n_pat = m.index.n_poses, len(m.patterns)
+    seen = full = 0
+    for trial in range(200):
+        keys = rng.integers(0, n_pat, size=int(rng.integers(0, 12))).tolist()
+        idx = rng.integers(-1 if trial % 3 == 0 else 0, n, size=int(rng.choice([1, 4, 16, 40])))
+        out = {}
+        for mode in ("numpy", "numba"):
+            old = spring_kernel.set_mode(mode)
+            try:
+                m._motion_n[:] = 0
+                m._group_n[:] = 0
+                m._count(keys, 1)  # some motions are candidates: their groups fill up
+                m._count(keys[: len(keys) // 2], -1)
+                out[mode] = (*m._hits(None, idx), m._motion_n.copy(), m._group_n.copy())
+            finally:
+                spring_kernel.set_mode(old)
+        for got, want in zip(out["numba"], out["numpy"]):
+            assert got.dtype == want.dtype == np.int64
+            np.testing.assert_array_equal(got, want)
+        seen += out["numpy"][0].size
+        full += bool(per) and bool((out["numpy"][3] >= per).any())  # a full group: its new motions skipped
+    assert seen > 0 and (full > 10 or not per)
 
 
 @pytest.mark.parametrize("warp", [0.0, -1.0])
