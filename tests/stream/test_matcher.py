@@ -728,7 +728,7 @@ def test_compiled_gating_equals_the_python_one(sample_with_copies, cap, per):
             np.testing.assert_array_equal(got, want)
         seen += out["numpy"][0].size
         full += bool(per) and bool((out["numpy"][3] >= per).any())  # a full group: its new motions skipped
-    assert seen > 0 and (full > 10 or not per)
+    assert seen > 0 and (full > 10 or not 0 < per < 5)  # a group holds 5 motions: 6 never fills
 
 
 @pytest.mark.parametrize("warp", [0.0, -1.0])
