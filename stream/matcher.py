@@ -51,6 +51,7 @@ from __future__ import annotations
 
 import logging
 import math
+import operator
 import time
 from array import array
 from collections.abc import Callable
@@ -522,6 +523,9 @@ class _Report:
     agreement: float | None = field(compare=False, default=None)
 
 
+_by_norm = operator.attrgetter("norm")
+
+
 def _rivals(a0: int, a1: int, b0: int, b1: int, frac: float) -> bool:
     inter = min(a1, b1) - max(a0, b0) + 1
     return inter > 0 and inter >= frac * min(a1 - a0 + 1, b1 - b0 + 1)
@@ -594,7 +598,7 @@ class Recognizer:
         out: list[_Report] = []
         spans: list[tuple[int, int]] = []  # winners' spans of this poll
         waiting: list[_Report] = []
-        for r in sorted(self.pool):
+        for r in sorted(self.pool, key=_by_norm):  # the dataclass order (norm only), without its __lt__ calls
             if any(_rivals(r.t0, r.t1, a, b, self.frac) for a, b in spans):
                 continue  # suppressed by a winner of this poll
             if not final:
@@ -700,6 +704,13 @@ class StreamMatcher:
         hist_s = cfg.history_s if cfg.history_s is not None else 2.5 * longest / self.rate_hz
         self._hist_len = max(1, int(round(hist_s * self.rate_hz)))
         self._hist = np.zeros((self._hist_len, self.index.n_dims))
+        # push's fast scaling (_scale_fast): the index's scaling, and a bound on |raw features| under which
+        # (x - offset) / scale stays below a quarter of float32's largest value (no overflow, no rounding to inf)
+        self._x_shape = (self.index.n_dims,)
+        self._x_offset = np.asarray(self.index.offset, dtype=np.float64)
+        self._x_scale = np.asarray(self.index.scale, dtype=np.float64)
+        lim = 0.25 * float(np.finfo(np.float32).max) * float(self._x_scale.min(initial=np.inf))
+        self._x_bound = lim - float(np.abs(self._x_offset).max(initial=0.0)) if self._x_scale.size else -1.0
         self._n_hist = 0
         self._times = array("d")
         self._frames = array("q")
@@ -773,8 +784,9 @@ class StreamMatcher:
         cap, per = self.config.knn_motions, self.config.copies_per_group
         kern = spring_kernel.get()
         if kern is not None:  # the same gating compiled: one call instead of ~30 small Python and numpy steps
-            return kern.knn_hits(np.ascontiguousarray(idx, dtype=np.int64), self._pose_motion, self._motion_n,
-                                 self._group, self._group_n, cap, per, self._pose_patterns, self._first_pose)  # fmt: skip
+            idx = np.ascontiguousarray(idx, dtype=np.int64)
+            return kern.knn_hits(idx, self._pose_motion, self._motion_n, self._group, self._group_n, cap, per,
+                                 self._pose_patterns, self._first_pose)  # fmt: skip
         if idx.size and idx.min() < 0:  # an approximate search (faiss) pads a short row with -1: no pose
             idx = idx[idx >= 0]
         if cap or per:
@@ -1071,26 +1083,10 @@ class StreamMatcher:
         if self._ended:
             raise MatcherError(f"stream {self.stream}: frame {frame_index} after end()")
         x_raw = np.asarray(features, dtype=np.float64)
-        if x_raw.shape != (self.index.n_dims,):
-            raise MatcherError(
-                f"stream {self.stream}, frame {frame_index}: expected "
-                f"{self.index.n_dims} features, got shape {x_raw.shape}"
-            )
-        if not np.isfinite(x_raw).all():
-            raise MatcherError(f"stream {self.stream}, frame {frame_index}: features contain NaN or inf")
         t_s = float(t_s)
-        if not math.isfinite(t_s) or (self._times and t_s < self._times[-1]):
-            raise MatcherError(
-                f"stream {self.stream}, frame {frame_index}: time {t_s} s "
-                f"goes back from {self._times[-1] if self._times else 0.0} s"
-            )
-        with np.errstate(over="ignore", invalid="ignore"):
-            x = self.index.scale_features(x_raw).astype(np.float64)
-        if not np.isfinite(x).all():  # finite but huge: overflows the scaled float32
-            raise MatcherError(
-                f"stream {self.stream}, frame {frame_index}: features out of range "
-                f"(max |x| {float(np.abs(x_raw).max()):.3g})"
-            )
+        x = self._scale_fast(x_raw)
+        if x is None or not math.isfinite(t_s) or (self._times and t_s < self._times[-1]):
+            x = self._checked(frame_index, t_s, x_raw)
         # Every check is above: from here on the frame is consumed as a whole
         # (a failure after the tick advanced left the bank a tick behind).
         self._tick += 1
@@ -1122,6 +1118,40 @@ class StreamMatcher:
             self._evict()
             out.append(self.best())
         return out
+
+    def _checked(self, frame_index: int, t_s: float, x_raw: np.ndarray) -> np.ndarray:
+        """``push``'s checks of a frame, in order (each failure a one-line MatcherError naming the stream
+        and frame); the scaled frame (D,) float64. What ``push`` runs when ``_scale_fast`` declined the
+        frame or its time is off."""
+        if x_raw.shape != (self.index.n_dims,):
+            raise MatcherError(
+                f"stream {self.stream}, frame {frame_index}: expected "
+                f"{self.index.n_dims} features, got shape {x_raw.shape}"
+            )
+        if not np.isfinite(x_raw).all():
+            raise MatcherError(f"stream {self.stream}, frame {frame_index}: features contain NaN or inf")
+        if not math.isfinite(t_s) or (self._times and t_s < self._times[-1]):
+            raise MatcherError(
+                f"stream {self.stream}, frame {frame_index}: time {t_s} s "
+                f"goes back from {self._times[-1] if self._times else 0.0} s"
+            )
+        with np.errstate(over="ignore", invalid="ignore"):
+            x = self.index.scale_features(x_raw).astype(np.float64)
+        if not np.isfinite(x).all():  # finite but huge: overflows the scaled float32
+            raise MatcherError(
+                f"stream {self.stream}, frame {frame_index}: features out of range "
+                f"(max |x| {float(np.abs(x_raw).max()):.3g})"
+            )
+        return x
+
+    def _scale_fast(self, x_raw: np.ndarray) -> np.ndarray | None:
+        """The scaled frame (D,) float64 (``index.scale_features``' float32 values, widened), or None
+        when ``x_raw`` is not a (D,) frame well within range (NaN, inf, or |x| near float32's limit;
+        ``_checked`` then says what is wrong): one bound test instead of two finiteness tests and an
+        errstate per frame. Under the bound nothing overflows, in float64 nor in the float32 cast."""
+        if x_raw.shape != self._x_shape or not float(np.abs(x_raw).max()) <= self._x_bound:
+            return None  # a NaN fails the comparison too
+        return ((x_raw - self._x_offset) / self._x_scale).astype(np.float32).astype(np.float64)
 
     @staticmethod
     def _prev_rows(matchers: list[StreamMatcher]) -> np.ndarray | None:
