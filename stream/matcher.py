@@ -769,9 +769,10 @@ class StreamMatcher:
     def _pattern_cells(self, keys: np.ndarray) -> np.ndarray:
         """The scaled features (float32) of patterns ``keys`` back to back (sum of lengths, D), the
         rows ``pattern_data`` gives one by one (the bank widens them to float64 as it stores them)."""
-        m = self.patterns.length[keys]
-        rows = np.repeat(self._first_pose[keys] - (np.cumsum(m) - m), m) + np.arange(int(m.sum()))
-        return self.index.scaled[rows]
+        # each pattern's rows are consecutive poses: slices joined (half the time of one fancy-indexed gather)
+        sc = self.index.scaled
+        parts = [sc[a : a + n] for a, n in zip(self._first_pose[keys].tolist(), self.patterns.length[keys].tolist())]
+        return np.concatenate(parts) if parts else sc[:0]
 
     def _hits(self, x: np.ndarray, neighbours: np.ndarray | None = None) -> np.ndarray:
         """Patterns hit by the kNN of scaled frame ``x`` (or its given
@@ -828,12 +829,15 @@ class StreamMatcher:
         cfg = self.config
         self._last_hit[hits] = self._tick
         live, waiting = self.bank._slot, self._waiting  # the bank's key -> slot dict: no call per hit
-        added = []
-        for p, i in zip(hits.tolist(), cells.tolist()):
-            if p not in live and p not in waiting and len(waiting) < cfg.max_new:
+        hl = hits.tolist()
+        # the hits neither live nor waiting (mostly none: a steady stream hits its live candidates), in hit order
+        fresh = [j for j, p in enumerate(hl) if p not in live and p not in waiting]
+        room = cfg.max_new - len(waiting)
+        if fresh and room > 0:
+            added = [hl[j] for j in fresh[:room]]
+            for p, i in zip(added, cells[fresh[:room]].tolist()):
                 waiting[p] = (self._tick, i)
-                added.append(p)
-        self._count(added, 1)
+            self._count(added, 1)
         # the oldest waiting one is the first: entries go in at increasing ticks and stay in order
         if not waiting or (
             len(waiting) < cfg.max_new and self._tick - next(iter(waiting.values()))[0] + 1 < cfg.catchup_every
