@@ -177,10 +177,13 @@ def _vee_skew(m: np.ndarray) -> np.ndarray:
 
 
 def _skew(v: np.ndarray) -> np.ndarray:
-    """(..., 3) -> (..., 3, 3) cross-product matrices."""
-    z = np.zeros(v.shape[:-1])
+    """(..., 3) -> (..., 3, 3) cross-product matrices (written into zeros: no stacked temporaries)."""
+    out = np.zeros(v.shape + (3,))
     x, y, w = v[..., 0], v[..., 1], v[..., 2]
-    return np.stack([np.stack([z, -w, y], -1), np.stack([w, z, -x], -1), np.stack([-y, x, z], -1)], axis=-2)
+    out[..., 0, 1], out[..., 0, 2] = -w, y
+    out[..., 1, 0], out[..., 1, 2] = w, -x
+    out[..., 2, 0], out[..., 2, 1] = -y, x
+    return out
 
 
 def orthonormalize(m: np.ndarray) -> np.ndarray:
@@ -211,13 +214,17 @@ def segment_kinematics(body: BodyModel, landmark_d: np.ndarray, rotation_d: np.n
         rotation matrices ``R_world[driver] @ r_align``
     """
     r = orthonormalize(rotation_d[0])
-    rt = np.swapaxes(r, -1, -2)
+    # contiguous: numpy's matmul of stacked 3x3 matrices takes a view's transpose several times slower
+    # (the same products, the same bits)
+    rt = np.ascontiguousarray(np.swapaxes(r, -1, -2))
     w_hat = rotation_d[1] @ rt
     omega = _vee_skew(w_hat)
     wh = _skew(omega)
     alpha = _vee_skew(rotation_d[2] @ rt - wh @ wh)
     frac = body.com_fraction[..., :, None]  # (S, 1), or (n, S, 1) for per-frame bodies
-    com = [ld[:, _PROX] + frac * (ld[:, _DIST] - ld[:, _PROX]) for ld in landmark_d]
+    landmark_d = np.asarray(landmark_d)
+    prox = landmark_d[:, :, _PROX]  # value, velocity, acceleration at once (the same arithmetic per element)
+    com = prox + frac * (landmark_d[:, :, _DIST] - prox)
     return SegmentKinematics(
         rotation=r,
         omega_rad_s=omega,
@@ -373,22 +380,38 @@ def _logistic(x: np.ndarray) -> np.ndarray:
     return 0.5 * (1.0 + np.tanh(0.5 * x))
 
 
+# Each candidate is the mean of one or two landmarks: w_a x[a] + w_b x[b] (one landmark: a = b, w_b = 0), the
+# values of _CANDIDATE_MATRIX's products with the other landmarks' zero weights left out (they add exact zeros),
+# with two gathers instead of a (C, L) einsum (a tenth of its time on a batch's frames; the same bits).
+_CAND_A = np.array([_LM[c[2][0]] for c in CANDIDATES])
+_CAND_B = np.array([_LM[c[2][-1]] for c in CANDIDATES])
+_CAND_WA = np.array([1.0 / len(c[2]) for c in CANDIDATES])[:, None]
+_CAND_WB = np.array([1.0 / len(c[2]) if len(c[2]) == 2 else 0.0 for c in CANDIDATES])[:, None]
+assert all(len(c[2]) in (1, 2) for c in CANDIDATES)
+
+
+def _candidates_of(x: np.ndarray) -> np.ndarray:
+    """(n, L, 3) landmark values -> (n, C, 3) candidate values (``_CANDIDATE_MATRIX`` applied)."""
+    return _CAND_WA * x[:, _CAND_A] + _CAND_WB * x[:, _CAND_B]
+
+
 def candidate_points(landmarks_m: np.ndarray, landmarks_vel_m_s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Positions and velocities (n, C, 3) of the contact candidates (detection)."""
-    return (
-        np.einsum("pl,nlk->npk", _CANDIDATE_MATRIX, landmarks_m),
-        np.einsum("pl,nlk->npk", _CANDIDATE_MATRIX, landmarks_vel_m_s),
-    )
+    return _candidates_of(landmarks_m), _candidates_of(landmarks_vel_m_s)
 
 
 def contact_points(
-    landmarks_m: np.ndarray, landmarks_vel_m_s: np.ndarray, foot_half_width_m: float = FOOT_HALF_WIDTH_M
+    landmarks_m: np.ndarray,
+    landmarks_vel_m_s: np.ndarray,
+    foot_half_width_m: float = FOOT_HALF_WIDTH_M,
+    candidates: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Positions and velocities (n, Q, 3) of the force points (``CONTACT_NAMES``)
     at landmark height: heels and toes shifted half a foot width sideways,
     perpendicular to the horizontal ankle -> toe axis (velocities are the
-    candidates' own)."""
-    cand, cand_vel = candidate_points(landmarks_m, landmarks_vel_m_s)
+    candidates' own). ``candidates``: ``candidate_points`` of these landmarks
+    when the caller has them already."""
+    cand, cand_vel = candidates if candidates is not None else candidate_points(landmarks_m, landmarks_vel_m_s)
     pts = cand[:, CONTACT_SOURCE].copy()
     up = np.array([0.0, 1.0, 0.0])
     for heel, toe, rows in ((0, 1, slice(0, 4)), (2, 3, slice(4, 8))):
@@ -469,7 +492,7 @@ def segment_wrenches(body: BodyModel, kin: SegmentKinematics) -> tuple[np.ndarra
     N = I alpha + omega x I omega (world frame)."""
     f = body.segment_mass_kg[..., :, None] * (kin.com_acc_m_s2 - GRAVITY_M_S2)
     r = kin.rotation
-    i_world = r @ (body.inertia_kgm2[..., :, :, None] * np.swapaxes(r, -1, -2))
+    i_world = r @ np.ascontiguousarray(body.inertia_kgm2[..., :, :, None] * np.swapaxes(r, -1, -2))  # see above
     iw = np.einsum("nsij,nsj->nsi", i_world, kin.omega_rad_s)
     ia = np.einsum("nsij,nsj->nsi", i_world, kin.alpha_rad_s2)
     return f, ia + cross(kin.omega_rad_s, iw)
@@ -481,12 +504,15 @@ def whole_body_com(body: BodyModel, kin: SegmentKinematics) -> tuple[np.ndarray,
     return (m * kin.com_m).sum(1), (m * kin.com_vel_m_s).sum(1), (m * kin.com_acc_m_s2).sum(1)
 
 
-def whole_body_wrench(body: BodyModel, kin: SegmentKinematics) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def whole_body_wrench(
+    body: BodyModel, kin: SegmentKinematics, wrenches: tuple[np.ndarray, np.ndarray] | None = None
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """External wrench the motion requires, about the whole-body COM.
 
     Returns com_m (n, 3), force_n (n, 3) = sum m_i (a_i - g), moment_nm (n, 3) =
-    rate of angular momentum about the COM (world frame)."""
-    f, n = segment_wrenches(body, kin)
+    rate of angular momentum about the COM (world frame). ``wrenches``:
+    ``segment_wrenches(body, kin)`` when the caller has them already."""
+    f, n = wrenches if wrenches is not None else segment_wrenches(body, kin)
     m = body.segment_mass_kg[..., :, None]
     com = (m * kin.com_m).sum(axis=1) / body.segment_mass_kg.sum(axis=-1)[..., None]
     moment = (cross(kin.com_m - com[:, None, :], f) + n).sum(axis=1)
@@ -531,7 +557,10 @@ def contact_wrenches(
     r = points_m - com_m[:, None, :]
     a = np.zeros((n, p, 6, 3))
     a[:, :, 0:3, :] = np.eye(3)
-    a[:, :, 3:6, :] = _skew(r)
+    # the rows 3..5 are _skew(r), written in place (the same values without its stacked temporaries)
+    a[:, :, 3, 1], a[:, :, 3, 2] = -r[..., 2], r[..., 1]
+    a[:, :, 4, 0], a[:, :, 4, 2] = r[..., 2], -r[..., 0]
+    a[:, :, 5, 0], a[:, :, 5, 1] = -r[..., 1], r[..., 0]
     # Regularization: force rows nearly hard, horizontal-axis moment rows a
     # little softer (1 cm lever), the vertical-axis (twist) row practically
     # free: point contacts could only make twist with opposed shear forces,
@@ -567,19 +596,26 @@ def contact_wrenches(
     c2 = (friction / 2) ** 2
     metric = c2 * np.eye(3) + (1.0 - c2) * u[..., :, None] * u[..., None, :]  # (n, P, 3, 3)
     # Active set: drop the points that would pull and solve again (at most
-    # P rounds, usually one or two), then nothing pulls.
+    # P rounds, usually one or two), then nothing pulls. Every frame is its own
+    # system, so a round solves again only the frames whose points pulled in the
+    # previous one (the others' weights, hence solutions, are those they have).
     am = a @ metric  # (n, P, 6, 3)
     a_flat = a.transpose(0, 2, 1, 3).reshape(n, 6, p * 3)
+    rows = np.arange(n)  # frames still to solve
     for _ in range(p):
-        ad = am * w[:, :, None, None]  # A_i D_i with D_i = w_i metric_i
-        ad_flat = ad.transpose(0, 2, 1, 3).reshape(n, 6, p * 3)
-        ada = ad_flat @ np.swapaxes(a_flat, 1, 2) + reg
-        y = np.linalg.solve(ada, b[..., None])  # (n, 6, 1)
-        forces = (np.swapaxes(ad_flat, 1, 2) @ y).reshape(n, p, 3)  # D_i A_i^T y
-        pulling = forces[..., 1] < 0.0
-        if not pulling.any():
+        ad = am[rows] * w[rows, :, None, None] if len(rows) < n else am * w[:, :, None, None]  # A_i D_i, D_i = w_i M_i
+        ad_flat = ad.transpose(0, 2, 1, 3).reshape(len(rows), 6, p * 3)
+        at = a_flat[rows] if len(rows) < n else a_flat
+        ada = ad_flat @ np.swapaxes(at, 1, 2) + reg
+        y = np.linalg.solve(ada, b[rows, :, None])  # (r, 6, 1)
+        f_rows = (np.swapaxes(ad_flat, 1, 2) @ y).reshape(len(rows), p, 3)  # D_i A_i^T y
+        forces[rows] = f_rows
+        pulling = f_rows[..., 1] < 0.0
+        again = pulling.any(axis=1)
+        if not again.any():
             break
-        w = np.where(pulling, 0.0, w)
+        w[rows] = np.where(pulling, 0.0, w[rows])
+        rows = rows[again]
     forces = np.where((w[..., None] > 0.0) & (forces[..., 1:2] >= 0.0), forces, 0.0)
     horiz = np.linalg.norm(forces[..., [0, 2]], axis=-1)
     limit = friction * forces[..., 1]
@@ -614,12 +650,27 @@ def _subtree_matrix() -> np.ndarray:
 _SUBTREE = _subtree_matrix()
 
 
+def _per_segment(x: np.ndarray, segments: np.ndarray, n_seg: int) -> np.ndarray:
+    """(n, Q, 3) per contact point -> (n, S, 3) summed per segment (``segments`` (Q,)), the points of a
+    segment added in Q order: the sums (and bits) of the one-hot einsum ``qs,nqi->nsi`` it replaces, at a
+    fraction of its cost (most segments get one point or none)."""
+    out = np.zeros((x.shape[0], n_seg, x.shape[2]))
+    for s in np.unique(segments).tolist():
+        (qs,) = np.nonzero(segments == s)
+        acc = x[:, qs[0]].copy()
+        for q in qs[1:].tolist():
+            acc += x[:, q]
+        out[:, s] = acc
+    return out
+
+
 def newton_euler(
     body: BodyModel,
     kin: SegmentKinematics,
     contact_points_m: np.ndarray,
     contact_forces_n: np.ndarray,
     contact_segments: np.ndarray = CONTACT_SEGMENTS,
+    wrenches: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Net joint forces and torques, leaves to root.
 
@@ -635,6 +686,7 @@ def newton_euler(
     ----------
     contact_points_m, contact_forces_n : (n, Q, 3) world points and floor forces
     contact_segments : (Q,) segment each force acts on
+    wrenches : ``segment_wrenches(body, kin)`` when the caller has them already
 
     Returns
     -------
@@ -644,15 +696,13 @@ def newton_euler(
         the root segment would need on top of the contacts (zero if the contact
         forces explained the motion), world frame
     """
-    f_net, n_net = segment_wrenches(body, kin)
+    f_net, n_net = wrenches if wrenches is not None else segment_wrenches(body, kin)
     # Moments about the root COM (per frame) keep the numbers small where the
     # actor stands far from the origin.
     ref = kin.com_m[:, 0:1]
     n_seg = f_net.shape[1]
-    member = np.zeros((len(contact_segments), n_seg))
-    member[np.arange(len(contact_segments)), contact_segments] = 1.0
-    ext_f = np.einsum("qs,nqi->nsi", member, contact_forces_n)
-    ext_m = np.einsum("qs,nqi->nsi", member, cross(contact_points_m - ref, contact_forces_n))
+    ext_f = _per_segment(contact_forces_n, contact_segments, n_seg)
+    ext_m = _per_segment(cross(contact_points_m - ref, contact_forces_n), contact_segments, n_seg)
     need_f = f_net - ext_f  # (n, S, 3)
     need_m = n_net + cross(kin.com_m - ref, f_net) - ext_m  # about ref
     jf = np.einsum("ks,nsi->nki", _SUBTREE, need_f)

@@ -109,7 +109,9 @@ class StreamState:
     recording: Recording | None = None
     #: debug_timing: capture time -> time.monotonic() when read, of the frames staged in this batch
     read_at: dict = field(default_factory=dict)
-    frame_key: tuple | None = None  # protocol.frame_layout_key of the hello, once a batch needed it
+    #: the daemon's number for protocol.frame_layout_key of the hello (equal keys, one number), once a
+    #: batch needed it: a batch groups its frames by it without hashing the key's tuple per frame
+    frame_key: int | None = None
 
 
 def _hand_over(out: list[dict], emit: Callable[[list[dict]], None] | None) -> list[dict]:
@@ -226,6 +228,8 @@ class Daemon:
         self.dropping: OrderedDict[str, _Dropping] = OrderedDict()
         # streams with frames staged on their window, waiting for the batch's advance_windows
         self._staged: dict[str, StreamState] = {}
+        self._layout_ids: dict[tuple, int] = {}  # frame_layout_key -> its number (StreamState.frame_key)
+        self._next_layout_id = 0
         #: more counters for the health report's ``executor`` field (a sharded executor's
         #: ``health_fields``: per-worker backlog, drops, restarts); set by the Server, None: none
         self.health_extra: Callable[[], dict | None] | None = None
@@ -404,8 +408,9 @@ class Daemon:
         made them (and not returned)."""
         out: list[dict] = []
         sid = st.hello.stream
+        checked = st.window.features_finite  # the pipeline dropped non-finite frames (its stream's error)
         for j, (frame_index, t_s, feats) in enumerate(items):
-            if not np.isfinite(feats).all():  # finite but extreme poses overflow; the matcher must never see it
+            if not checked and not np.isfinite(feats).all():  # extreme poses overflow; the matcher must never see it
                 out.extend(
                     self._error(
                         None,
@@ -433,8 +438,9 @@ class Daemon:
             )
             if fr_rep is not None and self.debug_timing:
                 fr_rep["t_done"] = time.monotonic()
-            self._batch_best += sum(1 for r in reports if r.get("type") == "best")
-            out.extend(self._tag(self._open_set(reports, st.matcher), st, done_at))
+            if reports:  # most feature frames make none
+                self._batch_best += sum(1 for r in reports if r.get("type") == "best")
+                out.extend(self._tag(self._open_set(reports, st.matcher), st, done_at))
             out = _hand_over(out, emit)
         return out
 
@@ -686,17 +692,20 @@ class Daemon:
         leaves out (other forms, bad frames, a lone frame) ``_frame`` parses
         on its own, with the error it gives; a frame whose stream has another
         hello by the time it is handled is parsed again too."""
-        groups: dict[tuple, tuple[list[int], list[P.Hello]]] = {}  # streams of one frame layout together
+        groups: dict[int, tuple[list[int], list[P.Hello]]] = {}  # streams of one frame layout together
         for i, obj in enumerate(objs):
             if type(obj) is dict and obj.get("type") == "frame":
                 sid = obj.get("stream")
                 st = self.streams.get(sid) if type(sid) is str else None
                 if st is not None:
-                    if st.frame_key is None:
-                        st.frame_key = P.frame_layout_key(st.hello)
-                    idx, hellos = groups.setdefault(st.frame_key, ([], []))
-                    idx.append(i)
-                    hellos.append(st.hello)
+                    key = st.frame_key
+                    if key is None:
+                        key = st.frame_key = self._layout_id(P.frame_layout_key(st.hello))
+                    group = groups.get(key)
+                    if group is None:
+                        group = groups[key] = ([], [])
+                    group[0].append(i)
+                    group[1].append(st.hello)
         out: dict[int, tuple[P.Hello, P.Frame]] = {}
         for idx, hellos in groups.values():
             if len(idx) < 2:
@@ -712,6 +721,17 @@ class Daemon:
                     out[i] = (hello, fr)
         return out
 
+    def _layout_id(self, key: tuple) -> int:
+        """The number of a ``protocol.frame_layout_key`` (one per distinct key). The table is bounded:
+        when it is cleared, numbers are not reused, so streams keyed before and after only group apart."""
+        n = self._layout_ids.get(key)
+        if n is None:
+            if len(self._layout_ids) >= 256:  # many rigs seen (streams come and go): start over
+                self._layout_ids.clear()
+            n = self._layout_ids[key] = self._next_layout_id
+            self._next_layout_id += 1
+        return n
+
     def _dispatch(self, obj: Any, parsed: tuple[P.Hello, P.Frame] | None = None) -> list[dict]:
         """One decoded message -> its protocol replies (and any due
         housekeeping's); its frames are staged, not yet computed.
@@ -720,7 +740,12 @@ class Daemon:
         out = self.housekeeping() if self.clock() >= self._next_housekeeping else []
         sid = obj.get("stream") if isinstance(obj, dict) and isinstance(obj.get("stream"), str) else None
         try:
-            mtype, sid = P.parse_envelope(obj)
+            if parsed is not None and obj.get("v") == P.VERSION:
+                # a frame parse_frames took (type "frame", the id of a stream opened by a valid hello):
+                # the envelope holds, but for the version, checked here
+                mtype = "frame"
+            else:
+                mtype, sid = P.parse_envelope(obj)
             if mtype == "frame":
                 return out + self._frame(obj, sid, parsed)
             if mtype == "hello":
@@ -838,7 +863,8 @@ class Daemon:
         st = self.streams.get(sid)
         if st is None:
             return self._dropped(sid, "frame")
-        check_owner(st.session, obj, sid, "frame")
+        if st.session is not None:
+            check_owner(st.session, obj, sid, "frame")
         if parsed is not None and parsed[0] is st.hello:  # parsed with the batch, its pose limits checked
             fr, why = parsed[1], None
         else:
@@ -862,7 +888,7 @@ class Daemon:
             st.window, st.matcher, st.segments = fresh.window, fresh.matcher, st.segments + 1
             st.first_wall_s = st.first_t = None  # the lag restarts with the new segment
         try:
-            st.window.stage(fr.t_s, fr.local_rotations, fr.local_positions_m)
+            st.window.stage(fr.t_s, fr.local_rotations, fr.local_positions_m, checked=True)
         except ValueError as exc:
             if not isinstance(exc, TorquematchError):
                 raise
