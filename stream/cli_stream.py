@@ -87,6 +87,13 @@ def _serve_args(p: argparse.ArgumentParser) -> None:
         "when nothing more is there yet (at most 4x per batch; e.g. 0.5; default 0: never)",
     )
     p.add_argument(
+        "--gc",
+        default="python",
+        choices=("python", "freeze", "idle"),
+        help="the garbage collector while serving: python (as is), freeze (also freeze what the compiled "
+        "kernels' import left, once in), idle (freeze, and collect only between batches; docs/streaming.md)",
+    )
+    p.add_argument(
         "--debug-timing",
         action="store_true",
         help="features reports (--debug-features) carry when their frame was read, matched and published "
@@ -353,6 +360,7 @@ def _serve_sockets(daemon: Any, args: argparse.Namespace, executor: Any = None) 
             top_up=args.top_up,
             coalesce_s=args.coalesce_ms / 1e3,
             coalesce_max_s=4 * args.coalesce_ms / 1e3,
+            gc_mode=args.gc,
         ),
         zmq_in=args.zmq_in,
         pub=args.pub,

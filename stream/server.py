@@ -17,6 +17,7 @@ index; the result is swapped in by the poll loop, between two messages.
 
 from __future__ import annotations
 
+import gc
 import json
 import logging
 import queue
@@ -68,6 +69,81 @@ class SocketSettings:
     # batch the wait and on this loaded 2-core machine no p99 gain showed (docs/streaming.md, "Bursts")
     coalesce_s: float = 0.0
     coalesce_max_s: float = 0.002
+    # the garbage collector (GcPolicy): "python" leaves it as it is; "freeze" also freezes what the compiled
+    # kernels' import (numba, ~76k objects) and a swapped-in index left, once they are in; "idle" freezes as
+    # "freeze" and runs the collections itself, between batches only (none in a frame's path)
+    gc_mode: str = "python"
+
+
+GC_MODES = ("python", "freeze", "idle")
+
+
+class GcPolicy:
+    """The garbage collector around the poll loop (``SocketSettings.gc_mode``).
+
+    ``serve`` freezes the index and the model after loading them (cli_stream: out of every
+    collection's sight); a full collection still walks every tracked object made since, and the
+    compiled kernels' import in the background (numba) leaves ~76k of them: a gen2 pause of
+    13-40 ms in a frame's path (measured at 300k). "freeze": once the kernels are in (and after
+    an index swap), freeze again, which costs nothing (the generations' lists are spliced).
+    "idle": the same, and the automatic collections are off; ``idle()``, called by the poll loop
+    when no message is waiting, runs the collection Python would have run (gen0 past its
+    threshold, every 10th a gen1, every 10th of those a gen2), so none falls inside a batch;
+    ``busy_limit`` young collections' worth of allocations waiting (an overloaded loop that is
+    never idle) runs one anyway."""
+
+    def __init__(self, mode: str = "python", busy_limit: int = 10):
+        if mode not in GC_MODES:
+            raise ValueError(f"gc mode must be one of {', '.join(GC_MODES)}, got {mode!r}")
+        self.mode = mode
+        self.busy_limit = busy_limit
+        self._frozen_after_warm = mode == "python"
+        self._was_enabled: bool | None = None
+
+    def start(self) -> None:
+        if self.mode == "idle" and self._was_enabled is None:
+            self._was_enabled = gc.isenabled()
+            gc.disable()
+
+    def stop(self) -> None:
+        if self._was_enabled:
+            gc.enable()
+        self._was_enabled = None
+
+    def swapped(self) -> None:
+        """A new index (reload, a recording added) is in: freeze it too (at the next idle moment)."""
+        if self.mode != "python":
+            self._frozen_after_warm = False
+
+    def due(self) -> bool:
+        """Whether ``idle()`` has something to do (cheap: the poll loop asks after every round)."""
+        if not self._frozen_after_warm:
+            return True
+        return self.mode == "idle" and gc.get_count()[0] >= (gc.get_threshold()[0] or 700)
+
+    def idle(self, waiting: bool = False) -> None:
+        """Between batches; ``waiting``: messages are queued (only an overdue collection runs)."""
+        if not self._frozen_after_warm and not waiting and _kernels_settled():
+            self._frozen_after_warm = True
+            gc.freeze()
+        if self.mode != "idle":
+            return
+        threshold0 = gc.get_threshold()[0] or 700
+        pending = gc.get_count()[0]
+        if pending < threshold0 or (waiting and pending < self.busy_limit * threshold0):
+            return
+        # Python's own schedule: a gen1 once gen0 ran threshold1 times since the last, a gen2 once gen1 ran
+        # threshold2 times (they are short: the index, the model and the kernels are frozen)
+        t, c = gc.get_threshold(), gc.get_count()
+        gc.collect(2 if c[1] >= t[1] and c[2] >= t[2] else 1 if c[1] >= t[1] else 0)
+
+
+def _kernels_settled() -> bool:
+    """Whether the compiled kernels' background load (spring_kernel.preload) is over (or never runs)."""
+    from ..index import spring_kernel
+
+    st = spring_kernel.status()
+    return bool(st["compiled"] or st["error"] is not None or st["mode"] == "numpy")
 
 
 class Server:
@@ -138,6 +214,7 @@ class Server:
         self.curve = curve  # security.Curve: encrypt and authenticate the ZeroMQ input and PUB sockets
         self._curve_server: Any = None
         self.gc_timer: GcTimer | None = None  # the collector's pauses, in the health reports (from bind())
+        self.gc_policy = GcPolicy(settings.gc_mode)
 
     # ------------------------------------------------------------------ setup
     def bind(self) -> dict:
@@ -372,6 +449,7 @@ class Server:
 
     def _swap(self, index: Any, info: dict, model: Any) -> list[dict]:
         """Serve ``index`` from now on (ValueError when it cannot be swapped in)."""
+        self.gc_policy.swapped()
         swap = getattr(self.executor, "swap_index", None)
         if swap is None or getattr(self.executor, "daemon", None) is self.daemon:  # in-process: one daemon
             return self.daemon.swap_index(index, info, model)
@@ -396,15 +474,22 @@ class Server:
         poller = zmq.Poller()
         for sock in (self.pull, self.local):
             poller.register(sock, zmq.POLLIN)
-        while not stop_event.is_set():
-            # work in flight on other workers: poll the sockets briefly, then collect its reports
-            events = dict(poller.poll(1 if self.executor.busy() else self.settings.poll_ms))
-            for sock in (self.pull, self.local):
-                if sock in events:
-                    self.dispatch(sock, self.settings.burst)
-            self.emit(self.daemon.tick())  # idle expiry, health, rate-limit summaries even when nothing arrives
-            self.emit(self.executor.poll())
-            self.service_requests()
+        gcp = self.gc_policy
+        gcp.start()
+        try:
+            while not stop_event.is_set():
+                # work in flight on other workers: poll the sockets briefly, then collect its reports
+                events = dict(poller.poll(1 if self.executor.busy() else self.settings.poll_ms))
+                for sock in (self.pull, self.local):
+                    if sock in events:
+                        self.dispatch(sock, self.settings.burst)
+                self.emit(self.daemon.tick())  # idle expiry, health, rate-limit summaries even when nothing arrives
+                self.emit(self.executor.poll())
+                self.service_requests()
+                if gcp.due():  # the collector between batches, when nothing is waiting (GcPolicy)
+                    gcp.idle(waiting=bool(poller.poll(0)))
+        finally:
+            gcp.stop()
 
     def shutdown(self, drain_s: float = 5.0) -> None:
         """Stop the receivers, serve what already arrived (at most ``drain_s``),

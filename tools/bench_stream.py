@@ -175,18 +175,40 @@ def bench_throughput(db: Path, clips: list, n_streams: int, seconds: float, batc
             "batched": handle_batch is not None}  # fmt: skip
 
 
-def _start_serve(db: Path, extra: list[str], python: str | None = None):
+def _start_serve(db: Path, extra: list[str], python: str | None = None, jsonl: bool = True):
+    """A ``serve`` process on free loopback ports; its ready report (``jsonl``: the ready line and
+    every report as JSON lines on its stdout, drained by a thread here; else the ready line's text,
+    and ``rate_hz`` the default feature rate)."""
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
     serve = subprocess.Popen(
         [python or sys.executable, "-m", "torquematch.stream.cli", "serve", "--index", str(db), "--zmq-in", "tcp://127.0.0.1:0",
-         "--pub", "tcp://127.0.0.1:0", "--no-vmc", "--jsonl", "--quiet", *extra],
+         "--pub", "tcp://127.0.0.1:0", "--no-vmc", *(["--jsonl"] if jsonl else []), "--quiet", *extra],
         cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
     )  # fmt: skip
-    ready = json.loads(serve.stdout.readline())
+    line = serve.stdout.readline()
+    if jsonl:
+        ready = json.loads(line)
+    else:  # "torquematch serve: ready zmq_in=ADDR pub=ADDR ..."
+        from torquematch.index.features import FeatureConfig
+
+        if "ready" not in line:
+            raise RuntimeError(f"serve did not start: {line!r}")
+        ready = dict(w.split("=", 1) for w in line.split("ready", 1)[1].split())
+        ready["rate_hz"] = FeatureConfig().rate_hz
     threading.Thread(target=lambda: [None for _ in serve.stdout], daemon=True).start()  # drain jsonl
     serve.log = []  # its stderr lines (--quiet: warnings, e.g. --debug-timing's slow batches)
     threading.Thread(target=lambda: [serve.log.append(line) for line in serve.stderr], daemon=True).start()
     return serve, ready
+
+
+def _proc_cpu_s(pid: int) -> float | None:
+    """User + system CPU seconds of process ``pid`` so far (Linux /proc; None elsewhere)."""
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            fields = f.read().rsplit(")", 1)[1].split()
+        return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    except (OSError, ValueError, IndexError):
+        return None
 
 
 def _stop_serve(serve) -> None:
@@ -253,6 +275,8 @@ def bench_latency(
     timing: bool = True,
     phase: str = "sync",
     settle: bool = True,
+    client_gc: str = "frozen",
+    jsonl: bool = False,
 ) -> dict:
     """p50/p99/max frame in -> ``features`` report out through ZeroMQ, ``n_streams``
     clients at real time (120 Hz each) against a ``serve`` process. The daemon
@@ -289,13 +313,29 @@ def bench_latency(
     ``stream_start`` came back and the daemon's health report says the
     compiled SPRING kernel is in (at most 15 s; how long it took is returned
     as ``settle_s``), so that the figures are the steady state's; False (the
-    old way): frames 0.5 s after the hellos, the start-up in the figures."""
+    old way): frames 0.5 s after the hellos, the start-up in the figures.
+
+    ``client_gc``: "frozen" (default): this client's own collector is frozen and off while the
+    frames are sent (its ~10^4 decoded messages made every full collection of the receiver's
+    process a pause of its own, counted as ``deliver``); "python": as it is (the old way). The
+    client's pauses in the window are returned (``client_gc``), and the daemon's collections
+    in the window (``daemon_gc_in_window``, from its health reports). ``jsonl``: the daemon
+    also prints every report as a JSON line, drained by this client (the old way; the
+    latency is the PUB path's either way)."""
     import zmq
 
     if phase not in ("sync", "spread"):
         raise ValueError(f"phase must be 'sync' or 'spread', got {phase!r}")
+    if client_gc not in ("frozen", "python"):
+        raise ValueError(f"client_gc must be 'frozen' or 'python', got {client_gc!r}")
+    import gc
+
+    from torquematch.stream.timing import GcTimer
+
     opts = ["--debug-features", *(["--debug-timing"] if timing else []), "--health", "1", *(extra or [])]
-    serve, ready = _start_serve(db, opts, python)
+    serve, ready = _start_serve(db, opts, python, jsonl=jsonl)
+    client_timer = GcTimer()
+    gc_was_enabled = gc.isenabled()
     clock = time.monotonic  # the daemon's t_read/t_done/t_out are time.monotonic() too
     try:
         ctx = zmq.Context.instance()
@@ -358,6 +398,14 @@ def bench_latency(
         step = int(round(120.0 / rate))
         offset = {sid: (i % step if phase == "spread" else 0) for i, sid in enumerate(encoded)}
         schedule = sorted((f + offset[sid], i, sid, f) for i, sid in enumerate(encoded) for f in range(n))
+        # CPU over the sending window, of the daemon and of this client (sender, receiver and the pipe
+        # drains): on 2 shared cores the client's share is the benchmark's own distortion
+        if client_gc == "frozen":
+            gc.collect()
+            gc.freeze()
+            gc.disable()
+        client_timer.install()
+        cpu0 = (_proc_cpu_s(serve.pid), time.process_time(), clock())
         span: dict[int, list[float]] = {}  # send slot -> [first, last] send time (how long a burst took to send)
         for slot, _i, sid, f in schedule:
             due = start + slot / 120.0
@@ -372,12 +420,20 @@ def bench_latency(
         expect = n_streams * (int(n / 120.0 * rate) - lag - 1)
         while len(recv) < expect and clock() < deadline:
             time.sleep(0.05)
+        cpu1 = (_proc_cpu_s(serve.pid), time.process_time(), clock())
+        client_timer.uninstall()
+        if gc_was_enabled:
+            gc.enable()
+        gc.unfreeze()
         time.sleep(1.2)  # one more health report, after the last frame
         stop.set()
         th.join(2)
         push.close(0)
         sub.close(0)
     finally:
+        client_timer.uninstall()
+        if gc_was_enabled:
+            gc.enable()
         _stop_serve(serve)
     lat, parts, when = [], [], []
     for sid, k, now, (t_read, t_done, t_out) in recv:
@@ -418,6 +474,16 @@ def bench_latency(
         first = next((h.get("received_s") for h in health if (h.get("timing") or {}).get("kernel", {}).get("compiled")),
                      None)  # fmt: skip
         timing["kernel_in_at_s"] = None if first is None else round(first - start, 2)
+
+    # the daemon's collections while frames were sent: its cumulative counts, the last health report
+    # before the first frame and the first one after the last (reports every second)
+    def gc_counts(h: dict | None) -> dict:
+        g = ((h or {}).get("timing") or {}).get("gc") or {}
+        return {k: v.get("n", 0) for k, v in g.items()}
+
+    before = next((h for h in reversed(health) if h.get("received_s", 0) <= start), None)
+    after = next((h for h in health if h.get("received_s", 0) >= cpu1[2]), health[-1] if health else None)
+    c0, c1 = gc_counts(before), gc_counts(after)
     return {
         "n": len(lat),
         "p50_ms": pct(lat, 50) * 1e3,
@@ -427,6 +493,10 @@ def bench_latency(
         "expected": expect,
         "settle_s": settle_s,
         "streams_started": len(started),
+        "daemon_gc_in_window": {k: v - c0.get(k, 0) for k, v in c1.items()} if before is not None else None,
+        "client_gc": client_timer.summary(),
+        "daemon_cpu_share": None if None in (cpu0[0], cpu1[0]) else (cpu1[0] - cpu0[0]) / (cpu1[2] - cpu0[2]),
+        "client_cpu_share": (cpu1[1] - cpu0[1]) / (cpu1[2] - cpu0[2]),
         "slip_p50_ms": pct(slip, 50) * 1e3,
         "slip_p99_ms": pct(slip, 99) * 1e3,
         "slip_max_ms": max(slip) * 1e3 if slip else float("nan"),
@@ -477,6 +547,11 @@ def latency_lines(r: dict) -> list[str]:
         f"one slot's frames sent within p50/p99 {r.get('send_span_p50_ms', float('nan')):.2f}/"
         f"{r.get('send_span_p99_ms', float('nan')):.2f} ms"
     ]
+    if r.get("daemon_cpu_share") is not None:
+        cg = {g: h.get("n") for g, h in (r.get("client_gc") or {}).items() if h.get("n")}
+        out.append(f"    CPU over the run, share of one core: daemon {r['daemon_cpu_share']:.2f}, "
+                   f"this client (senders, receiver) {r['client_cpu_share']:.2f}; collections while the frames "
+                   f"were sent: daemon {r.get('daemon_gc_in_window')}, client {cg}")  # fmt: skip
     if b:
         out.append(
             f"    parts (p50 / p99 / mean over the {b['tail_frames']} frames >= p99, whose latency averages "
