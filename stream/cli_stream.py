@@ -69,8 +69,10 @@ def _serve_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--debug-features", action="store_true", help="also publish every feature frame (features reports)")
     p.add_argument(
         "--early-reports",
-        action="store_true",
-        help="publish each frame's reports once its matcher is done (default: at the end of the poll batch)",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="publish each frame's reports once its matcher is done (default); --no-early-reports: at the end "
+        "of the poll batch",
     )
     p.add_argument(
         "--top-up",
@@ -88,10 +90,10 @@ def _serve_args(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument(
         "--gc",
-        default="python",
-        choices=("python", "freeze", "idle"),
-        help="the garbage collector while serving: python (as is), freeze (also freeze what the compiled "
-        "kernels' import left, once in), idle (freeze, and collect only between batches; docs/streaming.md)",
+        default="freeze",
+        choices=("freeze", "python"),
+        help="the garbage collector while serving: freeze (default: also freeze what the compiled kernels' "
+        "import and a reloaded index left, once in, so no full collection walks them), python (as is)",
     )
     p.add_argument(
         "--debug-timing",

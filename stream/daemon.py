@@ -229,6 +229,10 @@ class Daemon:
         #: more counters for the health report's ``executor`` field (a sharded executor's
         #: ``health_fields``: per-worker backlog, drops, restarts); set by the Server, None: none
         self.health_extra: Callable[[], dict | None] | None = None
+        #: True (the Server sets it; it calls ``after_batch`` once a batch's reports are published): the
+        #: matchers' housekeeping that no report needs (``StreamMatcher.defer_housekeeping``) waits for it
+        self.defer_housekeeping = False
+        self._deferred: dict[int, Any] = {}  # id -> matcher with housekeeping held back this batch
 
     def prepare(self) -> None:
         """Prepare what every stream's matcher shares (patterns, threshold, the
@@ -519,6 +523,8 @@ class Daemon:
                 out.extend(self._error(None, sid, "internal", f"{type(exc).__name__}: {L.clip(str(exc))}"))
                 out = _hand_over(out, emit)
             st.read_at.clear()
+            if self.defer_housekeeping:
+                self._defer(st.matcher)
             dt = time.perf_counter() - t_st
             tm.stream_match_s.add(dt)
             slowest = max(slowest, (dt, sid))
@@ -532,6 +538,26 @@ class Daemon:
                          slowest_stream=slowest[1], catchup_cells=cells, features_cpu_ms=(c1 - c0) * 1e3,
                          knn_cpu_ms=knn_cpu * 1e3, match_cpu_ms=(c3 - c2) * 1e3)  # fmt: skip
         return out
+
+    def _defer(self, matcher: Any) -> None:
+        """Hold ``matcher``'s housekeeping back until ``after_batch`` (a matcher without the hook:
+        nothing held back, its push does it as before)."""
+        if getattr(matcher, "defer_housekeeping", None) is False:
+            matcher.defer_housekeeping = True
+        if getattr(matcher, "defer_housekeeping", False):
+            self._deferred[id(matcher)] = matcher
+
+    def after_batch(self) -> None:
+        """The work no report of the batch just published needs, run now (``defer_housekeeping``):
+        each matcher's held-back housekeeping (the SPRING bank's squeeze of dead cells, 0.2-0.3 ms
+        at 300k poses when due; the same reports either way). The Server calls it after publishing."""
+        deferred, self._deferred = self._deferred, {}
+        for m in deferred.values():
+            try:
+                m.housekeeping()
+            except Exception:  # its next push pays for the dead cells instead; no report depends on it
+                if self.limiter.allow((None, "housekeeping-traceback")):
+                    log.exception("matcher housekeeping failed")
 
     @staticmethod
     def _open_set(reports: list[dict], matcher: Any) -> list[dict]:

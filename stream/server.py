@@ -55,9 +55,10 @@ class SocketSettings:
     poll_ms: int = 100  # poll timeout: how soon a stop request is seen
     burst: int = 1000  # messages read from one socket before polling the others again
     batch: int = 256  # messages handled as one Daemon.handle_batch (their feature frames computed together)
-    # publish each frame's reports once made instead of at the end of its poll batch: lower p50, but on this
-    # loaded 2-core machine a worse p99 (every send wakes ZeroMQ's I/O thread mid-batch; docs/streaming.md)
-    early_reports: bool = False
+    # publish each frame's reports once its stream's matcher made them, not at the end of the poll batch: in
+    # a burst of 8 streams at 300k, daemon CPU until a report leaves p50 8.5 -> 6.3 ms, p99 18.7 -> 12.1 ms
+    # (the same reports, in the same order; docs/streaming.md, "Publishing as soon as made")
+    early_reports: bool = True
     # before a batch's feature frames are computed, read what arrived while it was decoded (the rest of a
     # burst of many streams' frames sent at one instant) into it: not left waiting for the whole batch, nor
     # its fixed work done twice (1.7 ms CPU per split burst at 300k). Off by default: through ZeroMQ on this
@@ -69,73 +70,51 @@ class SocketSettings:
     # batch the wait and on this loaded 2-core machine no p99 gain showed (docs/streaming.md, "Bursts")
     coalesce_s: float = 0.0
     coalesce_max_s: float = 0.002
-    # the garbage collector (GcPolicy): "python" leaves it as it is; "freeze" also freezes what the compiled
-    # kernels' import (numba, ~76k objects) and a swapped-in index left, once they are in; "idle" freezes as
-    # "freeze" and runs the collections itself, between batches only (none in a frame's path)
+    # the garbage collector (GcPolicy): "freeze" also freezes what the compiled kernels' import (numba, ~76k
+    # objects) and a swapped-in index left once they are in (no full collection walks them); "python": as is.
+    # `serve` freezes (it froze the index after loading it); a Server embedded in a program leaves its
+    # process's collector alone unless asked
     gc_mode: str = "python"
 
 
-GC_MODES = ("python", "freeze", "idle")
+GC_MODES = ("freeze", "python")
 
 
 class GcPolicy:
     """The garbage collector around the poll loop (``SocketSettings.gc_mode``).
 
     ``serve`` freezes the index and the model after loading them (cli_stream: out of every
-    collection's sight); a full collection still walks every tracked object made since, and the
-    compiled kernels' import in the background (numba) leaves ~76k of them: a gen2 pause of
-    13-40 ms in a frame's path (measured at 300k). "freeze": once the kernels are in (and after
-    an index swap), freeze again, which costs nothing (the generations' lists are spliced).
-    "idle": the same, and the automatic collections are off; ``idle()``, called by the poll loop
-    when no message is waiting, runs the collection Python would have run (gen0 past its
-    threshold, every 10th a gen1, every 10th of those a gen2), so none falls inside a batch;
-    ``busy_limit`` young collections' worth of allocations waiting (an overloaded loop that is
-    never idle) runs one anyway."""
+    collection's sight), but the compiled kernels load after that, in the background, and
+    numba's import leaves ~76k tracked objects: every full collection walks them (41 ms at
+    load 5 on this machine, measured), and the first one falls at start-up or later in a frame's
+    path. "freeze" (``serve``'s default): once the kernels are in, and after an index swap (a reload or a
+    recording added: the new index's objects), freeze again at a moment with nothing waiting;
+    ``gc.freeze`` costs nothing (the generations' lists are spliced). "python": leave it.
 
-    def __init__(self, mode: str = "python", busy_limit: int = 10):
+    Not done (measured, docs/streaming.md): collecting only between batches. In a 10 s run of 8
+    real-time streams at 300k the daemon made 4-5 young collections of ~0.06 ms and no full one
+    while the frames came; nothing to move."""
+
+    def __init__(self, mode: str = "freeze"):
         if mode not in GC_MODES:
             raise ValueError(f"gc mode must be one of {', '.join(GC_MODES)}, got {mode!r}")
         self.mode = mode
-        self.busy_limit = busy_limit
-        self._frozen_after_warm = mode == "python"
-        self._was_enabled: bool | None = None
-
-    def start(self) -> None:
-        if self.mode == "idle" and self._was_enabled is None:
-            self._was_enabled = gc.isenabled()
-            gc.disable()
-
-    def stop(self) -> None:
-        if self._was_enabled:
-            gc.enable()
-        self._was_enabled = None
+        self._frozen = mode == "python"  # nothing (more) to freeze
 
     def swapped(self) -> None:
-        """A new index (reload, a recording added) is in: freeze it too (at the next idle moment)."""
-        if self.mode != "python":
-            self._frozen_after_warm = False
+        """A new index is in: freeze its objects too, at the next moment with nothing waiting."""
+        if self.mode == "freeze":
+            self._frozen = False
 
     def due(self) -> bool:
-        """Whether ``idle()`` has something to do (cheap: the poll loop asks after every round)."""
-        if not self._frozen_after_warm:
-            return True
-        return self.mode == "idle" and gc.get_count()[0] >= (gc.get_threshold()[0] or 700)
+        """Whether ``idle()`` has something to do (the poll loop asks after every round: one test)."""
+        return not self._frozen
 
     def idle(self, waiting: bool = False) -> None:
-        """Between batches; ``waiting``: messages are queued (only an overdue collection runs)."""
-        if not self._frozen_after_warm and not waiting and _kernels_settled():
-            self._frozen_after_warm = True
+        """Between batches; ``waiting``: messages are queued (then later)."""
+        if not self._frozen and not waiting and _kernels_settled():
+            self._frozen = True
             gc.freeze()
-        if self.mode != "idle":
-            return
-        threshold0 = gc.get_threshold()[0] or 700
-        pending = gc.get_count()[0]
-        if pending < threshold0 or (waiting and pending < self.busy_limit * threshold0):
-            return
-        # Python's own schedule: a gen1 once gen0 ran threshold1 times since the last, a gen2 once gen1 ran
-        # threshold2 times (they are short: the index, the model and the kernels are frozen)
-        t, c = gc.get_threshold(), gc.get_count()
-        gc.collect(2 if c[1] >= t[1] and c[2] >= t[2] else 1 if c[1] >= t[1] else 0)
 
 
 def _kernels_settled() -> bool:
@@ -215,6 +194,11 @@ class Server:
         self._curve_server: Any = None
         self.gc_timer: GcTimer | None = None  # the collector's pauses, in the health reports (from bind())
         self.gc_policy = GcPolicy(settings.gc_mode)
+        # in process: the matchers' housekeeping that no report needs runs after a batch is published
+        self._after_batch: Callable[[], None] | None = None
+        if getattr(self.executor, "daemon", None) is daemon and hasattr(daemon, "after_batch"):
+            daemon.defer_housekeeping = True
+            self._after_batch = daemon.after_batch
 
     # ------------------------------------------------------------------ setup
     def bind(self) -> dict:
@@ -342,6 +326,8 @@ class Server:
                 # the socket was emptied: what arrives while the batch is decoded joins it (SocketSettings.top_up)
                 top_up = self._top_up(sock, batch, cap) if self.settings.top_up and more is False else None
                 self.emit(self._submit(list(batch), top_up))
+                if self._after_batch is not None:  # its reports are out: the work none of them needed
+                    self._after_batch()
             n += len(batch)
         return n
 
@@ -475,21 +461,17 @@ class Server:
         for sock in (self.pull, self.local):
             poller.register(sock, zmq.POLLIN)
         gcp = self.gc_policy
-        gcp.start()
-        try:
-            while not stop_event.is_set():
-                # work in flight on other workers: poll the sockets briefly, then collect its reports
-                events = dict(poller.poll(1 if self.executor.busy() else self.settings.poll_ms))
-                for sock in (self.pull, self.local):
-                    if sock in events:
-                        self.dispatch(sock, self.settings.burst)
-                self.emit(self.daemon.tick())  # idle expiry, health, rate-limit summaries even when nothing arrives
-                self.emit(self.executor.poll())
-                self.service_requests()
-                if gcp.due():  # the collector between batches, when nothing is waiting (GcPolicy)
-                    gcp.idle(waiting=bool(poller.poll(0)))
-        finally:
-            gcp.stop()
+        while not stop_event.is_set():
+            # work in flight on other workers: poll the sockets briefly, then collect its reports
+            events = dict(poller.poll(1 if self.executor.busy() else self.settings.poll_ms))
+            for sock in (self.pull, self.local):
+                if sock in events:
+                    self.dispatch(sock, self.settings.burst)
+            self.emit(self.daemon.tick())  # idle expiry, health, rate-limit summaries even when nothing arrives
+            self.emit(self.executor.poll())
+            self.service_requests()
+            if gcp.due():  # a freeze between batches, with nothing waiting (GcPolicy)
+                gcp.idle(waiting=bool(poller.poll(0)))
 
     def shutdown(self, drain_s: float = 5.0) -> None:
         """Stop the receivers, serve what already arrived (at most ``drain_s``),

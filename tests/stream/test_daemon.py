@@ -536,3 +536,36 @@ def test_messages_handed_in_by_more_join_the_batch_with_the_same_reports(sample_
     assert sum(r["type"] == "best" for r in flat) >= 10 and any(r["type"] == "error" for r in flat)
     assert d.timings.batches == k and d.timings.batch_messages.n == k
     assert any(pendings) and not all(pendings)  # told whether feature frames wait to be computed
+
+
+def test_deferred_housekeeping_after_each_batch_gives_the_same_reports(sample_index, clips, sample_dir):
+    """The Server's way (``defer_housekeeping``: the matchers' housekeeping held back until
+    ``after_batch``, run once the batch's reports are out) gives every stream the same reports
+    as the matchers' own housekeeping inside push (the real matcher, a hostile stream in the mix)."""
+    from torquematch.stream.matcher import StreamMatcher
+
+    if not hasattr(StreamMatcher, "defer_housekeeping"):
+        pytest.skip("this StreamMatcher has no deferred housekeeping")
+    cmu = load_motion(sample_dir / "cmu" / "13_11.bvh")
+    streams = [[P.encode(m) for m in stream_messages([clips[i % 2]] * 2, f"s{i}")] for i in range(4)]
+    streams.append(_hostile_stream(clips[::-1], cmu))
+    mixed = []
+    for i in range(max(map(len, streams))):
+        mixed += [s[i] for s in streams if i < len(s)]
+    ref = _in_batches(Daemon(sample_index, clock=lambda: 0.0), mixed)
+    d = Daemon(sample_index, clock=lambda: 0.0)
+    d.defer_housekeeping = True
+    runs = []
+    after = d.after_batch
+    d.after_batch = lambda: (runs.append(len(d._deferred)), after())
+    out: list[dict] = []
+    i, k, sizes = 0, 0, (1, 7, 64, 3, 256, 2)  # _in_batches' batches
+    with np.errstate(all="ignore"):
+        while i < len(mixed):
+            n = sizes[k % len(sizes)]
+            out += d.handle_batch(mixed[i : i + n])
+            d.after_batch()
+            i, k = i + n, k + 1
+    for sid in [f"s{i}" for i in range(4)] + ["b"]:
+        assert _reports_of(out, sid) == _reports_of(ref, sid)
+    assert max(runs) >= 4 and all(st.matcher.defer_housekeeping for st in d.streams.values())

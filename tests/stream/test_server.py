@@ -311,3 +311,84 @@ def test_coalescing_stops_at_the_batch_deadline_under_a_trickle(monkeypatch):
     while more(True):  # as Daemon.handle_batch does while frames are pending
         pass
     assert clock.t <= 2e-3 + 0.5e-3 and 0 < len(got) < 256
+
+
+def test_gc_policy_freezes_once_the_kernels_are_in_and_after_a_swap_never_with_messages_waiting(monkeypatch):
+    """serve's "freeze": what the compiled kernels' import left is frozen at the first round with nothing
+    waiting once they are in, and again after an index swap; "python" never freezes; a bad mode is refused."""
+    import torquematch.stream.server as server_module
+    from torquematch.stream.server import GcPolicy
+
+    froze: list[int] = []
+    settled = [False]
+    monkeypatch.setattr(server_module.gc, "freeze", lambda: froze.append(1))
+    monkeypatch.setattr(server_module, "_kernels_settled", lambda: settled[0])
+    p = GcPolicy("freeze")
+    p.idle()
+    assert p.due() and not froze  # the kernels are still loading
+    settled[0] = True
+    p.idle(waiting=True)
+    assert p.due() and not froze  # messages first
+    p.idle()
+    assert froze == [1] and not p.due()
+    p.idle()
+    assert froze == [1]
+    p.swapped()
+    assert p.due()
+    p.idle()
+    assert froze == [1, 1] and not p.due()
+    q = GcPolicy("python")
+    q.swapped()
+    q.idle()
+    assert not q.due() and froze == [1, 1]
+    with pytest.raises(ValueError, match="gc mode"):
+        GcPolicy("idle")
+
+
+class _HousekeepingMatcher(FakeMatcher):
+    """FakeMatcher with StreamMatcher's deferred-housekeeping hook; counts the housekeeping runs."""
+
+    runs: list[str] = []
+
+    def __init__(self, index, config, stream: str):
+        super().__init__(index, config, stream)
+        self.stream, self.defer_housekeeping = stream, False
+
+    def housekeeping(self) -> bool:
+        assert self.defer_housekeeping
+        self.runs.append(self.stream)
+        return True
+
+
+def test_the_matchers_housekeeping_runs_after_the_batch_is_published(sample_dir):
+    """In process, the Server defers the matchers' housekeeping (no report needs it) and runs it once per
+    batch after publishing the batch's reports; a Daemon used alone defers nothing."""
+    from torquematch.stream.replay import stream_messages
+
+    clip = load_motion(sample_dir / "hdm05" / "HDM_dg_squat1Reps_033_120.amc")
+    alone = Daemon(FakeIndex(), matcher_factory=_HousekeepingMatcher)
+    assert not alone.defer_housekeeping
+    _HousekeepingMatcher.runs = []
+    for m in [m for m in stream_messages([clip], "a") if m["type"] != "end"][:40]:
+        alone.handle_bytes(P.encode(m))
+    assert not _HousekeepingMatcher.runs and not alone.streams["a"].matcher.defer_housekeeping
+    daemon = Daemon(FakeIndex(), matcher_factory=_HousekeepingMatcher)
+    with Server(daemon, LOOPBACK, LOOPBACK) as server:
+        events: list[str] = []  # "out" when reports are published, the stream when its housekeeping runs
+        emit = server.emit
+        server.emit = lambda reps: (events.append("out"), emit(reps))
+        _HousekeepingMatcher.runs = events
+        ready = server.bind()
+        assert daemon.defer_housekeeping
+        push = _push(ready["zmq_in"])
+        try:
+            msgs = [m for m in stream_messages([clip], "s") if m["type"] != "end"][:200]
+            for m in msgs:
+                push.send(P.encode(m))
+            _serve(server, len(msgs))
+        finally:
+            push.close(0)
+    runs = [i for i, e in enumerate(events) if e == "s"]
+    assert daemon.streams["s"].matcher.defer_housekeeping
+    assert 0 < len(runs) <= daemon.timings.batches
+    assert all(events[i - 1] == "out" for i in runs)  # each right after its batch's reports went out
