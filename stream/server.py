@@ -57,7 +57,8 @@ class SocketSettings:
     batch: int = 256  # messages handled as one Daemon.handle_batch (their feature frames computed together)
     # publish each frame's reports once its stream's matcher made them, not at the end of the poll batch: in
     # a burst of 8 streams at 300k, daemon CPU until a report leaves p50 8.5 -> 6.3 ms, p99 18.7 -> 12.1 ms
-    # (the same reports, in the same order; docs/streaming.md, "Publishing as soon as made")
+    # (the same reports, in the same order); through ZeroMQ on this loaded machine a lower p50 always, a
+    # lower p99 only with a core free (docs/streaming.md, "Publishing as soon as made")
     early_reports: bool = True
     # before a batch's feature frames are computed, read what arrived while it was decoded (the rest of a
     # burst of many streams' frames sent at one instant) into it: not left waiting for the whole batch, nor

@@ -31,6 +31,8 @@ machine line and the load average are printed with them).
    real-time streams (tools/bench_stream.py's client), with phase-aligned
    senders (every stream's feature frame in the same instant, the worst case)
    and with spread ones (stream i is i mod 4 input frames late); ``--latency-phases``.
+   The daemon runs serve's defaults (reports published as made, ``--gc freeze``) and
+   publishes on PUB only (no ``--jsonl``); the client's own collector is off while it sends.
 7. ``accuracy``: live recognition of the held-out actor's clips (one stream,
    in-process), the peers at the largest size.
 
