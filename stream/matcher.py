@@ -51,6 +51,7 @@ from __future__ import annotations
 
 import logging
 import math
+import operator
 import time
 from array import array
 from collections.abc import Callable
@@ -59,7 +60,7 @@ from typing import Any
 
 import numpy as np
 
-from ..index import neighbours
+from ..index import neighbours, spring_kernel
 from ..index.errors import MatcherError
 from ..index.matching import (
     Calibration,
@@ -522,6 +523,9 @@ class _Report:
     agreement: float | None = field(compare=False, default=None)
 
 
+_by_norm = operator.attrgetter("norm")
+
+
 def _rivals(a0: int, a1: int, b0: int, b1: int, frac: float) -> bool:
     inter = min(a1, b1) - max(a0, b0) + 1
     return inter > 0 and inter >= frac * min(a1 - a0 + 1, b1 - b0 + 1)
@@ -594,7 +598,7 @@ class Recognizer:
         out: list[_Report] = []
         spans: list[tuple[int, int]] = []  # winners' spans of this poll
         waiting: list[_Report] = []
-        for r in sorted(self.pool):
+        for r in sorted(self.pool, key=_by_norm):  # the dataclass order (norm only), without its __lt__ calls
             if any(_rivals(r.t0, r.t1, a, b, self.frac) for a, b in spans):
                 continue  # suppressed by a winner of this poll
             if not final:
@@ -700,6 +704,13 @@ class StreamMatcher:
         hist_s = cfg.history_s if cfg.history_s is not None else 2.5 * longest / self.rate_hz
         self._hist_len = max(1, int(round(hist_s * self.rate_hz)))
         self._hist = np.zeros((self._hist_len, self.index.n_dims))
+        # push's fast scaling (_scale_fast): the index's scaling, and a bound on |raw features| under which
+        # (x - offset) / scale stays below a quarter of float32's largest value (no overflow, no rounding to inf)
+        self._x_shape = (self.index.n_dims,)
+        self._x_offset = np.asarray(self.index.offset, dtype=np.float64)
+        self._x_scale = np.asarray(self.index.scale, dtype=np.float64)
+        lim = 0.25 * float(np.finfo(np.float32).max) * float(self._x_scale.min(initial=np.inf))
+        self._x_bound = lim - float(np.abs(self._x_offset).max(initial=0.0)) if self._x_scale.size else -1.0
         self._n_hist = 0
         self._times = array("d")
         self._frames = array("q")
@@ -729,11 +740,17 @@ class StreamMatcher:
         self._waiting: dict[int, tuple[int, int]] = {}  # new candidates not yet caught up: tick and cell of the hit
         # copies_per_group: live or waiting patterns per motion, and motions with any per copy group
         group = model.copy_group if model.copy_group is not None else copy_groups(self.index.motions)
-        self._group = group.tolist()
-        self._motion_n = [0] * len(group)
-        self._group_n = [0] * (int(group.max()) + 1 if group.size else 0)
+        # int64 arrays (what the compiled gating, spring_kernel's knn_hits and count_motions, takes)
+        self._group = np.ascontiguousarray(group, dtype=np.int64)
+        self._motion_n = np.zeros(len(group), dtype=np.int64)
+        self._group_n = np.zeros(int(group.max()) + 1 if group.size else 0, dtype=np.int64)
         pats = self.patterns
-        self._first_pose = np.asarray(self.index.motion_start)[pats.motion] + pats.offset  # each pattern's first pose
+        self._pat_motion = np.ascontiguousarray(pats.motion, dtype=np.int64)
+        # each pattern's first pose
+        self._first_pose = np.ascontiguousarray(np.asarray(self.index.motion_start)[pats.motion] + pats.offset,
+                                                dtype=np.int64)  # fmt: skip
+        self._pose_motion = np.ascontiguousarray(self.index.pose_motion)
+        self._pose_patterns = np.ascontiguousarray(pats.pose_patterns, dtype=np.int64)
         if cfg.all_patterns:
             for p in range(n_pat):
                 self._add_live(p)
@@ -752,9 +769,10 @@ class StreamMatcher:
     def _pattern_cells(self, keys: np.ndarray) -> np.ndarray:
         """The scaled features (float32) of patterns ``keys`` back to back (sum of lengths, D), the
         rows ``pattern_data`` gives one by one (the bank widens them to float64 as it stores them)."""
-        m = self.patterns.length[keys]
-        rows = np.repeat(self._first_pose[keys] - (np.cumsum(m) - m), m) + np.arange(int(m.sum()))
-        return self.index.scaled[rows]
+        # each pattern's rows are consecutive poses: slices joined (half the time of one fancy-indexed gather)
+        sc = self.index.scaled
+        parts = [sc[a : a + n] for a, n in zip(self._first_pose[keys].tolist(), self.patterns.length[keys].tolist())]
+        return np.concatenate(parts) if parts else sc[:0]
 
     def _hits(self, x: np.ndarray, neighbours: np.ndarray | None = None) -> np.ndarray:
         """Patterns hit by the kNN of scaled frame ``x`` (or its given
@@ -764,9 +782,14 @@ class StreamMatcher:
         if neighbours is None:
             _, neighbours = self.model.search.knn(x[None, :], self.config.knn_k)
         idx = np.ravel(neighbours)  # nearest first
+        cap, per = self.config.knn_motions, self.config.copies_per_group
+        kern = spring_kernel.get()
+        if kern is not None:  # the same gating compiled: one call instead of ~30 small Python and numpy steps
+            idx = np.ascontiguousarray(idx, dtype=np.int64)
+            return kern.knn_hits(idx, self._pose_motion, self._motion_n, self._group, self._group_n, cap, per,
+                                 self._pose_patterns, self._first_pose)  # fmt: skip
         if idx.size and idx.min() < 0:  # an approximate search (faiss) pads a short row with -1: no pose
             idx = idx[idx >= 0]
-        cap, per = self.config.knn_motions, self.config.copies_per_group
         if cap or per:
             # the first `cap` distinct motions in neighbour order, skipping new motions of a copy group
             # that has `per` candidate motions already (a dict on ~16 ints: cheaper than np.unique)
@@ -806,12 +829,15 @@ class StreamMatcher:
         cfg = self.config
         self._last_hit[hits] = self._tick
         live, waiting = self.bank._slot, self._waiting  # the bank's key -> slot dict: no call per hit
-        added = []
-        for p, i in zip(hits.tolist(), cells.tolist()):
-            if p not in live and p not in waiting and len(waiting) < cfg.max_new:
+        hl = hits.tolist()
+        # the hits neither live nor waiting (mostly none: a steady stream hits its live candidates), in hit order
+        fresh = [j for j, p in enumerate(hl) if p not in live and p not in waiting]
+        room = cfg.max_new - len(waiting)
+        if fresh and room > 0:
+            added = [hl[j] for j in fresh[:room]]
+            for p, i in zip(added, cells[fresh[:room]].tolist()):
                 waiting[p] = (self._tick, i)
-                added.append(p)
-        self._count(added, 1)
+            self._count(added, 1)
         # the oldest waiting one is the first: entries go in at increasing ticks and stay in order
         if not waiting or (
             len(waiting) < cfg.max_new and self._tick - next(iter(waiting.values()))[0] + 1 < cfg.catchup_every
@@ -894,6 +920,12 @@ class StreamMatcher:
     def _count(self, keys: list[int], d: int) -> None:
         """Count patterns ``keys`` in (d = 1) or out of (d = -1) the candidates of their motions and copy
         groups (``copies_per_group``)."""
+        kern = spring_kernel.get()
+        if kern is not None:
+            if len(keys):
+                kern.count_motions(np.asarray(keys, dtype=np.int64), self._pat_motion, self._motion_n, self._group,
+                                   self._group_n, d)  # fmt: skip
+            return
         motion = self.patterns.motion
         for p in keys:
             mo = int(motion[p])
@@ -1055,26 +1087,10 @@ class StreamMatcher:
         if self._ended:
             raise MatcherError(f"stream {self.stream}: frame {frame_index} after end()")
         x_raw = np.asarray(features, dtype=np.float64)
-        if x_raw.shape != (self.index.n_dims,):
-            raise MatcherError(
-                f"stream {self.stream}, frame {frame_index}: expected "
-                f"{self.index.n_dims} features, got shape {x_raw.shape}"
-            )
-        if not np.isfinite(x_raw).all():
-            raise MatcherError(f"stream {self.stream}, frame {frame_index}: features contain NaN or inf")
         t_s = float(t_s)
-        if not math.isfinite(t_s) or (self._times and t_s < self._times[-1]):
-            raise MatcherError(
-                f"stream {self.stream}, frame {frame_index}: time {t_s} s "
-                f"goes back from {self._times[-1] if self._times else 0.0} s"
-            )
-        with np.errstate(over="ignore", invalid="ignore"):
-            x = self.index.scale_features(x_raw).astype(np.float64)
-        if not np.isfinite(x).all():  # finite but huge: overflows the scaled float32
-            raise MatcherError(
-                f"stream {self.stream}, frame {frame_index}: features out of range "
-                f"(max |x| {float(np.abs(x_raw).max()):.3g})"
-            )
+        x = self._scale_fast(x_raw)
+        if x is None or not math.isfinite(t_s) or (self._times and t_s < self._times[-1]):
+            x = self._checked(frame_index, t_s, x_raw)
         # Every check is above: from here on the frame is consumed as a whole
         # (a failure after the tick advanced left the bank a tick behind).
         self._tick += 1
@@ -1107,6 +1123,40 @@ class StreamMatcher:
             out.append(self.best())
         return out
 
+    def _checked(self, frame_index: int, t_s: float, x_raw: np.ndarray) -> np.ndarray:
+        """``push``'s checks of a frame, in order (each failure a one-line MatcherError naming the stream
+        and frame); the scaled frame (D,) float64. What ``push`` runs when ``_scale_fast`` declined the
+        frame or its time is off."""
+        if x_raw.shape != (self.index.n_dims,):
+            raise MatcherError(
+                f"stream {self.stream}, frame {frame_index}: expected "
+                f"{self.index.n_dims} features, got shape {x_raw.shape}"
+            )
+        if not np.isfinite(x_raw).all():
+            raise MatcherError(f"stream {self.stream}, frame {frame_index}: features contain NaN or inf")
+        if not math.isfinite(t_s) or (self._times and t_s < self._times[-1]):
+            raise MatcherError(
+                f"stream {self.stream}, frame {frame_index}: time {t_s} s "
+                f"goes back from {self._times[-1] if self._times else 0.0} s"
+            )
+        with np.errstate(over="ignore", invalid="ignore"):
+            x = self.index.scale_features(x_raw).astype(np.float64)
+        if not np.isfinite(x).all():  # finite but huge: overflows the scaled float32
+            raise MatcherError(
+                f"stream {self.stream}, frame {frame_index}: features out of range "
+                f"(max |x| {float(np.abs(x_raw).max()):.3g})"
+            )
+        return x
+
+    def _scale_fast(self, x_raw: np.ndarray) -> np.ndarray | None:
+        """The scaled frame (D,) float64 (``index.scale_features``' float32 values, widened), or None
+        when ``x_raw`` is not a (D,) frame well within range (NaN, inf, or |x| near float32's limit;
+        ``_checked`` then says what is wrong): one bound test instead of two finiteness tests and an
+        errstate per frame. Under the bound nothing overflows, in float64 nor in the float32 cast."""
+        if x_raw.shape != self._x_shape or not float(np.abs(x_raw).max()) <= self._x_bound:
+            return None  # a NaN fails the comparison too
+        return ((x_raw - self._x_offset) / self._x_scale).astype(np.float32).astype(np.float64)
+
     @staticmethod
     def _prev_rows(matchers: list[StreamMatcher]) -> np.ndarray | None:
         """(n, knn_k) the matchers' last kNN, -1 rows where none; None when none has one."""
@@ -1127,6 +1177,25 @@ class StreamMatcher:
             if self._active(mt):
                 self.recognizer.add(self._to_report(mt))
         return [self._event(r) for r in self.recognizer.poll(self._tick, final=True)]
+
+    @property
+    def defer_housekeeping(self) -> bool:
+        """True: ``push`` leaves the SPRING bank's dead cells in place (the squeeze a tick would make
+        when a third of the cells are dead, ~0.2-0.3 ms at 300k poses) for ``housekeeping`` to drop,
+        e.g. after a batch's reports are published. The reports are the same either way (the squeeze
+        changes no bit); the ticks in between pay for the dead cells' local costs. Default False.
+        Candidate admission and eviction (``_make_room``, ``_evict``) and the compaction a new pattern
+        may need stay in ``push``: when they run decides which patterns are live, hence the reports."""
+        return self.bank.defer_squeeze
+
+    @defer_housekeeping.setter
+    def defer_housekeeping(self, on: bool) -> None:
+        self.bank.defer_squeeze = bool(on)
+
+    def housekeeping(self) -> bool:
+        """The housekeeping ``defer_housekeeping`` held back, run now (cheap when there is none: a
+        couple of integer tests); returns whether there was work. Call it between pushes only."""
+        return self.bank.housekeeping()
 
     @property
     def n_live(self) -> int:
