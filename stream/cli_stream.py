@@ -69,8 +69,10 @@ def _serve_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--debug-features", action="store_true", help="also publish every feature frame (features reports)")
     p.add_argument(
         "--early-reports",
-        action="store_true",
-        help="publish each frame's reports once its matcher is done (default: at the end of the poll batch)",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="publish each frame's reports once its matcher is done (default); --no-early-reports: at the end "
+        "of the poll batch",
     )
     p.add_argument(
         "--top-up",
@@ -85,6 +87,13 @@ def _serve_args(p: argparse.ArgumentParser) -> None:
         metavar="MS",
         help="with --top-up, a batch with feature frames to compute waits this long for the rest of a burst "
         "when nothing more is there yet (at most 4x per batch; e.g. 0.5; default 0: never)",
+    )
+    p.add_argument(
+        "--gc",
+        default="freeze",
+        choices=("freeze", "python"),
+        help="the garbage collector while serving: freeze (default: also freeze what the compiled kernels' "
+        "import and a reloaded index left, once in, so no full collection walks them), python (as is)",
     )
     p.add_argument(
         "--debug-timing",
@@ -353,6 +362,7 @@ def _serve_sockets(daemon: Any, args: argparse.Namespace, executor: Any = None) 
             top_up=args.top_up,
             coalesce_s=args.coalesce_ms / 1e3,
             coalesce_max_s=4 * args.coalesce_ms / 1e3,
+            gc_mode=args.gc,
         ),
         zmq_in=args.zmq_in,
         pub=args.pub,

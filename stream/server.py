@@ -17,6 +17,7 @@ index; the result is swapped in by the poll loop, between two messages.
 
 from __future__ import annotations
 
+import gc
 import json
 import logging
 import queue
@@ -54,9 +55,11 @@ class SocketSettings:
     poll_ms: int = 100  # poll timeout: how soon a stop request is seen
     burst: int = 1000  # messages read from one socket before polling the others again
     batch: int = 256  # messages handled as one Daemon.handle_batch (their feature frames computed together)
-    # publish each frame's reports once made instead of at the end of its poll batch: lower p50, but on this
-    # loaded 2-core machine a worse p99 (every send wakes ZeroMQ's I/O thread mid-batch; docs/streaming.md)
-    early_reports: bool = False
+    # publish each frame's reports once its stream's matcher made them, not at the end of the poll batch: in
+    # a burst of 8 streams at 300k, daemon CPU until a report leaves p50 8.5 -> 6.3 ms, p99 18.7 -> 12.1 ms
+    # (the same reports, in the same order); through ZeroMQ on this loaded machine a lower p50 always, a
+    # lower p99 only with a core free (docs/streaming.md, "Publishing as soon as made")
+    early_reports: bool = True
     # before a batch's feature frames are computed, read what arrived while it was decoded (the rest of a
     # burst of many streams' frames sent at one instant) into it: not left waiting for the whole batch, nor
     # its fixed work done twice (1.7 ms CPU per split burst at 300k). Off by default: through ZeroMQ on this
@@ -68,6 +71,59 @@ class SocketSettings:
     # batch the wait and on this loaded 2-core machine no p99 gain showed (docs/streaming.md, "Bursts")
     coalesce_s: float = 0.0
     coalesce_max_s: float = 0.002
+    # the garbage collector (GcPolicy): "freeze" also freezes what the compiled kernels' import (numba, ~76k
+    # objects) and a swapped-in index left once they are in (no full collection walks them); "python": as is.
+    # `serve` freezes (it froze the index after loading it); a Server embedded in a program leaves its
+    # process's collector alone unless asked
+    gc_mode: str = "python"
+
+
+GC_MODES = ("freeze", "python")
+
+
+class GcPolicy:
+    """The garbage collector around the poll loop (``SocketSettings.gc_mode``).
+
+    ``serve`` freezes the index and the model after loading them (cli_stream: out of every
+    collection's sight), but the compiled kernels load after that, in the background, and
+    numba's import leaves ~76k tracked objects: every full collection walks them (41 ms at
+    load 5 on this machine, measured), and the first one falls at start-up or later in a frame's
+    path. "freeze" (``serve``'s default): once the kernels are in, and after an index swap (a reload or a
+    recording added: the new index's objects), freeze again at a moment with nothing waiting;
+    ``gc.freeze`` costs nothing (the generations' lists are spliced). "python": leave it.
+
+    Not done (measured, docs/streaming.md): collecting only between batches. In a 10 s run of 8
+    real-time streams at 300k the daemon made 4-5 young collections of ~0.06 ms and no full one
+    while the frames came; nothing to move."""
+
+    def __init__(self, mode: str = "freeze"):
+        if mode not in GC_MODES:
+            raise ValueError(f"gc mode must be one of {', '.join(GC_MODES)}, got {mode!r}")
+        self.mode = mode
+        self._frozen = mode == "python"  # nothing (more) to freeze
+
+    def swapped(self) -> None:
+        """A new index is in: freeze its objects too, at the next moment with nothing waiting."""
+        if self.mode == "freeze":
+            self._frozen = False
+
+    def due(self) -> bool:
+        """Whether ``idle()`` has something to do (the poll loop asks after every round: one test)."""
+        return not self._frozen
+
+    def idle(self, waiting: bool = False) -> None:
+        """Between batches; ``waiting``: messages are queued (then later)."""
+        if not self._frozen and not waiting and _kernels_settled():
+            self._frozen = True
+            gc.freeze()
+
+
+def _kernels_settled() -> bool:
+    """Whether the compiled kernels' background load (spring_kernel.preload) is over (or never runs)."""
+    from ..index import spring_kernel
+
+    st = spring_kernel.status()
+    return bool(st["compiled"] or st["error"] is not None or st["mode"] == "numpy")
 
 
 class Server:
@@ -138,6 +194,12 @@ class Server:
         self.curve = curve  # security.Curve: encrypt and authenticate the ZeroMQ input and PUB sockets
         self._curve_server: Any = None
         self.gc_timer: GcTimer | None = None  # the collector's pauses, in the health reports (from bind())
+        self.gc_policy = GcPolicy(settings.gc_mode)
+        # in process: the matchers' housekeeping that no report needs runs after a batch is published
+        self._after_batch: Callable[[], None] | None = None
+        if getattr(self.executor, "daemon", None) is daemon and hasattr(daemon, "after_batch"):
+            daemon.defer_housekeeping = True
+            self._after_batch = daemon.after_batch
 
     # ------------------------------------------------------------------ setup
     def bind(self) -> dict:
@@ -265,6 +327,8 @@ class Server:
                 # the socket was emptied: what arrives while the batch is decoded joins it (SocketSettings.top_up)
                 top_up = self._top_up(sock, batch, cap) if self.settings.top_up and more is False else None
                 self.emit(self._submit(list(batch), top_up))
+                if self._after_batch is not None:  # its reports are out: the work none of them needed
+                    self._after_batch()
             n += len(batch)
         return n
 
@@ -372,6 +436,7 @@ class Server:
 
     def _swap(self, index: Any, info: dict, model: Any) -> list[dict]:
         """Serve ``index`` from now on (ValueError when it cannot be swapped in)."""
+        self.gc_policy.swapped()
         swap = getattr(self.executor, "swap_index", None)
         if swap is None or getattr(self.executor, "daemon", None) is self.daemon:  # in-process: one daemon
             return self.daemon.swap_index(index, info, model)
@@ -396,6 +461,7 @@ class Server:
         poller = zmq.Poller()
         for sock in (self.pull, self.local):
             poller.register(sock, zmq.POLLIN)
+        gcp = self.gc_policy
         while not stop_event.is_set():
             # work in flight on other workers: poll the sockets briefly, then collect its reports
             events = dict(poller.poll(1 if self.executor.busy() else self.settings.poll_ms))
@@ -405,6 +471,8 @@ class Server:
             self.emit(self.daemon.tick())  # idle expiry, health, rate-limit summaries even when nothing arrives
             self.emit(self.executor.poll())
             self.service_requests()
+            if gcp.due():  # a freeze between batches, with nothing waiting (GcPolicy)
+                gcp.idle(waiting=bool(poller.poll(0)))
 
     def shutdown(self, drain_s: float = 5.0) -> None:
         """Stop the receivers, serve what already arrived (at most ``drain_s``),
