@@ -112,6 +112,9 @@ class StreamState:
     #: the daemon's number for protocol.frame_layout_key of the hello (equal keys, one number), once a
     #: batch needed it: a batch groups its frames by it without hashing the key's tuple per frame
     frame_key: int | None = None
+    #: ``_fingerprint`` of the hello that opened the stream, once a re-sent hello needed it: a sender
+    #: re-sends its hello every second, and the same bytes need no second parse_hello (~0.5 ms)
+    hello_fp: bytes | None = None
 
 
 def _hand_over(out: list[dict], emit: Callable[[list[dict]], None] | None) -> list[dict]:
@@ -811,6 +814,11 @@ class Daemon:
         old = self.streams.get(sid)
         if old is not None:
             check_owner(old.session, obj, sid, "hello")
+            if old.hello_fp is None:
+                old.hello_fp = _fingerprint(old.hello.raw)
+            if old.hello_fp is not None and old.hello_fp == _fingerprint(obj):  # the same hello re-sent
+                old.last_wall_s = self.clock()
+                return []
         elif len(self.streams) >= self.max_streams:
             raise P.ProtocolError("too_many_streams", f"{len(self.streams)} streams are open (the limit; "
                                   "end one, or raise --max-streams)", sid)  # fmt: skip

@@ -396,10 +396,7 @@ def _local_pose(
     return rot, pos
 
 
-def _plain_array(value: Any, n: int) -> bool:
-    """True for what ``_float_array`` takes without a question: a flat float64
-    ndarray of ``n`` values (what extension 1 decodes to)."""
-    return type(value) is np.ndarray and value.ndim == 1 and value.dtype == np.float64 and value.size == n
+_F8 = np.dtype(np.float64)  # what extension 1 decodes to ("<f8" is this instance on little-endian machines)
 
 
 def frame_layout_key(hello: Hello) -> tuple:
@@ -432,27 +429,31 @@ def parse_frames(
     n_ch = hello.layout.n_channels
     # form -> (positions in objs, their arrays): channels; root + rotations; root + rotations + positions
     groups: dict[str, tuple[list[int], list[tuple]]] = {"ch": ([], []), "q": ([], []), "qp": ([], [])}
+    n_q, n_p = n_rot * 4, n_rot * 3
+    nd, f8, isfinite = np.ndarray, _F8, math.isfinite  # this loop runs once per input frame: locals
     for i, obj in enumerate(objs):
         seq, t = obj.get("seq"), obj.get("t")
-        if type(seq) is not int or not ((type(t) is float and math.isfinite(t)) or (type(t) is int and abs(t) < 2**63)):
+        if type(seq) is not int or not ((type(t) is float and isfinite(t)) or (type(t) is int and abs(t) < 2**63)):
             continue
-        has_ch = "channels" in obj
-        has_q = "rotations" in obj or "root_pos" in obj
-        if has_ch and not has_q:
-            ch = obj["channels"]
-            if _plain_array(ch, n_ch):
+        # _plain_array inlined; an equal dtype that is not numpy's float64 instance is left to parse_frame
+        root, q = obj.get("root_pos"), obj.get("rotations")
+        if root is None and q is None:
+            ch = obj.get("channels")
+            if type(ch) is nd and ch.dtype is f8 and ch.ndim == 1 and ch.size == n_ch and "rotations" not in obj \
+                    and "root_pos" not in obj:  # fmt: skip
                 groups["ch"][0].append(i)
                 groups["ch"][1].append((ch,))
-        elif has_q and not has_ch:
-            root, q = obj.get("root_pos"), obj.get("rotations")
-            if not (_plain_array(root, 3) and _plain_array(q, n_rot * 4)):
+        elif "channels" not in obj:
+            if not (type(root) is nd and root.dtype is f8 and root.ndim == 1 and root.size == 3
+                    and type(q) is nd and q.dtype is f8 and q.ndim == 1 and q.size == n_q):  # fmt: skip
                 continue
-            if "positions" not in obj:
+            lp = obj.get("positions", obj)  # obj: absent (None is a value, which parse_frame rejects)
+            if lp is obj:
                 groups["q"][0].append(i)
                 groups["q"][1].append((root, q))
-            elif _plain_array(obj["positions"], n_rot * 3):
+            elif type(lp) is nd and lp.dtype is f8 and lp.ndim == 1 and lp.size == n_p:
                 groups["qp"][0].append(i)
-                groups["qp"][1].append((root, q, obj["positions"]))
+                groups["qp"][1].append((root, q, lp))
     for form, (idx, arrays) in groups.items():
         if not idx:
             continue
