@@ -42,11 +42,16 @@ def _default(obj: Any) -> Any:
     raise TypeError(f"cannot encode {type(obj).__name__}")
 
 
+_F8 = np.dtype("<f8")  # the dtype object, not its string: parsing "<f8" cost part of every array's decode
+_frombuffer = np.frombuffer
+
+
 def _ext_hook(code: int, data: bytes) -> Any:
+    # called for every float array of every message (2-3 per frame): the usual case first, in few steps
+    if code == EXT_FLOAT64 and not len(data) & 7:
+        return _frombuffer(data, _F8)
     if code == EXT_FLOAT64:
-        if len(data) % 8:
-            return BadExt(f"extension {EXT_FLOAT64} payload of {len(data)} bytes is not a multiple of 8")
-        return np.frombuffer(data, dtype="<f8")
+        return BadExt(f"extension {EXT_FLOAT64} payload of {len(data)} bytes is not a multiple of 8")
     return BadExt(f"unknown msgpack extension type {code}")
 
 

@@ -741,15 +741,19 @@ class Daemon:
         ``parsed``: the frame already checked and converted (``_parse_frames``)."""
         self.messages += 1
         out = self.housekeeping() if self.clock() >= self._next_housekeeping else []
-        sid = obj.get("stream") if isinstance(obj, dict) and isinstance(obj.get("stream"), str) else None
+        if parsed is not None and obj.get("v") == P.VERSION:
+            # a frame parse_frames took (type "frame", the id of a stream opened by a valid hello):
+            # the envelope holds, but for the version, checked here; this is every frame of a batch
+            sid, mtype = obj["stream"], "frame"
+        else:
+            sid = obj.get("stream") if isinstance(obj, dict) and isinstance(obj.get("stream"), str) else None
+            mtype = None
         try:
-            if parsed is not None and obj.get("v") == P.VERSION:
-                # a frame parse_frames took (type "frame", the id of a stream opened by a valid hello):
-                # the envelope holds, but for the version, checked here
-                mtype = "frame"
-            else:
+            if mtype is None:
                 mtype, sid = P.parse_envelope(obj)
             if mtype == "frame":
+                if not out:
+                    return self._frame(obj, sid, parsed)
                 return out + self._frame(obj, sid, parsed)
             if mtype == "hello":
                 return out + self._hello(obj, sid)

@@ -75,6 +75,9 @@ class Resampler:
         if prev is not None and t_s <= prev[0]:
             raise ValueError(f"timestamps must increase: {t_s} after {prev[0]}")
         t0 = t_s if self.t0 is None else self.t0
+        if t0 + self.k / self.rate_hz > t_s + SNAP_S:  # no output due (3 inputs in 4 at 120 -> 30 Hz): done
+            self._prev = (t_s, rot, pos)
+            return out
         # outputs strictly before this input that are not snapped to it: interpolate
         ks = []
         while True:
