@@ -695,26 +695,29 @@ class Daemon:
         leaves out (other forms, bad frames, a lone frame) ``_frame`` parses
         on its own, with the error it gives; a frame whose stream has another
         hello by the time it is handled is parsed again too."""
-        groups: dict[int, tuple[list[int], list[P.Hello]]] = {}  # streams of one frame layout together
-        for i, obj in enumerate(objs):
+        # streams of one frame layout together: layout number -> (positions in objs, the frames, their hellos)
+        groups: dict[int, tuple[list[int], list[dict], list[P.Hello]]] = {}
+        streams = self.streams
+        for i, obj in enumerate(objs):  # once per message: kept to a few dict look-ups
             if type(obj) is dict and obj.get("type") == "frame":
                 sid = obj.get("stream")
-                st = self.streams.get(sid) if type(sid) is str else None
+                st = streams.get(sid) if type(sid) is str else None
                 if st is not None:
                     key = st.frame_key
                     if key is None:
                         key = st.frame_key = self._layout_id(P.frame_layout_key(st.hello))
                     group = groups.get(key)
                     if group is None:
-                        group = groups[key] = ([], [])
+                        group = groups[key] = ([], [], [])
                     group[0].append(i)
-                    group[1].append(st.hello)
+                    group[1].append(obj)
+                    group[2].append(st.hello)
         out: dict[int, tuple[P.Hello, P.Frame]] = {}
-        for idx, hellos in groups.values():
+        for idx, frame_objs, hellos in groups.values():
             if len(idx) < 2:
                 continue
             try:
-                frames = P.parse_frames([objs[i] for i in idx], hellos, L.MAX_POSITION_M)
+                frames = P.parse_frames(frame_objs, hellos, L.MAX_POSITION_M)
             except Exception:  # a bug here costs nothing but speed: every frame is parsed alone
                 if self.limiter.allow((None, "parse-traceback")):
                     log.exception("parsing a batch's frames together failed; parsing them one by one")

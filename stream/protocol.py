@@ -427,45 +427,53 @@ def parse_frames(
     hello = hellos[0]
     n_rot = _n_rotations(hello)
     n_ch = hello.layout.n_channels
-    # form -> (positions in objs, their arrays): channels; root + rotations; root + rotations + positions
-    groups: dict[str, tuple[list[int], list[tuple]]] = {"ch": ([], []), "q": ([], []), "qp": ([], [])}
+    # form -> (positions in objs, then one list per array of the form: every array already flat and float64,
+    # so the batch's arrays are one concatenate each): channels; root + rotations; root + rotations + positions
+    groups: dict[str, tuple[list[int], ...]] = {"ch": ([], []), "q": ([], [], []), "qp": ([], [], [], [])}
+    ch_idx, ch_arr = groups["ch"]
+    q_idx, q_root, q_rot = groups["q"]
+    qp_idx, qp_root, qp_rot, qp_pos = groups["qp"]
     n_q, n_p = n_rot * 4, n_rot * 3
     nd, f8, isfinite = np.ndarray, _F8, math.isfinite  # this loop runs once per input frame: locals
     for i, obj in enumerate(objs):
         seq, t = obj.get("seq"), obj.get("t")
         if type(seq) is not int or not ((type(t) is float and isfinite(t)) or (type(t) is int and abs(t) < 2**63)):
             continue
-        # _plain_array inlined; an equal dtype that is not numpy's float64 instance is left to parse_frame
+        # a plain array: a flat float64 ndarray of the expected size (what extension 1 decodes to); an equal
+        # dtype that is not numpy's float64 instance is left to parse_frame
         root, q = obj.get("root_pos"), obj.get("rotations")
         if root is None and q is None:
             ch = obj.get("channels")
             if type(ch) is nd and ch.dtype is f8 and ch.ndim == 1 and ch.size == n_ch and "rotations" not in obj \
                     and "root_pos" not in obj:  # fmt: skip
-                groups["ch"][0].append(i)
-                groups["ch"][1].append((ch,))
+                ch_idx.append(i)
+                ch_arr.append(ch)
         elif "channels" not in obj:
             if not (type(root) is nd and root.dtype is f8 and root.ndim == 1 and root.size == 3
                     and type(q) is nd and q.dtype is f8 and q.ndim == 1 and q.size == n_q):  # fmt: skip
                 continue
             lp = obj.get("positions", obj)  # obj: absent (None is a value, which parse_frame rejects)
             if lp is obj:
-                groups["q"][0].append(i)
-                groups["q"][1].append((root, q))
+                q_idx.append(i)
+                q_root.append(root)
+                q_rot.append(q)
             elif type(lp) is nd and lp.dtype is f8 and lp.ndim == 1 and lp.size == n_p:
-                groups["qp"][0].append(i)
-                groups["qp"][1].append((root, q, lp))
-    for form, (idx, arrays) in groups.items():
+                qp_idx.append(i)
+                qp_root.append(root)
+                qp_rot.append(q)
+                qp_pos.append(lp)
+    for form, (idx, *arrays) in groups.items():
         if not idx:
             continue
         k = len(idx)
         with np.errstate(divide="ignore", invalid="ignore", over="ignore"):  # rejected frames' arithmetic
             if form == "ch":
-                ch = np.concatenate([a[0].reshape(-1) for a in arrays]).reshape(k, n_ch)
+                ch = np.concatenate(arrays[0]).reshape(k, n_ch)
                 ok = np.isfinite(ch).all(axis=1)
                 rot, pos = hello.layout.to_local(np.where(ok[:, None], ch, 0.0))
             else:
-                root = np.concatenate([a[0].reshape(-1) for a in arrays]).reshape(k, 3)
-                q = np.concatenate([a[1].reshape(-1) for a in arrays]).reshape(k * n_rot, 4)
+                root = np.concatenate(arrays[0]).reshape(k, 3)
+                q = np.concatenate(arrays[1]).reshape(k * n_rot, 4)
                 norms, unit = _normalised(q)
                 ok = (
                     np.isfinite(root).all(axis=1)
@@ -474,14 +482,16 @@ def parse_frames(
                 )
                 lp = None
                 if form == "qp":
-                    lp = np.concatenate([a[2].reshape(-1) for a in arrays]).reshape(k, n_rot, 3)
+                    lp = np.concatenate(arrays[2]).reshape(k, n_rot, 3)
                     ok &= np.isfinite(lp).reshape(k, -1).all(axis=1)
                 rot, pos = _local_pose(hello, root, unit.reshape(k, n_rot, 4), lp)
             if max_position_m is not None:
                 ok &= ~implausible_poses(pos, max_position_m)
+        rots, poss = list(rot), list(pos)  # the frames' views, made in one call each
         for j in np.flatnonzero(ok).tolist():
-            obj = objs[idx[j]]
-            out[idx[j]] = Frame(hellos[idx[j]].stream, obj["seq"], float(obj["t"]), rot[j], pos[j])
+            i = idx[j]
+            obj = objs[i]
+            out[i] = Frame(hellos[i].stream, obj["seq"], float(obj["t"]), rots[j], poss[j])
     return out
 
 
