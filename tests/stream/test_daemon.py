@@ -121,6 +121,23 @@ def test_rehello_same_skeleton_keeps_state_and_a_gap_restarts(clips):
     assert [r["type"] for r in out][-1] == "match"  # the first segment was flushed and ended
 
 
+def test_a_resent_identical_hello_is_not_parsed_again_but_a_changed_one_is(clips, monkeypatch):
+    d = _daemon()
+    msgs = list(stream_messages([clips[0]], "s"))
+    for m in msgs[:20]:
+        d.handle_bytes(P.encode(m))
+    calls = []
+    real = P.parse_hello
+    monkeypatch.setattr(P, "parse_hello", lambda obj: calls.append(obj) or real(obj))
+    st = d.streams["s"]
+    assert d.handle_bytes(P.encode(msgs[0])) == [] and calls == []  # the same bytes: no second parse
+    assert d.streams["s"] is st and st.frames_in == 19
+    heavier = dict(msgs[0], body_mass_kg=90.0)  # another setup: parsed, the stream restarts
+    out = d.handle_bytes(P.encode(heavier))
+    assert len(calls) == 1 and "stream_start" in [r["type"] for r in out]
+    assert d.streams["s"] is not st and d.streams["s"].window.config.body_mass_kg == 90.0
+
+
 def test_features_through_zeromq_equal_offline_batch(clips):
     """replay -> ZeroMQ -> daemon -> PUB 'features' reports == batch_features."""
     d = _daemon(debug_features=True)
