@@ -112,6 +112,9 @@ class StreamState:
     #: the daemon's number for protocol.frame_layout_key of the hello (equal keys, one number), once a
     #: batch needed it: a batch groups its frames by it without hashing the key's tuple per frame
     frame_key: int | None = None
+    #: ``_fingerprint`` of the hello that opened the stream, once a re-sent hello needed it: a sender
+    #: re-sends its hello every second, and the same bytes need no second parse_hello (~0.5 ms)
+    hello_fp: bytes | None = None
 
 
 def _hand_over(out: list[dict], emit: Callable[[list[dict]], None] | None) -> list[dict]:
@@ -718,26 +721,29 @@ class Daemon:
         leaves out (other forms, bad frames, a lone frame) ``_frame`` parses
         on its own, with the error it gives; a frame whose stream has another
         hello by the time it is handled is parsed again too."""
-        groups: dict[int, tuple[list[int], list[P.Hello]]] = {}  # streams of one frame layout together
-        for i, obj in enumerate(objs):
+        # streams of one frame layout together: layout number -> (positions in objs, the frames, their hellos)
+        groups: dict[int, tuple[list[int], list[dict], list[P.Hello]]] = {}
+        streams = self.streams
+        for i, obj in enumerate(objs):  # once per message: kept to a few dict look-ups
             if type(obj) is dict and obj.get("type") == "frame":
                 sid = obj.get("stream")
-                st = self.streams.get(sid) if type(sid) is str else None
+                st = streams.get(sid) if type(sid) is str else None
                 if st is not None:
                     key = st.frame_key
                     if key is None:
                         key = st.frame_key = self._layout_id(P.frame_layout_key(st.hello))
                     group = groups.get(key)
                     if group is None:
-                        group = groups[key] = ([], [])
+                        group = groups[key] = ([], [], [])
                     group[0].append(i)
-                    group[1].append(st.hello)
+                    group[1].append(obj)
+                    group[2].append(st.hello)
         out: dict[int, tuple[P.Hello, P.Frame]] = {}
-        for idx, hellos in groups.values():
+        for idx, frame_objs, hellos in groups.values():
             if len(idx) < 2:
                 continue
             try:
-                frames = P.parse_frames([objs[i] for i in idx], hellos, L.MAX_POSITION_M)
+                frames = P.parse_frames(frame_objs, hellos, L.MAX_POSITION_M)
             except Exception:  # a bug here costs nothing but speed: every frame is parsed alone
                 if self.limiter.allow((None, "parse-traceback")):
                     log.exception("parsing a batch's frames together failed; parsing them one by one")
@@ -764,15 +770,19 @@ class Daemon:
         ``parsed``: the frame already checked and converted (``_parse_frames``)."""
         self.messages += 1
         out = self.housekeeping() if self.clock() >= self._next_housekeeping else []
-        sid = obj.get("stream") if isinstance(obj, dict) and isinstance(obj.get("stream"), str) else None
+        if parsed is not None and obj.get("v") == P.VERSION:
+            # a frame parse_frames took (type "frame", the id of a stream opened by a valid hello):
+            # the envelope holds, but for the version, checked here; this is every frame of a batch
+            sid, mtype = obj["stream"], "frame"
+        else:
+            sid = obj.get("stream") if isinstance(obj, dict) and isinstance(obj.get("stream"), str) else None
+            mtype = None
         try:
-            if parsed is not None and obj.get("v") == P.VERSION:
-                # a frame parse_frames took (type "frame", the id of a stream opened by a valid hello):
-                # the envelope holds, but for the version, checked here
-                mtype = "frame"
-            else:
+            if mtype is None:
                 mtype, sid = P.parse_envelope(obj)
             if mtype == "frame":
+                if not out:
+                    return self._frame(obj, sid, parsed)
                 return out + self._frame(obj, sid, parsed)
             if mtype == "hello":
                 return out + self._hello(obj, sid)
@@ -837,6 +847,11 @@ class Daemon:
         old = self.streams.get(sid)
         if old is not None:
             check_owner(old.session, obj, sid, "hello")
+            if old.hello_fp is None:
+                old.hello_fp = _fingerprint(old.hello.raw)
+            if old.hello_fp is not None and old.hello_fp == _fingerprint(obj):  # the same hello re-sent
+                old.last_wall_s = self.clock()
+                return []
         elif len(self.streams) >= self.max_streams:
             raise P.ProtocolError("too_many_streams", f"{len(self.streams)} streams are open (the limit; "
                                   "end one, or raise --max-streams)", sid)  # fmt: skip
