@@ -29,6 +29,7 @@ from numba import njit
 
 __all__ = [
     "advance",
+    "best_ends",
     "best_positions",
     "costs",
     "count_motions",
@@ -413,3 +414,36 @@ def count_motions(keys, motion, motion_n, group, group_n, d):
         motion_n[mo] = n + d
         if (n == 0) != (n + d == 0):
             group_n[group[mo]] += d
+
+
+@njit(cache=True, nogil=True)
+def best_ends(cs, pen, has_pen, m, d, best):
+    """``SpringBank._best_ends_rows``'s recurrence over the local costs ``cs`` (T, p, w) of a chunk
+    of frames (the caller's matrix product): for every row r, the cells i < m[r] of its state ``d``
+    (p, w) stepped frame by frame and ``best[r]`` lowered to d at its last cell. The same floating-
+    point operations in the same order as numpy's: ``a_i = min(d_i + pen, d_{i-1}) - S_{i-1}``
+    (a_0 = 0), ``S`` the cumulative sum of ``c + pen`` (of ``c`` when no row has a penalty),
+    ``d_i = (S_i + min(a_0..a_i)) - pen``. Padded cells (i >= m[r]) are never read by valid ones
+    and stay as they are (numpy keeps them at inf)."""
+    n_t, p, _ = cs.shape
+    for t in range(n_t):
+        for r in range(p):
+            pr = pen[r]
+            s_prev = 0.0  # S_{i-1}
+            run = 0.0  # min(a_0..a_i); a_0 = 0
+            prev_old = 0.0  # d(t-1, i-1)
+            for i in range(m[r]):
+                old = d[r, i]
+                c = cs[t, r, i] + pr if has_pen else cs[t, r, i]
+                s_i = s_prev + c if i > 0 else c
+                if i > 0:
+                    v = old + pr
+                    a = (v if v < prev_old else prev_old) - s_prev
+                    if a < run:
+                        run = a
+                d[r, i] = (s_i + run) - pr
+                prev_old = old
+                s_prev = s_i
+            e = d[r, m[r] - 1]
+            if e < best[r]:
+                best[r] = e

@@ -94,6 +94,16 @@ class Match:
         return self.distance / self.length
 
 
+def _calibration_kernel():
+    """The compiled kernel for ``best_ends`` (a calibration runs it for seconds to minutes), or
+    None: numpy, the same bits. In "auto" mode it is loaded now, not in the background as for a
+    live tick: numpy meanwhile would be most of the run."""
+    k = spring_kernel.get()
+    if k is None and spring_kernel.mode() == "auto":
+        k = spring_kernel.load()
+    return k
+
+
 def _part(arrays: tuple | None, a: int, b: int | None) -> tuple | None:
     """Each array of ``arrays`` cut to [a:b] (None stays None)."""
     return None if arrays is None else tuple(x[a:b] for x in arrays)
@@ -981,6 +991,7 @@ class SpringBank:
         cell = self._start[rows, None] + np.minimum(ar[None, :], self._m[rows, None] - 1)
         last = self._m[rows] - 1
         ar_p = np.arange(p)
+        kern = _calibration_kernel()
         d = np.full((p, w), np.inf)
         a = np.empty((p, w))
         best = np.full(p, np.inf)
@@ -997,6 +1008,9 @@ class SpringBank:
             c2 = yy - 2.0 * (xc @ y.T) + np.einsum("td,td->t", xc, xc)[:, None]
             cs = np.sqrt(np.maximum(c2, 0.0)).reshape(len(xc), p, w)
             cs[:, pad] = 0.0
+            if kern is not None:  # the same operations in the same order, compiled: the same bits
+                kern.best_ends(cs, np.ascontiguousarray(pen[:, 0]), has_pen, self._m[rows], d, best)
+                continue
             for c in cs:
                 a[:, 0] = 0.0
                 if w > 1:

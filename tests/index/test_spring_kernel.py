@@ -477,3 +477,25 @@ def test_catch_up_over_no_frames_adds_the_patterns_in_both_kernels(mode):
         assert list(b._keys) == ["a", "b"]
     finally:
         spring_kernel.set_mode(old)
+
+
+@pytest.mark.parametrize("cells", [np.float64, np.float32])
+def test_compiled_best_ends_equals_numpys_bit_for_bit(compiled, kernel_mode, cells):
+    """The calibration's best_ends, compiled, gives numpy's distances bit for bit: patterns of
+    mixed lengths (padded groups, a one-frame pattern), step penalties on some, a removed pattern,
+    and long patterns whose group's frames go in two chunks (the state carried between them)."""
+    rng = np.random.default_rng(21)
+    bank = SpringBank(4, cell_dtype=cells)
+    lengths = [5, 12, 1, 30, 7, 7, 19] + [int(m) for m in rng.integers(200, 320, size=66)]
+    for k, m in enumerate(lengths):
+        y = rng.normal(size=(m, 4)).astype(cells).astype(np.float64)  # exact in the bank's cells
+        bank.add_pattern(k, y, eps=-1.0, penalty=0.4 if k % 3 == 1 else 0.0)
+    bank.remove_pattern(3)
+    xs = rng.normal(size=(300, 4))
+    got = {}
+    for mode in ("numpy", "numba"):
+        kernel_mode(mode)
+        got[mode] = [bank.best_ends(xs), bank.best_ends(xs, group=5)]
+    for a, b in zip(got["numpy"], got["numba"]):
+        assert np.isfinite(a).all() and len(a) == len(lengths) - 1
+        assert a.tobytes() == b.tobytes()
