@@ -334,7 +334,7 @@ def path_scores(n, d, s, cslot, start, m, per_cell, frac):
 @njit(cache=True, nogil=True)
 def knn_hits(idx, pose_motion, motion_n, group, group_n, cap, per, pose_patterns, first_pose):
     """``StreamMatcher._hits`` after the search (the matcher's gating, here beside the bank it feeds):
-    of the kNN poses ``idx`` (K,) nearest first (-1: no pose), those of the first ``cap`` distinct
+    of the kNN poses ``idx`` (K,) nearest first (< 0 or >= N: no pose), those of the first ``cap`` distinct
     motions (0: all), a motion not yet a candidate (``motion_n`` 0) skipped when its copy group
     ``group[motion]`` would exceed ``per`` candidate motions (0: no cap; ``group_n`` the group's
     count); then the patterns ``pose_patterns[pose]`` (-1 padded) of those poses, each once, in
@@ -349,7 +349,7 @@ def knn_hits(idx, pose_motion, motion_n, group, group_n, cap, per, pose_patterns
     ns = nt = kept = 0
     for j in range(nk):
         pose = idx[j]
-        if pose < 0:
+        if pose < 0 or pose >= pose_motion.size:  # no pose (-1 padding, or N: a search's "none")
             continue
         if cap == 0 and per == 0:
             keep[j] = True

@@ -252,22 +252,23 @@ class SpringBank:
     def housekeeping(self) -> bool:
         """The squeeze a tick would have made (dead cells dropped, no bit changes), made now: what a
         caller with ``defer_squeeze`` runs off its hot path (after publishing a batch's reports).
-        Returns whether there was work. Ticks in between pay for the dead cells' costs only."""
+        Returns whether cells were dropped (none while a dead cell carries a step penalty).
+        Ticks in between pay for the dead cells' costs only."""
         if not self._keys or not self._wants_squeeze():
             return False
-        self._squeeze()
-        return True
+        return self._squeeze()
 
-    def _squeeze(self) -> None:
+    def _squeeze(self) -> bool:
         """Drop the dead cells, the live ones keeping their order: a tick then
         costs the live cells only. Only when every dead cell's penalty is 0:
         a dead cell adds exactly 0 to the scan's running sum and cannot lower
         its minimum at the next pattern's first cell (see ``_advance_numpy``),
-        so every d, s, L comes out bit for bit as with the dead cells there."""
+        so every d, s, L comes out bit for bit as with the dead cells there.
+        Returns whether it dropped them."""
         n = self._n
         dead = self._dead[:n]
         if self._cpen[:n][dead].any():
-            return
+            return False
         live = ~dead
         keep = np.flatnonzero(live)
         self._keep_cells(keep)
@@ -275,6 +276,7 @@ class SpringBank:
         self._start[:p] = (np.cumsum(live) - 1)[self._start[:p]]
         self._n, self._n_dead = len(keep), 0
         self._grid_cache = None
+        return True
 
     def _cells(self, slots: np.ndarray) -> np.ndarray:
         """Cell indices of ``slots``, pattern after pattern."""

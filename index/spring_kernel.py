@@ -125,6 +125,16 @@ def _load() -> None:
         i32 = np.zeros(1, dtype=np.int32)
         k.knn_hits(i.copy(), i32, i.copy(), i.copy(), i.copy(), 1, 1, np.zeros((1, 1), dtype=np.int64), i.copy())
         k.count_motions(i.copy(), i.copy(), i.copy(), i.copy(), i.copy(), 1)
+
+        def ro(a):  # an index shipped zero-copy (a Ray worker's) has read-only arrays: numba's other type
+            a = a.copy()
+            a.flags.writeable = False
+            return a
+
+        pp = np.zeros((1, 1), dtype=np.int64)
+        for g in (i, ro(i)):  # the copy groups: the model's (read-only there) or computed by the matcher
+            k.knn_hits(i.copy(), ro(i32), i.copy(), g, i.copy(), 1, 1, ro(pp), i.copy())
+            k.count_motions(i.copy(), ro(i), i.copy(), g, i.copy(), 1)
         k.best_ends(np.zeros((1, 1, 1)), f.copy(), False, i + 1, np.full((1, 1), np.inf), np.full(1, np.inf))
     except Exception as e:  # ImportError without the extra; anything numba raises: numpy stays
         _error = f"{type(e).__name__}: {e}"

@@ -711,6 +711,8 @@ class StreamMatcher:
         self._x_scale = np.asarray(self.index.scale, dtype=np.float64)
         lim = 0.25 * float(np.finfo(np.float32).max) * float(self._x_scale.min(initial=np.inf))
         self._x_bound = lim - float(np.abs(self._x_offset).max(initial=0.0)) if self._x_scale.size else -1.0
+        if not (np.isfinite(self._x_bound) and np.isfinite(self._x_scale).all()):  # every frame checked then
+            self._x_bound = -1.0
         self._n_hist = 0
         self._times = array("d")
         self._frames = array("q")
@@ -788,8 +790,9 @@ class StreamMatcher:
             idx = np.ascontiguousarray(idx, dtype=np.int64)
             return kern.knn_hits(idx, self._pose_motion, self._motion_n, self._group, self._group_n, cap, per,
                                  self._pose_patterns, self._first_pose)  # fmt: skip
-        if idx.size and idx.min() < 0:  # an approximate search (faiss) pads a short row with -1: no pose
-            idx = idx[idx >= 0]
+        n_poses = self._pose_motion.size
+        if idx.size and (idx.min() < 0 or idx.max() >= n_poses):  # a short row padded with -1 (faiss) or N
+            idx = idx[(idx >= 0) & (idx < n_poses)]
         if cap or per:
             # the first `cap` distinct motions in neighbour order, skipping new motions of a copy group
             # that has `per` candidate motions already (a dict on ~16 ints: cheaper than np.unique)

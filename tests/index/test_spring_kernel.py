@@ -499,3 +499,19 @@ def test_compiled_best_ends_equals_numpys_bit_for_bit(compiled, kernel_mode, cel
     for a, b in zip(got["numpy"], got["numba"]):
         assert np.isfinite(a).all() and len(a) == len(lengths) - 1
         assert a.tobytes() == b.tobytes()
+
+
+def test_housekeeping_says_no_work_while_a_dead_cell_carries_a_penalty():
+    """The squeeze declines when a removed pattern had a step penalty (its dead cells would change
+    the scan): housekeeping then reports no work, and drops the cells once no penalty is left."""
+    rng = np.random.default_rng(3)
+    for pen, want in ((0.5, False), (0.0, True)):
+        bank = SpringBank(2)
+        bank.defer_squeeze = True
+        for k in range(12):
+            bank.add_pattern(k, rng.normal(size=(20, 2)), eps=-1.0, penalty=pen)
+        for k in range(8):
+            bank.remove_pattern(k)
+        n0 = bank._n
+        assert bank.housekeeping() is want
+        assert (bank._n < n0) is want

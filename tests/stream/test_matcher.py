@@ -701,7 +701,7 @@ def test_hits_equal_the_unique_based_reference(synth, cap):
 @pytest.mark.parametrize("cap,per", [(0, 0), (0, 2), (3, 0), (8, 1), (8, 6)])
 def test_compiled_gating_equals_the_python_one(sample_with_copies, cap, per):
     """``_hits`` and ``_count`` compiled (spring_kernel's knn_hits, count_motions) and in Python: the
-    same patterns, order, cells and copy-group counts, with candidates live in some groups and -1 padding."""
+    same patterns, order, cells and copy-group counts, with candidates live in some groups, -1 and N padding."""
     pytest.importorskip("numba", reason="numba not installed (pip install torquematch[fast])")
     if spring_kernel.load() is None:
         pytest.skip(f"the compiled kernel did not load: {spring_kernel.status()['error']}")
@@ -711,7 +711,8 @@ def test_compiled_gating_equals_the_python_one(sample_with_copies, cap, per):
     seen = full = 0
     for trial in range(200):
         keys = rng.integers(0, n_pat, size=int(rng.integers(0, 12))).tolist()
-        idx = rng.integers(-1 if trial % 3 == 0 else 0, n, size=int(rng.choice([1, 4, 16, 40])))
+        # -1 padding, and N (a search's "no pose") in some rows: neither is a pose on both paths
+        idx = rng.integers(-1 if trial % 3 == 0 else 0, n + (trial % 5 == 0), size=int(rng.choice([1, 4, 16, 40])))
         out = {}
         for mode in ("numpy", "numba"):
             old = spring_kernel.set_mode(mode)
