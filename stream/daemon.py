@@ -699,7 +699,12 @@ class Daemon:
                 objs.append(P.decode_raw(data))
             except P.ProtocolError as exc:
                 objs.append(exc)
-        parsed = self._parse_frames(objs)
+        try:
+            parsed = self._parse_frames(objs)
+        except Exception:  # a bug (or a value no check foresaw) costs speed only: every frame parsed alone
+            if self.limiter.allow((None, "parse-traceback")):
+                log.exception("grouping a batch's frames failed; parsing them one by one")
+            parsed = {}
         for i, obj in enumerate(objs):
             if isinstance(obj, P.ProtocolError):
                 self.messages += 1
@@ -725,7 +730,8 @@ class Daemon:
         groups: dict[int, tuple[list[int], list[dict], list[P.Hello]]] = {}
         streams = self.streams
         for i, obj in enumerate(objs):  # once per message: kept to a few dict look-ups
-            if type(obj) is dict and obj.get("type") == "frame":
+            # exact types before any ==: an array in an envelope field would make == an array
+            if type(obj) is dict and type(obj.get("type")) is str and obj["type"] == "frame":
                 sid = obj.get("stream")
                 st = streams.get(sid) if type(sid) is str else None
                 if st is not None:
@@ -770,7 +776,8 @@ class Daemon:
         ``parsed``: the frame already checked and converted (``_parse_frames``)."""
         self.messages += 1
         out = self.housekeeping() if self.clock() >= self._next_housekeeping else []
-        if parsed is not None and obj.get("v") == P.VERSION:
+        v = obj.get("v") if parsed is not None else None
+        if type(v) is int and v == P.VERSION:  # not a bare ==: v may be anything a sender put there
             # a frame parse_frames took (type "frame", the id of a stream opened by a valid hello):
             # the envelope holds, but for the version, checked here; this is every frame of a batch
             sid, mtype = obj["stream"], "frame"
@@ -795,7 +802,8 @@ class Daemon:
                 return out + self._record_start(obj, sid)
             return out + self._record_stop(sid)
         except P.ProtocolError as exc:
-            if isinstance(obj, dict) and obj.get("type") == "hello" and sid is not None and sid not in self.streams \
+            if isinstance(obj, dict) and type(obj.get("type")) is str and obj["type"] == "hello" and sid is not None \
+                    and sid not in self.streams \
                     and exc.code not in ("not_owner", "too_many_streams"):  # fmt: skip
                 d = self._drop(
                     sid, f"its hello was rejected ({exc.code}: {L.clip(exc.message)})", hello=_fingerprint(obj)
@@ -847,8 +855,6 @@ class Daemon:
         old = self.streams.get(sid)
         if old is not None:
             check_owner(old.session, obj, sid, "hello")
-            if old.hello_fp is None:
-                old.hello_fp = _fingerprint(old.hello.raw)
             if old.hello_fp is not None and old.hello_fp == _fingerprint(obj):  # the same hello re-sent
                 old.last_wall_s = self.clock()
                 return []
@@ -871,6 +877,8 @@ class Daemon:
                 raise
             raise P.ProtocolError("bad_skeleton", str(exc), sid) from None
         st.first_wall_s = hello_wall
+        # its bytes now (an in-process caller may change its dict later and send it again)
+        st.hello_fp = _fingerprint(obj)
         self.streams[sid] = st
         d = self.dropping.pop(sid, None)
         log.info("stream %r opened: %d joints, %s", sid, hello.skeleton.n_joints, hello.preset or "explicit skeleton")

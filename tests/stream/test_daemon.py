@@ -138,6 +138,38 @@ def test_a_resent_identical_hello_is_not_parsed_again_but_a_changed_one_is(clips
     assert d.streams["s"] is not st and d.streams["s"].window.config.body_mass_kg == 90.0
 
 
+def test_a_hello_changed_in_place_and_sent_again_is_not_taken_for_the_same(clips):
+    """An in-process caller that changes its hello dict and hands it in again gets the new setup:
+    the re-sent-hello check compares with the bytes of the hello the stream opened with."""
+    d = _daemon()
+    msgs = list(stream_messages([clips[0]], "s"))
+    hello = dict(msgs[0])
+    d.handle_message(hello)
+    hello["body_mass_kg"] = 90.0
+    out = d.handle_message(hello)
+    assert "stream_start" in [r["type"] for r in out]
+    assert d.streams["s"].window.config.body_mass_kg == 90.0
+
+
+@pytest.mark.parametrize("field", ["v", "type", "stream", "session"])
+def test_arrays_in_envelope_fields_are_rejected_without_stopping_the_daemon(clips, field):
+    """A frame (or any message) whose envelope field holds an array, in a batch with frames of the
+    same layout, is rejected and counted; the daemon keeps serving the good stream's frames."""
+    d = _daemon()
+    good = list(stream_messages([clips[0]], "a"))
+    bad = list(stream_messages([clips[1]], "b"))
+    d.handle_batch([P.encode(good[0]), P.encode(bad[0])])
+    n_before = d.streams["a"].frames_in
+    hostile = dict(bad[5], **{field: np.array([1.0, 2.0])})
+    lone = {"v": 1, "type": "frame", "stream": "x", field: np.array([1.0, 2.0])}
+    batch = [P.encode(good[1]), P.encode(bad[1]), P.encode(hostile), P.encode(bad[2]), P.encode(lone)]
+    d.handle_batch(batch)  # must not raise
+    assert d.streams["a"].frames_in == n_before + 1
+    assert sum(d.error_totals.values()) >= 2  # the hostile frame and the lone message, each counted
+    d.handle_batch([P.encode(m) for m in good[2:6]])
+    assert d.streams["a"].frames_in == n_before + 5
+
+
 def test_features_through_zeromq_equal_offline_batch(clips):
     """replay -> ZeroMQ -> daemon -> PUB 'features' reports == batch_features."""
     d = _daemon(debug_features=True)
