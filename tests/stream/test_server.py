@@ -386,9 +386,23 @@ def test_the_matchers_housekeeping_runs_after_the_batch_is_published(sample_dir)
             for m in msgs:
                 push.send(P.encode(m))
             _serve(server, len(msgs))
+            deferring = daemon.streams["s"].matcher.defer_housekeeping
         finally:
             push.close(0)
     runs = [i for i, e in enumerate(events) if e == "s"]
-    assert daemon.streams["s"].matcher.defer_housekeeping
+    assert deferring
+    # closed, the Server hands the daemon back as it found it: nothing deferred, nobody to run it
+    assert not daemon.defer_housekeeping and not daemon.streams["s"].matcher.defer_housekeeping
     assert 0 < len(runs) <= daemon.timings.batches
     assert all(events[i - 1] == "out" for i in runs)  # each right after its batch's reports went out
+
+
+def test_housekeeping_is_deferred_under_a_live_feed_too():
+    """serve --physics / --http wrap the Daemon in a LiveFeed: the deferring is set on the Daemon
+    itself (the wrapper's attribute would be read by nobody), and undone when the Server closes."""
+    from torquematch.stream.physics_feed import LiveFeed
+
+    daemon = Daemon(FakeIndex(), matcher_factory=_HousekeepingMatcher)
+    with Server(LiveFeed(daemon, physics=True), LOOPBACK, LOOPBACK):
+        assert daemon.defer_housekeeping
+    assert not daemon.defer_housekeeping
