@@ -587,7 +587,7 @@ def test_messages_handed_in_by_more_join_the_batch_with_the_same_reports(sample_
     assert any(pendings) and not all(pendings)  # told whether feature frames wait to be computed
 
 
-def test_deferred_housekeeping_after_each_batch_gives_the_same_reports(sample_index, clips, sample_dir):
+def test_deferred_housekeeping_after_each_batch_gives_the_same_reports(sample_index, clips, sample_dir, monkeypatch):
     """The Server's way (``defer_housekeeping``: the matchers' housekeeping held back until
     ``after_batch``, run once the batch's reports are out) gives every stream the same reports
     as the matchers' own housekeeping inside push (the real matcher, a hostile stream in the mix)."""
@@ -601,7 +601,14 @@ def test_deferred_housekeeping_after_each_batch_gives_the_same_reports(sample_in
     mixed = []
     for i in range(max(map(len, streams))):
         mixed += [s[i] for s in streams if i < len(s)]
+    from torquematch.index.spring import SpringBank
+
+    # squeezes due often on this small index (both runs): a squeeze changes no bit, so reports stay equal
+    monkeypatch.setattr(SpringBank, "_wants_squeeze", lambda self: self._n_dead >= 4)
     ref = _in_batches(Daemon(sample_index, clock=lambda: 0.0), mixed)
+    did: list[bool] = []  # what each deferred housekeeping call returned: whether it dropped cells
+    real = StreamMatcher.housekeeping
+    monkeypatch.setattr(StreamMatcher, "housekeeping", lambda self: did.append(real(self)) or did[-1])
     d = Daemon(sample_index, clock=lambda: 0.0)
     d.defer_housekeeping = True
     runs = []
@@ -618,6 +625,7 @@ def test_deferred_housekeeping_after_each_batch_gives_the_same_reports(sample_in
     for sid in [f"s{i}" for i in range(4)] + ["b"]:
         assert _reports_of(out, sid) == _reports_of(ref, sid)
     assert max(runs) >= 4 and all(st.matcher.defer_housekeeping for st in d.streams.values())
+    assert any(did)  # the held-back squeeze really ran, after its batch
 
 
 def test_frame_layout_numbers_group_equal_layouts_and_stay_unique():
