@@ -31,7 +31,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-__all__ = ["expand", "search", "tree_query", "warm"]
+__all__ = ["expand", "search", "warm"]
 
 
 @njit(cache=True, nogil=True, inline="always")
@@ -204,43 +204,6 @@ def _work(cap, kmax, leafmax):  # pragma: no cover - compiled
     )
 
 
-@njit(cache=True, nogil=True)
-def tree_query(
-    tcols, tidx, sdim, split, less, greater, lo, hi, blo, bhi, mins, maxes, leafmax, q, epsfac, ub2, out
-):  # pragma: no cover - compiled
-    # cKDTree.query(q, k=kmax, eps, distance_upper_bound)'s point numbers, each row's set (in heap
-    # order, not sorted): q (n, D) float64, out (n, kmax) int64 (len(tidx): none)
-    kmax = out.shape[1]
-    cap = 256
-    w = _work(cap, kmax, leafmax)
-    for j in range(len(q)):
-        while (
-            _tree_row(
-                q[j],
-                tcols,
-                tidx,
-                sdim,
-                split,
-                less,
-                greater,
-                lo,
-                hi,
-                blo,
-                bhi,
-                mins,
-                maxes,
-                kmax,
-                epsfac,
-                ub2,
-                w,
-                out[j],
-            )
-            < 0
-        ):
-            cap *= 4
-            w = _work(cap, kmax, leafmax)
-
-
 @njit(cache=True, nogil=True, inline="always")
 def _rerank_row(grouped, qj, groups, start, order, bound2, bd, bi):  # pragma: no cover - compiled
     # the k = len(bd) best members of the groups (m,) (>= R or < 0: none) of query qj, by (d2, pose)
@@ -316,7 +279,8 @@ def search(
     d2_out,
     idx_out,
 ):  # pragma: no cover - compiled
-    # tree_query's kmax centres of each row of q, then expand's re-rank of their groups' members
+    # the kmax centres cKDTree.query(q, k=kmax, eps, distance_upper_bound) finds for each row of q
+    # (_tree_row), then expand's re-rank of their groups' members
     # (the centres' numbers are the group numbers): the default cover query in one call
     cap = 256
     w = _work(cap, kmax, leafmax)
@@ -362,4 +326,3 @@ def warm() -> None:
         g = np.zeros((1, 1), pose_dt)
         expand(g, np.zeros((1, 1)), i[None], np.array([0, 1]), i, np.inf, np.zeros((1, 1)), i[None].copy())
         search(*t, 1, 1.0, np.inf, g, np.zeros((1, 1)), np.array([0, 1]), i, np.inf, np.zeros((1, 1)), i[None].copy())
-        tree_query(*t, np.zeros((1, 1)), 1.0, np.inf, i[None].copy())

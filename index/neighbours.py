@@ -540,7 +540,7 @@ def cover_kernel() -> Any:
 
 def flat_tree(tree: Any, points: np.ndarray) -> tuple:
     """scipy cKDTree ``tree`` (over ``points`` (R, D), the array it was built from) as the flat
-    arrays of ``_cover_jit.search`` / ``tree_query``, which walk this very tree as cKDTree's
+    arrays of ``_cover_jit.search``, which walks this very tree as cKDTree's
     ``query`` does (same nodes visited, same neighbours, bit for bit):
 
     (tcols, tidx, sdim, split, less, greater, lo, hi, blo, bhi, mins, maxes, leafmax): the points

@@ -372,9 +372,10 @@ def test_cover_compiled_rerank_equals_numpy_bit_for_bit(refine):
 
 @pytest.mark.parametrize("leafsize", [2, 16])
 def test_compiled_tree_search_returns_ckdtrees_neighbours(leafsize):
-    """``_cover_jit.tree_query`` over ``flat_tree`` walks cKDTree's own tree as its query does: the
-    same neighbour set for every row, at eps 0 and > 0, with an upper bound, and on heavy ties
-    (repeated and rounded points: the same heap, so the same one of equal points is kept)."""
+    """``_cover_jit.search``'s tree walk over ``flat_tree`` walks cKDTree's own tree as its query does:
+    the same neighbour set for every row, at eps 0 and > 0, with an upper bound, and on heavy ties
+    (repeated and rounded points: the same heap, so the same one of equal points is kept). Every
+    point is its own group, and all kmax centres found are kept: the re-rank returns the walk's set."""
     pytest.importorskip("numba")
     from scipy.spatial import cKDTree
 
@@ -387,10 +388,15 @@ def test_compiled_tree_search_returns_ckdtrees_neighbours(leafsize):
     for pts, qq in ((x.astype(np.float64), q), (x, q), (tied, np.round(rng.normal(size=(400, 5)), 1))):
         tree = cKDTree(np.asarray(pts, dtype=np.float64), leafsize=leafsize, balanced_tree=False)
         flat = neighbours.flat_tree(tree, pts)
+        n = len(pts)
+        singles = (np.ascontiguousarray(pts), np.arange(n + 1), np.arange(n))  # grouped rows, start, order
         for kmax, eps, ub in ((1, 0.0, np.inf), (16, 0.0, np.inf), (32, 1.0, np.inf), (40, 2.0, 1.5)):
             _, want = tree.query(qq, k=list(range(1, kmax + 1)), eps=eps, distance_upper_bound=ub)
+            d2 = np.empty((len(qq), kmax))
             got = np.empty((len(qq), kmax), dtype=np.int64)
-            _cover_jit.tree_query(*flat, np.ascontiguousarray(qq), 1.0 / (1.0 + eps) ** 2, ub * ub, got)
+            _cover_jit.search(*flat, kmax, 1.0 / (1.0 + eps) ** 2, ub * ub, singles[0], np.ascontiguousarray(qq),
+                              singles[1], singles[2], np.inf, d2, got)  # fmt: skip
+            got[got < 0] = n  # none found: -1 here, cKDTree's n
             for a, b in zip(want, got):
                 assert np.array_equal(np.sort(a), np.sort(b))
 
