@@ -568,6 +568,15 @@ class Daemon:
                 if self.limiter.allow((None, "housekeeping-traceback")):
                     log.exception("matcher housekeeping failed")
 
+    def stop_deferring(self) -> None:
+        """``after_batch`` once more, then no more deferring: each matcher's push does its own
+        housekeeping again (the Server, closing, hands the daemon back as it found it)."""
+        self.after_batch()
+        self.defer_housekeeping = False
+        for st in self.streams.values():
+            if getattr(st.matcher, "defer_housekeeping", False):
+                st.matcher.defer_housekeeping = False
+
     @staticmethod
     def _open_set(reports: list[dict], matcher: Any) -> list[dict]:
         """``best`` reports get an explicit open-set state: each candidate's

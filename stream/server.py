@@ -197,6 +197,7 @@ class Server:
         self.gc_policy = GcPolicy(settings.gc_mode)
         # in process: the matchers' housekeeping that no report needs runs after a batch is published
         self._after_batch: Callable[[], None] | None = None
+        self._deferring: Any = None  # the Daemon whose housekeeping waits for _after_batch
         core = getattr(daemon, "daemon", daemon)  # a LiveFeed (--physics, --http) wraps the Daemon
         if getattr(self.executor, "daemon", None) is daemon and hasattr(core, "after_batch"):
             core.defer_housekeeping = True
@@ -536,13 +537,8 @@ class Server:
         """Stop the receivers and close every socket and the context."""
         self._stop_receivers()
         self._stop_worker(0.0)
-        if self._after_batch is not None:  # the daemon may serve on without this loop: no deferring then
-            self._after_batch()  # what the last batch held back
-            core = self._deferring
-            core.defer_housekeeping = False
-            for st in list(getattr(core, "streams", {}).values()):
-                if getattr(st.matcher, "defer_housekeeping", False):
-                    st.matcher.defer_housekeeping = False
+        if self._deferring is not None:  # the daemon may serve on without this loop: no deferring then
+            self._deferring.stop_deferring()
         if self.gc_timer is not None:
             self.gc_timer.uninstall()
         for s in self._thread_socks:
