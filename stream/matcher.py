@@ -704,14 +704,14 @@ class StreamMatcher:
         hist_s = cfg.history_s if cfg.history_s is not None else 2.5 * longest / self.rate_hz
         self._hist_len = max(1, int(round(hist_s * self.rate_hz)))
         self._hist = np.zeros((self._hist_len, self.index.n_dims))
-        # push's fast scaling (_scale_fast): the index's scaling, and a bound on |raw features| under which
-        # (x - offset) / scale stays below a quarter of float32's largest value (no overflow, no rounding to inf)
+        # push's fast path (_scale_fast): a bound on |raw features| under which the index's (x - offset) / scale
+        # stays below a quarter of float32's largest value (no overflow, no rounding to inf)
         self._x_shape = (self.index.n_dims,)
-        self._x_offset = np.asarray(self.index.offset, dtype=np.float64)
-        self._x_scale = np.asarray(self.index.scale, dtype=np.float64)
-        lim = 0.25 * float(np.finfo(np.float32).max) * float(self._x_scale.min(initial=np.inf))
-        self._x_bound = lim - float(np.abs(self._x_offset).max(initial=0.0)) if self._x_scale.size else -1.0
-        if not (np.isfinite(self._x_bound) and np.isfinite(self._x_scale).all()):  # every frame checked then
+        x_offset = np.asarray(self.index.offset, dtype=np.float64)
+        x_scale = np.asarray(self.index.scale, dtype=np.float64)
+        lim = 0.25 * float(np.finfo(np.float32).max) * float(x_scale.min(initial=np.inf))
+        self._x_bound = lim - float(np.abs(x_offset).max(initial=0.0)) if x_scale.size else -1.0
+        if not (np.isfinite(self._x_bound) and np.isfinite(x_scale).all()):  # every frame checked then
             self._x_bound = -1.0
         self._n_hist = 0
         self._times = array("d")
@@ -1158,7 +1158,7 @@ class StreamMatcher:
         errstate per frame. Under the bound nothing overflows, in float64 nor in the float32 cast."""
         if x_raw.shape != self._x_shape or not float(np.abs(x_raw).max()) <= self._x_bound:
             return None  # a NaN fails the comparison too
-        return ((x_raw - self._x_offset) / self._x_scale).astype(np.float32).astype(np.float64)
+        return self.index.scale_features(x_raw).astype(np.float64)  # the index's one scaling (~1 us more)
 
     @staticmethod
     def _prev_rows(matchers: list[StreamMatcher]) -> np.ndarray | None:
