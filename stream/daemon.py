@@ -112,8 +112,8 @@ class StreamState:
     #: the daemon's number for protocol.frame_layout_key of the hello (equal keys, one number), once a
     #: batch needed it: a batch groups its frames by it without hashing the key's tuple per frame
     frame_key: int | None = None
-    #: ``_fingerprint`` of the hello that opened the stream, once a re-sent hello needed it: a sender
-    #: re-sends its hello every second, and the same bytes need no second parse_hello (~0.5 ms)
+    #: ``_fingerprint`` of the hello that opened the stream (taken then: a caller may change its dict
+    #: later): a sender re-sends its hello every second, and the same bytes need no second parse_hello
     hello_fp: bytes | None = None
 
 
