@@ -24,6 +24,12 @@ checked bit for bit against cKDTree's returned distances). So it returns the
 same centres as ``cKDTree.query`` (ties and all: the same heap), without the
 Python call, the k list, the result arrays or the group numbers' round trip
 (tests/index/test_neighbours.py compares the two on real and tied data).
+
+``balls`` and ``claim`` are ``neighbours.cover_poses``'s greedy cover compiled: ``balls`` asks
+that same tree walk (``_tree_row``, eps 0, over the tree of all the poses) for each pose's ``cap``
+nearest within the radius, as cKDTree's ``query`` answers it (the same poses, ties and all), and
+``claim`` walks a batch of them in the cover's order as the Python loop does. ``balls`` holds no
+interpreter lock, so a batch's queries run in several threads.
 """
 
 from __future__ import annotations
@@ -31,7 +37,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-__all__ = ["expand", "search", "warm"]
+__all__ = ["balls", "claim", "expand", "search", "warm"]
 
 
 @njit(cache=True, nogil=True, inline="always")
@@ -72,12 +78,13 @@ def _heap_remove(pri, ref, n):  # pragma: no cover - compiled
 
 @njit(cache=True, nogil=True)
 def _tree_row(
-    x, tcols, tidx, sdim, split, less, greater, lo, hi, blo, bhi, mins, maxes, kmax, epsfac, ub2, w, out
+    x, tcols, tidx, sdim, split, less, greater, lo, hi, blo, bhi, mins, maxes, kmax, epsfac, ub2, w, out, prune=False
 ):  # pragma: no cover - compiled
     # cKDTree.query of one point x (D,) for its kmax nearest with eps (epsfac = 1 / (1 + eps)^2)
     # and squared upper bound ub2, over the flattened tree (neighbours.flat_tree). Writes the point
     # numbers found into out (kmax,) (len(tidx): none) and returns how many, or -1 when the work
-    # arrays w were too small (the caller grows them and asks again).
+    # arrays w were too small (the caller grows them and asks again). prune: a leaf whose points all
+    # have a partial sum already >= the bound is left after those columns (_leaf_dists_below).
     #
     # cKDTree keeps per queued node its D per-side squared distances and copies them into every
     # far child; here a queued node is only (min distance, node): the one side a split changes is
@@ -99,7 +106,11 @@ def _tree_row(
         if sdim[nd] == -1:
             a = lo[nd]
             npt = hi[nd] - a
-            _leaf_dists(tcols, a * n_dim, npt, x, acc)
+            if prune:
+                if not _leaf_dists_below(tcols, a * n_dim, npt, x, acc, ub):
+                    npt = 0  # no point of the leaf can enter
+            else:
+                _leaf_dists(tcols, a * n_dim, npt, x, acc)
             for p in range(npt):
                 d = acc[4, p]
                 if d < ub:
@@ -191,6 +202,54 @@ def _leaf_dists(tcols, base, npt, x, acc):  # pragma: no cover - compiled
             t = np.float64(tcols[o + p]) - xc
             acc[4, p] += t * t
         c += 1
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _leaf_dists_below(tcols, base, npt, x, acc, ub):  # pragma: no cover - compiled
+    # _leaf_dists (the same sums in the same order), but after each step of four columns it stops,
+    # returning False, when every point's partial sum is already >= ub: sums of squares in floating
+    # point only grow as terms are added (rounding is monotonic), so none of them can end < ub and
+    # enter the neighbour heap; True: acc[4, :npt] holds the leaf's distances, as _leaf_dists leaves it
+    n_dim = len(x)
+    for p in range(npt):
+        acc[0, p] = 0.0
+        acc[1, p] = 0.0
+        acc[2, p] = 0.0
+        acc[3, p] = 0.0
+    c = 0
+    while c + 4 <= n_dim:
+        o = base + c * npt
+        x0 = x[c]
+        x1 = x[c + 1]
+        x2 = x[c + 2]
+        x3 = x[c + 3]
+        for p in range(npt):
+            t0 = np.float64(tcols[o + p]) - x0
+            t1 = np.float64(tcols[o + npt + p]) - x1
+            t2 = np.float64(tcols[o + 2 * npt + p]) - x2
+            t3 = np.float64(tcols[o + 3 * npt + p]) - x3
+            acc[0, p] += t0 * t0
+            acc[1, p] += t1 * t1
+            acc[2, p] += t2 * t2
+            acc[3, p] += t3 * t3
+        c += 4
+        live = False
+        for p in range(npt):
+            if acc[0, p] + acc[1, p] + acc[2, p] + acc[3, p] < ub:  # summed as the total is
+                live = True
+                break
+        if not live:
+            return False
+    for p in range(npt):
+        acc[4, p] = acc[0, p] + acc[1, p] + acc[2, p] + acc[3, p]
+    while c < n_dim:
+        o = base + c * npt
+        xc = x[c]
+        for p in range(npt):
+            t = np.float64(tcols[o + p]) - xc
+            acc[4, p] += t * t
+        c += 1
+    return True
 
 
 @njit(cache=True, nogil=True)
@@ -312,6 +371,48 @@ def search(
             cap *= 4
             w = _work(cap, kmax, leafmax)
         _rerank_row(grouped, q[j], groups, start, order, bound2, d2_out[j], idx_out[j])
+
+
+@njit(cache=True, nogil=True)
+def balls(
+    x, rows, tcols, tidx, sdim, split, less, greater, lo, hi, blo, bhi, mins, maxes, leafmax, ub2, nb_out, n_out
+):  # pragma: no cover - compiled
+    # for each pose rows[j] of x (N, D): the poses cKDTree.query(x[rows[j]], k=cap,
+    # distance_upper_bound=sqrt(ub2)) finds over the tree of x (flat_tree), into nb_out[j, :n_out[j]]
+    # (nb_out (n, cap) int64, in the neighbour heap's order: the caller needs the set only)
+    cap = nb_out.shape[1]
+    qcap = 256
+    w = _work(qcap, cap, leafmax)
+    q = np.empty(x.shape[1])
+    for j in range(len(rows)):
+        for c in range(len(q)):
+            q[c] = x[rows[j], c]  # float64, as cKDTree converts its queries
+        nn = _tree_row(q, tcols, tidx, sdim, split, less, greater, lo, hi, blo, bhi, mins, maxes, cap, 1.0, ub2, w,
+                       nb_out[j], True)  # fmt: skip
+        while nn < 0:  # the node heap was too small: grow it and ask again
+            qcap *= 4
+            w = _work(qcap, cap, leafmax)
+            nn = _tree_row(q, tcols, tidx, sdim, split, less, greater, lo, hi, blo, bhi, mins, maxes, cap, 1.0, ub2,
+                           w, nb_out[j], True)  # fmt: skip
+        n_out[j] = nn
+
+
+@njit(cache=True, nogil=True)
+def claim(rows, nb, cnt, rep_of, reps, n_reps):  # pragma: no cover - compiled
+    # the greedy cover's walk over a batch: pose rows[j], when still uncovered, becomes group
+    # n_reps with its uncovered neighbours nb[j, :cnt[j]] (balls); returns the new group count
+    for j in range(len(rows)):
+        i = rows[j]
+        if rep_of[i] >= 0:
+            continue
+        for a in range(cnt[j]):
+            p = nb[j, a]
+            if rep_of[p] < 0:
+                rep_of[p] = n_reps
+        rep_of[i] = n_reps  # itself, also when rounding put it just outside its own ball
+        reps[n_reps] = i
+        n_reps += 1
+    return n_reps
 
 
 def warm() -> None:

@@ -60,6 +60,7 @@ docs/retrieval.md "Candidate search at scale" has the measurements
 from __future__ import annotations
 
 import functools
+import os
 from collections.abc import Callable
 from typing import Any, Protocol
 
@@ -429,12 +430,114 @@ def cover_centers(features: np.ndarray, rep_of: np.ndarray, n_groups: int) -> np
     return np.asarray(m @ x, dtype=np.float64)
 
 
+#: Threads of the greedy cover's tree queries (``cover_poses``; capped at the machine's cores):
+#: a build runs the cover alone, after the per-file work and the calibration.
+COVER_WORKERS = 2
+#: Poses whose balls one round of the greedy cover asks for at once (walked one by one after).
+_COVER_BATCH = 256
+
+
+def _cover_build_kernel() -> Any:
+    """The compiled greedy cover (``_cover_jit``: ``balls``, ``claim``) or None: numpy. Unlike a
+    live query, a cover is seconds of work, so in "auto" mode this waits for the kernel's load
+    (in a build the calibration has loaded it already)."""
+    from . import spring_kernel
+
+    if spring_kernel.mode() == "numpy":
+        return None
+    spring_kernel.load()
+    return spring_kernel.cover()
+
+
+def _next_batch(rep_of: np.ndarray, order: np.ndarray, pos: int) -> tuple[np.ndarray, int]:
+    """The next ``_COVER_BATCH`` poses of ``order`` from ``pos`` on that are not covered yet (read
+    from a window 8 times as long) and the position after the window's last one used."""
+    window = order[pos : pos + 8 * _COVER_BATCH]
+    free = np.flatnonzero(rep_of[window] < 0)[:_COVER_BATCH]
+    pos += int(free[-1]) + 1 if len(free) == _COVER_BATCH else len(window)
+    return window[free], pos
+
+
+def _greedy_numpy(
+    tree: Any, x: np.ndarray, order: np.ndarray, cap: int, radius: float, workers: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """``cover_poses``'s greedy cover with cKDTree's ``query`` (the reference): (reps, rep_of)."""
+    n = len(x)
+    rep_of = np.full(n, -1, dtype=np.int64)
+    reps: list[int] = []
+    ks = [i + 1 for i in range(cap)]
+    pos = 0
+    while pos < n:
+        # The next uncovered poses in the order, their balls asked in one tree call; walked one by
+        # one below, a pose an earlier one of the batch covered is skipped (same result as one at a time).
+        todo, pos = _next_batch(rep_of, order, pos)
+        if not len(todo):
+            continue
+        d, nb = tree.query(x[todo], k=ks, distance_upper_bound=radius, workers=workers)
+        for i, di, ni in zip(todo.tolist(), d, nb):
+            if rep_of[i] >= 0:
+                continue
+            ni = ni[np.isfinite(di)]
+            ni = ni[rep_of[ni] < 0]
+            rep_of[ni] = len(reps)
+            rep_of[i] = len(reps)  # itself, also when rounding put it just outside its own ball
+            reps.append(i)
+    return np.asarray(reps, dtype=np.int64), rep_of
+
+
+def _greedy_compiled(
+    kern: Any, tree: Any, x: np.ndarray, order: np.ndarray, cap: int, radius: float, workers: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """``_greedy_numpy`` compiled: the same batches, each one's balls asked from ``kern.balls`` (the
+    batch split between ``workers`` threads: it holds no interpreter lock) and walked by
+    ``kern.claim``. The same (reps, rep_of), bit for bit."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    n = len(x)
+    flat = flat_tree(tree, x)
+    pts = np.ascontiguousarray(x)
+    ub2 = radius * radius  # cKDTree squares its distance_upper_bound so (p = 2)
+    rep_of = np.full(n, -1, dtype=np.int64)
+    reps = np.empty(n, dtype=np.int64)
+    nb = np.empty((_COVER_BATCH, cap), dtype=np.int64)
+    cnt = np.empty(_COVER_BATCH, dtype=np.int64)
+    n_reps, pos = 0, 0
+
+    def run(todo: np.ndarray, a: int, b: int) -> None:
+        kern.balls(pts, todo[a:b], *flat, ub2, nb[a:b], cnt[a:b])
+
+    with ThreadPoolExecutor(max_workers=workers) if workers > 1 else _no_pool() as pool:
+        while pos < n:
+            todo, pos = _next_batch(rep_of, order, pos)
+            if not len(todo):
+                continue
+            if pool is None or len(todo) < 2 * workers:
+                run(todo, 0, len(todo))
+            else:
+                cuts = np.linspace(0, len(todo), workers + 1).astype(int)
+                for f in [pool.submit(run, todo, a, b) for a, b in zip(cuts[:-1], cuts[1:])]:
+                    f.result()
+            n_reps = kern.claim(todo, nb, cnt, rep_of, reps, n_reps)
+    return reps[:n_reps].copy(), rep_of
+
+
+class _no_pool:
+    """``with`` stand-in for a pool of one thread: the caller runs the work itself."""
+
+    def __enter__(self) -> None:
+        return None
+
+    def __exit__(self, *exc: Any) -> None:
+        return None
+
+
 def cover_poses(
     features: np.ndarray,
     radius: float = COVER_RADIUS,
     cap: int = COVER_CAP,
     seed: int = 0,
     refine: int = COVER_REFINE,
+    workers: int = COVER_WORKERS,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Group the poses for the two-level search: (reps (R,) int64 pose indices, rep_of (N,) int64).
 
@@ -454,37 +557,25 @@ def cover_poses(
     a query hold more of its true neighbours (docs/retrieval.md 5b.3). The radius
     then holds only before refining; the cap holds after it too (a group over it,
     e.g. the copies of one repeated pose, is split into chunks of ``cap``); each
-    group's representative becomes its member nearest the group mean."""
+    group's representative becomes its member nearest the group mean.
+
+    The greedy cover's tree queries run in ``workers`` threads (at most the machine's cores),
+    compiled when numba is there (the ``fast`` extra: ``_cover_jit.balls`` walks cKDTree's own
+    tree as its query does, ``claim`` the batch; about twice as fast per thread), else cKDTree's
+    own ``query``: the same cover, bit for bit, either way and for any ``workers``."""
     from scipy.spatial import cKDTree
 
     x = np.asarray(features)
     n = len(x)
     tree = cKDTree(x, leafsize=KD_LEAFSIZE, balanced_tree=False)
-    rep_of = np.full(n, -1, dtype=np.int64)
-    reps: list[int] = []
     cap = int(max(1, min(cap, n)))
-    ks = [i + 1 for i in range(cap)]
     order = np.random.default_rng(seed).permutation(n)
-    pos, batch = 0, 256
-    while pos < n:
-        # The next uncovered poses in the order, their balls asked in one tree call; walked one by
-        # one below, a pose an earlier one of the batch covered is skipped (same result as one at a time).
-        window = order[pos : pos + 8 * batch]
-        free = np.flatnonzero(rep_of[window] < 0)[:batch]
-        pos += int(free[-1]) + 1 if len(free) == batch else len(window)
-        if not len(free):
-            continue
-        todo = window[free]
-        d, nb = tree.query(x[todo], k=ks, distance_upper_bound=float(radius))
-        for i, di, ni in zip(todo.tolist(), d, nb):
-            if rep_of[i] >= 0:
-                continue
-            ni = ni[np.isfinite(di)]
-            ni = ni[rep_of[ni] < 0]
-            rep_of[ni] = len(reps)
-            rep_of[i] = len(reps)  # itself, also when rounding put it just outside its own ball
-            reps.append(i)
-    rep_arr = np.asarray(reps, dtype=np.int64)
+    workers = int(max(1, min(workers, os.cpu_count() or 1)))
+    kern = _cover_build_kernel() if n else None
+    if kern is not None:
+        rep_arr, rep_of = _greedy_compiled(kern, tree, x, order, cap, float(radius), workers)
+    else:
+        rep_arr, rep_of = _greedy_numpy(tree, x, order, cap, float(radius), workers)
     if refine <= 0 or n == 0:
         return rep_arr, rep_of
     del tree

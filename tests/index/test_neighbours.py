@@ -555,3 +555,64 @@ def test_refined_cover_keeps_the_cap_on_repeated_poses():
     d, i = s.query(x[:5].astype(np.float64), 16, certify=True)
     exact = neighbours.build(x, "exact").query(x[:5].astype(np.float64), 16)
     np.testing.assert_allclose(d, exact[0], rtol=1e-6, atol=1e-6)
+
+
+def _covers_by_mode(x: np.ndarray, **kw) -> dict:
+    """``cover_poses(x, **kw)`` in "numpy" mode (cKDTree's query, one and two threads) and in
+    "numba" mode (the compiled greedy cover, one and two threads)."""
+    from torquematch.index import spring_kernel
+
+    old = spring_kernel.mode()
+    out = {}
+    try:
+        for mode in ("numpy", "numba"):
+            spring_kernel.set_mode(mode)
+            assert (neighbours._cover_build_kernel() is not None) == (mode == "numba")
+            for workers in (1, 2):
+                out[mode, workers] = neighbours.cover_poses(x, workers=workers, **kw)
+    finally:
+        spring_kernel.set_mode(old)
+    return out
+
+
+def _assert_same_covers(out: dict) -> None:
+    want = out["numpy", 1]
+    neighbours.check_cover(*want, len(want[1]))
+    for key, (reps, rep_of) in out.items():
+        assert reps.dtype == rep_of.dtype == np.int64, key
+        np.testing.assert_array_equal(reps, want[0], err_msg=str(key))
+        np.testing.assert_array_equal(rep_of, want[1], err_msg=str(key))
+
+
+@pytest.mark.parametrize("refine", [0, 2])
+def test_cover_poses_compiled_equals_numpy_on_ties(refine):
+    """The compiled greedy cover (``_cover_jit.balls`` + ``claim``) gives cKDTree's cover bit for
+    bit, in one thread or two: on near-duplicate walks, on 40 exact copies of some poses (more than
+    ``cap`` at distance 0: which ``cap`` of them a ball takes is the neighbour heap's choice) and on
+    rounded points (many equal distances, some exactly at the radius)."""
+    pytest.importorskip("numba")
+    x, _ = _dup_data()
+    copies = np.vstack([x] + [x[:50]] * 40)
+    rounded = np.round(np.random.default_rng(5).normal(size=(3000, 5)), 1).astype(np.float32)
+    for pts, radius, cap in ((x, 0.5, 8), (copies, 0.5, 32), (rounded, 0.5, 16), (rounded.astype(np.float64), 1.0, 4)):
+        out = _covers_by_mode(pts, radius=radius, cap=cap, refine=refine)
+        _assert_same_covers(out)
+    assert np.bincount(out["numba", 2][1]).max() > 1  # the balls did group poses
+
+
+def test_cover_poses_compiled_equals_numpy_on_real_poses(shared_data):
+    """The same on real T30 poses: HDM05 clips of two actors and a mirrored-like copy of a third of
+    them with their frames reversed (exact duplicates, another order), the default radius and cap."""
+    pytest.importorskip("numba")
+    from torquematch.index.features import FeatureConfig, batch_features
+    from torquematch.index.io import load_motion
+    from torquematch.index.store import TorqueIndex
+
+    cfg = FeatureConfig(feature_set="T30")
+    files = sorted((shared_data / "hdm05").glob("HDM_b*.amc"))[::3]
+    feats = [batch_features(load_motion(p), cfg) for p in files]
+    feats += [f[::-1] for f in feats[::3]]
+    index = TorqueIndex.from_features(feats, [dict(name=str(i), n_frames=len(f)) for i, f in enumerate(feats)], cfg)
+    out = _covers_by_mode(index.scaled, radius=neighbours.COVER_RADIUS, cap=neighbours.COVER_CAP, seed=0, refine=0)
+    _assert_same_covers(out)
+    assert len(out["numba", 1][0]) < index.n_poses / 2
