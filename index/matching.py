@@ -244,6 +244,33 @@ def pose_pattern_table(
     return table
 
 
+#: Rows per block of ``build_patterns``' spread pass: its float64 work arrays stay a few MB, reused
+#: from block to block (first-touched memory is slow on the build machines: ~0.3 s per 100 MB).
+_SPREAD_ROWS = 1 << 14
+
+
+def _prefix_sums(y: np.ndarray, at: np.ndarray) -> np.ndarray:
+    """(len(at), D) float64: the float64 sum of rows ``y[:k]`` for each k of ``at`` (0 <= k <= N),
+    bit for bit ``np.concatenate([zeros, np.cumsum(y.astype(float64), axis=0)])[at]``: one
+    sequential pass over ``y`` in blocks, each block's running sum started from the previous one's
+    last row (the same additions in the same order), only the rows asked for kept."""
+    at = np.asarray(at, dtype=np.int64)
+    out = np.zeros((len(at), y.shape[1]))  # k = 0: the empty sum
+    order = np.argsort(at, kind="stable")
+    sorted_at = at[order]
+    carry = None
+    for a in range(0, len(y), _SPREAD_ROWS):
+        block = y[a : a + _SPREAD_ROWS].astype(np.float64)
+        if carry is not None:
+            block[0] += carry
+        np.cumsum(block, axis=0, out=block)  # block[i] = the sum of rows [0, a + i]
+        carry = block[-1]
+        lo = int(np.searchsorted(sorted_at, a + 1, side="left"))  # the k in (a, a + len(block)]
+        hi = int(np.searchsorted(sorted_at, a + len(block), side="right"))
+        out[order[lo:hi]] = block[sorted_at[lo:hi] - a - 1]
+    return out
+
+
 def build_patterns(index: TorqueIndex, max_frames: int, window_frames: int, overlap: float) -> PatternSet:
     """Split the index's motions into SPRING patterns (see module doc)."""
     hop = max(1, int(round(window_frames * (1.0 - overlap))))
@@ -264,18 +291,18 @@ def build_patterns(index: TorqueIndex, max_frames: int, window_frames: int, over
     motion = np.asarray(motion, dtype=np.int64)
     offset = np.asarray(offset, dtype=np.int64)
     length = np.asarray(length, dtype=np.int64)
-    # spread per pattern: segment sums over the flat pose order, no loop over patterns
-    y = index.scaled.astype(np.float64)
+    # spread per pattern: segment sums over the flat pose order, no loop over patterns; in blocks of
+    # rows, so no float64 copy of every pose (nor of every pattern's frames) is ever held
+    y = index.scaled
     starts = index.motion_start[motion] + offset
-    cum = np.concatenate([np.zeros((1, y.shape[1])), np.cumsum(y, axis=0)])
-    centroid = (cum[starts + length] - cum[starts]) / length[:, None]
+    cum = _prefix_sums(y, np.concatenate([starts, starts + length]))
+    centroid = (cum[len(motion) :] - cum[: len(motion)]) / length[:, None]
     pid = np.repeat(np.arange(len(motion)), length)
-    rows = (
-        np.concatenate([np.arange(a, a + m) for a, m in zip(starts.tolist(), length.tolist())])
-        if len(motion)
-        else np.zeros(0, dtype=np.int64)
-    )
-    dist = np.linalg.norm(y[rows] - centroid[pid], axis=1)
+    rows = np.repeat(starts - (np.cumsum(length) - length), length) + np.arange(len(pid))
+    dist = np.empty(len(pid))
+    for a in range(0, len(pid), _SPREAD_ROWS):
+        b = a + _SPREAD_ROWS
+        dist[a:b] = np.linalg.norm(y[rows[a:b]].astype(np.float64) - centroid[pid[a:b]], axis=1)
     spread = np.bincount(pid, weights=dist, minlength=len(motion)) / np.maximum(length, 1)
     table = pose_pattern_table(index.motion_start, motion, offset, length)
     return PatternSet(motion, offset, length, spread, table)

@@ -108,3 +108,48 @@ def test_stable_hash_values_are_those_stored_records_were_sampled_with():
     assert stable_hash("7|HDM_bd_kickLFront1Reps_003_120") == 3993442621534020343
     assert executor.stable_hash is stable_hash
     assert stable_hash("cam\udcff") != stable_hash("cam\udcfe")
+
+
+def _spread_reference(index, pats) -> np.ndarray:
+    """The patterns' spread as build_patterns computed it before its blocks: one float64 copy
+    of every pose, one cumulative sum over all of them, every pattern frame's distance at once."""
+    y = index.scaled.astype(np.float64)
+    starts = index.motion_start[pats.motion] + pats.offset
+    cum = np.concatenate([np.zeros((1, y.shape[1])), np.cumsum(y, axis=0)])
+    centroid = (cum[starts + pats.length] - cum[starts]) / pats.length[:, None]
+    pid = np.repeat(np.arange(len(pats)), pats.length)
+    rows = np.concatenate([np.arange(a, a + m) for a, m in zip(starts.tolist(), pats.length.tolist())])
+    dist = np.linalg.norm(y[rows] - centroid[pid], axis=1)
+    return np.bincount(pid, weights=dist, minlength=len(pats)) / np.maximum(pats.length, 1)
+
+
+@pytest.mark.parametrize("block", [1, 7, 100, None])
+def test_build_patterns_in_blocks_equals_the_whole_array_formula_bit_for_bit(monkeypatch, sample_dir, block):
+    """build_patterns' spread, summed in blocks of rows (``_SPREAD_ROWS``), equals the whole-array
+    formula bit for bit: random motions of many lengths (whole-motion patterns and windows) whose
+    values span six orders of magnitude (any other summation order would show), and a real index."""
+    from torquematch.index import matching
+    from torquematch.index.store import TorqueIndex
+
+    if block is not None:
+        monkeypatch.setattr(matching, "_SPREAD_ROWS", block)
+    rng = np.random.default_rng(11)
+    lengths = rng.integers(1, 400, size=40)
+    feats = [rng.normal(size=(n, 9)) * 10.0 ** rng.integers(-3, 4, size=9) + 50.0 for n in lengths]
+    cfg = {"feature_set": "T30", "rate_hz": 120.0}
+    index = TorqueIndex.from_features(feats, [dict(name=str(i), n_frames=int(n)) for i, n in enumerate(lengths)], cfg)
+    from torquematch.index.features import batch_features
+    from torquematch.index.io import load_motion
+
+    clips = sorted((sample_dir / "hdm05").glob("HDM_b?_*.amc"))[:4]
+    real = [batch_features(load_motion(p), FeatureConfig()) for p in clips]
+    real = TorqueIndex.from_features(
+        real, [dict(name=p.stem, n_frames=len(f)) for p, f in zip(clips, real)], FeatureConfig()
+    )
+    for idx in (index, real):
+        for max_frames, window, overlap in ((120, 60, 0.5), (240, 90, 0.5), (1, 1, 0.0), (10_000, 30, 0.25)):
+            pats = matching.build_patterns(idx, max_frames, window, overlap)
+            assert idx is real or max_frames > 1000 or len(pats) > idx.n_motions  # windows too
+            assert np.array_equal(pats.spread, _spread_reference(idx, pats))
+            table = matching.pose_pattern_table(idx.motion_start, pats.motion, pats.offset, pats.length)
+            assert np.array_equal(pats.pose_patterns, table)
