@@ -194,6 +194,30 @@ def feature_groups(feature_set: str, n_dims: int) -> np.ndarray:
     return np.arange(n_dims, dtype=np.int64)  # unknown layout: per dimension
 
 
+def _column_sums(blocks: Iterable[np.ndarray]) -> np.ndarray:
+    """(D,) float64 column sums of the rows of consecutive (n_i, D) float64 blocks, summed row
+    after row as numpy's ``sum(axis=0)`` of their concatenation sums them (a C-ordered reduction
+    over the rows adds them one by one): each block's reduction starts from the previous total."""
+    total = None
+    for b in blocks:
+        total = np.add.reduce(b if total is None else np.vstack([total[None], b]), axis=0)
+    return total
+
+
+def _mean_var(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``x.astype(float64).mean(axis=0)`` and ``.var(axis=0)`` of x (N, D), N > 0, bit for bit (the
+    same sums in the same order: var = sum((x - mean)^2) / N), in blocks of ``_SCALE_ROWS`` rows:
+    no float64 copy of every pose nor of their deviations (first-touched memory is slow)."""
+    n = len(x)
+    mean = _column_sums(x[a : a + _SCALE_ROWS].astype(np.float64) for a in range(0, n, _SCALE_ROWS)) / n
+
+    def squares(a: int) -> np.ndarray:
+        dev = x[a : a + _SCALE_ROWS].astype(np.float64) - mean
+        return np.multiply(dev, dev, out=dev)
+
+    return mean, _column_sums(squares(a) for a in range(0, n, _SCALE_ROWS)) / n
+
+
 def compute_scaling(
     features: np.ndarray, method: str, groups: np.ndarray | None = None
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -203,7 +227,7 @@ def compute_scaling(
     method   : one of ``SCALINGS``
     groups   : (D,) group id per dimension, needed for ``"group"``
     """
-    x = np.asarray(features, dtype=np.float64)
+    x = np.asarray(features)
     d = x.shape[1]
     if method == "none":
         return np.zeros(d), np.ones(d)
@@ -211,8 +235,7 @@ def compute_scaling(
         raise ValueError(f"unknown scaling {method!r}; choose one of {', '.join(SCALINGS)}")
     if x.shape[0] == 0:
         return np.zeros(d), np.ones(d)
-    offset = x.mean(axis=0)
-    var = x.var(axis=0)
+    offset, var = _mean_var(x)
     if method == "zscore":
         scale = np.sqrt(var)
     else:
@@ -452,7 +475,7 @@ def _checksum(arrays: dict[str, np.ndarray], meta_without_checksum: dict) -> str
     for name in [a for a in _ALL_ARRAYS if a in arrays]:
         a = np.ascontiguousarray(arrays[name])
         h.update(f"{name}|{a.dtype.str}|{a.shape}|".encode())
-        h.update(a.tobytes())
+        h.update(a.reshape(-1).view(np.uint8))  # the array's bytes in place (what tobytes copies out)
     h.update(json.dumps(meta_without_checksum, sort_keys=True, separators=(",", ":")).encode())
     return h.hexdigest()
 

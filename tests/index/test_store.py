@@ -116,6 +116,29 @@ def test_group_scaling_keeps_vector_directions():
     assert np.isfinite(sc_c).all() and sc_c[5] == sc_c.max()
 
 
+@pytest.mark.parametrize("rows", [1, 3, 1000, None])
+def test_scaling_in_blocks_equals_numpy_mean_and_var_bit_for_bit(monkeypatch, rows):
+    """compute_scaling's mean and variance, summed in blocks of ``_SCALE_ROWS`` rows, are numpy's
+    ``mean(axis=0)`` and ``var(axis=0)`` of the float64 copy bit for bit: float32 and float64 poses
+    whose columns span eight orders of magnitude (another summation order would show), N not a
+    multiple of the block, the default block (N > 4096 rows) included."""
+    from torquematch.index import store
+
+    if rows is not None:
+        monkeypatch.setattr(store, "_SCALE_ROWS", rows)
+    rng = np.random.default_rng(3)
+    for n in (1, 7, 9001):
+        x = rng.normal(size=(n, 6)) * 10.0 ** np.arange(-4, 8, 2) + 10.0 ** np.arange(6)
+        for feats in (x, x.astype(np.float32)):
+            y = feats.astype(np.float64)
+            for method in ("zscore", "group"):
+                off, sc = compute_scaling(feats, method, np.array([0, 0, 1, 1, 2, 3]))
+                assert np.array_equal(off, y.mean(axis=0))
+                if method == "zscore":
+                    want, top = np.sqrt(y.var(axis=0)), np.sqrt(y.var(axis=0)).max()
+                    assert np.array_equal(sc, np.where(want > top * 1e-9, want, top if top > 0 else 1.0))
+
+
 def test_feature_groups_of_vector_and_magnitude_sets():
     g = feature_groups("T30", 30)
     assert len(np.unique(g)) == 10 and np.all(g[0:3] == g[0])
