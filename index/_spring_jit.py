@@ -417,24 +417,33 @@ def count_motions(keys, motion, motion_n, group, group_n, d):
 
 
 @njit(cache=True, nogil=True)
-def best_ends(cs, pen, has_pen, m, d, best):
-    """``SpringBank._best_ends_rows``'s recurrence over the local costs ``cs`` (T, p, w) of a chunk
-    of frames (the caller's matrix product): for every row r, the cells i < m[r] of its state ``d``
-    (p, w) stepped frame by frame and ``best[r]`` lowered to d at its last cell. The same floating-
-    point operations in the same order as numpy's: ``a_i = min(d_i + pen, d_{i-1}) - S_{i-1}``
-    (a_0 = 0), ``S`` the cumulative sum of ``c + pen`` (of ``c`` when no row has a penalty),
-    ``d_i = (S_i + min(a_0..a_i)) - pen``. Padded cells (i >= m[r]) are never read by valid ones
-    and stay as they are (numpy keeps them at inf)."""
-    n_t, p, _ = cs.shape
+def best_ends(g, yy, xx, pen, has_pen, m, w, d, best):
+    """``SpringBank._best_ends_rows`` over a chunk of frames, from the caller's matrix product
+    ``g`` (T, p * w) = frames @ cells.T: for every row r, the cells i < m[r] of its state ``d``
+    (p, w) stepped frame by frame and ``best[r]`` lowered to d at its last cell. Cell (r, i) is
+    column r * w + i; its local cost is made here as numpy makes it, the same operations in the
+    same order: ``sqrt(max((yy - 2 g) + xx, 0))`` (``yy`` (p * w,) the cells' squared norms,
+    ``xx`` (T,) the frames'). The sum is never -0.0 (xx >= +0), so max(., 0) is unambiguous.
+    Then the recurrence, numpy's operations in its order: ``a_i = min(d_i + pen, d_{i-1}) -
+    S_{i-1}`` (a_0 = 0), ``S`` the cumulative sum of ``c + pen`` (of ``c`` when no row has a
+    penalty), ``d_i = (S_i + min(a_0..a_i)) - pen``. Padded cells (i >= m[r]) are neither
+    costed nor read by valid ones and stay as they are (numpy keeps them at inf)."""
+    n_t = g.shape[0]
+    p = d.shape[0]
     for t in range(n_t):
+        x2 = xx[t]
         for r in range(p):
             pr = pen[r]
+            j0 = r * w
             s_prev = 0.0  # S_{i-1}
             run = 0.0  # min(a_0..a_i); a_0 = 0
             prev_old = 0.0  # d(t-1, i-1)
             for i in range(m[r]):
+                c2 = (yy[j0 + i] - 2.0 * g[t, j0 + i]) + x2
+                c = math.sqrt(c2) if c2 > 0.0 else 0.0
+                if has_pen:
+                    c = c + pr
                 old = d[r, i]
-                c = cs[t, r, i] + pr if has_pen else cs[t, r, i]
                 s_i = s_prev + c if i > 0 else c
                 if i > 0:
                     v = old + pr

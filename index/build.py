@@ -330,7 +330,7 @@ def build_index(
         )
     index = TorqueIndex.from_features(feats, recs, config, scaling=scaling)
     t_cal = time.perf_counter()
-    index.matching = compute_matching(index, matching)
+    index.matching = compute_matching(index, matching, workers=jobs)  # the calibration on `jobs` threads
     t_cal = time.perf_counter() - t_cal
     if progress:
         print(

@@ -48,6 +48,7 @@ from __future__ import annotations
 import hashlib
 import time
 from collections import Counter
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field, fields
 from types import SimpleNamespace
 from typing import TYPE_CHECKING, Any, Protocol
@@ -511,6 +512,16 @@ class PairKeys:
         return (self.names[q], *self.patterns[p])
 
 
+def _thread_map(fn: Callable[[Any], Any], items: list, workers: int) -> list:
+    """``[fn(x) for x in items]``, on ``workers`` threads when more than one (results in order)."""
+    if workers <= 1 or len(items) <= 1:
+        return [fn(x) for x in items]
+    from concurrent.futures import ThreadPoolExecutor
+
+    with ThreadPoolExecutor(min(workers, len(items))) as pool:
+        return list(pool.map(fn, items))
+
+
 class PairScorer:
     """Best whole-pattern d/m of warped queries against patterns: what both
     calibration runs are made of. A pair's score depends only on the query
@@ -518,7 +529,12 @@ class PairScorer:
     frames), so scores of a previous record of the same motions, scaling and
     run settings (``reuse``, keyed by names) are taken as they are and only
     the missing pairs are run. Motions whose name is not unique are never
-    reused."""
+    reused.
+
+    ``workers`` > 1 runs the banks (``chunk`` patterns against the queries that miss them) on
+    that many threads: the matrix products and the compiled recurrence release the GIL. Every
+    bank's numbers are computed as with one worker and gathered in the same order, so the
+    scores, the cache and the counts are the same."""
 
     def __init__(
         self,
@@ -527,8 +543,10 @@ class PairScorer:
         settings: ModelSettings,
         reuse: dict[PairKey, float] | None = None,
         chunk: int = 256,
+        workers: int = 1,
     ):
         self.index, self.pats, self.settings, self.chunk = index, pats, settings, chunk
+        self.workers = max(1, int(workers))
         self.pair_key = PairKeys(index, pats)
         self.names, self.unique = self.pair_key.names, self.pair_key.unique  # the gate's reuse asks them too
         self.keys = motion_keys(index, settings.calibration_seed)
@@ -536,52 +554,71 @@ class PairScorer:
         self.stats = RunStats()
         self._frames: dict[int, np.ndarray] = {}
 
+    #: warped query frames kept (the threshold run asks for each query twice: its kNN, its banks)
+    FRAMES_KEPT = 128
+
     def frames(self, q: int) -> np.ndarray:
-        """The warped query frames of motion ``q`` (the last one kept: the
-        threshold run asks twice in a row)."""
-        if q not in self._frames:
-            self._frames = {
-                q: _query_frames(self.index, q, self.settings, warp_factor(int(self.keys[q]), self.settings))
-            }
-        return self._frames[q]
+        """The warped query frames of motion ``q`` (the last ``FRAMES_KEPT`` asked are kept)."""
+        xq = self._frames.get(q)
+        if xq is None:
+            xq = _query_frames(self.index, q, self.settings, warp_factor(int(self.keys[q]), self.settings))
+            if len(self._frames) >= self.FRAMES_KEPT:
+                del self._frames[next(iter(self._frames))]
+            self._frames[q] = xq
+        return xq
 
     def scores(self, queries: np.ndarray, ids: np.ndarray) -> np.ndarray:
         """(len(queries), len(ids)) best d/m; queries sharing the same
         missing patterns share one bank (per ``chunk`` patterns)."""
-        out = np.full((len(queries), len(ids)), np.nan)
-        groups: dict[bytes, list[int]] = {}
-        for r, q in enumerate(queries.tolist()):
-            miss = []
-            for c, p in enumerate(ids.tolist()):
-                key = self.pair_key(q, p)
-                v = self.cache.get(key) if key is not None else None
-                if v is None:
-                    miss.append(c)
-                else:
-                    out[r, c] = v
-            self.stats.pairs_reused += len(ids) - len(miss)
-            if miss:
-                groups.setdefault(np.asarray(miss, dtype=np.int64).tobytes(), []).append(r)
-        for cols_b, rows in groups.items():
-            cols = np.frombuffer(cols_b, dtype=np.int64)
-            miss_ids = ids[cols]
-            # each query warped once per group, not once per chunk (``frames`` keeps only the last one)
-            xqs = [self.frames(int(queries[r])) for r in rows]
-            for a in range(0, miss_ids.size, self.chunk):
-                sub, sub_cols = miss_ids[a : a + self.chunk], cols[a : a + self.chunk]
-                bank = _bank(self.index, self.pats, sub, self.settings)
-                m = self.pats.length[sub]
-                for r, xq in zip(rows, xqs):
-                    q = int(queries[r])
-                    vals = bank.best_ends(xq) / m
-                    out[r, sub_cols] = vals
-                    self.stats.pairs_run += sub.size
-                    self.stats.cells += int(len(xq) * m.sum())
-                    for p, v in zip(sub.tolist(), vals.tolist()):
-                        key = self.pair_key(q, p)
-                        if key is not None:
-                            self.cache[key] = v
-        return out
+        return self.scores_many([(queries, ids)])[0]
+
+    def scores_many(self, asks: list[tuple[np.ndarray, np.ndarray]]) -> list[np.ndarray]:
+        """``scores(queries, ids)`` of every (queries, ids) of ``asks``, their banks run together
+        (over ``workers`` threads). A pair asked twice is run twice (the same number): the cache
+        is read before any bank runs, as ``scores`` one by one would when no pair repeats."""
+        outs, units = [], []
+        for queries, ids in asks:
+            out = np.full((len(queries), len(ids)), np.nan)
+            outs.append(out)
+            groups: dict[bytes, list[int]] = {}
+            for r, q in enumerate(queries.tolist()):
+                miss = []
+                for c, p in enumerate(ids.tolist()):
+                    key = self.pair_key(q, p)
+                    v = self.cache.get(key) if key is not None else None
+                    if v is None:
+                        miss.append(c)
+                    else:
+                        out[r, c] = v
+                self.stats.pairs_reused += len(ids) - len(miss)
+                if miss:
+                    groups.setdefault(np.asarray(miss, dtype=np.int64).tobytes(), []).append(r)
+            for cols_b, rows in groups.items():
+                cols = np.frombuffer(cols_b, dtype=np.int64)
+                miss_ids = ids[cols]
+                # each query warped once per group, not once per chunk (``frames`` keeps only the last one)
+                xqs = [self.frames(int(queries[r])) for r in rows]
+                for a in range(0, miss_ids.size, self.chunk):
+                    units.append((out, queries, rows, xqs, miss_ids[a : a + self.chunk], cols[a : a + self.chunk]))
+
+        def run(unit: tuple) -> np.ndarray:
+            sub, xqs = unit[4], unit[3]
+            return _bank(self.index, self.pats, sub, self.settings).best_ends_many(xqs)
+
+        ends_all = _thread_map(run, units, self.workers)
+        for (out, queries, rows, xqs, sub, sub_cols), ends in zip(units, ends_all):
+            m = self.pats.length[sub]
+            for r, xq, e in zip(rows, xqs, ends):
+                q = int(queries[r])
+                vals = e / m
+                out[r, sub_cols] = vals
+                self.stats.pairs_run += sub.size
+                self.stats.cells += int(len(xq) * m.sum())
+                for p, v in zip(sub.tolist(), vals.tolist()):
+                    key = self.pair_key(q, p)
+                    if key is not None:
+                        self.cache[key] = v
+        return outs
 
 
 def score_scale_run(
@@ -597,6 +634,7 @@ def score_scale_run(
     q_ids = np.full((len(pats), k), -1, dtype=np.int64)
     scores = np.full((len(pats), k), np.nan)
     labelled = labels != ""
+    asks = []
     for lb in np.unique(p_label).tolist():
         members = np.flatnonzero(p_label == lb)
         others = labelled & (labels != lb) if lb else labelled
@@ -605,7 +643,10 @@ def score_scale_run(
         draw = pick_stable(np.where(others, labels, ""), scorer.keys, k, stable_hash(f"scale|{lb}"))
         members = members[np.argsort(pats.length[members], kind="stable")]  # similar lengths: little padding
         q_ids[members, : draw.size] = draw
-        scores[members, : draw.size] = scorer.scores(draw, members).T
+        asks.append((draw, members))
+    # every label's banks together (over the scorer's workers); a pattern has one label: no pair repeats
+    for (draw, members), out in zip(asks, scorer.scores_many(asks)):
+        scores[members, : draw.size] = out.T
     return q_ids, scores
 
 
@@ -622,14 +663,15 @@ def _gate_hits(pats: PatternSet, poses: np.ndarray, allowed: np.ndarray, setting
 
 
 def _knn_rows(
-    tree: cKDTree, tree_poses: np.ndarray, xs: np.ndarray, k: int, width: int
+    tree: cKDTree, tree_poses: np.ndarray, xs: np.ndarray, k: int, width: int, workers: int = 1
 ) -> tuple[np.ndarray, np.ndarray]:
     """(pose ids, distances), each (len(xs), width): the ``k`` nearest of
-    ``tree`` (over ``tree_poses``), nearest first, padded with -1 / inf."""
+    ``tree`` (over ``tree_poses``), nearest first, padded with -1 / inf;
+    ``workers`` threads (cKDTree's own: the same rows)."""
     ids = np.full((len(xs), width), -1, dtype=np.int64)
     dist = np.full((len(xs), width), np.inf)
     if k > 0 and len(xs):
-        d, i = tree.query(xs, k=k)
+        d, i = tree.query(xs, k=k, workers=workers)
         ids[:, :k] = tree_poses[np.asarray(i).reshape(len(xs), k)]
         dist[:, :k] = np.asarray(d).reshape(len(xs), k)
     return ids, dist
@@ -692,7 +734,7 @@ def score_threshold_run(
         return trees[(g, only_added)]
 
     names = scorer.names
-    ptr, pat_ids, scores = [0], [], []
+    ptr, pat_ids, asks = [0], [], []
     g_ptr, g_pose, g_dist = [0], [], []
     for q in queries.tolist():
         g = int(group[q])
@@ -706,21 +748,23 @@ def score_threshold_run(
             ids, dist = old[0].copy(), old[1].copy()
             lost = np.any((ids < 0) & np.isfinite(dist), axis=1)  # a neighbour was removed: ask the full tree again
             if lost.any():
-                ids[lost], dist[lost] = _knn_rows(*tree(g, False), xs[lost], k, width)
+                ids[lost], dist[lost] = _knn_rows(*tree(g, False), xs[lost], k, width, scorer.workers)
             keep = ~lost
             scorer.stats.knn_rows_full += int(lost.sum())
             scorer.stats.knn_rows_merged += int(keep.sum())
             n_add = len(poses(g, True))
             k2 = min(k, n_add)
             if k2 and keep.any():
-                ai, ad = _knn_rows(*tree(g, True), xs[keep], k2, k2)
+                ai, ad = _knn_rows(*tree(g, True), xs[keep], k2, k2, scorer.workers)
                 ci = np.concatenate([ids[keep][:, :k], ai], axis=1)
                 cd = np.concatenate([dist[keep][:, :k], ad], axis=1)
                 order = np.argsort(cd, axis=1, kind="stable")[:, :k]  # stored neighbours first on equal distances
                 rows = np.arange(ci.shape[0])[:, None]
                 ids[keep, :k], dist[keep, :k] = ci[rows, order], cd[rows, order]
         else:
-            ids, dist = _knn_rows(*tree(g, False), xs, k, width) if k else _knn_rows(None, None, xs, 0, width)
+            ids, dist = (
+                _knn_rows(*tree(g, False), xs, k, width, scorer.workers) if k else _knn_rows(None, None, xs, 0, width)
+            )
             scorer.stats.knn_rows_full += len(xs)
         gated = _gate_hits(pats, ids, allowed, settings)
         g_pose.append(ids)
@@ -732,10 +776,11 @@ def score_threshold_run(
         rank = mix64(p_keys[pool], scorer.keys[q])
         extra = pool[np.lexsort((pool, rank))[: settings.calibration_patterns]]
         ids_p = np.sort(np.concatenate([gated, extra]).astype(np.int64))
-        best = scorer.scores(np.array([q]), ids_p)[0] if ids_p.size else np.zeros(0)
+        asks.append((np.array([q]), ids_p))
         pat_ids.append(ids_p)
-        scores.append(best)
         ptr.append(ptr[-1] + ids_p.size)
+    # every query's banks together (over the scorer's workers); no pair repeats across queries
+    scores = [out[0] for out in scorer.scores_many(asks)]
 
     def cat(xs: list[np.ndarray], dt: type) -> np.ndarray:
         return np.concatenate(xs).astype(dt) if xs else np.zeros(0, dtype=dt)
@@ -788,12 +833,14 @@ def calibrate(
     settings: ModelSettings,
     reuse: dict[PairKey, float] | None = None,
     gate_reuse: GateReuse | None = None,
+    workers: int = 1,
 ) -> CalibrationRecord:
     """Both runs; pairs found in ``reuse`` (``reusable_pairs``) are not run
     again, the kNN gating merges ``gate_reuse`` (``reusable_gate``). The
-    record's ``stats`` counts the work."""
+    record's ``stats`` counts the work. ``workers``: threads for the SPRING
+    banks and the kNN queries (``PairScorer``); the record is the same."""
     t0 = time.perf_counter()
-    scorer = PairScorer(index, pats, settings, reuse)
+    scorer = PairScorer(index, pats, settings, reuse, workers=workers)
     sq, ss = (
         score_scale_run(index, pats, settings, scorer)
         if settings.normalize == "wrong"
@@ -1038,6 +1085,7 @@ def best_candidates(
     best_min_path: int = 8,
     max_warp: float | None = 6.0,
     reuse: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] | None = None,
+    workers: int = 1,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """The candidates ``best`` reports would offer while the threshold run's
     queries stream in: each query (its warped frames) streamed through a
@@ -1049,26 +1097,25 @@ def best_candidates(
     distance (n,) normalized, frames (n,) stream frames under the path, right
     (n,) bool: the motion's label is the query's). ``reuse``: {query row:
     (distance, frames, right)} taken as they are (``reusable_rows``). Cost:
-    80 queries x at most 96 patterns, whatever the index size."""
+    80 queries x at most 96 patterns, whatever the index size. ``workers``: threads, one query
+    each (the compiled tick releases the GIL); the rows come back in query order."""
     labels, _ = _labels_actors(index)
     keys = motion_keys(index, settings.calibration_seed)
-    out_q, out_d, out_n, out_r = [], [], [], []
-    for qi, q in enumerate(rec.queries.tolist()):
+
+    def stream(qi: int, q: int) -> list[tuple[np.ndarray, ...]]:
+        """Query row qi's candidates: [(query, distance, frames, right)] per report."""
         ids = rec.pattern[rec.ptr[qi] : rec.ptr[qi + 1]]
         if not ids.size:
-            continue
+            return []
         if reuse and qi in reuse:
             d, n, r = reuse[qi]
-            out_q.append(np.full(len(d), qi, dtype=np.int64))
-            out_d.append(d)
-            out_n.append(n)
-            out_r.append(r)
-            continue
+            return [(np.full(len(d), qi, dtype=np.int64), d, n, r)]
         bank = _bank(index, pats, ids, settings, eps=threshold * (scale[ids] * pats.length[ids]))
         slot_ids = np.asarray(bank.keys, dtype=np.int64)
         mot = pats.motion[slot_ids]
         right_m = labels[mot] == labels[q]
         xq = _query_frames(index, q, settings, warp_factor(int(keys[q]), settings))
+        out = []
         for t, x in enumerate(xq):
             bank.step(x, t)
             if t % report_every:
@@ -1079,12 +1126,15 @@ def best_candidates(
             if not ok.size:
                 continue
             sel = ok[top_per_motion(score[ok], mot[ok], top_n)]  # what StreamMatcher.best offers
-            out_q.append(np.full(sel.size, qi, dtype=np.int64))
-            out_d.append(score[sel])
-            out_n.append((t - start[sel] + 1).astype(np.float64))
-            out_r.append(right_m[sel])
-    if not out_d:
+            out.append((np.full(sel.size, qi, dtype=np.int64), score[sel], (t - start[sel] + 1).astype(np.float64),
+                        right_m[sel]))  # fmt: skip
+        return out
+
+    per_query = _thread_map(lambda a: stream(*a), list(enumerate(rec.queries.tolist())), workers)
+    rows = [row for rows in per_query for row in rows]
+    if not rows:
         return np.zeros(0, dtype=np.int64), np.zeros(0), np.zeros(0), np.zeros(0, dtype=bool)
+    out_q, out_d, out_n, out_r = zip(*rows)
     return np.concatenate(out_q), np.concatenate(out_d), np.concatenate(out_n), np.concatenate(out_r).astype(bool)
 
 
@@ -1171,6 +1221,7 @@ def confidence_for(
     settings: ModelSettings,
     live: Any,
     previous: TorqueIndex | None = None,
+    workers: int = 1,
 ) -> ConfidenceModel | None:
     """The confidence model for a matcher at ``threshold`` with the live
     settings ``live`` (an object with the ``CONFIDENCE_LIVE`` attributes, a
@@ -1187,7 +1238,9 @@ def confidence_for(
     if stored is not None and _same_fit(stored.fit, key):
         return stored
     rows = reusable_rows(previous, index, md, scale, threshold, kw) if previous is not None else {}
-    q, d, n, r = best_candidates(index, md.patterns, md.record, scale, threshold, settings, **kw, reuse=rows)
+    q, d, n, r = best_candidates(
+        index, md.patterns, md.record, scale, threshold, settings, **kw, reuse=rows, workers=workers
+    )
     md.record.stats.confidence_queries_reused = len(rows)
     return fit_confidence(d, n, r, key, q)
 
@@ -1295,16 +1348,18 @@ def compute_matching(
     settings: ModelSettings | None = None,
     reuse: dict[PairKey, float] | None = None,
     previous: TorqueIndex | None = None,
+    workers: int = 1,
 ) -> MatchingData:
     """Patterns and calibration record of ``index`` (what ``build`` stores);
     ``reuse``: pair scores of a previous record (``reusable_pairs``), not run
     again; ``previous``: the index before an edit, whose confidence rows are
-    reused where valid. The result is the same, only cheaper."""
+    reused where valid; ``workers``: threads for the calibration's SPRING banks and kNN queries.
+    The result is the same, only cheaper."""
     s = settings or ModelSettings()
     pats = build_patterns(index, *pattern_frames(s, index.rate_hz), s.window_overlap)
     labels, _ = _labels_actors(index)
     gate = reusable_gate(previous, index, s) if previous is not None else None
-    rec = calibrate(index, pats, s, reuse, gate) if len(set(labels) - {""}) >= 2 else None
+    rec = calibrate(index, pats, s, reuse, gate, workers) if len(set(labels) - {""}) >= 2 else None
     md = MatchingData(s, pats, rec)
     if rec is not None:  # the confidence at the defaults, what `prepare` reads unless its settings differ
         try:
@@ -1313,6 +1368,6 @@ def compute_matching(
             return md
         t0 = time.perf_counter()
         live = SimpleNamespace(**CONFIDENCE_LIVE)
-        md.confidence = confidence_for(index, md, cal.scale, cal.threshold, s, live, previous)
+        md.confidence = confidence_for(index, md, cal.scale, cal.threshold, s, live, previous, workers)
         rec.stats.confidence_s = round(time.perf_counter() - t0, 3)
     return md

@@ -59,8 +59,9 @@ either the pattern length m or the path length.
 from __future__ import annotations
 
 import math
-from collections.abc import Hashable, Iterable
+from collections.abc import Hashable, Iterable, Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -968,35 +969,38 @@ class SpringBank:
         the local costs of a chunk of frames as one matrix product, patterns
         in groups of ``group`` of similar length: what the calibration runs
         need."""
-        xs = np.asarray(xs, dtype=np.float64)
+        return self.best_ends_many([xs], group)[0]
+
+    def best_ends_many(self, xss: Sequence[np.ndarray], group: int = 64) -> np.ndarray:
+        """(Q, P) ``best_ends`` of each of the Q frame arrays ``xss`` (each (T_q, D)): the same
+        numbers, each group's cells gathered once for all Q (a calibration scores one bank
+        against many queries)."""
+        xss = [np.asarray(xs, dtype=np.float64) for xs in xss]
+        for xs in xss:
+            if xs.ndim != 2 or xs.shape[1] != self.dim:
+                raise SpringError(f"expected frames of shape (T, {self.dim}), got {xs.shape}")
+            if not np.isfinite(xs).all():
+                raise SpringError("frames contain NaN or inf")
         p = len(self._keys)
-        if xs.ndim != 2 or xs.shape[1] != self.dim:
-            raise SpringError(f"expected frames of shape (T, {self.dim}), got {xs.shape}")
-        if not np.isfinite(xs).all():
-            raise SpringError("frames contain NaN or inf")
+        best = np.empty((len(xss), p))
         if p == 0:
-            return np.zeros(0)
-        best = np.empty(p)
+            return best
         order = np.argsort(self._m[:p], kind="stable")  # similar lengths together: little padding
+        kern = _calibration_kernel()
         for g in range(0, p, group):
             rows = order[g : g + group]
-            best[rows] = self._best_ends_rows(rows, xs)
+            cells = self._best_ends_cells(rows)
+            for q, xs in enumerate(xss):
+                best[q, rows] = self._best_ends_rows(rows, cells, xs, kern)
         return best
 
-    def _best_ends_rows(self, rows: np.ndarray, xs: np.ndarray) -> np.ndarray:
-        """``best_ends`` for the slots ``rows``, over their longest length."""
+    def _best_ends_cells(self, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The cells of slots ``rows`` for ``_best_ends_rows``: (y (p * w, D) float64 C-ordered, 0
+        where padded; |y|^2 (1, p * w); pad (p, w) bool), w their longest length."""
         p, w = len(rows), int(self._m[rows].max())
-        pen = self._pen[rows, None]
-        has_pen = bool(pen.any())
         ar = np.arange(w)
         pad = ar[None, :] >= self._m[rows, None]
         cell = self._start[rows, None] + np.minimum(ar[None, :], self._m[rows, None] - 1)
-        last = self._m[rows] - 1
-        ar_p = np.arange(p)
-        kern = _calibration_kernel()
-        d = np.full((p, w), np.inf)
-        a = np.empty((p, w))
-        best = np.full(p, np.inf)
         # (p, w, D) C-ordered float64, as the rows were before the cells went column-major: the same BLAS call
         y = np.ascontiguousarray(np.moveaxis(self._yt[:, cell], 0, -1), dtype=np.float64)
         y[pad] = 0.0
@@ -1004,15 +1008,34 @@ class SpringBank:
         # |y|^2 per cell (0 where padded) from these contiguous float64 rows: computed here, the one
         # place that expands with it, instead of kept per cell by every add on the live path
         yy = np.einsum("ij,ij->i", y, y).reshape(1, p * w)
+        return y, yy, pad
+
+    def _best_ends_rows(
+        self, rows: np.ndarray, cells: tuple[np.ndarray, np.ndarray, np.ndarray], xs: np.ndarray, kern: Any
+    ) -> np.ndarray:
+        """``best_ends`` for the slots ``rows`` (their ``_best_ends_cells``), over their longest length."""
+        y, yy, pad = cells
+        p, w = pad.shape
+        pen = self._pen[rows, None]
+        has_pen = bool(pen.any())
+        last = self._m[rows] - 1
+        ar_p = np.arange(p)
+        d = np.full((p, w), np.inf)
+        a = np.empty((p, w))
+        best = np.full(p, np.inf)
+        if kern is not None:
+            pen_c, m_c, yy_c = np.ascontiguousarray(pen[:, 0]), self._m[rows], yy[0]
         chunk = max(1, (1 << 22) // (p * w))  # local costs of many frames at once: one matrix product
         for t0 in range(0, len(xs), chunk):
             xc = xs[t0 : t0 + chunk]
-            c2 = yy - 2.0 * (xc @ y.T) + np.einsum("td,td->t", xc, xc)[:, None]
+            gram = xc @ y.T
+            xx = np.einsum("td,td->t", xc, xc)
+            if kern is not None:  # the local costs and the recurrence in one pass, numpy's operations: the same bits
+                kern.best_ends(gram, yy_c, xx, pen_c, has_pen, m_c, w, d, best)
+                continue
+            c2 = yy - 2.0 * gram + xx[:, None]
             cs = np.sqrt(np.maximum(c2, 0.0)).reshape(len(xc), p, w)
             cs[:, pad] = 0.0
-            if kern is not None:  # the same operations in the same order, compiled: the same bits
-                kern.best_ends(cs, np.ascontiguousarray(pen[:, 0]), has_pen, self._m[rows], d, best)
-                continue
             for c in cs:
                 a[:, 0] = 0.0
                 if w > 1:

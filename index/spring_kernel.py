@@ -135,7 +135,9 @@ def _load() -> None:
         for g in (i, ro(i)):  # the copy groups: the model's (read-only there) or computed by the matcher
             k.knn_hits(i.copy(), ro(i32), i.copy(), g, i.copy(), 1, 1, ro(pp), i.copy())
             k.count_motions(i.copy(), ro(i), i.copy(), g, i.copy(), 1)
-        k.best_ends(np.zeros((1, 1, 1)), f.copy(), False, i + 1, np.full((1, 1), np.inf), np.full(1, np.inf))
+        k.best_ends(
+            np.zeros((1, 1)), f.copy(), f.copy(), f.copy(), False, i + 1, 1, np.full((1, 1), np.inf), f + np.inf
+        )
     except Exception as e:  # ImportError without the extra; anything numba raises: numpy stays
         _error = f"{type(e).__name__}: {e}"
         log.info("SPRING kernel: numpy (%s)", _error)

@@ -108,3 +108,24 @@ def test_stable_hash_values_are_those_stored_records_were_sampled_with():
     assert stable_hash("7|HDM_bd_kickLFront1Reps_003_120") == 3993442621534020343
     assert executor.stable_hash is stable_hash
     assert stable_hash("cam\udcff") != stable_hash("cam\udcfe")
+
+
+def test_calibration_on_worker_threads_gives_the_same_record(sample_dir, tmp_path):
+    """compute_matching(workers=3) (the SPRING banks, the kNN queries and the confidence's streams
+    on threads, as ``build --jobs 3`` runs it) stores what one worker stores, bit for bit: every
+    array of the record, the kNN gating, the counts of work and the confidence fit."""
+    from torquematch.index.matching import compute_matching
+
+    clips = sorted(str(p) for p in (sample_dir / "hdm05").glob("HDM_b?_*.amc"))
+    idx, _ = build_index(clips, tmp_path / "s.tqm", FeatureConfig(), jobs=1, progress=None)
+    s = ModelSettings(scale_queries=6, calibration_queries=12)
+    one, three = compute_matching(idx, s), compute_matching(idx, s, workers=3)
+    a, b = one.record, three.record
+    for name in ("scale_queries", "scale_scores", "queries", "ptr", "pattern", "score"):
+        x, y = getattr(a, name), getattr(b, name)
+        assert x.dtype == y.dtype and x.shape == y.shape and x.tobytes() == y.tobytes(), name
+    assert len(a.queries) == 12 and np.isfinite(a.scale_scores).any()
+    assert all(x.tobytes() == y.tobytes() for x, y in zip(a.gate, b.gate))
+    work = [(r.stats.pairs_run, r.stats.pairs_reused, r.stats.cells) for r in (a, b)]
+    assert work[0] == work[1] and work[0][0] > 0
+    assert one.confidence is not None and one.confidence.to_dict() == three.confidence.to_dict()

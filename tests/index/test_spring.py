@@ -384,6 +384,23 @@ def test_best_ends_equals_the_minimum_end_distance_of_step(penalty):
     assert bank.t_last is None and np.all(np.isinf(bank.state()[0]))
 
 
+def test_best_ends_many_is_best_ends_of_each_query_bit_for_bit():
+    """best_ends_many (each group's cells gathered once for many queries) gives every query's
+    best_ends exactly, in query order, queries of different lengths (one frame, two chunks)."""
+    rng = np.random.default_rng(5)
+    bank = SpringBank(3)
+    for k, m in enumerate([4, 9, 1, 25, 60, 7]):
+        bank.add_pattern(k, rng.normal(size=(m, 3)), eps=-1.0, penalty=0.3 if k % 2 else 0.0)
+    xss = [rng.normal(size=(n, 3)) for n in (1, 37, 80)]
+    many = bank.best_ends_many(xss, group=2)
+    assert many.shape == (3, 6) and np.isfinite(many).all()
+    for q, xs in enumerate(xss):
+        assert many[q].tobytes() == bank.best_ends(xs, group=2).tobytes()
+    assert bank.best_ends_many([]).shape == (0, 6)
+    with pytest.raises(SpringError, match="NaN"):
+        bank.best_ends_many([xss[0], np.full((2, 3), np.nan)])
+
+
 def test_flat_cells_survive_many_removals_and_compaction():
     """Patterns of mixed lengths added and removed at random (dead cells,
     compaction, regrowth) evolve exactly as each pattern alone in a fresh bank
