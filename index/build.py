@@ -29,6 +29,7 @@ import os
 import sys
 import time
 from collections.abc import Sequence
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, TextIO
@@ -329,14 +330,18 @@ def build_index(
             f"({report.n_files} files found, {len(report.skipped)} failed)"
         )
     index = TorqueIndex.from_features(feats, recs, config, scaling=scaling)
-    t_cal = time.perf_counter()
-    index.matching = compute_matching(index, matching, workers=jobs)  # the calibration on `jobs` threads
-    t_cal = time.perf_counter() - t_cal
-    if progress:
-        print(
-            f"matcher patterns and calibration: {len(index.matching.patterns)} patterns, {t_cal:.1f} s", file=progress
-        )
-    t_cover = store_search_cover(index)
+    # The kNN cover and the calibration read the same scaled poses and nothing of each other: with
+    # more than one job the cover runs on a thread beside the calibration's (its tree queries, like
+    # the calibration's matrix products and compiled recurrences, release the GIL).
+    with ThreadPoolExecutor(1) as pool:
+        cover = pool.submit(store_search_cover, index) if jobs > 1 else None
+        t_cal = time.perf_counter()
+        index.matching = compute_matching(index, matching, workers=jobs)  # the calibration on `jobs` threads
+        t_cal = time.perf_counter() - t_cal
+        if progress:
+            n_pat = len(index.matching.patterns)
+            print(f"matcher patterns and calibration: {n_pat} patterns, {t_cal:.1f} s", file=progress)
+        t_cover = cover.result() if cover is not None else store_search_cover(index)
     if progress:
         print(f"kNN cover: {len(index.search_cover[0])} representatives, {t_cover:.1f} s", file=progress)
     save_index(

@@ -132,3 +132,23 @@ def test_a_bvh_without_toes_indexes_like_it_streams(sample_dir, tmp_path):
     assert len(index.motions) == 1 and not report.skipped
     ref = batch_features(load_motion(tmp_path / "no_toes.bvh"), cfg)
     assert np.allclose(index.features, ref.astype(np.float32), rtol=1e-5, atol=1e-5)
+
+
+def test_build_with_two_jobs_stores_what_one_job_stores(sample_dir, tmp_path):
+    """--jobs 2 (the files' physics in two processes, the calibration on two threads, the kNN
+    cover on a thread beside it) writes the same index as --jobs 1: features, patterns, every
+    array of the calibration record, the confidence fit and the stored cover, bit for bit."""
+    from torquematch.index.features import FeatureConfig
+
+    clips = sorted(str(p) for p in (sample_dir / "hdm05").glob("HDM_b?_*.amc"))
+    one, _ = build_index(clips, tmp_path / "one.tqm", FeatureConfig(), jobs=1, progress=None)
+    two, _ = build_index(clips, tmp_path / "two.tqm", FeatureConfig(), jobs=2, progress=None)
+    a, b = load_index(tmp_path / "one.tqm"), load_index(tmp_path / "two.tqm")
+    assert a.features.tobytes() == b.features.tobytes() and a.n_motions == len(clips) > 10
+    ra, rb = a.matching.record, b.matching.record
+    for name in ("scale_queries", "scale_scores", "queries", "ptr", "pattern", "score"):
+        assert getattr(ra, name).tobytes() == getattr(rb, name).tobytes(), name
+    assert a.matching.patterns.offset.tobytes() == b.matching.patterns.offset.tobytes()
+    assert a.matching.confidence.to_dict() == b.matching.confidence.to_dict()
+    assert len(a.search_cover[0]) > 0
+    assert all(x.tobytes() == y.tobytes() for x, y in zip(a.search_cover, b.search_cover))
