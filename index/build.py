@@ -329,7 +329,9 @@ def build_index(
             f"no motion could be read from {', '.join(map(str, inputs))} "
             f"({report.n_files} files found, {len(report.skipped)} failed)"
         )
+    t_index = time.perf_counter()
     index = TorqueIndex.from_features(feats, recs, config, scaling=scaling)
+    t_assemble = time.perf_counter() - t_index
     # The kNN cover and the calibration read the same scaled poses and nothing of each other: with
     # more than one job the cover runs on a thread beside the calibration's (its tree queries, like
     # the calibration's matrix products and compiled recurrences, release the GIL).
@@ -342,6 +344,7 @@ def build_index(
             n_pat = len(index.matching.patterns)
             print(f"matcher patterns and calibration: {n_pat} patterns, {t_cal:.1f} s", file=progress)
         t_cover = cover.result() if cover is not None else store_search_cover(index)
+    t_index = time.perf_counter() - t_index
     if progress:
         print(f"kNN cover: {len(index.search_cover[0])} representatives, {t_cover:.1f} s", file=progress)
     save_index(
@@ -350,6 +353,10 @@ def build_index(
         build_info={
             "calibration_seconds": round(t_cal, 3),
             "cover_seconds": round(t_cover, 3),
+            # from the features to the index ready to save: assembly, then calibration and cover
+            # (side by side with --jobs > 1, so not their sum)
+            "index_seconds": round(t_index, 3),
+            "assemble_seconds": round(t_assemble, 3),
             "inputs": [str(Path(i).resolve()) for i in inputs],
             "n_files": report.n_files,
             "skipped": [{"path": p, "reason": r} for p, r in report.skipped],

@@ -11,11 +11,14 @@ Not a test: a tool that prints measurements (with the machine line and the load 
 2. ``build``: for each size N, a folder of links to the first files making N poses
    (originals first, then whole variants), built by ``torquematch build DIR --jobs J`` in a
    subprocess, as a user runs it. Prints wall seconds and poses/s of the whole command, and
-   the parts the build records (reading + physics, calibration, cover) and the rest
-   (start-up, assembly, saving). ``--jobs 1,2`` runs both in the same run.
+   the parts the build records: reading + physics, calibration, cover, and "index" (from the
+   features to the index ready to save: assembly, then the calibration and the cover, side by
+   side with --jobs > 1); "rest" is what is left of the wall time (start-up, listing, saving).
+   ``--jobs 1,2`` runs both in the same run; ``--exe NAME=PATH`` (repeatable) times other
+   checkouts' ``torquematch`` (e.g. the code before a change) alternated with this one's.
 
 Usage: bench_build.py [INPUT...] [--sizes 15000,300000] [--jobs 2] [--write-rate-hz HZ]
-                      [--cache DIR] [--json OUT]
+                      [--exe base=/path/to/.venv/bin/torquematch] [--rounds 1] [--cache DIR] [--json OUT]
 """
 
 from __future__ import annotations
@@ -147,9 +150,8 @@ def size_folder(grown: Path, rows: list[dict], size: int) -> tuple[Path, int, in
     return d, n, int(cum[n - 1])
 
 
-def run_build(folder: Path, labels: Path, out: Path, jobs: int, log: Path) -> dict:
-    """`torquematch build` in a subprocess: wall and CPU seconds, and the build record."""
-    exe = Path(sys.executable).with_name("torquematch")
+def run_build(exe: str, folder: Path, labels: Path, out: Path, jobs: int, log: Path) -> dict:
+    """`torquematch build` (the executable ``exe``) in a subprocess: wall and CPU seconds, and the build record."""
     cmd = [str(exe), "build", str(folder), "--out", str(out), "--jobs", str(jobs), "--labels", str(labels)]
     before = resource.getrusage(resource.RUSAGE_CHILDREN)
     t0 = time.perf_counter()
@@ -169,6 +171,7 @@ def run_build(folder: Path, labels: Path, out: Path, jobs: int, log: Path) -> di
         "physics_s": info.get("seconds"),
         "calibration_s": info.get("calibration_seconds"),
         "cover_s": info.get("cover_seconds"),
+        "index_s": info.get("index_seconds"),  # assembly + calibration and cover (side by side with jobs > 1)
         "file_mb": round(out.stat().st_size / 2**20, 1),
     }
 
@@ -180,6 +183,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--jobs", default="2", help="--jobs of each build (comma-separated: each in turn)")
     ap.add_argument("--write-rate-hz", type=float, default=None, help="write the copies at this rate")
     ap.add_argument("--write-jobs", type=int, default=2, help="processes writing the copies")
+    ap.add_argument("--exe", action="append", default=[], help="NAME=PATH of another torquematch to time")
+    ap.add_argument("--rounds", type=int, default=1, help="times each build is run (alternated)")
     ap.add_argument("--cache", default="/tmp/torquematch_bench_build")
     ap.add_argument("--json", default=None, help="write the results here")
     args = ap.parse_args(argv)
@@ -189,24 +194,33 @@ def main(argv: list[str] | None = None) -> int:
     results: dict[str, Any] = {"machine": machine(), "builds": []}
     say(results["machine"])
     grown, rows = grow(args, cache)
+    exes = [("this", str(Path(sys.executable).with_name("torquematch")))]
+    exes += [tuple(e.split("=", 1)) for e in args.exe]  # type: ignore[misc]
     say(
-        f"{'poses':>8} {'files':>6} {'jobs':>4} {'wall s':>7} {'poses/s':>8} {'physics s':>9} {'calib s':>8} "
-        f"{'cover s':>8} {'rest s':>7} {'CPU s':>6} {'MB':>6} {'load':>5}"
+        f"{'code':<6} {'poses':>8} {'files':>6} {'jobs':>4} {'wall s':>7} {'poses/s':>8} {'physics s':>9} "
+        f"{'calib s':>8} {'cover s':>8} {'index s':>8} {'rest s':>7} {'CPU s':>6} {'MB':>6} {'load':>5}"
     )
     for size in args.sizes:
         folder, n_files, _ = size_folder(grown, rows, size)
-        for jobs in [int(j) for j in args.jobs.split(",")]:
-            out = cache / f"built-{grown.name}-{size}-j{jobs}.tqm"
-            r = run_build(folder, grown / "labels.csv", out, jobs, cache / f"build-{size}-j{jobs}.log")
-            parts = [r[k] or 0.0 for k in ("physics_s", "calibration_s", "cover_s")]
-            r.update(size=size, files=n_files, jobs=jobs, poses_per_s=round(r["n_poses"] / r["wall_s"]),
-                     rest_s=round(r["wall_s"] - sum(parts), 2), load_avg=round(os.getloadavg()[0], 2))  # fmt: skip
-            results["builds"].append(r)
-            say(
-                f"{r['n_poses']:>8} {n_files:>6} {jobs:>4} {r['wall_s']:>7.1f} {r['poses_per_s']:>8} "
-                f"{parts[0]:>9.1f} {parts[1]:>8.1f} {parts[2]:>8.1f} {r['rest_s']:>7.1f} {r['cpu_s']:>6.0f} "
-                f"{r['file_mb']:>6} {r['load_avg']:>5}"
-            )
+        for _round in range(args.rounds):
+            for jobs in [int(j) for j in args.jobs.split(",")]:
+                for name, exe in exes:
+                    out = cache / f"built-{grown.name}-{size}-j{jobs}-{name}.tqm"
+                    log = cache / f"build-{size}-j{jobs}-{name}.log"
+                    r = run_build(exe, folder, grown / "labels.csv", out, jobs, log)
+                    ph, cal, cov = (r[k] or 0.0 for k in ("physics_s", "calibration_s", "cover_s"))
+                    if r["index_s"] is None:  # a build before the record had it: assembly not timed
+                        r["index_s"] = round(cal + cov, 2)
+                    r.update(code=name, size=size, files=n_files, jobs=jobs,
+                             poses_per_s=round(r["n_poses"] / r["wall_s"]),
+                             rest_s=round(r["wall_s"] - ph - r["index_s"], 2),
+                             load_avg=round(os.getloadavg()[0], 2))  # fmt: skip
+                    results["builds"].append(r)
+                    say(
+                        f"{name:<6} {r['n_poses']:>8} {n_files:>6} {jobs:>4} {r['wall_s']:>7.1f} "
+                        f"{r['poses_per_s']:>8} {ph:>9.1f} {cal:>8.1f} {cov:>8.1f} {r['index_s']:>8.1f} "
+                        f"{r['rest_s']:>7.1f} {r['cpu_s']:>6.0f} {r['file_mb']:>6} {r['load_avg']:>5}"
+                    )
     if args.json:
         Path(args.json).write_text(json.dumps(results, indent=1))
     return 0
