@@ -96,10 +96,13 @@ class GcPolicy:
     real-time streams at 300k the daemon made 4-5 young collections of ~0.06 ms and no full one
     while the frames came; nothing to move."""
 
-    def __init__(self, mode: str = "freeze"):
+    def __init__(self, mode: str = "freeze", kernels: bool = True):
+        """``kernels``: this process loads the compiled kernels (the first freeze waits for them);
+        False for a front whose streams run on other workers."""
         if mode not in GC_MODES:
             raise ValueError(f"gc mode must be one of {', '.join(GC_MODES)}, got {mode!r}")
         self.mode = mode
+        self.kernels = kernels
         self._frozen = mode == "python"  # nothing (more) to freeze
 
     def swapped(self) -> None:
@@ -113,8 +116,9 @@ class GcPolicy:
 
     def idle(self, waiting: bool = False) -> None:
         """Between batches; ``waiting``: messages are queued (then later)."""
-        if not self._frozen and not waiting and _kernels_settled():
+        if not self._frozen and not waiting and (not self.kernels or _kernels_settled()):
             self._frozen = True
+            gc.collect(1)  # the young generations' garbage is not kept alive forever by the freeze
             gc.freeze()
 
 
@@ -194,7 +198,8 @@ class Server:
         self.curve = curve  # security.Curve: encrypt and authenticate the ZeroMQ input and PUB sockets
         self._curve_server: Any = None
         self.gc_timer: GcTimer | None = None  # the collector's pauses, in the health reports (from bind())
-        self.gc_policy = GcPolicy(settings.gc_mode)
+        # a front whose streams run elsewhere (Ray workers) never loads the compiled kernels: nothing to wait for
+        self.gc_policy = GcPolicy(settings.gc_mode, kernels=isinstance(self.executor, InProcessExecutor))
         # in process: the matchers' housekeeping that no report needs runs after a batch is published
         self._after_batch: Callable[[], None] | None = None
         self._deferring: Any = None  # the Daemon whose housekeeping waits for _after_batch

@@ -343,6 +343,29 @@ def test_gc_policy_freezes_once_the_kernels_are_in_and_after_a_swap_never_with_m
     assert not q.due() and froze == [1, 1]
     with pytest.raises(ValueError, match="gc mode"):
         GcPolicy("idle")
+    settled[0] = False
+    front = GcPolicy("freeze", kernels=False)  # a Ray front: no kernels will load here
+    collected: list[int] = []
+    monkeypatch.setattr(server_module.gc, "collect", lambda gen=2: collected.append(gen))
+    front.idle()
+    assert froze == [1, 1, 1] and not front.due() and collected == [1]  # young garbage collected first
+
+
+def test_a_ray_front_does_not_wait_for_kernels_it_never_loads():
+    """The Server of a front whose streams run on other workers freezes without the kernels."""
+    from torquematch.stream.server import Server
+
+    class _Remote:  # an executor that is not the in-process one
+        daemon = None
+
+        def busy(self) -> bool:
+            return False
+
+    srv = Server(Daemon(FakeIndex(), matcher_factory=FakeMatcher), LOOPBACK, LOOPBACK, executor=_Remote())
+    assert srv.gc_policy.kernels is False
+    srv.close()
+    with Server(Daemon(FakeIndex(), matcher_factory=FakeMatcher), LOOPBACK, LOOPBACK) as local:
+        assert local.gc_policy.kernels is True
 
 
 class _HousekeepingMatcher(FakeMatcher):
