@@ -175,6 +175,17 @@ def bench_throughput(db: Path, clips: list, n_streams: int, seconds: float, batc
             "batched": handle_batch is not None}  # fmt: skip
 
 
+def _index_rate_hz(db: Path) -> float:
+    """The feature rate an index file was built at (its metadata member only, not its arrays)."""
+    from torquematch.index.validate import parse_metadata
+
+    with np.load(db, allow_pickle=False) as npz:
+        rate = parse_metadata(db, npz["metadata"]).get("feature_config", {}).get("rate_hz")
+    if not isinstance(rate, (int, float)) or not rate > 0:
+        raise RuntimeError(f"{db}: no feature rate in its metadata ({rate!r})")
+    return float(rate)
+
+
 def _start_serve(db: Path, extra: list[str], python: str | None = None, jsonl: bool = True):
     """A ``serve`` process on free loopback ports; its ready report (``jsonl``: the ready line and
     every report as JSON lines on its stdout, drained by a thread here; else the ready line's text,
@@ -189,12 +200,10 @@ def _start_serve(db: Path, extra: list[str], python: str | None = None, jsonl: b
     if jsonl:
         ready = json.loads(line)
     else:  # "torquematch serve: ready zmq_in=ADDR pub=ADDR ..."
-        from torquematch.index.features import FeatureConfig
-
         if "ready" not in line:
             raise RuntimeError(f"serve did not start: {line!r}")
         ready = dict(w.split("=", 1) for w in line.split("ready", 1)[1].split())
-        ready["rate_hz"] = FeatureConfig().rate_hz
+        ready["rate_hz"] = _index_rate_hz(db)
     threading.Thread(target=lambda: [None for _ in serve.stdout], daemon=True).start()  # drain jsonl
     serve.log = []  # its stderr lines (--quiet: warnings, e.g. --debug-timing's slow batches)
     threading.Thread(target=lambda: [serve.log.append(line) for line in serve.stderr], daemon=True).start()
@@ -434,6 +443,7 @@ def bench_latency(
         client_timer.uninstall()
         if gc_was_enabled:
             gc.enable()
+        gc.unfreeze()  # also when the run failed: the caller's collector as it was
         _stop_serve(serve)
     lat, parts, when = [], [], []
     for sid, k, now, (t_read, t_done, t_out) in recv:
