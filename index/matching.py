@@ -596,7 +596,7 @@ class PairScorer:
             for cols_b, rows in groups.items():
                 cols = np.frombuffer(cols_b, dtype=np.int64)
                 miss_ids = ids[cols]
-                # each query warped once per group, not once per chunk (``frames`` keeps only the last one)
+                # each query warped once per group, not once per chunk
                 xqs = [self.frames(int(queries[r])) for r in rows]
                 for a in range(0, miss_ids.size, self.chunk):
                     units.append((out, queries, rows, xqs, miss_ids[a : a + self.chunk], cols[a : a + self.chunk]))
