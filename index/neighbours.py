@@ -430,9 +430,10 @@ def cover_centers(features: np.ndarray, rep_of: np.ndarray, n_groups: int) -> np
     return np.asarray(m @ x, dtype=np.float64)
 
 
-#: Threads of the greedy cover's tree queries (``cover_poses``; capped at the machine's cores):
-#: a build runs the cover alone, after the per-file work and the calibration.
-COVER_WORKERS = 2
+#: Threads of the greedy cover's tree queries (``cover_poses``; capped at the machine's cores). One:
+#: ``build`` runs the cover on a thread of its own beside the calibration's --jobs threads, and the
+#: cover (seconds) ends long before the calibration, so more threads would only compete with it.
+COVER_WORKERS = 1
 #: Poses whose balls one round of the greedy cover asks for at once (walked one by one after).
 _COVER_BATCH = 256
 
