@@ -29,7 +29,8 @@ Python call, the k list, the result arrays or the group numbers' round trip
 that same tree walk (``_tree_row``, eps 0, over the tree of all the poses) for each pose's ``cap``
 nearest within the radius, as cKDTree's ``query`` answers it (the same poses, ties and all), and
 ``claim`` walks a batch of them in the cover's order as the Python loop does. ``balls`` holds no
-interpreter lock, so a batch's queries run in several threads.
+interpreter lock, so a batch's queries run in several threads; ``greedy`` is the whole cover in
+one call for one thread (no batches: no ball asked in vain, no return to Python).
 """
 
 from __future__ import annotations
@@ -37,7 +38,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-__all__ = ["balls", "claim", "expand", "search", "warm"]
+__all__ = ["balls", "claim", "expand", "greedy", "search", "warm"]
 
 
 @njit(cache=True, nogil=True, inline="always")
@@ -410,6 +411,41 @@ def claim(rows, nb, cnt, rep_of, reps, n_reps):  # pragma: no cover - compiled
             if rep_of[p] < 0:
                 rep_of[p] = n_reps
         rep_of[i] = n_reps  # itself, also when rounding put it just outside its own ball
+        reps[n_reps] = i
+        n_reps += 1
+    return n_reps
+
+
+@njit(cache=True, nogil=True)
+def greedy(
+    x, order, tcols, tidx, sdim, split, less, greater, lo, hi, blo, bhi, mins, maxes, leafmax, ub2, cap, rep_of, reps
+):  # pragma: no cover - compiled
+    # the whole greedy cover in one call, one pose at a time in the cover's order: an uncovered pose
+    # order[t] becomes group n_reps with its uncovered neighbours among its ball (balls' query);
+    # rep_of (N,) -1 on entry, reps (N,) filled up to the returned group count. The same groups as
+    # balls + claim batch by batch (a ball asked in a batch for a pose covered meanwhile is unused)
+    qcap = 256
+    w = _work(qcap, cap, leafmax)
+    nb = np.empty(cap, dtype=np.int64)
+    q = np.empty(x.shape[1])
+    n_reps = 0
+    for t in range(len(order)):
+        i = order[t]
+        if rep_of[i] >= 0:
+            continue
+        for c in range(len(q)):
+            q[c] = x[i, c]
+        nn = _tree_row(q, tcols, tidx, sdim, split, less, greater, lo, hi, blo, bhi, mins, maxes, cap, 1.0, ub2, w,
+                       nb, True)  # fmt: skip
+        while nn < 0:
+            qcap *= 4
+            w = _work(qcap, cap, leafmax)
+            nn = _tree_row(q, tcols, tidx, sdim, split, less, greater, lo, hi, blo, bhi, mins, maxes, cap, 1.0, ub2,
+                           w, nb, True)  # fmt: skip
+        for a in range(nn):
+            if rep_of[nb[a]] < 0:
+                rep_of[nb[a]] = n_reps
+        rep_of[i] = n_reps
         reps[n_reps] = i
         n_reps += 1
     return n_reps

@@ -489,9 +489,10 @@ def _greedy_numpy(
 def _greedy_compiled(
     kern: Any, tree: Any, x: np.ndarray, order: np.ndarray, cap: int, radius: float, workers: int
 ) -> tuple[np.ndarray, np.ndarray]:
-    """``_greedy_numpy`` compiled: the same batches, each one's balls asked from ``kern.balls`` (the
-    batch split between ``workers`` threads: it holds no interpreter lock) and walked by
-    ``kern.claim``. The same (reps, rep_of), bit for bit."""
+    """``_greedy_numpy`` compiled: with one worker the whole cover in one call (``kern.greedy``),
+    else the same batches, each one's balls asked from ``kern.balls`` (the batch split between
+    ``workers`` threads: it holds no interpreter lock) and walked by ``kern.claim``. The same
+    (reps, rep_of), bit for bit, either way."""
     from concurrent.futures import ThreadPoolExecutor
 
     n = len(x)
@@ -504,32 +505,23 @@ def _greedy_compiled(
     cnt = np.empty(_COVER_BATCH, dtype=np.int64)
     n_reps, pos = 0, 0
 
+    if workers == 1:  # the whole cover in one call: no batches, the interpreter lock left once
+        n_reps = kern.greedy(pts, order, *flat, ub2, cap, rep_of, reps)
+        return reps[:n_reps].copy(), rep_of
+
     def run(todo: np.ndarray, a: int, b: int) -> None:
         kern.balls(pts, todo[a:b], *flat, ub2, nb[a:b], cnt[a:b])
 
-    with ThreadPoolExecutor(max_workers=workers) if workers > 1 else _no_pool() as pool:
+    with ThreadPoolExecutor(max_workers=workers) as pool:
         while pos < n:
             todo, pos = _next_batch(rep_of, order, pos)
             if not len(todo):
                 continue
-            if pool is None or len(todo) < 2 * workers:
-                run(todo, 0, len(todo))
-            else:
-                cuts = np.linspace(0, len(todo), workers + 1).astype(int)
-                for f in [pool.submit(run, todo, a, b) for a, b in zip(cuts[:-1], cuts[1:])]:
-                    f.result()
+            cuts = np.linspace(0, len(todo), workers + 1).astype(int)
+            for f in [pool.submit(run, todo, a, b) for a, b in zip(cuts[:-1], cuts[1:])]:
+                f.result()
             n_reps = kern.claim(todo, nb, cnt, rep_of, reps, n_reps)
     return reps[:n_reps].copy(), rep_of
-
-
-class _no_pool:
-    """``with`` stand-in for a pool of one thread: the caller runs the work itself."""
-
-    def __enter__(self) -> None:
-        return None
-
-    def __exit__(self, *exc: Any) -> None:
-        return None
 
 
 def cover_poses(
