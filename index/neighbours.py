@@ -438,16 +438,25 @@ COVER_WORKERS = 1
 _COVER_BATCH = 256
 
 
-def _cover_build_kernel() -> Any:
-    """The compiled greedy cover (``_cover_jit``: ``balls``, ``claim``) or None: numpy. Unlike a
-    live query, a cover is seconds of work, so in "auto" mode this waits for the kernel's load
-    (in a build the calibration has loaded it already)."""
+#: Poses from which a cover waits for the compiled kernel's load in "auto" mode (~1 s, a few seconds
+#: saved per 100k poses); below, a kernel not loaded yet is not waited for: numpy (the same cover).
+_COVER_WAIT_MIN = 50_000
+
+
+def _cover_build_kernel(n: int = _COVER_WAIT_MIN) -> Any:
+    """The compiled greedy cover (``_cover_jit``: ``greedy``, ``balls``, ``claim``) for n poses, or
+    None: numpy. "numba" mode: loaded now; "auto": the loaded kernel, else (its load started in
+    the background) numpy for fewer than ``_COVER_WAIT_MIN`` poses, and for more this waits for
+    the load (a cover of them is seconds of work; in a build the calibration has started it)."""
     from . import spring_kernel
 
     if spring_kernel.mode() == "numpy":
         return None
-    spring_kernel.load()
-    return spring_kernel.cover()
+    kern = spring_kernel.cover()
+    if kern is None and n >= _COVER_WAIT_MIN:
+        spring_kernel.load()
+        kern = spring_kernel.cover()
+    return kern
 
 
 def _next_batch(rep_of: np.ndarray, order: np.ndarray, pos: int) -> tuple[np.ndarray, int]:
@@ -564,7 +573,7 @@ def cover_poses(
     cap = int(max(1, min(cap, n)))
     order = np.random.default_rng(seed).permutation(n)
     workers = int(max(1, min(workers, os.cpu_count() or 1)))
-    kern = _cover_build_kernel() if n else None
+    kern = _cover_build_kernel(n) if n else None
     if kern is not None:
         rep_arr, rep_of = _greedy_compiled(kern, tree, x, order, cap, float(radius), workers)
     else:
