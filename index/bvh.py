@@ -39,6 +39,7 @@ Errors are ``MotionFormatError(path, message, line)`` naming the line.
 
 from __future__ import annotations
 
+import io
 import math
 import re
 import warnings
@@ -99,6 +100,23 @@ def infer_up_axis(rest_pos: np.ndarray) -> str:
     if extent[2] > 1.5 * max(extent[0], extent[1]):
         return "z"
     return "y"
+
+
+# (span, up axis) per hierarchy (parents, offsets in file units): the same for every file of one rig.
+_SPAN_UP: dict[tuple[bytes, bytes], tuple[float, str]] = {}
+_SPAN_UP_MAX = 64
+
+
+def _span_and_up(parents: np.ndarray, offsets: np.ndarray) -> tuple[float, str]:
+    """``skeleton_span`` and ``infer_up_axis`` of the rest pose, cached per hierarchy."""
+    key = (np.asarray(parents, dtype=np.int64).tobytes(), np.asarray(offsets, dtype=np.float64).tobytes())
+    found = _SPAN_UP.get(key)
+    if found is None:
+        found = (skeleton_span(parents, offsets), infer_up_axis(rest_positions(parents, offsets)))
+        if len(_SPAN_UP) >= _SPAN_UP_MAX:
+            _SPAN_UP.clear()
+        _SPAN_UP[key] = found
+    return found
 
 
 def _rate_from_frame_time(frame_time_s: float) -> float:
@@ -333,10 +351,50 @@ def _line_no(raw: bytes, offset: int) -> int:
     return raw.count(b"\n", 0, offset) + 1
 
 
+# The bytes of plain decimal frame data: digits, signs, points, exponents, blanks and line ends.
+_PLAIN_FRAME_BYTES = b" \t\r\n0123456789+-.eE"
+
+
 def _parse_frames(
     src: str, raw: bytes, start: int, n_channels: int, n_declared: int, problems: list[str]
 ) -> np.ndarray:
-    """Parse the frame lines raw[start:] into an (F, C) array, vectorized.
+    """Parse the frame lines raw[start:] into an (F, C) array.
+
+    Plain decimal data (``_PLAIN_FRAME_BYTES`` only, the frames of every
+    writer we know) goes through numpy's C text reader in one pass: it splits
+    on the same blanks and parses each token to the same correctly rounded
+    double as ``float``, and it accepts the data only when every non-blank
+    line has the same number of values, so a result of shape (F, C) with
+    every value finite is what ``_parse_frames_checked`` returns, ~2x faster.
+    Anything else (a bad line, a stray character, a count that differs,
+    too few frames) goes to ``_parse_frames_checked``, which names the line."""
+    data = raw[start:]
+    if n_channels > 0 and data.strip() and not data.translate(None, _PLAIN_FRAME_BYTES):
+        try:
+            values = np.loadtxt(io.StringIO(data.decode("ascii")), dtype=np.float64, comments=None, ndmin=2)
+        except ValueError:  # ragged lines, a malformed number, a lone CR: the checked path says which line
+            values = None
+        if (
+            values is not None
+            and values.shape[1] == n_channels
+            and values.shape[0] >= n_declared
+            and np.all(np.isfinite(values))
+        ):
+            if values.shape[0] > n_declared:
+                problems.append(_extra_frames_problem(values.shape[0], n_declared))
+            return values
+    return _parse_frames_checked(src, raw, start, n_channels, n_declared, problems)
+
+
+def _extra_frames_problem(n_found: int, n_declared: int) -> str:
+    return f"{n_found} frame lines found but 'Frames: {n_declared}' declared; all {n_found} kept"
+
+
+def _parse_frames_checked(
+    src: str, raw: bytes, start: int, n_channels: int, n_declared: int, problems: list[str]
+) -> np.ndarray:
+    """Parse the frame lines raw[start:] into an (F, C) array, vectorized,
+    checking every line and naming the first bad one.
 
     Token counts per line come from byte arithmetic (no Python loop per
     line); the values from one ``np.array(tokens, float)`` call."""
@@ -371,7 +429,7 @@ def _parse_frames(
             src, f"file ends after {n_found} frame lines but 'Frames: {n_declared}' was declared (truncated?)", last
         )
     if n_found > n_declared:
-        problems.append(f"{n_found} frame lines found but 'Frames: {n_declared}' declared; all {n_found} kept")
+        problems.append(_extra_frames_problem(n_found, n_declared))
     text = data.decode("latin-1")
     tokens = text.split()
     if len(tokens) != n_found * n_channels:  # a control character splits differently
@@ -457,7 +515,7 @@ def read_bvh(path: str | Path, length_unit_m: float | None = None) -> Motion:
         raise MotionFormatError(src, "the file has no frames", ft_line)
 
     # Units.
-    span = skeleton_span(np.array(parents), offsets)
+    span, up = _span_and_up(np.array(parents), offsets)
     if length_unit_m is None:
         unit_name, unit = infer_length_unit(span)
         inferred = True
@@ -480,7 +538,6 @@ def read_bvh(path: str | Path, length_unit_m: float | None = None) -> Motion:
         is_end_site=np.array(is_end),
         channels=tuple(channels),
     )
-    up = infer_up_axis(rest_positions(np.array(parents), offsets))
     metadata = {
         "name": path.stem,
         "frames_declared": n_declared,

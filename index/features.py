@@ -28,6 +28,7 @@ Sets combine with "+": ``"T30+C3"``.
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -40,7 +41,7 @@ from .body import JOINTS, SEGMENTS, BodyModel, body_model_from_landmarks
 from .errors import FeatureError
 from .kinematics import Z_UP_TO_Y_UP_MATRIX, forward_kinematics_matrices, heading_axes, resample
 from .landmarks import LANDMARKS, LandmarkMap, map_landmarks, motion_with_derived_toes
-from .motion import Motion, Skeleton
+from .motion import Motion, Skeleton, skeleton_key
 
 # --------------------------------------------------------------------------
 # Feature sets
@@ -512,6 +513,36 @@ def _check_length(n: int, config: FeatureConfig, what: str) -> None:
         )
 
 
+# Front ends of batch_physics without a user landmark map, per (skeleton, up axis, the config fields a
+# front end reads): its landmark map, rest pose and (anatomical rest) body are the skeleton's alone, and
+# building them took a third of a typical file's time. Bounded like landmarks' derived-toe cache.
+_BATCH_FRONTS: dict[tuple, _Frontend] = {}
+_BATCH_FRONTS_MAX = 64
+
+
+def _batch_frontend(motion: Motion, config: FeatureConfig) -> _Frontend:
+    """A ``_Frontend(motion.skeleton, config, motion.up_axis)``: a shallow copy
+    of the cached one (fit_body rebinds the copy's body, never the cached
+    one's; nothing writes into the shared arrays)."""
+    key = (
+        skeleton_key(motion.skeleton),
+        motion.up_axis,
+        config.body_mass_kg,
+        config.rate_hz,
+        config.filter_half_width,
+        config.filter_polyorder,
+    )
+    cached = _BATCH_FRONTS.get(key)
+    if cached is None:
+        cached = _Frontend(motion.skeleton, config, motion.up_axis)
+        if len(_BATCH_FRONTS) >= _BATCH_FRONTS_MAX:
+            _BATCH_FRONTS.clear()
+        _BATCH_FRONTS[key] = cached
+    front = copy.copy(cached)
+    front.skeleton, front.config = motion.skeleton, config
+    return front
+
+
 def batch_physics(
     motion: Motion, config: FeatureConfig | None = None, landmark_map: LandmarkMap | None = None
 ) -> Physics:
@@ -521,7 +552,11 @@ def batch_physics(
     if landmark_map is None:  # feet without toes get derived toe tips, as a live stream's do
         m = motion_with_derived_toes(m)
     _check_length(m.n_frames, config, motion.source_path or motion.name)
-    front = _Frontend(m.skeleton, config, m.up_axis, landmark_map)
+    front = (
+        _Frontend(m.skeleton, config, m.up_axis, landmark_map)
+        if landmark_map is not None
+        else _batch_frontend(m, config)
+    )
     lm, rot = front.raw(m.local_rotations, m.local_positions_m)
     levels = dyn.floor_levels(dyn.floor_signals(lm), config.floor_window_frames)
     frames = np.arange(m.n_frames)

@@ -49,7 +49,7 @@ import numpy as np
 from .errors import LandmarkError
 from .io import read_json_or_text
 from .kinematics import rest_positions
-from .motion import Motion, Skeleton
+from .motion import Motion, Skeleton, skeleton_key
 
 LANDMARKS: tuple[str, ...] = (
     "pelvis",
@@ -763,6 +763,12 @@ TOE_DOWN_SHANK_FRACTION = 0.039 / 0.246
 DERIVED_TOE_SUFFIX = "_toe_derived"
 
 
+# with_derived_toes's answers without a user map, per skeleton (motion.skeleton_key): None when the
+# skeleton is returned unchanged. Bounded: a build meets a handful of skeletons, a hostile input many.
+_DERIVED_TOES: dict[tuple, Skeleton | None] = {}
+_DERIVED_TOES_MAX = 64
+
+
 def with_derived_toes(skeleton: Skeleton, user_map: dict | str | Path | None = None) -> Skeleton:
     """``skeleton`` with a toe end site added under each ankle joint whose toe
     no rule maps (see the constants above); the skeleton itself when nothing
@@ -774,6 +780,19 @@ def with_derived_toes(skeleton: Skeleton, user_map: dict | str | Path | None = N
     named ``<ankle joint>_toe_derived``; a frame of the original skeleton is
     completed with identity rotations and their offsets.
     """
+    if user_map is not None:
+        return _with_derived_toes(skeleton, user_map)
+    key = skeleton_key(skeleton)
+    if key not in _DERIVED_TOES:
+        full = _with_derived_toes(skeleton, None)
+        if len(_DERIVED_TOES) >= _DERIVED_TOES_MAX:
+            _DERIVED_TOES.clear()
+        _DERIVED_TOES[key] = None if full is skeleton else full
+    full = _DERIVED_TOES[key]
+    return skeleton if full is None else full
+
+
+def _with_derived_toes(skeleton: Skeleton, user_map: dict | str | Path | None) -> Skeleton:
     _, pts, missing = _best_map(skeleton, user_map)
     toes = [lm for lm in ("l_toe", "r_toe") if lm in missing]
     if not toes or set(missing) - set(toes):

@@ -97,6 +97,21 @@ class Skeleton:
         return np.flatnonzero(self.parents == j)
 
 
+def skeleton_key(skeleton: Skeleton) -> tuple:
+    """Everything that defines ``skeleton`` (names, parents, offsets, end sites,
+    channels) as a hashable tuple: equal keys, equal skeletons to the bit. The
+    per-process caches of skeleton-constant work (landmark maps, body models,
+    derived toes) are keyed on it: a build reads thousands of files of a
+    handful of skeletons."""
+    return (
+        skeleton.names,
+        skeleton.channels,
+        skeleton.parents.tobytes(),
+        skeleton.offsets_m.tobytes(),
+        skeleton.is_end_site.tobytes(),
+    )
+
+
 @dataclass
 class Motion:
     """A captured motion: a skeleton and per-frame joint states.
