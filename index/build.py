@@ -147,10 +147,12 @@ class _Job:
 def _process(job: _Job) -> tuple[str, np.ndarray | None, dict | str]:
     """Load one file and compute its features; never raises (returns the reason)."""
     try:
-        from .features import batch_features
-        from .io import load_motion
+        from .features import FeatureConfig, batch_features
+        from .io import load_motion_at_rate
 
-        motion = load_motion(job.path)
+        # at the feature rate already (batch_features then does not resample): a 120 Hz BVH converts
+        # only the frames it keeps; n_frames and rate_hz are the file's as load_motion reads it
+        motion, n_frames, rate_hz = load_motion_at_rate(job.path, (job.config or FeatureConfig()).rate_hz)
         if job.feature_sets:
             multi = _multi_features(motion, job.config, job.feature_sets)
             result = multi[job.feature_sets[0]]
@@ -171,8 +173,8 @@ def _process(job: _Job) -> tuple[str, np.ndarray | None, dict | str]:
             "label": None if label is None else str(label),
             "actor": motion.metadata.get("actor"),
             "source": str(Path(job.path).resolve()),
-            "n_frames": int(motion.n_frames),
-            "rate_hz": float(motion.rate_hz),
+            "n_frames": int(n_frames),
+            "rate_hz": float(rate_hz),
             "n_poses": int(len(feats)),
             "source_format": motion.source_format,
             "body": body_info(result, config_to_dict(job.config)),

@@ -50,9 +50,9 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from .errors import MotionFormatError
-from .kinematics import rest_positions
+from .kinematics import decimation_step, rest_positions
 from .motion import Motion, Skeleton
-from .plausibility import MAX_JOINTS, MAX_NESTING, check_channel_values, check_rate
+from .plausibility import MAX_JOINTS, MAX_NESTING, MAX_POSITION_M, check_channel_values, check_rate
 
 __all__ = ["read_bvh", "write_bvh", "infer_length_unit", "skeleton_span", "euler_to_quat"]
 
@@ -342,6 +342,24 @@ def _parse_hierarchy(tk: _Tokens):
     return names, parents, np.array(offsets, dtype=float), is_end, channels, problems
 
 
+# Parsed hierarchies per HIERARCHY text (the bytes before MOTION): every file of one rig repeats it.
+_HIERARCHIES: dict[bytes, tuple] = {}
+_HIERARCHIES_MAX = 64
+
+
+def _hierarchy_of(src: str, head: bytes):
+    """``_parse_hierarchy`` of the text ``head``, cached per text (errors, which
+    name ``src``, are not cached); the caller gets its own lists and arrays."""
+    parsed = _HIERARCHIES.get(head)
+    if parsed is None:
+        parsed = _parse_hierarchy(_Tokens(src, head.decode("latin-1").split("\n"), 1))
+        if len(_HIERARCHIES) >= _HIERARCHIES_MAX:
+            _HIERARCHIES.clear()
+        _HIERARCHIES[head] = parsed
+    names, parents, offsets, is_end, channels, problems = parsed
+    return list(names), list(parents), offsets.copy(), list(is_end), list(channels), list(problems)
+
+
 _MOTION_RE = re.compile(rb"^[ \t]*MOTION[ \t]*\r?$", re.MULTILINE | re.IGNORECASE)
 _FRAMES_RE = re.compile(rb"\s*Frames\s*:?[ \t]*(\S*)[ \t]*\r?\n", re.IGNORECASE)
 _FTIME_RE = re.compile(rb"\s*Frame\s*Time\s*:?[ \t]*(\S*)[ \t]*\r?(\n|\Z)", re.IGNORECASE)
@@ -466,6 +484,27 @@ def read_bvh(path: str | Path, length_unit_m: float | None = None) -> Motion:
     Motion with local_rotations (F, J, 4), local_positions_m (F, J, 3) in m,
     rate_hz from Frame Time, source_format "bvh".
     """
+    return _read_bvh(path, length_unit_m, None)[0]
+
+
+def read_bvh_at_rate(path: str | Path, rate_hz: float) -> tuple[Motion, int, float, bool]:
+    """``read_bvh(path)`` decimated to ``rate_hz`` when the file's rate is an
+    integer multiple n of it (``kinematics.decimation_step``): the motion
+    ``read_bvh(path).frames(0, None, n)`` would give, to the bit (every
+    conversion is per frame), but only the kept frames' Euler angles become
+    quaternions (a 120 Hz file converts a quarter of its frames). Otherwise
+    (n None) the whole motion, as ``read_bvh``.
+
+    Returns (motion, F and rate_hz of the file, whether the local positions of
+    every frame, kept or not, are within ``plausibility.MAX_POSITION_M``:
+    what ``check_motion`` checks of the full motion's positions). The kept
+    motion's rate is the file's / n (``kinematics.resample`` then sets it to
+    ``rate_hz`` exactly). Errors are ``read_bvh``'s.
+    """
+    return _read_bvh(path, None, rate_hz)
+
+
+def _read_bvh(path: str | Path, length_unit_m: float | None, rate_hz: float | None) -> tuple[Motion, int, float, bool]:
     path = Path(path)
     src = str(path)
     raw = path.read_bytes()
@@ -477,9 +516,7 @@ def read_bvh(path: str | Path, length_unit_m: float | None = None) -> Motion:
             line = _line_no(raw, len(raw) - len(raw.lstrip()))
             raise MotionFormatError(src, "not a BVH file: it does not start with 'HIERARCHY'", line)
         raise MotionFormatError(src, "no 'MOTION' section (truncated file?)", _line_no(raw, len(raw)))
-    head = raw[: m.start()].decode("latin-1").split("\n")
-    tk = _Tokens(src, head, 1)
-    names, parents, offsets, is_end, channels, problems = _parse_hierarchy(tk)
+    names, parents, offsets, is_end, channels, problems = _hierarchy_of(src, raw[: m.start()])
 
     pos = m.end()
     fm = _FRAMES_RE.match(raw, pos)
@@ -513,6 +550,7 @@ def read_bvh(path: str | Path, length_unit_m: float | None = None) -> Motion:
     check_channel_values(src, values)
     if values.shape[0] == 0:
         raise MotionFormatError(src, "the file has no frames", ft_line)
+    n_read = values.shape[0]
 
     # Units.
     span, up = _span_and_up(np.array(parents), offsets)
@@ -530,7 +568,13 @@ def read_bvh(path: str | Path, length_unit_m: float | None = None) -> Motion:
             raise ValueError(f"length_unit_m must be positive, got {length_unit_m}")
         unit_name, unit, inferred = "given", float(length_unit_m), False
 
-    motion_arrays = _channels_to_local(values, channels, offsets * unit, unit)
+    plan = channel_plan(channels)
+    file_rate_hz = _rate_from_frame_time(frame_time_s)
+    step = 1 if rate_hz is None else (decimation_step(file_rate_hz, rate_hz) or 1)
+    positions = _plan_positions(values, plan, offsets * unit, unit)
+    positions_ok = rate_hz is None or bool(np.all(np.abs(positions) <= MAX_POSITION_M))
+    if step > 1:  # the kept frames only: frames(0, None, step) copies them the same way
+        values, positions = values[::step], positions[::step].copy()
     skeleton = Skeleton(
         names=tuple(names),
         parents=np.array(parents),
@@ -548,17 +592,18 @@ def read_bvh(path: str | Path, length_unit_m: float | None = None) -> Motion:
         "span_units": span,
         "up_axis_inferred": True,
     }
-    return Motion(
+    motion = Motion(
         skeleton=skeleton,
-        local_rotations=motion_arrays[0],
-        local_positions_m=motion_arrays[1],
-        rate_hz=_rate_from_frame_time(frame_time_s),
+        local_rotations=_plan_rotations(values, plan),
+        local_positions_m=positions,
+        rate_hz=file_rate_hz / step if step > 1 else file_rate_hz,
         up_axis=up,
         length_unit_m=unit,
         source_path=src,
         source_format="bvh",
         metadata=metadata,
     )
+    return motion, n_read, file_rate_hz, positions_ok
 
 
 @dataclass(frozen=True)
@@ -612,21 +657,24 @@ def apply_channel_plan(
 ) -> tuple[np.ndarray, np.ndarray]:
     """Channel values (F, C) -> local rotations (F, J, 4) quaternions (x, y, z, w),
     positions (F, J, 3) m (the offsets where a joint has no position channel)."""
-    n_frames = values.shape[0]
-    rotations = np.zeros((n_frames, plan.n_joints, 4))
+    return _plan_rotations(values, plan), _plan_positions(values, plan, offsets_m, unit_m)
+
+
+def _plan_rotations(values: np.ndarray, plan: ChannelPlan) -> np.ndarray:
+    """Local rotations (F, J, 4) of channel values (F, C); frame by frame, so
+    converting some rows gives those rows of converting all."""
+    rotations = np.zeros((values.shape[0], plan.n_joints, 4))
     rotations[..., 3] = 1.0
-    positions = np.broadcast_to(offsets_m, (n_frames, plan.n_joints, 3)).copy()
-    positions[:, plan.position_joints, plan.position_axes] = values[:, plan.position_cols] * unit_m
     for order, joints, cols in plan.rotation_groups:
         rotations[:, joints] = euler_to_quat(order, values[:, cols])  # (F, k, len(order))
-    return rotations, positions
+    return rotations
 
 
-def _channels_to_local(
-    values: np.ndarray, channels: list[tuple[str, ...]], offsets_m: np.ndarray, unit_m: float
-) -> tuple[np.ndarray, np.ndarray]:
-    """Channel values (F, C) -> local rotations (F, J, 4), positions (F, J, 3) m."""
-    return apply_channel_plan(values, channel_plan(channels), offsets_m, unit_m)
+def _plan_positions(values: np.ndarray, plan: ChannelPlan, offsets_m: np.ndarray, unit_m: float) -> np.ndarray:
+    """Local positions (F, J, 3) m of channel values (F, C)."""
+    positions = np.broadcast_to(offsets_m, (values.shape[0], plan.n_joints, 3)).copy()
+    positions[:, plan.position_joints, plan.position_axes] = values[:, plan.position_cols] * unit_m
+    return positions
 
 
 # --------------------------------------------------------------------------

@@ -39,7 +39,7 @@ from . import body as _body
 from . import dynamics as dyn
 from .body import JOINTS, SEGMENTS, BodyModel, body_model_from_landmarks
 from .errors import FeatureError
-from .kinematics import Z_UP_TO_Y_UP_MATRIX, forward_kinematics_matrices, heading_axes, resample
+from .kinematics import Z_UP_TO_Y_UP_MATRIX, at_rate, forward_kinematics_matrices, heading_axes
 from .landmarks import LANDMARKS, LandmarkMap, map_landmarks, motion_with_derived_toes
 from .motion import Motion, Skeleton, skeleton_key
 
@@ -185,9 +185,7 @@ class FeatureConfig:
 
 def _prepare_motion(motion: Motion, rate_hz: float) -> Motion:
     """Resample to the feature rate; the up axis is handled at world level."""
-    if abs(motion.rate_hz - rate_hz) < 1e-9 * rate_hz:
-        return motion
-    return resample(motion, rate_hz)
+    return at_rate(motion, rate_hz)
 
 
 # --------------------------------------------------------------------------

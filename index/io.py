@@ -20,14 +20,15 @@ from pathlib import Path
 import numpy as np
 
 from .errors import TorquematchError, UnsupportedFileError
-from .kinematics import quat_multiply
+from .kinematics import at_rate, decimation_step, quat_multiply
 from .motion import Motion
-from .plausibility import check_motion
+from .plausibility import RATE_RANGE_HZ, check_motion
 
 __all__ = [
     "MOTION_EXTENSIONS",
     "UnsupportedFileError",
     "load_motion",
+    "load_motion_at_rate",
     "iter_motion_files",
     "drop_rest_lead_in",
     "read_json_or_text",
@@ -59,6 +60,47 @@ def load_motion(
     motion = _read(path, skeleton, rate_hz, length_unit_m)
     check_motion(motion)  # plausibility: joints, rate, positions (index.plausibility)
     return motion if keep_lead_in else drop_rest_lead_in(motion)
+
+
+def load_motion_at_rate(path: str | Path, rate_hz: float) -> tuple[Motion, int, float]:
+    """``kinematics.at_rate(load_motion(path), rate_hz)`` (the features' resampling,
+    ``features.batch_physics``), and the frame count and rate of ``load_motion(path)``.
+
+    The same motion to the bit, and the same errors. A BVH file whose rate is an
+    integer multiple of ``rate_hz`` and that starts away from the rest pose (so
+    that no lead-in can be dropped: ``drop_rest_lead_in``) is decimated while it
+    is read: only the kept frames' Euler angles are converted
+    (``bvh.read_bvh_at_rate``). Anything else, or any doubt, takes the path
+    above.
+    """
+    path = Path(path)
+    if path.suffix.lower() == ".bvh" and path.is_file():
+        try:
+            fast = _bvh_at_rate(path, rate_hz)
+        except Exception:  # noqa: BLE001 - the path below reads the file again and raises its own error
+            fast = None
+        if fast is not None:
+            return fast
+    motion = load_motion(path)
+    return at_rate(motion, rate_hz), motion.n_frames, motion.rate_hz
+
+
+def _bvh_at_rate(path: Path, rate_hz: float) -> tuple[Motion, int, float] | None:
+    """``load_motion_at_rate`` of a BVH file from one read; None when the file must be read whole."""
+    from .bvh import read_bvh_at_rate
+
+    motion, n_read, file_rate_hz, positions_ok = read_bvh_at_rate(path, rate_hz)
+    step = decimation_step(file_rate_hz, rate_hz)
+    if step is None or step == 1:  # not decimated: load_motion's motion once checked and trimmed
+        check_motion(motion)
+        motion = drop_rest_lead_in(motion)
+        return at_rate(motion, rate_hz), motion.n_frames, motion.rate_hz
+    lo, hi = RATE_RANGE_HZ
+    if not positions_ok or not lo <= file_rate_hz <= hi or _rest_angle_deg(motion) <= _LEAD_IN_REST_DEG:
+        return None  # check_motion refuses the full motion, or drop_rest_lead_in needs every frame
+    check_motion(motion)  # the joints and the kept frames (the others' positions: positions_ok)
+    motion.rate_hz = float(rate_hz)  # as resample sets it
+    return motion, n_read, file_rate_hz
 
 
 def _read(path, skeleton, rate_hz, length_unit_m) -> Motion:
@@ -123,6 +165,22 @@ _LEAD_IN_MIN_DEG_S = 1500.0
 _LEAD_IN_OVER_MEDIAN = 3.0
 
 
+def _moving_joints(motion: Motion) -> np.ndarray:
+    """(J,) bool: the joints that are not the root or an end site."""
+    moving = ~motion.skeleton.is_end_site
+    moving[0] = False
+    return moving
+
+
+def _rest_angle_deg(motion: Motion) -> float:
+    """Largest angle from the rest pose over the moving joints in frame 0, degrees
+    (inf without moving joints: nothing can be a lead-in)."""
+    q0 = motion.local_rotations[0, _moving_joints(motion)]
+    if q0.shape[0] == 0:
+        return float("inf")
+    return float(np.degrees(2 * np.arccos(np.clip(np.abs(q0[:, 3]), 0.0, 1.0))).max())
+
+
 def drop_rest_lead_in(motion: Motion) -> Motion:
     """Drop the frames of a leading snap out of the rest pose.
 
@@ -136,13 +194,10 @@ def drop_rest_lead_in(motion: Motion) -> Motion:
     ``metadata["problems"]`` and ``metadata["lead_in_frames_dropped"]``.
     A capture that merely starts in a T-pose and moves smoothly is kept whole.
     """
-    sk = motion.skeleton
-    moving = ~sk.is_end_site
-    moving[0] = False
-    q = motion.local_rotations[:, moving]
+    q = motion.local_rotations[:, _moving_joints(motion)]
     if q.shape[0] < 4 or q.shape[1] == 0:
         return motion
-    rest_angle_deg = np.degrees(2 * np.arccos(np.clip(np.abs(q[0, :, 3]), 0.0, 1.0))).max()
+    rest_angle_deg = _rest_angle_deg(motion)
     if rest_angle_deg > _LEAD_IN_REST_DEG:
         return motion
     inverse = q[:-1].copy()

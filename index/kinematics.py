@@ -244,6 +244,21 @@ def resample_times(
     return rotations, positions
 
 
+def decimation_step(from_hz: float, to_hz: float) -> int | None:
+    """n when ``from_hz / to_hz`` is the integer n >= 1 (to 1e-9): ``resample``
+    then keeps frames 0, n, 2n, ...; None when it interpolates."""
+    ratio = from_hz / to_hz
+    n = int(round(ratio))
+    return n if n >= 1 and abs(ratio - n) < 1e-9 * max(1.0, ratio) else None
+
+
+def at_rate(motion: Motion, rate_hz: float) -> Motion:
+    """``motion`` itself when it is at ``rate_hz`` (to 1e-9), else ``resample(motion, rate_hz)``."""
+    if abs(motion.rate_hz - rate_hz) < 1e-9 * rate_hz:
+        return motion
+    return resample(motion, rate_hz)
+
+
 def resample(motion: Motion, rate_hz: float) -> Motion:
     """``motion`` at ``rate_hz``.
 
@@ -254,11 +269,10 @@ def resample(motion: Motion, rate_hz: float) -> Motion:
     """
     if not (rate_hz > 0 and np.isfinite(rate_hz)):
         raise ValueError(f"target rate must be positive, got {rate_hz}")
-    ratio = motion.rate_hz / rate_hz
     if motion.n_frames == 0:
         return replace(motion, rate_hz=float(rate_hz), metadata=dict(motion.metadata))
-    n = int(round(ratio))
-    if n >= 1 and abs(ratio - n) < 1e-9 * max(1.0, ratio):
+    n = decimation_step(motion.rate_hz, rate_hz)
+    if n is not None:
         out = motion.frames(0, None, n)
         out.rate_hz = float(rate_hz)
         return out
