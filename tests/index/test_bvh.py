@@ -330,3 +330,142 @@ def test_writer_keeps_or_extends_short_rotation_layouts(tmp_path: Path) -> None:
     assert c.skeleton.channels[1] == ("Zrotation", "Xrotation", "Yrotation")
     assert c.skeleton.channels[0] == ("Xposition", "Yposition", "Zposition", "Zrotation", "Xrotation", "Yrotation")
     _assert_same_motion(a, c, 6)
+
+
+# --------------------------------------------------------------------------
+# The fast frame parser (numpy's C reader) against the checked one
+
+
+def _force_checked(monkeypatch) -> None:
+    """Every file through ``_parse_frames_checked``: no byte counts as plain."""
+    from torquematch.index import bvh
+
+    monkeypatch.setattr(bvh, "_PLAIN_FRAME_BYTES", b"")
+
+
+def _counting_checked(monkeypatch) -> list:
+    from torquematch.index import bvh
+
+    calls = []
+    real = bvh._parse_frames_checked
+    monkeypatch.setattr(bvh, "_parse_frames_checked", lambda *a: calls.append(1) or real(*a))
+    return calls
+
+
+def _frames_block(text: str) -> tuple[str, str]:
+    i = text.index("Frame Time")
+    i = text.index("\n", i) + 1
+    return text[:i], text[i:]
+
+
+_FRAMES = [
+    {
+        "root_p": [0.5 * k, 1.0 + 0.01 * k, -0.25],
+        "root_r": [3.0 * k, -1.5, 0.75 * k],
+        "spine_r": [1.25, 2.0 + k, -3.0],
+        "spine_p": [0.0, 1.0, 1e-3 * k],
+        "head_r": [-10.0 * k, 0.0, 45.5],
+    }
+    for k in range(5)
+]
+_VARIED = _three_joint_bvh("ZXY", _FRAMES)
+
+
+@pytest.mark.parametrize(
+    "case,edit",
+    [
+        ("crlf", lambda t: t),
+        ("lf", lambda t: t.replace("\r\n", "\n")),
+        ("tabs", lambda t: (lambda h, f: h + f.replace(" ", "\t "))(*_frames_block(t))),
+        ("blank_lines", lambda t: (lambda h, f: h + "\r\n" + f.replace("\r\n", "\r\n  \r\n"))(*_frames_block(t))),
+        ("no_final_newline", lambda t: t.rstrip()),
+        ("exponents_signs", lambda t: t.replace("0.001", "1E-3").replace("1.25", "+1.25e0").replace("0.5 ", ".5 ")),
+        ("extra_frames", lambda t: t.replace("Frames: 5", "Frames: 3")),
+    ],
+)
+def test_fast_frame_parser_reads_what_the_checked_one_reads(tmp_path: Path, monkeypatch, case, edit) -> None:
+    """Plain decimal frames take numpy's reader and give the checked parser's
+    values to the bit, and the same metadata (problems included)."""
+    p = tmp_path / f"{case}.bvh"
+    p.write_text(edit(_VARIED), newline="")
+    calls = _counting_checked(monkeypatch)
+    fast = read_bvh(p, length_unit_m=1.0)
+    assert not calls, "plain frames went through the checked parser"
+    monkeypatch.undo()
+    _force_checked(monkeypatch)
+    checked = read_bvh(p, length_unit_m=1.0)
+    assert fast.n_frames == checked.n_frames == 5
+    assert fast.local_rotations.tobytes() == checked.local_rotations.tobytes()
+    assert fast.local_positions_m.tobytes() == checked.local_positions_m.tobytes()
+    assert fast.metadata == checked.metadata
+
+
+def _edit_frame_line(k: int, edit):
+    """Apply ``edit`` to frame line k (0-based) of a BVH text."""
+
+    def apply(text: str) -> str:
+        head, frames = _frames_block(text)
+        lines = frames.split("\r\n")
+        lines[k] = edit(lines[k])
+        return head + "\r\n".join(lines)
+
+    return apply
+
+
+@pytest.mark.parametrize(
+    "case,edit,expect",
+    [
+        ("two_points", _edit_frame_line(2, lambda l: l.replace("1.25", "1.2.5")), "not a finite number: '1.2.5'"),
+        ("bare_exponent", _edit_frame_line(1, lambda l: l.replace("-0.25", "-0.25e")), "not a finite number"),
+        ("overflow", _edit_frame_line(3, lambda l: l.replace("45.5", "1e999")), "not a finite number: '1e999'"),
+        ("short_line", _edit_frame_line(2, lambda l: l.rsplit(" ", 1)[0]), "expected 15 channel values, found 14"),
+        ("long_line", _edit_frame_line(4, lambda l: l + " 7.0"), "expected 15 channel values, found 16"),
+        (
+            "every_line_short",
+            lambda t: "\r\n".join(
+                l.rsplit(" ", 1)[0] if l[:1].isdigit() or l[:1] == "-" else l for l in t.split("\r\n")
+            ),
+            "expected 15 channel values",
+        ),
+        ("truncated", lambda t: t[: t.rindex("45.5")], "expected 15 channel values, found"),
+        ("short_frames", lambda t: t.replace("Frames: 5", "Frames: 9"), "'Frames: 9' was declared"),
+    ],
+)
+def test_malformed_frames_same_error_from_either_parser(tmp_path: Path, monkeypatch, case, edit, expect) -> None:
+    """A malformed MOTION line (made only of number characters, so that the fast
+    reader is tried first) gives the checked parser's error: file, frame, line."""
+    text = edit(_VARIED)
+    p = tmp_path / f"bad_{case}.bvh"
+    p.write_text(text, newline="")
+    with pytest.raises(MotionFormatError) as fast:
+        read_bvh(p, length_unit_m=1.0)
+    _force_checked(monkeypatch)
+    with pytest.raises(MotionFormatError) as checked:
+        read_bvh(p, length_unit_m=1.0)
+    assert str(fast.value) == str(checked.value) and fast.value.line == checked.value.line
+    assert str(p) in str(fast.value) and expect in str(fast.value), str(fast.value)
+    assert fast.value.line is not None and fast.value.line > _line_of(text, "Frame Time")
+
+
+def test_lone_carriage_return_inside_a_frame_line_is_still_a_blank(tmp_path: Path, monkeypatch) -> None:
+    """numpy's reader refuses a CR inside a line; the checked parser (the fallback)
+    reads it as the blank it always was."""
+    p = tmp_path / "cr.bvh"
+    p.write_text(_edit_frame_line(1, lambda l: l.replace(" ", "\r", 1))(_VARIED), newline="")
+    got = read_bvh(p, length_unit_m=1.0)
+    q = tmp_path / "plain.bvh"
+    q.write_text(_VARIED, newline="")
+    assert got.local_rotations.tobytes() == read_bvh(q, length_unit_m=1.0).local_rotations.tobytes()
+
+
+def test_hierarchy_cache_gives_each_file_its_own_lists(tmp_path: Path) -> None:
+    """Files of one rig share a parsed hierarchy; one file's problems (extra
+    frames) do not leak into the next one's metadata."""
+    extra = tmp_path / "extra.bvh"
+    extra.write_text(_VARIED.replace("Frames: 5", "Frames: 3"), newline="")
+    plain = tmp_path / "plain.bvh"
+    plain.write_text(_VARIED, newline="")
+    assert read_bvh(extra, length_unit_m=1.0).metadata["problems"]
+    assert read_bvh(plain, length_unit_m=1.0).metadata["problems"] == []
+    a, b = read_bvh(plain, length_unit_m=1.0), read_bvh(plain, length_unit_m=2.0)
+    assert np.array_equal(a.skeleton.offsets_m * 2.0, b.skeleton.offsets_m)

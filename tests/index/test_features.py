@@ -597,3 +597,23 @@ def test_staging_in_chunks_of_any_size_equals_pushing_frame_by_frame(sample_dir)
     got += inc.flush()
     assert n_frames > 300 and [i for i, _ in got] == [i for i, _ in ref] == list(range(n_frames))
     assert all(a.tobytes() == b.tobytes() for (_, a), (_, b) in zip(got, ref))
+
+
+def test_cached_front_ends_give_each_file_its_own_features(sample_dir, shared_data, monkeypatch):
+    """batch_physics caches the skeleton-constant front end (landmark map, rest
+    pose, body) per rig; a rig whose rest pose is not anatomical (Bandai) fits
+    its body to each clip's first frame, so a clip read after another of the
+    same rig must get exactly the features it gets alone."""
+    bandai = sorted((shared_data / "bandai").glob("dataset-2_*.bvh"))[:2]
+    hdm = sorted(_hdm(sample_dir, "squat"))[:1] + sorted(_hdm(sample_dir, "kickLFront"))[:1]
+    cfg = FeatureConfig()
+    for first, second in (bandai, hdm):
+        monkeypatch.setattr(F, "_BATCH_FRONTS", {})
+        alone = batch_features(load_motion(second), cfg)
+        monkeypatch.setattr(F, "_BATCH_FRONTS", {})
+        batch_features(load_motion(first), cfg)
+        after = batch_features(load_motion(second), cfg)
+        assert len(F._BATCH_FRONTS) == 1  # one rig: one cached front end
+        assert after.tobytes() == alone.tobytes()
+    (cached,) = F._BATCH_FRONTS.values()
+    assert cached.body is not None  # HDM05's rest pose is anatomical: its body is cached too

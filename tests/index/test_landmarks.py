@@ -417,3 +417,31 @@ def test_feet_without_toes_get_derived_toe_tips_near_the_real_ones(sample_dir):
         names=bare.names, parents=bare.parents, offsets_m=off, is_end_site=bare.is_end_site, channels=bare.channels
     )
     assert with_derived_toes(odd) is odd
+
+
+def test_derived_toes_are_worked_out_once_per_skeleton(sample_dir, monkeypatch):
+    """with_derived_toes caches its answer per skeleton (motion.skeleton_key): an
+    equal skeleton read again gets the same derived skeleton without the work,
+    and a skeleton that needs nothing is returned itself, not the first one seen."""
+    from torquematch.index import landmarks as L
+    from torquematch.index.io import load_motion
+
+    path = sample_dir / "hdm05" / "HDM_bd_squat1Reps_003_120.amc"
+    sk, again = load_motion(path).skeleton, load_motion(path).skeleton
+    assert sk is not again
+    monkeypatch.setattr(L, "_DERIVED_TOES", {})
+    assert L.with_derived_toes(sk) is sk and L.with_derived_toes(again) is again
+    bare, bare_again = _without(sk, {"ltoes", "rtoes"}), _without(again, {"ltoes", "rtoes"})
+    full = L.with_derived_toes(bare)
+    calls = []
+    monkeypatch.setattr(L, "_best_map", lambda *a: calls.append(1))
+    assert L.with_derived_toes(bare_again) is full and not calls
+    moved = Skeleton(
+        names=bare.names,
+        parents=bare.parents,
+        offsets_m=bare.offsets_m * 1.01,
+        is_end_site=bare.is_end_site,
+        channels=bare.channels,
+    )
+    with pytest.raises(TypeError):  # another skeleton (offsets differ): worked out again, not looked up
+        L.with_derived_toes(moved)
