@@ -47,7 +47,6 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from .errors import MotionFormatError
 from .kinematics import decimation_step, rest_positions
@@ -692,6 +691,8 @@ def _complete_order(axes: str) -> str:
 
 def _as_euler(q: np.ndarray, order: str) -> np.ndarray:
     """Quaternions (F, 4) -> intrinsic Euler angles (F, 3) in degrees."""
+    from scipy.spatial.transform import Rotation  # the writer's only: reading (a build's workers) never loads scipy
+
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", UserWarning)  # gimbal lock: still the same rotation
         return Rotation.from_quat(q).as_euler(order, degrees=True)
