@@ -279,7 +279,9 @@ def compute_features(
     else:
         ctx = multiprocessing.get_context("spawn" if sys.platform == "win32" else "fork")
         with ctx.Pool(min(jobs, total)) as pool:
-            for n, item in enumerate(pool.imap(_process, jobs_list, chunksize=1), start=1):
+            # files in chunks of up to 8: the parent's ~0.8 ms per task competed with the workers for the cores
+            chunk = max(1, min(8, total // (8 * jobs)))
+            for n, item in enumerate(pool.imap(_process, jobs_list, chunksize=chunk), start=1):
                 handle(n, item)
     report.seconds = time.perf_counter() - t0
     return feats, recs, report
