@@ -39,6 +39,7 @@ Errors are ``MotionFormatError(path, message, line)`` naming the line.
 
 from __future__ import annotations
 
+import io
 import math
 import re
 import warnings
@@ -46,12 +47,11 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from .errors import MotionFormatError
-from .kinematics import rest_positions
+from .kinematics import decimation_step, rest_positions
 from .motion import Motion, Skeleton
-from .plausibility import MAX_JOINTS, MAX_NESTING, check_channel_values, check_rate
+from .plausibility import MAX_JOINTS, MAX_NESTING, MAX_POSITION_M, check_channel_values, check_rate
 
 __all__ = ["read_bvh", "write_bvh", "infer_length_unit", "skeleton_span", "euler_to_quat"]
 
@@ -99,6 +99,23 @@ def infer_up_axis(rest_pos: np.ndarray) -> str:
     if extent[2] > 1.5 * max(extent[0], extent[1]):
         return "z"
     return "y"
+
+
+# (span, up axis) per hierarchy (parents, offsets in file units): the same for every file of one rig.
+_SPAN_UP: dict[tuple[bytes, bytes], tuple[float, str]] = {}
+_SPAN_UP_MAX = 64
+
+
+def _span_and_up(parents: np.ndarray, offsets: np.ndarray) -> tuple[float, str]:
+    """``skeleton_span`` and ``infer_up_axis`` of the rest pose, cached per hierarchy."""
+    key = (np.asarray(parents, dtype=np.int64).tobytes(), np.asarray(offsets, dtype=np.float64).tobytes())
+    found = _SPAN_UP.get(key)
+    if found is None:
+        found = (skeleton_span(parents, offsets), infer_up_axis(rest_positions(parents, offsets)))
+        if len(_SPAN_UP) >= _SPAN_UP_MAX:
+            _SPAN_UP.clear()
+        _SPAN_UP[key] = found
+    return found
 
 
 def _rate_from_frame_time(frame_time_s: float) -> float:
@@ -324,6 +341,24 @@ def _parse_hierarchy(tk: _Tokens):
     return names, parents, np.array(offsets, dtype=float), is_end, channels, problems
 
 
+# Parsed hierarchies per HIERARCHY text (the bytes before MOTION): every file of one rig repeats it.
+_HIERARCHIES: dict[bytes, tuple] = {}
+_HIERARCHIES_MAX = 64
+
+
+def _hierarchy_of(src: str, head: bytes):
+    """``_parse_hierarchy`` of the text ``head``, cached per text (errors, which
+    name ``src``, are not cached); the caller gets its own lists and arrays."""
+    parsed = _HIERARCHIES.get(head)
+    if parsed is None:
+        parsed = _parse_hierarchy(_Tokens(src, head.decode("latin-1").split("\n"), 1))
+        if len(_HIERARCHIES) >= _HIERARCHIES_MAX:
+            _HIERARCHIES.clear()
+        _HIERARCHIES[head] = parsed
+    names, parents, offsets, is_end, channels, problems = parsed
+    return list(names), list(parents), offsets.copy(), list(is_end), list(channels), list(problems)
+
+
 _MOTION_RE = re.compile(rb"^[ \t]*MOTION[ \t]*\r?$", re.MULTILINE | re.IGNORECASE)
 _FRAMES_RE = re.compile(rb"\s*Frames\s*:?[ \t]*(\S*)[ \t]*\r?\n", re.IGNORECASE)
 _FTIME_RE = re.compile(rb"\s*Frame\s*Time\s*:?[ \t]*(\S*)[ \t]*\r?(\n|\Z)", re.IGNORECASE)
@@ -333,10 +368,50 @@ def _line_no(raw: bytes, offset: int) -> int:
     return raw.count(b"\n", 0, offset) + 1
 
 
+# The bytes of plain decimal frame data: digits, signs, points, exponents, blanks and line ends.
+_PLAIN_FRAME_BYTES = b" \t\r\n0123456789+-.eE"
+
+
 def _parse_frames(
     src: str, raw: bytes, start: int, n_channels: int, n_declared: int, problems: list[str]
 ) -> np.ndarray:
-    """Parse the frame lines raw[start:] into an (F, C) array, vectorized.
+    """Parse the frame lines raw[start:] into an (F, C) array.
+
+    Plain decimal data (``_PLAIN_FRAME_BYTES`` only, the frames of every
+    writer we know) goes through numpy's C text reader in one pass: it splits
+    on the same blanks and parses each token to the same correctly rounded
+    double as ``float``, and it accepts the data only when every non-blank
+    line has the same number of values, so a result of shape (F, C) with
+    every value finite is what ``_parse_frames_checked`` returns, ~2x faster.
+    Anything else (a bad line, a stray character, a count that differs,
+    too few frames) goes to ``_parse_frames_checked``, which names the line."""
+    data = raw[start:]
+    if n_channels > 0 and data.strip() and not data.translate(None, _PLAIN_FRAME_BYTES):
+        try:
+            values = np.loadtxt(io.StringIO(data.decode("ascii")), dtype=np.float64, comments=None, ndmin=2)
+        except ValueError:  # ragged lines, a malformed number, a lone CR: the checked path says which line
+            values = None
+        if (
+            values is not None
+            and values.shape[1] == n_channels
+            and values.shape[0] >= n_declared
+            and np.all(np.isfinite(values))
+        ):
+            if values.shape[0] > n_declared:
+                problems.append(_extra_frames_problem(values.shape[0], n_declared))
+            return values
+    return _parse_frames_checked(src, raw, start, n_channels, n_declared, problems)
+
+
+def _extra_frames_problem(n_found: int, n_declared: int) -> str:
+    return f"{n_found} frame lines found but 'Frames: {n_declared}' declared; all {n_found} kept"
+
+
+def _parse_frames_checked(
+    src: str, raw: bytes, start: int, n_channels: int, n_declared: int, problems: list[str]
+) -> np.ndarray:
+    """Parse the frame lines raw[start:] into an (F, C) array, vectorized,
+    checking every line and naming the first bad one.
 
     Token counts per line come from byte arithmetic (no Python loop per
     line); the values from one ``np.array(tokens, float)`` call."""
@@ -371,7 +446,7 @@ def _parse_frames(
             src, f"file ends after {n_found} frame lines but 'Frames: {n_declared}' was declared (truncated?)", last
         )
     if n_found > n_declared:
-        problems.append(f"{n_found} frame lines found but 'Frames: {n_declared}' declared; all {n_found} kept")
+        problems.append(_extra_frames_problem(n_found, n_declared))
     text = data.decode("latin-1")
     tokens = text.split()
     if len(tokens) != n_found * n_channels:  # a control character splits differently
@@ -408,6 +483,27 @@ def read_bvh(path: str | Path, length_unit_m: float | None = None) -> Motion:
     Motion with local_rotations (F, J, 4), local_positions_m (F, J, 3) in m,
     rate_hz from Frame Time, source_format "bvh".
     """
+    return _read_bvh(path, length_unit_m, None)[0]
+
+
+def read_bvh_at_rate(path: str | Path, rate_hz: float) -> tuple[Motion, int, float, bool]:
+    """``read_bvh(path)`` decimated to ``rate_hz`` when the file's rate is an
+    integer multiple n of it (``kinematics.decimation_step``): the motion
+    ``read_bvh(path).frames(0, None, n)`` would give, to the bit (every
+    conversion is per frame), but only the kept frames' Euler angles become
+    quaternions (a 120 Hz file converts a quarter of its frames). Otherwise
+    (n None) the whole motion, as ``read_bvh``.
+
+    Returns (motion, F and rate_hz of the file, whether the local positions of
+    every frame, kept or not, are within ``plausibility.MAX_POSITION_M``:
+    what ``check_motion`` checks of the full motion's positions). The kept
+    motion's rate is the file's / n (``kinematics.resample`` then sets it to
+    ``rate_hz`` exactly). Errors are ``read_bvh``'s.
+    """
+    return _read_bvh(path, None, rate_hz)
+
+
+def _read_bvh(path: str | Path, length_unit_m: float | None, rate_hz: float | None) -> tuple[Motion, int, float, bool]:
     path = Path(path)
     src = str(path)
     raw = path.read_bytes()
@@ -419,9 +515,7 @@ def read_bvh(path: str | Path, length_unit_m: float | None = None) -> Motion:
             line = _line_no(raw, len(raw) - len(raw.lstrip()))
             raise MotionFormatError(src, "not a BVH file: it does not start with 'HIERARCHY'", line)
         raise MotionFormatError(src, "no 'MOTION' section (truncated file?)", _line_no(raw, len(raw)))
-    head = raw[: m.start()].decode("latin-1").split("\n")
-    tk = _Tokens(src, head, 1)
-    names, parents, offsets, is_end, channels, problems = _parse_hierarchy(tk)
+    names, parents, offsets, is_end, channels, problems = _hierarchy_of(src, raw[: m.start()])
 
     pos = m.end()
     fm = _FRAMES_RE.match(raw, pos)
@@ -455,9 +549,10 @@ def read_bvh(path: str | Path, length_unit_m: float | None = None) -> Motion:
     check_channel_values(src, values)
     if values.shape[0] == 0:
         raise MotionFormatError(src, "the file has no frames", ft_line)
+    n_read = values.shape[0]
 
     # Units.
-    span = skeleton_span(np.array(parents), offsets)
+    span, up = _span_and_up(np.array(parents), offsets)
     if length_unit_m is None:
         unit_name, unit = infer_length_unit(span)
         inferred = True
@@ -472,7 +567,13 @@ def read_bvh(path: str | Path, length_unit_m: float | None = None) -> Motion:
             raise ValueError(f"length_unit_m must be positive, got {length_unit_m}")
         unit_name, unit, inferred = "given", float(length_unit_m), False
 
-    motion_arrays = _channels_to_local(values, channels, offsets * unit, unit)
+    plan = channel_plan(channels)
+    file_rate_hz = _rate_from_frame_time(frame_time_s)
+    step = 1 if rate_hz is None else (decimation_step(file_rate_hz, rate_hz) or 1)
+    positions = _plan_positions(values, plan, offsets * unit, unit)
+    positions_ok = rate_hz is None or bool(np.all(np.abs(positions) <= MAX_POSITION_M))
+    if step > 1:  # the kept frames only: frames(0, None, step) copies them the same way
+        values, positions = values[::step], positions[::step].copy()
     skeleton = Skeleton(
         names=tuple(names),
         parents=np.array(parents),
@@ -480,7 +581,6 @@ def read_bvh(path: str | Path, length_unit_m: float | None = None) -> Motion:
         is_end_site=np.array(is_end),
         channels=tuple(channels),
     )
-    up = infer_up_axis(rest_positions(np.array(parents), offsets))
     metadata = {
         "name": path.stem,
         "frames_declared": n_declared,
@@ -491,17 +591,18 @@ def read_bvh(path: str | Path, length_unit_m: float | None = None) -> Motion:
         "span_units": span,
         "up_axis_inferred": True,
     }
-    return Motion(
+    motion = Motion(
         skeleton=skeleton,
-        local_rotations=motion_arrays[0],
-        local_positions_m=motion_arrays[1],
-        rate_hz=_rate_from_frame_time(frame_time_s),
+        local_rotations=_plan_rotations(values, plan),
+        local_positions_m=positions,
+        rate_hz=file_rate_hz / step if step > 1 else file_rate_hz,
         up_axis=up,
         length_unit_m=unit,
         source_path=src,
         source_format="bvh",
         metadata=metadata,
     )
+    return motion, n_read, file_rate_hz, positions_ok
 
 
 @dataclass(frozen=True)
@@ -555,21 +656,24 @@ def apply_channel_plan(
 ) -> tuple[np.ndarray, np.ndarray]:
     """Channel values (F, C) -> local rotations (F, J, 4) quaternions (x, y, z, w),
     positions (F, J, 3) m (the offsets where a joint has no position channel)."""
-    n_frames = values.shape[0]
-    rotations = np.zeros((n_frames, plan.n_joints, 4))
+    return _plan_rotations(values, plan), _plan_positions(values, plan, offsets_m, unit_m)
+
+
+def _plan_rotations(values: np.ndarray, plan: ChannelPlan) -> np.ndarray:
+    """Local rotations (F, J, 4) of channel values (F, C); frame by frame, so
+    converting some rows gives those rows of converting all."""
+    rotations = np.zeros((values.shape[0], plan.n_joints, 4))
     rotations[..., 3] = 1.0
-    positions = np.broadcast_to(offsets_m, (n_frames, plan.n_joints, 3)).copy()
-    positions[:, plan.position_joints, plan.position_axes] = values[:, plan.position_cols] * unit_m
     for order, joints, cols in plan.rotation_groups:
         rotations[:, joints] = euler_to_quat(order, values[:, cols])  # (F, k, len(order))
-    return rotations, positions
+    return rotations
 
 
-def _channels_to_local(
-    values: np.ndarray, channels: list[tuple[str, ...]], offsets_m: np.ndarray, unit_m: float
-) -> tuple[np.ndarray, np.ndarray]:
-    """Channel values (F, C) -> local rotations (F, J, 4), positions (F, J, 3) m."""
-    return apply_channel_plan(values, channel_plan(channels), offsets_m, unit_m)
+def _plan_positions(values: np.ndarray, plan: ChannelPlan, offsets_m: np.ndarray, unit_m: float) -> np.ndarray:
+    """Local positions (F, J, 3) m of channel values (F, C)."""
+    positions = np.broadcast_to(offsets_m, (values.shape[0], plan.n_joints, 3)).copy()
+    positions[:, plan.position_joints, plan.position_axes] = values[:, plan.position_cols] * unit_m
+    return positions
 
 
 # --------------------------------------------------------------------------
@@ -587,6 +691,8 @@ def _complete_order(axes: str) -> str:
 
 def _as_euler(q: np.ndarray, order: str) -> np.ndarray:
     """Quaternions (F, 4) -> intrinsic Euler angles (F, 3) in degrees."""
+    from scipy.spatial.transform import Rotation  # the writer's only: reading (a build's workers) never loads scipy
+
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", UserWarning)  # gimbal lock: still the same rotation
         return Rotation.from_quat(q).as_euler(order, degrees=True)
