@@ -209,7 +209,9 @@ def _mean_var(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     same sums in the same order: var = sum((x - mean)^2) / N), in blocks of ``_SCALE_ROWS`` rows:
     no float64 copy of every pose nor of their deviations (first-touched memory is slow)."""
     n = len(x)
-    if not x.flags.c_contiguous:  # another memory order sums in another order: numpy's own, as before
+    # Another memory order sums in another order, and one column is a 1-d pairwise sum to numpy:
+    # numpy's own, as before.
+    if not x.flags.c_contiguous or x.shape[1] == 1:
         y = np.asarray(x, dtype=np.float64)
         return y.mean(axis=0), y.var(axis=0)
     mean = _column_sums(x[a : a + _SCALE_ROWS].astype(np.float64) for a in range(0, n, _SCALE_ROWS)) / n

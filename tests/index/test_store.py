@@ -137,6 +137,12 @@ def test_scaling_in_blocks_equals_numpy_mean_and_var_bit_for_bit(monkeypatch, ro
                 if method == "zscore":
                     want, top = np.sqrt(y.var(axis=0)), np.sqrt(y.var(axis=0)).max()
                     assert np.array_equal(sc, np.where(want > top * 1e-9, want, top if top > 0 else 1.0))
+    # one column: numpy sums it pairwise (a 1-d reduction), not row after row
+    for n in (7, 50_000):
+        one = (rng.standard_normal((n, 1)) * 1e4 + 7).astype(np.float32)
+        off, sc = compute_scaling(one, "zscore")
+        y = one.astype(np.float64)
+        assert np.array_equal(off, y.mean(axis=0)) and np.array_equal(sc, np.sqrt(y.var(axis=0)))
 
 
 def test_feature_groups_of_vector_and_magnitude_sets():
