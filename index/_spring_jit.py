@@ -423,7 +423,9 @@ def best_ends(g, yy, xx, pen, has_pen, m, w, d, best):
     (p, w) stepped frame by frame and ``best[r]`` lowered to d at its last cell. Cell (r, i) is
     column r * w + i; its local cost is made here as numpy makes it, the same operations in the
     same order: ``sqrt(max((yy - 2 g) + xx, 0))`` (``yy`` (p * w,) the cells' squared norms,
-    ``xx`` (T,) the frames'). The sum is never -0.0 (xx >= +0), so max(., 0) is unambiguous.
+    ``xx`` (T,) the frames'). The sum is never -0.0 (xx >= +0), so max(., 0) is unambiguous. The
+    same bits as numpy while the products stay finite (values below ~1e154, as scaled features are);
+    past that numpy's inf - inf gives NaN where this may not.
     Then the recurrence, numpy's operations in its order: ``a_i = min(d_i + pen, d_{i-1}) -
     S_{i-1}`` (a_0 = 0), ``S`` the cumulative sum of ``c + pen`` (of ``c`` when no row has a
     penalty), ``d_i = (S_i + min(a_0..a_i)) - pen``. Padded cells (i >= m[r]) are neither

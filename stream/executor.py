@@ -441,6 +441,9 @@ class ThreadBackend:
     pending and later calls raise WorkerLost until ``respawn``);
     ``pause(slot)`` / ``resume(slot)`` a stalled one."""
 
+    #: the workers' matchers (and the compiled kernels they load) are in this process
+    in_process = True
+
     def __init__(self, daemon_factory: Callable[[], Daemon], n_workers: int, feed: dict | None = None):
         self.daemon_factory = daemon_factory
         self.n_workers = int(n_workers)

@@ -163,6 +163,9 @@ class RayBackend:
         (RayShardWorker; one copy per worker instead of one per node)
     """
 
+    #: the workers' matchers (and the compiled kernels they load) are in other processes
+    in_process = False
+
     def __init__(self, index: Any, n_workers: int, address: str | None = None, daemon_kwargs: dict | None = None,
                  worker_cpus: float = 1.0, start_timeout_s: float = 120.0, worker_cls: type | None = None,
                  feed: dict | None = None, private_index: bool = False):  # fmt: skip

@@ -198,8 +198,10 @@ class Server:
         self.curve = curve  # security.Curve: encrypt and authenticate the ZeroMQ input and PUB sockets
         self._curve_server: Any = None
         self.gc_timer: GcTimer | None = None  # the collector's pauses, in the health reports (from bind())
-        # a front whose streams run elsewhere (Ray workers) never loads the compiled kernels: nothing to wait for
-        self.gc_policy = GcPolicy(settings.gc_mode, kernels=isinstance(self.executor, InProcessExecutor))
+        # a front whose streams run in other processes (Ray workers) never loads the compiled kernels:
+        # nothing to wait for; in process or on threads (ThreadBackend) they load here
+        in_process = getattr(getattr(self.executor, "backend", None), "in_process", True)
+        self.gc_policy = GcPolicy(settings.gc_mode, kernels=bool(in_process))
         # in process: the matchers' housekeeping that no report needs runs after a batch is published
         self._after_batch: Callable[[], None] | None = None
         self._deferring: Any = None  # the Daemon whose housekeeping waits for _after_batch

@@ -355,8 +355,9 @@ def test_a_ray_front_does_not_wait_for_kernels_it_never_loads():
     """The Server of a front whose streams run on other workers freezes without the kernels."""
     from torquematch.stream.server import Server
 
-    class _Remote:  # an executor that is not the in-process one
+    class _Remote:  # an executor whose workers are other processes (as ShardedExecutor over RayBackend)
         daemon = None
+        backend = type("Backend", (), {"in_process": False})()
 
         def busy(self) -> bool:
             return False
@@ -366,6 +367,13 @@ def test_a_ray_front_does_not_wait_for_kernels_it_never_loads():
     srv.close()
     with Server(Daemon(FakeIndex(), matcher_factory=FakeMatcher), LOOPBACK, LOOPBACK) as local:
         assert local.gc_policy.kernels is True
+    from torquematch.stream.executor import ShardedExecutor, ThreadBackend
+
+    threads = ShardedExecutor(ThreadBackend(lambda: Daemon(FakeIndex(), matcher_factory=FakeMatcher), 2), FakeIndex())
+    srv = Server(Daemon(FakeIndex(), matcher_factory=FakeMatcher), LOOPBACK, LOOPBACK, executor=threads)
+    assert srv.gc_policy.kernels is True  # worker threads load the kernels in this process
+    srv.close()
+    threads.close()
 
 
 class _HousekeepingMatcher(FakeMatcher):
