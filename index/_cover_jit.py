@@ -167,33 +167,29 @@ def _side(x, lo, hi):  # pragma: no cover - compiled
 
 
 @njit(cache=True, nogil=True, inline="always")
-def _leaf_dists(tcols, base, npt, x, acc):  # pragma: no cover - compiled
-    # squared distances of a leaf's npt points (columns tcols[base + c * npt + p]) to x into
-    # acc[4, :npt], each summed as cKDTree sums it: four running sums over the columns in steps of
-    # four (acc[0:4]), added up in order, then the remaining columns; vectorised over the points
-    n_dim = len(x)
+def _acc_four(tcols, base, npt, x, c, acc):  # pragma: no cover - compiled
+    # columns c..c+3 of a leaf's npt points (columns tcols[base + c * npt + p]) added into the four
+    # running sums acc[0:4, :npt], as cKDTree sums them; vectorised over the points
+    o = base + c * npt
+    x0 = x[c]
+    x1 = x[c + 1]
+    x2 = x[c + 2]
+    x3 = x[c + 3]
     for p in range(npt):
-        acc[0, p] = 0.0
-        acc[1, p] = 0.0
-        acc[2, p] = 0.0
-        acc[3, p] = 0.0
-    c = 0
-    while c + 4 <= n_dim:
-        o = base + c * npt
-        x0 = x[c]
-        x1 = x[c + 1]
-        x2 = x[c + 2]
-        x3 = x[c + 3]
-        for p in range(npt):
-            t0 = np.float64(tcols[o + p]) - x0
-            t1 = np.float64(tcols[o + npt + p]) - x1
-            t2 = np.float64(tcols[o + 2 * npt + p]) - x2
-            t3 = np.float64(tcols[o + 3 * npt + p]) - x3
-            acc[0, p] += t0 * t0
-            acc[1, p] += t1 * t1
-            acc[2, p] += t2 * t2
-            acc[3, p] += t3 * t3
-        c += 4
+        t0 = np.float64(tcols[o + p]) - x0
+        t1 = np.float64(tcols[o + npt + p]) - x1
+        t2 = np.float64(tcols[o + 2 * npt + p]) - x2
+        t3 = np.float64(tcols[o + 3 * npt + p]) - x3
+        acc[0, p] += t0 * t0
+        acc[1, p] += t1 * t1
+        acc[2, p] += t2 * t2
+        acc[3, p] += t3 * t3
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _acc_rest(tcols, base, npt, x, c, acc):  # pragma: no cover - compiled
+    # the four running sums added up in order into acc[4, :npt], then columns c.. one by one
+    n_dim = len(x)
     for p in range(npt):
         acc[4, p] = acc[0, p] + acc[1, p] + acc[2, p] + acc[3, p]
     while c < n_dim:
@@ -206,33 +202,37 @@ def _leaf_dists(tcols, base, npt, x, acc):  # pragma: no cover - compiled
 
 
 @njit(cache=True, nogil=True, inline="always")
-def _leaf_dists_below(tcols, base, npt, x, acc, ub):  # pragma: no cover - compiled
-    # _leaf_dists (the same sums in the same order), but after each step of four columns it stops,
-    # returning False, when every point's partial sum is already >= ub: sums of squares in floating
-    # point only grow as terms are added (rounding is monotonic), so none of them can end < ub and
-    # enter the neighbour heap; True: acc[4, :npt] holds the leaf's distances, as _leaf_dists leaves it
-    n_dim = len(x)
+def _acc_clear(npt, acc):  # pragma: no cover - compiled
     for p in range(npt):
         acc[0, p] = 0.0
         acc[1, p] = 0.0
         acc[2, p] = 0.0
         acc[3, p] = 0.0
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _leaf_dists(tcols, base, npt, x, acc):  # pragma: no cover - compiled
+    # squared distances of a leaf's npt points (columns tcols[base + c * npt + p]) to x into
+    # acc[4, :npt], each summed as cKDTree sums it: four running sums over the columns in steps of
+    # four (acc[0:4]), added up in order, then the remaining columns
+    _acc_clear(npt, acc)
     c = 0
-    while c + 4 <= n_dim:
-        o = base + c * npt
-        x0 = x[c]
-        x1 = x[c + 1]
-        x2 = x[c + 2]
-        x3 = x[c + 3]
-        for p in range(npt):
-            t0 = np.float64(tcols[o + p]) - x0
-            t1 = np.float64(tcols[o + npt + p]) - x1
-            t2 = np.float64(tcols[o + 2 * npt + p]) - x2
-            t3 = np.float64(tcols[o + 3 * npt + p]) - x3
-            acc[0, p] += t0 * t0
-            acc[1, p] += t1 * t1
-            acc[2, p] += t2 * t2
-            acc[3, p] += t3 * t3
+    while c + 4 <= len(x):
+        _acc_four(tcols, base, npt, x, c, acc)
+        c += 4
+    _acc_rest(tcols, base, npt, x, c, acc)
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _leaf_dists_below(tcols, base, npt, x, acc, ub):  # pragma: no cover - compiled
+    # _leaf_dists (the same sums in the same order), but after each step of four columns it stops,
+    # returning False, when every point's partial sum is already >= ub: sums of squares in floating
+    # point only grow as terms are added (rounding is monotonic), so none of them can end < ub and
+    # enter the neighbour heap; True: acc[4, :npt] holds the leaf's distances, as _leaf_dists leaves it
+    _acc_clear(npt, acc)
+    c = 0
+    while c + 4 <= len(x):
+        _acc_four(tcols, base, npt, x, c, acc)
         c += 4
         live = False
         for p in range(npt):
@@ -241,15 +241,7 @@ def _leaf_dists_below(tcols, base, npt, x, acc, ub):  # pragma: no cover - compi
                 break
         if not live:
             return False
-    for p in range(npt):
-        acc[4, p] = acc[0, p] + acc[1, p] + acc[2, p] + acc[3, p]
-    while c < n_dim:
-        o = base + c * npt
-        xc = x[c]
-        for p in range(npt):
-            t = np.float64(tcols[o + p]) - xc
-            acc[4, p] += t * t
-        c += 1
+    _acc_rest(tcols, base, npt, x, c, acc)
     return True
 
 
@@ -375,27 +367,44 @@ def search(
 
 
 @njit(cache=True, nogil=True)
+def _ball(
+    q, tcols, tidx, sdim, split, less, greater, lo, hi, blo, bhi, mins, maxes, leafmax, ub2, w, nb
+):  # pragma: no cover - compiled
+    # the poses cKDTree.query(q, k=len(nb), distance_upper_bound=sqrt(ub2)) finds over the tree of
+    # the poses (flat_tree), into nb (in the neighbour heap's order: the cover needs the set only);
+    # returns (how many, the work arrays w: grown and kept when the node heap was too small)
+    nn = _tree_row(q, tcols, tidx, sdim, split, less, greater, lo, hi, blo, bhi, mins, maxes, len(nb), 1.0, ub2, w,
+                   nb, True)  # fmt: skip
+    while nn < 0:  # the node heap was too small: grow it and ask again
+        w = _work(4 * len(w[0]), len(nb), leafmax)
+        nn = _tree_row(q, tcols, tidx, sdim, split, less, greater, lo, hi, blo, bhi, mins, maxes, len(nb), 1.0, ub2,
+                       w, nb, True)  # fmt: skip
+    return nn, w
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _claim_one(i, nb, nn, rep_of, reps, n_reps):  # pragma: no cover - compiled
+    # the uncovered pose i becomes group n_reps with its uncovered neighbours nb[:nn]; the new count
+    for a in range(nn):
+        if rep_of[nb[a]] < 0:
+            rep_of[nb[a]] = n_reps
+    rep_of[i] = n_reps  # itself, also when rounding put it just outside its own ball
+    reps[n_reps] = i
+    return n_reps + 1
+
+
+@njit(cache=True, nogil=True)
 def balls(
     x, rows, tcols, tidx, sdim, split, less, greater, lo, hi, blo, bhi, mins, maxes, leafmax, ub2, nb_out, n_out
 ):  # pragma: no cover - compiled
-    # for each pose rows[j] of x (N, D): the poses cKDTree.query(x[rows[j]], k=cap,
-    # distance_upper_bound=sqrt(ub2)) finds over the tree of x (flat_tree), into nb_out[j, :n_out[j]]
-    # (nb_out (n, cap) int64, in the neighbour heap's order: the caller needs the set only)
-    cap = nb_out.shape[1]
-    qcap = 256
-    w = _work(qcap, cap, leafmax)
+    # for each pose rows[j] of x (N, D): its ball (_ball, k = cap) into nb_out[j, :n_out[j]] (nb_out (n, cap) int64)
+    w = _work(256, nb_out.shape[1], leafmax)
     q = np.empty(x.shape[1])
     for j in range(len(rows)):
         for c in range(len(q)):
             q[c] = x[rows[j], c]  # float64, as cKDTree converts its queries
-        nn = _tree_row(q, tcols, tidx, sdim, split, less, greater, lo, hi, blo, bhi, mins, maxes, cap, 1.0, ub2, w,
-                       nb_out[j], True)  # fmt: skip
-        while nn < 0:  # the node heap was too small: grow it and ask again
-            qcap *= 4
-            w = _work(qcap, cap, leafmax)
-            nn = _tree_row(q, tcols, tidx, sdim, split, less, greater, lo, hi, blo, bhi, mins, maxes, cap, 1.0, ub2,
-                           w, nb_out[j], True)  # fmt: skip
-        n_out[j] = nn
+        n_out[j], w = _ball(q, tcols, tidx, sdim, split, less, greater, lo, hi, blo, bhi, mins, maxes, leafmax, ub2, w,
+                            nb_out[j])  # fmt: skip
 
 
 @njit(cache=True, nogil=True)
@@ -403,16 +412,8 @@ def claim(rows, nb, cnt, rep_of, reps, n_reps):  # pragma: no cover - compiled
     # the greedy cover's walk over a batch: pose rows[j], when still uncovered, becomes group
     # n_reps with its uncovered neighbours nb[j, :cnt[j]] (balls); returns the new group count
     for j in range(len(rows)):
-        i = rows[j]
-        if rep_of[i] >= 0:
-            continue
-        for a in range(cnt[j]):
-            p = nb[j, a]
-            if rep_of[p] < 0:
-                rep_of[p] = n_reps
-        rep_of[i] = n_reps  # itself, also when rounding put it just outside its own ball
-        reps[n_reps] = i
-        n_reps += 1
+        if rep_of[rows[j]] < 0:
+            n_reps = _claim_one(rows[j], nb[j], cnt[j], rep_of, reps, n_reps)
     return n_reps
 
 
@@ -424,8 +425,7 @@ def greedy(
     # order[t] becomes group n_reps with its uncovered neighbours among its ball (balls' query);
     # rep_of (N,) -1 on entry, reps (N,) filled up to the returned group count. The same groups as
     # balls + claim batch by batch (a ball asked in a batch for a pose covered meanwhile is unused)
-    qcap = 256
-    w = _work(qcap, cap, leafmax)
+    w = _work(256, cap, leafmax)
     nb = np.empty(cap, dtype=np.int64)
     q = np.empty(x.shape[1])
     n_reps = 0
@@ -435,19 +435,8 @@ def greedy(
             continue
         for c in range(len(q)):
             q[c] = x[i, c]
-        nn = _tree_row(q, tcols, tidx, sdim, split, less, greater, lo, hi, blo, bhi, mins, maxes, cap, 1.0, ub2, w,
-                       nb, True)  # fmt: skip
-        while nn < 0:
-            qcap *= 4
-            w = _work(qcap, cap, leafmax)
-            nn = _tree_row(q, tcols, tidx, sdim, split, less, greater, lo, hi, blo, bhi, mins, maxes, cap, 1.0, ub2,
-                           w, nb, True)  # fmt: skip
-        for a in range(nn):
-            if rep_of[nb[a]] < 0:
-                rep_of[nb[a]] = n_reps
-        rep_of[i] = n_reps
-        reps[n_reps] = i
-        n_reps += 1
+        nn, w = _ball(q, tcols, tidx, sdim, split, less, greater, lo, hi, blo, bhi, mins, maxes, leafmax, ub2, w, nb)
+        n_reps = _claim_one(i, nb, nn, rep_of, reps, n_reps)
     return n_reps
 
 
