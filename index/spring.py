@@ -61,7 +61,7 @@ from __future__ import annotations
 import math
 from collections.abc import Hashable, Iterable, Sequence
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -103,6 +103,18 @@ def _calibration_kernel():
     if k is None and spring_kernel.mode() == "auto":
         k = spring_kernel.load()
     return k
+
+
+class _EndsGroup(NamedTuple):
+    """A group of slots as ``SpringBank.best_ends`` scores them: cells y (p * w, D) float64, their
+    |y|^2 (p * w,), pad (p, w) bool, step penalties (p,) float64, has_pen, lengths m (p,)."""
+
+    y: np.ndarray
+    yy: np.ndarray
+    pad: np.ndarray
+    pen: np.ndarray
+    has_pen: bool
+    m: np.ndarray
 
 
 def _part(arrays: tuple | None, a: int, b: int | None) -> tuple | None:
@@ -989,14 +1001,15 @@ class SpringBank:
         kern = _calibration_kernel()
         for g in range(0, p, group):
             rows = order[g : g + group]
-            cells = self._best_ends_cells(rows)
+            group_cells = self._best_ends_cells(rows)
             for q, xs in enumerate(xss):
-                best[q, rows] = self._best_ends_rows(rows, cells, xs, kern)
+                best[q, rows] = self._best_ends_rows(group_cells, xs, kern)
         return best
 
-    def _best_ends_cells(self, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """The cells of slots ``rows`` for ``_best_ends_rows``: (y (p * w, D) float64 C-ordered, 0
-        where padded; |y|^2 (1, p * w); pad (p, w) bool), w their longest length."""
+    def _best_ends_cells(self, rows: np.ndarray) -> _EndsGroup:
+        """What ``_best_ends_rows`` needs of slots ``rows``, the same for every query: their cells
+        (p * w, D) float64 C-ordered (0 where padded, w their longest length), |y|^2, the padding,
+        the penalties and lengths."""
         p, w = len(rows), int(self._m[rows].max())
         ar = np.arange(w)
         pad = ar[None, :] >= self._m[rows, None]
@@ -1007,45 +1020,50 @@ class SpringBank:
         y = y.reshape(p * w, self.dim)
         # |y|^2 per cell (0 where padded) from these contiguous float64 rows: computed here, the one
         # place that expands with it, instead of kept per cell by every add on the live path
-        yy = np.einsum("ij,ij->i", y, y).reshape(1, p * w)
-        return y, yy, pad
+        yy = np.einsum("ij,ij->i", y, y)
+        pen = np.ascontiguousarray(self._pen[rows], dtype=np.float64)
+        return _EndsGroup(y, yy, pad, pen, bool(pen.any()), self._m[rows])
 
-    def _best_ends_rows(
-        self, rows: np.ndarray, cells: tuple[np.ndarray, np.ndarray, np.ndarray], xs: np.ndarray, kern: Any
-    ) -> np.ndarray:
-        """``best_ends`` for the slots ``rows`` (their ``_best_ends_cells``), over their longest length."""
-        y, yy, pad = cells
-        p, w = pad.shape
-        pen = self._pen[rows, None]
-        has_pen = bool(pen.any())
-        last = self._m[rows] - 1
-        ar_p = np.arange(p)
+    def _best_ends_rows(self, g: _EndsGroup, xs: np.ndarray, kern: Any) -> np.ndarray:
+        """``best_ends`` for the slots of ``g`` (``_best_ends_cells``), over their longest length."""
+        p, w = g.pad.shape
         d = np.full((p, w), np.inf)
-        a = np.empty((p, w))
         best = np.full(p, np.inf)
-        if kern is not None:
-            pen_c, m_c, yy_c = np.ascontiguousarray(pen[:, 0]), self._m[rows], yy[0]
         chunk = max(1, (1 << 22) // (p * w))  # local costs of many frames at once: one matrix product
         for t0 in range(0, len(xs), chunk):
             xc = xs[t0 : t0 + chunk]
-            gram = xc @ y.T
+            gram = xc @ g.y.T
             xx = np.einsum("td,td->t", xc, xc)
             if kern is not None:  # the local costs and the recurrence in one pass, numpy's operations: the same bits
-                kern.best_ends(gram, yy_c, xx, pen_c, has_pen, m_c, w, d, best)
-                continue
-            c2 = yy - 2.0 * gram + xx[:, None]
-            cs = np.sqrt(np.maximum(c2, 0.0)).reshape(len(xc), p, w)
-            cs[:, pad] = 0.0
-            for c in cs:
-                a[:, 0] = 0.0
-                if w > 1:
-                    np.minimum(d[:, 1:] + pen, d[:, :-1], out=a[:, 1:])
-                s_cum = np.cumsum(c + pen if has_pen else c, axis=1)
-                a[:, 1:] -= s_cum[:, :-1]
-                d = s_cum + np.minimum.accumulate(a, axis=1) - pen
-                d[pad] = np.inf
-                np.minimum(best, d[ar_p, last], out=best)
+                kern.best_ends(gram, g.yy, xx, g.pen, g.has_pen, g.m, w, d, best)
+            else:
+                d = self._best_ends_numpy(g, gram, xx, d, best)
         return best
+
+    @staticmethod
+    def _best_ends_numpy(
+        g: _EndsGroup, gram: np.ndarray, xx: np.ndarray, d: np.ndarray, best: np.ndarray
+    ) -> np.ndarray:
+        """The numpy recurrence of one chunk of frames (the compiled kernel's reference): lowers
+        ``best`` in place and returns the state d after the chunk."""
+        p, w = g.pad.shape
+        pen = g.pen[:, None]
+        last = g.m - 1
+        ar_p = np.arange(p)
+        a = np.empty((p, w))
+        c2 = g.yy[None, :] - 2.0 * gram + xx[:, None]
+        cs = np.sqrt(np.maximum(c2, 0.0)).reshape(len(xx), p, w)
+        cs[:, g.pad] = 0.0
+        for c in cs:
+            a[:, 0] = 0.0
+            if w > 1:
+                np.minimum(d[:, 1:] + pen, d[:, :-1], out=a[:, 1:])
+            s_cum = np.cumsum(c + pen if g.has_pen else c, axis=1)
+            a[:, 1:] -= s_cum[:, :-1]
+            d = s_cum + np.minimum.accumulate(a, axis=1) - pen
+            d[g.pad] = np.inf
+            np.minimum(best, d[ar_p, last], out=best)
+        return d
 
     def flush(self) -> list[Match]:
         """End of stream: report every pending candidate (no later tick can
